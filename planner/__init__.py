@@ -1,0 +1,1 @@
+"""ModQuad-Vi planner: target shapes, assembly/reconfiguration planning, plan files. No networking."""

@@ -1,0 +1,87 @@
+"""The simulator's world-state model: module geometry, true poses, and the snapshot that the
+simulator publishes on Zenoh (key WORLD_KEY). The simulator serves this interface; the camera
+model, the onboard agent (in simulation) and tests read it.
+
+Frames: world ENU (x east, y north, z up), metres; yaw in radians, 0 = facing +x (east),
+counter-clockwise positive. A module's camera is on its FRONT face (the +heading side).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import asdict, dataclass, field
+from enum import Enum
+
+MODULE_WIDTH_M = 0.5  # square footprint side (paper: w)
+MODULE_HEIGHT_M = 0.25  # frame height (paper: h)
+
+KEY_PREFIX = "modquad/sim"
+WORLD_KEY = f"{KEY_PREFIX}/world"  # WorldSnapshot JSON, >= 50 Hz
+EVENTS_KEY = f"{KEY_PREFIX}/events"  # one JSON event per sample (dock, collision, undock)
+CALIBRATION_KEY = f"{KEY_PREFIX}/calibration"  # camera + tag calibration JSON (queryable)
+
+
+class Face(Enum):
+    """A module's vertical faces in its own frame. FRONT carries the camera; the others tags."""
+
+    FRONT = "front"
+    LEFT = "left"
+    BACK = "back"
+    RIGHT = "right"
+
+    @property
+    def yaw_offset(self) -> float:
+        """Angle of the face's outward normal relative to the module's heading (radians)."""
+        return {"front": 0.0, "left": math.pi / 2, "back": math.pi, "right": -math.pi / 2}[
+            self.value
+        ]
+
+
+TAG_FACES = (Face.LEFT, Face.RIGHT, Face.BACK)
+
+
+@dataclass
+class ModulePose:
+    """True pose of one module (centre of its cuboid)."""
+
+    id: int
+    x: float
+    y: float
+    z: float
+    yaw: float
+    vx: float = 0.0
+    vy: float = 0.0
+    vz: float = 0.0
+
+    def face_centre(self, face: Face, width: float = MODULE_WIDTH_M) -> tuple[float, float, float]:
+        angle = self.yaw + face.yaw_offset
+        half = width / 2
+        return (self.x + half * math.cos(angle), self.y + half * math.sin(angle), self.z)
+
+
+@dataclass
+class WorldSnapshot:
+    """What the simulator publishes on WORLD_KEY: the truth, never seen over MAVLink."""
+
+    t: float  # simulated time, seconds since start
+    modules: list[ModulePose]
+    structures: list[list[int]]  # rigid bodies: lists of module ids (singletons included)
+    module_width_m: float = MODULE_WIDTH_M
+    module_height_m: float = MODULE_HEIGHT_M
+    extra: dict = field(default_factory=dict)
+
+    def to_bytes(self) -> bytes:
+        return json.dumps(asdict(self), separators=(",", ":")).encode()
+
+    @classmethod
+    def from_bytes(cls, data: bytes) -> WorldSnapshot:
+        raw = json.loads(data)
+        modules = [ModulePose(**m) for m in raw.pop("modules")]
+        return cls(modules=modules, **raw)
+
+    def pose(self, module_id: int) -> ModulePose:
+        for m in self.modules:
+            if m.id == module_id:
+                return m
+        raise KeyError(module_id)
