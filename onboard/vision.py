@@ -1,0 +1,223 @@
+"""Tag detection and tag pose for docking, the same for a real and a simulated camera.
+
+`TagDetector(calibration).detect(frame)` finds DICT_APRILTAG_36h11 markers (cv2.aruco), decodes
+each id to (module id, face) with the calibration's mapping, and measures the tag's pose in the
+camera frame with cv2.solvePnP(SOLVEPNP_IPPE_SQUARE).
+
+Camera frame (OpenCV): x right, y down, z along the optical axis. Tag frame (OpenCV's square
+marker): origin at the tag centre, x to the tag's right, y up the tag, z out of the face (its
+outward normal). `RelativePose`, what the docking loop steers on:
+  lateral_m  = +x_cam of the tag centre: positive when the tag is right of the optical axis;
+  vertical_m = -y_cam: positive when the tag is above the optical axis;
+  distance_m = +z_cam: along the optical axis, positive in front;
+  yaw_rad    = angle about the up axis (counter-clockwise positive, as ENU yaw) from the optical
+               axis to the face's inward normal: turning the camera by +yaw_rad (to the left when
+               positive) makes it look straight into the face. 0 when square to the face.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from sitl_mock.bodies import Face
+from sitl_mock.calibration import CameraCalibration
+
+
+@dataclass(frozen=True)
+class RelativePose:
+    lateral_m: float
+    vertical_m: float
+    distance_m: float
+    yaw_rad: float
+
+    def as_array(self) -> np.ndarray:
+        return np.array([self.lateral_m, self.vertical_m, self.distance_m, self.yaw_rad])
+
+
+@dataclass(frozen=True)
+class TagDetection:
+    tag_id: int
+    module_id: int | None  # None for an id outside the module/face mapping
+    face: Face | None
+    corners_px: np.ndarray  # 4 x 2: tag top-left, top-right, bottom-right, bottom-left
+    rvec: np.ndarray  # tag -> camera rotation (Rodrigues), shape (3,)
+    tvec: np.ndarray  # tag centre in the camera frame, metres, shape (3,)
+    relative: RelativePose
+    reprojection_error_px: float
+
+    @property
+    def rotation(self) -> np.ndarray:
+        return cv2.Rodrigues(self.rvec)[0]
+
+
+def relative_pose(rvec: np.ndarray, tvec: np.ndarray) -> RelativePose:
+    rotation = cv2.Rodrigues(np.asarray(rvec, dtype=float))[0]
+    outward = rotation[:, 2]  # tag z axis (face normal, towards the camera) in the camera frame
+    # Inward normal d = -outward; its heading left of the optical axis is atan2(-d_x, d_z).
+    yaw = math.atan2(outward[0], -outward[2])
+    x, y, z = (float(v) for v in np.ravel(tvec))
+    return RelativePose(lateral_m=x, vertical_m=-y, distance_m=z, yaw_rad=yaw)
+
+
+def make_detector_parameters(refinement: str = "subpix") -> cv2.aruco.DetectorParameters:
+    params = cv2.aruco.DetectorParameters()
+    if refinement == "subpix":
+        params.cornerRefinementMethod = cv2.aruco.CORNER_REFINE_SUBPIX
+        params.cornerRefinementWinSize = 4
+        params.cornerRefinementMaxIterations = 30
+        params.cornerRefinementMinAccuracy = 0.01
+    elif refinement == "apriltag":
+        params.cornerRefinementMethod = cv2.aruco.CORNER_REFINE_APRILTAG
+    elif refinement == "contour":
+        params.cornerRefinementMethod = cv2.aruco.CORNER_REFINE_CONTOUR
+    elif refinement != "none":
+        raise ValueError(f"unknown corner refinement {refinement!r}")
+    return params
+
+
+EDGE_REFINE_PASSES = 2
+MIN_EDGE_CONTRAST = 20.0  # grey levels between the black border and the white quiet zone
+
+
+def refine_corners_by_edges(grey: np.ndarray, corners: np.ndarray) -> np.ndarray | None:
+    """Corners as intersections of lines fitted to the marker's four outer edges.
+
+    Why: cv2.cornerSubPix on the thin border of a small tag is biased inwards by a few tenths of
+    a pixel (a centimetre of range at 2 m). Each edge point is located by the area under the
+    normalised intensity step across the edge, which is unbiased for a symmetric blur and
+    averages the noise. Returns None (keep the old corners) when an edge has too little contrast.
+    """
+    side = float(np.mean(np.linalg.norm(corners - np.roll(corners, -1, axis=0), axis=1)))
+    cell = side / 8  # 36h11: 8 cells across, the outer one black
+    half = float(np.clip(0.6 * cell, 1.5, 6.0))  # stays inside the border and the quiet zone
+    steps = np.linspace(-half, half, max(9, int(2 * half / 0.25) + 1))
+    centre = corners.mean(axis=0)
+    lines = []
+    for k in range(4):
+        a, b = corners[k], corners[(k + 1) % 4]
+        along = b - a
+        length = float(np.linalg.norm(along))
+        if length < 8:
+            return None
+        tangent = along / length
+        normal = np.array([tangent[1], -tangent[0]])
+        if np.dot(normal, (a + b) / 2 - centre) < 0:
+            normal = -normal  # outwards: from the black border to the white zone
+        t = np.linspace(0.15, 0.85, int(np.clip(length / 2, 8, 40)))
+        base = a + np.outer(t, along)
+        samples = base[:, None, :] + steps[None, :, None] * normal
+        profile = cv2.remap(
+            grey,
+            samples[..., 0].astype(np.float32),
+            samples[..., 1].astype(np.float32),
+            cv2.INTER_LINEAR,
+        ).astype(np.float64)
+        dark = profile[:, :2].mean(axis=1)
+        bright = profile[:, -2:].mean(axis=1)
+        contrast = bright - dark
+        if np.median(contrast) < MIN_EDGE_CONTRAST:
+            return None
+        good = contrast > 0.5 * np.median(contrast)
+        darkness = np.clip((bright[:, None] - profile) / contrast[:, None], 0.0, 1.0)
+        # Integral of the darkness over [-half, half] = edge offset + half (trapezoid rule).
+        offset = np.trapezoid(darkness, steps, axis=1) - half
+        points = base[good] + offset[good, None] * normal
+        if len(points) < 4:
+            return None
+        vx, vy, x0, y0 = cv2.fitLine(points.astype(np.float32), cv2.DIST_L2, 0, 0.01, 0.01).ravel()
+        lines.append((np.array([x0, y0], dtype=np.float64), np.array([vx, vy], dtype=np.float64)))
+    refined = np.empty((4, 2))
+    for k in range(4):
+        (p, u), (q, v) = lines[k - 1], lines[k]  # corner k joins edge k-1 and edge k
+        matrix = np.column_stack([u, -v])
+        if abs(np.linalg.det(matrix)) < 1e-6:
+            return None
+        s, _ = np.linalg.solve(matrix, q - p)
+        refined[k] = p + s * u
+    if np.max(np.linalg.norm(refined - corners, axis=1)) > max(2.0, 0.25 * cell):
+        return None  # a fit this far off is wrong (occluded or cut edge): keep what we had
+    return refined
+
+
+class TagDetector:
+    """Detects tags and measures their pose with one camera's calibration."""
+
+    def __init__(
+        self,
+        calibration: CameraCalibration,
+        refinement: str = "subpix",
+        edge_refinement: bool = True,
+    ) -> None:
+        self.calibration = calibration
+        self.edge_refinement = edge_refinement
+        dictionary = cv2.aruco.getPredefinedDictionary(
+            getattr(cv2.aruco, calibration.tag_dictionary)
+        )
+        self._detector = cv2.aruco.ArucoDetector(dictionary, make_detector_parameters(refinement))
+        self.camera_matrix = np.array(calibration.camera_matrix, dtype=np.float64)
+        self.distortion = np.array(calibration.distortion, dtype=np.float64)
+        half = calibration.tag_size_m / 2
+        # The corner order SOLVEPNP_IPPE_SQUARE requires, matching aruco's corner order.
+        self._object_points = np.array(
+            [[-half, half, 0.0], [half, half, 0.0], [half, -half, 0.0], [-half, -half, 0.0]]
+        )
+
+    def detect(self, frame: np.ndarray) -> list[TagDetection]:
+        """All tags found in a grey or BGR frame, nearest first; [] when none."""
+        grey = frame if frame.ndim == 2 else cv2.cvtColor(frame, cv2.COLOR_BGR2GRAY)
+        corners, ids, _ = self._detector.detectMarkers(grey)
+        if ids is None or len(ids) == 0:  # OpenCV returns an empty tuple, not None
+            return []
+        detections = [
+            d
+            for c, i in zip(corners, np.ravel(ids), strict=True)
+            if (d := self._measure(int(i), self._refine(grey, c.reshape(4, 2)))) is not None
+        ]
+        return sorted(detections, key=lambda d: d.relative.distance_m)
+
+    def find(self, frame: np.ndarray, tag_id: int) -> TagDetection | None:
+        """The detection of one tag (the docking target), or None."""
+        return next((d for d in self.detect(frame) if d.tag_id == tag_id), None)
+
+    def _refine(self, grey: np.ndarray, corners: np.ndarray) -> np.ndarray:
+        refined = corners.astype(np.float64)
+        if not self.edge_refinement:
+            return refined
+        for _ in range(EDGE_REFINE_PASSES):
+            better = refine_corners_by_edges(grey, refined)
+            if better is None:
+                break
+            refined = better
+        return refined
+
+    def _measure(self, tag_id: int, corners: np.ndarray) -> TagDetection | None:
+        ok, rvec, tvec = cv2.solvePnP(
+            self._object_points,
+            corners.astype(np.float64),
+            self.camera_matrix,
+            self.distortion,
+            flags=cv2.SOLVEPNP_IPPE_SQUARE,
+        )
+        if not ok or tvec[2, 0] <= 0:
+            return None
+        projected, _ = cv2.projectPoints(
+            self._object_points, rvec, tvec, self.camera_matrix, self.distortion
+        )
+        error = float(np.sqrt(np.mean(np.sum((projected.reshape(4, 2) - corners) ** 2, axis=1))))
+        decoded = self.calibration.decode_tag(tag_id)
+        module_id, face = decoded if decoded is not None else (None, None)
+        rvec, tvec = rvec.ravel(), tvec.ravel()
+        return TagDetection(
+            tag_id=tag_id,
+            module_id=module_id,
+            face=face,
+            corners_px=corners.astype(np.float64),
+            rvec=rvec,
+            tvec=tvec,
+            relative=relative_pose(rvec, tvec),
+            reprojection_error_px=error,
+        )
