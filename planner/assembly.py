@@ -62,8 +62,9 @@ from planner.shapes import Shape
 
 ProgressFn = Callable[[str, float], None]
 
-# Node expansions allowed per budget try; measured on random 200-module polyominoes this
-# keeps a failing try well under a second (see benchmarks/planner.py).
+# Node expansions allowed per budget try beyond the n - 1 a tree needs anyway (backtracking
+# work); measured on random 200-module polyominoes this keeps a failing try under a second
+# (see benchmarks/planner.py).
 DEFAULT_MAX_EXPANSIONS = 4000
 # Budgets tried above the lower bound before the budget-free fallback.
 EXTRA_BUDGETS = 2
@@ -343,7 +344,7 @@ class _Search:
         progress: ProgressFn | None,
     ) -> None:
         self.failures: set[tuple] = set()
-        self.max_expansions = max_expansions
+        self.max_expansions = None if max_expansions is None else max_expansions + total - 1
         self.expansions = 0
         self.total = total
         self.progress = progress
@@ -428,7 +429,9 @@ def assemble(
         search.expansions = 0
         search.placed = 0
         # The budget-free search rarely backtracks; it gets no counter so it always finishes.
-        search.max_expansions = max_expansions if current is not None else None
+        search.max_expansions = (
+            None if current is None or max_expansions is None else max_expansions + len(cell_set)
+        )
         try:
             tree = search.solve(cell_set, master, current, start)
         except SearchExhausted:

@@ -1,0 +1,117 @@
+"""`modquad-gcs plan SHAPE`: plan the assembly of a shape, write the plan (and a picture).
+
+SHAPE is a bundled shape name (`modquad-gcs plan --list`) or a shape file (ASCII or JSON).
+Prints a short summary; shows progress on stderr for shapes above PROGRESS_MIN_MODULES.
+The plan is checked by the validator before it is written: a plan breaking a rule is a
+planner bug, reported with exit code 1 and never written.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from collections.abc import Iterator
+from contextlib import contextmanager
+
+from planner.api import make_plan
+from planner.assembly import ProgressFn
+from planner.errors import PlanningError
+from planner.plan import ALGORITHMS, Plan
+from planner.shapes import Shape, bundled_shape_names, load_shape
+from planner.starts import load_starts
+
+PROGRESS_MIN_MODULES = 500
+EXIT_PLANNER_BUG = 1
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    parser = subparsers.add_parser(
+        "plan",
+        help="plan the assembly of a target shape",
+        description="Plan the assembly of a target shape and write a modquad-plan/1 file.",
+    )
+    parser.add_argument("shape", nargs="?", help="bundled shape name or shape file path")
+    parser.add_argument(
+        "--algorithm",
+        default="steps",
+        choices=[a for a in ALGORITHMS if a != "reconfigure"],
+        help="steps: fewest sequential docking steps (default); distance: least flying",
+    )
+    parser.add_argument("--starts", metavar="STARTS.json", help="module start positions (m)")
+    parser.add_argument("--out", default="plan.json", help="plan file to write (plan.json)")
+    parser.add_argument("--plot", metavar="PLAN.png", help="also draw the plan to this PNG")
+    parser.add_argument("--list", action="store_true", help="list the bundled shapes and exit")
+    parser.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    if args.list:
+        for name in bundled_shape_names():
+            print(f"{name:12s} {len(load_shape(name))} modules")
+        return 0
+    if not args.shape:
+        print("modquad-gcs plan: error: a SHAPE is required (or --list)", file=sys.stderr)
+        return 2
+    shape = load_shape(args.shape)
+    starts = load_starts(args.starts, len(shape)) if args.starts else None
+    try:
+        with _progress(len(shape) > PROGRESS_MIN_MODULES) as progress:
+            plan = make_plan(shape, args.algorithm, starts, progress)
+        problems = _validate(plan, shape)
+    except PlanningError as exc:
+        print(f"modquad-gcs plan: planner bug: {exc}", file=sys.stderr)
+        return EXIT_PLANNER_BUG
+    if problems:
+        print(
+            f"modquad-gcs plan: planner bug: the plan breaks {len(problems)} rule(s), "
+            f"first: {problems[0]}; not written",
+            file=sys.stderr,
+        )
+        return EXIT_PLANNER_BUG
+    plan.write(args.out)
+    metrics = plan.metrics
+    print(f"{shape.name}: {len(shape)} modules, master {plan.master} -> {args.out}")
+    print(
+        f"  docking steps {metrics['docking_steps']} (lower bound {metrics['lower_bound_steps']}), "
+        f"planned in {metrics['planning_time_s']:.3f} s"
+    )
+    if "total_distance_m" in metrics:
+        print(f"  total distance {metrics['total_distance_m']:.2f} m")
+    if args.plot:
+        from planner.plot import plot_plan  # matplotlib only when a plot is asked for
+
+        plot_plan(plan, args.plot, shape.name)
+        print(f"  plot -> {args.plot}")
+    return 0
+
+
+def _validate(plan: Plan, shape: Shape) -> list[str]:
+    try:
+        from planner.validate import validate_plan
+    except ImportError as exc:  # the validator is a separate part; say so rather than fail
+        raise PlanningError(f"cannot validate the plan: {exc}") from None
+    return [v.message for v in validate_plan(plan, shape)]
+
+
+@contextmanager
+def _progress(enabled: bool) -> Iterator[ProgressFn | None]:
+    if not enabled:
+        yield None
+        return
+    from rich.console import Console
+    from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
+
+    with Progress(
+        TextColumn("{task.description}"),
+        BarColumn(),
+        TextColumn("{task.percentage:>3.0f}%"),
+        TimeElapsedColumn(),
+        console=Console(stderr=True),
+        transient=True,
+    ) as bar:
+        task = bar.add_task("planning", total=1.0)
+
+        def report(phase: str, fraction: float) -> None:
+            bar.update(task, description=phase, completed=fraction)
+
+        yield report

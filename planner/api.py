@@ -1,0 +1,61 @@
+"""The single planning entry point used by the CLI and the ground station: `make_plan`.
+
+Planners are looked up in PLANNERS by algorithm name. Each takes (shape, progress) and
+returns a Plan whose modules are ids 1..n in `Shape.sorted_cells()` order; `make_plan` then
+attaches start positions (if given) and fills the metrics that do not depend on the algorithm
+(total_distance_m through planner.distance_model).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Mapping
+
+from planner.assembly import ProgressFn, plan_assembly
+from planner.distance_model import total_distance_m
+from planner.errors import InputError
+from planner.plan import Plan, Point
+from planner.shapes import Shape
+from planner.starts import check_starts
+
+PlannerFn = Callable[[Shape, ProgressFn | None], Plan]
+
+
+def _plan_steps(shape: Shape, progress: ProgressFn | None) -> Plan:
+    return plan_assembly(shape, progress=progress)
+
+
+# ---- Dispatch table: algorithm name -> planner. -----------------------------------------
+# The distance-minimal planner (paper Sec. III-C) registers here as "distance"; until then
+# make_plan answers it with "not implemented yet".
+PLANNERS: dict[str, PlannerFn] = {
+    "steps": _plan_steps,
+}
+PLANNED_ALGORITHMS = ("distance",)  # known, not implemented yet
+# -------------------------------------------------------------------------------------------
+
+
+def make_plan(
+    shape: Shape,
+    algorithm: str = "steps",
+    starts: Mapping[int, Point] | None = None,
+    progress: ProgressFn | None = None,
+) -> Plan:
+    """Plan the assembly of `shape` with `algorithm`; starts (id -> metres) are optional."""
+    planner = PLANNERS.get(algorithm)
+    if planner is None:
+        available = ", ".join(sorted(PLANNERS))
+        if algorithm in PLANNED_ALGORITHMS:
+            raise InputError(
+                f"algorithm {algorithm!r} is not implemented yet (available: {available})"
+            )
+        raise InputError(f"unknown algorithm {algorithm!r} (available: {available})")
+    if starts is not None:
+        check_starts(starts, len(shape))
+    plan = planner(shape, progress)
+    if starts is not None:
+        for module in plan.modules:
+            module.start = tuple(float(v) for v in starts[module.id])  # type: ignore[assignment]
+        distance = total_distance_m(plan)
+        if distance is not None:
+            plan.metrics["total_distance_m"] = distance
+    return plan
