@@ -1,0 +1,159 @@
+"""Low-accuracy GPS for the simulated fleet, and ENU <-> latitude/longitude/altitude conversion.
+
+Error model (per vehicle, per axis, independent between vehicles, seeded per vehicle):
+
+    reported = truth + bias + white
+
+- ``bias`` drifts slowly: a first-order Gauss-Markov process ``g`` (time constant
+  ``BIAS_TAU_S`` = 300 s) seen through a first-order low-pass (``BIAS_SMOOTH_S`` = 5 s, standing
+  in for the autopilot's estimator), so the bias wanders smoothly at a few cm/s instead of jumping.
+  Its stationary standard deviation per horizontal axis is exactly ``noise_m`` (the
+  ``--gps-noise`` setting); vertically it is ``alt_noise_m`` (default ``0.5 * noise_m``: the
+  estimator fuses a barometer, which holds altitude better than GPS does). Vehicles start with a
+  bias drawn from the stationary distribution, so the spread is right from t = 0.
+- ``white`` is small (``WHITE_RATIO`` = 5 % of the bias std) and resampled at the receiver rate
+  (``FIX_RATE_HZ`` = 5 Hz), held in between.
+- The heading estimate has a constant compass bias per vehicle (std ``compass_noise_deg``;
+  default 1 deg when ``noise_m > 0``, else 0).
+- ``noise_m == 0`` gives the truth exactly (and compass bias 0 unless asked for).
+
+Reported accuracies: ``eph_m`` = horizontal radial RMS error = sqrt(2) * per-axis std,
+``epv_m`` = vertical std; both floored at 1 cm. Fix type is 3 (3D fix) throughout.
+
+Coordinates: an equirectangular local plane around the origin, scaled by the WGS-84 radii of
+curvature at the origin's latitude. Round trips are exact to float precision. Against exact
+geodetic ENU (via ECEF) the horizontal error grows as d^2: about 1 mm at 100 m and 10 cm at 1 km
+from the origin (measured at lat 47.4 deg); altitude is the origin's altitude plus ENU z, ignoring
+the earth's curvature drop d^2 / 2R (0.8 mm at 100 m). The fleet flies within ~100 m.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+BIAS_TAU_S = 300.0
+BIAS_SMOOTH_S = 5.0
+WHITE_RATIO = 0.05
+FIX_RATE_HZ = 5.0
+FIX_TYPE_3D = 3
+MIN_ACCURACY_M = 0.01
+
+WGS84_A = 6378137.0
+WGS84_E2 = 6.69437999014e-3
+
+
+def _radii(lat_deg: float) -> tuple[float, float]:
+    """Meridian and prime-vertical radii of curvature (metres) at a latitude."""
+    s = math.sin(math.radians(lat_deg))
+    w = math.sqrt(1.0 - WGS84_E2 * s * s)
+    return WGS84_A * (1.0 - WGS84_E2) / w**3, WGS84_A / w
+
+
+def enu_to_geodetic(
+    x: float, y: float, z: float, origin: tuple[float, float, float]
+) -> tuple[float, float, float]:
+    """ENU metres around ``origin`` (lat deg, lon deg, alt m AMSL) -> (lat deg, lon deg, alt m)."""
+    lat0, lon0, alt0 = origin
+    r_meridian, r_normal = _radii(lat0)
+    lat = lat0 + math.degrees(y / r_meridian)
+    lon = lon0 + math.degrees(x / (r_normal * math.cos(math.radians(lat0))))
+    return lat, lon, alt0 + z
+
+
+def geodetic_to_enu(
+    lat: float, lon: float, alt: float, origin: tuple[float, float, float]
+) -> tuple[float, float, float]:
+    """Inverse of :func:`enu_to_geodetic`."""
+    lat0, lon0, alt0 = origin
+    r_meridian, r_normal = _radii(lat0)
+    y = math.radians(lat - lat0) * r_meridian
+    dlon = (lon - lon0 + 180.0) % 360.0 - 180.0
+    x = math.radians(dlon) * r_normal * math.cos(math.radians(lat0))
+    return x, y, alt - alt0
+
+
+class PerVehicleNormals:
+    """Standard normal draws, one independent seeded stream per vehicle, served vectorised.
+
+    Row i comes from ``default_rng([seed, stream, i + 1])`` whatever the fleet size, so a
+    vehicle's noise does not change when vehicles are added. Draws are made in blocks to keep
+    the per-step cost one array slice.
+    """
+
+    def __init__(self, n: int, dim: int, seed: int, stream: int, block: int = 512) -> None:
+        self._rngs = [np.random.default_rng([seed, stream, i + 1]) for i in range(n)]
+        self._dim = dim
+        self._block = block
+        self._buf = np.empty((n, 0, dim))
+        self._pos = 0
+
+    def next(self) -> np.ndarray:
+        """The next (n, dim) array of independent standard normals."""
+        if self._pos >= self._buf.shape[1]:
+            self._buf = np.stack([r.standard_normal((self._block, self._dim)) for r in self._rngs])
+            self._pos = 0
+        out = self._buf[:, self._pos, :]
+        self._pos += 1
+        return out
+
+
+class GpsModel:
+    """GPS/heading error state of ``n`` vehicles; :meth:`step` advances it, arrays read it."""
+
+    def __init__(
+        self,
+        n: int,
+        *,
+        noise_m: float,
+        seed: int = 0,
+        alt_noise_m: float | None = None,
+        compass_noise_deg: float | None = None,
+    ) -> None:
+        if noise_m < 0:
+            raise ValueError(f"GPS noise must be >= 0 m, got {noise_m}")
+        self.n = n
+        alt_noise = 0.5 * noise_m if alt_noise_m is None else alt_noise_m
+        compass = (1.0 if noise_m > 0 else 0.0) if compass_noise_deg is None else compass_noise_deg
+        self.sigma = np.array([noise_m, noise_m, alt_noise], dtype=float)
+        # The low-pass shrinks the variance by T/(T+tau): drive g harder so the bias std is sigma.
+        self._sigma_g = self.sigma * math.sqrt((BIAS_TAU_S + BIAS_SMOOTH_S) / BIAS_TAU_S)
+        self._noise = PerVehicleNormals(n, 6, seed, stream=101)
+        init = PerVehicleNormals(n, 7, seed, stream=102, block=1).next()
+        c = BIAS_TAU_S / (BIAS_TAU_S + BIAS_SMOOTH_S)  # stationary regression of b on g
+        self._g = init[:, 0:3] * self._sigma_g
+        self._b = c * self._g + init[:, 3:6] * self._sigma_g * math.sqrt(c * (1.0 - c))
+        self._white = np.zeros((n, 3))
+        self._since_fix = math.inf
+        self.heading_bias = init[:, 6] * math.radians(compass)
+        sat_rng = np.random.default_rng([seed, 103])
+        self.satellites = sat_rng.integers(9, 17, size=n)
+        self.fix_type = FIX_TYPE_3D
+        self.eph_m = max(MIN_ACCURACY_M, math.sqrt(2.0 * (1 + WHITE_RATIO**2)) * noise_m)
+        self.epv_m = max(MIN_ACCURACY_M, math.sqrt(1 + WHITE_RATIO**2) * alt_noise)
+        self._resample_white()
+
+    @property
+    def error(self) -> np.ndarray:
+        """(n, 3) position error ENU (metres) to add to the truth."""
+        return self._b + self._white
+
+    @property
+    def error_rate(self) -> np.ndarray:
+        """(n, 3) time derivative of the bias (m/s): what the reported velocity is off by."""
+        return (self._g - self._b) / BIAS_SMOOTH_S
+
+    def step(self, dt: float) -> None:
+        z = self._noise.next()
+        decay = math.exp(-dt / BIAS_TAU_S)
+        self._g = self._g * decay + z[:, 0:3] * (self._sigma_g * math.sqrt(1.0 - decay * decay))
+        self._b += (self._g - self._b) * (1.0 - math.exp(-dt / BIAS_SMOOTH_S))
+        self._since_fix += dt
+        if self._since_fix >= 1.0 / FIX_RATE_HZ:
+            self._white = z[:, 3:6] * (self.sigma * WHITE_RATIO)
+            self._since_fix = 0.0
+
+    def _resample_white(self) -> None:
+        self._white = self._noise.next()[:, 3:6] * (self.sigma * WHITE_RATIO)
+        self._since_fix = 0.0
