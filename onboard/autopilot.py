@@ -1,0 +1,345 @@
+"""The agent's hold on its autopilot, through MAVSDK 4.x (asyncio layer): connect, health, arm,
+take off, offboard velocity + yaw that never stalls, land, and raw commands.
+
+Every await on MAVSDK is bounded (MAVSDK calls can hang; see docs/notes on MAVSDK 4.1). The
+offboard stream is ours: a 20 Hz task re-sends the latest setpoint whatever the rest of the agent
+is doing, and restarts offboard mode if the vehicle leaves it without being asked to.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import json
+import logging
+import math
+import time
+from dataclasses import dataclass
+from typing import Any
+
+from mavsdk.asyncio import ComponentType, Configuration, Mavsdk
+from mavsdk.asyncio.plugins.action import ActionAsync
+from mavsdk.asyncio.plugins.mavlink_direct import MavlinkDirectAsync, MavlinkMessage
+from mavsdk.asyncio.plugins.offboard import OffboardAsync, VelocityNedYaw
+from mavsdk.asyncio.plugins.telemetry import FlightMode, TelemetryAsync
+
+log = logging.getLogger(__name__)
+
+SETPOINT_HZ = 20.0
+CALL_TIMEOUT_S = 3.0  # any single MAVSDK call (its own retries take up to 2 s)
+PRE_STREAM_S = 0.6  # setpoints before offboard start (the vehicle needs some first)
+
+
+class AutopilotUrlError(ValueError):
+    """An --autopilot URL that MAVSDK would reject or silently misuse."""
+
+
+class AutopilotError(RuntimeError):
+    """The autopilot refused or did not answer."""
+
+
+def check_autopilot_url(url: str) -> str:
+    """Reject the MAVSDK URL traps with one line; return the URL unchanged when fine."""
+    scheme, sep, rest = url.partition("://")
+    if not sep:
+        raise AutopilotUrlError(
+            f"--autopilot {url!r}: expected SCHEME://..., e.g. udpin://127.0.0.1:14541"
+        )
+    if scheme == "udp":
+        raise AutopilotUrlError(
+            f"--autopilot {url!r}: udp:// is deprecated and SENDS instead of listening "
+            "(never connects); use udpin://IP:PORT"
+        )
+    if scheme in ("udpin", "udpout", "tcpin", "tcpout"):
+        host, sep, port = rest.rpartition(":")
+        if not sep or not host:
+            raise AutopilotUrlError(
+                f"--autopilot {url!r}: no network interface supplied; use {scheme}://IP:PORT "
+                "(e.g. 0.0.0.0 or 127.0.0.1)"
+            )
+        if not all(part.isdigit() and int(part) < 256 for part in host.split(".")) or (
+            host.count(".") != 3
+        ):
+            raise AutopilotUrlError(
+                f"--autopilot {url!r}: {host!r} is not an IPv4 address (MAVSDK resolves no names)"
+            )
+        if not port.isdigit() or not 1 <= int(port) <= 65535:
+            raise AutopilotUrlError(f"--autopilot {url!r}: port must be 1..65535")
+        return url
+    if scheme == "serial":
+        device, sep, baud = rest.rpartition(":")
+        if not sep or not device.startswith("/") or not baud.isdigit():
+            raise AutopilotUrlError(
+                f"--autopilot {url!r}: expected serial:///dev/DEVICE:BAUD, e.g. serial:///dev/ttyUSB0:921600"
+            )
+        return url
+    raise AutopilotUrlError(
+        f"--autopilot {url!r}: unknown scheme {scheme!r} (udpin, udpout, tcpin, tcpout, serial)"
+    )
+
+
+@dataclass
+class Telemetry:
+    """The latest values, kept current by subscriptions (NaN until the first message)."""
+
+    latitude_deg: float = math.nan
+    longitude_deg: float = math.nan
+    absolute_altitude_m: float = math.nan
+    relative_altitude_m: float = math.nan
+    heading_deg: float = math.nan
+    north_m_s: float = 0.0
+    east_m_s: float = 0.0
+    down_m_s: float = 0.0
+    armed: bool = False
+    in_air: bool = False
+    flight_mode: FlightMode = FlightMode.UNKNOWN
+    position_at: float = 0.0  # monotonic time of the last position
+
+    @property
+    def has_position(self) -> bool:
+        return not math.isnan(self.latitude_deg) and not math.isnan(self.heading_deg)
+
+
+@dataclass(frozen=True)
+class VelocitySetpoint:
+    north: float = 0.0
+    east: float = 0.0
+    down: float = 0.0
+    yaw_deg: float = 0.0  # compass heading to hold (0 = north, clockwise)
+
+
+async def _bounded(coro: Any, what: str, timeout: float = CALL_TIMEOUT_S) -> Any:
+    try:
+        return await asyncio.wait_for(coro, timeout)
+    except TimeoutError:
+        raise AutopilotError(f"{what}: no answer within {timeout:g} s") from None
+    except Exception as exc:  # MAVSDK raises its own error types per plugin
+        if isinstance(exc, AutopilotError | asyncio.CancelledError):
+            raise
+        raise AutopilotError(f"{what}: {exc}") from None
+
+
+class Autopilot:
+    """One vehicle through MAVSDK."""
+
+    def __init__(self, url: str) -> None:
+        self.url = check_autopilot_url(url)
+        self.telemetry = Telemetry()
+        self._mavsdk: Mavsdk | None = None
+        self._system: Any = None
+        self.action: ActionAsync | None = None
+        self.offboard: OffboardAsync | None = None
+        self._direct: MavlinkDirectAsync | None = None
+        self._tasks: list[asyncio.Task[None]] = []
+        self._setpoint: VelocitySetpoint | None = None  # None: not streaming (passive/landing)
+        self._offboard_wanted = False
+        self.setpoints_sent = 0
+        self.max_setpoint_gap_s = 0.0
+        self._last_sent = 0.0
+
+    # ------------------------------------------------------------------ connection
+
+    async def connect(self, timeout_s: float = 30.0) -> None:
+        config = Configuration.create_with_component_type(ComponentType.GROUND_STATION)
+        self._mavsdk = Mavsdk(config)
+        await _bounded(self._mavsdk.add_any_connection(self.url), f"connect {self.url}")
+        system = await asyncio.wait_for(self._mavsdk.first_autopilot(timeout_s), timeout_s + 2)
+        if system is None:
+            raise AutopilotError(f"no autopilot heartbeat on {self.url} within {timeout_s:g} s")
+        self._system = system
+        self.action = ActionAsync(system)
+        self.offboard = OffboardAsync(system)
+        self._direct = MavlinkDirectAsync(system)
+        telemetry = TelemetryAsync(system)
+        self._tasks = [
+            asyncio.create_task(self._follow(telemetry.subscribe_position(), self._on_position)),
+            asyncio.create_task(self._follow(telemetry.subscribe_heading(), self._on_heading)),
+            asyncio.create_task(
+                self._follow(telemetry.subscribe_velocity_ned(), self._on_velocity)
+            ),
+            asyncio.create_task(self._follow(telemetry.subscribe_armed(), self._on_armed)),
+            asyncio.create_task(self._follow(telemetry.subscribe_in_air(), self._on_in_air)),
+            asyncio.create_task(self._follow(telemetry.subscribe_flight_mode(), self._on_mode)),
+            asyncio.create_task(self._stream()),
+        ]
+        self._telemetry_plugin = telemetry
+
+    async def _follow(self, stream: Any, apply: Any) -> None:
+        with contextlib.suppress(asyncio.CancelledError):
+            async for value in stream:
+                apply(value)
+
+    def _on_position(self, p: Any) -> None:
+        t = self.telemetry
+        t.latitude_deg, t.longitude_deg = p.latitude_deg, p.longitude_deg
+        t.absolute_altitude_m, t.relative_altitude_m = p.absolute_altitude_m, p.relative_altitude_m
+        t.position_at = time.monotonic()
+
+    def _on_heading(self, h: Any) -> None:
+        self.telemetry.heading_deg = h.heading_deg
+
+    def _on_velocity(self, v: Any) -> None:
+        t = self.telemetry
+        t.north_m_s, t.east_m_s, t.down_m_s = v.north_m_s, v.east_m_s, v.down_m_s
+
+    def _on_armed(self, armed: bool) -> None:
+        self.telemetry.armed = armed
+
+    def _on_in_air(self, in_air: bool) -> None:
+        self.telemetry.in_air = in_air
+
+    def _on_mode(self, mode: Any) -> None:
+        self.telemetry.flight_mode = mode
+
+    async def wait_ready(self, timeout_s: float = 20.0) -> None:
+        """Until the vehicle reports a global position and heading, and says it can arm."""
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            if self.telemetry.has_position:
+                health = await _bounded(self._telemetry_plugin.health(), "health")
+                if (
+                    health.is_global_position_ok
+                    and health.is_home_position_ok
+                    and health.is_armable
+                ):
+                    return
+            await asyncio.sleep(0.2)
+        raise AutopilotError(f"vehicle not ready (position, home, armable) in {timeout_s:g} s")
+
+    # ------------------------------------------------------------------ flying
+
+    async def arm(self) -> None:
+        assert self.action is not None
+        await _bounded(self.action.arm(), "arm")
+
+    async def takeoff(self, altitude_m: float) -> None:
+        assert self.action is not None
+        await _bounded(self.action.set_takeoff_altitude(altitude_m), "set takeoff altitude")
+        await _bounded(self.action.takeoff(), "takeoff")
+
+    async def land(self) -> None:
+        assert self.action is not None
+        await self.stop_offboard()
+        await _bounded(self.action.land(), "land")
+
+    async def hold_mode(self) -> None:
+        assert self.action is not None
+        await _bounded(self.action.hold(), "hold")
+
+    def set_velocity(self, setpoint: VelocitySetpoint) -> None:
+        """The setpoint the 20 Hz stream sends from now on."""
+        self._setpoint = setpoint
+
+    def stop_streaming(self) -> None:
+        """Passive: send no setpoints (our structure's master commands the vehicle)."""
+        self._setpoint = None
+        self._offboard_wanted = False
+
+    async def start_offboard(self) -> None:
+        """Stream the current setpoint (hover if none), then switch to offboard."""
+        assert self.offboard is not None
+        if self._setpoint is None:
+            self._setpoint = VelocitySetpoint(yaw_deg=self.heading_or_zero())
+        await asyncio.sleep(PRE_STREAM_S)  # the stream task is sending meanwhile
+        await _bounded(self.offboard.start(), "offboard start")
+        self._offboard_wanted = True
+
+    async def stop_offboard(self) -> None:
+        was_wanted = self._offboard_wanted
+        self._offboard_wanted = False
+        self._setpoint = None
+        if was_wanted and self.offboard is not None:
+            with contextlib.suppress(AutopilotError):
+                await _bounded(self.offboard.stop(), "offboard stop")
+
+    def heading_or_zero(self) -> float:
+        h = self.telemetry.heading_deg
+        return 0.0 if math.isnan(h) else h
+
+    async def _stream(self) -> None:
+        """Re-send the latest setpoint at 20 Hz; re-enter offboard if the vehicle left it."""
+        period = 1.0 / SETPOINT_HZ
+        next_at = time.monotonic()
+        left_offboard_since: float | None = None
+        while True:
+            next_at += period
+            setpoint = self._setpoint
+            if setpoint is not None and self.offboard is not None:
+                try:
+                    await asyncio.wait_for(
+                        self.offboard.set_velocity_ned(
+                            VelocityNedYaw(
+                                setpoint.north, setpoint.east, setpoint.down, setpoint.yaw_deg
+                            )
+                        ),
+                        0.5,
+                    )
+                    now = time.monotonic()
+                    if self._last_sent:
+                        self.max_setpoint_gap_s = max(
+                            self.max_setpoint_gap_s, now - self._last_sent
+                        )
+                    self._last_sent = now
+                    self.setpoints_sent += 1
+                except (TimeoutError, Exception) as exc:  # keep streaming whatever happens
+                    log.warning("setpoint not sent: %s", exc)
+                left_offboard_since = await self._keep_offboard(left_offboard_since)
+            else:
+                self._last_sent = 0.0
+            await asyncio.sleep(max(0.0, next_at - time.monotonic()))
+            if time.monotonic() - next_at > 1.0:  # fell far behind (suspended): resync
+                next_at = time.monotonic()
+
+    async def _keep_offboard(self, since: float | None) -> float | None:
+        if not self._offboard_wanted or self.telemetry.flight_mode == FlightMode.OFFBOARD:
+            return None
+        now = time.monotonic()
+        if since is None:
+            return now
+        if now - since > 1.0 and self.offboard is not None:
+            log.warning("vehicle left offboard (%s): restarting it", self.telemetry.flight_mode)
+            try:
+                await asyncio.wait_for(self.offboard.start(), 1.0)
+            except (TimeoutError, Exception) as exc:
+                log.warning("offboard restart failed: %s", exc)
+            return now
+        return since
+
+    async def command_long(
+        self, command: int, params: list[float], target_component: int = 1
+    ) -> int:
+        """A raw COMMAND_LONG to the autopilot; the MAV_RESULT of its COMMAND_ACK."""
+        assert self._direct is not None and self._system is not None
+        sysid = await self._system.get_system_id()
+        padded = [*params, *[0.0] * (7 - len(params))]
+        fields = {
+            "target_system": sysid,
+            "target_component": target_component,
+            "command": command,
+            "confirmation": 0,
+            **{f"param{i + 1}": float(v) for i, v in enumerate(padded)},
+        }
+        msg = MavlinkMessage(
+            message_name="COMMAND_LONG",
+            system_id=0,
+            component_id=0,
+            target_system_id=sysid,
+            target_component_id=target_component,
+            fields_json=json.dumps(fields),
+        )
+        ack = await _bounded(self._direct.send_command(msg), f"command {command}", 4.0)
+        try:
+            return int(json.loads(ack.fields_json)["result"])
+        except (ValueError, KeyError, TypeError):
+            raise AutopilotError(f"command {command}: no COMMAND_ACK") from None
+
+    async def close(self) -> None:
+        for task in self._tasks:
+            task.cancel()
+        for task in self._tasks:
+            with contextlib.suppress(asyncio.CancelledError, Exception):
+                await asyncio.wait_for(task, 1.0)
+        self._tasks = []
+        if self._mavsdk is not None:
+            self._mavsdk.destroy()
+            self._mavsdk = None

@@ -1,0 +1,301 @@
+"""The docking controller and its state machine: relative tag pose in, velocity command out.
+
+Pure code (no I/O, no clock of its own): the agent feeds it the filtered camera measurement of
+the target tag, the latch signal and the time, and sends the command it returns to the autopilot;
+the benchmark runs the same objects in-process against the simulator's world.
+
+Geometry (horizontal plane of the camera; onboard/vision.py conventions): the tag centre is at
+T = (right = lateral, forward = distance); the face's inward normal, the direction the camera
+must look, is n = (-sin yaw, cos yaw). The approach line is the face normal through the tag
+centre. The controller steers onto that line (cross-track error), turns the camera square to the
+face (yaw), levels the height (vertical), and only then closes the along-track gap, with the
+speed falling as the gap closes and a final approach slower than the magnets' capture speed.
+The last ~15 cm are flown blind (the tag then overfills the image): on the line, square, slow.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+from onboard.phases import DockState
+
+
+@dataclass(frozen=True)
+class RelPose:
+    """The target tag relative to our camera (same fields as onboard.vision.RelativePose)."""
+
+    lateral_m: float
+    vertical_m: float
+    distance_m: float
+    yaw_rad: float
+
+
+@dataclass(frozen=True)
+class BodyVelocity:
+    """A command in our body frame: forward, right, up (m/s) and a yaw change to aim for
+    (radians, counter-clockwise positive like ENU yaw; the agent adds it to the current yaw)."""
+
+    forward: float = 0.0
+    right: float = 0.0
+    up: float = 0.0
+    yaw_offset: float = 0.0
+
+    @property
+    def speed(self) -> float:
+        return math.sqrt(self.forward**2 + self.right**2 + self.up**2)
+
+
+HOVER = BodyVelocity()
+
+
+@dataclass(frozen=True)
+class LineError:
+    """Where we are relative to the approach line: along-track gap to the face (m), cross-track
+    error (m, + = the line is to our right), vertical error (m, + = tag above), yaw (rad)."""
+
+    along: float
+    cross: float
+    vertical: float
+    yaw: float
+
+    @classmethod
+    def from_pose(cls, pose: RelPose) -> LineError:
+        s, c = math.sin(pose.yaw_rad), math.cos(pose.yaw_rad)
+        along = -pose.lateral_m * s + pose.distance_m * c
+        cross = pose.lateral_m * c + pose.distance_m * s
+        return cls(along=along, cross=cross, vertical=pose.vertical_m, yaw=pose.yaw_rad)
+
+    def body(self, along_speed: float, cross_speed: float, up: float, yaw: float) -> BodyVelocity:
+        """A velocity given along the line's axes, turned into our body frame."""
+        s, c = math.sin(self.yaw), math.cos(self.yaw)
+        # n = (right -s, forward c) along the line, m = (right c, forward s) across it.
+        return BodyVelocity(
+            forward=along_speed * c + cross_speed * s,
+            right=-along_speed * s + cross_speed * c,
+            up=up,
+            yaw_offset=yaw,
+        )
+
+
+@dataclass(frozen=True)
+class DockingConfig:
+    """Gains and limits. Speeds must stay below the simulator's capture closing speed at the
+    end (sitl_mock.world: the magnets catch only slow, aligned contacts)."""
+
+    k_cross: float = 0.9  # 1/s
+    k_vertical: float = 0.9  # 1/s
+    k_yaw: float = 1.0  # fraction of the yaw error commanded per step (autopilot yaw loop)
+    k_along: float = 0.45  # 1/s: approach speed per metre of gap
+    max_speed: float = 0.6  # m/s, any axis
+    max_cross_speed: float = 0.3
+    approach_min_speed: float = 0.06  # m/s: the slowest useful approach outside the blind zone
+    final_speed: float = 0.05  # m/s: blind final approach, below the capture closing speed
+    blind_m: float = 0.16  # below this gap the tag overfills the image: fly the line blind
+    contact_m: float = 0.01  # gap at which the faces touch (camera sits in the front face)
+    # Funnel: the alignment needed to keep closing shrinks with the gap.
+    cross_tol_m: float = 0.004
+    cross_tol_per_m: float = 0.08
+    vertical_tol_m: float = 0.006
+    vertical_tol_per_m: float = 0.08
+    yaw_tol_rad: float = math.radians(0.8)
+    yaw_tol_per_m: float = math.radians(4.0)
+    # Lost tag / retries.
+    lost_after_s: float = 0.4  # no fresh measurement for this long = lost (outside blind zone)
+    backoff_speed: float = 0.25
+    backoff_m: float = 0.6
+    backoff_max_s: float = 6.0
+    search_timeout_s: float = 3.0  # no tag at all this long after start: back off to find it
+    contact_timeout_s: float = 3.0  # at the face without a latch this long: retry
+    blind_margin: float = 1.6  # blind leg may last this much longer than gap / speed
+
+    def funnel(self, along: float) -> tuple[float, float, float]:
+        gap = max(along, 0.0)
+        return (
+            self.cross_tol_m + self.cross_tol_per_m * gap,
+            self.vertical_tol_m + self.vertical_tol_per_m * gap,
+            self.yaw_tol_rad + self.yaw_tol_per_m * gap,
+        )
+
+
+def _clamp(value: float, limit: float) -> float:
+    return max(-limit, min(limit, value))
+
+
+class DockingController:
+    """Stateless control law: line error in, body velocity out."""
+
+    def __init__(self, config: DockingConfig | None = None) -> None:
+        self.config = config or DockingConfig()
+
+    def aligned(self, err: LineError) -> bool:
+        cross_tol, vertical_tol, yaw_tol = self.config.funnel(err.along)
+        return (
+            abs(err.cross) <= cross_tol
+            and abs(err.vertical) <= vertical_tol
+            and abs(err.yaw) <= yaw_tol
+        )
+
+    def approach_speed(self, along: float) -> float:
+        c = self.config
+        gap = along - c.contact_m
+        if gap <= c.blind_m:
+            return c.final_speed
+        return min(c.max_speed, max(c.approach_min_speed, c.k_along * gap))
+
+    def command(self, err: LineError, closing: bool) -> BodyVelocity:
+        """Steer onto the line; close the gap only when `closing` (aligned enough)."""
+        c = self.config
+        cross = _clamp(c.k_cross * err.cross, c.max_cross_speed)
+        up = _clamp(c.k_vertical * err.vertical, c.max_cross_speed)
+        along = self.approach_speed(err.along) if closing else 0.0
+        return err.body(along, cross, up, c.k_yaw * err.yaw)
+
+
+@dataclass
+class DockStatus:
+    state: DockState
+    attempts: int
+    error: LineError | None
+    command: BodyVelocity
+    reason: str = ""
+
+
+@dataclass
+class DockingSession:
+    """One DOCK phase: the state machine around the controller.
+
+    step(now, pose, latched) with `pose` the latest filtered measurement of the target tag (None
+    if none is fresh) and `latched` the contact signal. Lost tag outside the blind zone -> back
+    off along the approach line and reacquire; each back-off uses one attempt; more than
+    `max_attempts` -> FAILED (hover and report).
+    """
+
+    max_attempts: int = 3
+    config: DockingConfig = field(default_factory=DockingConfig)
+    state: DockState = DockState.SEARCH
+    attempts: int = 1
+    reason: str = ""
+    _controller: DockingController = field(init=False)
+    _started: float | None = None
+    _state_since: float = 0.0
+    _last_seen: float | None = None
+    _last_error: LineError | None = None
+    _blind_deadline: float = 0.0
+    _backoff_until: float = 0.0
+
+    def __post_init__(self) -> None:
+        self._controller = DockingController(self.config)
+
+    @property
+    def done(self) -> bool:
+        return self.state in (DockState.DOCKED, DockState.FAILED)
+
+    def _enter(self, state: DockState, now: float, reason: str = "") -> None:
+        self.state = state
+        self._state_since = now
+        if reason:
+            self.reason = reason
+
+    def step(self, now: float, pose: RelPose | None, latched: bool) -> DockStatus:
+        if self._started is None:
+            self._started = self._state_since = now
+        if latched and self.state is not DockState.FAILED:
+            self._enter(DockState.DOCKED, now)
+        if self.done:
+            return self._status(HOVER)
+        err = LineError.from_pose(pose) if pose is not None else None
+        if err is not None:
+            self._last_seen, self._last_error = now, err
+        handler = {
+            DockState.SEARCH: self._search,
+            DockState.ALIGN: self._track,
+            DockState.APPROACH: self._track,
+            DockState.FINAL: self._final,
+            DockState.CONTACT: self._contact,
+            DockState.BACKOFF: self._backoff,
+        }[self.state]
+        return self._status(handler(now, err))
+
+    def _status(self, command: BodyVelocity) -> DockStatus:
+        return DockStatus(self.state, self.attempts, self._last_error, command, self.reason)
+
+    # -- states
+
+    def _search(self, now: float, err: LineError | None) -> BodyVelocity:
+        if err is not None:
+            self._enter(DockState.ALIGN, now)
+            return self._track(now, err)
+        if now - self._state_since > self.config.search_timeout_s:
+            self._start_backoff(now, "tag not in view")
+        return HOVER
+
+    def _track(self, now: float, err: LineError | None) -> BodyVelocity:
+        c = self.config
+        if err is None:
+            assert self._last_seen is not None
+            last = self._last_error
+            if last is not None and last.along - c.contact_m <= c.blind_m * 1.15:
+                return self._enter_final(now, last)
+            if now - self._last_seen > c.lost_after_s:
+                self._start_backoff(now, "tag lost")
+            return HOVER if self.state is not DockState.BACKOFF else self._backoff(now, None)
+        if err.along - c.contact_m <= c.blind_m and self._controller.aligned(err):
+            return self._enter_final(now, err)
+        closing = self._controller.aligned(err)
+        self._enter(DockState.APPROACH if closing else DockState.ALIGN, now)
+        return self._controller.command(err, closing)
+
+    def _enter_final(self, now: float, err: LineError) -> BodyVelocity:
+        c = self.config
+        gap = max(err.along - c.contact_m, 0.0)
+        self._blind_deadline = now + c.blind_margin * gap / c.final_speed + 0.5
+        self._enter(DockState.FINAL, now)
+        return self._final(now, None)
+
+    def _final(self, now: float, err: LineError | None) -> BodyVelocity:
+        c = self.config
+        if now > self._blind_deadline:
+            self._enter(DockState.CONTACT, now)
+            return self._contact(now, None)
+        if err is not None and err.along - c.contact_m > c.blind_m * 1.3:
+            # Seen again and further than the blind leg started: we drifted back; re-track.
+            self._enter(DockState.ALIGN, now)
+            return self._track(now, err)
+        # Straight ahead at the final speed, holding the line we locked onto.
+        return BodyVelocity(forward=c.final_speed)
+
+    def _contact(self, now: float, err: LineError | None) -> BodyVelocity:
+        c = self.config
+        if now - self._state_since > c.contact_timeout_s:
+            self._start_backoff(now, "no latch at the face")
+            return self._backoff(now, None)
+        return BodyVelocity(forward=c.final_speed * 0.5)  # lean on the face, gently
+
+    def _start_backoff(self, now: float, reason: str) -> None:
+        self.attempts += 1
+        if self.attempts > self.max_attempts:
+            self._enter(DockState.FAILED, now, f"{reason}; gave up after {self.max_attempts} tries")
+            return
+        c = self.config
+        self._backoff_until = now + min(c.backoff_max_s, c.backoff_m / c.backoff_speed)
+        self._enter(DockState.BACKOFF, now, reason)
+
+    def _backoff(self, now: float, err: LineError | None) -> BodyVelocity:
+        if self.state is DockState.FAILED:
+            return HOVER
+        c = self.config
+        min_backoff = 0.3 * (c.backoff_m / c.backoff_speed)
+        if err is not None and now - self._state_since > min_backoff:
+            gap = err.along - c.contact_m
+            if gap > c.blind_m * 2:
+                self._enter(DockState.ALIGN, now)
+                return self._track(now, err)
+        if now > self._backoff_until:
+            self._enter(DockState.SEARCH, now)
+            return HOVER
+        # Back along the approach line we last saw (straight back if we never saw it).
+        line = self._last_error
+        if line is None:
+            return BodyVelocity(forward=-c.backoff_speed)
+        return line.body(-c.backoff_speed, 0.0, 0.0, 0.0)

@@ -1,0 +1,209 @@
+"""Test-side ground station for one onboard agent: speaks the agent exchange with pymavlink.
+
+It listens on a free UDP port on 127.0.0.1 (the agent's `--gcs udpout:127.0.0.1:<port>`), so
+every agent under test gets its own harness and replies always reach the right agent. Every
+wait has a timeout; everything received is recorded for assertions.
+"""
+
+from __future__ import annotations
+
+import os
+import socket
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+os.environ.setdefault("MAVLINK20", "1")
+
+from pymavlink import mavutil
+from pymavlink.dialects.v20 import common as mavlink
+
+from onboard.phases import (
+    AGENT_COMPONENT,
+    DOCK_STATE_NAME,
+    MISSION_TYPE,
+    AgentStatus,
+    DockState,
+    MissionItemFields,
+    ModeWord,
+    Phase,
+    decode_item,
+    encode_phase,
+)
+
+GCS_SYSTEM = 255
+GCS_COMPONENT = mavlink.MAV_COMP_ID_MISSIONPLANNER
+
+
+def free_udp_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@dataclass
+class Received:
+    heartbeats: list[ModeWord] = field(default_factory=list)
+    statustexts: list[tuple[int, str]] = field(default_factory=list)
+    reached: list[int] = field(default_factory=list)
+    dock_states: list[DockState] = field(default_factory=list)
+    mission_current: Any = None
+
+
+class AgentHarness:
+    """One agent's ground station. `url` is what to pass to the agent's --gcs."""
+
+    def __init__(self, agent_id: int, port: int | None = None) -> None:
+        self.agent_id = agent_id
+        self.port = port or free_udp_port()
+        self.conn: Any = mavutil.mavlink_connection(
+            f"udpin:127.0.0.1:{self.port}",
+            source_system=GCS_SYSTEM,
+            source_component=GCS_COMPONENT,
+            dialect="common",
+        )
+        self.mav: Any = self.conn.mav
+        self.got = Received()
+
+    @property
+    def url(self) -> str:
+        return f"udpout:127.0.0.1:{self.port}"
+
+    def close(self) -> None:
+        self.conn.close()
+
+    # ------------------------------------------------------------------ receiving
+
+    def _record(self, msg: Any) -> None:
+        if msg.get_srcSystem() != self.agent_id or msg.get_srcComponent() != AGENT_COMPONENT:
+            return
+        kind = msg.get_type()
+        if kind == "HEARTBEAT":
+            self.got.heartbeats.append(ModeWord.decode(msg.custom_mode))
+        elif kind == "STATUSTEXT":
+            self.got.statustexts.append((msg.severity, msg.text))
+        elif kind == "MISSION_ITEM_REACHED":
+            self.got.reached.append(msg.seq)
+        elif kind == "MISSION_CURRENT":
+            self.got.mission_current = msg
+        elif kind == "NAMED_VALUE_INT" and msg.name == DOCK_STATE_NAME:
+            self.got.dock_states.append(DockState(msg.value))
+
+    def recv(
+        self, types: Sequence[str], timeout: float, match: Callable[[Any], bool] = bool
+    ) -> Any:
+        """The next message from the agent of one of `types` satisfying `match`, or None."""
+        deadline = time.monotonic() + timeout
+        while (left := deadline - time.monotonic()) > 0:
+            msg = self.conn.recv_match(blocking=True, timeout=min(left, 0.1))
+            if msg is None or msg.get_type() == "BAD_DATA":
+                continue
+            self._record(msg)
+            if (
+                msg.get_srcSystem() == self.agent_id
+                and msg.get_srcComponent() == AGENT_COMPONENT
+                and msg.get_type() in types
+                and match(msg)
+            ):
+                return msg
+        return None
+
+    def wait_mode(self, predicate: Callable[[ModeWord], bool], timeout: float) -> ModeWord | None:
+        """The first agent HEARTBEAT whose mode word satisfies `predicate`."""
+        msg = self.recv(["HEARTBEAT"], timeout, lambda m: predicate(ModeWord.decode(m.custom_mode)))
+        return None if msg is None else ModeWord.decode(msg.custom_mode)
+
+    def wait_status(self, status: AgentStatus, seq: int | None, timeout: float) -> ModeWord | None:
+        return self.wait_mode(
+            lambda w: w.status is status and (seq is None or w.seq == seq), timeout
+        )
+
+    def wait_text(self, needle: str, timeout: float) -> str | None:
+        for _, text in self.got.statustexts:
+            if needle in text:
+                return text
+        msg = self.recv(["STATUSTEXT"], timeout, lambda m: needle in m.text)
+        return None if msg is None else msg.text
+
+    # ------------------------------------------------------------------ mission protocol
+
+    def _target(self) -> tuple[int, int]:
+        return self.agent_id, AGENT_COMPONENT
+
+    def upload(self, phases: Sequence[Phase], timeout: float = 5.0) -> int | None:
+        """Upload phases; the MISSION_ACK result (0 accepted), None on timeout."""
+        return self.upload_items([encode_phase(p) for p in phases], timeout)
+
+    def upload_items(
+        self,
+        items: Sequence[MissionItemFields],
+        timeout: float = 5.0,
+        seq_of: Callable[[int], int] = int,
+    ) -> int | None:
+        """Upload raw items (to test rejections); `seq_of` maps the requested seq to the seq we
+        put on the item we send (identity unless testing out-of-order items)."""
+        self.mav.mission_count_send(*self._target(), len(items), MISSION_TYPE)
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            msg = self.recv(["MISSION_REQUEST_INT", "MISSION_ACK"], deadline - time.monotonic())
+            if msg is None:
+                return None
+            if msg.get_type() == "MISSION_ACK":
+                return msg.type
+            item = items[msg.seq]
+            self.mav.mission_item_int_send(
+                *self._target(),
+                seq_of(msg.seq),
+                item.frame,
+                item.command,
+                0,
+                item.autocontinue,
+                item.param1,
+                item.param2,
+                item.param3,
+                item.param4,
+                item.x,
+                item.y,
+                item.z,
+                item.mission_type,
+            )
+        return None
+
+    def download(self, timeout: float = 5.0) -> list[Phase] | None:
+        self.mav.mission_request_list_send(*self._target(), MISSION_TYPE)
+        count = self.recv(["MISSION_COUNT"], timeout)
+        if count is None:
+            return None
+        phases = []
+        for seq in range(count.count):
+            self.mav.mission_request_int_send(*self._target(), seq, MISSION_TYPE)
+            item = self.recv(["MISSION_ITEM_INT"], timeout, lambda m, s=seq: m.seq == s)
+            if item is None:
+                return None
+            phases.append(decode_item(MissionItemFields.from_message(item)))
+        self.mav.mission_ack_send(*self._target(), mavlink.MAV_MISSION_ACCEPTED, MISSION_TYPE)
+        return phases
+
+    def clear(self, timeout: float = 3.0) -> int | None:
+        self.mav.mission_clear_all_send(*self._target(), MISSION_TYPE)
+        ack = self.recv(["MISSION_ACK"], timeout)
+        return None if ack is None else ack.type
+
+    # ------------------------------------------------------------------ commands
+
+    def command(
+        self, command: int, params: Sequence[float] = (), timeout: float = 3.0
+    ) -> int | None:
+        """COMMAND_LONG to the agent, retried like a careful ground station; the result."""
+        padded = list(params) + [0.0] * (7 - len(params))
+        for confirmation in range(3):
+            self.mav.command_long_send(*self._target(), command, confirmation, *padded)
+            ack = self.recv(["COMMAND_ACK"], timeout / 3, lambda m: m.command == command)
+            if ack is not None:
+                return ack.result
+        return None
+
+    def start(self, seq: int, timeout: float = 3.0) -> int | None:
+        """The barrier: "start phase seq" (MAV_CMD_DO_SET_MISSION_CURRENT)."""
+        return self.command(mavlink.MAV_CMD_DO_SET_MISSION_CURRENT, [seq], timeout)
