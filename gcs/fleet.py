@@ -1,0 +1,502 @@
+"""The ground station's model of the fleet, fed by every decoded MAVLink message.
+
+A vehicle is keyed by (link index, system id): system ids stop at 255, so a large fleet spans
+several links, each its own id space. A vehicle is discovered by its first HEARTBEAT; its onboard
+agent is component 191 of the same system. Per-message work is one list index and one small
+method call, because at 1,000 vehicles this runs ~31,000 times a second on one core.
+
+Time comes from an injectable clock (``time.monotonic`` by default) so tests can drive it.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass, field
+
+from pymavlink.dialects.v20 import common as mavlink
+
+from gcs.commands_rt import CommandSender
+from gcs.events import EventLog
+from gcs.link import LinkHub, Peer
+from gcs.tlog import TlogWriter
+from onboard.phases import AGENT_COMPONENT, NO_SEQ, DockState, ModeWord, PhaseKind
+
+AGENT_COMPONENT_ID = AGENT_COMPONENT  # 191
+LOST_AFTER_S = 3.0
+SYSTEM_IDS = 256
+
+_ARMED = mavlink.MAV_MODE_FLAG_SAFETY_ARMED
+_CUSTOM_MODE_ENABLED = mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
+_AUTOPILOT_INVALID = mavlink.MAV_AUTOPILOT_INVALID
+_AUTOPILOT_PX4 = mavlink.MAV_AUTOPILOT_PX4
+_TYPE_GCS = mavlink.MAV_TYPE_GCS
+
+# PX4 custom_mode: main mode in bits 16-23, sub mode in bits 24-31 (px4_custom_mode.h).
+PX4_MAIN_MODES = {
+    1: "MANUAL",
+    2: "ALTCTL",
+    3: "POSCTL",
+    4: "AUTO",
+    5: "ACRO",
+    6: "OFFBOARD",
+    7: "STABILIZED",
+    8: "RATTITUDE",
+    9: "SIMPLE",
+    10: "TERMINATION",
+}
+PX4_AUTO_SUB_MODES = {
+    1: "READY",
+    2: "TAKEOFF",
+    3: "LOITER",
+    4: "MISSION",
+    5: "RTL",
+    6: "LAND",
+    8: "FOLLOW_TARGET",
+    9: "PRECLAND",
+    10: "VTOL_TAKEOFF",
+}
+
+
+def px4_mode_name(custom_mode: int) -> str:
+    """PX4 flight mode of a HEARTBEAT's custom_mode, e.g. ``POSCTL`` or ``AUTO.LOITER``."""
+    main = (custom_mode >> 16) & 0xFF
+    sub = (custom_mode >> 24) & 0xFF
+    name = PX4_MAIN_MODES.get(main)
+    if name is None:
+        return f"PX4({main}.{sub})"
+    if main == 4:
+        return f"AUTO.{PX4_AUTO_SUB_MODES.get(sub, str(sub))}"
+    return name
+
+
+def mode_name(autopilot: int, base_mode: int, custom_mode: int) -> str:
+    if autopilot == _AUTOPILOT_PX4 and base_mode & _CUSTOM_MODE_ENABLED:
+        return px4_mode_name(custom_mode)
+    if base_mode & _CUSTOM_MODE_ENABLED:
+        return f"custom(0x{custom_mode:08x})"
+    return f"base(0x{base_mode:02x})"
+
+
+def agent_mode_word(custom_mode: int) -> ModeWord | None:
+    """The agent's status word from its heartbeat's custom_mode (onboard/phases.py), if valid."""
+    try:
+        return ModeWord.decode(custom_mode)
+    except ValueError:  # status or dock state outside the agent's enums
+        return None
+
+
+def agent_phase_name(custom_mode: int) -> str:
+    """A short label of the agent phase, e.g. ``RUNNING #3 DOCK/ALIGN`` or ``IDLE``."""
+    word = agent_mode_word(custom_mode)
+    if word is None:
+        return f"?0x{custom_mode:08x}"
+    label = word.status.name
+    if word.seq != NO_SEQ:
+        try:
+            kind = PhaseKind(word.kind).name
+        except ValueError:
+            kind = f"kind{word.kind}" if word.kind else ""
+        label += f" #{word.seq} {kind}".rstrip()
+    if word.dock is not DockState.IDLE:
+        label += f"/{word.dock.name}"
+    return label
+
+
+@dataclass(slots=True)
+class ComponentLink:
+    """Link health of one MAVLink component, from its packet sequence numbers."""
+
+    last_seq: int = -1
+    received: int = 0
+    lost: int = 0
+
+    def count(self, seq: int) -> None:
+        if self.last_seq >= 0:
+            gap = (seq - self.last_seq - 1) & 0xFF
+            # A gap above half the sequence space is a duplicate or reordered packet, not loss.
+            if gap < 128:
+                self.lost += gap
+        self.last_seq = seq
+        self.received += 1
+
+    @property
+    def loss_ratio(self) -> float:
+        total = self.received + self.lost
+        return self.lost / total if total else 0.0
+
+
+@dataclass(slots=True)
+class Agent:
+    """The onboard agent (component 191) beside a vehicle's autopilot."""
+
+    phase_code: int = 0
+    phase: str = ""
+    mode_word: ModeWord | None = None
+    last_heartbeat: float = 0.0
+    link: ComponentLink = field(default_factory=ComponentLink)
+
+
+@dataclass(slots=True)
+class Vehicle:
+    link: int
+    system_id: int
+    peer: Peer
+    discovered_at: float
+    component_id: int = 0  # the autopilot's component id, once its heartbeat is seen
+    mav_type: int = 0
+    autopilot: int = _AUTOPILOT_INVALID
+    base_mode: int = 0
+    custom_mode: int = 0
+    system_status: int = 0
+    last_heartbeat: float = 0.0
+    last_heard: float = 0.0
+    lost: bool = False
+    messages: int = 0
+    message_rate: float = 0.0  # messages/s over the last rate window, all components
+    # telemetry
+    battery_voltage: float | None = None  # V
+    battery_remaining: int | None = None  # %
+    gps_fix_type: int = 0
+    satellites: int | None = None
+    lat: float | None = None  # deg
+    lon: float | None = None
+    alt_msl: float | None = None  # m
+    relative_alt: float | None = None  # m
+    local_ned: tuple[float, float, float] | None = None
+    attitude: tuple[float, float, float] | None = None  # roll, pitch, yaw (rad)
+    landed_state: int = 0
+    home: tuple[float, float, float] | None = None  # lat, lon (deg), alt (m)
+    autopilot_link: ComponentLink = field(default_factory=ComponentLink)
+    agent: Agent | None = None
+    _rate_mark: tuple[float, int] = (0.0, 0)
+
+    @property
+    def key(self) -> tuple[int, int]:
+        return self.link, self.system_id
+
+    @property
+    def armed(self) -> bool:
+        return bool(self.base_mode & _ARMED)
+
+    @property
+    def mode(self) -> str:
+        if not self.component_id:
+            return "-"
+        return mode_name(self.autopilot, self.base_mode, self.custom_mode)
+
+    def heartbeat_age(self, now: float) -> float:
+        return now - self.last_heartbeat
+
+    @property
+    def loss_ratio(self) -> float:
+        links = [self.autopilot_link] + ([self.agent.link] if self.agent else [])
+        received = sum(c.received for c in links)
+        lost = sum(c.lost for c in links)
+        return lost / (received + lost) if received + lost else 0.0
+
+
+@dataclass(frozen=True)
+class FleetEvent:
+    kind: str  # discovered | lost | regained | agent_discovered | phase
+    vehicle: Vehicle
+    detail: str = ""
+
+
+class Fleet:
+    """Vehicles by (link, system id), updated from the intake thread."""
+
+    def __init__(
+        self,
+        clock: Callable[[], float] = time.monotonic,
+        lost_after: float = LOST_AFTER_S,
+        on_event: Callable[[FleetEvent], None] | None = None,
+    ) -> None:
+        self.clock = clock
+        self.lost_after = lost_after
+        self.on_event = on_event
+        self._by_link: list[list[Vehicle | None]] = []
+        self._order: list[Vehicle] = []
+        self.undiscovered_messages = 0  # telemetry from systems not yet seen in a heartbeat
+        self._handlers: dict[int, Callable[[Vehicle, int, mavlink.MAVLink_message], None]] = {
+            mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT: self._global_position,
+            mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED: self._local_position,
+            mavlink.MAVLINK_MSG_ID_ATTITUDE: self._attitude,
+            mavlink.MAVLINK_MSG_ID_SYS_STATUS: self._sys_status,
+            mavlink.MAVLINK_MSG_ID_BATTERY_STATUS: self._battery_status,
+            mavlink.MAVLINK_MSG_ID_GPS_RAW_INT: self._gps_raw,
+            mavlink.MAVLINK_MSG_ID_EXTENDED_SYS_STATE: self._extended_sys_state,
+            mavlink.MAVLINK_MSG_ID_HOME_POSITION: self._home_position,
+        }
+
+    # -- queries ---------------------------------------------------------------------------
+
+    def __len__(self) -> int:
+        return len(self._order)
+
+    def __iter__(self) -> Iterator[Vehicle]:
+        return iter(sorted(self._order, key=lambda v: v.key))
+
+    def get(self, link: int, system_id: int) -> Vehicle | None:
+        if link < len(self._by_link):
+            return self._by_link[link][system_id]
+        return None
+
+    def peer_of(self, link: int, system_id: int) -> Peer | None:
+        vehicle = self.get(link, system_id)
+        return vehicle.peer if vehicle else None
+
+    # -- intake ----------------------------------------------------------------------------
+
+    def on_message(
+        self, link: int, peer: Peer, sysid: int, compid: int, seq: int, msg: mavlink.MAVLink_message
+    ) -> None:
+        """Update the fleet from one message (the LinkHub handler signature)."""
+        try:
+            vehicle = self._by_link[link][sysid]
+        except IndexError:
+            vehicle = None
+        msg_id = msg.id
+        if vehicle is None:
+            if msg_id != 0 or not self._discover(link, peer, sysid, compid, msg):
+                self.undiscovered_messages += 1
+                return
+            vehicle = self._by_link[link][sysid]
+            assert vehicle is not None
+        now = self.clock()
+        vehicle.last_heard = now
+        vehicle.messages += 1
+        if compid == AGENT_COMPONENT_ID:
+            self._agent_message(vehicle, seq, msg, now)
+            return
+        vehicle.autopilot_link.count(seq)
+        vehicle.peer = peer  # a vehicle may come back from another port after a restart
+        if msg_id == 0:
+            self._heartbeat(vehicle, compid, msg, now)
+            return
+        handler = self._handlers.get(msg_id)
+        if handler is not None:
+            handler(vehicle, compid, msg)
+
+    def _discover(
+        self, link: int, peer: Peer, sysid: int, compid: int, msg: mavlink.MAVLink_message
+    ) -> bool:
+        if msg.type == _TYPE_GCS:  # another ground station is not a vehicle
+            return False
+        while len(self._by_link) <= link:
+            self._by_link.append([None] * SYSTEM_IDS)
+        now = self.clock()
+        vehicle = Vehicle(link=link, system_id=sysid, peer=peer, discovered_at=now)
+        vehicle.last_heartbeat = now
+        self._by_link[link][sysid] = vehicle
+        self._order.append(vehicle)
+        self._emit("discovered", vehicle, f"component {compid}")
+        return True
+
+    def _heartbeat(
+        self, vehicle: Vehicle, compid: int, msg: mavlink.MAVLink_message, now: float
+    ) -> None:
+        if msg.autopilot == _AUTOPILOT_INVALID:
+            return  # a camera, gimbal or other peripheral of this system
+        vehicle.component_id = compid
+        vehicle.mav_type = msg.type
+        vehicle.autopilot = msg.autopilot
+        vehicle.base_mode = msg.base_mode
+        vehicle.custom_mode = msg.custom_mode
+        vehicle.system_status = msg.system_status
+        vehicle.last_heartbeat = now
+        if vehicle.lost:
+            vehicle.lost = False
+            self._emit("regained", vehicle)
+
+    def _agent_message(
+        self, vehicle: Vehicle, seq: int, msg: mavlink.MAVLink_message, now: float
+    ) -> None:
+        agent = vehicle.agent
+        if agent is None:
+            agent = vehicle.agent = Agent()
+            self._emit("agent_discovered", vehicle)
+        agent.link.count(seq)
+        if msg.id != 0:
+            return
+        agent.last_heartbeat = now
+        if not vehicle.component_id:  # heard only the agent so far: keep the vehicle alive
+            vehicle.last_heartbeat = now
+        if agent.phase_code != msg.custom_mode or not agent.phase:
+            agent.phase_code = msg.custom_mode
+            agent.mode_word = agent_mode_word(msg.custom_mode)
+            agent.phase = agent_phase_name(msg.custom_mode)
+            self._emit("phase", vehicle, agent.phase)
+
+    def _global_position(self, v: Vehicle, compid: int, msg: mavlink.MAVLink_message) -> None:
+        v.lat = msg.lat * 1e-7
+        v.lon = msg.lon * 1e-7
+        v.alt_msl = msg.alt * 1e-3
+        v.relative_alt = msg.relative_alt * 1e-3
+
+    def _local_position(self, v: Vehicle, compid: int, msg: mavlink.MAVLink_message) -> None:
+        v.local_ned = (msg.x, msg.y, msg.z)
+
+    def _attitude(self, v: Vehicle, compid: int, msg: mavlink.MAVLink_message) -> None:
+        v.attitude = (msg.roll, msg.pitch, msg.yaw)
+
+    def _sys_status(self, v: Vehicle, compid: int, msg: mavlink.MAVLink_message) -> None:
+        if msg.voltage_battery != 0xFFFF:
+            v.battery_voltage = msg.voltage_battery * 1e-3
+        if msg.battery_remaining >= 0:
+            v.battery_remaining = msg.battery_remaining
+
+    def _battery_status(self, v: Vehicle, compid: int, msg: mavlink.MAVLink_message) -> None:
+        if msg.battery_remaining >= 0:
+            v.battery_remaining = msg.battery_remaining
+        cells = [c for c in msg.voltages if c != 0xFFFF]
+        if cells:
+            v.battery_voltage = sum(cells) * 1e-3
+
+    def _gps_raw(self, v: Vehicle, compid: int, msg: mavlink.MAVLink_message) -> None:
+        v.gps_fix_type = msg.fix_type
+        v.satellites = None if msg.satellites_visible == 255 else msg.satellites_visible
+
+    def _extended_sys_state(self, v: Vehicle, compid: int, msg: mavlink.MAVLink_message) -> None:
+        v.landed_state = msg.landed_state
+
+    def _home_position(self, v: Vehicle, compid: int, msg: mavlink.MAVLink_message) -> None:
+        v.home = (msg.latitude * 1e-7, msg.longitude * 1e-7, msg.altitude * 1e-3)
+
+    # -- periodic --------------------------------------------------------------------------
+
+    def tick(self, now: float | None = None) -> list[Vehicle]:
+        """Refresh message rates and mark silent vehicles lost; returns the newly lost ones."""
+        now = self.clock() if now is None else now
+        newly_lost = []
+        for vehicle in self._order:
+            mark_time, mark_count = vehicle._rate_mark
+            if now - mark_time >= 1.0:
+                if mark_time:
+                    vehicle.message_rate = (vehicle.messages - mark_count) / (now - mark_time)
+                vehicle._rate_mark = (now, vehicle.messages)
+            if not vehicle.lost and now - vehicle.last_heartbeat > self.lost_after:
+                vehicle.lost = True
+                newly_lost.append(vehicle)
+                self._emit(
+                    "lost", vehicle, f"no heartbeat for {now - vehicle.last_heartbeat:.1f} s"
+                )
+        return newly_lost
+
+    def _emit(self, kind: str, vehicle: Vehicle, detail: str = "") -> None:
+        if self.on_event is not None:
+            self.on_event(FleetEvent(kind, vehicle, detail))
+
+
+# -- running it: links + fleet + commands + logs in one intake thread -------------------------
+
+TICK_INTERVAL_S = 0.25
+POLL_TIMEOUT_S = 0.02  # bounds command resend jitter when the links are quiet
+
+
+class FleetSession:
+    """Open links, keep the fleet model current, send commands, write the tlog and events.
+
+    Everything that touches received traffic runs in one intake thread; ``commands.send`` may be
+    called from any thread.
+    """
+
+    def __init__(
+        self,
+        hub: LinkHub,
+        tlog: TlogWriter | None = None,
+        events: EventLog | None = None,
+        lost_after: float = LOST_AFTER_S,
+        clock: Callable[[], float] = time.monotonic,
+    ) -> None:
+        self.hub = hub
+        self.tlog = tlog
+        self.events = events
+        self.fleet = Fleet(clock=clock, lost_after=lost_after, on_event=self._on_fleet_event)
+        self.commands = CommandSender(hub.send, self.fleet.peer_of, clock=clock)
+        self.clock = clock
+        self.intake_cpu_s = 0.0  # CPU time of the intake thread alone
+        self.intake_wall_s = 0.0
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+        if tlog is not None:
+            for link in hub.links:
+                link.on_sent = tlog.write
+
+    def start(self) -> FleetSession:
+        self._thread = threading.Thread(target=self._run, name="gcs-intake", daemon=True)
+        self._thread.start()
+        return self
+
+    def stop(self) -> None:
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(timeout=5.0)
+        self.commands.cancel_all()
+        if self.tlog is not None:
+            self.tlog.flush()
+
+    def __enter__(self) -> FleetSession:
+        return self.start()
+
+    def __exit__(self, *exc: object) -> None:
+        self.stop()
+
+    def intake_cpu_time(self) -> float:
+        """CPU seconds the intake thread has used so far (readable from any thread)."""
+        if self._thread is None or self._thread.ident is None or not self._thread.is_alive():
+            return self.intake_cpu_s
+        return time.clock_gettime(time.pthread_getcpuclockid(self._thread.ident))
+
+    def wait_for(self, condition: Callable[[Fleet], bool], timeout: float) -> bool:
+        """Poll ``condition(fleet)`` until true or ``timeout`` seconds pass."""
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            if condition(self.fleet):
+                return True
+            time.sleep(0.02)
+        return condition(self.fleet)
+
+    def _run(self) -> None:
+        fleet_on_message = self.fleet.on_message
+        commands = self.commands
+        tlog_write = self.tlog.write if self.tlog is not None else None
+        ack_id = mavlink.MAVLINK_MSG_ID_COMMAND_ACK
+
+        def on_message(
+            link: int, peer: Peer, sysid: int, compid: int, seq: int, msg: mavlink.MAVLink_message
+        ) -> None:
+            fleet_on_message(link, peer, sysid, compid, seq, msg)
+            if msg.id == ack_id:
+                commands.on_message(link, peer, sysid, compid, seq, msg)
+            if tlog_write is not None:
+                tlog_write(link, msg.get_msgbuf())
+
+        cpu0, wall0 = time.thread_time(), time.monotonic()
+        next_tick = 0.0
+        while not self._stop.is_set():
+            self.hub.poll(POLL_TIMEOUT_S, on_message)
+            now = self.clock()
+            commands.tick(now)
+            if now >= next_tick:
+                next_tick = now + TICK_INTERVAL_S
+                self.fleet.tick(now)
+                if self.tlog is not None:
+                    self.tlog.maybe_flush(now)
+                self.intake_cpu_s = time.thread_time() - cpu0
+                self.intake_wall_s = time.monotonic() - wall0
+        self.intake_cpu_s = time.thread_time() - cpu0
+        self.intake_wall_s = time.monotonic() - wall0
+
+    def _on_fleet_event(self, event: FleetEvent) -> None:
+        if self.events is None:
+            return
+        v = event.vehicle
+        self.events.record(
+            event.kind,
+            link=v.link,
+            sysid=v.system_id,
+            peer=f"{v.peer[0]}:{v.peer[1]}",
+            detail=event.detail,
+        )

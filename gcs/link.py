@@ -1,0 +1,272 @@
+"""UDP MAVLink endpoints for the ground station.
+
+One plain UDP socket per link, read with ``recvfrom`` so every datagram's peer address is known
+(mavutil's ``udpin`` cannot tell two vehicles on one port apart). Each datagram is split into
+frames here and every frame is decoded by pymavlink's ``MAVLink.decode`` (CRC, payload unpack).
+A datagram is parsed on its own: a truncated frame at its end is counted and dropped, never glued
+to the next datagram, which may come from another peer.
+
+MAVLink 1 frames are accepted (decoded and delivered like MAVLink 2 ones) and counted in
+``LinkStats.mavlink1``. Garbage bytes, bad-CRC frames, truncated frames and unknown message ids
+are counted and skipped; no input stops the intake.
+"""
+
+from __future__ import annotations
+
+import selectors
+import socket
+import threading
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+
+from pymavlink.dialects.v20 import common as mavlink
+
+from planner.errors import InputError
+
+DEFAULT_HOST = "127.0.0.1"
+DEFAULT_PORT = 14550
+DEFAULT_URL = f"udpin:{DEFAULT_HOST}:{DEFAULT_PORT}"
+
+GCS_SYSTEM_ID = 255
+GCS_COMPONENT_ID = mavlink.MAV_COMP_ID_MISSIONPLANNER  # 190, what QGC and MAVProxy use
+
+# Bursts from hundreds of vehicles overflow the default ~208 KB receive buffer (see the facts note).
+RECEIVE_BUFFER_BYTES = 8 * 1024 * 1024
+MAX_DATAGRAM = 65535
+# Datagrams read per link per wake-up before yielding to the other links and to timers.
+BATCH_DATAGRAMS = 512
+
+_V2_MAGIC = mavlink.PROTOCOL_MARKER_V2  # 0xFD
+_V1_MAGIC = mavlink.PROTOCOL_MARKER_V1  # 0xFE
+_V2_HEADER = 10
+_V1_HEADER = 6
+_CHECKSUM = 2
+_SIGNATURE = mavlink.MAVLINK_SIGNATURE_BLOCK_LEN
+_IFLAG_SIGNED = mavlink.MAVLINK_IFLAG_SIGNED
+_UNKNOWN = mavlink.MAVLink_unknown
+
+Peer = tuple[str, int]
+# handler(link index, peer address, system id, component id, sequence number, message)
+MessageHandler = Callable[[int, Peer, int, int, int, mavlink.MAVLink_message], None]
+
+
+@dataclass(frozen=True)
+class LinkSpec:
+    """Where a link listens: ``udpin:HOST:PORT`` (port 0 picks a free port)."""
+
+    host: str
+    port: int
+
+    @property
+    def url(self) -> str:
+        return f"udpin:{self.host}:{self.port}"
+
+
+def parse_link_url(url: str) -> LinkSpec:
+    """Parse ``udpin:HOST:PORT``, ``udp:HOST:PORT`` or ``udpin:PORT`` (host 127.0.0.1)."""
+    scheme, sep, rest = url.partition(":")
+    if not sep or scheme not in ("udpin", "udp"):
+        raise InputError(f"bad link URL {url!r}: expected udpin:HOST:PORT, e.g. {DEFAULT_URL}")
+    host, sep, port_text = rest.rpartition(":")
+    if not sep:
+        host = DEFAULT_HOST
+    if not port_text.isdigit() or not 0 <= int(port_text) <= 65535:
+        raise InputError(f"bad link URL {url!r}: port must be a number 0-65535")
+    if not host:
+        raise InputError(f"bad link URL {url!r}: empty host")
+    try:
+        socket.inet_aton(host)
+    except OSError:
+        raise InputError(f"bad link URL {url!r}: host must be an IPv4 address") from None
+    return LinkSpec(host=host, port=int(port_text))
+
+
+@dataclass
+class LinkStats:
+    """What a link has seen; every rejected byte lands in one of these counters."""
+
+    datagrams: int = 0
+    bytes: int = 0
+    messages: int = 0  # decoded frames delivered to the handler (known message ids)
+    mavlink1: int = 0  # of which MAVLink 1 frames
+    bad_frames: int = 0  # CRC or payload failed to decode
+    truncated: int = 0  # a frame header promised more bytes than the datagram held
+    garbage_bytes: int = 0  # bytes skipped while hunting for a frame start
+    unknown_ids: int = 0  # CRC unverifiable: message id not in our dialect
+    sent: int = 0
+    send_errors: int = 0
+
+
+@dataclass
+class UdpLink:
+    """One UDP endpoint: receives from any number of peers, sends to a peer by address."""
+
+    spec: LinkSpec
+    index: int = 0
+    receive_buffer: int = RECEIVE_BUFFER_BYTES
+    stats: LinkStats = field(default_factory=LinkStats)
+
+    def __post_init__(self) -> None:
+        self._sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        try:
+            self._sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, self.receive_buffer)
+            self._sock.bind((self.spec.host, self.spec.port))
+        except OSError as exc:
+            self._sock.close()
+            raise InputError(f"cannot listen on {self.spec.url}: {exc.strerror or exc}") from None
+        self._sock.setblocking(False)
+        # Decoder and encoder: decode() keeps no stream state; the encoder owns our sequence.
+        self.mav = mavlink.MAVLink(None, srcSystem=GCS_SYSTEM_ID, srcComponent=GCS_COMPONENT_ID)
+        self._decode = mavlink.MAVLink(None).decode
+        self._send_lock = threading.Lock()
+        self.on_sent: Callable[[int, bytes], None] | None = None  # e.g. the tlog
+
+    @property
+    def address(self) -> Peer:
+        host, port = self._sock.getsockname()
+        return host, port
+
+    @property
+    def url(self) -> str:
+        host, port = self.address
+        return f"udpin:{host}:{port}"
+
+    def fileno(self) -> int:
+        return self._sock.fileno()
+
+    def close(self) -> None:
+        self._sock.close()
+
+    # -- receiving -------------------------------------------------------------------------
+
+    def read_available(self, handler: MessageHandler, limit: int = BATCH_DATAGRAMS) -> int:
+        """Read up to ``limit`` queued datagrams without blocking; returns how many were read."""
+        recvfrom = self._sock.recvfrom
+        stats = self.stats
+        count = 0
+        while count < limit:
+            try:
+                data, peer = recvfrom(MAX_DATAGRAM)
+            except (BlockingIOError, InterruptedError):
+                break
+            except OSError:  # e.g. ICMP port unreachable reported on a UDP socket
+                continue
+            count += 1
+            stats.bytes += len(data)
+            self.parse_datagram(data, peer, handler)
+        stats.datagrams += count
+        return count
+
+    def parse_datagram(self, data: bytes, peer: Peer, handler: MessageHandler) -> None:
+        """Split one datagram into frames, decode each and hand it over."""
+        stats = self.stats
+        decode = self._decode
+        end = len(data)
+        i = 0
+        while i < end:
+            magic = data[i]
+            if magic == _V2_MAGIC:
+                if i + _V2_HEADER > end:
+                    stats.truncated += 1
+                    return
+                length = _V2_HEADER + data[i + 1] + _CHECKSUM
+                if data[i + 2] & _IFLAG_SIGNED:
+                    length += _SIGNATURE
+            elif magic == _V1_MAGIC:
+                if i + _V1_HEADER > end:
+                    stats.truncated += 1
+                    return
+                length = _V1_HEADER + data[i + 1] + _CHECKSUM
+            else:
+                i = self._skip_garbage(data, i)
+                continue
+            if i + length > end:
+                stats.truncated += 1
+                return
+            frame = bytearray(data[i : i + length])
+            try:
+                msg = decode(frame)
+            except Exception:  # pymavlink raises more than MAVError on hostile bytes
+                # Trust nothing in a bad frame: resync on the next frame start after its magic.
+                stats.bad_frames += 1
+                i = self._skip_garbage(data, i + 1, counted=False)
+                continue
+            i += length
+            if type(msg) is _UNKNOWN:  # id outside our dialect: its CRC cannot be checked
+                stats.unknown_ids += 1
+                continue
+            stats.messages += 1
+            if magic == _V2_MAGIC:
+                handler(self.index, peer, frame[5], frame[6], frame[4], msg)
+            else:
+                stats.mavlink1 += 1
+                handler(self.index, peer, frame[3], frame[4], frame[2], msg)
+
+    def _skip_garbage(self, data: bytes, start: int, counted: bool = True) -> int:
+        """Index of the next possible frame start at or after ``start`` (or the end)."""
+        candidates = [p for p in (data.find(b"\xfd", start), data.find(b"\xfe", start)) if p >= 0]
+        nxt = min(candidates) if candidates else len(data)
+        if counted:
+            self.stats.garbage_bytes += nxt - start
+        return nxt
+
+    # -- sending ---------------------------------------------------------------------------
+
+    def send(self, peer: Peer, msg: mavlink.MAVLink_message) -> bytes:
+        """Encode ``msg`` as MAVLink 2 from the ground station and send it to ``peer``."""
+        with self._send_lock:
+            buf = msg.pack(self.mav)
+            self.mav.seq = (self.mav.seq + 1) % 256
+            try:
+                self._sock.sendto(buf, peer)
+                self.stats.sent += 1
+            except OSError:
+                self.stats.send_errors += 1
+        if self.on_sent is not None:
+            self.on_sent(self.index, buf)
+        return buf
+
+
+class LinkHub:
+    """Any number of links read by one intake thread through one selector."""
+
+    def __init__(self, links: Sequence[UdpLink]) -> None:
+        self.links = list(links)
+        self._selector = selectors.DefaultSelector()
+        for link in self.links:
+            self._selector.register(link, selectors.EVENT_READ, link)
+
+    @classmethod
+    def open(cls, urls: Sequence[str], receive_buffer: int = RECEIVE_BUFFER_BYTES) -> LinkHub:
+        """Open one link per URL; a bad URL or busy port raises InputError before any traffic."""
+        specs = [parse_link_url(url) for url in urls]
+        links: list[UdpLink] = []
+        try:
+            for index, spec in enumerate(specs):
+                links.append(UdpLink(spec, index=index, receive_buffer=receive_buffer))
+        except InputError:
+            for link in links:
+                link.close()
+            raise
+        return cls(links)
+
+    def poll(self, timeout: float, handler: MessageHandler) -> int:
+        """Wait up to ``timeout`` seconds for traffic, then drain what is queued."""
+        count = 0
+        for key, _ in self._selector.select(timeout):
+            count += key.data.read_available(handler)
+        return count
+
+    def send(self, link: int, peer: Peer, msg: mavlink.MAVLink_message) -> bytes:
+        return self.links[link].send(peer, msg)
+
+    def close(self) -> None:
+        self._selector.close()
+        for link in self.links:
+            link.close()
+
+    def __enter__(self) -> LinkHub:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
