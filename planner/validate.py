@@ -141,17 +141,25 @@ def _normalised(cells: Iterable[Cell]) -> frozenset[Cell]:
 
 def _blocker(
     moving: Mapping[int, Cell], fixed: Mapping[int, Cell], sweep: Direction
-) -> tuple[int, int] | None:
-    """A (moving id, fixed id) pair where the fixed cell lies at c + t*sweep (t >= 1) of the
-    moving cell c: the cells a moving module sweeps through."""
+) -> tuple[int, int, int] | None:
+    """The first (moving id, fixed id, t) where a fixed cell lies at c + t*sweep (t >= 0) of a
+    moving cell c, nearest first: what a moving module sweeps through (t = 0: sits on)."""
     sx, sy = sweep.vector
-    for mid, (mx, my) in sorted(moving.items()):
-        for fid, (fx, fy) in sorted(fixed.items()):
+    hits = []
+    for mid, (mx, my) in moving.items():
+        for fid, (fx, fy) in fixed.items():
             dx, dy = fx - mx, fy - my
             t = dx * sx + dy * sy
-            if t >= 1 and (dx, dy) == (sx * t, sy * t):
-                return mid, fid
-    return None
+            if t >= 0 and (dx, dy) == (sx * t, sy * t):
+                hits.append((t, mid, fid))
+    if not hits:
+        return None
+    t, mid, fid = min(hits)
+    return mid, fid, t
+
+
+def _sweep_words(t: int) -> str:
+    return "sits on" if t == 0 else "would pass through"
 
 
 def _is_count(value: Any) -> bool:
@@ -251,11 +259,14 @@ class _Checker:
             owner.setdefault(m.cell, m.id)
         pieces = components(owner)
         if len(pieces) > 1:
+            # The main piece: the largest, ties going to the one holding the smallest id.
+            pieces.sort(key=lambda p: (-len(p), min(owner[c] for c in p)))
+            main = min(owner[c] for c in pieces[0])
             cut_off = [owner[c] for piece in pieces[1:] for c in piece]
             self.report(
                 "cells-connected",
-                f"the final cells are not 4-connected ({len(pieces)} pieces); "
-                f"modules {_ids(cut_off)} are cut off from the largest piece",
+                f"the final cells are not 4-connected ({len(pieces)} pieces): modules "
+                f"{_ids(cut_off)} are cut off from the piece holding module {main}",
                 cut_off,
             )
 
@@ -324,7 +335,9 @@ class _Checker:
     def start_state(self) -> None:
         modules = list(self.final_cell)
         initial = {m.id: m for m in self.plan.initial or [] if m.id in self.final_cell}
-        if self.reconfigure and len(initial) == len(modules):
+        initial_cells = [m.cell for m in initial.values()]
+        usable = len(initial) == len(modules) and len(set(initial_cells)) == len(initial_cells)
+        if self.reconfigure and usable:
             self.current = {i: initial[i].cell for i in modules}
             owner = {c: i for i, c in self.current.items()}
             for piece in components(owner):
@@ -552,12 +565,12 @@ class _Checker:
         moving = {i: cell[i] for i in docking}
         fixed = {i: cell[i] for i in waiting}
         if not slides_clear(moving.values(), set(fixed.values()), d):
-            pair = _blocker(moving, fixed, d.opposite) or (dm, tag)
+            mid, fid, t = _blocker(moving, fixed, d.opposite) or (dm, tag, 1)
             self.report(
                 "slide",
-                f"docking module {pair[0]} would pass through waiting module {pair[1]}'s cell "
+                f"docking module {mid} {_sweep_words(t)} waiting module {fid}'s cell "
                 f"arriving along {d.value}",
-                pair,
+                (mid, fid),
                 **where,
             )
 
@@ -591,12 +604,16 @@ class _Checker:
         staying_cells = {i: self.current[i] for i in staying}
         d = a.direction
         if not slides_clear(moving_cells.values(), set(staying_cells.values()), d.opposite):
-            pair = _blocker(moving_cells, staying_cells, d) or (min(moving), min(staying))
+            mid, fid, t = _blocker(moving_cells, staying_cells, d) or (
+                min(moving),
+                min(staying),
+                1,
+            )
             self.report(
                 "undock-slide",
-                f"moving module {pair[0]} would hit staying module {pair[1]} sliding away "
-                f"along {d.value}",
-                pair,
+                f"moving module {mid} {_sweep_words(t)} staying module {fid}'s cell "
+                f"sliding away along {d.value}",
+                (mid, fid),
                 **where,
             )
         return new_components
@@ -620,7 +637,8 @@ class _Checker:
         if len(pieces) == 1 and not _translation_of(self.current, self.final_cell):
             self.report(
                 "final-arrangement",
-                "the assembled structure is not arranged as the final cells",
+                f"the assembled structure {_ids(self.final_cell)} is not arranged as the "
+                "final cells (not the final cells shifted)",
                 self.final_cell,
             )
         initial = {m.id: m.heading for m in self.plan.initial or []}

@@ -1,0 +1,840 @@
+"""The plan validator: hand-made valid plans pass; each hand-made invalid plan breaks one rule
+and is reported with that rule id, naming the right step, action and modules."""
+
+from __future__ import annotations
+
+import copy
+import json
+import re
+import subprocess
+import sys
+import tempfile
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from gcs.cli import main as cli_main
+from planner.errors import PlanFormatError
+from planner.geometry import Direction
+from planner.plan import DockAction, Plan, Step, UndockAction, plan_from_dict
+from planner.shapes import Shape, load_shape
+from planner.validate import RULES, Violation, validate_plan
+
+# ---------------------------------------------------------------- plan builders
+
+PX = Direction.PX
+
+Json = dict[str, Any]
+
+
+def mod(i: int, cell: tuple[int, int], heading: str, start: list[float] | None = None) -> Json:
+    m: Json = {"id": i, "cell": list(cell), "heading": heading}
+    if start is not None:
+        m["start"] = start
+    return m
+
+
+def dock(docking: list[int], waiting: list[int], dm: int, tag: int, d: str) -> Json:
+    return {
+        "docking": docking,
+        "waiting": waiting,
+        "docking_master": dm,
+        "tag_module": tag,
+        "direction": d,
+    }
+
+
+def undock(moving: list[int], staying: list[int], d: str) -> Json:
+    return {"moving": moving, "staying": staying, "direction": d}
+
+
+def steps(*kinds_and_actions: tuple[str, list[Json]]) -> list[Json]:
+    return [
+        {"index": i, "kind": kind, "actions": actions}
+        for i, (kind, actions) in enumerate(kinds_and_actions, start=1)
+    ]
+
+
+def plan_json(
+    modules: list[Json],
+    master: int,
+    plan_steps: list[Json],
+    metrics: Json,
+    algorithm: str = "steps",
+    initial: list[Json] | None = None,
+) -> Json:
+    data: Json = {
+        "format": "modquad-plan/1",
+        "algorithm": algorithm,
+        "module_width_m": 0.5,
+        "modules": modules,
+        "master": master,
+        "steps": plan_steps,
+        "metrics": metrics,
+    }
+    if initial is not None:
+        data["initial"] = initial
+    return data
+
+
+def two() -> Json:
+    """1 docks onto the back of 2, travelling +x; 2's camera (+x) stays free."""
+    return plan_json(
+        [mod(1, (0, 0), "+x"), mod(2, (1, 0), "+x")],
+        2,
+        steps(("dock", [dock([1], [2], 1, 2, "+x")])),
+        {"docking_steps": 1, "lower_bound_steps": 1},
+    )
+
+
+def square() -> Json:
+    """A 2x2 square in two parallel steps: two pairs, then pair onto pair (+y)."""
+    return plan_json(
+        [mod(1, (0, 0), "+x"), mod(2, (1, 0), "+y"), mod(3, (0, 1), "+x"), mod(4, (1, 1), "+x")],
+        4,
+        steps(
+            ("dock", [dock([1], [2], 1, 2, "+x"), dock([3], [4], 3, 4, "+x")]),
+            ("dock", [dock([1, 2], [3, 4], 2, 4, "+y")]),
+        ),
+        {"docking_steps": 2, "lower_bound_steps": 2, "planning_time_s": 0.01},
+    )
+
+
+def u_slot() -> Json:
+    """A U of five modules (legs 4 and 5 hang below the bar 1-2-3), then 6 fills the slot
+    between the legs from below (+y): the only way in that does not pass through a leg."""
+    return plan_json(
+        [
+            mod(1, (0, 1), "+x"),
+            mod(2, (1, 1), "+y"),
+            mod(3, (2, 1), "-x"),
+            mod(4, (0, 0), "+y"),
+            mod(5, (2, 0), "+y"),
+            mod(6, (1, 0), "+y"),
+        ],
+        2,
+        steps(
+            ("dock", [dock([4], [1], 4, 1, "+y"), dock([5], [3], 5, 3, "+y")]),
+            ("dock", [dock([1, 4], [2], 1, 2, "+x")]),
+            ("dock", [dock([3, 5], [1, 2, 4], 3, 2, "-x")]),
+            ("dock", [dock([6], [1, 2, 3, 4, 5], 6, 2, "+y")]),
+        ),
+        {"docking_steps": 4, "lower_bound_steps": 3},
+    )
+
+
+def reconfigure() -> Json:
+    """A row 1-2-3 becomes an L: 3 undocks (+x), turns while alone, docks onto 2 from above."""
+    return plan_json(
+        [mod(1, (0, 0), "+x"), mod(2, (1, 0), "+x"), mod(3, (1, 1), "-y")],
+        2,
+        steps(
+            ("undock", [undock([3], [1, 2], "+x")]),
+            ("dock", [dock([3], [1, 2], 3, 2, "-y")]),
+        ),
+        {"docking_steps": 1},
+        algorithm="reconfigure",
+        initial=[mod(1, (0, 0), "+x"), mod(2, (1, 0), "+x"), mod(3, (2, 0), "+x")],
+    )
+
+
+def reconfigure_pieces() -> Json:
+    """Initial: a pair 1-2 (kept whole, shifted) and a lone 3 elsewhere; 3 docks onto 1."""
+    return plan_json(
+        [mod(1, (0, 0), "-x"), mod(2, (0, 1), "+y"), mod(3, (1, 0), "-x")],
+        2,
+        steps(("dock", [dock([3], [1, 2], 3, 1, "-x")])),
+        {"docking_steps": 1},
+        algorithm="reconfigure",
+        initial=[mod(1, (4, 4), "-x"), mod(2, (4, 5), "+y"), mod(3, (9, 9), "+x")],
+    )
+
+
+def reconfigure_singletons() -> Json:
+    """Three lone modules (initial cells far apart) assemble into a row."""
+    return plan_json(
+        [mod(1, (0, 0), "+x"), mod(2, (1, 0), "+x"), mod(3, (2, 0), "+x")],
+        3,
+        steps(
+            ("dock", [dock([1], [2], 1, 2, "+x")]),
+            ("dock", [dock([1, 2], [3], 2, 3, "+x")]),
+        ),
+        {"docking_steps": 2},
+        algorithm="reconfigure",
+        initial=[mod(1, (0, 0), "-y"), mod(2, (5, 0), "-y"), mod(3, (9, 0), "-y")],
+    )
+
+
+def with_distance() -> Json:
+    """`two` with starts: 1 flies from (0,0,1) to 0.5 m west of 2 at (3,0,1): 2.5 m."""
+    data = two()
+    data["algorithm"] = "distance"
+    data["modules"][0]["start"] = [0.0, 0.0, 1.0]
+    data["modules"][1]["start"] = [3.0, 0.0, 1.0]
+    data["metrics"]["total_distance_m"] = 2.5
+    return data
+
+
+VALID = {
+    "two": two,
+    "square": square,
+    "u_slot": u_slot,
+    "reconfigure": reconfigure,
+    "reconfigure_pieces": reconfigure_pieces,
+    "reconfigure_singletons": reconfigure_singletons,
+    "with_distance": with_distance,
+}
+
+
+def parsed(data: Json) -> Plan:
+    return plan_from_dict(copy.deepcopy(data), "test")
+
+
+# ---------------------------------------------------------------- valid plans
+
+
+@pytest.mark.parametrize("name", sorted(VALID))
+def test_hand_made_valid_plans_are_accepted(name: str) -> None:
+    assert validate_plan(parsed(VALID[name]())) == []
+
+
+@pytest.mark.parametrize("name", sorted(VALID))
+def test_valid_plans_survive_a_json_round_trip(name: str) -> None:
+    plan = parsed(VALID[name]())
+    again = plan_from_dict(json.loads(plan.to_json()), "again")
+    assert again == plan
+    assert validate_plan(again) == []
+
+
+def test_target_matches_up_to_translation() -> None:
+    plan = parsed(square())
+    shifted = Shape(frozenset({(10, -3), (11, -3), (10, -2), (11, -2)}), "sq2")
+    assert validate_plan(plan, shifted) == []
+    assert validate_plan(parsed(u_slot()), Shape(frozenset(
+        (x, y) for x in range(3) for y in range(2)), "rect")) == []  # fmt: skip
+
+
+# ---------------------------------------------------------------- invalid plans
+
+
+def edit(base: Callable[[], Json], change: Callable[[Json], None]) -> Callable[[], Plan]:
+    def build() -> Plan:
+        data = base()
+        change(data)
+        return parsed(data)
+
+    return build
+
+
+def on_plan(base: Callable[[], Json], change: Callable[[Plan], None]) -> Callable[[], Plan]:
+    """Edits the Plan object itself, for mistakes the JSON reader already refuses."""
+
+    def build() -> Plan:
+        plan = parsed(base())
+        change(plan)
+        return plan
+
+    return build
+
+
+def setter(*path_and_value: Any) -> Callable[[Json], None]:
+    *path, value = path_and_value
+
+    def change(data: Json) -> None:
+        target: Any = data
+        for key in path[:-1]:
+            target = target[key]
+        target[path[-1]] = value
+
+    return change
+
+
+def deleter(*path: Any) -> Callable[[Json], None]:
+    def change(data: Json) -> None:
+        target: Any = data
+        for key in path[:-1]:
+            target = target[key]
+        del target[path[-1]]
+
+    return change
+
+
+def both(*changes: Callable[[Json], None]) -> Callable[[Json], None]:
+    def change(data: Json) -> None:
+        for c in changes:
+            c(data)
+
+    return change
+
+
+def append_step(kind: str, actions: list[Any]) -> Callable[[Plan], None]:
+    def change(plan: Plan) -> None:
+        plan.steps.append(Step(len(plan.steps) + 1, kind, actions))
+
+    return change
+
+
+def camera_faces_camera() -> Json:
+    """Pair 1-2 is prebuilt; lone 3 docks onto 2 travelling -y while 2's camera looks +y."""
+    return plan_json(
+        [mod(1, (0, 0), "-x"), mod(2, (1, 0), "+y"), mod(3, (1, 1), "-y")],
+        1,
+        steps(("dock", [dock([3], [1, 2], 3, 2, "-y")])),
+        {"docking_steps": 1},
+        algorithm="reconfigure",
+        initial=[mod(1, (0, 0), "-x"), mod(2, (1, 0), "+y"), mod(3, (7, 7), "+x")],
+    )
+
+
+def three_with_shared_cell() -> Json:
+    """2 docks onto 1 (-x), then 3 docks onto 1 from the very cell 2 holds."""
+    return plan_json(
+        [mod(1, (0, 0), "+y"), mod(2, (1, 0), "-x"), mod(3, (1, 0), "-x")],
+        1,
+        steps(("dock", [dock([2], [1], 2, 1, "-x")]), ("dock", [dock([3], [1, 2], 3, 1, "-x")])),
+        {"docking_steps": 2, "lower_bound_steps": 2},
+    )
+
+
+def zero_step_reconfigure() -> Json:
+    """Initial pair side by side, final pair stacked, and no steps to get there."""
+    return plan_json(
+        [mod(1, (0, 0), "+x"), mod(2, (0, 1), "+x")],
+        2,
+        [],
+        {"docking_steps": 0},
+        algorithm="reconfigure",
+        initial=[mod(1, (0, 0), "+x"), mod(2, (1, 0), "+x")],
+    )
+
+
+def wrong_arrangement() -> Json:
+    """Initial pair 1-2 lies side by side, final 1-2 are stacked; 3 docks onto the pair."""
+    data = reconfigure_pieces()
+    data["initial"] = [mod(1, (4, 4), "-x"), mod(2, (5, 4), "+y"), mod(3, (9, 9), "+x")]
+    return data
+
+
+def split_undock() -> Json:
+    """A T (2 on top of the row 1-2-3... as 4); the middle column undocks, leaving 1 and 3."""
+    return plan_json(
+        [mod(1, (0, 0), "+x"), mod(2, (1, 0), "-y"), mod(3, (2, 0), "-x"), mod(4, (1, -1), "-y")],
+        4,
+        steps(("undock", [undock([2, 4], [1, 3], "-y")])),
+        {"docking_steps": 0},
+        algorithm="reconfigure",
+        initial=[
+            mod(1, (0, 0), "+x"),
+            mod(2, (1, 0), "-y"),
+            mod(3, (2, 0), "-x"),
+            mod(4, (1, -1), "-y"),
+        ],
+    )
+
+
+@dataclass
+class Case:
+    rule: str
+    build: Callable[[], Plan]
+    step: int | None = None
+    action: int | None = None
+    modules: tuple[int, ...] = ()
+    # Rules that necessarily follow from the one mistake (none for most cases).
+    also: frozenset[str] = field(default_factory=frozenset)
+    target: str | None = None
+
+
+CASES: dict[str, Case] = {
+    "algorithm": Case("algorithm", on_plan(two, lambda p: setattr(p, "algorithm", "magic"))),
+    "module-width": Case("module-width", on_plan(two, lambda p: setattr(p, "module_width_m", 0))),
+    "module-ids-gap": Case(
+        "module-ids",
+        edit(
+            two,
+            both(
+                setter("modules", 1, "id", 3),
+                setter("master", 3),
+                setter("steps", 0, "actions", 0, "waiting", [3]),
+                setter("steps", 0, "actions", 0, "tag_module", 3),
+            ),
+        ),
+        modules=(3,),
+    ),
+    "module-ids-none": Case(
+        "module-ids",
+        edit(two, both(setter("modules", []), setter("steps", []), setter("metrics", {}))),
+        also=frozenset({"master", "metrics-docking-steps"}),
+    ),
+    "cells-unique": Case(
+        "cells-unique",
+        edit(three_with_shared_cell, lambda d: None),
+        modules=(2, 3),
+        also=frozenset({"slide"}),  # 3 arrives on 2's cell
+    ),
+    "cells-connected": Case(
+        "cells-connected",
+        edit(two, both(setter("modules", 1, "cell", [3, 0]))),
+        modules=(2,),
+        also=frozenset({"tag-adjacent"}),  # a dock joins only neighbours
+    ),
+    "master": Case("master", edit(two, setter("master", 9)), modules=(9,)),
+    "master-camera-blocked": Case(
+        "master-camera-blocked", edit(two, setter("master", 1)), modules=(1, 2)
+    ),
+    "initial-missing": Case(
+        "initial-missing", edit(two, setter("algorithm", "reconfigure")), also=frozenset()
+    ),
+    "initial-unexpected": Case(
+        "initial-unexpected",
+        edit(two, setter("initial", [mod(1, (0, 0), "+x"), mod(2, (1, 0), "+x")])),
+    ),
+    "initial-ids": Case(
+        "initial-ids",
+        edit(reconfigure, lambda d: d["initial"].append(mod(4, (8, 8), "+x"))),
+        modules=(4,),
+    ),
+    "initial-cells": Case(
+        "initial-cells",
+        edit(reconfigure_singletons, setter("initial", 1, "cell", [0, 0])),
+        modules=(1, 2),
+    ),
+    "target-shape": Case("target-shape", lambda: parsed(square()), target="square3"),
+    "step-index": Case("step-index", edit(square, setter("steps", 1, "index", 3)), 2),
+    "step-kind-unknown": Case(
+        "step-kind", on_plan(square, append_step("hover", [UndockAction([1], [2], PX)])), 3
+    ),
+    "step-kind-mismatch": Case(
+        "step-kind",
+        on_plan(square, append_step("undock", [DockAction([1], [2], 1, 2, PX)])),
+        3,
+        1,
+    ),
+    "empty-step": Case("empty-step", on_plan(square, append_step("undock", [])), 3),
+    "empty-list": Case(
+        "empty-list",
+        on_plan(square, append_step("undock", [UndockAction([], [1, 2, 3, 4], PX)])),
+        3,
+        1,
+    ),
+    "duplicate-id": Case(
+        "duplicate-id",
+        edit(square, setter("steps", 0, "actions", 0, "docking", [1, 1])),
+        1,
+        1,
+        (1,),
+    ),
+    "unknown-module": Case(
+        "unknown-module",
+        edit(square, setter("steps", 1, "actions", 0, "waiting", [3, 4, 9])),
+        2,
+        1,
+        (9,),
+        also=frozenset({"not-assembled"}),  # the action cannot be carried out
+    ),
+    "action-overlap": Case(
+        "action-overlap",
+        edit(square, setter("steps", 1, "actions", 0, "waiting", [2, 3, 4])),
+        2,
+        1,
+        (2,),
+        also=frozenset({"not-assembled"}),
+    ),
+    "component-busy": Case(
+        "component-busy",
+        edit(square, lambda d: d["steps"][0]["actions"].append(dock([2], [1], 2, 1, "-x"))),
+        1,
+        3,
+        (1, 2),
+    ),
+    "dock-component-part": Case(
+        "dock-component",
+        edit(square, setter("steps", 1, "actions", 0, "docking", [2])),
+        2,
+        1,
+        (2,),
+    ),
+    "dock-component-spans": Case(
+        "dock-component",
+        edit(
+            square,
+            both(
+                setter("steps", 1, "actions", 0, "docking", [1, 2, 3]),
+                setter("steps", 1, "actions", 0, "waiting", [4]),
+            ),
+        ),
+        2,
+        1,
+        (1, 2, 3),
+    ),
+    "docking-master-side": Case(
+        "docking-master-side",
+        edit(square, setter("steps", 1, "actions", 0, "docking_master", 3)),
+        2,
+        1,
+        (3,),
+    ),
+    "tag-module-side": Case(
+        "tag-module-side",
+        edit(square, setter("steps", 1, "actions", 0, "tag_module", 1)),
+        2,
+        1,
+        (1,),
+    ),
+    "arrangement": Case("arrangement", edit(wrong_arrangement, lambda d: None), 1, 1, (1, 2)),
+    "camera-direction": Case(
+        "camera-direction", edit(square, setter("modules", 1, "heading", "+x")), 2, 1, (2,)
+    ),
+    "camera-blocked": Case(
+        "camera-blocked",
+        edit(
+            square,
+            both(
+                setter("steps", 1, "actions", 0, "docking_master", 1),
+                setter("steps", 1, "actions", 0, "direction", "+x"),
+            ),
+        ),
+        2,
+        1,
+        (1, 2),
+    ),
+    "tag-adjacent": Case(
+        "tag-adjacent",
+        edit(square, setter("steps", 1, "actions", 0, "tag_module", 3)),
+        2,
+        1,
+        (2, 3),
+    ),
+    "camera-faces-camera": Case(
+        "camera-faces-camera", edit(camera_faces_camera, lambda d: None), 1, 1, (2, 3)
+    ),
+    "slide": Case(
+        "slide",
+        edit(
+            u_slot,
+            both(
+                setter("modules", 5, "heading", "+x"),
+                setter("steps", 3, "actions", 0, "direction", "+x"),
+                setter("steps", 3, "actions", 0, "tag_module", 5),
+            ),
+        ),
+        4,
+        1,
+        (4, 6),
+    ),
+    "undock-component": Case(
+        "undock-component",
+        edit(reconfigure, setter("steps", 0, "actions", 0, "staying", [1])),
+        1,
+        1,
+        (1, 3),
+    ),
+    "undock-split": Case(
+        "undock-split",
+        edit(split_undock, lambda d: None),
+        1,
+        1,
+        (1, 3),
+        # The two halves of the row cannot be one component again, nor be rejoined.
+        also=frozenset({"not-assembled"}),
+    ),
+    "undock-slide": Case(
+        "undock-slide",
+        edit(reconfigure, setter("steps", 0, "actions", 0, "direction", "-x")),
+        1,
+        1,
+        (2, 3),
+    ),
+    "not-assembled": Case(
+        "not-assembled",
+        edit(two, both(setter("steps", []), setter("metrics", {"docking_steps": 0}))),
+        modules=(1, 2),
+    ),
+    "final-arrangement": Case(
+        "final-arrangement", edit(zero_step_reconfigure, lambda d: None), modules=(1, 2)
+    ),
+    "heading-change": Case(
+        "heading-change", edit(reconfigure, setter("initial", 0, "heading", "-y")), modules=(1,)
+    ),
+    "metrics-type": Case("metrics-type", edit(square, setter("metrics", "docking_steps", "2"))),
+    "metrics-type-negative-time": Case(
+        "metrics-type", edit(square, setter("metrics", "planning_time_s", -1))
+    ),
+    "metrics-docking-steps-wrong": Case(
+        "metrics-docking-steps", edit(square, setter("metrics", "docking_steps", 3))
+    ),
+    "metrics-docking-steps-missing": Case(
+        "metrics-docking-steps", edit(square, deleter("metrics", "docking_steps"))
+    ),
+    "metrics-lower-bound": Case(
+        "metrics-lower-bound", edit(u_slot, setter("metrics", "lower_bound_steps", 2))
+    ),
+    "start-missing-total": Case(
+        "start-missing",
+        edit(with_distance, both(setter("algorithm", "steps"), deleter("modules", 1, "start"))),
+        modules=(2,),
+    ),
+    "start-missing-distance": Case(
+        "start-missing",
+        edit(
+            with_distance,
+            both(
+                deleter("modules", 0, "start"),
+                deleter("modules", 1, "start"),
+                deleter("metrics", "total_distance_m"),
+            ),
+        ),
+        modules=(1, 2),
+    ),
+    "metrics-distance": Case(
+        "metrics-distance", edit(with_distance, setter("metrics", "total_distance_m", 2.6))
+    ),
+}
+
+
+def _check_case(case: Case, violations: list[Violation]) -> Violation:
+    rules = {v.rule for v in violations}
+    assert case.rule in rules, violations
+    assert rules <= {case.rule} | case.also, violations
+    found = next(v for v in violations if v.rule == case.rule)
+    assert (found.step, found.action) == (case.step, case.action), found
+    assert found.modules == case.modules, found
+    if case.step is not None:
+        place = f"step {case.step}" + (f" action {case.action}" if case.action else "")
+        assert found.message.startswith(place + ":"), found.message
+    for module_id in case.modules:
+        assert re.search(rf"\b{module_id}\b", found.message), found.message
+    assert "\n" not in found.message
+    return found
+
+
+@pytest.mark.parametrize("name", sorted(CASES))
+def test_each_broken_rule_is_reported_with_its_place(name: str) -> None:
+    case = CASES[name]
+    target = load_shape(case.target) if case.target else None
+    _check_case(case, validate_plan(case.build(), target))
+
+
+def test_every_rule_has_a_case() -> None:
+    assert {case.rule for case in CASES.values()} == set(RULES)
+
+
+def test_violation_interface() -> None:
+    (v,) = validate_plan(CASES["camera-direction"].build())
+    assert isinstance(v, Violation)
+    assert str(v) == f"camera-direction: {v.message}"
+    with pytest.raises(AttributeError):
+        v.rule = "other"  # type: ignore[misc]
+
+
+def test_several_mistakes_are_all_reported_in_plan_order() -> None:
+    data = square()
+    data["steps"][0]["actions"][1]["direction"] = "+y"  # 3 faces +x: camera-direction
+    data["master"] = 1  # blocked by 2
+    data["metrics"]["docking_steps"] = 5
+    rules = [v.rule for v in validate_plan(parsed(data))]
+    assert rules[0] == "master-camera-blocked"
+    assert "camera-direction" in rules and "tag-adjacent" in rules
+    assert rules[-1] == "metrics-docking-steps"
+
+
+def test_lower_bound_is_not_checked_for_reconfiguration() -> None:
+    data = reconfigure()
+    data["metrics"]["lower_bound_steps"] = 7
+    assert validate_plan(parsed(data)) == []
+
+
+def test_a_module_alone_after_an_undock_may_turn() -> None:
+    # In `reconfigure`, module 3 heads +x initially and -y finally: fine, it was alone.
+    data = reconfigure()
+    assert data["initial"][2]["heading"] != data["modules"][2]["heading"]
+    assert validate_plan(parsed(data)) == []
+
+
+def test_single_module_plan_is_valid() -> None:
+    data = plan_json([mod(1, (0, 0), "+y")], 1, [], {"docking_steps": 0, "lower_bound_steps": 0})
+    assert validate_plan(parsed(data)) == []
+
+
+# ---------------------------------------------------------------- the CLI
+
+
+def write(tmp: Path, name: str, content: str | bytes) -> str:
+    path = tmp / name
+    if isinstance(content, bytes):
+        path.write_bytes(content)
+    else:
+        path.write_text(content, encoding="utf-8")
+    return str(path)
+
+
+def run_cli(*args: str) -> subprocess.CompletedProcess[str]:
+    return subprocess.run(
+        [sys.executable, "-m", "gcs.cli", *args],
+        capture_output=True,
+        text=True,
+        timeout=60,
+        check=False,
+    )
+
+
+def test_cli_valid_plan_exits_0(tmp_path: Path) -> None:
+    path = write(tmp_path, "sq.json", json.dumps(square()))
+    result = run_cli("validate", path)
+    assert result.returncode == 0, result.stderr
+    assert result.stdout.strip().splitlines() == [f"{path}: valid (4 modules, 2 steps (2 dock))"]
+    shifted = write(tmp_path, "sq.txt", "##\n##\n")
+    assert run_cli("validate", path, "--target", shifted).returncode == 0
+
+
+def test_cli_invalid_plan_prints_each_violation_and_exits_1(tmp_path: Path) -> None:
+    data = square()
+    data["steps"][0]["actions"][1]["direction"] = "+y"
+    data["metrics"]["docking_steps"] = 5
+    path = write(tmp_path, "bad.json", json.dumps(data))
+    result = run_cli("validate", path)
+    assert result.returncode == 1
+    lines = result.stdout.strip().splitlines()
+    assert lines[0].startswith("camera-direction: step 1 action 2: docking master 3")
+    assert any(line.startswith("tag-adjacent: step 1 action 2:") for line in lines)
+    assert lines[-2].startswith("metrics-docking-steps: ")
+    assert (
+        lines[-1] == f"{path}: INVALID: {len(lines) - 1} violations (4 modules, 2 steps (2 dock))"
+    )
+
+
+def test_cli_target_mismatch_exits_1(tmp_path: Path) -> None:
+    path = write(tmp_path, "sq.json", json.dumps(square()))
+    result = run_cli("validate", path, "--target", "square3")
+    assert result.returncode == 1
+    assert result.stdout.startswith("target-shape: final cells differ from target 'square3'")
+
+
+@pytest.mark.parametrize(
+    ("content", "expected"),
+    [
+        ("{", "invalid JSON"),
+        (b"\xff\xfe\x00binary", "not a text file"),
+        ('{"format": "modquad-plan/2"}', "format: expected 'modquad-plan/1'"),
+        ("[" * 100_000, "nested too deeply"),
+        (
+            '{"format": "modquad-plan/1", "algorithm": "steps", "module_width_m": 1'
+            + "0" * 5000
+            + "}",
+            "cannot be read",
+        ),
+    ],
+)
+def test_cli_unreadable_plan_exits_2_with_one_line(
+    tmp_path: Path, content: str | bytes, expected: str
+) -> None:
+    path = write(tmp_path, "plan.json", content)
+    result = run_cli("validate", path)
+    assert result.returncode == 2
+    assert result.stdout == ""
+    assert result.stderr.count("\n") == 1 and expected in result.stderr, result.stderr
+    assert result.stderr.startswith(f"modquad-gcs: error: {path}")
+
+
+def test_cli_missing_plan_and_bad_arguments_exit_2(tmp_path: Path) -> None:
+    missing = run_cli("validate", str(tmp_path / "nope.json"))
+    assert missing.returncode == 2 and "no such file" in missing.stderr
+    no_args = run_cli("validate")
+    assert no_args.returncode == 2 and no_args.stderr.count("\n") == 1
+    unknown = run_cli("validate", "x.json", "--frobnicate")
+    assert unknown.returncode == 2 and "unrecognized arguments" in unknown.stderr
+
+
+# ---------------------------------------------------------------- never a traceback
+
+
+def _cli_in_process(content: bytes) -> int:
+    with tempfile.TemporaryDirectory() as folder:
+        path = Path(folder) / "plan.json"
+        path.write_bytes(content)
+        return cli_main(["validate", str(path)])
+
+
+@settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(st.binary(max_size=300))
+def test_random_bytes_never_crash_the_cli(content: bytes) -> None:
+    assert _cli_in_process(content) in (1, 2)
+
+
+small_ids = st.integers(min_value=0, max_value=5)
+directions = st.sampled_from(["+x", "-x", "+y", "-y"])
+cells = st.lists(st.integers(min_value=-2, max_value=2), min_size=2, max_size=2)
+module_entries = st.fixed_dictionaries(
+    {"id": small_ids, "cell": cells, "heading": directions},
+    optional={"start": st.lists(st.floats(-10, 10), min_size=3, max_size=3)},
+)
+id_lists = st.lists(small_ids, min_size=1, max_size=4)
+dock_actions = st.fixed_dictionaries(
+    {
+        "docking": id_lists,
+        "waiting": id_lists,
+        "docking_master": small_ids,
+        "tag_module": small_ids,
+        "direction": directions,
+    }
+)
+undock_actions = st.fixed_dictionaries(
+    {"moving": id_lists, "staying": id_lists, "direction": directions}
+)
+plan_steps = st.one_of(
+    st.fixed_dictionaries(
+        {
+            "index": st.integers(0, 4),
+            "kind": st.just("dock"),
+            "actions": st.lists(dock_actions, min_size=1, max_size=3),
+        }
+    ),
+    st.fixed_dictionaries(
+        {
+            "index": st.integers(0, 4),
+            "kind": st.just("undock"),
+            "actions": st.lists(undock_actions, min_size=1, max_size=3),
+        }
+    ),
+)
+metric_values = st.one_of(st.integers(-1, 5), st.floats(allow_nan=True), st.text(max_size=3))
+near_plans = st.fixed_dictionaries(
+    {
+        "format": st.just("modquad-plan/1"),
+        "algorithm": st.sampled_from(["steps", "distance", "reconfigure"]),
+        "modules": st.lists(module_entries, min_size=0, max_size=5),
+        "master": small_ids,
+        "steps": st.lists(plan_steps, max_size=4),
+        "metrics": st.dictionaries(
+            st.sampled_from(
+                ["docking_steps", "lower_bound_steps", "total_distance_m", "planning_time_s"]
+            ),
+            metric_values,
+        ),
+    },
+    optional={"initial": st.lists(module_entries, max_size=5)},
+)
+
+
+@settings(max_examples=400, deadline=None)
+@given(near_plans)
+def test_near_valid_random_plans_give_violations_never_exceptions(data: Json) -> None:
+    try:
+        plan = plan_from_dict(data, "random")
+    except PlanFormatError:
+        return
+    violations = validate_plan(plan)
+    assert all(v.rule in RULES and "\n" not in v.message for v in violations)
+
+
+@settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(near_plans)
+def test_random_plans_through_the_cli_exit_0_1_or_2(data: Json) -> None:
+    code = _cli_in_process(json.dumps(data).encode())
+    assert code in (0, 1, 2)
+    if code == 0:
+        assert validate_plan(plan_from_dict(data)) == []
