@@ -9,9 +9,15 @@ set in reading order (`Shape.sorted_cells()`: top row first, left to right).
 
 Cost: exact betweenness (Brandes) is O(n * m) -- measured on this machine (2 cores) a
 20x20 square takes 0.32 s and a 30x30 square 1.8 s. Up to EXACT_BETWEENNESS_MAX_MODULES we
-compute it exactly; beyond, networkx samples k source nodes with a fixed seed (so plans are
-reproducible), with k chosen so that k * n stays near SAMPLED_WORK (about 0.5 s here; a
-100x100 square uses k = 16). The sampled master is central to within sampling noise.
+compute it exactly. Beyond, we approximate on a coarsened graph: the plane is cut into b x b
+tiles, each connected piece of a tile's cells becomes one node (so thin arms in one tile stay
+apart), pieces are linked where their cells touch, and each module scores its piece's exact
+betweenness; b is the smallest tile size giving at most COARSE_MAX_NODES pieces (b = 6 for a
+100x100 square, about 0.3 s). networkx's sampled estimate (`betweenness_centrality(k, seed)`)
+was measured first and rejected: at an affordable k (16 sources, 0.5 s on 10,000 modules) the
+modules next to a sampled source get a dependency of order n / 4, which swamps the small true
+betweenness of boundary modules (the only candidates in a solid shape), so it picked arbitrary
+edge cells ((35, 100) on a 100x101 square, (0, 27) on a 30x31 one).
 """
 
 from __future__ import annotations
@@ -21,12 +27,10 @@ from collections.abc import Iterable
 
 import networkx as nx
 
-from planner.geometry import DIRECTIONS, Cell, Direction, neighbours, step
+from planner.geometry import DIRECTIONS, Cell, Direction, components, neighbours, step
 
 EXACT_BETWEENNESS_MAX_MODULES = 300
-SAMPLED_WORK = 150_000  # k * n for the sampled estimate
-MIN_SAMPLES = 16
-SAMPLE_SEED = 20210301
+COARSE_MAX_NODES = 300
 TIE_REL_TOLERANCE = 1e-9
 TIE_ABS_TOLERANCE = 1e-12
 
@@ -45,13 +49,37 @@ def module_graph(cells: Iterable[Cell]) -> nx.Graph:
 
 
 def betweenness(cells: Iterable[Cell]) -> dict[Cell, float]:
-    """Betweenness centrality of every module: exact for small shapes, seeded sample beyond."""
-    graph = module_graph(cells)
-    n = graph.number_of_nodes()
-    if n <= EXACT_BETWEENNESS_MAX_MODULES:
-        return nx.betweenness_centrality(graph)
-    samples = min(n, max(MIN_SAMPLES, SAMPLED_WORK // n))
-    return nx.betweenness_centrality(graph, k=samples, seed=SAMPLE_SEED)
+    """Betweenness centrality of every module: exact for small shapes, coarsened beyond."""
+    cell_set = set(cells)
+    if len(cell_set) <= EXACT_BETWEENNESS_MAX_MODULES:
+        return nx.betweenness_centrality(module_graph(cell_set))
+    tile = max(2, math.isqrt(len(cell_set) // COARSE_MAX_NODES))
+    while True:
+        piece_of = _tile_pieces(cell_set, tile)
+        if len(set(piece_of.values())) <= COARSE_MAX_NODES:
+            break
+        tile += 1
+    coarse = nx.Graph()
+    coarse.add_nodes_from(set(piece_of.values()))
+    for (x, y), piece in piece_of.items():
+        for other in ((x + 1, y), (x, y + 1)):
+            if other in piece_of and piece_of[other] != piece:
+                coarse.add_edge(piece, piece_of[other])
+    scores = nx.betweenness_centrality(coarse)
+    return {c: scores[piece] for c, piece in piece_of.items()}
+
+
+def _tile_pieces(cell_set: set[Cell], tile: int) -> dict[Cell, tuple[int, int, int]]:
+    """Each cell's piece: (tile x, tile y, index of the connected piece within the tile)."""
+    by_tile: dict[tuple[int, int], set[Cell]] = {}
+    for c in cell_set:
+        by_tile.setdefault((c[0] // tile, c[1] // tile), set()).add(c)
+    piece_of: dict[Cell, tuple[int, int, int]] = {}
+    for (tx, ty), members in by_tile.items():
+        for index, piece in enumerate(components(members)):
+            for c in piece:
+                piece_of[c] = (tx, ty, index)
+    return piece_of
 
 
 def reading_order(cells: Iterable[Cell]) -> list[Cell]:
