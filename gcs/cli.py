@@ -14,6 +14,7 @@ from planner.errors import InputError
 COMMAND_MODULES = (
     "gcs.commands.plan",
     "gcs.commands.validate",
+    "gcs.commands.fleet",
 )
 
 EXIT_BAD_INPUT = 2

@@ -289,6 +289,7 @@ class Fleet:
         now = self.clock()
         vehicle = Vehicle(link=link, system_id=sysid, peer=peer, discovered_at=now)
         vehicle.last_heartbeat = now
+        vehicle._rate_mark = (now, 0)
         self._by_link[link][sysid] = vehicle
         self._order.append(vehicle)
         self._emit("discovered", vehicle, f"component {compid}")
@@ -372,9 +373,10 @@ class Fleet:
         newly_lost = []
         for vehicle in self._order:
             mark_time, mark_count = vehicle._rate_mark
-            if now - mark_time >= 1.0:
-                if mark_time:
-                    vehicle.message_rate = (vehicle.messages - mark_count) / (now - mark_time)
+            window = now - mark_time
+            # 1 s windows; a first estimate after 0.25 s so a new vehicle does not show 0.
+            if window >= 1.0 or (window >= 0.25 and not vehicle.message_rate):
+                vehicle.message_rate = (vehicle.messages - mark_count) / window
                 vehicle._rate_mark = (now, vehicle.messages)
             if not vehicle.lost and now - vehicle.last_heartbeat > self.lost_after:
                 vehicle.lost = True

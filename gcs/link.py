@@ -115,6 +115,7 @@ class UdpLink:
             self._sock.close()
             raise InputError(f"cannot listen on {self.spec.url}: {exc.strerror or exc}") from None
         self._sock.setblocking(False)
+        self._address: Peer = self._sock.getsockname()
         # Decoder and encoder: decode() keeps no stream state; the encoder owns our sequence.
         self.mav = mavlink.MAVLink(None, srcSystem=GCS_SYSTEM_ID, srcComponent=GCS_COMPONENT_ID)
         self._decode = mavlink.MAVLink(None).decode
@@ -123,8 +124,8 @@ class UdpLink:
 
     @property
     def address(self) -> Peer:
-        host, port = self._sock.getsockname()
-        return host, port
+        """The bound (host, port); with port 0 in the URL, the port the OS picked."""
+        return self._address
 
     @property
     def url(self) -> str:
