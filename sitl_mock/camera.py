@@ -37,6 +37,7 @@ TAG_BLACK, TAG_WHITE = 20, 240  # printed tag reflectance, as grey levels under 
 BODY_ALBEDO = 125.0  # grey level of a (dark) body face lit head-on
 AMBIENT = 0.6  # fraction of light that reaches faces turned away from the sun
 SKY_TOP, SKY_HORIZON, GROUND_HORIZON, GROUND_NEAR = 205, 180, 110, 80
+LENS_COVERED_GREY = 8  # what the camera sees with another module pressed against it
 MIP_CELL_PX = (2, 4, 8, 16, 32)  # pixels per tag bit cell at each texture level
 TAG_CELLS = 8  # 36h11: 6x6 data bits + a one-cell black border
 
@@ -133,6 +134,17 @@ def module_faces(module: ModulePose, width: float, height: float) -> list[FaceGe
                 )
             )
     return faces
+
+
+def _contains(module: ModulePose, point: np.ndarray, width: float, height: float) -> bool:
+    """Whether `point` lies in (or on, within a millimetre) the module's cuboid."""
+    local = yaw_matrix(module.yaw).T @ (point - [module.x, module.y, module.z])
+    slack = 1e-3
+    return bool(
+        abs(local[0]) <= width / 2 + slack
+        and abs(local[1]) <= width / 2 + slack
+        and abs(local[2]) <= height / 2 + slack
+    )
 
 
 def clip_near(points_cam: np.ndarray, near: float = NEAR_PLANE_M) -> np.ndarray:
@@ -293,9 +305,11 @@ class Renderer:
 
     def render_clean(self, snapshot: WorldSnapshot, viewer_id: int) -> np.ndarray:
         pose = camera_pose(snapshot.pose(viewer_id), self.calibration)
-        frame = self._background.copy()
         others = [m for m in snapshot.modules if m.id != viewer_id]
         width, height = snapshot.module_width_m, snapshot.module_height_m
+        if any(_contains(m, pose.centre, width, height) for m in others):
+            return np.full_like(self._background, LENS_COVERED_GREY)  # e.g. docked on the front
+        frame = self._background.copy()
         for module in draw_order(others, pose.centre, width, height):
             self._draw_module(frame, module, pose, width, height)
         return frame

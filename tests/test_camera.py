@@ -1,0 +1,270 @@
+"""The simulated camera: what is drawn (tags, occlusion, clipping), its VideoCapture interface over
+a callable and over Zenoh, and the calibration file and tag-id mapping."""
+
+from __future__ import annotations
+
+import json
+import math
+import socket
+import threading
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+from onboard.vision import TagDetector
+from sitl_mock.bodies import CALIBRATION_KEY, TAG_FACES, WORLD_KEY, Face, ModulePose, WorldSnapshot
+from sitl_mock.calibration import (
+    CalibrationError,
+    CameraCalibration,
+    calibration_bytes,
+    default_calibration,
+    fetch_calibration,
+    load_calibration,
+)
+from sitl_mock.camera import Renderer, SensorModel, SimCamera, open_camera
+from sitl_mock.zenoh_session import open_session
+
+CAL = default_calibration()
+Z = 1.5
+QUIET = SensorModel(noise_sigma=0.0, exposure_jitter=0.0, brightness_jitter=0.0)
+
+
+def snapshot(*modules: ModulePose, t: float = 0.0) -> WorldSnapshot:
+    return WorldSnapshot(t=t, modules=list(modules), structures=[[m.id] for m in modules])
+
+
+def viewer() -> ModulePose:
+    return ModulePose(1, 0.0, 0.0, Z, 0.0)
+
+
+def ahead(module_id: int, x: float, y: float = 0.0, yaw: float = 0.0) -> ModulePose:
+    return ModulePose(module_id, x, y, Z, yaw)
+
+
+@pytest.fixture(scope="module")
+def detector() -> TagDetector:
+    return TagDetector(CAL)
+
+
+def seen_ids(detector: TagDetector, world: WorldSnapshot, viewer_id: int = 1) -> list[int]:
+    return sorted(d.tag_id for d in detector.detect(Renderer(CAL).render(world, viewer_id)))
+
+
+# -- what is drawn ---------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize(
+    ("yaw", "face"), [(0.0, Face.BACK), (math.pi / 2, Face.LEFT), (-math.pi / 2, Face.RIGHT)]
+)
+def test_the_face_turned_to_the_camera_shows_its_tag(
+    detector: TagDetector, yaw: float, face: Face
+) -> None:
+    assert seen_ids(detector, snapshot(viewer(), ahead(2, 1.5, yaw=yaw))) == [CAL.tag_id(2, face)]
+
+
+def test_front_faces_carry_no_tag_but_the_module_is_drawn(detector: TagDetector) -> None:
+    facing_us = snapshot(viewer(), ahead(2, 1.5, yaw=math.pi))
+    assert seen_ids(detector, facing_us) == []
+    empty = Renderer(CAL, QUIET).render(snapshot(viewer()), 1)
+    drawn = Renderer(CAL, QUIET).render(facing_us, 1)
+    assert np.count_nonzero(drawn != empty) > 2000  # the module's body is there
+
+
+def test_a_nearer_module_hides_the_tag_behind_it(detector: TagDetector) -> None:
+    target = ahead(2, 2.5)
+    assert seen_ids(detector, snapshot(viewer(), target)) == [CAL.tag_id(2, Face.BACK)]
+    blocker = ahead(3, 1.2)
+    # Listed in either order, the nearer module wins: only its own tag is visible.
+    for modules in ((viewer(), target, blocker), (viewer(), blocker, target)):
+        assert seen_ids(detector, snapshot(*modules)) == [CAL.tag_id(3, Face.BACK)]
+
+
+def test_a_module_of_the_viewers_structure_blocks_the_view(detector: TagDetector) -> None:
+    target = ModulePose(2, 2.0, 1.0, Z, 0.0)  # back face 34 deg left of the optical axis
+    assert seen_ids(detector, snapshot(viewer(), target)) == [CAL.tag_id(2, Face.BACK)]
+    # An L-shaped structure: module 3 docked on the viewer's left, module 4 in front of module 3.
+    left_mate, corner_mate = ModulePose(3, 0.0, 0.5, Z, 0.0), ModulePose(4, 0.5, 0.5, Z, 0.0)
+    world = WorldSnapshot(0.0, [viewer(), target, left_mate, corner_mate], [[1, 3, 4], [2]])
+    assert seen_ids(detector, world) == []
+
+
+def test_a_module_docked_on_the_camera_face_covers_the_lens(detector: TagDetector) -> None:
+    front_mate = ModulePose(4, 0.5, 0.0, Z, 0.0)
+    world = WorldSnapshot(0.0, [viewer(), ahead(2, 2.5), front_mate], [[1, 4], [2]])
+    frame = Renderer(CAL).render(world, 1)
+    assert frame.mean() < 30
+    assert detector.detect(frame) == []
+
+
+@pytest.mark.parametrize(
+    "module",
+    [
+        ModulePose(2, -1.5, 0.0, Z, math.pi),  # behind the camera, its back face turned to us
+        ModulePose(
+            2, 1.0, 2.5, Z, -math.pi / 2
+        ),  # about 66 deg to the left: outside the 90 deg view
+        ModulePose(2, 1.0, 0.0, Z + 2.0, 0.0),  # high above: outside the vertical view
+    ],
+)
+def test_modules_behind_or_outside_the_view_are_not_drawn(
+    detector: TagDetector, module: ModulePose
+) -> None:
+    empty = Renderer(CAL, QUIET).render(snapshot(viewer()), 1)
+    frame = Renderer(CAL, QUIET).render(snapshot(viewer(), module), 1)
+    assert np.array_equal(frame, empty)
+    assert seen_ids(detector, snapshot(viewer(), module)) == []
+
+
+def test_a_module_cut_by_the_image_plane_is_clipped_not_mirrored() -> None:
+    """A module reaching behind the camera: its part in front is drawn, nothing from behind."""
+    beside = ModulePose(2, 0.3, 0.5, Z, 0.0)  # x 0.05..0.55: partly behind the camera (x 0.25)
+    frame = Renderer(CAL, QUIET).render(snapshot(viewer(), beside), 1)
+    empty = Renderer(CAL, QUIET).render(snapshot(viewer()), 1)
+    changed = np.nonzero(frame != empty)
+    assert changed[1].size > 0
+    assert changed[1].max() < CAL.cx  # only the left half of the image shows it
+
+
+def test_noise_is_seeded_and_exposure_varies_between_frames() -> None:
+    world = snapshot(viewer(), ahead(2, 1.5))
+    a, b = Renderer(CAL, SensorModel(seed=5)), Renderer(CAL, SensorModel(seed=5))
+    first = a.render(world, 1)
+    assert np.array_equal(first, b.render(world, 1))
+    second = a.render(world, 1)
+    assert not np.array_equal(first, second)
+    assert abs(float(first.mean()) - float(second.mean())) > 0.05
+
+
+def test_a_module_beyond_the_tag_id_range_is_drawn_without_tags(detector: TagDetector) -> None:
+    world = snapshot(viewer(), ahead(CAL.max_module_id + 1, 1.5))
+    assert seen_ids(detector, world) == []
+
+
+# -- the VideoCapture-like interface ---------------------------------------------------------
+
+
+def test_sim_camera_behaves_like_a_video_capture(detector: TagDetector) -> None:
+    world = snapshot(viewer(), ahead(2, 1.5), t=12.5)
+    camera = SimCamera(1, lambda: world, paced=False)
+    assert camera.isOpened()
+    assert camera.get(cv2.CAP_PROP_FRAME_WIDTH) == 640
+    assert camera.get(cv2.CAP_PROP_FRAME_HEIGHT) == 480
+    assert camera.get(cv2.CAP_PROP_FPS) == 30
+    ok, frame = camera.read()
+    assert ok and frame is not None and frame.shape == (480, 640) and frame.dtype == np.uint8
+    assert [d.tag_id for d in detector.detect(frame)] == [CAL.tag_id(2, Face.BACK)]
+    assert camera.get(cv2.CAP_PROP_POS_MSEC) == pytest.approx(12500)
+    assert camera.set(cv2.CAP_PROP_CONVERT_RGB, 1)
+    ok, bgr = camera.read()
+    assert ok and bgr is not None and bgr.shape == (480, 640, 3)
+    assert not camera.set(cv2.CAP_PROP_FRAME_WIDTH, 320)  # resolution fixed by calibration
+    assert camera.set(cv2.CAP_PROP_FPS, 15) and camera.get(cv2.CAP_PROP_FPS) == 15
+    assert camera.get(cv2.CAP_PROP_POS_FRAMES) == 2
+    camera.release()
+    assert not camera.isOpened()
+    assert camera.read() == (False, None)
+
+
+def test_sim_camera_read_fails_without_a_snapshot_or_its_module() -> None:
+    assert SimCamera(1, lambda: None, paced=False).read() == (False, None)
+    other = snapshot(ahead(2, 1.5))
+    assert SimCamera(1, lambda: other, paced=False).read() == (False, None)
+
+
+def test_open_camera_specs() -> None:
+    with pytest.raises(ValueError, match="module id"):
+        open_camera("sim")
+    capture = open_camera("/nonexistent/video.avi")
+    assert isinstance(capture, cv2.VideoCapture) and not capture.isOpened()
+
+
+def free_tcp_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def test_sim_camera_over_zenoh_and_calibration_query(detector: TagDetector) -> None:
+    endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
+    sim = open_session(listen=[endpoint])
+    stop = threading.Event()
+    try:
+        queryable = sim.declare_queryable(
+            CALIBRATION_KEY, lambda q: q.reply(CALIBRATION_KEY, calibration_bytes())
+        )
+        publisher = sim.declare_publisher(WORLD_KEY)
+        world = snapshot(viewer(), ahead(2, 1.5), t=3.0).to_bytes()
+
+        def publish() -> None:  # the world at 50 Hz, as the simulator does
+            while not stop.wait(0.02):
+                publisher.put(world)
+
+        thread = threading.Thread(target=publish, daemon=True)
+        thread.start()
+        camera = SimCamera.from_zenoh(1, connect=[endpoint], paced=False, first_frame_timeout_s=10)
+        try:
+            ok, frame = camera.read()
+            assert ok and frame is not None
+            assert [d.tag_id for d in detector.detect(frame)] == [CAL.tag_id(2, Face.BACK)]
+            assert camera.get(cv2.CAP_PROP_POS_MSEC) == pytest.approx(3000)
+            agent = open_session(connect=[endpoint])
+            try:
+                assert fetch_calibration(agent, timeout_s=5) == CAL
+            finally:
+                agent.close()
+        finally:
+            camera.release()
+            queryable.undeclare()
+    finally:
+        stop.set()
+        sim.close()
+
+
+# -- calibration and the id mapping ----------------------------------------------------------
+
+
+def test_tag_id_mapping_round_trips_over_every_module_and_face() -> None:
+    ids = set()
+    for module_id in range(1, CAL.max_module_id + 1):
+        for face in TAG_FACES:
+            tag_id = CAL.tag_id(module_id, face)
+            assert CAL.decode_tag(tag_id) == (module_id, face)
+            ids.add(tag_id)
+    assert len(ids) == 3 * CAL.max_module_id == 585
+    assert CAL.tag_id(1, Face.LEFT) == 0 and CAL.tag_id(2, Face.BACK) == 5
+    with pytest.raises(ValueError, match="no tag"):
+        CAL.tag_id(1, Face.FRONT)
+    with pytest.raises(ValueError, match="outside"):
+        CAL.tag_id(CAL.max_module_id + 1, Face.BACK)
+    assert CAL.decode_tag(585) is None and CAL.decode_tag(-1) is None
+
+
+def test_calibration_file_round_trips_and_describes_the_camera(tmp_path: Path) -> None:
+    assert CameraCalibration() == CAL  # the shipped file is the documented default
+    assert CAL.hfov_deg == pytest.approx(90.0)
+    path = tmp_path / "cal.json"
+    path.write_text(json.dumps(CAL.to_dict()))
+    assert load_calibration(path) == CAL
+    assert CameraCalibration.from_dict(CAL.to_dict()) == CAL
+
+
+@pytest.mark.parametrize(
+    ("text", "message"),
+    [
+        ("{not json", "invalid JSON"),
+        ('{"format": "other"}', "format"),
+        ('{"format": "modquad-camera/1", "fx": "wide"}', "fx"),
+        ('{"format": "modquad-camera/1", "lens": 3}', "unknown field"),
+        ('{"format": "modquad-camera/1", "tag_size_m": 0.3}', "fit the face"),
+    ],
+)
+def test_bad_calibration_files_are_one_clear_error(tmp_path: Path, text: str, message: str) -> None:
+    path = tmp_path / "bad.json"
+    path.write_text(text)
+    with pytest.raises(CalibrationError, match=message) as info:
+        load_calibration(path)
+    assert str(path) in str(info.value) and "\n" not in str(info.value)
+    with pytest.raises(CalibrationError, match="cannot read"):
+        load_calibration(tmp_path / "missing.json")
