@@ -139,12 +139,15 @@ def _draw_structure(ax: Axes, plan: Plan) -> None:
     ax.add_patch(_square_outline(master, half))
     ax.annotate(
         "master",
-        master,
-        xytext=(0, half * 1.4),
-        textcoords="offset fontsize",
+        (master[0], master[1] + half),
+        xytext=(0, 3),
+        textcoords="offset points",
         ha="center",
+        va="bottom",
         fontsize=8,
         fontweight="bold",
+        zorder=7,
+        bbox={"boxstyle": "round,pad=0.15", "fc": "white", "ec": "black", "lw": 0.6},
     )
     ax.set_aspect("equal")
     ax.autoscale_view()

@@ -1,0 +1,151 @@
+"""Benchmark of the docking-step-minimal planner (make_plan, algorithm "steps").
+
+Plans the bundled shapes, seeded random polyominoes of 10..200 modules and squares up to
+100x100 (10,000 modules); prints a table (docking steps vs the ceil(log2 n) lower bound,
+planning time, peak memory) and writes it to benchmarks/results/planner.md.
+
+Time is measured in a plain run; peak memory (tracemalloc, Python allocations of the planning
+call only) in a second run, since tracing slows the code down.
+
+    python3 benchmarks/planner.py [--quick]
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import os
+import platform
+import sys
+import time
+import tracemalloc
+from dataclasses import dataclass
+from pathlib import Path
+
+# Run as a script, this file's folder comes first on sys.path and this file would shadow the
+# `planner` package; drop the folder so the package is imported.
+_HERE = Path(__file__).resolve().parent
+sys.path[:] = [p for p in sys.path if Path(p or ".").resolve() != _HERE]
+
+from planner.api import make_plan  # noqa: E402
+from planner.assembly import lower_bound_steps  # noqa: E402
+from planner.random_shapes import random_polyomino  # noqa: E402
+from planner.shapes import Shape, bundled_shape_names, load_shape  # noqa: E402
+
+RESULTS = Path(__file__).resolve().parent / "results" / "planner.md"
+RANDOM_SIZES = (10, 25, 50, 100, 150, 200)
+RANDOM_SEEDS = range(10)
+SQUARE_SIDES = (10, 20, 32, 50, 71, 100)
+
+
+@dataclass
+class Row:
+    shape: str
+    n: int
+    steps: str
+    bound: int
+    time_s: str
+    peak_mib: str
+    note: str = ""
+
+
+def measure(shape: Shape) -> tuple[int, float, float]:
+    started = time.perf_counter()
+    plan = make_plan(shape)
+    elapsed = time.perf_counter() - started
+    tracemalloc.start()
+    make_plan(shape)
+    _, peak = tracemalloc.get_traced_memory()
+    tracemalloc.stop()
+    return plan.docking_steps, elapsed, peak / 2**20
+
+
+def single(shape: Shape, label: str) -> Row:
+    steps, elapsed, peak = measure(shape)
+    n = len(shape)
+    per = elapsed / (n * math.log2(n)) * 1e6 if n > 1 else 0.0
+    return Row(
+        label,
+        n,
+        str(steps),
+        lower_bound_steps(n),
+        f"{elapsed:.3f}",
+        f"{peak:.1f}",
+        f"{per:.1f} us per n log2 n",
+    )
+
+
+def random_group(n: int, seeds: range) -> Row:
+    steps, times, peaks = [], [], []
+    for seed in seeds:
+        s, t, p = measure(random_polyomino(n, seed))
+        steps.append(s)
+        times.append(t)
+        peaks.append(p)
+    bound = lower_bound_steps(n)
+    at_bound = sum(1 for s in steps if s == bound)
+    return Row(
+        f"random x{len(seeds)} (mixed)",
+        n,
+        f"{min(steps)}..{max(steps)}",
+        bound,
+        f"mean {sum(times) / len(times):.3f}, max {max(times):.3f}",
+        f"{max(peaks):.1f}",
+        f"{at_bound}/{len(seeds)} at the bound",
+    )
+
+
+def table(rows: list[Row]) -> str:
+    lines = [
+        "| shape | n | docking steps | ceil(log2 n) | planning time (s) | peak memory (MiB) | note |",
+        "|---|---:|---:|---:|---:|---:|---|",
+    ]
+    for r in rows:
+        lines.append(
+            f"| {r.shape} | {r.n} | {r.steps} | {r.bound} | {r.time_s} | {r.peak_mib} | {r.note} |"
+        )
+    return "\n".join(lines)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--quick", action="store_true", help="fewer seeds, squares up to 50x50")
+    args = parser.parse_args()
+    seeds = range(3) if args.quick else RANDOM_SEEDS
+    sides = SQUARE_SIDES[:4] if args.quick else SQUARE_SIDES
+    rows = [single(load_shape(name), name) for name in bundled_shape_names()]
+    for n in RANDOM_SIZES:
+        rows.append(random_group(n, seeds))
+        print(f"random {n} done", flush=True)
+    for side in sides:
+        square = Shape(frozenset((x, y) for x in range(side) for y in range(side)), f"square{side}")
+        rows.append(single(square, f"square {side}x{side}"))
+        print(f"square {side} done", flush=True)
+    machine = (
+        f"{platform.python_implementation()} {platform.python_version()}, {os.cpu_count()} cores "
+        f"(shared with other work), {platform.machine()}, {time.strftime('%Y-%m-%d', time.gmtime())}"
+    )
+    text = "\n".join(
+        [
+            "# Planner benchmark: docking-step-minimal assembly (`make_plan`, algorithm steps)",
+            "",
+            f"Machine: {machine}. Command: `python3 benchmarks/planner.py`"
+            + (" --quick" if args.quick else "")
+            + ".",
+            "Planning time includes master selection; peak memory is tracemalloc's peak of the",
+            "planning call (Python allocations). Random rows: seeded `random_polyomino(n, seed)`,"
+            f" seeds {seeds.start}..{seeds.stop - 1}.",
+            "",
+            table(rows),
+            "",
+        ]
+    )
+    print(text)
+    if not args.quick:
+        RESULTS.parent.mkdir(parents=True, exist_ok=True)
+        RESULTS.write_text(text, encoding="utf-8")
+        print(f"written to {RESULTS}")
+
+
+if __name__ == "__main__":
+    main()
