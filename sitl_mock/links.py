@@ -1,0 +1,118 @@
+"""UDP MAVLink endpoints of one simulated vehicle, the way PX4 SITL opens them.
+
+A link binds its own local UDP port (ephemeral unless given), sends to a default remote address
+(e.g. 127.0.0.1:14540+i where MAVSDK listens with udpin), and from then on answers whichever
+address last sent it a valid MAVLink 2 frame. Every datagram is parsed on its own: a truncated or
+corrupt frame never swallows the start of the next datagram.
+"""
+
+from __future__ import annotations
+
+import errno
+import socket
+from dataclasses import dataclass
+
+from pymavlink.dialects.v20 import common as mavlink
+
+AUTOPILOT_COMPONENT = mavlink.MAV_COMP_ID_AUTOPILOT1
+_MAX_DATAGRAMS_PER_POLL = 64  # bound the work one busy peer can cause per loop turn
+_TRANSIENT_SEND_ERRORS = {errno.ECONNREFUSED, errno.ENOBUFS, errno.EAGAIN, errno.EHOSTUNREACH}
+
+
+@dataclass
+class LinkStats:
+    rx_datagrams: int = 0
+    rx_messages: int = 0
+    rx_bad: int = 0  # bad CRC, bad prefix, truncated, unknown id
+    rx_mavlink1: int = 0  # dropped: the simulator speaks MAVLink 2 only
+    tx_messages: int = 0
+    tx_dropped: int = 0
+
+
+class UdpLink:
+    """One MAVLink channel: socket, parser, outgoing sequence number and current peer."""
+
+    def __init__(
+        self,
+        name: str,
+        system_id: int,
+        remote: tuple[str, int],
+        bind_host: str = "127.0.0.1",
+        local_port: int = 0,
+    ) -> None:
+        self.name = name
+        self.remote = remote
+        self.stats = LinkStats()
+        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.sock.setblocking(False)
+        self.sock.bind((bind_host, local_port))
+        self._encoder = mavlink.MAVLink(None, srcSystem=system_id, srcComponent=AUTOPILOT_COMPONENT)
+        self._parser = mavlink.MAVLink(None, srcSystem=system_id, srcComponent=AUTOPILOT_COMPONENT)
+        self._parser.robust_parsing = True
+        self.peer_heard = False  # a valid frame arrived at least once
+
+    @property
+    def local_address(self) -> tuple[str, int]:
+        return self.sock.getsockname()
+
+    def fileno(self) -> int:
+        return self.sock.fileno()
+
+    def close(self) -> None:
+        self.sock.close()
+
+    def send(self, message: mavlink.MAVLink_message) -> None:
+        data = message.pack(self._encoder)
+        self._encoder.seq = (self._encoder.seq + 1) % 256
+        try:
+            self.sock.sendto(data, self.remote)
+            self.stats.tx_messages += 1
+        except OSError as error:
+            # Nobody listening yet (ICMP refused) or a full buffer: UDP semantics, drop it.
+            if error.errno not in _TRANSIENT_SEND_ERRORS:
+                raise
+            self.stats.tx_dropped += 1
+
+    def receive(self) -> list[mavlink.MAVLink_message]:
+        """Drain pending datagrams; return the valid MAVLink 2 messages among them."""
+        messages: list[mavlink.MAVLink_message] = []
+        for _ in range(_MAX_DATAGRAMS_PER_POLL):
+            try:
+                data, address = self.sock.recvfrom(65535)
+            except (BlockingIOError, InterruptedError):
+                break
+            except OSError as error:
+                if error.errno in _TRANSIENT_SEND_ERRORS:
+                    continue  # an ICMP error reported for an earlier send
+                raise
+            self.stats.rx_datagrams += 1
+            valid = self._parse_datagram(data)
+            if valid:
+                self.remote = address
+                self.peer_heard = True
+                messages.extend(valid)
+        return messages
+
+    def _parse_datagram(self, data: bytes) -> list[mavlink.MAVLink_message]:
+        parser = self._parser
+        try:
+            parsed = parser.parse_buffer(data) or []
+        except Exception:  # robust parsing should not raise; a parser bug must not stop the sim
+            parsed = []
+            self.stats.rx_bad += 1
+        # A datagram is self-contained: forget any partial frame it left behind.
+        parser.buf = bytearray()
+        parser.buf_index = 0
+        parser.expected_length = mavlink.HEADER_LEN_V1 + 2
+        parser.have_prefix_error = False
+        valid = []
+        for message in parsed:
+            msg_id = message.get_msgId()
+            if msg_id < 0 or isinstance(message, mavlink.MAVLink_unknown):
+                self.stats.rx_bad += 1
+            elif message.get_msgbuf()[0] == mavlink.PROTOCOL_MARKER_V1:
+                self.stats.rx_mavlink1 += 1
+            else:
+                valid.append(message)
+        self.stats.rx_messages += len(valid)
+        return valid

@@ -1,0 +1,330 @@
+"""`modquad-sitl`: N simulated PX4-like vehicles in one process, over real MAVLink/UDP.
+
+Like PX4 multi-vehicle SITL, vehicle i (1-based) sends its offboard-API link to
+127.0.0.1:(offboard-port-base + i), where its onboard agent or MAVSDK listens with udpin, and its
+ground-station link to the GCS port, where one ground station hears the whole fleet. Each link
+binds its own ephemeral local port and answers the address that last sent to it.
+
+MAVLink system ids stop at 255, so the fleet is cut in blocks of SYSIDS_PER_GCS_PORT: vehicle i
+has system id ((i - 1) mod 240) + 1 and sends its GCS link to gcs-port + (i - 1) // 240.
+
+One thread: a selector over all sockets, physics at a fixed sim step, the autopilots' control
+at CONTROL_HZ sim time, telemetry scheduled per message on wall time.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import random
+import resource
+import selectors
+import signal
+import sys
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from types import FrameType
+from typing import Any
+
+from sitl_mock.autopilot import Autopilot
+from sitl_mock.links import UdpLink
+from sitl_mock.world import World
+
+READY_PREFIX = "modquad-sitl: ready"
+SYSIDS_PER_GCS_PORT = 240  # keeps clear of 245 (MAVSDK), 250-255 (QGC, MAVProxy, pymavlink)
+PHYSICS_HZ = 100.0
+LIGHT_PHYSICS_HZ = 50.0
+CONTROL_HZ = 50.0
+RTF_REPORT_S = 5.0
+MAX_CATCH_UP_S = 0.1  # sim lagging further behind than this is given up (RTF drops below K)
+PUBLISH_HZ = 50.0
+
+
+class CliError(Exception):
+    """A bad command line: reported as one line, exit status 2."""
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message: str) -> Any:  # one clear line instead of usage + error
+        raise CliError(message)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = _Parser(prog="modquad-sitl", description=__doc__.split("\n\n")[0])
+    p.add_argument("--vehicles", type=int, required=True, help="number of vehicles (ids 1..N)")
+    p.add_argument("--layout", choices=("grid", "random"), default="grid")
+    p.add_argument("--spacing", type=float, default=2.0, help="start spacing, m")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--speed", type=float, default=1.0, help="sim time / wall time target")
+    p.add_argument("--gps-noise", type=float, default=1.0, metavar="SIGMA_M")
+    p.add_argument("--no-wind", action="store_true")
+    p.add_argument(
+        "--offboard-port-base",
+        type=int,
+        default=14540,
+        help="vehicle i sends its offboard link to base+i; 0: no offboard links",
+    )
+    p.add_argument("--gcs-port", type=int, default=14550, help="0: no GCS links")
+    p.add_argument("--bind", default="127.0.0.1", help="local address of every link")
+    p.add_argument("--zenoh", metavar="ENDPOINT", help="publish world truth, listening here")
+    p.add_argument("--light", action="store_true", help="cheap physics, lazy offboard links")
+    return p
+
+
+@dataclass
+class Options:
+    vehicles: int
+    layout: str = "grid"
+    spacing: float = 2.0
+    seed: int = 0
+    speed: float = 1.0
+    gps_noise: float = 1.0
+    no_wind: bool = False
+    offboard_port_base: int = 14540
+    gcs_port: int = 14550
+    bind: str = "127.0.0.1"
+    zenoh: str | None = None
+    light: bool = False
+    extra: dict[str, Any] = field(default_factory=dict)
+
+
+def parse_options(argv: Sequence[str] | None) -> Options:
+    ns = build_parser().parse_args(argv)
+    options = Options(**vars(ns))
+    validate(options)
+    return options
+
+
+def gcs_port_of(options: Options, index: int) -> int:
+    return options.gcs_port + (index - 1) // SYSIDS_PER_GCS_PORT
+
+
+def system_id_of(index: int) -> int:
+    return (index - 1) % SYSIDS_PER_GCS_PORT + 1
+
+
+def validate(o: Options) -> None:
+    if not 1 <= o.vehicles <= 5000:
+        raise CliError(f"--vehicles must be 1..5000, got {o.vehicles}")
+    if not (o.speed > 0 and math.isfinite(o.speed)):
+        raise CliError(f"--speed must be > 0, got {o.speed}")
+    if o.spacing <= 0.5:
+        raise CliError(f"--spacing must exceed the module width 0.5 m, got {o.spacing}")
+    if o.gps_noise < 0:
+        raise CliError(f"--gps-noise must be >= 0, got {o.gps_noise}")
+    gcs_ports: set[int] = set()
+    if o.gcs_port:
+        last_gcs = gcs_port_of(o, o.vehicles)
+        if not (o.gcs_port >= 1 and last_gcs <= 65535):
+            raise CliError(f"GCS ports {o.gcs_port}..{last_gcs} out of range")
+        gcs_ports = set(range(o.gcs_port, last_gcs + 1))
+    if o.offboard_port_base:
+        first, last = o.offboard_port_base + 1, o.offboard_port_base + o.vehicles
+        if o.offboard_port_base < 0 or last > 65535:
+            raise CliError(f"offboard ports {first}..{last} out of range")
+        clash = sorted(p for p in gcs_ports if first <= p <= last)
+        if clash:
+            raise CliError(
+                f"offboard ports {first}..{last} include the GCS port {clash[0]}: "
+                "choose another --offboard-port-base or --gcs-port"
+            )
+    if o.bind != "127.0.0.1" and not o.bind.startswith("127."):
+        raise CliError(f"--bind {o.bind}: the simulator serves loopback addresses only")
+
+
+# ---------------------------------------------------------------------------------------------
+
+
+class Simulator:
+    """The process: world, autopilots, sockets, and the single-threaded main loop."""
+
+    def __init__(self, options: Options) -> None:
+        self.options = options
+        self.world = World(
+            options.vehicles,
+            layout=options.layout,
+            spacing=options.spacing,
+            seed=options.seed,
+            gps_noise_m=options.gps_noise,
+            wind=not (options.no_wind or options.light),
+        )
+        self.physics_dt = 1.0 / (LIGHT_PHYSICS_HZ if options.light else PHYSICS_HZ)
+        self.control_every = max(1, round(1.0 / (CONTROL_HZ * self.physics_dt)))
+        self.selector = selectors.DefaultSelector()
+        self.autopilots: list[Autopilot] = []
+        self.rtf = 0.0
+        self._stop = False
+        self._publisher: Any = None
+        _raise_fd_limit(2 * options.vehicles + 64)
+        now = time.monotonic()
+        rng = random.Random(options.seed)
+        for index in range(1, options.vehicles + 1):
+            self._add_vehicle(index, now, rng)
+        self.world.step(self.physics_dt)  # one step so every estimate exists before serving
+
+    def _add_vehicle(self, index: int, now: float, rng: random.Random) -> None:
+        o = self.options
+        sysid = system_id_of(index)
+        offboard = gcs = None
+        if o.offboard_port_base:
+            offboard = UdpLink("offboard", sysid, ("127.0.0.1", o.offboard_port_base + index), o.bind)  # fmt: skip
+        if o.gcs_port:
+            gcs = UdpLink("gcs", sysid, ("127.0.0.1", gcs_port_of(o, index)), o.bind)
+        autopilot = Autopilot(index, sysid, self.world, offboard, gcs, now=now, light=o.light, rng=rng)  # fmt: skip
+        for state in autopilot.links:
+            self.selector.register(state.link.sock, selectors.EVENT_READ, (autopilot, state))
+        self.autopilots.append(autopilot)
+
+    def request_stop(self, *_: object) -> None:
+        self._stop = True
+
+    def close(self) -> None:
+        if self._publisher is not None:
+            _close_publisher(self._publisher)
+        for autopilot in self.autopilots:
+            autopilot.close()
+        self.selector.close()
+
+    # --- the loop ---------------------------------------------------------------------------
+
+    def run(self, ready: bool = True) -> None:
+        o = self.options
+        if o.zenoh and not o.light:
+            self._publisher = _open_publisher(self.world, o.zenoh)
+        if ready:
+            print(self.ready_line(), flush=True)
+        wall0 = time.monotonic()
+        sim0 = self.world.t
+        report_wall, report_sim = wall0, sim0
+        next_publish = wall0
+        steps = 0
+        while not self._stop:
+            now = time.monotonic()
+            sim_target = sim0 + (now - wall0) * o.speed
+            next_step_wall = wall0 + (self.world.t + self.physics_dt - sim0) / o.speed
+            due = min(next_step_wall, self._next_telemetry_due())
+            self._poll_sockets(max(0.0, min(due - now, 0.05)))
+            now = time.monotonic()
+            sim_target = sim0 + (now - wall0) * o.speed
+            if sim_target - self.world.t > MAX_CATCH_UP_S * max(1.0, o.speed):
+                wall0, sim0 = now, self.world.t  # too far behind: give the debt up
+                sim_target = sim0
+            while self.world.t + self.physics_dt <= sim_target + 1e-9 and not self._stop:
+                self._step_physics()
+                steps += 1
+                if steps % self.control_every == 0:
+                    self._control(time.monotonic())
+            now = time.monotonic()
+            for autopilot in self.autopilots:
+                if autopilot.next_due() <= now:
+                    autopilot.tick_telemetry(now)
+            if self._publisher is not None and now >= next_publish:
+                next_publish = max(next_publish + 1 / PUBLISH_HZ, now)
+                _publish(self._publisher, self.world, {"rtf": round(self.rtf, 3)})
+            if now - report_wall >= RTF_REPORT_S:
+                self.rtf = (self.world.t - report_sim) / (now - report_wall)
+                report_wall, report_sim = now, self.world.t
+                self._report_rtf()
+
+    def ready_line(self) -> str:
+        o = self.options
+        parts = [f"{READY_PREFIX} {o.vehicles} vehicles"]
+        if o.offboard_port_base:
+            last = o.offboard_port_base + o.vehicles
+            parts.append(f"offboard udp 127.0.0.1:{o.offboard_port_base + 1}..{last}")
+        if o.gcs_port:
+            parts.append(f"gcs udp 127.0.0.1:{o.gcs_port}")
+        return ", ".join(parts)
+
+    def _report_rtf(self) -> None:
+        o = self.options
+        print(
+            f"modquad-sitl: t={self.world.t:.1f} s rtf={self.rtf:.2f} "
+            f"(target {o.speed:g}) vehicles={o.vehicles}",
+            file=sys.stderr,
+            flush=True,
+        )
+
+    def _next_telemetry_due(self) -> float:
+        return min((a.next_due() for a in self.autopilots), default=math.inf)
+
+    def _poll_sockets(self, timeout: float) -> None:
+        now = time.monotonic()
+        for key, _ in self.selector.select(timeout):
+            autopilot, state = key.data
+            messages = state.link.receive()
+            if messages:
+                autopilot.handle(state, messages, now)
+
+    def _step_physics(self) -> None:
+        events = self.world.step(self.physics_dt)
+        for event in events:
+            self._announce(event)
+
+    def _control(self, now: float) -> None:
+        dt = self.physics_dt * self.control_every
+        for autopilot in self.autopilots:
+            autopilot.update(now, dt)
+
+    def _announce(self, event: dict[str, Any]) -> None:
+        """World events become STATUSTEXT on the vehicles involved."""
+        ids = [i for i in event.get("ids", []) if 1 <= i <= len(self.autopilots)]
+        kind = event.get("type", "event")
+        faces = event.get("faces", [])
+        for k, vid in enumerate(ids):
+            others = [str(i) for i in ids if i != vid]
+            face = f" {faces[k]}" if k < len(faces) else ""
+            text = f"{kind}{face} with {','.join(others)}" if others else kind
+            self.autopilots[vid - 1].notify(text)
+
+
+# --- Zenoh world publisher (sitl_mock/world_publisher.py) ---------------------------------------
+
+
+def _open_publisher(world: World, endpoint: str) -> Any:
+    from sitl_mock import world_publisher
+
+    return world_publisher.WorldPublisher(world, listen=[endpoint])
+
+
+def _publish(publisher: Any, world: World, extra: dict[str, Any]) -> None:
+    publisher.publish(extra=extra)
+
+
+def _close_publisher(publisher: Any) -> None:
+    publisher.close()
+
+
+def _raise_fd_limit(needed: int) -> None:
+    soft, hard = resource.getrlimit(resource.RLIMIT_NOFILE)
+    if soft < needed:
+        resource.setrlimit(resource.RLIMIT_NOFILE, (min(hard, max(needed, soft)), hard))
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    try:
+        options = parse_options(argv)
+        simulator = Simulator(options)
+    except CliError as error:
+        print(f"modquad-sitl: error: {error}", file=sys.stderr)
+        return 2
+    except OSError as error:
+        print(f"modquad-sitl: error: cannot open sockets: {error}", file=sys.stderr)
+        return 2
+
+    def stop(signum: int, frame: FrameType | None) -> None:
+        simulator.request_stop()
+
+    signal.signal(signal.SIGINT, stop)
+    signal.signal(signal.SIGTERM, stop)
+    try:
+        simulator.run()
+    finally:
+        simulator.close()
+    print("modquad-sitl: stopped", file=sys.stderr, flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
