@@ -179,7 +179,7 @@ class LoadGenerator:
             msg = self._decoder.decode(bytearray(data))
         except Exception:
             return
-        if msg.id != mavlink.MAVLINK_MSG_ID_COMMAND_LONG:
+        if msg.get_msgId() != mavlink.MAVLINK_MSG_ID_COMMAND_LONG:
             return
         system = self.by_sock_sysid.get((sock.fileno(), msg.target_system))
         if system is None:

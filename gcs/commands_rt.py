@@ -174,7 +174,7 @@ class CommandSender:
     def on_message(
         self, link: int, peer: Peer, sysid: int, compid: int, seq: int, msg: mavlink.MAVLink_message
     ) -> None:
-        if msg.id != _ACK or not self._pending:
+        if msg.get_msgId() != _ACK:
             return
         # An ACK addressed to another ground station is not ours (0 = not filled in: accept).
         if msg.target_system not in (0, GCS_SYSTEM_ID) or msg.target_component not in (

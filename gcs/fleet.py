@@ -17,7 +17,7 @@ from dataclasses import dataclass, field
 
 from pymavlink.dialects.v20 import common as mavlink
 
-from gcs.commands_rt import CommandSender
+from gcs.commands_rt import DEFAULT_ATTEMPTS, DEFAULT_INTERVAL_S, CommandSender
 from gcs.events import EventLog
 from gcs.link import LinkHub, Peer
 from gcs.tlog import TlogWriter
@@ -257,7 +257,7 @@ class Fleet:
             vehicle = self._by_link[link][sysid]
         except IndexError:
             vehicle = None
-        msg_id = msg.id
+        msg_id = msg.get_msgId()  # not msg.id: BATTERY_STATUS has a field named id
         if vehicle is None:
             if msg_id != 0 or not self._discover(link, peer, sysid, compid, msg):
                 self.undiscovered_messages += 1
@@ -319,7 +319,7 @@ class Fleet:
             agent = vehicle.agent = Agent()
             self._emit("agent_discovered", vehicle)
         agent.link.count(seq)
-        if msg.id != 0:
+        if msg.get_msgId() != 0:
             return
         agent.last_heartbeat = now
         if not vehicle.component_id:  # heard only the agent so far: keep the vehicle alive
@@ -411,12 +411,16 @@ class FleetSession:
         events: EventLog | None = None,
         lost_after: float = LOST_AFTER_S,
         clock: Callable[[], float] = time.monotonic,
+        command_attempts: int = DEFAULT_ATTEMPTS,
+        command_interval: float = DEFAULT_INTERVAL_S,
     ) -> None:
         self.hub = hub
         self.tlog = tlog
         self.events = events
         self.fleet = Fleet(clock=clock, lost_after=lost_after, on_event=self._on_fleet_event)
-        self.commands = CommandSender(hub.send, self.fleet.peer_of, clock=clock)
+        self.commands = CommandSender(
+            hub.send, self.fleet.peer_of, clock, command_attempts, command_interval
+        )
         self.clock = clock
         self.intake_cpu_s = 0.0  # CPU time of the intake thread alone
         self.intake_wall_s = 0.0
@@ -470,7 +474,7 @@ class FleetSession:
             link: int, peer: Peer, sysid: int, compid: int, seq: int, msg: mavlink.MAVLink_message
         ) -> None:
             fleet_on_message(link, peer, sysid, compid, seq, msg)
-            if msg.id == ack_id:
+            if msg.get_msgId() == ack_id:
                 commands.on_message(link, peer, sysid, compid, seq, msg)
             if tlog_write is not None:
                 tlog_write(link, msg.get_msgbuf())

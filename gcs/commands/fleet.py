@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import argparse
 import math
+import sys
 import time
 from typing import Any
 
@@ -62,6 +63,8 @@ def run(args: argparse.Namespace) -> int:
     events = EventLog(args.events) if args.events else None
     session = FleetSession(hub, tlog=tlog, events=events)
     console = Console() if Console().is_terminal else Console(width=170)
+    # Say where we listen (port 0 picks a free port), so scripts can point vehicles at it.
+    print(f"listening on {', '.join(link.url for link in hub.links)}", file=sys.stderr, flush=True)
     try:
         session.start()
         _watch(session, console, duration)
