@@ -273,6 +273,31 @@ def test_fleet_command_shows_the_generated_vehicles() -> None:
     assert len(rows) == 6 and all("ARMED" in r and "3D 14sat" in r for r in rows)
 
 
+def test_fleet_command_shows_the_simulators_vehicles() -> None:
+    sitl_helpers = pytest.importorskip("sitl_helpers")
+    with sitl_helpers.running_sitl(3, offboard=False) as sitl:
+        done = subprocess.run(
+            [
+                sys.executable,
+                "-m",
+                "gcs.cli",
+                "fleet",
+                "--link",
+                f"udpin:127.0.0.1:{sitl.gcs_port}",
+                "--duration",
+                "2.5",
+            ],
+            capture_output=True,
+            text=True,
+            timeout=30,
+        )
+    assert done.returncode == 0, done.stderr
+    assert "3 vehicles (0 lost" in done.stdout
+    rows = [line.split("│") for line in done.stdout.splitlines() if "3D" in line]
+    assert sorted(int(r[2]) for r in rows) == [1, 2, 3]
+    assert all(r[3].strip() not in ("", "-") for r in rows)  # a decoded PX4 mode
+
+
 @pytest.mark.parametrize(
     ("args", "message"),
     [
