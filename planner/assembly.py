@@ -357,15 +357,17 @@ class _Search:
         cells: frozenset[Cell],
         master: Cell,
         budget: int | None,
-        constraints: HeadingConstraints,
+        constraints: HeadingConstraints | None,
     ) -> MetaModule | None:
+        """None constraints: pure top-down assembly, where no heading constraint can bind
+        (see the module docstring), so none are tracked and failures memoise more widely."""
         size = len(cells)
         if size == 1:
             self._placed(1)
             return MetaModule(cells, master)
         if budget is not None and lower_bound_steps(size) > budget:
             return None
-        key = (cells, master, budget, constraints.key())
+        key = (cells, master, budget, None if constraints is None else constraints.key())
         if key in self.failures:
             return None
         self.expansions += 1
@@ -374,7 +376,9 @@ class _Search:
         max_part = None if budget is None else 2 ** (budget - 1)
         sub_budget = None if budget is None else budget - 1
         for split in candidate_splits(cells, master, max_part, constraints):
-            d_constraints, w_constraints = constraints.after_split(split)
+            d_constraints, w_constraints = (
+                (None, None) if constraints is None else constraints.after_split(split)
+            )
             placed_before = self.placed
             docking = self.solve(split.docking, split.docking_master, sub_budget, d_constraints)
             if docking is not None:
@@ -414,10 +418,11 @@ def assemble(
     cell_set = frozenset(cells)
     if master not in cell_set:
         raise ValueError(f"master {master} is not one of the cells")
-    base = constraints or HeadingConstraints()
-    fixed = dict(base.fixed)
-    fixed[master] = master_heading
-    start = HeadingConstraints(fixed, base.forbidden).restrict(cell_set)
+    start: HeadingConstraints | None = None
+    if constraints is not None:
+        fixed = dict(constraints.fixed)
+        fixed[master] = master_heading
+        start = HeadingConstraints(fixed, constraints.forbidden).restrict(cell_set)
     search = _Search(len(cell_set), max_expansions, progress)
     if budget is not None:
         budgets: list[int | None] = [budget]
@@ -455,7 +460,7 @@ def find_split(
     """
     cell_set = frozenset(cells)
     search = _Search(len(cell_set), max_expansions, None)
-    start = (constraints or HeadingConstraints()).restrict(cell_set)
+    start = None if constraints is None else constraints.restrict(cell_set)
     try:
         tree = search.solve(cell_set, master, budget, start)
     except SearchExhausted:
