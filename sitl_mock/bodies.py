@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import json
 import math
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field
 from enum import Enum
 
 MODULE_WIDTH_M = 0.5  # square footprint side (paper: w)
@@ -72,7 +72,16 @@ class WorldSnapshot:
     extra: dict = field(default_factory=dict)
 
     def to_bytes(self) -> bytes:
-        return json.dumps(asdict(self), separators=(",", ":")).encode()
+        # Built by hand: dataclasses.asdict deep-copies every pose and costs ~10x more.
+        raw = {
+            "t": self.t,
+            "modules": [vars(m) for m in self.modules],
+            "structures": self.structures,
+            "module_width_m": self.module_width_m,
+            "module_height_m": self.module_height_m,
+            "extra": self.extra,
+        }
+        return json.dumps(raw, separators=(",", ":")).encode()
 
     @classmethod
     def from_bytes(cls, data: bytes) -> WorldSnapshot:

@@ -16,7 +16,7 @@ Structures
     the members' commands are stored (``command`` always takes the latest) and ignored until an
     undock makes that module a master again. ``truth(vid)`` reports each member's own pose.
 
-Dynamics (per structure, numpy-vectorised over the fleet; internal step <= ``MAX_SUBSTEP_S``)
+Dynamics (per structure, numpy-vectorised over the fleet; internal step <= ``MAX_SUBSTEP_S`` 10 ms)
     setpoint   ``MotionTarget`` per axis: a position (tracked by a P loop on the master's GPS
                ESTIMATE, velocity feed-forward added if given) or else a velocity (tracked on
                true velocity) or else hold (the estimate captured when the command arrived).
@@ -25,8 +25,8 @@ Dynamics (per structure, numpy-vectorised over the fleet; internal step <= ``MAX
                compass estimate) + yaw_rate feed-forward, or yaw_rate alone, or hold.
     position   ``KP_XY`` = ``KP_Z`` = 1.0 /s -> velocity setpoint, clipped to ``MAX_SPEED_XY``
                2.0 m/s horizontal (norm) and ``MAX_SPEED_Z`` 1.0 m/s vertical.
-    velocity   PI on true velocity: ``KV`` 4.0 /s, ``KI`` 2.0 /s^2 (integrator clipped to
-               1 m/s^2) -> acceleration clipped to ``MAX_ACCEL_XY`` 3.0 m/s^2 (norm) and
+    velocity   PI on true velocity: ``KV`` 4.0 /s, ``KI`` 2.0 /s^2 (integrating only velocity
+               errors < 0.1 m/s, clipped to 1 m/s^2) -> acceleration clipped to ``MAX_ACCEL_XY`` 3.0 m/s^2 (norm) and
                ``MAX_ACCEL_Z`` 3.0 m/s^2. The same limits for any structure size (every module
                brings its own thrust).
     yaw        ``KYAW`` 2.0 /s -> yaw rate clipped to ``MAX_YAW_RATE`` 60 deg/s and to
@@ -34,10 +34,12 @@ Dynamics (per structure, numpy-vectorised over the fleet; internal step <= ``MAX
                slower), reached with ``MAX_YAW_ACCEL`` 180 deg/s^2. Structures turn about their
                master.
     wind       per structure, an Ornstein-Uhlenbeck acceleration disturbance (``WIND_ACCEL_STD``
-               0.25 m/s^2 horizontal per axis, a third of it vertically, correlation time
-               ``WIND_TAU_S`` 2 s), seeded per vehicle. Left alone it would push a module at
-               ~0.5 m/s; the velocity loop holds the velocity error to a few cm/s (gusts up to
-               ~0.1-0.2 m/s).
+               0.2 m/s^2 horizontal per axis, a third of it vertically, correlation time
+               ``WIND_TAU_S`` 2 s), seeded per vehicle; ``wind=`` a number sets the std instead,
+               ``wind=False`` turns it off. Left alone it would push a module at ~0.4 m/s; the
+               velocity loop holds a hovering module to ~3 cm/s and ~3 cm std (peaks ~0.1 m/s,
+               ~0.1 m), measured with GPS noise 0. GPS drift on top moves the estimate-held
+               position by ~2-3 cm/s (see gps.py).
     ground     armed and landed: stays on the ground until the vertical velocity setpoint
                exceeds ``LIFTOFF_SPEED`` 0.2 m/s (so GPS drift alone never lifts a module).
                Touching z = 0 stops the structure: ``landed`` is true. Disarmed (the master's
@@ -109,6 +111,7 @@ MAX_SPEED_Z = 1.0
 KV = 4.0
 KI = 2.0
 MAX_INTEGRATOR = 1.0
+INTEGRATE_BELOW = 0.1  # m/s velocity error
 MAX_ACCEL_XY = 3.0
 MAX_ACCEL_Z = 3.0
 KYAW = 2.0
@@ -118,10 +121,10 @@ MAX_TIP_SPEED = 1.0
 LIFTOFF_SPEED = 0.2
 GRAVITY = 9.81
 DISARMED_DRAG = 0.5  # 1/s, horizontal damping of a falling body
-WIND_ACCEL_STD = 0.25
+WIND_ACCEL_STD = 0.2
 WIND_VERTICAL_RATIO = 1.0 / 3.0
 WIND_TAU_S = 2.0
-MAX_SUBSTEP_S = 0.005
+MAX_SUBSTEP_S = 0.01
 
 CAPTURE_GAP_M = 0.010
 MAX_SNAP_PENETRATION_M = 0.025
@@ -134,6 +137,7 @@ RESNAP_GAP_M = 0.030
 CONTACT_SLOP_M = 1e-4  # overlaps smaller than this are touching, not colliding
 SEPARATION_MARGIN_M = 0.001  # pushed apart this much beyond touching
 
+_GAINS = np.array([KP_XY, KP_XY, KP_Z])
 _FACE_BY_QUARTER = {0: Face.FRONT, 1: Face.LEFT, 2: Face.BACK, 3: Face.RIGHT}
 _QUARTER_BY_FACE = {f: q for q, f in _FACE_BY_QUARTER.items()}
 _QUARTER_VECTORS = {0: (1, 0), 1: (0, 1), 2: (-1, 0), 3: (0, -1)}
@@ -182,10 +186,10 @@ def _rot_quarter(v: tuple[int, int], quarters: int) -> tuple[int, int]:
     return (x, y)
 
 
-def _clip_norm(v: np.ndarray, limit: float | np.ndarray) -> np.ndarray:
-    """Rows of v scaled down to at most ``limit`` in Euclidean norm."""
-    norm = np.linalg.norm(v, axis=1)
-    scale = np.minimum(1.0, np.asarray(limit) / np.maximum(norm, 1e-12))
+def _clip_norm(v: np.ndarray, limit: float) -> np.ndarray:
+    """Rows of an (n, 2) array scaled down to at most ``limit`` in Euclidean norm."""
+    norm = np.hypot(v[:, 0], v[:, 1])
+    scale = np.minimum(1.0, limit / np.maximum(norm, 1e-12))
     return v * scale[:, None]
 
 
@@ -230,7 +234,7 @@ class World:
         spacing: float = 2.0,
         seed: int = 0,
         gps_noise_m: float = 1.0,
-        wind: bool = True,
+        wind: bool | float = True,
         module_width_m: float = 0.5,
         origin: tuple[float, float, float] = (47.397742, 8.545594, 488.0),
         alt_noise_m: float | None = None,
@@ -272,6 +276,14 @@ class World:
         self._yaw_sp = np.full(n, np.nan)
         self._yaw_rate_sp = np.full(n, np.nan)
         self._hold_yaw = np.zeros(n)
+        # Derived from the above by _refresh_reference (per command, not per step).
+        self._pos_ref = np.zeros((n, 3))
+        self._pos_axis = np.ones((n, 3), dtype=bool)
+        self._vel_ff = np.zeros((n, 3))
+        self._explicit_z = np.zeros(n, dtype=bool)
+        self._yaw_ref = np.zeros(n)
+        self._yaw_axis = np.ones(n, dtype=bool)
+        self._yaw_rate_ff = np.zeros(n)
         # Truth per module.
         self._tpos = self._pos.copy()
         self._tvel = np.zeros((n, 3))
@@ -284,11 +296,14 @@ class World:
             alt_noise_m=alt_noise_m,
             compass_noise_deg=compass_noise_deg,
         )
-        self._wind_on = wind
+        strength = WIND_ACCEL_STD if wind is True else float(wind)
+        if strength < 0:
+            raise ValueError(f"wind strength must be >= 0 m/s^2, got {wind}")
+        self._wind_on = strength > 0
         self._wind = np.zeros((n, 3))
-        self._wind_std = WIND_ACCEL_STD * np.array([1.0, 1.0, WIND_VERTICAL_RATIO])
+        self._wind_std = strength * np.array([1.0, 1.0, WIND_VERTICAL_RATIO])
         self._wind_noise = PerVehicleNormals(n, 3, seed, stream=201)
-        if wind:
+        if self._wind_on:
             self._wind = PerVehicleNormals(n, 3, seed, stream=202, block=1).next() * self._wind_std
         self._contacts: set[tuple[int, int]] = set()
         self._no_resnap: set[tuple[int, int]] = set()
@@ -324,6 +339,7 @@ class World:
             self._hold_yaw[i] = self._tyaw[i] + self.gps.heading_bias[i]
         self._pos_sp[i], self._vel_sp[i] = pos, vel
         self._yaw_sp[i], self._yaw_rate_sp[i] = yaw, yaw_rate
+        self._refresh_reference(i)
 
     def truth(self, vid: int) -> ModulePose:
         i = self._row(vid)
@@ -420,7 +436,8 @@ class World:
         return self._split(detached, new_master, event_ids=(new_master, touching))
 
     def snapshot(self) -> WorldSnapshot:
-        modules = [self.truth(r + 1) for r in range(self.n)]
+        pos, vel, yaw = self._tpos.tolist(), self._tvel.tolist(), self._tyaw.tolist()
+        modules = [ModulePose(r + 1, *pos[r], yaw[r], *vel[r]) for r in range(self.n)]
         structures = [sorted(r + 1 for r in rows) for rows in self._members.values()]
         latches = {
             str(r + 1): {f.value: o + 1 for f, o in faces.items()}
@@ -475,6 +492,21 @@ class World:
         self._yaw_rate_sp[i] = np.nan
         self._hold[i] = self._tpos[i] + self.gps.error[i]
         self._hold_yaw[i] = self._tyaw[i] + self.gps.heading_bias[i]
+        self._refresh_reference(i)
+
+    def _refresh_reference(self, i: int) -> None:
+        """Per axis: position reference (setpoint, else hold if no velocity) and feed-forward."""
+        pos, vel = self._pos_sp[i], self._vel_sp[i]
+        self._pos_ref[i] = np.where(
+            np.isnan(pos), np.where(np.isnan(vel), self._hold[i], np.nan), pos
+        )
+        self._pos_axis[i] = ~np.isnan(self._pos_ref[i])
+        self._vel_ff[i] = np.nan_to_num(vel)
+        self._explicit_z[i] = not (np.isnan(pos[2]) and np.isnan(vel[2]))
+        yaw, rate = self._yaw_sp[i], self._yaw_rate_sp[i]
+        self._yaw_axis[i] = not (np.isnan(yaw) and not np.isnan(rate))
+        self._yaw_ref[i] = self._hold_yaw[i] if np.isnan(yaw) else yaw
+        self._yaw_rate_ff[i] = 0.0 if np.isnan(rate) else rate
 
     def _step_wind(self, h: float) -> None:
         decay = math.exp(-h / WIND_TAU_S)
@@ -483,50 +515,38 @@ class World:
 
     def _velocity_setpoint(self) -> np.ndarray:
         est = self._pos + self.gps.error
-        pos_ref = np.where(
-            np.isnan(self._pos_sp),
-            np.where(np.isnan(self._vel_sp), self._hold, np.nan),
-            self._pos_sp,
-        )
-        gains = np.array([KP_XY, KP_XY, KP_Z])
-        vsp = np.where(
-            np.isnan(pos_ref), self._vel_sp, gains * (pos_ref - est) + np.nan_to_num(self._vel_sp)
-        )
+        correction = _GAINS * (self._pos_ref - est)
+        vsp = np.where(self._pos_axis, correction, 0.0) + self._vel_ff
         vsp[:, :2] = _clip_norm(vsp[:, :2], MAX_SPEED_XY)
-        vsp[:, 2] = np.clip(vsp[:, 2], -MAX_SPEED_Z, MAX_SPEED_Z)
+        vsp[:, 2] = np.minimum(np.maximum(vsp[:, 2], -MAX_SPEED_Z), MAX_SPEED_Z)
         return vsp
 
     def _yaw_rate_setpoint(self) -> np.ndarray:
         est = self._yaw + self.gps.heading_bias
-        ref = np.where(
-            np.isnan(self._yaw_sp),
-            np.where(np.isnan(self._yaw_rate_sp), self._hold_yaw, np.nan),
-            self._yaw_sp,
-        )
-        rate = np.where(
-            np.isnan(ref),
-            self._yaw_rate_sp,
-            KYAW * wrap_angle(np.nan_to_num(ref) - est) + np.nan_to_num(self._yaw_rate_sp),
-        )
-        return np.clip(rate, -self._max_yaw_rate, self._max_yaw_rate)
+        correction = KYAW * wrap_angle(self._yaw_ref - est)
+        rate = np.where(self._yaw_axis, correction, 0.0) + self._yaw_rate_ff
+        return np.minimum(np.maximum(rate, -self._max_yaw_rate), self._max_yaw_rate)
 
     def _step_dynamics(self, h: float) -> None:
         armed = self._armed.copy()  # rows are masters' own flags
         vsp = self._velocity_setpoint()
         self._vsp = vsp
         err = vsp - self._vel
-        self._integ = np.clip(self._integ + KI * err * h, -MAX_INTEGRATOR, MAX_INTEGRATOR)
         acc = KV * err + self._integ
+        # Conditional integration (anti-windup): the integrator only learns the small steady
+        # errors that wind leaves, not the transients of a speed change (that would overshoot).
+        free = np.abs(err) < INTEGRATE_BELOW
+        integ = self._integ + free * (KI * h) * err
+        self._integ = np.minimum(np.maximum(integ, -MAX_INTEGRATOR), MAX_INTEGRATOR)
         acc[:, :2] = _clip_norm(acc[:, :2], MAX_ACCEL_XY)
-        acc[:, 2] = np.clip(acc[:, 2], -MAX_ACCEL_Z, MAX_ACCEL_Z)
+        acc[:, 2] = np.minimum(np.maximum(acc[:, 2], -MAX_ACCEL_Z), MAX_ACCEL_Z)
         if self._wind_on:
             acc += self._wind
         falling = np.zeros((self.n, 3))
         falling[:, :2] = -DISARMED_DRAG * self._vel[:, :2]
         falling[:, 2] = -GRAVITY
         acc = np.where(armed[:, None], acc, falling)
-        explicit_z = ~(np.isnan(self._pos_sp[:, 2]) & np.isnan(self._vel_sp[:, 2]))
-        grounded = self._landed & ~(armed & explicit_z & (vsp[:, 2] > LIFTOFF_SPEED))
+        grounded = self._landed & ~(armed & self._explicit_z & (vsp[:, 2] > LIFTOFF_SPEED))
         acc[grounded] = 0.0
         self._vel[grounded] = 0.0
         self._integ[grounded] = 0.0
