@@ -83,6 +83,9 @@ EDGE_REFINE_PASSES = 2
 MIN_EDGE_CONTRAST = 20.0  # grey levels between the black border and the white quiet zone
 
 
+EDGE_SAMPLES = 16  # points located along each edge
+
+
 def refine_corners_by_edges(grey: np.ndarray, corners: np.ndarray) -> np.ndarray | None:
     """Corners as intersections of lines fitted to the marker's four outer edges.
 
@@ -91,53 +94,52 @@ def refine_corners_by_edges(grey: np.ndarray, corners: np.ndarray) -> np.ndarray
     normalised intensity step across the edge, which is unbiased for a symmetric blur and
     averages the noise. Returns None (keep the old corners) when an edge has too little contrast.
     """
-    side = float(np.mean(np.linalg.norm(corners - np.roll(corners, -1, axis=0), axis=1)))
-    cell = side / 8  # 36h11: 8 cells across, the outer one black
+    starts, ends = corners, np.roll(corners, -1, axis=0)  # edge k runs corner k -> k+1
+    along = ends - starts
+    lengths = np.linalg.norm(along, axis=1)
+    if lengths.min() < 8:
+        return None
+    cell = float(lengths.mean()) / 8  # 36h11: 8 cells across, the outer ring black
     half = float(np.clip(0.6 * cell, 1.5, 6.0))  # stays inside the border and the quiet zone
     steps = np.linspace(-half, half, max(9, int(2 * half / 0.25) + 1))
-    centre = corners.mean(axis=0)
-    lines = []
-    for k in range(4):
-        a, b = corners[k], corners[(k + 1) % 4]
-        along = b - a
-        length = float(np.linalg.norm(along))
-        if length < 8:
-            return None
-        tangent = along / length
-        normal = np.array([tangent[1], -tangent[0]])
-        if np.dot(normal, (a + b) / 2 - centre) < 0:
-            normal = -normal  # outwards: from the black border to the white zone
-        t = np.linspace(0.15, 0.85, int(np.clip(length / 2, 8, 40)))
-        base = a + np.outer(t, along)
-        samples = base[:, None, :] + steps[None, :, None] * normal
-        profile = cv2.remap(
-            grey,
-            samples[..., 0].astype(np.float32),
-            samples[..., 1].astype(np.float32),
-            cv2.INTER_LINEAR,
-        ).astype(np.float64)
-        dark = profile[:, :2].mean(axis=1)
-        bright = profile[:, -2:].mean(axis=1)
-        contrast = bright - dark
-        if np.median(contrast) < MIN_EDGE_CONTRAST:
-            return None
-        good = contrast > 0.5 * np.median(contrast)
-        darkness = np.clip((bright[:, None] - profile) / contrast[:, None], 0.0, 1.0)
-        # Integral of the darkness over [-half, half] = edge offset + half (trapezoid rule).
-        offset = np.trapezoid(darkness, steps, axis=1) - half
-        points = base[good] + offset[good, None] * normal
-        if len(points) < 4:
-            return None
-        vx, vy, x0, y0 = cv2.fitLine(points.astype(np.float32), cv2.DIST_L2, 0, 0.01, 0.01).ravel()
-        lines.append((np.array([x0, y0], dtype=np.float64), np.array([vx, vy], dtype=np.float64)))
-    refined = np.empty((4, 2))
-    for k in range(4):
-        (p, u), (q, v) = lines[k - 1], lines[k]  # corner k joins edge k-1 and edge k
-        matrix = np.column_stack([u, -v])
-        if abs(np.linalg.det(matrix)) < 1e-6:
-            return None
-        s, _ = np.linalg.solve(matrix, q - p)
-        refined[k] = p + s * u
+    tangents = along / lengths[:, None]
+    normals = np.column_stack([tangents[:, 1], -tangents[:, 0]])
+    outward = np.einsum("ij,ij->i", normals, (starts + ends) / 2 - corners.mean(axis=0))
+    normals *= np.where(outward < 0, -1.0, 1.0)[:, None]  # from the black border outwards
+    t = np.linspace(0.15, 0.85, EDGE_SAMPLES)
+    base = starts[:, None, :] + t[None, :, None] * along[:, None, :]  # 4 x S x 2
+    samples = base[:, :, None, :] + steps[None, None, :, None] * normals[:, None, None, :]
+    flat = samples.reshape(-1, len(steps), 2).astype(np.float32)
+    profile = cv2.remap(grey, flat[..., 0], flat[..., 1], cv2.INTER_LINEAR).astype(np.float64)
+    profile = profile.reshape(4, EDGE_SAMPLES, len(steps))
+    dark = profile[..., :2].mean(axis=2)
+    contrast = profile[..., -2:].mean(axis=2) - dark
+    median_contrast = np.median(contrast, axis=1)
+    if median_contrast.min() < MIN_EDGE_CONTRAST:
+        return None
+    darkness = np.clip(
+        (dark[..., None] + contrast[..., None] - profile) / contrast[..., None], 0, 1
+    )
+    # Integral of the darkness over [-half, half] = edge offset + half (trapezoid rule).
+    offset = np.trapezoid(darkness, steps, axis=2) - half  # 4 x S
+    points = base + offset[..., None] * normals[:, None, :]
+    weights = (contrast > 0.5 * median_contrast[:, None]).astype(np.float64)
+    if weights.sum(axis=1).min() < 4:
+        return None
+    # Total-least-squares line per edge: centroid + principal direction of the points.
+    centroid = np.einsum("es,esk->ek", weights, points) / weights.sum(axis=1)[:, None]
+    d = (points - centroid[:, None, :]) * np.sqrt(weights)[..., None]
+    scatter = np.einsum("esi,esj->eij", d, d)
+    direction = np.linalg.eigh(scatter)[1][:, :, 1]  # eigenvector of the largest eigenvalue
+    # Corner k joins edge k-1 and edge k: solve p + s u = q + r v.
+    p, u = np.roll(centroid, 1, axis=0), np.roll(direction, 1, axis=0)
+    q, v = centroid, direction
+    det = u[:, 0] * -v[:, 1] - (-v[:, 0]) * u[:, 1]
+    if np.abs(det).min() < 1e-6:
+        return None
+    rhs = q - p
+    s = (rhs[:, 0] * -v[:, 1] - (-v[:, 0]) * rhs[:, 1]) / det
+    refined = p + s[:, None] * u
     if np.max(np.linalg.norm(refined - corners, axis=1)) > max(2.0, 0.25 * cell):
         return None  # a fit this far off is wrong (occluded or cut edge): keep what we had
     return refined

@@ -111,29 +111,35 @@ class FaceGeometry:
         return np.array([c - r + u, c + r + u, c + r - u, c - r - u])
 
 
+@functools.lru_cache(maxsize=8)
+def _face_templates(
+    width: float, height: float
+) -> tuple[tuple[str, np.ndarray, np.ndarray, np.ndarray, np.ndarray, float, float], ...]:
+    """Each face in the body frame: name, normal, centre, right, up, half extents."""
+    half = {"x": width / 2, "y": width / 2, "z": height / 2}
+    world_up = np.array([0.0, 0.0, 1.0])
+    templates = []
+    for name, n_body in _FACE_NORMALS.items():
+        n = np.array(n_body)
+        axis = "xyz"[int(np.argmax(np.abs(n)))]
+        if axis == "z":  # top/bottom: "up" on the face points along the module heading
+            up = np.array([1.0, 0.0, 0.0]) * (1.0 if n[2] > 0 else -1.0)
+            extents = (width / 2, width / 2)
+        else:
+            up = world_up
+            extents = (width / 2, height / 2)
+        right = np.cross(up, n)
+        templates.append((name, n, n * half[axis], right, up, *extents))
+    return tuple(templates)
+
+
 def module_faces(module: ModulePose, width: float, height: float) -> list[FaceGeometry]:
     r_wb = yaw_matrix(module.yaw)
     centre = np.array([module.x, module.y, module.z])
-    half = {"x": width / 2, "y": width / 2, "z": height / 2}
-    world_up = np.array([0.0, 0.0, 1.0])
-    faces = []
-    for name, n_body in _FACE_NORMALS.items():
-        n = r_wb @ np.array(n_body)
-        axis = "xyz"[int(np.argmax(np.abs(n_body)))]
-        if axis == "z":  # top/bottom: "up" on the face points along the module heading
-            up = r_wb @ np.array([1.0, 0.0, 0.0]) * (1.0 if n_body[2] > 0 else -1.0)
-            right = np.cross(up, n)
-            faces.append(
-                FaceGeometry(name, n, centre + n * half["z"], right, up, width / 2, width / 2)
-            )
-        else:
-            right = np.cross(-n, world_up)
-            faces.append(
-                FaceGeometry(
-                    name, n, centre + n * half[axis], right, world_up, width / 2, height / 2
-                )
-            )
-    return faces
+    return [
+        FaceGeometry(name, r_wb @ n, centre + r_wb @ c, r_wb @ right, r_wb @ up, hr, hu)
+        for name, n, c, right, up, hr, hu in _face_templates(width, height)
+    ]
 
 
 def _contains(module: ModulePose, point: np.ndarray, width: float, height: float) -> bool:
