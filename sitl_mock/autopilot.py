@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import math
 import random
+import sys
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from enum import Enum
@@ -338,6 +339,7 @@ class Autopilot:
         self._last_truth_v: Vec3 = (0.0, 0.0, 0.0)
         self._tilt = (0.0, 0.0)
         self._last_sim_t = world.t
+        self.errors = 0
         self._handlers: dict[str, Callable[[LinkState, Message, float], None]] = {
             "HEARTBEAT": self._on_heartbeat,
             "COMMAND_LONG": self._on_command_long,
@@ -454,8 +456,17 @@ class Autopilot:
             if not self._addressed_to_me(message):
                 continue
             handler = self._handlers.get(message.get_type())
-            if handler is not None:
+            if handler is None:
+                continue
+            try:
                 handler(state, message, now)
+            except Exception as error:  # one bad message must never stop the fleet
+                self.errors += 1
+                print(
+                    f"modquad-sitl: vehicle {self.vid}: {message.get_type()} ignored: {error!r}",
+                    file=sys.stderr,
+                    flush=True,
+                )
 
     def _addressed_to_me(self, message: Message) -> bool:
         target_system = getattr(message, "target_system", 0)
@@ -530,7 +541,7 @@ class Autopilot:
             state.link.send(after)
 
     def _cmd_arm(self, state: LinkState, p: tuple[float, ...], rel: bool, now: float) -> Any:
-        force = int(p[1]) == 21196
+        force = p[1] == 21196.0  # PX4's magic number for forced arm/disarm
         if p[0] == 1.0:
             return self._arm(now, force)
         if p[0] == 0.0:
@@ -622,11 +633,12 @@ class Autopilot:
         return mavlink.MAV_RESULT_ACCEPTED, None, None
 
     def _cmd_set_mode(self, state: LinkState, p: tuple[float, ...], rel: bool, now: float) -> Any:
-        if not int(p[0]) & mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
+        base, main, sub = _as_int(p[0]), _as_int(p[1]), _as_int(p[2], 0)
+        if base < 0 or not base & mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
             return mavlink.MAV_RESULT_UNSUPPORTED, "Mode change needs CUSTOM_MODE_ENABLED", None
-        mode = Mode.from_px4(int(p[1]), int(p[2]))
+        mode = Mode.from_px4(main, sub)
         if mode is None:
-            return mavlink.MAV_RESULT_DENIED, f"Unknown PX4 mode {int(p[1])}/{int(p[2])}", None
+            return mavlink.MAV_RESULT_DENIED, f"Unknown PX4 mode {main}/{sub}", None
         return self._request_mode(mode, now)
 
     def _request_mode(self, mode: Mode, now: float) -> Any:
@@ -646,7 +658,7 @@ class Autopilot:
     ) -> Any:
         if not self.mission:
             return mavlink.MAV_RESULT_DENIED, "Mission start: no valid mission", None
-        first = int(p[0])
+        first = _as_int(p[0], 0)
         if 0 < first < len(self.mission):
             self.mission_current = first
         return self._request_mode(Mode.AUTO_MISSION, now)
@@ -654,7 +666,7 @@ class Autopilot:
     def _cmd_set_mission_current(
         self, state: LinkState, p: tuple[float, ...], rel: bool, now: float
     ) -> Any:
-        seq = int(p[0])
+        seq = _as_int(p[0])
         if not 0 <= seq < len(self.mission):
             return mavlink.MAV_RESULT_DENIED, f"Mission item {seq} does not exist", None
         self._jump_to_item(seq)
@@ -699,7 +711,7 @@ class Autopilot:
     def _cmd_message_interval(
         self, state: LinkState, p: tuple[float, ...], rel: bool, now: float
     ) -> Any:
-        msg_id, interval = int(p[0]), p[1]
+        msg_id, interval = _as_int(p[0]), p[1]
         if msg_id not in self._builders or msg_id == mavlink.MAVLINK_MSG_ID_AUTOPILOT_VERSION:
             return mavlink.MAV_RESULT_DENIED, None, None
         if interval < -1 or not math.isfinite(interval):
@@ -710,14 +722,14 @@ class Autopilot:
     def _cmd_get_message_interval(
         self, state: LinkState, p: tuple[float, ...], rel: bool, now: float
     ) -> Any:
-        msg_id = int(p[0])
+        msg_id = _as_int(p[0])
         reply = mavlink.MAVLink_message_interval_message(msg_id, state.streams.interval_us(msg_id))
         return mavlink.MAV_RESULT_ACCEPTED, None, reply
 
     def _cmd_request_message(
         self, state: LinkState, p: tuple[float, ...], rel: bool, now: float
     ) -> Any:
-        builder = self._builders.get(int(p[0]))
+        builder = self._builders.get(_as_int(p[0]))
         message = builder() if builder else None
         if message is None:
             return mavlink.MAV_RESULT_UNSUPPORTED if builder is None else mavlink.MAV_RESULT_FAILED, None, None  # fmt: skip
@@ -1451,6 +1463,11 @@ def action_to_mode(action: int) -> Mode:
     return {3: Mode.AUTO_RTL, 4: Mode.AUTO_LAND, 6: Mode.AUTO_LAND, 7: Mode.AUTO_LAND}.get(
         action, Mode.AUTO_LOITER
     )
+
+
+def _as_int(value: float, default: int = -1) -> int:
+    """A command parameter as an int; NaN/inf (unset) give `default`."""
+    return int(value) if math.isfinite(value) else default
 
 
 def _param_name(raw: str | bytes) -> str:
