@@ -61,7 +61,7 @@ RULES: dict[str, str] = {
     "undock-slide": "the moving part slides away along direction without passing a staying cell",
     "not-assembled": "after the last step all modules form one component",
     "final-arrangement": "(reconfigure) the final component is arranged as the final cells",
-    "heading-change": "(reconfigure) a module that is never alone keeps its initial heading",
+    "heading-change": "(reconfigure) a module turns only while alone: attached, it keeps its heading",
     "metrics-type": "known metrics have the right type and are not negative",
     "metrics-docking-steps": "metrics.docking_steps is present and counts the dock steps",
     "metrics-lower-bound": "(assembly) metrics.lower_bound_steps == ceil(log2 n) if present",
@@ -187,7 +187,10 @@ class _Checker:
     # Replay state: each module's component (a frozenset of ids) and its cell within it.
     component: dict[int, frozenset[int]] = field(default_factory=dict)
     current: dict[int, Cell] = field(default_factory=dict)
-    was_alone: set[int] = field(default_factory=set)
+    # A module's actual heading while attached; only a module alone can turn (to its final
+    # heading, which it has from its next dock on).
+    heading: dict[int, Direction] = field(default_factory=dict)
+    heading_reported: set[int] = field(default_factory=set)
 
     def __post_init__(self) -> None:
         for m in self.plan.modules:  # the first entry wins for a duplicated id
@@ -339,6 +342,7 @@ class _Checker:
         usable = len(initial) == len(modules) and len(set(initial_cells)) == len(initial_cells)
         if self.reconfigure and usable:
             self.current = {i: initial[i].cell for i in modules}
+            self.heading = {i: initial[i].heading for i in modules}
             owner = {c: i for i, c in self.current.items()}
             for piece in components(owner):
                 members = frozenset(owner[c] for c in piece)
@@ -346,9 +350,9 @@ class _Checker:
                     self.component[i] = members
         else:  # assembly, or an `initial` too broken to start from: singletons at final cells
             self.current = dict(self.final_cell)
+            self.heading = dict(self.final_heading)
             for i in modules:
                 self.component[i] = frozenset((i,))
-        self.was_alone = {i for i in modules if len(self.component[i]) == 1}
 
     def replay(self) -> None:
         self.start_state()
@@ -396,8 +400,6 @@ class _Checker:
         for members in new_components:
             for i in members:
                 self.component[i] = members
-            if len(members) == 1:
-                self.was_alone |= members
 
     def common_checks(
         self,
@@ -470,7 +472,10 @@ class _Checker:
         singles = {"docking_master": a.docking_master, "tag_module": a.tag_module}
         if not self.common_checks(step_no, action_no, lists, singles, used):
             return None
-        merged = frozenset(j for ids in lists.values() for i in ids for j in self.component[i])
+        touched = {self.component[i] for ids in lists.values() for i in ids}
+        merged = frozenset(i for c in touched for i in c)
+        for lone in (c for c in touched if len(c) == 1):
+            self.heading.update({i: self.final_heading[i] for i in lone})  # turned while alone
         docking = self.side_component(a.docking, "docking", step_no, action_no, "dock-component")
         waiting = self.side_component(a.waiting, "waiting", step_no, action_no, "dock-component")
         if docking is None or waiting is None:
@@ -499,9 +504,28 @@ class _Checker:
             self.check_arrangement(docking, "docking", step_no, action_no)
             self.check_arrangement(waiting, "waiting", step_no, action_no)
         if sides_ok:
+            self.check_attached_heading(dm, "docking master", docking, step_no, action_no)
+            self.check_attached_heading(tag, "tag module", waiting, step_no, action_no)
             self.check_dock_geometry(step_no, action_no, a, docking, waiting)
         self.current.update({i: self.final_cell[i] for i in merged})
         return [merged]
+
+    def check_attached_heading(
+        self, module: int, role: str, side: frozenset[int], step_no: int, action_no: int
+    ) -> None:
+        """Dock geometry uses final headings; an attached module must really have it."""
+        actual, final = self.heading[module], self.final_heading[module]
+        if len(side) == 1 or actual == final or module in self.heading_reported:
+            return
+        self.heading_reported.add(module)
+        self.report(
+            "heading-change",
+            f"{role} {module} faces {actual.value}, not its final {final.value}: it has not "
+            "been alone since the start, so it cannot have turned",
+            (module,),
+            step_no,
+            action_no,
+        )
 
     def check_arrangement(
         self, side: frozenset[int], name: str, step_no: int, action_no: int
@@ -641,17 +665,16 @@ class _Checker:
                 "final cells (not the final cells shifted)",
                 self.final_cell,
             )
-        initial = {m.id: m.heading for m in self.plan.initial or []}
         for i in sorted(self.final_cell):
-            if i in self.was_alone or i not in initial:
+            actual, final = self.heading[i], self.final_heading[i]
+            if len(self.component[i]) == 1 or actual == final or i in self.heading_reported:
                 continue
-            if initial[i] != self.final_heading[i]:
-                self.report(
-                    "heading-change",
-                    f"module {i} faces {initial[i].value} initially and "
-                    f"{self.final_heading[i].value} finally, but is never alone to turn",
-                    (i,),
-                )
+            self.report(
+                "heading-change",
+                f"module {i} faces {actual.value} initially and {final.value} finally, "
+                "but is never alone to turn",
+                (i,),
+            )
 
     def check_metrics(self) -> None:
         metrics = self.plan.metrics

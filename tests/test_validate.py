@@ -560,6 +560,10 @@ CASES: dict[str, Case] = {
     "heading-change": Case(
         "heading-change", edit(reconfigure, setter("initial", 0, "heading", "-y")), modules=(1,)
     ),
+    # 2 really faces +y when 3 docks onto it from above: 3 would track its camera face.
+    "heading-change-at-dock": Case(
+        "heading-change", edit(reconfigure, setter("initial", 1, "heading", "+y")), 2, 1, (2,)
+    ),
     "metrics-type": Case("metrics-type", edit(square, setter("metrics", "docking_steps", "2"))),
     "metrics-type-negative-time": Case(
         "metrics-type", edit(square, setter("metrics", "planning_time_s", -1))
@@ -645,6 +649,33 @@ def test_several_mistakes_are_all_reported_in_plan_order() -> None:
 def test_lower_bound_is_not_checked_for_reconfiguration() -> None:
     data = reconfigure()
     data["metrics"]["lower_bound_steps"] = 7
+    assert validate_plan(parsed(data)) == []
+
+
+def test_a_heading_is_judged_when_it_matters_not_only_at_the_end() -> None:
+    # Pairs 1-3 and 2-4 exist; 1 faces -y (final: +x) yet guides its pair onto 2-4 while
+    # attached. Being split off alone and docking again later does not undo that dock.
+    data = plan_json(
+        [mod(1, (0, 0), "+x"), mod(2, (1, 0), "+y"), mod(3, (0, 1), "+x"), mod(4, (1, 1), "+x")],
+        4,
+        steps(
+            ("dock", [dock([1, 3], [2, 4], 1, 2, "+x")]),
+            ("undock", [undock([1], [2, 3, 4], "-y")]),
+            ("dock", [dock([1], [2, 3, 4], 1, 2, "+x")]),
+        ),
+        {"docking_steps": 2},
+        algorithm="reconfigure",
+        initial=[
+            mod(1, (0, 0), "-y"),
+            mod(2, (5, 0), "+y"),
+            mod(3, (0, 1), "+x"),
+            mod(4, (5, 1), "+x"),
+        ],
+    )
+    (v,) = validate_plan(parsed(data))
+    assert (v.rule, v.step, v.action, v.modules) == ("heading-change", 1, 1, (1,))
+    assert v.message.startswith("step 1 action 1: docking master 1 faces -y, not its final +x")
+    data["initial"][0]["heading"] = "+x"
     assert validate_plan(parsed(data)) == []
 
 
