@@ -29,8 +29,8 @@ master sits near the docking part's centre line (a shorter lever for the whole p
 Step count. step(M) = 1 + max(step(D), step(W)), a single module 0; the plan needs step(root)
 docking steps, at least ceil(log2 n). To fit a budget b, both parts of M must fit 2**(b-1)
 modules (unbalanced splits such as 9 -> 1 + 8 are allowed, which is what makes holes and
-concavities tractable). The search is depth first with backtracking, most balanced candidate
-first, straight middle cuts before anything else (so rectangles cost one sort per node:
+concavities tractable). The search is depth first with backtracking, most balanced (and
+shortest contact) candidate first, straight middle cuts before anything else (so rectangles cost one sort per node:
 O(n log^2 n) in all), failures memoised on (cells, master, budget, constraints). Each budget
 try is bounded by a node-expansion counter; on failure the budget grows by one, and last a
 budget-free search (balanced first, any valid split) gives a valid if longer plan.
@@ -169,8 +169,9 @@ def _order(cells: Iterable[Cell], d: Direction, tie_sign: int, slope: float) -> 
     return sorted(cells, key=key)
 
 
-def _prefix_connected(order: list[Cell]) -> list[bool]:
-    """result[k] is True when order[:k] is connected (k = 0..len), by incremental union-find."""
+def _prefix_connected(order: list[Cell]) -> tuple[list[bool], list[int]]:
+    """For k = 0..len: is order[:k] connected, and how many adjacent pairs it holds
+    (incremental union-find)."""
     parent: dict[Cell, Cell] = {}
 
     def find(c: Cell) -> Cell:
@@ -181,20 +182,24 @@ def _prefix_connected(order: list[Cell]) -> list[bool]:
             parent[c], c = root, parent[c]
         return root
 
-    result = [False]
+    connected = [False]
+    pairs = [0]
     pieces = 0
+    inside = 0
     for cell in order:
         parent[cell] = cell
         pieces += 1
         x, y = cell
         for n in ((x + 1, y), (x - 1, y), (x, y + 1), (x, y - 1)):
             if n in parent:
+                inside += 1
                 a, b = find(cell), find(n)
                 if a != b:
                     parent[a] = b
                     pieces -= 1
-        result.append(pieces == 1)
-    return result
+        connected.append(pieces == 1)
+        pairs.append(inside)
+    return connected, pairs
 
 
 def _contact_pair(
@@ -281,7 +286,8 @@ def candidate_splits(
     Both parts are connected and at most `max_part` modules, the master is in W, D slides in
     along d without touching W, and the contact pair obeys `constraints`. Order: straight
     middle cuts across the longer extent first, then by order family (straight, slope +-1,
-    slope +-0.5/+-2), within a family most balanced first. No split is yielded twice.
+    slope +-0.5/+-2), within a family by (size difference + contact length), smallest
+    first. No split is yielded twice.
     """
     cell_set = frozenset(cells)
     size = len(cell_set)
@@ -294,20 +300,25 @@ def candidate_splits(
         yield split
     directions = _directions_by_extent(cell_set)
     for group in _ORDER_GROUPS:
-        ranked: list[tuple[float, int, int, list[Cell], Direction]] = []
+        # Rank: size difference of the parts plus the length of their contact (a short cut
+        # leaves compact parts, which split well later); measured on random polyominoes this
+        # finds bound-reaching trees as often as balance alone, with less backtracking.
+        ranked: list[tuple[int, int, int, list[Cell], Direction]] = []
         for d_index, d in enumerate(directions):
             for _name, tie_sign, slope in group:
                 order = _order(cell_set, d, tie_sign, slope)
                 ks = _admissible_range(size, cap, order.index(master))
                 if not ks:
                     continue
-                head = _prefix_connected(order)
-                tail = _prefix_connected(order[::-1])
+                head, head_pairs = _prefix_connected(order)
+                tail, tail_pairs = _prefix_connected(order[::-1])
+                total_pairs = head_pairs[size]
                 for k in ks:
                     if head[k] and tail[size - k]:
-                        ranked.append((abs(2 * k - size), d_index, k, order, d))
+                        cut = total_pairs - head_pairs[k] - tail_pairs[size - k]
+                        ranked.append((abs(2 * k - size) + cut, d_index, k, order, d))
         ranked.sort(key=lambda r: (r[0], r[1], r[2]))
-        for _imbalance, _d_index, k, order, d in ranked:
+        for _rank, _d_index, k, order, d in ranked:
             key = (frozenset(order[:k]), d)
             if key in seen:
                 continue
@@ -411,6 +422,10 @@ def assemble(
     progress: ProgressFn | None = None,
 ) -> MetaModule | None:
     """An assembly tree of the meta-module within `budget` docking steps (None: any number).
+
+    `constraints` None: pure assembly (no module has a heading yet; none is tracked, none can
+    bind). Given constraints are tracked and checked at every split, the master's heading
+    added to their fixed headings.
 
     Tries budget, then (when `budget` is None) the lower bound, +1, ... +EXTRA_BUDGETS, then a
     budget-free search. Returns None only if no tree is found within the given budget.
