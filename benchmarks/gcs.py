@@ -263,6 +263,7 @@ class Row:
     generator_cpu_pct: float
     rtt_p50_ms: float
     rtt_p99_ms: float
+    rtt_max_ms: float
     commands: int
     timeouts: int
     discovered: int
@@ -329,6 +330,7 @@ def measure(vehicles: int, duration: float, with_tlog: bool, tmpdir: Path) -> Ro
         generator_cpu_pct=100.0 * stats["cpu_s"] / stats["wall_s"],
         rtt_p50_ms=1e3 * _percentile(rtts, 0.50),
         rtt_p99_ms=1e3 * _percentile(rtts, 0.99),
+        rtt_max_ms=1e3 * max(rtts, default=math.nan),
         commands=len(rtts) + timeouts,
         timeouts=timeouts,
         discovered=len(session.fleet),
@@ -375,15 +377,16 @@ def format_table(rows: list[Row], duration: float) -> str:
     lines = [
         "| vehicles | links | tlog | msg/s offered | msg/s received | loss % | seq loss % "
         "| intake CPU % | process CPU % | generator CPU % | RTT p50 ms | RTT p99 ms "
-        "| commands (timeouts) |",
-        "|---:|---:|:---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
+        "| RTT max ms | commands (timeouts) |",
+        "|---:|---:|:---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
     ]
     for r in rows:
         lines.append(
             f"| {r.vehicles} | {r.links} | {'yes' if r.tlog else 'no'} | {r.offered_rate:,.0f} "
             f"| {r.received_rate:,.0f} | {r.loss_pct:.3f} | {r.seq_loss_pct:.3f} "
             f"| {r.intake_cpu_pct:.1f} | {r.process_cpu_pct:.1f} | {r.generator_cpu_pct:.1f} "
-            f"| {r.rtt_p50_ms:.2f} | {r.rtt_p99_ms:.2f} | {r.commands} ({r.timeouts}) |"
+            f"| {r.rtt_p50_ms:.2f} | {r.rtt_p99_ms:.2f} | {r.rtt_max_ms:.2f} "
+            f"| {r.commands} ({r.timeouts}) |"
         )
     return "\n".join(lines)
 

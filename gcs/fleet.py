@@ -243,6 +243,10 @@ class Fleet:
             return self._by_link[link][system_id]
         return None
 
+    def addresses(self) -> set[tuple[int, Peer]]:
+        """Every (link, peer address) a vehicle was last heard from."""
+        return {(v.link, v.peer) for v in self._order}
+
     def peer_of(self, link: int, system_id: int) -> Peer | None:
         vehicle = self.get(link, system_id)
         return vehicle.peer if vehicle else None
@@ -394,6 +398,7 @@ class Fleet:
 # -- running it: links + fleet + commands + logs in one intake thread -------------------------
 
 TICK_INTERVAL_S = 0.25
+HEARTBEAT_INTERVAL_S = 1.0
 POLL_TIMEOUT_S = 0.02  # bounds command resend jitter when the links are quiet
 
 
@@ -413,8 +418,10 @@ class FleetSession:
         clock: Callable[[], float] = time.monotonic,
         command_attempts: int = DEFAULT_ATTEMPTS,
         command_interval: float = DEFAULT_INTERVAL_S,
+        send_heartbeats: bool = True,
     ) -> None:
         self.hub = hub
+        self.send_heartbeats = send_heartbeats
         self.tlog = tlog
         self.events = events
         self.fleet = Fleet(clock=clock, lost_after=lost_after, on_event=self._on_fleet_event)
@@ -480,7 +487,7 @@ class FleetSession:
                 tlog_write(link, msg.get_msgbuf())
 
         cpu0, wall0 = time.thread_time(), time.monotonic()
-        next_tick = 0.0
+        next_tick = next_heartbeat = 0.0
         while not self._stop.is_set():
             self.hub.poll(POLL_TIMEOUT_S, on_message)
             now = self.clock()
@@ -488,12 +495,25 @@ class FleetSession:
             if now >= next_tick:
                 next_tick = now + TICK_INTERVAL_S
                 self.fleet.tick(now)
+                if self.send_heartbeats and now >= next_heartbeat:
+                    next_heartbeat = now + HEARTBEAT_INTERVAL_S
+                    self._heartbeat_all()
                 if self.tlog is not None:
                     self.tlog.maybe_flush(now)
                 self.intake_cpu_s = time.thread_time() - cpu0
                 self.intake_wall_s = time.monotonic() - wall0
         self.intake_cpu_s = time.thread_time() - cpu0
         self.intake_wall_s = time.monotonic() - wall0
+
+    def _heartbeat_all(self) -> None:
+        """1 Hz GCS HEARTBEAT to every vehicle address, as QGC and MAVProxy do: PX4 counts the
+        ground station as connected from the first one, and its data-link-loss failsafe
+        (COM_DL_LOSS_T, NAV_DLL_ACT) fires when they stop."""
+        msg = mavlink.MAVLink_heartbeat_message(
+            mavlink.MAV_TYPE_GCS, mavlink.MAV_AUTOPILOT_INVALID, 0, 0, mavlink.MAV_STATE_ACTIVE, 3
+        )
+        for link, peer in self.fleet.addresses():
+            self.hub.send(link, peer, msg)
 
     def _on_fleet_event(self, event: FleetEvent) -> None:
         if self.events is None:

@@ -42,9 +42,16 @@ def udp_peer() -> socket.socket:
     return sock
 
 
-def recv_message(sock: socket.socket) -> mavlink.MAVLink_message:
-    data, _ = sock.recvfrom(65535)
-    return mavlink.MAVLink(None).decode(bytearray(data))
+def recv_command(sock: socket.socket) -> mavlink.MAVLink_message:
+    """The next COMMAND_LONG a peer receives (the GCS's 1 Hz heartbeats are skipped)."""
+    while True:
+        data, _ = sock.recvfrom(65535)
+        msg = mavlink.MAVLink(None).decode(bytearray(data))
+        if msg.get_type() == "HEARTBEAT":
+            assert msg.type == mavlink.MAV_TYPE_GCS and msg.get_srcSystem() == 255
+            continue
+        assert msg.get_type() == "COMMAND_LONG"
+        return msg
 
 
 def wait_until(condition, timeout: float = WAIT_S) -> bool:
@@ -102,11 +109,11 @@ def test_same_system_id_on_two_links_is_two_vehicles_and_replies_reach_the_right
         assert a is not None and b is not None and a is not b
         assert a.peer == peer_a.getsockname() and b.peer == peer_b.getsockname()
 
-        # A command to (link 1, sys 1) reaches B only: A's first datagram is the later command.
+        # A command to (link 1, sys 1) reaches B only: A's first command is the later one.
         session.commands.send(1, 1, 1, mavlink.MAV_CMD_COMPONENT_ARM_DISARM, (1,))
-        to_b = recv_message(peer_b)
+        to_b = recv_command(peer_b)
         session.commands.send(0, 1, 1, mavlink.MAV_CMD_NAV_LAND)
-        to_a = recv_message(peer_a)
+        to_a = recv_command(peer_a)
         assert to_b.command == mavlink.MAV_CMD_COMPONENT_ARM_DISARM and to_b.param1 == 1
         assert to_a.command == mavlink.MAV_CMD_NAV_LAND
         assert to_a.get_srcSystem() == 255 and to_a.target_system == 1
@@ -122,10 +129,22 @@ def test_two_vehicles_on_one_link_are_told_apart_by_system_id(session: FleetSess
             peer.sendto(heartbeat(encoder(sysid)), session.hub.links[0].address)
         assert session.wait_for(lambda f: len(f) == 2, WAIT_S)
         session.commands.send(0, 4, 1, mavlink.MAV_CMD_NAV_LAND)
-        assert recv_message(peers[1]).target_system == 4
+        assert recv_command(peers[1]).target_system == 4
     finally:
         for peer in peers:
             peer.close()
+
+
+def test_the_ground_station_heartbeats_every_vehicle_it_hears(session: FleetSession) -> None:
+    peer = udp_peer()
+    try:
+        peer.sendto(heartbeat(encoder(8)), session.hub.links[1].address)
+        data, source = peer.recvfrom(65535)  # within WAIT_S, or the socket timeout fails the test
+        msg = mavlink.MAVLink(None).decode(bytearray(data))
+        assert source == session.hub.links[1].address
+        assert (msg.get_type(), msg.type, msg.get_srcSystem()) == ("HEARTBEAT", 6, 255)
+    finally:
+        peer.close()
 
 
 # -------------------------------------------------------------------------- bad bytes

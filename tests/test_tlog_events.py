@@ -38,7 +38,8 @@ def _record_a_run(path: Path) -> tuple[list[bytes], float, float]:
     with (
         LinkHub.open(["udpin:127.0.0.1:0"]) as hub,
         TlogWriter(path) as tlog,
-        FleetSession(hub, tlog=tlog, command_attempts=1) as session,
+        # No GCS heartbeats: the log then holds exactly the vehicle's messages and our command.
+        FleetSession(hub, tlog=tlog, command_attempts=1, send_heartbeats=False) as session,
     ):
         mav = mavlink.MAVLink(None, srcSystem=3, srcComponent=1)
         sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
