@@ -1,0 +1,237 @@
+"""pymavlink as a ground station on the GCS port of a 4-vehicle `modquad-sitl`.
+
+Like QGC with PX4 multi-vehicle SITL: one UDP port hears every vehicle; each is addressed by its
+system id. Covers heartbeats, parameters, a mission upload with a lost item, PX4 mode changes,
+arm/takeoff of every vehicle, and the offboard-loss failsafe.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Iterator
+
+import pytest
+from pymavlink.dialects.v20 import common as mavlink
+from sitl_helpers import GroundStation, Sitl, px4_mode, running_sitl
+
+from sitl_mock.params import float_bytes_to_int
+
+VEHICLES = (1, 2, 3, 4)
+NAN = math.nan
+ACCEPTED = mavlink.MAV_RESULT_ACCEPTED
+DENIED = mavlink.MAV_RESULT_DENIED
+CUSTOM = mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
+OFFBOARD, HOLD, MISSION = (6, 0), (4, 3), (4, 4)
+
+
+@pytest.fixture(scope="module")
+def sitl() -> Iterator[Sitl]:
+    with running_sitl(len(VEHICLES), "--seed", "5") as sim:
+        yield sim
+
+
+@pytest.fixture(scope="module")
+def gcs(sitl: Sitl) -> Iterator[GroundStation]:
+    with GroundStation(sitl.gcs_port) as station:
+        station.discover(VEHICLES, timeout=5)
+        yield station
+
+
+def wait_mode(gcs: GroundStation, sysid: int, mode: tuple[int, int], timeout: float = 3.0) -> None:
+    gcs.wait(
+        lambda m: (
+            m.get_srcSystem() == sysid and m.get_type() == "HEARTBEAT" and px4_mode(m) == mode
+        ),
+        timeout,
+        f"mode {mode} on {sysid}",
+    )
+
+
+def relative_altitude(gcs: GroundStation, sysid: int) -> float:
+    return gcs.wait_type(sysid, "GLOBAL_POSITION_INT").relative_alt / 1000.0
+
+
+def take_off(gcs: GroundStation, sysid: int) -> None:
+    assert gcs.command(sysid, mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1).result == ACCEPTED
+    assert gcs.command(sysid, mavlink.MAV_CMD_NAV_TAKEOFF, *([NAN] * 7)).result == ACCEPTED
+
+
+def wait_altitude_above(gcs: GroundStation, sysid: int, metres: float, timeout: float) -> None:
+    gcs.wait(
+        lambda m: (
+            m.get_srcSystem() == sysid
+            and m.get_type() == "GLOBAL_POSITION_INT"
+            and m.relative_alt > metres * 1000
+        ),
+        timeout,
+        f"vehicle {sysid} above {metres} m",
+    )
+
+
+def test_heartbeats_from_every_vehicle_px4_quadrotor(gcs: GroundStation) -> None:
+    for sysid in VEHICLES:
+        beat = gcs.wait_type(sysid, "HEARTBEAT", timeout=3)
+        assert beat.get_srcComponent() == 1
+        assert beat.type == mavlink.MAV_TYPE_QUADROTOR
+        assert beat.autopilot == mavlink.MAV_AUTOPILOT_PX4
+        assert beat.base_mode & CUSTOM
+        assert not beat.base_mode & mavlink.MAV_MODE_FLAG_SAFETY_ARMED
+        assert px4_mode(beat) == HOLD
+
+
+def test_parameters_read_set_per_vehicle(gcs: GroundStation) -> None:
+    gcs.send(3, mavlink.MAVLink_param_request_list_message(3, 1))
+    names: set[str] = set()
+
+    def collect(m: mavlink.MAVLink_message) -> bool:
+        if m.get_srcSystem() == 3 and m.get_type() == "PARAM_VALUE":
+            names.add(m.param_id)
+            return len(names) == m.param_count
+        return False
+
+    gcs.wait(collect, 3, "the full parameter list")
+    assert {"MIS_TAKEOFF_ALT", "COM_OF_LOSS_T", "COM_OBL_RC_ACT", "NAV_DLL_ACT"} <= names
+
+    gcs.send(3, mavlink.MAVLink_param_set_message(3, 1, b"COM_OF_LOSS_T", 2.5, mavlink.MAV_PARAM_TYPE_REAL32))  # fmt: skip
+    echo = gcs.wait_type(3, "PARAM_VALUE", param_id="COM_OF_LOSS_T")
+    assert echo.param_value == pytest.approx(2.5)
+    # Another vehicle keeps its own value.
+    gcs.send(4, mavlink.MAVLink_param_request_read_message(4, 1, b"COM_OF_LOSS_T", -1))
+    assert gcs.wait_type(4, "PARAM_VALUE", param_id="COM_OF_LOSS_T").param_value == 1.0
+    # INT32 parameters travel bytewise (PX4); the system id parameter matches the vehicle.
+    gcs.send(4, mavlink.MAVLink_param_request_read_message(4, 1, b"MAV_SYS_ID", -1))
+    sys_id = gcs.wait_type(4, "PARAM_VALUE", param_id="MAV_SYS_ID")
+    assert sys_id.param_type == mavlink.MAV_PARAM_TYPE_INT32
+    assert float_bytes_to_int(sys_id.param_value) == 4
+    # Out of range: refused, the echo carries the unchanged value.
+    gcs.send(3, mavlink.MAVLink_param_set_message(3, 1, b"COM_OF_LOSS_T", -4.0, mavlink.MAV_PARAM_TYPE_REAL32))  # fmt: skip
+    assert gcs.wait_type(3, "PARAM_VALUE", param_id="COM_OF_LOSS_T").param_value == 2.5
+    gcs.send(3, mavlink.MAVLink_param_set_message(3, 1, b"COM_OF_LOSS_T", 1.0, mavlink.MAV_PARAM_TYPE_REAL32))  # fmt: skip
+    assert gcs.wait_type(3, "PARAM_VALUE", param_id="COM_OF_LOSS_T").param_value == 1.0
+
+
+def mission_item(sysid: int, seq: int, north_m: float) -> mavlink.MAVLink_message:
+    lat = int((47.397742 + north_m / 111_132.0) * 1e7)
+    return mavlink.MAVLink_mission_item_int_message(
+        sysid, 1, seq, mavlink.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT, mavlink.MAV_CMD_NAV_WAYPOINT,
+        0, 1, 0.0, 1.0, 0.0, NAN, lat, 85455940, 3.0 + seq, 0,
+    )  # fmt: skip
+
+
+def test_mission_upload_rerequests_a_lost_item_then_downloads(gcs: GroundStation) -> None:
+    sysid, count = 2, 3
+    items = [mission_item(sysid, seq, 2.0 * seq) for seq in range(count)]
+    gcs.send(sysid, mavlink.MAVLink_mission_count_message(sysid, 1, count, 0))
+    dropped = False
+    request_times: dict[int, list[float]] = {}
+    while True:
+        m = gcs.wait(
+            lambda m: (
+                m.get_srcSystem() == sysid
+                and m.get_type() in ("MISSION_REQUEST_INT", "MISSION_ACK")
+            ),
+            timeout=2,
+            what="mission request or ack",
+        )
+        if m.get_type() == "MISSION_ACK":
+            break
+        request_times.setdefault(m.seq, []).append(time.monotonic())
+        if m.seq == 1 and not dropped:
+            dropped = True  # pretend this item got lost on the way to the vehicle
+            continue
+        gcs.send(sysid, items[m.seq])
+    assert m.type == mavlink.MAV_MISSION_ACCEPTED
+    rerequest = request_times[1][1] - request_times[1][0]
+    assert 0.15 < rerequest < 0.6  # PX4 re-requests after 250 ms
+    # The final ACK is repeated (MAVSDK never re-sends the last item).
+    assert gcs.wait_type(sysid, "MISSION_ACK", timeout=0.5).type == mavlink.MAV_MISSION_ACCEPTED
+
+    gcs.send(sysid, mavlink.MAVLink_mission_request_list_message(sysid, 1, 0))
+    assert gcs.wait_type(sysid, "MISSION_COUNT").count == count
+    for seq, sent in enumerate(items):
+        gcs.send(sysid, mavlink.MAVLink_mission_request_int_message(sysid, 1, seq, 0))
+        got = gcs.wait_type(sysid, "MISSION_ITEM_INT", seq=seq)
+        for name in ("frame", "command", "autocontinue", "param1", "param2", "x", "y", "z"):
+            assert getattr(got, name) == getattr(sent, name), name
+        assert math.isnan(got.param4)
+    gcs.send(sysid, mavlink.MAVLink_mission_ack_message(sysid, 1, 0, 0))
+    current = gcs.wait_type(sysid, "MISSION_CURRENT", timeout=3)
+    assert (current.seq, current.total) == (0, count)
+
+
+def test_mode_changes_with_do_set_mode(gcs: GroundStation) -> None:
+    sysid = 1
+    set_mode = mavlink.MAV_CMD_DO_SET_MODE
+    assert gcs.command(sysid, set_mode, CUSTOM, *OFFBOARD).result == DENIED  # no setpoints yet
+    assert gcs.command(sysid, set_mode, CUSTOM, 9, 0).result == DENIED  # no such PX4 mode
+    assert gcs.command(sysid, set_mode, CUSTOM, *MISSION).result == DENIED  # no mission
+    assert gcs.command(sysid, set_mode, CUSTOM, 3, 0).result == ACCEPTED  # POSCTL
+    wait_mode(gcs, sysid, (3, 0))
+    setpoint = mavlink.MAVLink_set_position_target_local_ned_message(
+        0, sysid, 1, mavlink.MAV_FRAME_LOCAL_NED, 0x09C7, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0
+    )
+    gcs.send(sysid, setpoint)
+    assert gcs.command(sysid, set_mode, CUSTOM, *OFFBOARD).result == ACCEPTED
+    wait_mode(gcs, sysid, OFFBOARD)
+    assert gcs.command(sysid, set_mode, CUSTOM, *HOLD).result == ACCEPTED
+    wait_mode(gcs, sysid, HOLD)
+
+
+def test_arm_and_takeoff_every_vehicle_then_land(gcs: GroundStation) -> None:
+    for sysid in VEHICLES:
+        take_off(gcs, sysid)
+    for sysid in VEHICLES:
+        wait_altitude_above(gcs, sysid, 2.0, timeout=15)
+        state = gcs.wait_type(sysid, "EXTENDED_SYS_STATE")
+        assert state.landed_state in (mavlink.MAV_LANDED_STATE_IN_AIR, mavlink.MAV_LANDED_STATE_TAKEOFF)  # fmt: skip
+        beat = gcs.wait_type(sysid, "HEARTBEAT")
+        assert beat.base_mode & mavlink.MAV_MODE_FLAG_SAFETY_ARMED
+    for sysid in VEHICLES:
+        assert gcs.command(sysid, mavlink.MAV_CMD_NAV_LAND, *([NAN] * 7)).result == ACCEPTED
+    for sysid in VEHICLES:
+        gcs.wait(
+            lambda m, s=sysid: (
+                m.get_srcSystem() == s
+                and m.get_type() == "HEARTBEAT"
+                and not m.base_mode & mavlink.MAV_MODE_FLAG_SAFETY_ARMED
+            ),
+            timeout=20,
+            what=f"vehicle {sysid} landed and auto-disarmed",
+        )
+
+
+def stream_setpoints(gcs: GroundStation, sysid: int, seconds: float) -> None:
+    """Send a hover velocity setpoint at 20 Hz for `seconds`, reading telemetry meanwhile."""
+    setpoint = mavlink.MAVLink_set_position_target_local_ned_message(
+        0, sysid, 1, mavlink.MAV_FRAME_LOCAL_NED, 0x09C7, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0
+    )
+    end = time.monotonic() + seconds
+    while time.monotonic() < end:
+        gcs.send(sysid, setpoint)
+        gcs.pump(0.05)
+
+
+def test_offboard_loss_switches_to_hold_after_com_of_loss_t(gcs: GroundStation) -> None:
+    sysid = 3
+    take_off(gcs, sysid)
+    wait_altitude_above(gcs, sysid, 2.0, timeout=15)
+    stream_setpoints(gcs, sysid, 0.5)
+    set_mode = mavlink.MAV_CMD_DO_SET_MODE
+    gcs.send(sysid, mavlink.MAVLink_command_long_message(sysid, 1, set_mode, 0, CUSTOM | 128, 6, 0, 0, 0, 0, 0))  # fmt: skip
+    stream_setpoints(gcs, sysid, 1.5)
+    assert px4_mode(gcs.latest[(sysid, "HEARTBEAT")]) == OFFBOARD  # still offboard while fed
+    stopped = time.monotonic()
+    text = gcs.wait(
+        lambda m: (
+            m.get_srcSystem() == sysid and m.get_type() == "STATUSTEXT" and "offboard" in m.text
+        ),
+        timeout=3,
+        what="offboard-loss STATUSTEXT",
+    )
+    elapsed = time.monotonic() - stopped
+    assert 0.9 < elapsed < 1.6  # COM_OF_LOSS_T = 1 s
+    assert text.severity <= mavlink.MAV_SEVERITY_WARNING
+    wait_mode(gcs, sysid, HOLD, timeout=2)
+    assert relative_altitude(gcs, sysid) > 1.5  # holding in the air, not dropping
+    assert gcs.command(sysid, mavlink.MAV_CMD_NAV_LAND, *([NAN] * 7)).result == ACCEPTED
