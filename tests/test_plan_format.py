@@ -199,9 +199,7 @@ WRONG = [
 def test_missing_field_names_its_json_path(path: tuple[Any, ...], expected: str) -> None:
     with pytest.raises(PlanFormatError) as info:
         plan_from_dict(broken(path, delete=True), "p.json")
-    assert str(info.value) == f"p.json: {expected}" or str(info.value).startswith(
-        f"p.json: {expected}"
-    )
+    assert str(info.value).startswith(f"p.json: {expected}"), str(info.value)
 
 
 @pytest.mark.parametrize(("path", "value", "expected"), WRONG)

@@ -231,6 +231,10 @@ def edit(base: Callable[[], Json], change: Callable[[Json], None]) -> Callable[[
     return build
 
 
+def as_is(base: Callable[[], Json]) -> Callable[[], Plan]:
+    return lambda: parsed(base())
+
+
 def on_plan(base: Callable[[], Json], change: Callable[[Plan], None]) -> Callable[[], Plan]:
     """Edits the Plan object itself, for mistakes the JSON reader already refuses."""
 
@@ -372,7 +376,7 @@ CASES: dict[str, Case] = {
     ),
     "cells-unique": Case(
         "cells-unique",
-        edit(three_with_shared_cell, lambda d: None),
+        as_is(three_with_shared_cell),
         modules=(2, 3),
         also=frozenset({"slide"}),  # 3 arrives on 2's cell
     ),
@@ -485,7 +489,7 @@ CASES: dict[str, Case] = {
         1,
         (1,),
     ),
-    "arrangement": Case("arrangement", edit(wrong_arrangement, lambda d: None), 1, 1, (1, 2)),
+    "arrangement": Case("arrangement", as_is(wrong_arrangement), 1, 1, (1, 2)),
     "camera-direction": Case(
         "camera-direction", edit(square, setter("modules", 1, "heading", "+x")), 2, 1, (2,)
     ),
@@ -509,9 +513,7 @@ CASES: dict[str, Case] = {
         1,
         (2, 3),
     ),
-    "camera-faces-camera": Case(
-        "camera-faces-camera", edit(camera_faces_camera, lambda d: None), 1, 1, (2, 3)
-    ),
+    "camera-faces-camera": Case("camera-faces-camera", as_is(camera_faces_camera), 1, 1, (2, 3)),
     "slide": Case(
         "slide",
         edit(
@@ -535,7 +537,7 @@ CASES: dict[str, Case] = {
     ),
     "undock-split": Case(
         "undock-split",
-        edit(split_undock, lambda d: None),
+        as_is(split_undock),
         1,
         1,
         (1, 3),
@@ -554,9 +556,7 @@ CASES: dict[str, Case] = {
         edit(two, both(setter("steps", []), setter("metrics", {"docking_steps": 0}))),
         modules=(1, 2),
     ),
-    "final-arrangement": Case(
-        "final-arrangement", edit(zero_step_reconfigure, lambda d: None), modules=(1, 2)
-    ),
+    "final-arrangement": Case("final-arrangement", as_is(zero_step_reconfigure), modules=(1, 2)),
     "heading-change": Case(
         "heading-change", edit(reconfigure, setter("initial", 0, "heading", "-y")), modules=(1,)
     ),
