@@ -4,12 +4,10 @@ Pure code (no I/O, no clock of its own): the agent feeds it the filtered camera 
 the target tag, the latch signal and the time, and sends the command it returns to the autopilot;
 the benchmark runs the same objects in-process against the simulator's world.
 
-Geometry (horizontal plane of the camera; onboard/vision.py conventions): the tag centre is at
-T = (right = lateral, forward = distance); the face's inward normal, the direction the camera
-must look, is n = (-sin yaw, cos yaw). The approach line is the face normal through the tag
-centre. The controller steers onto that line (cross-track error), turns the camera square to the
-face (yaw), levels the height (vertical), and only then closes the along-track gap, with the
-speed falling as the gap closes and a final approach slower than the magnets' capture speed.
+Control (onboard/vision.py conventions): centre the tag (lateral, vertical) and turn square to
+the face (yaw); only when those errors are inside a funnel that narrows with the gap does it
+close the distance, with the speed falling as the gap closes and a final approach slower than
+the magnets' capture speed.
 The last ~15 cm are flown blind (the tag then overfills the image): on the line, square, slow.
 """
 
@@ -51,8 +49,12 @@ HOVER = BodyVelocity()
 
 @dataclass(frozen=True)
 class LineError:
-    """Where we are relative to the approach line: along-track gap to the face (m), cross-track
-    error (m, + = the line is to our right), vertical error (m, + = tag above), yaw (rad)."""
+    """What the controller zeroes: the gap to the face along the optical axis (m), the lateral
+    offset (m, + = tag right of the axis), the vertical offset (m, + = tag above) and the yaw to
+    turn to be square to the face (rad, + = counter-clockwise). With the tag centred and the
+    camera square, we are on the approach line. (Steering on the cross-track error computed
+    through the yaw would feed the yaw's degree-level noise into the lateral loop: 2 deg at 1 m
+    is 3.5 cm; the tag's image position is good to a millimetre.)"""
 
     along: float
     cross: float
@@ -61,21 +63,12 @@ class LineError:
 
     @classmethod
     def from_pose(cls, pose: RelPose) -> LineError:
-        s, c = math.sin(pose.yaw_rad), math.cos(pose.yaw_rad)
-        along = -pose.lateral_m * s + pose.distance_m * c
-        cross = pose.lateral_m * c + pose.distance_m * s
-        return cls(along=along, cross=cross, vertical=pose.vertical_m, yaw=pose.yaw_rad)
+        return cls(
+            along=pose.distance_m, cross=pose.lateral_m, vertical=pose.vertical_m, yaw=pose.yaw_rad
+        )
 
     def body(self, along_speed: float, cross_speed: float, up: float, yaw: float) -> BodyVelocity:
-        """A velocity given along the line's axes, turned into our body frame."""
-        s, c = math.sin(self.yaw), math.cos(self.yaw)
-        # n = (right -s, forward c) along the line, m = (right c, forward s) across it.
-        return BodyVelocity(
-            forward=along_speed * c + cross_speed * s,
-            right=-along_speed * s + cross_speed * c,
-            up=up,
-            yaw_offset=yaw,
-        )
+        return BodyVelocity(forward=along_speed, right=cross_speed, up=up, yaw_offset=yaw)
 
 
 @dataclass(frozen=True)
@@ -83,29 +76,32 @@ class DockingConfig:
     """Gains and limits. Speeds must stay below the simulator's capture closing speed at the
     end (sitl_mock.world: the magnets catch only slow, aligned contacts)."""
 
-    k_cross: float = 0.9  # 1/s
-    k_vertical: float = 0.9  # 1/s
+    k_cross: float = 1.5  # 1/s
+    k_vertical: float = 1.5  # 1/s
     k_yaw: float = 1.0  # fraction of the yaw error commanded per step (autopilot yaw loop)
     k_along: float = 0.45  # 1/s: approach speed per metre of gap
     max_speed: float = 0.6  # m/s, any axis
     max_cross_speed: float = 0.3
-    approach_min_speed: float = 0.06  # m/s: the slowest useful approach outside the blind zone
-    final_speed: float = 0.05  # m/s: blind final approach, below the capture closing speed
-    blind_m: float = 0.16  # below this gap the tag overfills the image: fly the line blind
+    approach_min_speed: float = 0.1  # m/s: the slowest useful approach outside the blind zone
+    final_speed: float = 0.15  # m/s: blind final approach, half the capture closing speed
+    blind_m: float = 0.17  # below this gap the tag overfills the image: fly the line blind
     contact_m: float = 0.01  # gap at which the faces touch (camera sits in the front face)
     # Funnel: the alignment needed to keep closing shrinks with the gap.
-    cross_tol_m: float = 0.004
-    cross_tol_per_m: float = 0.08
-    vertical_tol_m: float = 0.006
-    vertical_tol_per_m: float = 0.08
+    cross_tol_m: float = 0.003
+    cross_tol_per_m: float = 0.03
+    vertical_tol_m: float = 0.004
+    vertical_tol_per_m: float = 0.03
     yaw_tol_rad: float = math.radians(0.8)
-    yaw_tol_per_m: float = math.radians(4.0)
+    yaw_tol_per_m: float = math.radians(2.0)
     # Lost tag / retries.
     lost_after_s: float = 0.4  # no fresh measurement for this long = lost (outside blind zone)
     backoff_speed: float = 0.25
     backoff_m: float = 0.6
     backoff_max_s: float = 6.0
-    search_timeout_s: float = 3.0  # no tag at all this long after start: back off to find it
+    search_timeout_s: float = 7.0  # no tag after a full sweep: back off to find it
+    sweep_pause_s: float = 0.5
+    sweep_turn_s: float = 1.5  # each leg of the sweep (about 40 deg at the autopilot's yaw gain)
+    sweep_offset: float = 0.25  # rad of yaw offset commanded while sweeping
     contact_timeout_s: float = 3.0  # at the face without a latch this long: retry
     blind_margin: float = 1.6  # blind leg may last this much longer than gap / speed
 
@@ -226,9 +222,26 @@ class DockingSession:
         if err is not None:
             self._enter(DockState.ALIGN, now)
             return self._track(now, err)
-        if now - self._state_since > self.config.search_timeout_s:
+        elapsed = now - self._state_since
+        if elapsed > self.config.search_timeout_s:
             self._start_backoff(now, "tag not in view")
-        return HOVER
+            return HOVER
+        return BodyVelocity(yaw_offset=self._sweep(elapsed))
+
+    def _sweep(self, elapsed: float) -> float:
+        """Look around for the tag (GPS staging can leave it off-axis): left, right, back."""
+        c = self.config
+        turn = c.sweep_turn_s
+        if elapsed < c.sweep_pause_s:
+            return 0.0
+        t = elapsed - c.sweep_pause_s
+        if t < turn:
+            return c.sweep_offset
+        if t < 3 * turn:
+            return -c.sweep_offset
+        if t < 4 * turn:
+            return c.sweep_offset
+        return 0.0
 
     def _track(self, now: float, err: LineError | None) -> BodyVelocity:
         c = self.config

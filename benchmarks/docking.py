@@ -1,0 +1,282 @@
+"""Docking benchmark: the onboard docking loop flown in-process against the simulator's world.
+
+Each trial: a waiting structure hovers; the docking structure's master stages by GPS (the
+simulator's metre-level GPS, noise 1 m per axis per vehicle, wind on) at a stand-off in front of
+the target tag face, then the agent's own loop (SimCamera renderer -> TagDetector -> TagFilter ->
+DockingSession) flies it onto the face until the magnets snap. Frames at the camera's 30 Hz,
+world stepped in lock-step (simulated time, as fast as the CPU allows).
+
+    python3 benchmarks/docking.py [--trials 100] [--big-trials 30] [--seed 0]
+
+Prints a table and writes benchmarks/results/docking.md.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import statistics
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+# Run as a script, this directory comes first on sys.path, where benchmarks/planner.py would
+# shadow the planner package: take it off.
+sys.path[:] = [p for p in sys.path if Path(p or ".").resolve() != Path(__file__).resolve().parent]
+
+import numpy as np  # noqa: E402
+
+from onboard.docking import BodyVelocity, DockingSession, RelPose  # noqa: E402
+from onboard.tag_filter import TagFilter  # noqa: E402
+from onboard.vision import TagDetector  # noqa: E402
+from sitl_mock.bodies import Face  # noqa: E402
+from sitl_mock.calibration import default_calibration  # noqa: E402
+from sitl_mock.camera import Renderer, SensorModel  # noqa: E402
+from sitl_mock.world import MotionTarget, World  # noqa: E402
+
+FRAME_S = 1.0 / 30.0
+ALTITUDE_M = 1.5
+STANDOFF_M = 3.0  # staging: this far in front of the tag face (GPS), square to it
+DOCK_TIMEOUT_S = 90.0
+RESULTS = Path(__file__).resolve().parent / "results" / "docking.md"
+
+
+@dataclass
+class Trial:
+    seed: int
+    success: bool
+    lateral_mm: float = math.nan
+    vertical_mm: float = math.nan
+    yaw_deg: float = math.nan
+    acquisition_to_snap_s: float = math.nan
+    attempts: int = 0
+    reason: str = ""
+
+
+def body_to_enu(cmd: BodyVelocity, yaw: float) -> tuple[float, float, float]:
+    """Body (forward, right, up) to world ENU, with the heading the vehicle believes."""
+    c, s = math.cos(yaw), math.sin(yaw)
+    return (cmd.forward * c + cmd.right * s, cmd.forward * s - cmd.right * c, cmd.up)
+
+
+def hover_target(
+    world: World, vid: int, hold: tuple[float, float, float], yaw: float
+) -> MotionTarget:
+    """Climb to the hold altitude, then hover as the agent does while docked into: zero
+    velocity (no chasing of GPS noise)."""
+    if not world.landed(vid) and world.truth(vid).z > 0.2 and vid in _CLIMBED:
+        return MotionTarget(velocity=(0.0, 0.0, 0.0), yaw=yaw)
+    if world.estimate(vid).z >= hold[2] - 0.05:
+        _CLIMBED.add(vid)
+    return MotionTarget(velocity=(0.0, 0.0, 1.0), yaw=yaw)
+
+
+_CLIMBED: set[int] = set()
+
+
+def _layouts(kind: str, rng: np.random.Generator) -> tuple[list[tuple[float, float, float]], dict]:
+    """Start layout and roles. 'pair': module 1 waits, 2 docks. 'big': 1+2 wait, 3(+4,5) dock."""
+    yaw_w = float(rng.uniform(-math.pi, math.pi))
+    if kind == "pair":
+        face = [Face.LEFT, Face.RIGHT, Face.BACK][int(rng.integers(3))]
+        waiting = [(0.0, 0.0, yaw_w)]
+        docking_rel = [(0.0, 0.0)]
+        roles = {"waiting_master": 1, "tag_module": 1, "face": face, "docking_master": 2}
+    else:
+        face = Face.BACK  # the pair's back faces form a flat wall; the trio docks onto it
+        left = (-math.sin(yaw_w) * 0.5, math.cos(yaw_w) * 0.5)
+        waiting = [(0.0, 0.0, yaw_w), (left[0], left[1], yaw_w)]
+        docking_rel = [(0.0, 0.0), (0.0, 0.5), (0.0, -0.5)]  # master, its left, its right
+        roles = {"waiting_master": 1, "tag_module": 1, "face": face, "docking_master": 3}
+    # Docking structure starts on the ground 4-7 m from the staging point, facing anywhere.
+    yaw_d = float(rng.uniform(-math.pi, math.pi))
+    angle, dist = float(rng.uniform(0, 2 * math.pi)), float(rng.uniform(4, 7))
+    base = (dist * math.cos(angle), dist * math.sin(angle))
+    docking = []
+    for fwd, lft in docking_rel:
+        x = base[0] + fwd * math.cos(yaw_d) - lft * math.sin(yaw_d)
+        y = base[1] + fwd * math.sin(yaw_d) + lft * math.cos(yaw_d)
+        docking.append((x, y, yaw_d))
+    return waiting + docking, roles
+
+
+def staging_pose(world: World, tag_module: int, face: Face) -> tuple[float, float, float]:
+    """Where the docking master should be (x, y, yaw), from the tag module's GPS estimate: the
+    ground station's view, not the truth."""
+    est = world.estimate(tag_module)
+    normal = est.yaw + face.yaw_offset
+    reach = world.width / 2 + STANDOFF_M + world.width / 2
+    return (est.x + reach * math.cos(normal), est.y + reach * math.sin(normal), normal + math.pi)
+
+
+def run_trial(seed: int, kind: str = "pair", gps_noise_m: float = 1.0, wind: bool = True) -> Trial:
+    rng = np.random.default_rng([seed, 77])
+    layout, roles = _layouts(kind, rng)
+    world = World(len(layout), layout=layout, seed=seed, gps_noise_m=gps_noise_m, wind=wind)
+    world.step(FRAME_S)  # adjacent start positions latch into the pre-built structures
+    _CLIMBED.clear()
+    waiting, docker = roles["waiting_master"], roles["docking_master"]
+    for vid in world.module_ids():
+        world.set_armed(vid, True)
+    # Take off and stage (GPS only).
+    hold_w = (world.estimate(waiting).x, world.estimate(waiting).y, ALTITUDE_M)
+    yaw_w = world.estimate(waiting).yaw
+    t_end = world.t + 40.0
+    stage = None
+    settled_since = None
+    while world.t < t_end:
+        world.command(waiting, hover_target(world, waiting, hold_w, yaw_w))
+        if world.estimate(waiting).z > ALTITUDE_M - 0.3 and stage is None:
+            x, y, yaw = staging_pose(world, roles["tag_module"], roles["face"])
+            stage = (x, y, ALTITUDE_M, yaw)
+        if stage is None:
+            world.command(docker, MotionTarget(velocity=(0.0, 0.0, 1.0)))
+        else:
+            world.command(docker, MotionTarget(position=stage[:3], yaw=stage[3]))
+            est = world.estimate(docker)
+            close = math.dist((est.x, est.y, est.z), stage[:3]) < 0.15
+            square = abs((est.yaw - stage[3] + math.pi) % (2 * math.pi) - math.pi) < 0.03
+            settled_since = (settled_since or world.t) if close and square else None
+            if settled_since is not None and world.t - settled_since > 1.0:
+                break
+        world.step(FRAME_S)
+    else:
+        return Trial(seed, False, reason="staging timed out")
+
+    calibration = default_calibration()
+    renderer = Renderer(calibration, SensorModel(seed=seed))
+    detector = TagDetector(calibration)
+    tag_filter = TagFilter()
+    tag_id = calibration.tag_id(roles["tag_module"], roles["face"])
+    session = DockingSession(max_attempts=3)
+    acquired_at: float | None = None
+    t_end = world.t + DOCK_TIMEOUT_S
+    while world.t < t_end:
+        world.command(waiting, hover_target(world, waiting, hold_w, yaw_w))
+        snapshot = world.snapshot()
+        detection = _find(detector, renderer.render(snapshot, docker), tag_id)
+        if detection is not None:
+            tag_filter.update(world.t, detection.relative)
+            acquired_at = acquired_at if acquired_at is not None else world.t
+        filtered = tag_filter.estimate(world.t) if detection is not None else None
+        pose = None if filtered is None else RelPose(*_fields(filtered.pose))
+        latched = bool(world.latched(docker))
+        status = session.step(world.t, pose, latched)
+        if session.done:
+            break
+        est = world.estimate(docker)
+        velocity = body_to_enu(status.command, est.yaw)
+        world.command(
+            docker, MotionTarget(velocity=velocity, yaw=est.yaw + status.command.yaw_offset)
+        )
+        for event in world.step(FRAME_S):
+            if event.get("type") == "dock" and docker in event["structure"]:
+                return Trial(
+                    seed,
+                    True,
+                    lateral_mm=event["lateral_mm"],
+                    vertical_mm=event["vertical_mm"],
+                    yaw_deg=event["yaw_error_deg"],
+                    acquisition_to_snap_s=world.t - (acquired_at or world.t),
+                    attempts=session.attempts,
+                )
+    return Trial(seed, False, attempts=session.attempts, reason=session.reason or "timeout")
+
+
+def _find(detector: TagDetector, frame: np.ndarray, tag_id: int) -> object:
+    try:
+        return detector.find(frame, tag_id)
+    except ValueError:  # onboard/vision.py can fail on degenerate corners: count as no tag
+        _DETECTOR_ERRORS.append(1)
+        return None
+
+
+_DETECTOR_ERRORS: list[int] = []
+
+
+def _fields(pose: object) -> tuple[float, float, float, float]:
+    return (pose.lateral_m, pose.vertical_m, pose.distance_m, pose.yaw_rad)  # type: ignore[attr-defined]
+
+
+def detection_fps(frames: int = 200) -> float:
+    calibration = default_calibration()
+    world = World(2, layout=[(0.0, 0.0, 0.0), (-1.5, 0.1, 0.05)], seed=1)
+    frame = Renderer(calibration).render(world.snapshot(), 2)
+    detector = TagDetector(calibration)
+    start = time.perf_counter()
+    for _ in range(frames):
+        detector.find(frame, 2)
+    return frames / (time.perf_counter() - start)
+
+
+def _p(values: list[float], q: float) -> float:
+    return float(np.percentile(values, q)) if values else math.nan
+
+
+def summarise(name: str, trials: list[Trial]) -> list[str]:
+    ok = [t for t in trials if t.success]
+    lat = [t.lateral_mm for t in ok]
+    yaw = [t.yaw_deg for t in ok]
+    vert = [t.vertical_mm for t in ok]
+    times = [t.acquisition_to_snap_s for t in ok]
+    retried = sum(1 for t in ok if t.attempts > 1)
+    return [
+        f"| {name} | {len(ok)}/{len(trials)} ({100 * len(ok) / max(len(trials), 1):.0f} %) "
+        f"| {_p(lat, 50):.1f} / {_p(lat, 95):.1f} / {max(lat, default=math.nan):.1f} "
+        f"| {_p(vert, 50):.1f} / {max(vert, default=math.nan):.1f} "
+        f"| {_p(yaw, 50):.2f} / {_p(yaw, 95):.2f} / {max(yaw, default=math.nan):.2f} "
+        f"| {statistics.median(times) if times else math.nan:.1f} / {_p(times, 95):.1f} "
+        f"| {retried} |"
+    ]
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--trials", type=int, default=100)
+    parser.add_argument("--big-trials", type=int, default=30)
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--no-write", action="store_true")
+    args = parser.parse_args(argv)
+    fps = detection_fps()
+    start = time.perf_counter()
+    pairs = [run_trial(args.seed + i, "pair") for i in range(args.trials)]
+    bigs = [run_trial(args.seed + 1000 + i, "big") for i in range(args.big_trials)]
+    wall = time.perf_counter() - start
+    failures = [t for t in pairs + bigs if not t.success]
+    lines = [
+        "# Docking benchmark (benchmarks/docking.py)",
+        "",
+        f"In-process: sitl_mock.World (GPS noise 1 m per axis per vehicle, wind on) + SimCamera "
+        f"renderer + TagDetector + TagFilter + onboard.docking.DockingSession; staging by GPS "
+        f"{STANDOFF_M:g} m in front of the tag face. Simulated time; {wall:.0f} s wall for all "
+        f"trials on this machine (2 shared cores).",
+        "",
+        f"Detection + pose on a rendered 640x480 frame (one tag, one core): **{fps:.0f} fps**.",
+        "",
+        "| case | snapped | lateral mm p50 / p95 / max | vertical mm p50 / max "
+        "| yaw deg p50 / p95 / max | tag acquired -> snap s p50 / p95 | trials needing a retry |",
+        "|---|---|---|---|---|---|---|",
+        *summarise("1 onto 1", pairs),
+        *summarise("3 onto 2", bigs),
+        "",
+        "Alignment errors are the simulator's own measurement at the snap (its capture window is "
+        "10 mm lateral/vertical, 2 deg yaw, 0.3 m/s closing). Goals: >= 99 % snapped, < 5 mm, "
+        "< 1 deg.",
+        "",
+    ]
+    if failures:
+        lines += ["Failures:", ""] + [
+            f"- seed {t.seed}: {t.reason} (attempts {t.attempts})" for t in failures
+        ]
+        lines.append("")
+    text = "\n".join(lines)
+    print(text)
+    if not args.no_write:
+        RESULTS.parent.mkdir(parents=True, exist_ok=True)
+        RESULTS.write_text(text, encoding="utf-8")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,591 @@
+"""`modquad-agent`: the onboard agent beside one module's autopilot.
+
+It is the only thing that commands its autopilot during an assembly (MAVSDK: onboard/autopilot.py),
+receives its phased mission from the ground station (MAVLink component 191: onboard/gcs_link.py,
+phases in onboard/phases.py), executes the phases (docking by camera: onboard/docking.py) and
+publishes its state on Zenoh (onboard/state_publisher.py). Exchange: docs/PROTOCOL.md.
+
+    modquad-agent --id I --autopilot udpin://127.0.0.1:14541 --gcs udpout:127.0.0.1:14550
+                  [--camera sim|DEVICE] [--config CALIBRATION.json] [--zenoh tcp/127.0.0.1:7447]
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import contextlib
+import json
+import logging
+import math
+import signal
+import sys
+import threading
+import time
+from collections.abc import Sequence
+from typing import Any
+
+from pymavlink.dialects.v20 import common as mavlink
+
+from onboard.autopilot import (
+    Autopilot,
+    AutopilotError,
+    AutopilotUrlError,
+    VelocitySetpoint,
+    check_autopilot_url,
+)
+from onboard.docking import BodyVelocity, DockingSession, DockStatus, RelPose
+from onboard.gcs_link import GcsLink, LinkUrlError, parse_gcs_url
+from onboard.phases import (
+    ABORT_COMMAND,
+    NO_SEQ,
+    AgentStatus,
+    Dock,
+    DockedInto,
+    DockState,
+    Hold,
+    Land,
+    ModeWord,
+    Phase,
+    Ride,
+    Stage,
+    Takeoff,
+    Undock,
+    describe,
+    global_to_offset,
+)
+from onboard.state_publisher import StatePublisher
+from sitl_mock.bodies import WORLD_KEY, Face
+
+log = logging.getLogger("modquad-agent")
+EXIT_BAD_INPUT = 2
+UNDOCK_COMMAND = mavlink.MAV_CMD_USER_1  # to the vehicle: param1 face 0 front 1 left 2 back 3 right
+UNDOCK_FACE_PARAM = {Face.FRONT: 0, Face.LEFT: 1, Face.BACK: 2, Face.RIGHT: 3}
+REPORT_HZ = 4.0
+STAGE_GAIN = 0.8  # 1/s
+STAGE_MAX_SPEED = 1.5  # m/s
+ALT_GAIN = 1.0  # 1/s
+ABORT_HOLD_S = 2.0
+
+
+class PhaseFailed(RuntimeError):
+    """A phase that cannot complete; its message goes to the ground station."""
+
+
+class LatchSource:
+    """The contact signal. In simulation: the world snapshot's latch map on Zenoh (it stands in
+    for a latch sensor on hardware). Latest {face name: other module id} for our module."""
+
+    def __init__(self, session: Any, module_id: int) -> None:
+        self.module_id = module_id
+        self.latches: dict[str, int] = {}
+        self.master: int | None = None
+        self._lock = threading.Lock()
+        self._sub = session.declare_subscriber(WORLD_KEY, self._on_sample)
+
+    def _on_sample(self, sample: Any) -> None:
+        try:
+            extra = json.loads(sample.payload.to_bytes()).get("extra", {})
+            latches = extra.get("latches", {}).get(str(self.module_id), {})
+            master = extra.get("masters", {}).get(str(self.module_id))
+        except (ValueError, AttributeError):
+            return
+        with self._lock:
+            self.latches = dict(latches)
+            self.master = master
+
+    def latched(self, face: Face | None = None) -> bool:
+        with self._lock:
+            return bool(self.latches) if face is None else face.value in self.latches
+
+    def close(self) -> None:
+        with contextlib.suppress(Exception):
+            self._sub.undeclare()
+
+
+class Agent:
+    """Mission state + phase execution; answers the ground station through GcsLink."""
+
+    def __init__(self, args: argparse.Namespace) -> None:
+        self.id: int = args.id
+        self.args = args
+        self.autopilot = Autopilot(args.autopilot)
+        self.gcs = GcsLink(parse_gcs_url(args.gcs), self.id, self)
+        self.phases: list[Phase] = []
+        self.seq = NO_SEQ
+        self.status = AgentStatus.IDLE
+        self.dock_status: DockStatus | None = None
+        self.passive = False
+        self._phase_task: asyncio.Task[None] | None = None
+        self._loop: asyncio.AbstractEventLoop | None = None
+        self._hold_heading: float | None = None
+        self.zenoh: Any = None
+        self.latch: LatchSource | None = None
+        self.publisher: StatePublisher | None = None
+        self._camera: Any = None
+        self._detector: Any = None
+        self._calibration: Any = None
+
+    # ------------------------------------------------------------------ AgentHandler
+
+    def accept_mission(self, phases: list[Phase]) -> str | None:
+        if self.status in (AgentStatus.RUNNING, AgentStatus.LANDING):
+            return f"busy ({self.status.name} phase {self.seq}): hold first"
+        self.phases = phases
+        self.seq = 0
+        self._set_status(AgentStatus.PASSIVE if self.passive else AgentStatus.WAITING)
+        self.gcs.statustext(f"mission of {len(phases)} phases accepted")
+        return None
+
+    def clear_mission(self) -> str | None:
+        if self.status in (AgentStatus.RUNNING, AgentStatus.LANDING):
+            return f"busy ({self.status.name} phase {self.seq}): hold first"
+        self.phases, self.seq = [], NO_SEQ
+        self._set_status(AgentStatus.IDLE)
+        return None
+
+    def start_phase(self, seq: int) -> tuple[int, str | None]:
+        if not self.phases:
+            return mavlink.MAV_RESULT_DENIED, "start: no mission"
+        if not 0 <= seq < len(self.phases):
+            return mavlink.MAV_RESULT_DENIED, f"start: no phase {seq} (0..{len(self.phases) - 1})"
+        if self.status is AgentStatus.RUNNING:
+            if seq == self.seq:
+                return mavlink.MAV_RESULT_ACCEPTED, None  # a retry whose ACK was lost
+            return mavlink.MAV_RESULT_TEMPORARILY_REJECTED, f"start {seq}: busy with {self.seq}"
+        if self.status is AgentStatus.LANDING:
+            return mavlink.MAV_RESULT_DENIED, "start: landing"
+        self.seq = seq
+        self._run_current()
+        return mavlink.MAV_RESULT_ACCEPTED, None
+
+    def command(self, command: int, params: tuple[float, ...]) -> tuple[int, str | None]:
+        if command == mavlink.MAV_CMD_DO_PAUSE_CONTINUE:
+            if params[0] == 0:
+                self._interrupt()
+                self._set_status(AgentStatus.HELD)
+                self._hover()
+                return mavlink.MAV_RESULT_ACCEPTED, None
+            if self.status is AgentStatus.HELD and self.phases:
+                self._run_current()
+                return mavlink.MAV_RESULT_ACCEPTED, None
+            return mavlink.MAV_RESULT_DENIED, "continue: not held"
+        if command == mavlink.MAV_CMD_NAV_LAND:
+            self._land(0.0)
+            return mavlink.MAV_RESULT_ACCEPTED, None
+        if command == ABORT_COMMAND:
+            self._land(ABORT_HOLD_S)
+            return mavlink.MAV_RESULT_ACCEPTED, None
+        return mavlink.MAV_RESULT_UNSUPPORTED, None
+
+    # ------------------------------------------------------------------ execution
+
+    def _set_status(self, status: AgentStatus) -> None:
+        if status is not self.status:
+            self.status = status
+            phase = (
+                self.phases[self.seq].kind.name
+                if self.phases and self.seq < len(self.phases)
+                else "-"
+            )
+            self.gcs.statustext(f"agent {self.id}: {status.name} phase {self.seq} {phase}")
+
+    def _interrupt(self) -> None:
+        if self._phase_task is not None and not self._phase_task.done():
+            self._phase_task.cancel()
+        self._phase_task = None
+
+    def _run_current(self) -> None:
+        self._interrupt()
+        self._set_status(AgentStatus.RUNNING)
+        assert self._loop is not None
+        self._phase_task = self._loop.create_task(self._execute())
+
+    def _land(self, hold_s: float) -> None:
+        self._interrupt()
+        self._set_status(AgentStatus.LANDING)
+        assert self._loop is not None
+        self._phase_task = self._loop.create_task(self._land_after(hold_s))
+
+    async def _land_after(self, hold_s: float) -> None:
+        if hold_s > 0 and not self.passive:
+            self._hover()
+            await asyncio.sleep(hold_s)
+        try:
+            await self._do_land(Land())
+        except (AutopilotError, PhaseFailed) as exc:
+            self.gcs.statustext(f"land failed: {exc}", mavlink.MAV_SEVERITY_CRITICAL)
+
+    async def _execute(self) -> None:
+        """Run phases from self.seq while they autocontinue."""
+        while True:
+            phase = self.phases[self.seq]
+            self.gcs.statustext(f"phase {self.seq} start: {describe(phase)}")
+            try:
+                await asyncio.wait_for(self._run(phase), phase.effective_timeout_s)
+            except TimeoutError:
+                self._fail(
+                    f"phase {self.seq} {phase.kind.name} timed out after {phase.effective_timeout_s:g} s"
+                )
+                return
+            except (PhaseFailed, AutopilotError) as exc:
+                self._fail(f"phase {self.seq} {phase.kind.name} failed: {exc}")
+                return
+            self.gcs.send_item_reached(self.seq)
+            self.gcs.statustext(f"phase {self.seq} {phase.kind.name} done")
+            if self.seq + 1 >= len(self.phases):
+                self._set_status(AgentStatus.DONE)
+                return
+            self.seq += 1
+            if self.phases[self.seq].barrier:
+                self._set_status(AgentStatus.PASSIVE if self.passive else AgentStatus.WAITING)
+                return
+
+    def _fail(self, reason: str) -> None:
+        self.gcs.statustext(reason, mavlink.MAV_SEVERITY_ERROR)
+        self._set_status(AgentStatus.FAILED)
+        if not self.passive:
+            self._hover()
+
+    async def _run(self, phase: Phase) -> None:
+        runner = {
+            Takeoff: self._do_takeoff,
+            Stage: self._do_stage,
+            Hold: self._do_hold,
+            Dock: self._do_dock,
+            DockedInto: self._do_docked_into,
+            Ride: self._do_ride,
+            Undock: self._do_undock,
+            Land: self._do_land,
+        }[type(phase)]
+        await runner(phase)  # type: ignore[operator]
+
+    # -- motion helpers
+
+    def _heading(self) -> float:
+        return self.autopilot.heading_or_zero()
+
+    def _hover(self, heading: float | None = None) -> None:
+        """Zero velocity (tracked by the vehicle; no chasing of GPS noise), heading held."""
+        if heading is not None:
+            self._hold_heading = heading
+        elif self._hold_heading is None or self.passive:
+            self._hold_heading = self._heading()
+        self.passive = False
+        self.autopilot.set_velocity(VelocitySetpoint(yaw_deg=self._hold_heading))
+
+    async def _ensure_offboard(self) -> None:
+        from mavsdk.asyncio.plugins.telemetry import FlightMode
+
+        if self.autopilot.telemetry.flight_mode != FlightMode.OFFBOARD:
+            self._hover(self._heading())
+            await self.autopilot.start_offboard()
+
+    # -- phases
+
+    async def _do_takeoff(self, phase: Takeoff) -> None:
+        ap = self.autopilot
+        if not ap.telemetry.in_air:
+            await ap.wait_ready(20.0)
+            await ap.arm()
+            await ap.takeoff(phase.altitude_m)
+        while ap.telemetry.relative_altitude_m < phase.altitude_m - 0.3:
+            await asyncio.sleep(0.1)
+        self._hover(self._heading())
+        await ap.start_offboard()
+
+    async def _do_stage(self, phase: Stage) -> None:
+        await self._ensure_offboard()
+        t = self.autopilot.telemetry
+        settled_since: float | None = None
+        while True:
+            east, north = global_to_offset(
+                t.latitude_deg, t.longitude_deg, phase.latitude_deg, phase.longitude_deg
+            )
+            dist = math.hypot(east, north)
+            scale = min(1.0, STAGE_MAX_SPEED / max(STAGE_GAIN * dist, 1e-9))
+            up = ALT_GAIN * (phase.altitude_m - t.relative_altitude_m)
+            self.autopilot.set_velocity(
+                VelocitySetpoint(
+                    north=STAGE_GAIN * north * scale,
+                    east=STAGE_GAIN * east * scale,
+                    down=-max(-1.0, min(1.0, up)),
+                    yaw_deg=phase.heading_deg,
+                )
+            )
+            heading_err = abs((t.heading_deg - phase.heading_deg + 180) % 360 - 180)
+            if dist < phase.acceptance_radius_m and heading_err < 3.0 and abs(up) < 0.3:
+                settled_since = settled_since or time.monotonic()
+                if time.monotonic() - settled_since > 1.0:
+                    break
+            else:
+                settled_since = None
+            await asyncio.sleep(0.05)
+        self._hover(phase.heading_deg)
+
+    async def _do_hold(self, phase: Hold) -> None:
+        if not self.passive:
+            self._hover()
+        await asyncio.sleep(phase.duration_s)
+
+    async def _do_ride(self, phase: Ride) -> None:
+        self.passive = True
+        self.autopilot.stop_streaming()
+
+    async def _do_docked_into(self, phase: DockedInto) -> None:
+        if not self.passive:
+            self._hover()
+        if self.latch is None:
+            raise PhaseFailed("no latch signal (needs --zenoh in simulation)")
+        while not self.latch.latched(phase.face):
+            await asyncio.sleep(0.05)
+
+    async def _do_undock(self, phase: Undock) -> None:
+        result = await self.autopilot.command_long(UNDOCK_COMMAND, [UNDOCK_FACE_PARAM[phase.face]])
+        if result != mavlink.MAV_RESULT_ACCEPTED:
+            raise PhaseFailed(f"vehicle refused undock of {phase.face.value} (result {result})")
+        if phase.retreat_m > 0:
+            self.passive = False
+            await self._ensure_offboard()
+            speed = 0.2
+            away = (
+                math.radians(self._heading())
+                + math.pi
+                + math.radians(-math.degrees(phase.face.yaw_offset))
+            )
+            heading = self._heading()
+            self.autopilot.set_velocity(
+                VelocitySetpoint(speed * math.cos(away), speed * math.sin(away), 0.0, heading)
+            )
+            await asyncio.sleep(phase.retreat_m / speed)
+            self._hover(heading)
+
+    async def _do_land(self, phase: Land) -> None:
+        ap = self.autopilot
+        await ap.land()
+        self.passive = False
+        while ap.telemetry.in_air:
+            await asyncio.sleep(0.1)
+
+    async def _do_dock(self, phase: Dock) -> None:
+        if self._camera is None or self._detector is None:
+            raise PhaseFailed("no camera (--camera)")
+        if self.latch is None:
+            raise PhaseFailed("no latch signal (needs --zenoh in simulation)")
+        await self._ensure_offboard()
+        from onboard.tag_filter import TagFilter
+
+        tag_id = self._calibration.tag_id(phase.tag_module, phase.tag_face)
+        session = DockingSession(max_attempts=phase.max_attempts)
+        tag_filter = TagFilter()
+        try:
+            while True:
+                ok, frame = await asyncio.to_thread(self._camera.read)
+                now = time.monotonic()
+                detection = None
+                if ok and frame is not None:
+                    try:
+                        detection = await asyncio.to_thread(self._detector.find, frame, tag_id)
+                    except ValueError:
+                        detection = None
+                pose = None
+                if detection is not None:
+                    tag_filter.update(now, detection.relative)
+                    est = tag_filter.estimate(now)
+                    if est is not None:
+                        p = est.pose
+                        pose = RelPose(p.lateral_m, p.vertical_m, p.distance_m, p.yaw_rad)
+                status = session.step(now, pose, self.latch.latched(Face.FRONT))
+                self.dock_status = status
+                if session.state is DockState.DOCKED:
+                    break
+                if session.state is DockState.FAILED:
+                    raise PhaseFailed(f"docking onto {phase.tag_module}: {status.reason}")
+                self._command_body(status.command)
+        finally:
+            if self.dock_status is not None and self.dock_status.state is not DockState.DOCKED:
+                self._hover()
+        # Snapped: the waiting structure's master commands us now.
+        self.passive = True
+        self.autopilot.stop_streaming()
+
+    def _command_body(self, cmd: BodyVelocity) -> None:
+        h = math.radians(self._heading())
+        north = cmd.forward * math.cos(h) - cmd.right * math.sin(h)
+        east = cmd.forward * math.sin(h) + cmd.right * math.cos(h)
+        yaw = (self._heading() - math.degrees(cmd.yaw_offset)) % 360.0
+        self.autopilot.set_velocity(VelocitySetpoint(north, east, -cmd.up, yaw))
+
+    # ------------------------------------------------------------------ loops
+
+    def mode_word(self) -> ModeWord:
+        kind = self.phases[self.seq].kind if self.phases and self.seq < len(self.phases) else 0
+        dock = self.dock_status.state if self.dock_status is not None else DockState.IDLE
+        return ModeWord(self.seq, int(kind), self.status, dock)
+
+    def mission_state(self) -> int:
+        return {
+            AgentStatus.IDLE: mavlink.MISSION_STATE_NO_MISSION,
+            AgentStatus.WAITING: mavlink.MISSION_STATE_PAUSED,
+            AgentStatus.PASSIVE: mavlink.MISSION_STATE_PAUSED,
+            AgentStatus.RUNNING: mavlink.MISSION_STATE_ACTIVE,
+            AgentStatus.DONE: mavlink.MISSION_STATE_COMPLETE,
+            AgentStatus.FAILED: mavlink.MISSION_STATE_PAUSED,
+            AgentStatus.HELD: mavlink.MISSION_STATE_PAUSED,
+            AgentStatus.LANDING: mavlink.MISSION_STATE_ACTIVE,
+        }[self.status]
+
+    async def gcs_loop(self) -> None:
+        while True:
+            self.gcs.poll()
+            await asyncio.sleep(0.02)
+
+    async def report_loop(self) -> None:
+        n = 0
+        while True:
+            if n % int(REPORT_HZ) == 0:
+                system_status = (
+                    mavlink.MAV_STATE_CRITICAL
+                    if self.status is AgentStatus.FAILED
+                    else mavlink.MAV_STATE_ACTIVE
+                )
+                self.gcs.send_heartbeat(self.mode_word(), system_status)
+            if self.phases:
+                self.gcs.send_progress(
+                    self.seq if self.seq != NO_SEQ else 0, len(self.phases), self.mission_state()
+                )
+            ds = self.dock_status
+            if ds is not None:
+                err = ds.error
+                self.gcs.send_dock(
+                    int(ds.state),
+                    ds.attempts,
+                    None if err is None else (err.cross, err.vertical, err.along),
+                    None if err is None else math.degrees(err.yaw),
+                )
+            if self.publisher is not None:
+                self.publisher.publish(self)
+            n += 1
+            await asyncio.sleep(1.0 / REPORT_HZ)
+
+    def open_side_channels(self) -> None:
+        """Zenoh (latch signal, state publishing) and the camera, when asked for."""
+        if self.args.zenoh:
+            from sitl_mock.zenoh_session import open_session
+
+            self.zenoh = open_session(connect=[self.args.zenoh], mode="client")
+            self.latch = LatchSource(self.zenoh, self.id)
+            self.publisher = StatePublisher(self.zenoh, self.id)
+        if self.args.camera:
+            from onboard.vision import TagDetector
+            from sitl_mock.calibration import default_calibration, load_calibration
+            from sitl_mock.camera import open_camera
+
+            self._calibration = (
+                load_calibration(self.args.config) if self.args.config else default_calibration()
+            )
+            connect = [self.args.zenoh] if self.args.zenoh else None
+            self._camera = open_camera(
+                self.args.camera, module_id=self.id, connect=connect, calibration=self._calibration
+            )
+            self._detector = TagDetector(self._calibration)
+
+    async def run(self, stop: asyncio.Event) -> None:
+        self._loop = asyncio.get_running_loop()
+        tasks = [
+            asyncio.create_task(self.gcs_loop()),
+            asyncio.create_task(self.report_loop()),
+        ]
+        try:
+            await self.autopilot.connect(30.0)
+            self.gcs.statustext(f"agent {self.id}: autopilot connected")
+            await stop.wait()
+        finally:
+            self._interrupt()
+            for task in tasks:
+                task.cancel()
+            await self.autopilot.close()
+
+    def close(self) -> None:
+        if self._camera is not None:
+            with contextlib.suppress(Exception):
+                self._camera.release()
+        if self.latch is not None:
+            self.latch.close()
+        if self.publisher is not None:
+            self.publisher.close()
+        if self.zenoh is not None:
+            with contextlib.suppress(Exception):
+                self.zenoh.close()
+        self.gcs.close()
+
+
+# ---------------------------------------------------------------- command line
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message: str) -> None:
+        self.exit(EXIT_BAD_INPUT, f"{self.prog}: error: {message}\n")
+
+
+def _module_id(text: str) -> int:
+    if not text.isdigit() or not 1 <= int(text) <= 255:
+        raise argparse.ArgumentTypeError(f"module id must be 1..255, got {text!r}")
+    return int(text)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = _Parser(prog="modquad-agent", description="ModQuad-Vi onboard agent (one per module).")
+    p.add_argument("--id", type=_module_id, required=True, help="module id = MAVLink system id")
+    p.add_argument("--autopilot", required=True, help="MAVSDK URL, e.g. udpin://127.0.0.1:14541")
+    p.add_argument("--gcs", required=True, help="ground station, e.g. udpout:127.0.0.1:14550")
+    p.add_argument("--camera", help='"sim" (simulated, needs --zenoh) or a device (0, /dev/video0)')
+    p.add_argument("--config", help="camera/tag calibration JSON (default: the bundled one)")
+    p.add_argument("--zenoh", help="Zenoh endpoint to connect to, e.g. tcp/127.0.0.1:7447")
+    p.add_argument("-v", "--verbose", action="store_true")
+    return p
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        check_autopilot_url(args.autopilot)
+        parse_gcs_url(args.gcs)
+        if args.camera == "sim" and not args.zenoh:
+            raise ValueError("--camera sim needs --zenoh (the simulator's world state)")
+    except (AutopilotUrlError, LinkUrlError, ValueError) as exc:
+        print(f"modquad-agent: error: {exc}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    logging.basicConfig(
+        level=logging.INFO if args.verbose else logging.WARNING,
+        format="%(asctime)s modquad-agent %(levelname)s %(message)s",
+    )
+    agent = Agent(args)
+    try:
+        agent.open_side_channels()
+    except Exception as exc:  # calibration file, camera, zenoh: one line
+        print(f"modquad-agent: error: {exc}", file=sys.stderr)
+        agent.close()
+        return EXIT_BAD_INPUT
+    print(
+        f"modquad-agent {args.id}: ready (autopilot {args.autopilot}, gcs {args.gcs})", flush=True
+    )
+    try:
+        return asyncio.run(_serve(agent))
+    except AutopilotError as exc:
+        print(f"modquad-agent: error: {exc}", file=sys.stderr)
+        return 1
+    finally:
+        agent.close()
+
+
+async def _serve(agent: Agent) -> int:
+    stop = asyncio.Event()
+    loop = asyncio.get_running_loop()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        loop.add_signal_handler(sig, stop.set)
+    await agent.run(stop)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
