@@ -68,6 +68,10 @@ ProgressFn = Callable[[str, float], None]
 DEFAULT_MAX_EXPANSIONS = 4000
 # Budgets tried above the lower bound before the budget-free fallback.
 EXTRA_BUDGETS = 2
+# Candidates tried per node: a narrow try (the best 3 only) and then a wide one (all). Measured
+# on random 500..1000-module blobs, the narrow try reaches bound + 1 where the wide one spends
+# its counter deep in one subtree; the wide try then finds the tight cases narrow misses.
+NARROW_THEN_WIDE: tuple[int | None, ...] = (3, None)
 
 # Order families per direction, in the order they are tried: (name, tie sign, slope).
 # f(c) = 2*(c.d) + 2*slope*(c.perp), ties by tie_sign*(c.perp); 2* keeps the keys integral.
@@ -355,6 +359,7 @@ class _Search:
         progress: ProgressFn | None,
     ) -> None:
         self.failures: set[tuple] = set()
+        self.max_candidates: int | None = None
         self.max_expansions = None if max_expansions is None else max_expansions + total - 1
         self.expansions = 0
         self.total = total
@@ -378,7 +383,13 @@ class _Search:
             return MetaModule(cells, master)
         if budget is not None and lower_bound_steps(size) > budget:
             return None
-        key = (cells, master, budget, None if constraints is None else constraints.key())
+        key = (
+            cells,
+            master,
+            budget,
+            self.max_candidates,
+            None if constraints is None else constraints.key(),
+        )
         if key in self.failures:
             return None
         self.expansions += 1
@@ -386,7 +397,9 @@ class _Search:
             raise SearchExhausted
         max_part = None if budget is None else 2 ** (budget - 1)
         sub_budget = None if budget is None else budget - 1
-        for split in candidate_splits(cells, master, max_part, constraints):
+        for tried, split in enumerate(candidate_splits(cells, master, max_part, constraints)):
+            if self.max_candidates is not None and tried >= self.max_candidates:
+                break
             d_constraints, w_constraints = (
                 (None, None) if constraints is None else constraints.after_split(split)
             )
@@ -446,18 +459,23 @@ def assemble(
         budgets = [bound + extra for extra in range(EXTRA_BUDGETS + 1)]
         budgets.append(None)
     for current in budgets:
-        search.expansions = 0
-        search.placed = 0
-        # The budget-free search rarely backtracks; it gets no counter so it always finishes.
-        search.max_expansions = (
-            None if current is None or max_expansions is None else max_expansions + len(cell_set)
-        )
-        try:
-            tree = search.solve(cell_set, master, current, start)
-        except SearchExhausted:
-            continue
-        if tree is not None:
-            return tree
+        # Narrow first (few candidates per node: the search cannot sink into one subtree),
+        # then wide; the budget-free search has neither limit, so it always finishes.
+        for max_candidates in NARROW_THEN_WIDE if current is not None else (None,):
+            search.expansions = 0
+            search.placed = 0
+            search.max_candidates = max_candidates
+            search.max_expansions = (
+                None
+                if current is None or max_expansions is None
+                else max_expansions + len(cell_set)
+            )
+            try:
+                tree = search.solve(cell_set, master, current, start)
+            except SearchExhausted:
+                continue
+            if tree is not None:
+                return tree
     return None
 
 
