@@ -22,7 +22,11 @@ from planner.shapes import Shape
 
 ASSEMBLY_ALGORITHMS = ("steps", "distance")
 DISTANCE_REL_TOL = 1e-6
-DISTANCE_ABS_TOL_M = 1e-6  # so a plan whose modules never fly (total 0) compares sanely
+# Plan files keep starts to 6 decimals (Plan.to_json), so a total computed before writing may
+# differ from the one recomputed from the file: per module moved in a dock, by at most the
+# rounding of three starts (its own, the docking master's, the tag module's).
+START_ROUNDING_M = 0.5e-6
+DISTANCE_ABS_TOL_PER_MOVE_M = 3 * math.sqrt(3) * START_ROUNDING_M
 MAX_LISTED = 8  # module ids quoted in one message before eliding
 
 # Every rule id with a one-line summary (docs/PLAN_FORMAT.md explains each in full).
@@ -732,9 +736,11 @@ class _Checker:
         if expected is None:  # an action names an unknown module: reported already
             return
         claimed = float(ok["total_distance_m"])
-        if not math.isclose(
-            claimed, expected, rel_tol=DISTANCE_REL_TOL, abs_tol=DISTANCE_ABS_TOL_M
-        ):
+        moves = sum(
+            len(a.docking) for s in self.plan.steps for a in s.actions if isinstance(a, DockAction)
+        )
+        tolerance = DISTANCE_ABS_TOL_PER_MOVE_M * moves + 1e-9
+        if not math.isclose(claimed, expected, rel_tol=DISTANCE_REL_TOL, abs_tol=tolerance):
             self.report(
                 "metrics-distance",
                 f"metrics.total_distance_m is {claimed:.6f}, the distance model gives "

@@ -19,9 +19,10 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from gcs.cli import main as cli_main
+from planner.distance_model import total_distance_m
 from planner.errors import PlanFormatError
 from planner.geometry import Direction
-from planner.plan import DockAction, Plan, Step, UndockAction, plan_from_dict
+from planner.plan import DockAction, Plan, Step, UndockAction, load_plan, plan_from_dict
 from planner.shapes import Shape, load_shape
 from planner.validate import RULES, Violation, validate_plan
 
@@ -684,6 +685,23 @@ def test_a_module_alone_after_an_undock_may_turn() -> None:
     data = reconfigure()
     assert data["initial"][2]["heading"] != data["modules"][2]["heading"]
     assert validate_plan(parsed(data)) == []
+
+
+def test_total_distance_survives_the_rounding_of_starts(tmp_path: Path) -> None:
+    # Module 1 is 0.4 um short of its docked place: the total computed before writing is
+    # 4e-7 m, but the file keeps starts to 6 decimals, so recomputed from the file it is 0.
+    data = with_distance()
+    data["modules"][1]["start"] = [0.5000004, 0.0, 1.0]
+    plan = parsed(data)
+    plan.metrics["total_distance_m"] = total_distance_m(plan)
+    assert plan.metrics["total_distance_m"] == pytest.approx(4e-7)
+    assert validate_plan(plan) == []
+    plan.write(tmp_path / "p.json")
+    reread = load_plan(tmp_path / "p.json")
+    assert total_distance_m(reread) == 0.0
+    assert validate_plan(reread) == []
+    reread.metrics["total_distance_m"] = 1e-5  # beyond rounding: a wrong total
+    assert [v.rule for v in validate_plan(reread)] == ["metrics-distance"]
 
 
 def test_single_module_plan_is_valid() -> None:
