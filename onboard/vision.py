@@ -100,7 +100,7 @@ def refine_corners_by_edges(grey: np.ndarray, corners: np.ndarray) -> np.ndarray
     if lengths.min() < 8:
         return None
     cell = float(lengths.mean()) / 8  # 36h11: 8 cells across, the outer ring black
-    half = float(np.clip(0.6 * cell, 1.5, 6.0))  # stays inside the border and the quiet zone
+    half = float(np.clip(0.6 * cell, 1.25, 6.0))  # stays inside the border and the quiet zone
     steps = np.linspace(-half, half, max(9, int(2 * half / 0.25) + 1))
     tangents = along / lengths[:, None]
     normals = np.column_stack([tangents[:, 1], -tangents[:, 0]])
@@ -113,7 +113,7 @@ def refine_corners_by_edges(grey: np.ndarray, corners: np.ndarray) -> np.ndarray
     profile = cv2.remap(grey, flat[..., 0], flat[..., 1], cv2.INTER_LINEAR).astype(np.float64)
     profile = profile.reshape(4, EDGE_SAMPLES, len(steps))
     dark = profile[..., :2].mean(axis=2)
-    contrast = profile[..., -2:].mean(axis=2) - dark
+    contrast = np.maximum(profile[..., -2:].mean(axis=2) - dark, 1e-6)
     median_contrast = np.median(contrast, axis=1)
     if median_contrast.min() < MIN_EDGE_CONTRAST:
         return None
@@ -196,16 +196,22 @@ class TagDetector:
             refined = better
         return refined
 
+    def _solve(self, corners: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
+        # IPPE_SQUARE returns NaN for an exactly fronto-parallel square: fall back to the
+        # iterative solver there (it converges fine in that case).
+        for method in (cv2.SOLVEPNP_IPPE_SQUARE, cv2.SOLVEPNP_ITERATIVE):
+            ok, rvec, tvec = cv2.solvePnP(
+                self._object_points, corners, self.camera_matrix, self.distortion, flags=method
+            )
+            if ok and np.all(np.isfinite(rvec)) and np.all(np.isfinite(tvec)):
+                return (rvec, tvec) if tvec[2, 0] > 0 else None
+        return None
+
     def _measure(self, tag_id: int, corners: np.ndarray) -> TagDetection | None:
-        ok, rvec, tvec = cv2.solvePnP(
-            self._object_points,
-            corners.astype(np.float64),
-            self.camera_matrix,
-            self.distortion,
-            flags=cv2.SOLVEPNP_IPPE_SQUARE,
-        )
-        if not ok or tvec[2, 0] <= 0:
+        solved = self._solve(corners.astype(np.float64))
+        if solved is None:
             return None
+        rvec, tvec = solved
         projected, _ = cv2.projectPoints(
             self._object_points, rvec, tvec, self.camera_matrix, self.distortion
         )

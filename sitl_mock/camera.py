@@ -38,8 +38,11 @@ BODY_ALBEDO = 125.0  # grey level of a (dark) body face lit head-on
 AMBIENT = 0.6  # fraction of light that reaches faces turned away from the sun
 SKY_TOP, SKY_HORIZON, GROUND_HORIZON, GROUND_NEAR = 205, 180, 110, 80
 LENS_COVERED_GREY = 8  # what the camera sees with another module pressed against it
-MIP_CELL_PX = (2, 4, 8, 16, 32)  # pixels per tag bit cell at each texture level
+# Pixels per tag bit cell at each texture level; steps of ~1.25x keep the magnification small.
+MIP_CELL_PX = (2, 3, 4, 5, 6, 8, 10, 12, 16, 20, 24, 32, 40)
 TAG_CELLS = 8  # 36h11: 6x6 data bits + a one-cell black border
+SUPERSAMPLE_UP_TO_PX = 160  # tags smaller than this on screen are drawn supersampled
+MAX_SUPERSAMPLE = 4
 
 # Face outward normals in the module body frame (x forward, y left, z up).
 _FACE_NORMALS = {
@@ -225,10 +228,13 @@ class TagTextures:
         self._cache: dict[tuple[int, int, int], np.ndarray] = {}
 
     def level_for(self, projected_side_px: float) -> int:
-        for level, cell in enumerate(MIP_CELL_PX):
-            if cell * TAG_CELLS >= projected_side_px:
-                return level
-        return len(MIP_CELL_PX) - 1
+        """The finest level not finer than the image: bilinear sampling then magnifies, which
+        keeps every edge's sub-pixel position; minifying would alias edges to the pixel grid."""
+        level = 0
+        for index, cell in enumerate(MIP_CELL_PX):
+            if cell * TAG_CELLS <= projected_side_px:
+                level = index
+        return level
 
     def margin_px(self, level: int) -> int:
         marker_px = MIP_CELL_PX[level] * TAG_CELLS
@@ -398,12 +404,13 @@ class Renderer:
         if np.any(tag_cam[:, 2] < NEAR_PLANE_M):
             return
         tag_px = self._project(tag_cam)
-        side_px = float(np.max(np.linalg.norm(tag_px - np.roll(tag_px, 1, axis=0), axis=1)))
+        side_px = float(np.min(np.linalg.norm(tag_px - np.roll(tag_px, 1, axis=0), axis=1)))
         if side_px < 4:
             return
-        level = self.textures.level_for(side_px)
+        supersample = int(np.clip(math.ceil(SUPERSAMPLE_UP_TO_PX / side_px), 1, MAX_SUPERSAMPLE))
+        level = self.textures.level_for(side_px * supersample)
         texture = self.textures.get(tag_id, level, light)
-        self._warp(frame, texture, level, geometry, pose, tag_cam[0])
+        self._warp(frame, texture, level, geometry, pose, tag_cam[0], supersample)
 
     def _warp(
         self,
@@ -413,9 +420,13 @@ class Renderer:
         geometry: FaceGeometry,
         pose: CameraPose,
         tag_top_left_cam: np.ndarray,
+        supersample: int,
     ) -> None:
         """Warp the panel texture onto the face: texture pixel centre (i, j) sits at
-        panel_top_left + right * (i + 0.5) * k - up * (j + 0.5) * k, k metres per texel."""
+        panel_top_left + right * (i + 0.5) * k - up * (j + 0.5) * k, k metres per texel.
+
+        Small tags are drawn `supersample` times finer and area-averaged down, as a sensor
+        integrates light over each pixel: point-sampled edges would be off by up to ~0.06 px."""
         k = self.calibration.tag_size_m / (MIP_CELL_PX[level] * TAG_CELLS)
         margin = self.textures.margin_px(level) * k
         r_cam, u_cam = pose.rotation @ geometry.right, pose.rotation @ geometry.up
@@ -434,15 +445,25 @@ class Renderer:
         x1, y1 = min(x1, frame.shape[1]), min(y1, frame.shape[0])
         if x1 <= x0 or y1 <= y0:
             return
-        shift = np.array([[1.0, 0.0, -x0], [0.0, 1.0, -y0], [0.0, 0.0, 1.0]])
+        f = supersample
+        # Image pixel (x, y) covers sub-pixels f*(x - x0) + 0..f-1; sub-pixel centres sit at
+        # x0 - 0.5 + (sx + 0.5) / f in image coordinates.
+        to_sub = np.array(
+            [[f, 0.0, f * (0.5 - x0) - 0.5], [0.0, f, f * (0.5 - y0) - 0.5], [0.0, 0.0, 1.0]]
+        )
+        roi = frame[y0:y1, x0:x1]
+        size = (int(x1 - x0) * f, int(y1 - y0) * f)
+        fine = roi if f == 1 else cv2.resize(roi, size, interpolation=cv2.INTER_NEAREST)
         cv2.warpPerspective(
             texture,
-            shift @ h,
-            (int(x1 - x0), int(y1 - y0)),
-            dst=frame[y0:y1, x0:x1],
+            to_sub @ h,
+            size,
+            dst=fine,
             flags=cv2.INTER_LINEAR,
             borderMode=cv2.BORDER_TRANSPARENT,
         )
+        if f > 1:
+            roi[:] = cv2.resize(fine, roi.shape[::-1], interpolation=cv2.INTER_AREA)
 
 
 # -- the VideoCapture-like camera ------------------------------------------------------------

@@ -83,11 +83,13 @@ def test_a_nearer_module_hides_the_tag_behind_it(detector: TagDetector) -> None:
 
 def test_a_module_of_the_viewers_structure_blocks_the_view(detector: TagDetector) -> None:
     target = ModulePose(2, 2.0, 1.0, Z, 0.0)  # back face 34 deg left of the optical axis
-    assert seen_ids(detector, snapshot(viewer(), target)) == [CAL.tag_id(2, Face.BACK)]
+    assert CAL.tag_id(2, Face.BACK) in seen_ids(detector, snapshot(viewer(), target))
     # An L-shaped structure: module 3 docked on the viewer's left, module 4 in front of module 3.
     left_mate, corner_mate = ModulePose(3, 0.0, 0.5, Z, 0.0), ModulePose(4, 0.5, 0.5, Z, 0.0)
     world = WorldSnapshot(0.0, [viewer(), target, left_mate, corner_mate], [[1, 3, 4], [2]])
-    assert seen_ids(detector, world) == []
+    seen = seen_ids(detector, world)
+    assert CAL.tag_id(2, Face.BACK) not in seen
+    assert CAL.tag_id(2, Face.RIGHT) in seen  # the target's right face still shows past it
 
 
 def test_a_module_docked_on_the_camera_face_covers_the_lens(detector: TagDetector) -> None:
