@@ -404,10 +404,11 @@ class World:
         return self._split(side_i, i, event_ids=(i, other))
 
     def split(self, moving: Sequence[int], master: int | None = None) -> bool:
-        """Detach the modules ``moving`` (ids) from their structure as one rigid part.
+        """Split a structure into ``moving`` (ids) and the rest, cutting every latch between.
 
-        Both parts must be connected through their remaining latches. ``master`` (default: the
-        lowest id in ``moving`` that touched the rest) commands the detached part.
+        Both parts must be connected through their remaining latches (else False, no change).
+        The part holding the current master keeps it; the other part is commanded by ``master``
+        (which must be in it) or else by its lowest-id module on the cut.
         """
         rows = sorted({self._row(v) for v in moving})
         if not rows:
@@ -428,12 +429,10 @@ class World:
             new_master = min(
                 r for r in detached if any(o not in detached for o in self._latch[r].values())
             )
-        touching = (
-            next(o for o in self._latch[new_master].values() if o not in detached)
-            if any(o not in detached for o in self._latch[new_master].values())
-            else new_master
+        across = [o for o in self._latch[new_master].values() if o not in detached]
+        return self._split(
+            detached, new_master, event_ids=(new_master, (across or [new_master])[0])
         )
-        return self._split(detached, new_master, event_ids=(new_master, touching))
 
     def snapshot(self) -> WorldSnapshot:
         pos, vel, yaw = self._tpos.tolist(), self._tvel.tolist(), self._tyaw.tolist()
