@@ -36,9 +36,9 @@ SYSIDS_PER_GCS_PORT = 240  # keeps clear of 245 (MAVSDK), 250-255 (QGC, MAVProxy
 PHYSICS_HZ = 100.0
 LIGHT_PHYSICS_HZ = 50.0
 CONTROL_HZ = 50.0
-RTF_REPORT_S = 5.0
+RTF_REPORT_S = 5.0  # a stderr line this often
+RTF_WINDOW_S = 1.0  # the achieved real-time factor is measured over this much wall time
 MAX_CATCH_UP_S = 0.1  # sim lagging further behind than this is given up (RTF drops below K)
-PUBLISH_HZ = 50.0
 
 
 class CliError(Exception):
@@ -181,23 +181,25 @@ class Simulator:
 
     def close(self) -> None:
         if self._publisher is not None:
-            _close_publisher(self._publisher)
+            self._publisher.close()
         for autopilot in self.autopilots:
             autopilot.close()
         self.selector.close()
 
     # --- the loop ---------------------------------------------------------------------------
 
+    def open_publisher(self) -> None:
+        """Start publishing world truth on Zenoh (if asked for; never in light mode)."""
+        if self.options.zenoh and not self.options.light:
+            self._publisher = _open_publisher(self.world, self.options.zenoh)
+
     def run(self, ready: bool = True) -> None:
         o = self.options
-        if o.zenoh and not o.light:
-            self._publisher = _open_publisher(self.world, o.zenoh)
         if ready:
             print(self.ready_line(), flush=True)
         wall0 = time.monotonic()
         sim0 = self.world.t
-        report_wall, report_sim = wall0, sim0
-        next_publish = wall0
+        window_wall, window_sim, last_report = wall0, sim0, wall0
         steps = 0
         while not self._stop:
             now = time.monotonic()
@@ -219,12 +221,13 @@ class Simulator:
             for autopilot in self.autopilots:
                 if autopilot.next_due() <= now:
                     autopilot.tick_telemetry(now)
-            if self._publisher is not None and now >= next_publish:
-                next_publish = max(next_publish + 1 / PUBLISH_HZ, now)
-                _publish(self._publisher, self.world, {"rtf": round(self.rtf, 3)})
-            if now - report_wall >= RTF_REPORT_S:
-                self.rtf = (self.world.t - report_sim) / (now - report_wall)
-                report_wall, report_sim = now, self.world.t
+            if self._publisher is not None and self._publisher.due():
+                self._publisher.publish(extra=self._snapshot_extra())
+            if now - window_wall >= RTF_WINDOW_S:
+                self.rtf = (self.world.t - window_sim) / (now - window_wall)
+                window_wall, window_sim = now, self.world.t
+            if now - last_report >= RTF_REPORT_S:
+                last_report = now
                 self._report_rtf()
 
     def ready_line(self) -> str:
@@ -261,6 +264,11 @@ class Simulator:
         events = self.world.step(self.physics_dt)
         for event in events:
             self._announce(event)
+        if events and self._publisher is not None:
+            self._publisher.publish_events(events)
+
+    def _snapshot_extra(self) -> dict[str, Any]:
+        return {"rtf": round(self.rtf, 3), "speed_target": self.options.speed}
 
     def _control(self, now: float) -> None:
         dt = self.physics_dt * self.control_every
@@ -283,17 +291,9 @@ class Simulator:
 
 
 def _open_publisher(world: World, endpoint: str) -> Any:
-    from sitl_mock import world_publisher
+    from sitl_mock.world_publisher import WorldPublisher  # zenoh only when asked for
 
-    return world_publisher.WorldPublisher(world, listen=[endpoint])
-
-
-def _publish(publisher: Any, world: World, extra: dict[str, Any]) -> None:
-    publisher.publish(extra=extra)
-
-
-def _close_publisher(publisher: Any) -> None:
-    publisher.close()
+    return WorldPublisher(world, listen=[endpoint])
 
 
 def _raise_fd_limit(needed: int) -> None:
@@ -311,6 +311,12 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 2
     except OSError as error:
         print(f"modquad-sitl: error: cannot open sockets: {error}", file=sys.stderr)
+        return 2
+    try:
+        simulator.open_publisher()
+    except Exception as error:  # zenoh raises its own types for bad or busy endpoints
+        simulator.close()
+        print(f"modquad-sitl: error: --zenoh {options.zenoh}: {error}", file=sys.stderr)
         return 2
 
     def stop(signum: int, frame: FrameType | None) -> None:

@@ -8,14 +8,19 @@ arm/takeoff of every vehicle, and the offboard-loss failsafe.
 from __future__ import annotations
 
 import math
+import socket
 import time
 from collections.abc import Iterator
+from typing import Any
 
 import pytest
 from pymavlink.dialects.v20 import common as mavlink
 from sitl_helpers import GroundStation, Sitl, px4_mode, running_sitl
 
+from sitl_mock.bodies import WORLD_KEY, WorldSnapshot
+from sitl_mock.gps import geodetic_to_enu
 from sitl_mock.params import float_bytes_to_int
+from sitl_mock.zenoh_session import open_session
 
 VEHICLES = (1, 2, 3, 4)
 NAN = math.nan
@@ -23,6 +28,7 @@ ACCEPTED = mavlink.MAV_RESULT_ACCEPTED
 DENIED = mavlink.MAV_RESULT_DENIED
 CUSTOM = mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
 OFFBOARD, HOLD, MISSION = (6, 0), (4, 3), (4, 4)
+ORIGIN = (47.397742, 8.545594, 488.0)
 
 
 @pytest.fixture(scope="module")
@@ -235,3 +241,45 @@ def test_offboard_loss_switches_to_hold_after_com_of_loss_t(gcs: GroundStation) 
     wait_mode(gcs, sysid, HOLD, timeout=2)
     assert relative_altitude(gcs, sysid) > 1.5  # holding in the air, not dropping
     assert gcs.command(sysid, mavlink.MAV_CMD_NAV_LAND, *([NAN] * 7)).result == ACCEPTED
+
+
+def free_tcp_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def latest_snapshot(subscriber: Any, timeout: float) -> WorldSnapshot | None:
+    """The newest snapshot queued on a Zenoh subscriber (waiting for one if none yet)."""
+    deadline = time.monotonic() + timeout
+    latest = None
+    while time.monotonic() < deadline:
+        sample = subscriber.try_recv()
+        if sample is not None:
+            latest = sample
+        elif latest is not None:
+            return WorldSnapshot.from_bytes(latest.payload.to_bytes())
+        else:
+            time.sleep(0.02)
+    return None
+
+
+def test_reported_position_is_the_gps_estimate_not_the_zenoh_truth() -> None:
+    endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
+    with running_sitl(1, "--zenoh", endpoint, "--gps-noise", "1.0") as sim:
+        session = open_session(connect=[endpoint])
+        try:
+            subscriber = session.declare_subscriber(WORLD_KEY)
+            with GroundStation(sim.gcs_port) as station:
+                station.discover([1])
+                station.pump(1.5)  # past the first real-time-factor window
+                reported = station.wait_type(1, "GLOBAL_POSITION_INT")
+                snapshot = latest_snapshot(subscriber, timeout=5)
+                assert snapshot is not None, "no world snapshot on Zenoh"
+        finally:
+            session.close()
+    assert 0.5 < snapshot.extra["rtf"] < 1.5
+    truth = snapshot.pose(1)
+    x, y, _ = geodetic_to_enu(reported.lat / 1e7, reported.lon / 1e7, 0.0, ORIGIN)
+    gps_error = math.hypot(x - truth.x, y - truth.y)
+    assert 0.01 < gps_error < 6.0  # metre-level GPS: never the truth, never far off
