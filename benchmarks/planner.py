@@ -33,7 +33,7 @@ from planner.random_shapes import random_polyomino  # noqa: E402
 from planner.shapes import Shape, bundled_shape_names, load_shape  # noqa: E402
 
 RESULTS = Path(__file__).resolve().parent / "results" / "planner.md"
-RANDOM_SIZES = (10, 25, 50, 100, 150, 200)
+RANDOM_SIZES = (10, 16, 25, 30, 50, 60, 100, 120, 150, 200)
 RANDOM_SEEDS = range(10)
 SQUARE_SIDES = (10, 20, 32, 50, 71, 100)
 

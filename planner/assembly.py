@@ -55,7 +55,7 @@ from collections.abc import Callable, Iterable, Iterator, Mapping
 from dataclasses import dataclass, field
 
 from planner.errors import PlanningError
-from planner.geometry import DIRECTIONS, Cell, Direction, is_connected
+from planner.geometry import DIRECTIONS, Cell, Direction
 from planner.master import orient_master, select_master
 from planner.plan import DockAction, Plan, PlanModule, Step
 from planner.shapes import Shape
@@ -85,6 +85,23 @@ _ORDER_GROUPS: tuple[tuple[tuple[str, int, float], ...], ...] = (
 def lower_bound_steps(n: int) -> int:
     """ceil(log2 n): each docking step at most halves the number of components."""
     return max(0, math.ceil(math.log2(n))) if n > 1 else 0
+
+
+def _connected(cells: list[Cell] | frozenset[Cell]) -> bool:
+    """geometry.is_connected, inlined for the hot path (no Direction lookups)."""
+    cell_set = set(cells)
+    if not cell_set:
+        return False
+    start = next(iter(cell_set))
+    seen = {start}
+    frontier = [start]
+    while frontier:
+        x, y = frontier.pop()
+        for n in ((x + 1, y), (x - 1, y), (x, y + 1), (x, y - 1)):
+            if n in cell_set and n not in seen:
+                seen.add(n)
+                frontier.append(n)
+    return len(seen) == len(cell_set)
 
 
 def _plus(cell: Cell, d: Direction) -> Cell:
@@ -214,9 +231,10 @@ def _contact_pair(
 ) -> tuple[Cell, Cell] | None:
     """The allowed (vm, t) pair nearest the middle of the contact line, or None."""
     px, py = _perp(d)
+    dx, dy = d.vector
     pairs = []
     for c in docking:
-        t = _plus(c, d)
+        t = (c[0] + dx, c[1] + dy)
         if t in waiting:
             pairs.append((c[0] * px + c[1] * py, c, t))
     if not pairs:
@@ -273,7 +291,7 @@ def _fast_splits(
         if not ks:
             continue
         k = min(max(size // 2, ks.start), ks.stop - 1)
-        if is_connected(order[:k]) and is_connected(order[k:]):
+        if _connected(order[:k]) and _connected(order[k:]):
             split = _make_split(order, k, d, constraints)
             if split is not None:
                 yield split

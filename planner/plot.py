@@ -8,7 +8,8 @@ If the modules carry start positions, their starts (dots) and straight lines fro
 final place are drawn too. Coordinates are metres (cells times the module width; with starts,
 the final places the distance model computes). Panel (b): magnetic connections made so far
 (4-adjacent module pairs in one component) after each docking step, the target's total dashed.
-Arrows and cameras are left out above DETAIL_MAX_MODULES modules, where they would be noise.
+Arrows and cameras are left out above DETAIL_MAX_MODULES modules and step labels above
+STEP_LABEL_MAX_MODULES, where they would be noise.
 """
 
 from __future__ import annotations
@@ -27,6 +28,7 @@ from planner.plan import DockAction, Plan
 
 DEPTH = 3
 DETAIL_MAX_MODULES = 300
+STEP_LABEL_MAX_MODULES = 100
 PALETTE = (
     "#4e79a7",
     "#f28e2b",
@@ -205,6 +207,8 @@ def _draw_docks(ax: Axes, plan: Plan, place: dict[int, tuple[float, float]]) -> 
                 arrowprops={"arrowstyle": "-|>", "color": "#222222", "lw": 1.2},
                 zorder=5,
             )
+            if len(plan.modules) > STEP_LABEL_MAX_MODULES:
+                continue
             px, py = -dy, dx
             ax.text(
                 x + dx * 0.5 * width + px * 0.22 * width,

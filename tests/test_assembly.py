@@ -120,6 +120,14 @@ def test_random_polyominoes_get_valid_plans(n: int, seed: int, style: str) -> No
     assert lower_bound_steps(n) <= plan.docking_steps
 
 
+def test_progress_is_reported_up_to_completion() -> None:
+    reports: list[tuple[str, float]] = []
+    make_plan(rectangle(12, 12), progress=lambda phase, done: reports.append((phase, done)))
+    fractions = [done for phase, done in reports if phase == "splitting"]
+    assert reports[0] == ("selecting master", 0.0)
+    assert fractions == sorted(fractions) and fractions[-1] == 1.0
+
+
 def test_random_polyomino_generator_is_reproducible() -> None:
     assert random_polyomino(50, 7) == random_polyomino(50, 7)
     assert random_polyomino(50, 7).cells != random_polyomino(50, 8).cells
