@@ -252,3 +252,30 @@ def test_parse_shape_raises_shape_error_for_undecodable_json(name: str) -> None:
     content, _ = BAD_SHAPES[name]
     with pytest.raises(ShapeError):
         parse_shape(str(content), "s.json")
+
+
+# The same bad shapes reach `modquad-gcs plan` through load_shape (except the two undecodable
+# JSON cases above, which plan does not guard against: see the xfail).
+@pytest.mark.parametrize("name", sorted(set(BAD_SHAPES) - {"deep-json", "huge-int"}))
+def test_bad_shape_to_plan_gives_one_line_and_exit_2(tmp_path: Path, name: str) -> None:
+    content, expected = BAD_SHAPES[name]
+    shape = tmp_path / f"{name}.txt"
+    if isinstance(content, bytes):
+        shape.write_bytes(content)
+    else:
+        shape.write_text(content, encoding="utf-8")
+    result = run_cli("plan", str(shape), "--out", str(tmp_path / "p.json"))
+    assert result.returncode == 2, result
+    assert result.stderr.count("\n") == 1 and expected in result.stderr, result.stderr
+    assert not (tmp_path / "p.json").exists()
+
+
+@pytest.mark.parametrize("name", ["t5", "ring12"])
+def test_planned_bundled_shape_validates_against_itself(tmp_path: Path, name: str) -> None:
+    out = tmp_path / "plan.json"
+    planned = run_cli("plan", name, "--out", str(out))
+    assert planned.returncode == 0, planned.stderr
+    result = run_cli("validate", str(out), "--target", name)
+    assert result.returncode == 0, result.stdout
+    other = "line5" if name != "line5" else "t5"
+    assert run_cli("validate", str(out), "--target", other).returncode == 1
