@@ -14,12 +14,13 @@ import threading
 import time
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
+from typing import Any
 
 from pymavlink.dialects.v20 import common as mavlink
 
 from gcs.commands_rt import DEFAULT_ATTEMPTS, DEFAULT_INTERVAL_S, CommandSender
 from gcs.events import EventLog
-from gcs.link import LinkHub, Peer
+from gcs.link import FastHandler, LinkHub, Peer
 from gcs.tlog import TlogWriter
 from onboard.phases import AGENT_COMPONENT, NO_SEQ, DockState, ModeWord, PhaseKind
 
@@ -57,6 +58,18 @@ PX4_AUTO_SUB_MODES = {
     9: "PRECLAND",
     10: "VTOL_TAKEOFF",
 }
+
+
+def _wire_indices(message_type: type[mavlink.MAVLink_message], *names: str) -> tuple[int, ...]:
+    """Positions of fields in a payload tuple, which is in wire (size-sorted) order."""
+    return tuple(message_type.ordered_fieldnames.index(name) for name in names)
+
+
+_GLOBAL_FIELDS = _wire_indices(
+    mavlink.MAVLink_global_position_int_message, "lat", "lon", "alt", "relative_alt"
+)
+_ATTITUDE_FIELDS = _wire_indices(mavlink.MAVLink_attitude_message, "roll", "pitch", "yaw")
+_LOCAL_FIELDS = _wire_indices(mavlink.MAVLink_local_position_ned_message, "x", "y", "z")
 
 
 def px4_mode_name(custom_mode: int) -> str:
@@ -257,31 +270,80 @@ class Fleet:
         self, link: int, peer: Peer, sysid: int, compid: int, seq: int, msg: mavlink.MAVLink_message
     ) -> None:
         """Update the fleet from one message (the LinkHub handler signature)."""
+        msg_id = msg.get_msgId()  # not msg.id: BATTERY_STATUS has a field named id
+        if msg_id == 0 and self.get(link, sysid) is None:
+            self._discover(link, peer, sysid, compid, msg)
+        vehicle = self._note(link, peer, sysid, compid, seq)
+        if vehicle is None:
+            return
+        if compid == AGENT_COMPONENT_ID:
+            if msg_id == 0:
+                self._agent_heartbeat(vehicle, msg)
+        elif msg_id == 0:
+            self._heartbeat(vehicle, compid, msg)
+        else:
+            handler = self._handlers.get(msg_id)
+            if handler is not None:
+                handler(vehicle, compid, msg)
+
+    def _note(self, link: int, peer: Peer, sysid: int, compid: int, seq: int) -> Vehicle | None:
+        """Bookkeeping for any message: liveness, rate, sequence loss. None if undiscovered."""
         try:
             vehicle = self._by_link[link][sysid]
         except IndexError:
             vehicle = None
-        msg_id = msg.get_msgId()  # not msg.id: BATTERY_STATUS has a field named id
         if vehicle is None:
-            if msg_id != 0 or not self._discover(link, peer, sysid, compid, msg):
-                self.undiscovered_messages += 1
-                return
-            vehicle = self._by_link[link][sysid]
-            assert vehicle is not None
-        now = self.clock()
-        vehicle.last_heard = now
+            self.undiscovered_messages += 1
+            return None
+        vehicle.last_heard = self.clock()
         vehicle.messages += 1
         if compid == AGENT_COMPONENT_ID:
-            self._agent_message(vehicle, seq, msg, now)
-            return
-        vehicle.autopilot_link.count(seq)
-        vehicle.peer = peer  # a vehicle may come back from another port after a restart
-        if msg_id == 0:
-            self._heartbeat(vehicle, compid, msg, now)
-            return
-        handler = self._handlers.get(msg_id)
-        if handler is not None:
-            handler(vehicle, compid, msg)
+            agent = vehicle.agent
+            if agent is None:
+                agent = vehicle.agent = Agent()
+                self._emit("agent_discovered", vehicle)
+            agent.link.count(seq)
+        else:
+            vehicle.autopilot_link.count(seq)
+            vehicle.peer = peer  # a vehicle may come back from another port after a restart
+        return vehicle
+
+    # Fast path (UdpLink.add_fast_path): high-rate telemetry as payload tuples in wire order,
+    # without building message objects. Same effect as the object handlers below.
+
+    def fast_paths(self) -> dict[type[mavlink.MAVLink_message], FastHandler]:
+        return {
+            mavlink.MAVLink_global_position_int_message: self._fast_global_position,
+            mavlink.MAVLink_attitude_message: self._fast_attitude,
+            mavlink.MAVLink_local_position_ned_message: self._fast_local_position,
+        }
+
+    def _fast_global_position(
+        self, link: int, peer: Peer, sysid: int, compid: int, seq: int, values: tuple[Any, ...]
+    ) -> None:
+        v = self._note(link, peer, sysid, compid, seq)
+        if v is not None and compid != AGENT_COMPONENT_ID:
+            lat, lon, alt, rel = _GLOBAL_FIELDS
+            v.lat = values[lat] * 1e-7
+            v.lon = values[lon] * 1e-7
+            v.alt_msl = values[alt] * 1e-3
+            v.relative_alt = values[rel] * 1e-3
+
+    def _fast_attitude(
+        self, link: int, peer: Peer, sysid: int, compid: int, seq: int, values: tuple[Any, ...]
+    ) -> None:
+        v = self._note(link, peer, sysid, compid, seq)
+        if v is not None and compid != AGENT_COMPONENT_ID:
+            roll, pitch, yaw = _ATTITUDE_FIELDS
+            v.attitude = (values[roll], values[pitch], values[yaw])
+
+    def _fast_local_position(
+        self, link: int, peer: Peer, sysid: int, compid: int, seq: int, values: tuple[Any, ...]
+    ) -> None:
+        v = self._note(link, peer, sysid, compid, seq)
+        if v is not None and compid != AGENT_COMPONENT_ID:
+            x, y, z = _LOCAL_FIELDS
+            v.local_ned = (values[x], values[y], values[z])
 
     def _discover(
         self, link: int, peer: Peer, sysid: int, compid: int, msg: mavlink.MAVLink_message
@@ -299,9 +361,7 @@ class Fleet:
         self._emit("discovered", vehicle, f"component {compid}")
         return True
 
-    def _heartbeat(
-        self, vehicle: Vehicle, compid: int, msg: mavlink.MAVLink_message, now: float
-    ) -> None:
+    def _heartbeat(self, vehicle: Vehicle, compid: int, msg: mavlink.MAVLink_message) -> None:
         if msg.autopilot == _AUTOPILOT_INVALID:
             return  # a camera, gimbal or other peripheral of this system
         vehicle.component_id = compid
@@ -310,24 +370,17 @@ class Fleet:
         vehicle.base_mode = msg.base_mode
         vehicle.custom_mode = msg.custom_mode
         vehicle.system_status = msg.system_status
-        vehicle.last_heartbeat = now
+        vehicle.last_heartbeat = vehicle.last_heard
         if vehicle.lost:
             vehicle.lost = False
             self._emit("regained", vehicle)
 
-    def _agent_message(
-        self, vehicle: Vehicle, seq: int, msg: mavlink.MAVLink_message, now: float
-    ) -> None:
+    def _agent_heartbeat(self, vehicle: Vehicle, msg: mavlink.MAVLink_message) -> None:
         agent = vehicle.agent
-        if agent is None:
-            agent = vehicle.agent = Agent()
-            self._emit("agent_discovered", vehicle)
-        agent.link.count(seq)
-        if msg.get_msgId() != 0:
-            return
-        agent.last_heartbeat = now
+        assert agent is not None  # created by _note
+        agent.last_heartbeat = vehicle.last_heard
         if not vehicle.component_id:  # heard only the agent so far: keep the vehicle alive
-            vehicle.last_heartbeat = now
+            vehicle.last_heartbeat = vehicle.last_heard
         if agent.phase_code != msg.custom_mode or not agent.phase:
             agent.phase_code = msg.custom_mode
             agent.mode_word = agent_mode_word(msg.custom_mode)
@@ -433,8 +486,11 @@ class FleetSession:
         self.intake_wall_s = 0.0
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
-        if tlog is not None:
-            for link in hub.links:
+        for link in hub.links:
+            for message_type, handler in self.fleet.fast_paths().items():
+                link.add_fast_path(message_type, handler)
+            if tlog is not None:
+                link.on_received = tlog.write
                 link.on_sent = tlog.write
 
     def start(self) -> FleetSession:
@@ -474,7 +530,6 @@ class FleetSession:
     def _run(self) -> None:
         fleet_on_message = self.fleet.on_message
         commands = self.commands
-        tlog_write = self.tlog.write if self.tlog is not None else None
         ack_id = mavlink.MAVLINK_MSG_ID_COMMAND_ACK
 
         def on_message(
@@ -483,8 +538,6 @@ class FleetSession:
             fleet_on_message(link, peer, sysid, compid, seq, msg)
             if msg.get_msgId() == ack_id:
                 commands.on_message(link, peer, sysid, compid, seq, msg)
-            if tlog_write is not None:
-                tlog_write(link, msg.get_msgbuf())
 
         cpu0, wall0 = time.thread_time(), time.monotonic()
         next_tick = next_heartbeat = 0.0

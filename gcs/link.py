@@ -15,9 +15,11 @@ from __future__ import annotations
 
 import selectors
 import socket
+import struct
 import threading
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
+from typing import Any
 
 from pymavlink.dialects.v20 import common as mavlink
 
@@ -44,10 +46,20 @@ _CHECKSUM = 2
 _SIGNATURE = mavlink.MAVLINK_SIGNATURE_BLOCK_LEN
 _IFLAG_SIGNED = mavlink.MAVLINK_IFLAG_SIGNED
 _UNKNOWN = mavlink.MAVLink_unknown
+_x25crc = mavlink.x25crc  # uses fastcrc (a pymavlink dependency) when present
 
 Peer = tuple[str, int]
 # handler(link index, peer address, system id, component id, sequence number, message)
 MessageHandler = Callable[[int, Peer, int, int, int, mavlink.MAVLink_message], None]
+# fast handler(link index, peer, system id, component id, sequence, payload tuple in wire order)
+FastHandler = Callable[[int, Peer, int, int, int, tuple[Any, ...]], None]
+
+
+@dataclass(frozen=True)
+class _FastPath:
+    crc_extra: bytes  # one byte, appended to the CRC input
+    unpacker: struct.Struct
+    handler: FastHandler
 
 
 @dataclass(frozen=True)
@@ -120,7 +132,24 @@ class UdpLink:
         self.mav = mavlink.MAVLink(None, srcSystem=GCS_SYSTEM_ID, srcComponent=GCS_COMPONENT_ID)
         self._decode = mavlink.MAVLink(None).decode
         self._send_lock = threading.Lock()
-        self.on_sent: Callable[[int, bytes], None] | None = None  # e.g. the tlog
+        self._fast: dict[int, _FastPath] = {}
+        # Raw-frame hooks (link index, packet), e.g. the tlog: every accepted frame, every send.
+        self.on_received: Callable[[int, bytes], None] | None = None
+        self.on_sent: Callable[[int, bytes], None] | None = None
+
+    def add_fast_path(
+        self, message_type: type[mavlink.MAVLink_message], handler: FastHandler
+    ) -> None:
+        """Deliver MAVLink 2 frames of this type to ``handler`` as the unpacked payload tuple, in
+        wire order (``message_type.ordered_fieldnames``), instead of a message object.
+
+        The CRC (with CRC-extra) is checked and truncated payloads are zero-filled exactly as
+        pymavlink's decode does; only the message object is not built, which is most of the
+        decode cost. Meant for the few telemetry messages that arrive at 10 Hz per vehicle.
+        """
+        self._fast[message_type.id] = _FastPath(
+            bytes([message_type.crc_extra]), message_type.unpacker, handler
+        )
 
     @property
     def address(self) -> Peer:
@@ -162,6 +191,8 @@ class UdpLink:
         """Split one datagram into frames, decode each and hand it over."""
         stats = self.stats
         decode = self._decode
+        fast_paths = self._fast
+        on_received = self.on_received
         end = len(data)
         i = 0
         while i < end:
@@ -184,6 +215,15 @@ class UdpLink:
             if i + length > end:
                 stats.truncated += 1
                 return
+            if magic == _V2_MAGIC and fast_paths:
+                fast = fast_paths.get(data[i + 7] | data[i + 8] << 8 | data[i + 9] << 16)
+                if fast is not None:
+                    if self._fast_frame(data, i, length, peer, fast):
+                        i += length
+                    else:
+                        stats.bad_frames += 1
+                        i = self._skip_garbage(data, i + 1, counted=False)
+                    continue
             frame = bytearray(data[i : i + length])
             try:
                 msg = decode(frame)
@@ -197,11 +237,34 @@ class UdpLink:
                 stats.unknown_ids += 1
                 continue
             stats.messages += 1
+            if on_received is not None:
+                on_received(self.index, frame)
             if magic == _V2_MAGIC:
                 handler(self.index, peer, frame[5], frame[6], frame[4], msg)
             else:
                 stats.mavlink1 += 1
                 handler(self.index, peer, frame[3], frame[4], frame[2], msg)
+
+    def _fast_frame(self, data: bytes, i: int, length: int, peer: Peer, fast: _FastPath) -> bool:
+        """Check and deliver one fast-path frame at ``data[i:i+length]``; False if corrupt."""
+        payload_len = data[i + 1]
+        crc_at = i + _V2_HEADER + payload_len
+        crc = _x25crc(data[i + 1 : crc_at] + fast.crc_extra).crc
+        if crc != data[crc_at] | data[crc_at + 1] << 8:
+            return False
+        payload = data[i + _V2_HEADER : crc_at]
+        size = fast.unpacker.size
+        if payload_len < size:  # MAVLink 2 strips trailing zero bytes
+            payload += bytes(size - payload_len)
+        elif payload_len > size:  # extension fields newer than our dialect
+            payload = payload[:size]
+        self.stats.messages += 1
+        if self.on_received is not None:
+            self.on_received(self.index, data[i : i + length])
+        fast.handler(
+            self.index, peer, data[i + 5], data[i + 6], data[i + 4], fast.unpacker.unpack(payload)
+        )
+        return True
 
     def _skip_garbage(self, data: bytes, start: int, counted: bool = True) -> int:
         """Index of the next possible frame start at or after ``start`` (or the end)."""
