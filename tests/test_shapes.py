@@ -3,6 +3,8 @@ every bad input giving one line and exit code 2 through the command line."""
 
 from __future__ import annotations
 
+import contextlib
+import io
 import json
 import subprocess
 import sys
@@ -10,6 +12,7 @@ from pathlib import Path
 
 import pytest
 
+from gcs.cli import main as cli_main
 from planner.errors import ShapeError
 from planner.geometry import Direction, is_connected
 from planner.shapes import (
@@ -189,6 +192,7 @@ BAD_SHAPES: dict[str, tuple[str | bytes, str]] = {
 
 
 def run_cli(*args: str) -> subprocess.CompletedProcess[str]:
+    """`modquad-gcs ARGS` as a user runs it: a separate process."""
     return subprocess.run(
         [sys.executable, "-m", "gcs.cli", *args],
         capture_output=True,
@@ -196,6 +200,17 @@ def run_cli(*args: str) -> subprocess.CompletedProcess[str]:
         timeout=60,
         check=False,
     )
+
+
+def run_main(*args: str) -> subprocess.CompletedProcess[str]:
+    """The same entry point in this process (fast, for the many bad-input cases)."""
+    out, err = io.StringIO(), io.StringIO()
+    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+        try:
+            code = cli_main(list(args))
+        except SystemExit as exc:  # argparse's way out
+            code = int(exc.code or 0)
+    return subprocess.CompletedProcess(list(args), code, out.getvalue(), err.getvalue())
 
 
 @pytest.mark.parametrize("name", sorted(BAD_SHAPES))
@@ -208,7 +223,7 @@ def test_bad_target_gives_one_line_and_exit_2(tmp_path: Path, name: str) -> None
         shape.write_bytes(content)
     else:
         shape.write_text(content, encoding="utf-8")
-    result = run_cli("validate", str(plan), "--target", str(shape))
+    result = run_main("validate", str(plan), "--target", str(shape))
     assert result.returncode == 2, result
     assert result.stdout == ""
     assert result.stderr.startswith(f"modquad-gcs: error: {shape}"), result.stderr
@@ -264,7 +279,7 @@ def test_bad_shape_to_plan_gives_one_line_and_exit_2(tmp_path: Path, name: str) 
         shape.write_bytes(content)
     else:
         shape.write_text(content, encoding="utf-8")
-    result = run_cli("plan", str(shape), "--out", str(tmp_path / "p.json"))
+    result = run_main("plan", str(shape), "--out", str(tmp_path / "p.json"))
     assert result.returncode == 2, result
     assert result.stderr.count("\n") == 1 and expected in result.stderr, result.stderr
     assert not (tmp_path / "p.json").exists()
