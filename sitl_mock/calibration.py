@@ -64,7 +64,7 @@ class CameraCalibration:
     distortion: tuple[float, ...] = (0.0, 0.0, 0.0, 0.0, 0.0)  # k1 k2 p1 p2 k3 (OpenCV order)
     fps: float = 30.0
     tag_size_m: float = 0.20  # side of the marker's outer black square
-    tag_margin_m: float = 0.025  # white quiet zone, one bit cell wide: the panel fills the face height
+    tag_margin_m: float = 0.025  # white quiet zone, one bit cell: tag + zone = face height
     tag_dictionary: str = "DICT_APRILTAG_36h11"
     tags_per_module: int = 3
     mount: CameraMount = field(default_factory=CameraMount)

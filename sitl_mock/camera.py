@@ -176,7 +176,8 @@ def clip_near(points_cam: np.ndarray, near: float = NEAR_PLANE_M) -> np.ndarray:
 
 def _camera_side(a: ModulePose, b: ModulePose, cam: np.ndarray, width: float, height: float) -> int:
     """+1 if a plane separating cuboids a and b has the camera on a's side (a may hide b),
-    -1 if on b's side, 0 if no separating plane was found (touching or overlapping)."""
+    -1 if on b's side, 0 if they overlap. Touching (docked) cuboids share a face plane, which
+    separates them."""
     if abs(a.z - b.z) >= height:
         mid = (a.z + b.z) / 2
         return 1 if (cam[2] - mid) * (a.z - b.z) > 0 else -1
@@ -200,7 +201,7 @@ def draw_order(
     modules: list[ModulePose], cam: np.ndarray, width: float, height: float
 ) -> list[ModulePose]:
     """Painter's order, farthest first. Two disjoint convex cuboids always have a separating
-    plane; the one on the camera's side is drawn later. Distance breaks ties and touching cases."""
+    plane; the one on the camera's side is drawn later. Distance decides for overlapping ones."""
 
     def distance(m: ModulePose) -> float:
         return math.dist((m.x, m.y, m.z), cam)

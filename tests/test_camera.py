@@ -224,6 +224,15 @@ def test_sim_camera_over_zenoh_and_calibration_query(detector: TagDetector) -> N
         sim.close()
 
 
+def test_fetch_calibration_without_a_simulator_is_one_clear_error() -> None:
+    lonely = open_session()  # no endpoints: nobody can answer
+    try:
+        with pytest.raises(CalibrationError, match="no reply"):
+            fetch_calibration(lonely, timeout_s=0.5)
+    finally:
+        lonely.close()
+
+
 # -- calibration and the id mapping ----------------------------------------------------------
 
 

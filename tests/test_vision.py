@@ -180,3 +180,12 @@ def test_filter_reports_lost_after_the_timeout_and_restarts() -> None:
     assert tracker.update(2.0, RelativePose(0.2, 0.0, 0.5, 0.0)) is True  # a new track
     estimate = tracker.estimate()
     assert estimate is not None and estimate.pose.distance_m == pytest.approx(0.5)
+
+
+def test_filter_drops_measurements_older_than_its_state() -> None:
+    tracker = TagFilter()
+    tracker.update(1.0, RelativePose(0.0, 0.0, 1.0, 0.0))
+    tracker.update(1.1, RelativePose(0.0, 0.0, 0.99, 0.0))
+    assert tracker.update(1.05, RelativePose(0.0, 0.0, 0.995, 0.0)) is False
+    estimate = tracker.estimate()
+    assert estimate is not None and estimate.t == pytest.approx(1.1)
