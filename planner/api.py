@@ -1,7 +1,9 @@
 """The single planning entry point used by the CLI and the ground station: `make_plan`.
 
-Planners are looked up in PLANNERS by algorithm name. Each takes (shape, progress) and
-returns a Plan whose modules are ids 1..n in `Shape.sorted_cells()` order; `make_plan` then
+Planners are looked up in PLANNERS by algorithm name. Each takes (shape, progress, starts)
+and returns a Plan over module ids 1..n (the steps planner numbers them in
+`Shape.sorted_cells()` order; the distance planner gives module i the cell it assigns it,
+so ids match the starts); `make_plan` then
 attaches start positions (if given) and fills the metrics that do not depend on the algorithm
 (total_distance_m through planner.distance_model).
 """
@@ -11,26 +13,34 @@ from __future__ import annotations
 from collections.abc import Callable, Mapping
 
 from planner.assembly import ProgressFn, plan_assembly
+from planner.distance import plan_distance
 from planner.distance_model import total_distance_m
 from planner.errors import InputError
 from planner.plan import Plan, Point
 from planner.shapes import Shape
 from planner.starts import check_starts
 
-PlannerFn = Callable[[Shape, ProgressFn | None], Plan]
+PlannerFn = Callable[[Shape, ProgressFn | None, Mapping[int, Point] | None], Plan]
 
 
-def _plan_steps(shape: Shape, progress: ProgressFn | None) -> Plan:
+def _plan_steps(
+    shape: Shape, progress: ProgressFn | None, starts: Mapping[int, Point] | None
+) -> Plan:
     return plan_assembly(shape, progress=progress)
 
 
+def _plan_distance(
+    shape: Shape, progress: ProgressFn | None, starts: Mapping[int, Point] | None
+) -> Plan:
+    return plan_distance(shape, starts, progress)
+
+
 # ---- Dispatch table: algorithm name -> planner. -----------------------------------------
-# The distance-minimal planner (paper Sec. III-C) registers here as "distance"; until then
-# make_plan answers it with "not implemented yet".
 PLANNERS: dict[str, PlannerFn] = {
     "steps": _plan_steps,
+    "distance": _plan_distance,  # paper Sec. III-C (planner/distance.py)
 }
-PLANNED_ALGORITHMS = ("distance",)  # known, not implemented yet
+PLANNED_ALGORITHMS: tuple[str, ...] = ()  # known, not implemented yet
 # -------------------------------------------------------------------------------------------
 
 
@@ -51,7 +61,7 @@ def make_plan(
         raise InputError(f"unknown algorithm {algorithm!r} (available: {available})")
     if starts is not None:
         check_starts(starts, len(shape))
-    plan = planner(shape, progress)
+    plan = planner(shape, progress, starts)
     if starts is not None:
         for module in plan.modules:
             module.start = tuple(float(v) for v in starts[module.id])  # type: ignore[assignment]

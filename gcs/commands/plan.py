@@ -77,6 +77,11 @@ def run(args: argparse.Namespace) -> int:
     )
     if "total_distance_m" in metrics:
         print(f"  total distance {metrics['total_distance_m']:.2f} m")
+    if "distance_ratio" in metrics:  # distance plans: vs the straight-flight reference
+        print(
+            f"  distance ratio {metrics['distance_ratio']:.3f} x reference "
+            f"{metrics['reference_distance_m']:.2f} m (best placement, straight flights)"
+        )
     if args.plot:
         from planner.plot import plot_plan  # matplotlib only when a plot is asked for
 
