@@ -29,11 +29,16 @@ master sits near the docking part's centre line (a shorter lever for the whole p
 Step count. step(M) = 1 + max(step(D), step(W)), a single module 0; the plan needs step(root)
 docking steps, at least ceil(log2 n). To fit a budget b, both parts of M must fit 2**(b-1)
 modules (unbalanced splits such as 9 -> 1 + 8 are allowed, which is what makes holes and
-concavities tractable). The search is depth first with backtracking, most balanced (and
-shortest contact) candidate first, straight middle cuts before anything else (so rectangles cost one sort per node:
-O(n log^2 n) in all), failures memoised on (cells, master, budget, constraints). Each budget
-try is bounded by a node-expansion counter; on failure the budget grows by one, and last a
-budget-free search (balanced first, any valid split) gives a valid if longer plan.
+concavities tractable). The search is depth first with backtracking, candidates ranked by
+size difference plus contact length, straight middle cuts before anything else (so a
+rectangle costs one sort and two BFS per node: O(n log^2 n) in all), failures memoised on
+(cells, master, budget, candidate limit, constraints). Each budget try is bounded by a
+node-expansion counter and is made twice, first with only the best 3 candidates per node,
+then with all; on failure the budget grows by one (up to bound + EXTRA_BUDGETS), and last a
+budget-free search (any valid split, still best first) gives a valid if longer plan. That
+last search has a much larger counter (FALLBACK_FACTOR times); if even it runs out the
+planner raises PlanningError rather than hang (never seen: on 720 random polyominoes of
+5..160 modules the budget-free search never backtracked at all).
 
 Reusable API (for the distance-minimal and reconfiguration planners):
   - `Split`: docking/waiting cells, direction, docking_master (vm) and tag cells.
@@ -72,6 +77,8 @@ EXTRA_BUDGETS = 2
 # on random 500..1000-module blobs, the narrow try reaches bound + 1 where the wide one spends
 # its counter deep in one subtree; the wide try then finds the tight cases narrow misses.
 NARROW_THEN_WIDE: tuple[int | None, ...] = (3, None)
+# Counter of the budget-free search, in multiples of a budget try's counter.
+FALLBACK_FACTOR = 50
 
 # Order families per direction, in the order they are tried: (name, tie sign, slope).
 # f(c) = 2*(c.d) + 2*slope*(c.perp), ties by tie_sign*(c.perp); 2* keeps the keys integral.
@@ -459,7 +466,7 @@ def assemble(
     added to their fixed headings.
 
     Tries budget, then (when `budget` is None) the lower bound, +1, ... +EXTRA_BUDGETS, then a
-    budget-free search. Returns None only if no tree is found within the given budget.
+    budget-free search. Returns None if no tree is found (within the expansion counters).
     """
     cell_set = frozenset(cells)
     if master not in cell_set:
@@ -483,11 +490,7 @@ def assemble(
             search.expansions = 0
             search.placed = 0
             search.max_candidates = max_candidates
-            search.max_expansions = (
-                None
-                if current is None or max_expansions is None
-                else max_expansions + len(cell_set)
-            )
+            search.max_expansions = _counter(max_expansions, len(cell_set), current is None)
             try:
                 tree = search.solve(cell_set, master, current, start)
             except SearchExhausted:
@@ -495,6 +498,13 @@ def assemble(
             if tree is not None:
                 return tree
     return None
+
+
+def _counter(max_expansions: int | None, size: int, fallback: bool) -> int | None:
+    if max_expansions is None:
+        return None
+    base = max_expansions + size
+    return base * FALLBACK_FACTOR if fallback else base
 
 
 def find_split(
