@@ -435,7 +435,7 @@ class _Checker:
                 "action-overlap", f"{_ids(both)} in both `{a_name}` and `{b_name}`", both, **where
             )
             return False
-        touched = {self.component[i] for i in mentioned}
+        touched = {self.component[i] for ids in lists.values() for i in ids}
         busy = sorted({used[c] for c in touched if c in used})
         if busy:
             others = ", ".join(str(b) for b in busy)
@@ -480,6 +480,16 @@ class _Checker:
         merged = frozenset(i for c in touched for i in c)
         for lone in (c for c in touched if len(c) == 1):
             self.heading.update({i: self.final_heading[i] for i in lone})  # turned while alone
+        if len(touched) == 1:
+            self.report(
+                "dock-component",
+                f"`docking` {_ids(a.docking)} and `waiting` {_ids(a.waiting)} are already "
+                f"one component {_ids(merged)}",
+                merged,
+                step_no,
+                action_no,
+            )
+            return None
         docking = self.side_component(a.docking, "docking", step_no, action_no, "dock-component")
         waiting = self.side_component(a.waiting, "waiting", step_no, action_no, "dock-component")
         if docking is None or waiting is None:

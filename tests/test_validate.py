@@ -476,6 +476,14 @@ CASES: dict[str, Case] = {
         1,
         (1, 2, 3),
     ),
+    "dock-component-same": Case(
+        "dock-component",
+        on_plan(square, append_step("dock", [DockAction([1], [2], 1, 2, PX)])),
+        3,
+        1,
+        (1, 2, 3, 4),
+        also=frozenset({"metrics-docking-steps"}),  # a third dock step, uncounted
+    ),
     "docking-master-side": Case(
         "docking-master-side",
         edit(square, setter("steps", 1, "actions", 0, "docking_master", 3)),
