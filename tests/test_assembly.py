@@ -229,7 +229,15 @@ def test_make_plan_rejects_bad_starts_and_unknown_algorithms() -> None:
     shape = load_shape("line5")
     with pytest.raises(InputError, match="no start for modules 5"):
         make_plan(shape, starts={i: (0.0, 0.0, 1.0) for i in range(1, 5)})
-    with pytest.raises(InputError, match=r"distance.*not implemented yet"):
-        make_plan(shape, algorithm="distance")
     with pytest.raises(InputError, match="unknown algorithm 'fastest'"):
         make_plan(shape, algorithm="fastest")
+
+
+def test_a_known_but_unregistered_algorithm_says_not_implemented_yet(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    import planner.api
+
+    monkeypatch.setattr(planner.api, "PLANNED_ALGORITHMS", ("reconfigure",))
+    with pytest.raises(InputError, match=r"'reconfigure' is not implemented yet"):
+        make_plan(load_shape("line5"), algorithm="reconfigure")

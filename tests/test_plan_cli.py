@@ -98,10 +98,10 @@ def test_bad_starts_is_one_line_naming_file_and_key(tmp_path: Path) -> None:
     assert not (tmp_path / "plan.json").exists()
 
 
-def test_unknown_shape_and_unimplemented_algorithm_exit_2(tmp_path: Path) -> None:
+def test_unknown_shape_and_unknown_algorithm_exit_2(tmp_path: Path) -> None:
     assert "no such shape file" in one_error_line(gcs("plan", "nonesuch", cwd=tmp_path))
-    line = one_error_line(gcs("plan", "t5", "--algorithm", "distance", cwd=tmp_path))
-    assert "not implemented yet" in line
+    line = one_error_line(gcs("plan", "t5", "--algorithm", "fastest", cwd=tmp_path))
+    assert "invalid choice: 'fastest'" in line
 
 
 # ---------------------------------------------------------------- STARTS.json reader
