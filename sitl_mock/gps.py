@@ -11,8 +11,9 @@ Error model (per vehicle, per axis, independent between vehicles, seeded per veh
   ``--gps-noise`` setting); vertically it is ``alt_noise_m`` (default ``0.5 * noise_m``: the
   estimator fuses a barometer, which holds altitude better than GPS does). Vehicles start with a
   bias drawn from the stationary distribution, so the spread is right from t = 0.
-- ``white`` is small (``WHITE_RATIO`` = 5 % of the bias std) and resampled at the receiver rate
-  (``FIX_RATE_HZ`` = 5 Hz), held in between.
+- ``white`` is small (``WHITE_RATIO`` = 1 % of the bias std) and resampled at the receiver rate
+  (``FIX_RATE_HZ`` = 5 Hz), held in between: the autopilot's estimator smooths GPS jitter, and
+  larger jumps would shake every position-holding vehicle by centimetres (undockable).
 - The heading estimate has a constant compass bias per vehicle (std ``compass_noise_deg``;
   default 1 deg when ``noise_m > 0``, else 0).
 - ``noise_m == 0`` gives the truth exactly (and compass bias 0 unless asked for).
@@ -35,7 +36,7 @@ import numpy as np
 
 BIAS_TAU_S = 300.0
 BIAS_SMOOTH_S = 5.0
-WHITE_RATIO = 0.05
+WHITE_RATIO = 0.01
 FIX_RATE_HZ = 5.0
 FIX_TYPE_3D = 3
 MIN_ACCURACY_M = 0.01
