@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import copy
 import json
+import random
 import re
 import subprocess
 import sys
@@ -21,8 +22,9 @@ from hypothesis import strategies as st
 from gcs.cli import main as cli_main
 from planner.distance_model import total_distance_m
 from planner.errors import PlanFormatError
-from planner.geometry import Direction
+from planner.geometry import DIRECTIONS, Direction, slides_clear, step
 from planner.plan import DockAction, Plan, Step, UndockAction, load_plan, plan_from_dict
+from planner.random_shapes import random_polyomino
 from planner.shapes import Shape, load_shape
 from planner.validate import RULES, Violation, validate_plan
 
@@ -895,3 +897,158 @@ def test_random_plans_through_the_cli_exit_0_1_or_2(data: Json) -> None:
     assert code in (0, 1, 2)
     if code == 0:
         assert validate_plan(plan_from_dict(data)) == []
+
+
+# ---------------------------------------------------------------- random legal plans
+#
+# An independent random generator of legal assembly plans (greedy random docks between
+# adjacent components, headings fixed as roles demand): the validator must accept every one,
+# and every reconfiguration derived from one by undoing and redoing its last docking steps.
+
+
+def random_legal_assembly(shape: Shape, rng: random.Random) -> Json | None:
+    """A random plan obeying every rule for `shape`, or None if the random choices got stuck."""
+    ids = {cell: i for i, cell in enumerate(shape.sorted_cells(), start=1)}
+    cell_of = {i: c for c, i in ids.items()}
+    heading: dict[int, Direction] = {}
+    forbidden: dict[int, set[Direction]] = {i: set() for i in cell_of}
+    parts: list[frozenset[int]] = [frozenset((i,)) for i in cell_of]
+    plan_steps: list[tuple[str, list[Json]]] = []
+    while len(parts) > 1:
+        rng.shuffle(parts)
+        free, actions, merged = list(parts), [], []
+        while free:
+            a = free.pop()
+            partner = next(
+                (
+                    (b, dock_)
+                    for b in free
+                    for dock_ in _legal_docks(a, b, cell_of, heading, forbidden, rng)
+                ),
+                None,
+            )
+            if partner is None:
+                merged.append(a)
+                continue
+            b, (dm, tag, d) = partner
+            free.remove(b)
+            heading[dm] = d
+            forbidden[tag].add(d.opposite)
+            actions.append(dock(sorted(a), sorted(b), dm, tag, d.value))
+            merged.append(a | b)
+        if not actions:
+            return None
+        parts = merged
+        plan_steps.append(("dock", actions))
+    occupied = set(ids)
+    for i in cell_of:
+        if i not in heading:
+            choices = [d for d in DIRECTIONS if d not in forbidden[i]]
+            if not choices:  # tags on all four faces tracked: no face left for the camera
+                return None
+            heading[i] = rng.choice(choices)
+    masters = [i for i in cell_of if step(cell_of[i], heading[i]) not in occupied]
+    if not masters:
+        return None
+    n = len(cell_of)
+    return plan_json(
+        [mod(i, cell_of[i], heading[i].value) for i in sorted(cell_of)],
+        rng.choice(masters),
+        steps(*plan_steps),
+        {"docking_steps": len(plan_steps), "lower_bound_steps": (n - 1).bit_length()},
+    )
+
+
+def _legal_docks(
+    a: frozenset[int],
+    b: frozenset[int],
+    cell_of: dict[int, tuple[int, int]],
+    heading: dict[int, Direction],
+    forbidden: dict[int, set[Direction]],
+    rng: random.Random,
+) -> list[tuple[int, int, Direction]]:
+    """Every (docking master in a, tag module in b, direction) a may dock onto b with."""
+    cells_b = {cell_of[i]: i for i in b}
+    found = []
+    for dm in a:
+        for d in DIRECTIONS:
+            tag = cells_b.get(step(cell_of[dm], d))
+            if tag is None or heading.get(dm, d) != d or d in forbidden[dm]:
+                continue
+            if heading.get(tag) == d.opposite:
+                continue
+            if slides_clear([cell_of[i] for i in a], set(cells_b), d):
+                found.append((dm, tag, d))
+    rng.shuffle(found)
+    return found
+
+
+def undo_and_redo(assembly: Json, k: int, rng: random.Random) -> Json:
+    """A reconfiguration from the assembled structure (shifted) that undocks the last k
+    docking steps in reverse and docks them again; modules left alone get random headings."""
+    dock_steps = assembly["steps"][len(assembly["steps"]) - k :]
+    alone: set[int] = set()
+    for s in dock_steps:
+        for a in s["actions"]:
+            alone |= {i for side in (a["docking"], a["waiting"]) if len(side) == 1 for i in side}
+    initial = [
+        mod(
+            m["id"],
+            (m["cell"][0] + 7, m["cell"][1] - 3),
+            rng.choice(list(FLIP)) if m["id"] in alone else m["heading"],
+        )
+        for m in assembly["modules"]
+    ]
+    undocks = [
+        ("undock", [undock(a["docking"], a["waiting"], FLIP[a["direction"]]) for a in s["actions"]])
+        for s in reversed(dock_steps)
+    ]
+    redocks = [("dock", s["actions"]) for s in dock_steps]
+    return plan_json(
+        assembly["modules"],
+        assembly["master"],
+        steps(*undocks, *redocks),
+        {"docking_steps": k},
+        algorithm="reconfigure",
+        initial=initial,
+    )
+
+
+FLIP = {"+x": "-x", "-x": "+x", "+y": "-y", "-y": "+y"}
+
+
+@settings(max_examples=60, deadline=None)
+@given(st.integers(2, 24), st.integers(0, 10**6))
+def test_random_legal_plans_and_their_reconfigurations_are_valid(n: int, seed: int) -> None:
+    rng = random.Random(seed)
+    shape = random_polyomino(n, seed)
+    assembly = next(
+        (p for p in (random_legal_assembly(shape, rng) for _ in range(20)) if p is not None), None
+    )
+    if assembly is None:  # the greedy generator got stuck 20 times: nothing to judge
+        return
+    assert validate_plan(parsed(assembly), shape) == []
+    k = rng.randint(0, len(assembly["steps"]))
+    reconfiguration = undo_and_redo(assembly, k, rng)
+    assert validate_plan(parsed(reconfiguration), shape) == []
+    # A module that stays attached throughout cannot have started with another heading.
+    kept = _never_alone(assembly, k)
+    if kept:
+        victim = rng.choice(sorted(kept))
+        entry = reconfiguration["initial"][victim - 1]
+        entry["heading"] = FLIP[entry["heading"]]
+        found = validate_plan(parsed(reconfiguration), shape)
+        assert {v.rule for v in found} == {"heading-change"}, found
+        assert any(v.modules == (victim,) for v in found)
+
+
+def _never_alone(assembly: Json, k: int) -> set[int]:
+    """Modules in a component of two or more throughout the undo-redo of the last k steps."""
+    dock_steps = assembly["steps"][len(assembly["steps"]) - k :]
+    ids = {m["id"] for m in assembly["modules"]}
+    for s in dock_steps:
+        for a in s["actions"]:
+            for side in (a["docking"], a["waiting"]):
+                if len(side) == 1:
+                    ids -= set(side)
+    return ids
