@@ -81,6 +81,17 @@ def test_a_nearer_module_hides_the_tag_behind_it(detector: TagDetector) -> None:
         assert seen_ids(detector, snapshot(*modules)) == [CAL.tag_id(3, Face.BACK)]
 
 
+def test_the_frame_does_not_depend_on_the_order_modules_are_listed() -> None:
+    """Painter's order comes from the geometry: a docked row seen obliquely, free modules
+    around it, listed forwards and backwards, render the same frame."""
+    row = [ModulePose(2 + k, 1.5 + 0.5 * k, 0.5, Z, 0.0) for k in range(3)]  # docked, touching
+    free = [ModulePose(5, 2.2, -0.4, Z + 0.1, 0.7), ModulePose(6, 3.5, 0.0, Z - 0.2, 2.0)]
+    modules = [viewer(), *row, *free]
+    forwards = Renderer(CAL, QUIET).render(snapshot(*modules), 1)
+    backwards = Renderer(CAL, QUIET).render(snapshot(*reversed(modules)), 1)
+    assert np.array_equal(forwards, backwards)
+
+
 def test_a_module_of_the_viewers_structure_blocks_the_view(detector: TagDetector) -> None:
     target = ModulePose(2, 2.0, 1.0, Z, 0.0)  # back face 34 deg left of the optical axis
     assert CAL.tag_id(2, Face.BACK) in seen_ids(detector, snapshot(viewer(), target))
@@ -164,6 +175,9 @@ def test_sim_camera_behaves_like_a_video_capture(detector: TagDetector) -> None:
     assert not camera.set(cv2.CAP_PROP_FRAME_WIDTH, 320)  # resolution fixed by calibration
     assert camera.set(cv2.CAP_PROP_FPS, 15) and camera.get(cv2.CAP_PROP_FPS) == 15
     assert camera.get(cv2.CAP_PROP_POS_FRAMES) == 2
+    paced = SimCamera(1, lambda: world, paced=True)
+    assert paced.set(cv2.CAP_PROP_FPS, 500)
+    assert all(paced.read()[0] for _ in range(3))  # blocks to the frame rate, then delivers
     camera.release()
     assert not camera.isOpened()
     assert camera.read() == (False, None)
