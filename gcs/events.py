@@ -1,10 +1,16 @@
 """The ground station's event log: append-only JSON lines.
 
 One JSON object per line with at least ``t`` (Unix time, s), ``kind`` and whatever fields the
-event carries. Every line is flushed to the OS as it is written; phase changes, failures and
-anything written with ``durable=True`` are also fsync'ed, so they survive a power cut. A crash
-mid-write leaves at most a partial last line: the reader skips it and counts it, and a writer
-reopening the file starts on a fresh line so the next event is never glued onto the fragment.
+event carries. Every line is written and flushed to the OS as it is recorded, so a crash of the
+process loses nothing recorded. Phase changes, failures and anything recorded with
+``durable=True`` are also fsync'ed, so they survive a power cut: by a background syncer thread,
+because an fsync costs milliseconds (~4 ms here) and a barrier can change a thousand vehicles'
+phases at once; the intake thread must not stall on the disk. Requests that pile up while an
+fsync runs are covered by the next one. ``wait_durable()`` blocks until what was recorded so far
+is on disk.
+
+A crash mid-write leaves at most a partial last line: the reader skips it and counts it, and a
+writer reopening the file starts on a fresh line so the next event is never glued onto it.
 """
 
 from __future__ import annotations
@@ -18,7 +24,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, TextIO
 
-# Kinds that mark a phase change or a failure: fsync'ed as written.
+# Kinds that mark a phase change or a failure: fsync'ed as soon as written.
 DURABLE_KINDS = frozenset(
     {"phase", "phase_change", "failure", "fault", "lost", "abort", "mission_start", "mission_end"}
 )
@@ -28,12 +34,20 @@ class EventLog:
     def __init__(self, path: str | Path, clock: Callable[[], float] = time.time) -> None:
         self.path = Path(path)
         self._clock = clock
-        self._lock = threading.Lock()
+        self._lock = threading.Lock()  # guards the file object and the counters
+        self._changed = threading.Condition(self._lock)
         needs_newline = _ends_mid_line(self.path)
         self._file: TextIO = open(self.path, "a", encoding="utf-8")  # noqa: SIM115
         if needs_newline:
             self._file.write("\n")  # seal the fragment a crash left; the reader counts it
             self._file.flush()
+        self.written = 0  # lines recorded by this writer
+        self.synced = 0  # of which known to be on disk
+        self.sync_requests = 0
+        self._wanted = 0  # lines that must reach the disk
+        self._closing = False
+        self._syncer = threading.Thread(target=self._sync_loop, name="events-fsync", daemon=True)
+        self._syncer.start()
 
     def record(self, kind: str, *, durable: bool = False, **fields: Any) -> dict[str, Any]:
         event = {"t": round(self._clock(), 6), "kind": kind, **fields}
@@ -41,21 +55,44 @@ class EventLog:
         with self._lock:
             self._file.write(line)
             self._file.flush()
+            self.written += 1
             if durable or kind in DURABLE_KINDS:
-                os.fsync(self._file.fileno())
+                self.sync_requests += 1
+                self._wanted = self.written
+                self._changed.notify_all()
         return event
 
-    def sync(self) -> None:
+    def wait_durable(self, timeout: float | None = None) -> bool:
+        """Block until every line recorded so far is fsync'ed; False on timeout."""
         with self._lock:
-            self._file.flush()
-            os.fsync(self._file.fileno())
+            self._wanted = self.written
+            self._changed.notify_all()
+            return self._changed.wait_for(lambda: self.synced >= self._wanted, timeout)
+
+    def _sync_loop(self) -> None:
+        while True:
+            with self._lock:
+                self._changed.wait_for(lambda: self._wanted > self.synced or self._closing)
+                if self._closing:
+                    return
+                upto = self.written
+                fd = self._file.fileno()
+            os.fsync(fd)  # outside the lock: writers go on while the disk works
+            with self._lock:
+                self.synced = max(self.synced, upto)
+                self._changed.notify_all()
 
     def close(self) -> None:
         with self._lock:
-            if not self._file.closed:
-                self._file.flush()
-                os.fsync(self._file.fileno())
-                self._file.close()
+            if self._closing:
+                return
+            self._closing = True
+            self._changed.notify_all()
+        self._syncer.join()
+        self._file.flush()
+        os.fsync(self._file.fileno())
+        self.synced = self.written
+        self._file.close()
 
     def __enter__(self) -> EventLog:
         return self

@@ -131,14 +131,27 @@ def test_phase_changes_and_failures_are_fsynced(tmp_path: Path, monkeypatch) -> 
     synced = []
     real_fsync = gcs.events.os.fsync
     monkeypatch.setattr(gcs.events.os, "fsync", lambda fd: synced.append(fd) or real_fsync(fd))
-    log = EventLog(tmp_path / "e.jsonl")
-    log.record("discovered")
-    assert synced == []
-    log.record("phase", detail="x")
-    log.record("failure", detail="y")
-    log.record("note", durable=True)
-    assert len(synced) == 3
-    log.close()
+    with EventLog(tmp_path / "e.jsonl") as log:
+        log.record("discovered")
+        assert log.sync_requests == 0
+        log.record("phase", detail="x")
+        log.record("failure", detail="y")
+        log.record("note", durable=True)
+        assert log.sync_requests == 3
+        assert log.wait_durable(timeout=10.0)
+        assert log.synced == log.written == 4 and synced  # on disk, by the background syncer
+
+
+def test_recording_does_not_wait_for_the_disk(tmp_path: Path, monkeypatch) -> None:
+    real_fsync = gcs.events.os.fsync
+    monkeypatch.setattr(gcs.events.os, "fsync", lambda fd: time.sleep(1.0) or real_fsync(fd))
+    with EventLog(tmp_path / "e.jsonl") as log:
+        started = time.monotonic()
+        for i in range(100):
+            log.record("phase", n=i)
+        assert time.monotonic() - started < 1.0  # 100 durable events, not 100 x 1 s
+        assert log.wait_durable(timeout=10.0)  # coalesced into a few fsyncs
+    assert len(read_events(tmp_path / "e.jsonl").events) == 100
 
 
 _CRASHING_WRITER = """
