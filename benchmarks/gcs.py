@@ -267,6 +267,7 @@ class Row:
     commands: int
     timeouts: int
     discovered: int
+    load_average: float  # the machine's 1-minute load average at the end of the row
 
 
 def _percentile(values: list[float], q: float) -> float:
@@ -334,6 +335,7 @@ def measure(vehicles: int, duration: float, with_tlog: bool, tmpdir: Path) -> Ro
         commands=len(rtts) + timeouts,
         timeouts=timeouts,
         discovered=len(session.fleet),
+        load_average=os.getloadavg()[0],
     )
 
 
@@ -377,8 +379,8 @@ def format_table(rows: list[Row], duration: float) -> str:
     lines = [
         "| vehicles | links | tlog | msg/s offered | msg/s received | loss % | seq loss % "
         "| intake CPU % | process CPU % | generator CPU % | RTT p50 ms | RTT p99 ms "
-        "| RTT max ms | commands (timeouts) |",
-        "|---:|---:|:---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
+        "| RTT max ms | commands (timeouts) | load avg |",
+        "|---:|---:|:---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
     ]
     for r in rows:
         lines.append(
@@ -386,7 +388,7 @@ def format_table(rows: list[Row], duration: float) -> str:
             f"| {r.received_rate:,.0f} | {r.loss_pct:.3f} | {r.seq_loss_pct:.3f} "
             f"| {r.intake_cpu_pct:.1f} | {r.process_cpu_pct:.1f} | {r.generator_cpu_pct:.1f} "
             f"| {r.rtt_p50_ms:.2f} | {r.rtt_p99_ms:.2f} | {r.rtt_max_ms:.2f} "
-            f"| {r.commands} ({r.timeouts}) |"
+            f"| {r.commands} ({r.timeouts}) | {r.load_average:.1f} |"
         )
     return "\n".join(lines)
 
@@ -397,24 +399,36 @@ def bench_main(args: argparse.Namespace) -> int:
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
         for size in args.sizes:
-            rows.append(measure(size, args.duration, False, Path(tmp)))
-            print(format_table(rows[-1:], args.duration).splitlines()[-1], flush=True)
+            for _ in range(args.repeat):
+                rows.append(measure(size, args.duration, False, Path(tmp)))
+                print(format_table(rows[-1:], args.duration).splitlines()[-1], flush=True)
         if args.tlog:
-            rows.append(measure(max(args.sizes), args.duration, True, Path(tmp)))
+            for _ in range(args.repeat):
+                rows.append(measure(max(args.sizes), args.duration, True, Path(tmp)))
+                print(format_table(rows[-1:], args.duration).splitlines()[-1], flush=True)
     table = format_table(rows, args.duration)
-    load = os.getloadavg()
     header = (
         "# Ground-station intake and command round trip\n\n"
-        "`python3 benchmarks/gcs.py` (gcs.fleet.FleetSession: one intake thread, plain UDP "
-        "sockets, frames decoded by pymavlink `MAVLink.decode`). Load: a separate generator "
-        "process, 31 msg/s per vehicle (3 telemetry messages at 10 Hz + 1 Hz HEARTBEAT), "
-        f"at most {SYSTEMS_PER_LINK} systems per link (port), {SOCKETS_PER_TARGET} source ports "
-        f"per link; {args.duration:g} s per row; 20 COMMAND_LONG/s to random vehicles from "
-        "another thread, each ACKed by the generator. Loss = 1 - received/sent; seq loss from "
-        "MAVLink sequence numbers as the fleet model sees them; intake CPU = CPU time of the "
-        "intake thread / wall time; RTT = first send to matched COMMAND_ACK.\n\n"
-        f"Machine: {_cpu_count()} cores shared with other work "
-        f"(load average {load[0]:.2f} at the end), Python {sys.version.split()[0]}.\n\n"
+        "`python3 benchmarks/gcs.py` runs the real `gcs.fleet.FleetSession`: one intake thread "
+        "for all links, plain UDP sockets (`recvfrom`, 8 MB `SO_RCVBUF`), frames CRC-checked "
+        "and decoded with pymavlink; GLOBAL_POSITION_INT, ATTITUDE and LOCAL_POSITION_NED take "
+        "the fast path (payload tuples, no message objects), everything else "
+        "`MAVLink.decode`; 1 Hz GCS heartbeats go out to every vehicle address.\n\n"
+        "Load: a separate generator process, 31 msg/s per vehicle (3 telemetry messages at "
+        f"10 Hz + 1 Hz HEARTBEAT), at most {SYSTEMS_PER_LINK} systems per link (port), "
+        f"{SOCKETS_PER_TARGET} source ports per link, sends spread evenly over each 100 ms; "
+        f"{args.duration:g} s per row; 20 COMMAND_LONG/s to random vehicles from another "
+        "thread, each ACKed by the generator.\n\n"
+        "Columns: loss = 1 - received/sent; seq loss from MAVLink sequence numbers as the "
+        "fleet model sees them; intake CPU = CPU time of the intake thread / wall time "
+        "(`pthread_getcpuclockid`); process CPU = the whole ground-station process; "
+        "RTT = first send to matched COMMAND_ACK, measured in the intake thread; tlog = "
+        "every received and sent packet also written to a .tlog.\n\n"
+        f"Machine: {_cpu_count()} cores shared with other engineers' work, Python "
+        f"{sys.version.split()[0]}. The load average column is the machine's 1-minute load at "
+        "the end of each row: above ~2 (the core count) the ground station, the generator and "
+        "everyone else queue for the CPUs, and the RTT tail measures that queue more than "
+        "this code (loss stays 0 while the socket buffers absorb the stalls).\n\n"
     )
     print(table)
     out = ROOT / "benchmarks" / "results" / "gcs.md"
@@ -437,6 +451,7 @@ def main(argv: list[str] | None = None) -> int:
     gen.add_argument("--duration", type=float, default=5.0)
     parser.add_argument("--sizes", type=int, nargs="+", default=[10, 100, 500, 1000])
     parser.add_argument("--duration", type=float, default=6.0)
+    parser.add_argument("--repeat", type=int, default=1, help="rows per size")
     parser.add_argument("--tlog", action="store_true", help="also run the largest size with a tlog")
     args = parser.parse_args(argv)
     if args.mode == "generate":
