@@ -61,6 +61,7 @@ SUPPORTED_MISSION_FRAMES = {
 GRAVITY = 9.81
 ARRIVE_RADIUS_M = 0.3  # switch from velocity steering to a position setpoint inside this
 STEER_GAIN = 1.0  # 1/s: commanded speed per metre of error, before saturation
+ESTIMATE_MAX_AGE_S = 0.01  # GPS fixes come at 5 Hz: a 10 ms old estimate is as good as new
 BATTERY_DRAIN_PER_S = 0.001  # armed; PX4 SITL's battery also stops at a floor
 BATTERY_FLOOR = 0.5
 MIN_SATELLITES = 6
@@ -338,6 +339,8 @@ class Autopilot:
         self._estimate_cache: tuple[float, Estimate] | None = None
         self._last_truth_v: Vec3 = (0.0, 0.0, 0.0)
         self._tilt = (0.0, 0.0)
+        self._yaw_rate = 0.0
+        self._last_yaw = 0.0
         self._last_sim_t = world.t
         self.errors = 0
         self._handlers: dict[str, Callable[[LinkState, Message, float], None]] = {
@@ -382,10 +385,12 @@ class Autopilot:
         return int(self.world.t * 1000) & 0xFFFFFFFF
 
     def estimate(self) -> Estimate:
+        """The world's estimate, re-read when older than ESTIMATE_MAX_AGE_S of sim time."""
         t = self.world.t
-        if self._estimate_cache is None or self._estimate_cache[0] != t:
-            self._estimate_cache = (t, read_estimate(self.world, self.vid))
-        return self._estimate_cache[1]
+        cache = self._estimate_cache
+        if cache is None or not 0 <= t - cache[0] < ESTIMATE_MAX_AGE_S:
+            cache = self._estimate_cache = (t, read_estimate(self.world, self.vid))
+        return cache[1]
 
     def landed(self) -> bool:
         return self.world.landed(self.vid)
@@ -411,16 +416,27 @@ class Autopilot:
 
     def update(self, now: float, dt: float) -> None:
         """Called after physics steps: vehicle behaviour (sim time) and protocol timers (wall)."""
-        est = self.estimate()
-        if self.home is None and est.fix_type >= 3:
-            self.home = est
-        self._update_attitude()
-        self._update_battery(dt)
-        self._update_offboard_loss(now)
-        self._update_datalink_loss(now)
-        self._update_navigation(est)
-        self._update_auto_disarm()
-        self._update_mission_upload(now)
+        if self.home is None:
+            est = self.estimate()
+            if est.fix_type >= 3:
+                self.home = est
+        if not self.armed and self._gcs_last_heartbeat is None and self._upload is None:
+            return  # the common idle case, kept cheap for big fleets
+        if self.armed:  # a disarmed vehicle on the ground has nothing to steer
+            self._update_battery(dt)
+            self._update_offboard_loss(now)
+            self._update_navigation(self.estimate())
+            self._update_auto_disarm()
+        if self._gcs_last_heartbeat is not None:
+            self._update_datalink_loss(now)
+        if self._upload is not None:
+            self._update_mission_upload(now)
+        self.flush()
+
+    def flush(self) -> None:
+        """Send what the links have batched (PX4 also packs several messages per datagram)."""
+        for state in self.links:
+            state.link.flush()
 
     def tick_telemetry(self, now: float) -> None:
         if self._pending:
@@ -433,6 +449,7 @@ class Autopilot:
                 message = self._builders[msg_id]()
                 if message is not None:
                     state.link.send(message)
+        self.flush()
 
     def next_due(self) -> float:
         due = min((s.streams.next_due for s in self.links), default=math.inf)
@@ -467,6 +484,7 @@ class Autopilot:
                     file=sys.stderr,
                     flush=True,
                 )
+        self.flush()
 
     def _addressed_to_me(self, message: Message) -> bool:
         target_system = getattr(message, "target_system", 0)
@@ -1229,12 +1247,17 @@ class Autopilot:
     # --- sensors the world does not model ----------------------------------------------------
 
     def _update_attitude(self) -> None:
-        """Roll/pitch from the acceleration (a multirotor tilts to accelerate)."""
+        """Roll/pitch from the acceleration (a multirotor tilts to accelerate), yaw rate."""
         t = self.world.t
         dt = t - self._last_sim_t
         if dt <= 0:
             return
+        if not self.armed and self.landed():
+            self._tilt, self._yaw_rate, self._last_sim_t = (0.0, 0.0), 0.0, t
+            return
         truth = self.world.truth(self.vid)
+        self._yaw_rate = math.remainder(truth.yaw - self._last_yaw, math.tau) / dt
+        self._last_yaw = truth.yaw
         v = (truth.vx, truth.vy, truth.vz)
         ax = (v[0] - self._last_truth_v[0]) / dt
         ay = (v[1] - self._last_truth_v[1]) / dt
@@ -1364,10 +1387,10 @@ class Autopilot:
 
     def _attitude(self) -> Message:
         est = self.estimate()
+        self._update_attitude()
         roll, pitch = self._tilt
-        truth_yaw_rate = 0.0
         return mavlink.MAVLink_attitude_message(
-            self.time_boot_ms, roll, pitch, yaw_enu_to_ned(est.yaw), 0.0, 0.0, truth_yaw_rate
+            self.time_boot_ms, roll, pitch, yaw_enu_to_ned(est.yaw), 0.0, 0.0, -self._yaw_rate
         )
 
     def _gps_raw_int(self) -> Message:

@@ -3,7 +3,8 @@
 A link binds its own local UDP port (ephemeral unless given), sends to a default remote address
 (e.g. 127.0.0.1:14540+i where MAVSDK listens with udpin), and from then on answers whichever
 address last sent it a valid MAVLink 2 frame. Every datagram is parsed on its own: a truncated or
-corrupt frame never swallows the start of the next datagram.
+corrupt frame never swallows the start of the next datagram. Outgoing messages are batched into
+datagrams of up to MAX_DATAGRAM_BYTES (PX4 does the same), sent by `flush`.
 """
 
 from __future__ import annotations
@@ -15,6 +16,7 @@ from dataclasses import dataclass
 from pymavlink.dialects.v20 import common as mavlink
 
 AUTOPILOT_COMPONENT = mavlink.MAV_COMP_ID_AUTOPILOT1
+MAX_DATAGRAM_BYTES = 1400  # below the Ethernet MTU, as PX4 packs its UDP datagrams
 _MAX_DATAGRAMS_PER_POLL = 64  # bound the work one busy peer can cause per loop turn
 _TRANSIENT_SEND_ERRORS = {errno.ECONNREFUSED, errno.ENOBUFS, errno.EAGAIN, errno.EHOSTUNREACH}
 
@@ -50,6 +52,8 @@ class UdpLink:
         self._parser = mavlink.MAVLink(None, srcSystem=system_id, srcComponent=AUTOPILOT_COMPONENT)
         self._parser.robust_parsing = True
         self.peer_heard = False  # a valid frame arrived at least once
+        self._outbox: list[bytes] = []
+        self._outbox_bytes = 0
 
     @property
     def local_address(self) -> tuple[str, int]:
@@ -62,16 +66,29 @@ class UdpLink:
         self.sock.close()
 
     def send(self, message: mavlink.MAVLink_message) -> None:
+        """Queue one message; `flush` sends the batch as one datagram."""
         data = message.pack(self._encoder)
         self._encoder.seq = (self._encoder.seq + 1) % 256
+        if self._outbox_bytes + len(data) > MAX_DATAGRAM_BYTES:
+            self.flush()
+        self._outbox.append(data)
+        self._outbox_bytes += len(data)
+
+    def flush(self) -> None:
+        if not self._outbox:
+            return
+        count = len(self._outbox)
+        data = b"".join(self._outbox)
+        self._outbox.clear()
+        self._outbox_bytes = 0
         try:
             self.sock.sendto(data, self.remote)
-            self.stats.tx_messages += 1
+            self.stats.tx_messages += count
         except OSError as error:
             # Nobody listening yet (ICMP refused) or a full buffer: UDP semantics, drop it.
             if error.errno not in _TRANSIENT_SEND_ERRORS:
                 raise
-            self.stats.tx_dropped += 1
+            self.stats.tx_dropped += count
 
     def receive(self) -> list[mavlink.MAVLink_message]:
         """Drain pending datagrams; return the valid MAVLink 2 messages among them."""

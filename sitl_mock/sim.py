@@ -155,6 +155,7 @@ class Simulator:
         self.autopilots: list[Autopilot] = []
         self.rtf = 0.0
         self._stop = False
+        self._wall_start = time.monotonic()
         self._publisher: Any = None
         _raise_fd_limit(2 * options.vehicles + 64)
         now = time.monotonic()
@@ -197,7 +198,7 @@ class Simulator:
         o = self.options
         if ready:
             print(self.ready_line(), flush=True)
-        wall0 = time.monotonic()
+        wall0 = self._wall_start = time.monotonic()
         sim0 = self.world.t
         window_wall, window_sim, last_report = wall0, sim0, wall0
         steps = 0
@@ -243,7 +244,8 @@ class Simulator:
     def _report_rtf(self) -> None:
         o = self.options
         print(
-            f"modquad-sitl: t={self.world.t:.1f} s rtf={self.rtf:.2f} "
+            f"modquad-sitl: t={self.world.t:.2f} s wall={time.monotonic() - self._wall_start:.2f} s "
+            f"rtf={self.rtf:.2f} "
             f"(target {o.speed:g}) vehicles={o.vehicles}",
             file=sys.stderr,
             flush=True,
@@ -285,6 +287,7 @@ class Simulator:
             face = f" {faces[k]}" if k < len(faces) else ""
             text = f"{kind}{face} with {','.join(others)}" if others else kind
             self.autopilots[vid - 1].notify(text)
+            self.autopilots[vid - 1].flush()
 
 
 # --- Zenoh world publisher (sitl_mock/world_publisher.py) ---------------------------------------
