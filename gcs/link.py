@@ -188,51 +188,61 @@ class UdpLink:
         return count
 
     def parse_datagram(self, data: bytes, peer: Peer, handler: MessageHandler) -> None:
-        """Split one datagram into frames, decode each and hand it over."""
+        """Split one datagram into frames, decode each and hand it over.
+
+        After a bad or truncated frame, parsing resumes at the next start byte after that
+        frame's first byte (its length byte may be the corrupt one); failures met while
+        resynchronising inside the same corrupt region are not counted again.
+        """
         stats = self.stats
         decode = self._decode
         fast_paths = self._fast
         on_received = self.on_received
         end = len(data)
         i = 0
+        resyncing = False
         while i < end:
             magic = data[i]
             if magic == _V2_MAGIC:
-                if i + _V2_HEADER > end:
-                    stats.truncated += 1
-                    return
-                length = _V2_HEADER + data[i + 1] + _CHECKSUM
-                if data[i + 2] & _IFLAG_SIGNED:
-                    length += _SIGNATURE
+                header, length = _V2_HEADER, _V2_HEADER + _CHECKSUM
             elif magic == _V1_MAGIC:
-                if i + _V1_HEADER > end:
-                    stats.truncated += 1
-                    return
-                length = _V1_HEADER + data[i + 1] + _CHECKSUM
+                header, length = _V1_HEADER, _V1_HEADER + _CHECKSUM
             else:
-                i = self._skip_garbage(data, i)
+                i = self._skip_garbage(data, i, counted=not resyncing)
                 continue
-            if i + length > end:
-                stats.truncated += 1
-                return
+            if i + header <= end:
+                length += data[i + 1]
+                if magic == _V2_MAGIC and data[i + 2] & _IFLAG_SIGNED:
+                    length += _SIGNATURE
+            if i + header > end or i + length > end:
+                if not resyncing:
+                    stats.truncated += 1
+                resyncing = True
+                i = self._skip_garbage(data, i + 1, counted=False)
+                continue
             if magic == _V2_MAGIC and fast_paths:
                 fast = fast_paths.get(data[i + 7] | data[i + 8] << 8 | data[i + 9] << 16)
                 if fast is not None:
                     if self._fast_frame(data, i, length, peer, fast):
                         i += length
+                        resyncing = False
                     else:
-                        stats.bad_frames += 1
+                        if not resyncing:
+                            stats.bad_frames += 1
+                        resyncing = True
                         i = self._skip_garbage(data, i + 1, counted=False)
                     continue
             frame = bytearray(data[i : i + length])
             try:
                 msg = decode(frame)
             except Exception:  # pymavlink raises more than MAVError on hostile bytes
-                # Trust nothing in a bad frame: resync on the next frame start after its magic.
-                stats.bad_frames += 1
+                if not resyncing:
+                    stats.bad_frames += 1
+                resyncing = True
                 i = self._skip_garbage(data, i + 1, counted=False)
                 continue
             i += length
+            resyncing = False
             if type(msg) is _UNKNOWN:  # id outside our dialect: its CRC cannot be checked
                 stats.unknown_ids += 1
                 continue

@@ -179,20 +179,21 @@ def test_garbage_bad_crc_and_truncated_frames_are_counted_and_skipped(link: UdpL
         b"\xfd\x09",  # header cut short
         b"\x00\x01\x02" + good,  # 3 garbage bytes, then a good frame
         good + heartbeat(mav),  # two frames in one datagram
+        b"\xfe\xff" + good,  # a start byte whose length overruns: resync finds the good frame
     ]
     got = Collected()
     sender = udp_peer()
     try:
         for data in datagrams:
             sender.sendto(data, link.address)
-        assert wait_until(lambda: link.read_available(got) >= 0 and link.stats.datagrams == 6)
+        assert wait_until(lambda: link.read_available(got) >= 0 and link.stats.datagrams == 7)
     finally:
         sender.close()
-    assert [m[3] for m in got.messages] == ["HEARTBEAT"] * 3
+    assert [m[3] for m in got.messages] == ["HEARTBEAT"] * 4
     assert link.stats.bad_frames == 1
-    assert link.stats.truncated == 2
+    assert link.stats.truncated == 3
     assert link.stats.garbage_bytes == 18 + 3
-    assert link.stats.messages == 3
+    assert link.stats.messages == 4
 
 
 def test_mavlink1_frames_are_accepted_and_counted(link: UdpLink) -> None:
