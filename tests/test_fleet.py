@@ -229,6 +229,25 @@ def test_real_time_silent_vehicle_is_marked_lost() -> None:
             sock.close()
 
 
+def test_a_real_agent_link_is_discovered_as_component_191_with_its_phase() -> None:
+    from onboard.gcs_link import GcsLink
+
+    word = ModeWord(seq=1, kind=PhaseKind.STAGE, status=AgentStatus.RUNNING, dock=DockState.IDLE)
+    with LinkHub.open(["udpin:127.0.0.1:0"]) as hub, FleetSession(hub) as session:
+        host, port = hub.links[0].address
+        agent = GcsLink(f"udpout:{host}:{port}", 17, handler=None)  # type: ignore[arg-type]
+        try:
+            agent.send_heartbeat(word, mavlink.MAV_STATE_ACTIVE)
+            assert session.wait_for(
+                lambda f: f.get(0, 17) is not None and f.get(0, 17).agent is not None, 5.0
+            )
+        finally:
+            agent.close()
+        vehicle = session.fleet.get(0, 17)
+        assert vehicle.agent.phase == "RUNNING #1 STAGE" and vehicle.agent.mode_word == word
+        assert vehicle.mode == "-"  # no autopilot heard: the agent alone is not a flight mode
+
+
 # -------------------------------------------------------------------------- the CLI
 
 
