@@ -69,7 +69,8 @@ Docking (magnets; checked each internal step for nearby module pairs of differen
 Collisions
     Footprints (squares, separating-axis test) overlapping while the heights overlap (|dz| < module
     height) is a contact. A contact that does not snap is a "collision" event (once per new
-    contact; its ``reasons`` say which tolerance failed); the two structures are pushed apart
+    contact: bodies pressed together or sliding along each other stay one contact until they have
+    been 20 mm apart; its ``reasons`` say which tolerance failed); the two structures are pushed apart
     along the contact normal by the penetration (split by mass; landed structures do not move)
     and their normal relative velocity is reversed with restitution ``RESTITUTION`` 0.3.
     Candidates come from a k-d tree over module centres (scipy ``cKDTree.query_pairs``), so only
@@ -136,6 +137,7 @@ RESTITUTION = 0.3
 RESNAP_GAP_M = 0.030
 CONTACT_SLOP_M = 1e-4  # overlaps smaller than this are touching, not colliding
 SEPARATION_MARGIN_M = 0.001  # pushed apart this much beyond touching
+CONTACT_HYSTERESIS_M = 0.02  # a contact ends (next touch is a new event) once 20 mm apart
 
 _GAINS = np.array([KP_XY, KP_XY, KP_Z])
 _FACE_BY_QUARTER = {0: Face.FRONT, 1: Face.LEFT, 2: Face.BACK, 3: Face.RIGHT}
@@ -615,6 +617,8 @@ class World:
             depth, normal = _square_overlap(
                 self._tpos[a, :2], self._tyaw[a], self._tpos[b, :2], self._tyaw[b], self.width
             )
+            if depth > -CONTACT_HYSTERESIS_M and key in self._contacts:
+                touching.add(key)  # still the same contact: no new event when it chatters
             if depth <= CONTACT_SLOP_M:
                 continue
             touching.add(key)

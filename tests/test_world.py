@@ -248,6 +248,9 @@ def test_lateral_misalignment_collides_bounces_and_does_not_dock() -> None:
     assert hit["ids"] == [1, 2]
     assert hit["lateral_mm"] == pytest.approx(50.0, abs=0.5)
     assert any("lateral" in r for r in hit["reasons"])
+    # Still pressing against it: the same contact, not a stream of new collision events.
+    assert run_for(world, 2.0) == []
+    assert world.truth(2).x - world.truth(1).x >= world.width - 1e-3
     hold(world, 1)
     run_for(world, 3.0)
     assert world.structure_of(1) == [1] and world.latched(1) == {}
@@ -399,3 +402,44 @@ def test_snapshot_carries_poses_structures_and_latches_and_round_trips() -> None
     assert snap.extra["masters"] == {"1": 2, "2": 2, "3": 3}
     assert snap.extra["armed"] == [1, 2, 3] and snap.extra["landed"] == []
     assert snap.pose(1).x == pytest.approx(world.truth(1).x)
+
+
+@pytest.mark.parametrize(
+    ("waiting_yaw_deg", "docking_face", "waiting_face"),
+    [(90.0, Face.FRONT, Face.LEFT), (180.0, Face.RIGHT, Face.BACK), (-30.0, Face.LEFT, Face.FRONT)],
+)
+def test_any_face_pair_snaps_face_to_face_at_any_heading(
+    waiting_yaw_deg: float, docking_face: Face, waiting_face: Face
+) -> None:
+    yaw_b = math.radians(waiting_yaw_deg)
+    yaw_a = yaw_b + waiting_face.yaw_offset + math.pi - docking_face.yaw_offset
+    out = yaw_b + waiting_face.yaw_offset  # start 2 m out from the waiting face, off to the side
+    start = (2.0 * math.cos(out) + 0.3, 2.0 * math.sin(out) - 0.3, yaw_a)
+    world = quiet_world([start, (0.0, 0.0, yaw_b)])
+    take_off(world, [1, 2])
+    (dock,) = approach(world, 1, docking_face, 2, waiting_face)
+    assert dock["type"] == "dock" and dock["faces"] == [docking_face.value, waiting_face.value]
+    assert world.latched(1) == {docking_face.value: 2}
+    assert world.latched(2) == {waiting_face.value: 1}
+    centre_b, normal_b = face_frame(world, 2, waiting_face)
+    centre_a, normal_a = face_frame(world, 1, docking_face)
+    assert centre_a == pytest.approx(centre_b, abs=1e-9)
+    assert normal_a == pytest.approx(-normal_b, abs=1e-9)
+
+
+def test_a_docked_line_turned_onto_a_rotated_module_stays_on_its_grid() -> None:
+    # Line 1-2 along +x (yaw 0); module 3 faces north, so its back face looks south at 1's left.
+    world = quiet_world([(0.0, 0.0, 0.0), (1.2, 0.0, 0.0), (0.0, 2.0, math.pi / 2)])
+    take_off(world, [1, 2, 3])
+    build_line(world, [1, 2])
+    (dock,) = approach(world, 1, Face.LEFT, 3, Face.BACK)
+    assert dock["type"] == "dock" and dock["master"] == 3
+    three = world.truth(3)
+    world.command(3, MotionTarget(position=(three.x, three.y, ALT), yaw=math.pi))
+    run_for(world, 6.0)
+    one, two, three = world.truth(1), world.truth(2), world.truth(3)
+    # Turned a quarter turn counter-clockwise with the master: 1 is now east of 3, 2 north of 1.
+    assert math.hypot(one.x - two.x, one.y - two.y) == pytest.approx(0.5, abs=1e-12)
+    assert (one.x - three.x, one.y - three.y) == pytest.approx((0.5, 0.0), abs=1e-4)
+    assert (two.x - one.x, two.y - one.y) == pytest.approx((0.0, 0.5), abs=1e-4)
+    assert (one.yaw, two.yaw) == pytest.approx((math.pi / 2, math.pi / 2), abs=1e-3)
