@@ -11,6 +11,7 @@ from pathlib import Path
 import pytest
 from pymavlink.dialects.v20 import common as mavlink
 
+from gcs import cli
 from gcs.fleet import Fleet, FleetEvent, FleetSession, px4_mode_name
 from gcs.link import LinkHub
 from onboard.phases import AgentStatus, DockState, ModeWord, PhaseKind
@@ -326,12 +327,26 @@ def test_fleet_command_shows_the_simulators_vehicles() -> None:
         (["--duration", "soon"], "invalid float value"),
     ],
 )
-def test_fleet_command_bad_input_is_one_line_and_exit_2(args: list[str], message: str) -> None:
+def test_fleet_command_bad_input_is_one_line_and_exit_2(
+    args: list[str], message: str, capsys: pytest.CaptureFixture[str]
+) -> None:
+    try:
+        code = cli.main(["fleet", *args])
+    except SystemExit as exit_:  # argparse's own errors
+        code = exit_.code
+    err = capsys.readouterr().err
+    assert code == 2
+    assert message in err and len(err.strip().splitlines()) == 1
+
+
+def test_fleet_command_bad_link_as_a_real_process() -> None:
     done = subprocess.run(
-        [sys.executable, "-m", "gcs.cli", "fleet", *args],
+        [sys.executable, "-m", "gcs.cli", "fleet", "--link", "udpin:localhost:14550"],
         capture_output=True,
         text=True,
         timeout=30,
     )
-    assert done.returncode == 2
-    assert message in done.stderr and len(done.stderr.strip().splitlines()) == 1
+    assert done.returncode == 2 and done.stdout == ""
+    assert done.stderr == (
+        "modquad-gcs: error: bad link URL 'udpin:localhost:14550': host must be an IPv4 address\n"
+    )
