@@ -12,6 +12,7 @@ from pathlib import Path
 
 import pytest
 
+import planner
 from gcs.cli import main as cli_main
 from planner.errors import ShapeError
 from planner.geometry import Direction, is_connected
@@ -80,7 +81,12 @@ def test_bundled_shapes_load_by_name(name: str) -> None:
 
 
 def test_bundled_names_are_the_shape_files() -> None:
-    assert bundled_shape_names() == sorted(BUNDLED_SIZES)
+    folder = Path(planner.__file__).parent / "shapes"
+    files = sorted(p.stem for p in folder.iterdir() if p.suffix in (".txt", ".json"))
+    assert bundled_shape_names() == files
+    assert set(BUNDLED_SIZES) <= set(files)  # the paper's shapes and our small ones
+    for name in files:
+        assert is_connected(load_shape(name).cells), name
 
 
 def test_hourglass_has_its_hole() -> None:
