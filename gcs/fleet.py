@@ -1,9 +1,13 @@
-"""The ground station's model of the fleet, fed by every decoded MAVLink message.
+"""The ground station's model of the fleet, fed by every MAVLink message the links accept.
 
 A vehicle is keyed by (link index, system id): system ids stop at 255, so a large fleet spans
 several links, each its own id space. A vehicle is discovered by its first HEARTBEAT; its onboard
-agent is component 191 of the same system. Per-message work is one list index and one small
-method call, because at 1,000 vehicles this runs ~31,000 times a second on one core.
+agent is component 191 of the same system. Per-message work is one list index and a few field
+stores, because at 1,000 vehicles this runs ~31,000 times a second on one core; the 10 Hz
+telemetry comes in through the links' fast path as payload tuples (see ``Fleet.fast_paths``).
+
+``FleetSession`` (at the end) runs links, fleet, command sender, tlog and event log together in
+one intake thread.
 
 Time comes from an injectable clock (``time.monotonic`` by default) so tests can drive it.
 """
@@ -182,6 +186,8 @@ class Vehicle:
     landed_state: int = 0
     home: tuple[float, float, float] | None = None  # lat, lon (deg), alt (m)
     autopilot_link: ComponentLink = field(default_factory=ComponentLink)
+    # Other components of the system (camera, gimbal...): each numbers its packets itself.
+    component_links: dict[int, ComponentLink] = field(default_factory=dict)
     agent: Agent | None = None
     _rate_mark: tuple[float, int] = (0.0, 0)
 
@@ -204,7 +210,9 @@ class Vehicle:
 
     @property
     def loss_ratio(self) -> float:
-        links = [self.autopilot_link] + ([self.agent.link] if self.agent else [])
+        links = [self.autopilot_link, *self.component_links.values()]
+        if self.agent is not None:
+            links.append(self.agent.link)
         received = sum(c.received for c in links)
         lost = sum(c.lost for c in links)
         return lost / (received + lost) if received + lost else 0.0
@@ -303,9 +311,14 @@ class Fleet:
                 agent = vehicle.agent = Agent()
                 self._emit("agent_discovered", vehicle)
             agent.link.count(seq)
-        else:
+        elif compid == vehicle.component_id or not vehicle.component_id:
             vehicle.autopilot_link.count(seq)
             vehicle.peer = peer  # a vehicle may come back from another port after a restart
+        else:
+            other = vehicle.component_links.get(compid)
+            if other is None:
+                other = vehicle.component_links[compid] = ComponentLink()
+            other.count(seq)
         return vehicle
 
     # Fast path (UdpLink.add_fast_path): high-rate telemetry as payload tuples in wire order,

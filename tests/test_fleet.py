@@ -165,6 +165,19 @@ def test_loss_from_sequence_numbers_handles_wrap_and_duplicates(fleet: Fleet) ->
     assert vehicle.autopilot_link.lost == 250
 
 
+def test_each_component_numbers_its_own_packets(fleet: Fleet) -> None:
+    autopilot, camera = Vehicle(fleet, 10), Vehicle(fleet, 10, compid=100)
+    autopilot.heartbeat()
+    attitude = mavlink.MAVLink_attitude_message(0, 0, 0, 0, 0, 0, 0)
+    for _ in range(5):  # interleaved, each with its own sequence: no loss
+        autopilot.send(attitude)
+        camera.send(attitude, seq=camera.seq + 40)  # the camera's counter is elsewhere
+    vehicle = fleet.get(0, 10)
+    assert vehicle.autopilot_link.lost == 0 and vehicle.autopilot_link.received == 6
+    assert vehicle.component_links[100].received == 5
+    assert vehicle.component_links[100].lost == 4 * 40
+
+
 def test_a_silent_vehicle_is_lost_after_3_s_and_regained(fleet: Fleet, clock, events) -> None:
     v = Vehicle(fleet, 6)
     v.heartbeat()
