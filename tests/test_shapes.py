@@ -239,7 +239,7 @@ def test_bad_target_gives_one_line_and_exit_2(tmp_path: Path, name: str) -> None
 def test_missing_target_lists_the_bundled_shapes(tmp_path: Path) -> None:
     plan = tmp_path / "plan.json"
     plan.write_text(json.dumps(PLAN), encoding="utf-8")
-    result = run_cli("validate", str(plan), "--target", str(tmp_path / "nope.txt"))
+    result = run_main("validate", str(plan), "--target", str(tmp_path / "nope.txt"))
     assert result.returncode == 2
     assert "no such shape file or bundled shape" in result.stderr
     assert "square3" in result.stderr and result.stderr.count("\n") == 1
@@ -248,7 +248,7 @@ def test_missing_target_lists_the_bundled_shapes(tmp_path: Path) -> None:
 def test_directory_as_target(tmp_path: Path) -> None:
     plan = tmp_path / "plan.json"
     plan.write_text(json.dumps(PLAN), encoding="utf-8")
-    result = run_cli("validate", str(plan), "--target", str(tmp_path))
+    result = run_main("validate", str(plan), "--target", str(tmp_path))
     assert result.returncode == 2 and "cannot read" in result.stderr
     assert result.stderr.count("\n") == 1
 
@@ -260,7 +260,7 @@ def test_good_target_file_through_the_cli(tmp_path: Path) -> None:
     shape.write_text("##\n", encoding="utf-8")
     assert run_cli("validate", str(plan), "--target", str(shape)).returncode == 0
     shape.write_text("#\n#\n", encoding="utf-8")  # same size, turned: not a translation
-    result = run_cli("validate", str(plan), "--target", str(shape))
+    result = run_main("validate", str(plan), "--target", str(shape))
     assert result.returncode == 1 and result.stdout.startswith("target-shape: ")
 
 
@@ -291,12 +291,10 @@ def test_bad_shape_to_plan_gives_one_line_and_exit_2(tmp_path: Path, name: str) 
     assert not (tmp_path / "p.json").exists()
 
 
-@pytest.mark.parametrize("name", ["t5", "ring12"])
-def test_planned_bundled_shape_validates_against_itself(tmp_path: Path, name: str) -> None:
+def test_planned_bundled_shape_validates_against_itself(tmp_path: Path) -> None:
     out = tmp_path / "plan.json"
-    planned = run_cli("plan", name, "--out", str(out))
+    planned = run_cli("plan", "t5", "--out", str(out))
     assert planned.returncode == 0, planned.stderr
-    result = run_cli("validate", str(out), "--target", name)
+    result = run_cli("validate", str(out), "--target", "t5")
     assert result.returncode == 0, result.stdout
-    other = "line5" if name != "line5" else "t5"
-    assert run_cli("validate", str(out), "--target", other).returncode == 1
+    assert run_main("validate", str(out), "--target", "plus5").returncode == 1

@@ -3,7 +3,9 @@ and is reported with that rule id, naming the right step, action and modules."""
 
 from __future__ import annotations
 
+import contextlib
 import copy
+import io
 import json
 import random
 import re
@@ -732,6 +734,7 @@ def write(tmp: Path, name: str, content: str | bytes) -> str:
 
 
 def run_cli(*args: str) -> subprocess.CompletedProcess[str]:
+    """`modquad-gcs ARGS` as a user runs it: a separate process."""
     return subprocess.run(
         [sys.executable, "-m", "gcs.cli", *args],
         capture_output=True,
@@ -741,13 +744,24 @@ def run_cli(*args: str) -> subprocess.CompletedProcess[str]:
     )
 
 
+def run_main(*args: str) -> subprocess.CompletedProcess[str]:
+    """The same entry point in this process (fast, for the many bad-input cases)."""
+    out, err = io.StringIO(), io.StringIO()
+    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+        try:
+            code = cli_main(list(args))
+        except SystemExit as exc:  # argparse's way out
+            code = int(exc.code or 0)
+    return subprocess.CompletedProcess(list(args), code, out.getvalue(), err.getvalue())
+
+
 def test_cli_valid_plan_exits_0(tmp_path: Path) -> None:
     path = write(tmp_path, "sq.json", json.dumps(square()))
     result = run_cli("validate", path)
     assert result.returncode == 0, result.stderr
     assert result.stdout.strip().splitlines() == [f"{path}: valid (4 modules, 2 steps (2 dock))"]
     shifted = write(tmp_path, "sq.txt", "##\n##\n")
-    assert run_cli("validate", path, "--target", shifted).returncode == 0
+    assert run_main("validate", path, "--target", shifted).returncode == 0
 
 
 def test_cli_invalid_plan_prints_each_violation_and_exits_1(tmp_path: Path) -> None:
@@ -768,7 +782,7 @@ def test_cli_invalid_plan_prints_each_violation_and_exits_1(tmp_path: Path) -> N
 
 def test_cli_target_mismatch_exits_1(tmp_path: Path) -> None:
     path = write(tmp_path, "sq.json", json.dumps(square()))
-    result = run_cli("validate", path, "--target", "square3")
+    result = run_main("validate", path, "--target", "square3")
     assert result.returncode == 1
     assert result.stdout.startswith("target-shape: final cells differ from target 'square3'")
 
@@ -792,19 +806,26 @@ def test_cli_unreadable_plan_exits_2_with_one_line(
     tmp_path: Path, content: str | bytes, expected: str
 ) -> None:
     path = write(tmp_path, "plan.json", content)
-    result = run_cli("validate", path)
+    result = run_main("validate", path)
     assert result.returncode == 2
     assert result.stdout == ""
     assert result.stderr.count("\n") == 1 and expected in result.stderr, result.stderr
     assert result.stderr.startswith(f"modquad-gcs: error: {path}")
 
 
+def test_cli_process_never_shows_a_traceback_for_undecodable_json(tmp_path: Path) -> None:
+    path = write(tmp_path, "deep.json", "[" * 100_000)
+    result = run_cli("validate", path)
+    assert result.returncode == 2
+    assert result.stderr == f"modquad-gcs: error: {path}: cannot be read: nested too deeply\n"
+
+
 def test_cli_missing_plan_and_bad_arguments_exit_2(tmp_path: Path) -> None:
-    missing = run_cli("validate", str(tmp_path / "nope.json"))
+    missing = run_main("validate", str(tmp_path / "nope.json"))
     assert missing.returncode == 2 and "no such file" in missing.stderr
-    no_args = run_cli("validate")
+    no_args = run_main("validate")
     assert no_args.returncode == 2 and no_args.stderr.count("\n") == 1
-    unknown = run_cli("validate", "x.json", "--frobnicate")
+    unknown = run_main("validate", "x.json", "--frobnicate")
     assert unknown.returncode == 2 and "unrecognized arguments" in unknown.stderr
 
 
