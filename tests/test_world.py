@@ -7,6 +7,8 @@ from collections.abc import Callable
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from sitl_mock.bodies import Face, WorldSnapshot
 from sitl_mock.world import (
@@ -443,3 +445,76 @@ def test_a_docked_line_turned_onto_a_rotated_module_stays_on_its_grid() -> None:
     assert (one.x - three.x, one.y - three.y) == pytest.approx((0.5, 0.0), abs=1e-4)
     assert (two.x - one.x, two.y - one.y) == pytest.approx((0.0, 0.5), abs=1e-4)
     assert (one.yaw, two.yaw) == pytest.approx((math.pi / 2, math.pi / 2), abs=1e-3)
+
+
+def polyomino(draw: st.DrawFn) -> list[tuple[int, int]]:
+    """A random connected set of 2..9 grid cells, grown one free neighbour at a time."""
+    size = draw(st.integers(2, 9))
+    cells = [(0, 0)]
+    while len(cells) < size:
+        frontier = sorted(
+            {(x + dx, y + dy) for x, y in cells for dx, dy in ((1, 0), (-1, 0), (0, 1), (0, -1))}
+            - set(cells)
+        )
+        cells.append(draw(st.sampled_from(frontier)))
+    return cells
+
+
+def check_structure_invariants(world: World) -> None:
+    """Structures partition the modules; latches are mutual, face to face, and connect them."""
+    seen: list[int] = []
+    for structure in world.snapshot().structures:
+        seen += structure
+        master = world.structure_master(structure[0])
+        assert master in structure
+        assert all(world.structure_of(v) == structure for v in structure)
+        reached, todo = {structure[0]}, [structure[0]]
+        while todo:
+            v = todo.pop()
+            for face, other in world.latched(v).items():
+                assert other in structure
+                back = [f for f, o in world.latched(other).items() if o == v]
+                assert len(back) == 1
+                centre_v, normal_v = face_frame(world, v, Face(face))
+                centre_o, normal_o = face_frame(world, other, Face(back[0]))
+                assert centre_v == pytest.approx(centre_o, abs=1e-9)
+                assert normal_v == pytest.approx(-normal_o, abs=1e-9)
+                if other not in reached:
+                    reached.add(other)
+                    todo.append(other)
+        assert reached == set(structure)
+    assert sorted(seen) == world.module_ids()
+
+
+@settings(max_examples=60, deadline=None)
+@given(data=st.data())
+def test_modules_laid_face_to_face_snap_into_one_structure_and_split_cleanly(data) -> None:
+    cells = polyomino(data.draw)
+    quarters = data.draw(st.lists(st.integers(0, 3), min_size=len(cells), max_size=len(cells)))
+    # Exactly face to face (any yaw wobble would overlap the corners of diagonal neighbours).
+    layout = [
+        (x * 0.5, y * 0.5, q * math.pi / 2) for (x, y), q in zip(cells, quarters, strict=True)
+    ]
+    world = World(len(cells), layout=layout, gps_noise_m=0.0, wind=False)
+    events = world.step(DT)
+    assert not only(events, "collision")
+    assert len(world.snapshot().structures) == 1
+    adjacent = sum((x + 1, y) in cells for x, y in cells) + sum(
+        (x, y + 1) in cells for x, y in cells
+    )
+    assert sum(len(world.latched(v)) for v in world.module_ids()) == 2 * adjacent
+    check_structure_invariants(world)
+    for v, (x, y, yaw) in enumerate(layout, start=1):  # already on the grid: nothing moved
+        pose = world.truth(v)
+        assert (pose.x, pose.y) == pytest.approx((x, y), abs=1e-9)
+        assert math.cos(pose.yaw - yaw) == pytest.approx(1.0, abs=1e-12)
+    for _ in range(3):
+        vid = data.draw(st.sampled_from(world.module_ids()), label="undock module")
+        faces = sorted(world.latched(vid))
+        if not faces:
+            continue
+        face = data.draw(st.sampled_from(faces), label="face")
+        before = len(world.snapshot().structures)
+        split = world.undock(vid, face)
+        assert len(world.snapshot().structures) == before + split
+        check_structure_invariants(world)
