@@ -2,6 +2,10 @@
 
 from __future__ import annotations
 
+import functools
+import itertools
+from collections.abc import Iterator
+
 import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
@@ -241,3 +245,67 @@ def test_a_known_but_unregistered_algorithm_says_not_implemented_yet(
     monkeypatch.setattr(planner.api, "PLANNED_ALGORITHMS", ("reconfigure",))
     with pytest.raises(InputError, match=r"'reconfigure' is not implemented yet"):
         make_plan(load_shape("line5"), algorithm="reconfigure")
+
+
+# ---------------------------------------------------------------- optimality on small shapes
+
+
+def exact_minimum_steps(cells: frozenset, master: tuple[int, int]) -> int:
+    """Brute force over every valid split (every per-line threshold, every docking master):
+    the fewest docking steps any split tree with this final master needs."""
+
+    @functools.cache
+    def feasible(part: frozenset, part_master: tuple[int, int], budget: int) -> bool:
+        if len(part) == 1:
+            return True
+        if len(part) > 2**budget:
+            return False
+        for docking, waiting, d in all_valid_splits(part, part_master):
+            if max(len(docking), len(waiting)) > 2 ** (budget - 1):
+                continue
+            if not feasible(waiting, part_master, budget - 1):
+                continue
+            contacts = [c for c in docking if step(c, d) in waiting]
+            if any(feasible(docking, vm, budget - 1) for vm in contacts):
+                return True
+        return False
+
+    budget = lower_bound_steps(len(cells))
+    while not feasible(cells, master, budget):
+        budget += 1
+    return budget
+
+
+def all_valid_splits(
+    part: frozenset, master: tuple[int, int]
+) -> Iterator[tuple[frozenset, frozenset, Direction]]:
+    for d in Direction:
+        dx, dy = d.vector
+        lines: dict[int, list] = {}
+        for c in part:
+            lines.setdefault(c[0] * -dy + c[1] * dx, []).append(c)
+        ordered = [sorted(line, key=lambda c: c[0] * dx + c[1] * dy) for line in lines.values()]
+        caps = [line.index(master) if master in line else len(line) for line in ordered]
+        for cut in itertools.product(*(range(cap + 1) for cap in caps)):
+            docking = frozenset(c for line, j in zip(ordered, cut, strict=True) for c in line[:j])
+            waiting = part - docking
+            if (
+                docking
+                and any(step(c, d) in waiting for c in docking)
+                and is_connected(docking)
+                and is_connected(waiting)
+            ):
+                yield docking, waiting, d
+
+
+@pytest.mark.parametrize("seed", range(12))
+def test_small_shapes_reach_the_exact_optimum_for_their_master(seed: int) -> None:
+    # Sizes 8 and 16 are the tight ones (every split must halve exactly); most random shapes of
+    # those sizes cannot reach ceil(log2 n), so this checks the search, not the bound.
+    for n in (6, 8, 11, 16):
+        shape = random_polyomino(n, seed)
+        plan = plan_assembly(shape)
+        master = plan.module(plan.master).cell
+        assert plan.docking_steps == exact_minimum_steps(frozenset(shape.cells), master), (
+            shape.to_ascii()
+        )
