@@ -330,8 +330,8 @@ class World:
         """Store this vehicle's autopilot's latest setpoint (acted on if it is a master)."""
         i = self._row(vid)
         pos, vel = _vector_or_nan(target.position), _vector_or_nan(target.velocity)
-        yaw = np.nan if target.yaw is None else float(target.yaw)
-        yaw_rate = np.nan if target.yaw_rate is None else float(target.yaw_rate)
+        yaw = _finite_or_nan(target.yaw)
+        yaw_rate = _finite_or_nan(target.yaw_rate)
         # An axis left unset holds where it was when it became unset (not re-captured each time).
         was_set = ~(np.isnan(self._pos_sp[i]) & np.isnan(self._vel_sp[i]))
         capture = was_set & np.isnan(pos) & np.isnan(vel)
@@ -881,10 +881,15 @@ class World:
 def _vector_or_nan(v: Sequence[float] | None) -> np.ndarray:
     if v is None:
         return np.full(3, np.nan)
-    arr = np.asarray(v, dtype=float)
+    arr = np.array(v, dtype=float)
     if arr.shape != (3,):
         raise ValueError(f"expected an (x, y, z) triple, got {v!r}")
+    arr[~np.isfinite(arr)] = np.nan  # inf is as unusable as NaN: that axis is unset
     return arr
+
+
+def _finite_or_nan(value: float | None) -> float:
+    return float(value) if value is not None and math.isfinite(value) else math.nan
 
 
 def _reachable(

@@ -518,3 +518,15 @@ def test_modules_laid_face_to_face_snap_into_one_structure_and_split_cleanly(dat
         split = world.undock(vid, face)
         assert len(world.snapshot().structures) == before + split
         check_structure_invariants(world)
+
+
+def test_non_finite_setpoint_components_are_unset_axes_not_nan_poses() -> None:
+    world = quiet_world([(0.0, 0.0, 0.0)])
+    take_off(world, [1])
+    inf = math.inf
+    world.command(1, MotionTarget(position=(NAN, inf, ALT), velocity=(0.5, -inf, NAN), yaw=inf))
+    run_for(world, 2.0)
+    pose = world.truth(1)
+    assert all(math.isfinite(v) for v in (pose.x, pose.y, pose.z, pose.yaw, pose.vx, pose.vy))
+    assert pose.vx == pytest.approx(0.5, abs=0.01)  # the one velocity axis that was set
+    assert (pose.y, pose.z, pose.yaw) == pytest.approx((0.0, ALT, 0.0), abs=1e-3)  # held
