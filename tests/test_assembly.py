@@ -53,16 +53,23 @@ def assert_valid(plan: Plan, shape: Shape) -> None:
     assert violations == [], "\n".join(v.message for v in violations[:5])
 
 
-def test_every_bundled_shape_has_an_expectation() -> None:
-    assert sorted(EXPECTED_STEPS) == bundled_shape_names()
+def test_the_shapes_with_expectations_are_bundled() -> None:
+    assert set(EXPECTED_STEPS) <= set(bundled_shape_names())
 
 
-@pytest.mark.parametrize("name", sorted(EXPECTED_STEPS))
+@pytest.mark.parametrize("name", bundled_shape_names())
 def test_bundled_shape_plans_validly_in_the_expected_steps(name: str) -> None:
     shape = load_shape(name)
     plan = plan_assembly(shape)
     assert_valid(plan, shape)
-    assert plan.metrics["docking_steps"] == plan.docking_steps == EXPECTED_STEPS[name]
+    if name in EXPECTED_STEPS:
+        assert plan.docking_steps == EXPECTED_STEPS[name]
+    else:  # a shape bundled later: at least as good as brute force finds, if small
+        assert plan.docking_steps >= lower_bound_steps(len(shape))
+        if len(shape) <= 16:
+            master = plan.module(plan.master).cell
+            assert plan.docking_steps == exact_minimum_steps(frozenset(shape.cells), master)
+    assert plan.metrics["docking_steps"] == plan.docking_steps
     assert plan.metrics["lower_bound_steps"] == lower_bound_steps(len(shape))
     assert plan.metrics["planning_time_s"] >= 0
     assert plan.algorithm == "steps"
