@@ -46,6 +46,9 @@ TICK_S = 0.1
 SLOTS_PER_TICK = 10  # each tick is sent in 10 evenly spaced slots of 10 ms
 HOME_LAT, HOME_LON = 39.9526, -75.1652
 PX4_POSCTL = 3 << 16
+AGENT_COMPONENT = mavlink.MAV_COMP_ID_ONBOARD_COMPUTER
+# The agent's HEARTBEAT custom_mode (onboard/phases.py ModeWord): phase 0, HOLD, WAITING.
+AGENT_MODE_WORD = 0 | 3 << 8 | 1 << 16
 
 
 # -------------------------------------------------------------------------- generator
@@ -57,7 +60,8 @@ class _SimSystem:
     sock: socket.socket
     target: tuple[str, int]
     frames: dict[str, tuple[bytearray, int]]  # kind -> (template frame, crc_extra)
-    seq: int = 0
+    seq: int = 0  # the autopilot's packet sequence
+    agent_seq: int = 0  # the agent's (component 191), numbered separately
 
 
 def _template(encoder: mavlink.MAVLink, msg: mavlink.MAVLink_message) -> tuple[bytearray, int]:
@@ -89,6 +93,18 @@ def _build_system(sysid: int, sock: socket.socket, target: tuple[str, int]) -> _
         "gps": mavlink.MAVLink_gps_raw_int_message(0, 3, lat, lon, 12_000, 120, 150, 0, 0, 14),
     }
     frames = {kind: _template(enc, msg) for kind, msg in messages.items()}
+    agent = mavlink.MAVLink(None, srcSystem=sysid, srcComponent=AGENT_COMPONENT)
+    frames["agent"] = _template(
+        agent,
+        mavlink.MAVLink_heartbeat_message(
+            mavlink.MAV_TYPE_ONBOARD_CONTROLLER,
+            mavlink.MAV_AUTOPILOT_INVALID,
+            mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED,
+            AGENT_MODE_WORD,
+            mavlink.MAV_STATE_ACTIVE,
+            3,
+        ),
+    )
     return _SimSystem(sysid, sock, target, frames)
 
 
@@ -96,8 +112,12 @@ def _frame(system: _SimSystem, kind: str) -> bytearray:
     """The template with this system's next sequence number and the CRC recomputed."""
     template, crc_extra = system.frames[kind]
     frame = bytearray(template)
-    frame[4] = system.seq
-    system.seq = (system.seq + 1) & 0xFF
+    if kind == "agent":
+        frame[4] = system.agent_seq
+        system.agent_seq = (system.agent_seq + 1) & 0xFF
+    else:
+        frame[4] = system.seq
+        system.seq = (system.seq + 1) & 0xFF
     crcbuf = frame[1:-2]
     crcbuf.append(crc_extra)
     crc = mavlink.x25crc(crcbuf).crc
@@ -117,7 +137,10 @@ def _telemetry_kinds(tick: int) -> tuple[str, str, str]:
 
 
 class LoadGenerator:
-    def __init__(self, targets: list[tuple[str, int]], systems_per_target: int) -> None:
+    def __init__(
+        self, targets: list[tuple[str, int]], systems_per_target: int, agents: bool = False
+    ) -> None:
+        self.agents = agents
         self.systems: list[_SimSystem] = []
         self.sockets: list[socket.socket] = []
         self.by_sock_sysid: dict[tuple[int, int], _SimSystem] = {}
@@ -159,6 +182,8 @@ class LoadGenerator:
             # Heartbeats are spread over the second as well, one tick per system.
             if tick % 10 == (index // SLOTS_PER_TICK) % 10:
                 self._send(system, _frame(system, "heartbeat"))
+                if self.agents:
+                    self._send(system, _frame(system, "agent"))
             for kind in kinds:
                 self._send(system, _frame(system, kind))
 
@@ -222,7 +247,7 @@ def _parse_target(text: str) -> tuple[str, int]:
 
 
 def generate_main(args: argparse.Namespace) -> int:
-    generator = LoadGenerator(args.target, args.systems)
+    generator = LoadGenerator(args.target, args.systems, agents=args.agents)
     print(json.dumps({"ready": True, "vehicles": len(generator.systems)}), flush=True)
     t0 = time.monotonic()
     cpu0 = time.process_time()
@@ -449,6 +474,7 @@ def main(argv: list[str] | None = None) -> int:
     gen.add_argument("--target", type=_parse_target, action="append", required=True)
     gen.add_argument("--systems", type=int, default=10, help="systems per target (<= 250)")
     gen.add_argument("--duration", type=float, default=5.0)
+    gen.add_argument("--agents", action="store_true", help="also a 1 Hz agent heartbeat (191)")
     parser.add_argument("--sizes", type=int, nargs="+", default=[10, 100, 500, 1000])
     parser.add_argument("--duration", type=float, default=6.0)
     parser.add_argument("--repeat", type=int, default=1, help="rows per size")

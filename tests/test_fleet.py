@@ -293,7 +293,9 @@ def test_fleet_command_shows_the_generated_vehicles() -> None:
         cmd = [sys.executable, str(ROOT / "benchmarks" / "gcs.py"), "generate", "--systems", "3"]
         for target in targets:
             cmd += ["--target", target]
-        generator = subprocess.Popen([*cmd, "--duration", "4"], stdout=subprocess.DEVNULL)
+        generator = subprocess.Popen(
+            [*cmd, "--duration", "4", "--agents"], stdout=subprocess.DEVNULL
+        )
         out, err = gcs.communicate(timeout=30)
     finally:
         for proc in (gcs, generator):
@@ -301,9 +303,10 @@ def test_fleet_command_shows_the_generated_vehicles() -> None:
                 proc.kill()
                 proc.wait()
     assert gcs.returncode == 0, err
-    assert "6 vehicles (0 lost, 0 with agents) on 2 link(s)" in out
+    assert "6 vehicles (0 lost, 6 with agents) on 2 link(s)" in out
     rows = [line for line in out.splitlines() if "POSCTL" in line]
-    assert len(rows) == 6 and all("ARMED" in r and "3D 14sat" in r for r in rows)
+    assert len(rows) == 6
+    assert all("ARMED" in r and "3D 14sat" in r and "WAITING #0 HOLD" in r for r in rows)
 
 
 def test_fleet_command_shows_the_simulators_vehicles() -> None:
