@@ -15,6 +15,7 @@ at CONTROL_HZ sim time, telemetry scheduled per message on wall time.
 from __future__ import annotations
 
 import argparse
+import heapq
 import math
 import random
 import resource
@@ -38,7 +39,7 @@ LIGHT_PHYSICS_HZ = 50.0
 CONTROL_HZ = 50.0
 RTF_REPORT_S = 5.0  # a stderr line this often
 RTF_WINDOW_S = 1.0  # the achieved real-time factor is measured over this much wall time
-MAX_CATCH_UP_S = 0.1  # sim lagging further behind than this is given up (RTF drops below K)
+MAX_CATCH_UP_S = 1.0  # sim lagging further behind than this is given up (RTF drops below K)
 
 
 class CliError(Exception):
@@ -139,9 +140,10 @@ def validate(o: Options) -> None:
 class Simulator:
     """The process: world, autopilots, sockets, and the single-threaded main loop."""
 
-    def __init__(self, options: Options) -> None:
+    def __init__(self, options: Options, world: World | None = None) -> None:
+        """`world`: start from a prepared World (e.g. docked modules) instead of the CLI layout."""
         self.options = options
-        self.world = World(
+        self.world = world or World(
             options.vehicles,
             layout=options.layout,
             spacing=options.spacing,
@@ -149,6 +151,8 @@ class Simulator:
             gps_noise_m=options.gps_noise,
             wind=not (options.no_wind or options.light),
         )
+        if self.world.n != options.vehicles:
+            raise CliError(f"the world has {self.world.n} modules, not {options.vehicles}")
         self.physics_dt = 1.0 / (LIGHT_PHYSICS_HZ if options.light else PHYSICS_HZ)
         self.control_every = max(1, round(1.0 / (CONTROL_HZ * self.physics_dt)))
         self.selector = selectors.DefaultSelector()
@@ -163,6 +167,11 @@ class Simulator:
         for index in range(1, options.vehicles + 1):
             self._add_vehicle(index, now, rng)
         self.world.step(self.physics_dt)  # one step so every estimate exists before serving
+        # Telemetry scheduling: a heap of (due wall time, autopilot index), lazily cleaned.
+        self._due_heap: list[tuple[float, int]] = []
+        self._scheduled = [math.inf] * len(self.autopilots)
+        for index in range(len(self.autopilots)):
+            self._schedule(index)
 
     def _add_vehicle(self, index: int, now: float, rng: random.Random) -> None:
         o = self.options
@@ -218,10 +227,7 @@ class Simulator:
                 steps += 1
                 if steps % self.control_every == 0:
                     self._control(time.monotonic())
-            now = time.monotonic()
-            for autopilot in self.autopilots:
-                if autopilot.next_due() <= now:
-                    autopilot.tick_telemetry(now)
+            self._run_telemetry(time.monotonic())
             if self._publisher is not None and self._publisher.due():
                 self._publisher.publish(extra=self._snapshot_extra())
             if now - window_wall >= RTF_WINDOW_S:
@@ -252,7 +258,24 @@ class Simulator:
         )
 
     def _next_telemetry_due(self) -> float:
-        return min((a.next_due() for a in self.autopilots), default=math.inf)
+        return self._due_heap[0][0] if self._due_heap else math.inf
+
+    def _schedule(self, index: int) -> None:
+        """(Re)enter autopilot `index` in the telemetry heap if it became due earlier."""
+        due = self.autopilots[index].next_due()
+        if due < self._scheduled[index]:
+            self._scheduled[index] = due
+            heapq.heappush(self._due_heap, (due, index))
+
+    def _run_telemetry(self, now: float) -> None:
+        heap = self._due_heap
+        while heap and heap[0][0] <= now:
+            due, index = heapq.heappop(heap)
+            if self._scheduled[index] != due:
+                continue  # superseded by an earlier entry
+            self._scheduled[index] = math.inf
+            self.autopilots[index].tick_telemetry(now)
+            self._schedule(index)
 
     def _poll_sockets(self, timeout: float) -> None:
         now = time.monotonic()
@@ -261,6 +284,7 @@ class Simulator:
             messages = state.link.receive()
             if messages:
                 autopilot.handle(state, messages, now)
+                self._schedule(autopilot.vid - 1)  # a reply may be pending, a rate changed
 
     def _step_physics(self) -> None:
         events = self.world.step(self.physics_dt)

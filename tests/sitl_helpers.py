@@ -7,6 +7,7 @@ collide.
 
 from __future__ import annotations
 
+import collections
 import contextlib
 import os
 import random
@@ -164,6 +165,7 @@ class GroundStation:
         self.mav.robust_parsing = True
         self.addresses: dict[int, tuple[str, int]] = {}
         self.latest: dict[tuple[int, str], mavlink.MAVLink_message] = {}
+        self._queue: collections.deque[mavlink.MAVLink_message] = collections.deque()
 
     def close(self) -> None:
         self.sock.close()
@@ -193,11 +195,15 @@ class GroundStation:
     ) -> mavlink.MAVLink_message:
         """The first message from now on for which `accept` is true (or TimeoutError)."""
         deadline = time.monotonic() + timeout
-        while (left := deadline - time.monotonic()) > 0:
-            for message in self._receive(left):
+        while True:
+            while self._queue:  # a datagram may carry several messages: keep the rest
+                message = self._queue.popleft()
                 if accept(message):
                     return message
-        raise TimeoutError(f"no {what} within {timeout} s")
+            left = deadline - time.monotonic()
+            if left <= 0:
+                raise TimeoutError(f"no {what} within {timeout} s")
+            self._queue.extend(self._receive(left))
 
     def wait_type(
         self, system_id: int, msg_type: str, timeout: float = 5.0, **fields: Any
@@ -212,6 +218,7 @@ class GroundStation:
     def pump(self, seconds: float) -> None:
         """Receive (and remember the latest of each message) for `seconds`."""
         deadline = time.monotonic() + seconds
+        self._queue.clear()
         while (left := deadline - time.monotonic()) > 0:
             self._receive(left)
 

@@ -159,6 +159,41 @@ def test_mission_upload_then_download_returns_the_same_items(drone: Drone) -> No
     assert drone.run(drone.mission.download_mission()).mission_items == []
 
 
+def ground_distance_m(lat1: float, lon1: float, lat2: float, lon2: float) -> float:
+    north = (lat2 - lat1) * 111_132.0
+    east = (lon2 - lon1) * 111_320.0 * math.cos(math.radians(lat1))
+    return math.hypot(north, east)
+
+
+def test_mission_flight_visits_waypoints_and_returns_home(drone: Drone) -> None:
+    drone.run(drone.param.set_param_float("RTL_RETURN_ALT", 3.0))
+    drone.run(drone.mission.set_return_to_launch_after_mission(True))
+    items = [_item(3, 0, 3, 2.0), _item(3, 3, 3, 2.0)]
+    drone.run(drone.mission.upload_mission(MissionPlan(items)))
+    drone.run(drone.action.arm())
+    drone.run(drone.mission.start_mission())
+    drone.wait_until(drone.telemetry.flight_mode, lambda m: m == FlightMode.MISSION, timeout=3)
+    closest = [math.inf] * len(items)
+    highest = 0.0
+    deadline = time.monotonic() + 40
+    while not drone.run(drone.mission.is_mission_finished()):
+        assert time.monotonic() < deadline, f"mission not finished; closest {closest}"
+        p = drone.run(drone.telemetry.position())
+        highest = max(highest, p.relative_altitude_m)
+        for i, item in enumerate(items):
+            d = ground_distance_m(p.latitude_deg, p.longitude_deg, item.latitude_deg, item.longitude_deg)  # fmt: skip
+            closest[i] = min(closest[i], d)
+        drone.run(asyncio.sleep(0.05))
+    assert all(d < 1.0 + 0.3 for d in closest), closest  # acceptance radius 1 m (+ sampling)
+    assert 2.5 < highest < 4.0  # the mission altitude, 3 m
+    drone.wait_until(drone.telemetry.armed, lambda armed: not armed, timeout=15)
+    home = drone.run(drone.telemetry.home())
+    here = drone.run(drone.telemetry.position())
+    assert ground_distance_m(home.latitude_deg, home.longitude_deg, here.latitude_deg, here.longitude_deg) < 1.0  # fmt: skip
+    drone.run(drone.mission.set_return_to_launch_after_mission(False))
+    drone.run(drone.mission.clear_mission())
+
+
 def test_arm_takeoff_offboard_velocity_land_disarm(drone: Drone) -> None:
     telemetry = drone.telemetry
     drone.run(drone.action.arm())

@@ -9,17 +9,20 @@ from __future__ import annotations
 
 import math
 import socket
+import threading
 import time
 from collections.abc import Iterator
 from typing import Any
 
 import pytest
 from pymavlink.dialects.v20 import common as mavlink
-from sitl_helpers import GroundStation, Sitl, px4_mode, running_sitl
+from sitl_helpers import GroundStation, Sitl, free_udp_port, px4_mode, running_sitl
 
 from sitl_mock.bodies import WORLD_KEY, WorldSnapshot
 from sitl_mock.gps import geodetic_to_enu
 from sitl_mock.params import float_bytes_to_int
+from sitl_mock.sim import Options, Simulator
+from sitl_mock.world import World
 from sitl_mock.zenoh_session import open_session
 
 VEHICLES = (1, 2, 3, 4)
@@ -283,3 +286,36 @@ def test_reported_position_is_the_gps_estimate_not_the_zenoh_truth() -> None:
     x, y, _ = geodetic_to_enu(reported.lat / 1e7, reported.lon / 1e7, 0.0, ORIGIN)
     gps_error = math.hypot(x - truth.x, y - truth.y)
     assert 0.01 < gps_error < 6.0  # metre-level GPS: never the truth, never far off
+
+
+def test_undock_command_releases_the_magnets() -> None:
+    """MAV_CMD_USER_1 p1 = face: the World releases that face's latch (in-process simulator)."""
+    world = World(2, layout=[(0.0, 0.0, 0.0), (0.5, 0.0, 0.0)], gps_noise_m=0.0, wind=False)
+    for _ in range(5):
+        world.step(0.005)  # face to face: the magnets snap
+    assert world.structure_of(1) == [1, 2]
+    with GroundStation(free_udp_port()) as station:
+        port = station.sock.getsockname()[1]
+        options = Options(vehicles=2, offboard_port_base=0, gcs_port=port)
+        simulator = Simulator(options, world=world)
+        thread = threading.Thread(target=simulator.run, kwargs={"ready": False})
+        thread.start()
+        try:
+            station.discover([1, 2])
+            undock = mavlink.MAV_CMD_USER_1
+            assert station.command(1, undock, 1).result == DENIED  # nothing on the left face
+            assert station.command(1, undock, 4).result == DENIED  # no such face
+            assert station.command(1, undock, 0).result == ACCEPTED  # front face, onto 2's back
+            station.wait(
+                lambda m: (
+                    m.get_srcSystem() == 2 and m.get_type() == "STATUSTEXT" and "undock" in m.text
+                ),
+                timeout=2,
+                what="undock event on vehicle 2",
+            )
+        finally:
+            simulator.request_stop()
+            thread.join(5)
+            simulator.close()
+    assert world.structure_of(1) == [1]
+    assert world.structure_of(2) == [2]
