@@ -101,7 +101,15 @@ class PerVehicleNormals:
 
 
 class GpsModel:
-    """GPS/heading error state of ``n`` vehicles; :meth:`step` advances it, arrays read it."""
+    """GPS/heading error state of ``n`` vehicles; :meth:`step` advances it.
+
+    Read ``error`` ((n, 3) ENU metres to add to the truth), ``error_rate`` ((n, 3) m/s, the
+    bias drift: what the reported velocity is off by), ``heading_bias`` ((n,) radians),
+    ``satellites``, ``fix_type``, ``eph_m``, ``epv_m``. Do not modify the arrays.
+    """
+
+    error: np.ndarray
+    error_rate: np.ndarray
 
     def __init__(
         self,
@@ -135,15 +143,10 @@ class GpsModel:
         self.epv_m = max(MIN_ACCURACY_M, math.sqrt(1 + WHITE_RATIO**2) * alt_noise)
         self._resample_white()
 
-    @property
-    def error(self) -> np.ndarray:
-        """(n, 3) position error ENU (metres) to add to the truth."""
-        return self._b + self._white
-
-    @property
-    def error_rate(self) -> np.ndarray:
-        """(n, 3) time derivative of the bias (m/s): what the reported velocity is off by."""
-        return (self._g - self._b) / BIAS_SMOOTH_S
+    def _refresh(self) -> None:
+        # Cached per step: estimates are read far more often than the model steps.
+        self.error = self._b + self._white
+        self.error_rate = (self._g - self._b) / BIAS_SMOOTH_S
 
     def step(self, dt: float) -> None:
         z = self._noise.next()
@@ -154,7 +157,9 @@ class GpsModel:
         if self._since_fix >= 1.0 / FIX_RATE_HZ:
             self._white = z[:, 3:6] * (self.sigma * WHITE_RATIO)
             self._since_fix = 0.0
+        self._refresh()
 
     def _resample_white(self) -> None:
         self._white = self._noise.next()[:, 3:6] * (self.sigma * WHITE_RATIO)
         self._since_fix = 0.0
+        self._refresh()
