@@ -8,12 +8,15 @@ from __future__ import annotations
 
 import json
 import math
+import os
+import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 from planner.errors import PlanFormatError
 from planner.geometry import Cell, Direction
+from planner.jsonio import decode_json
 
 PLAN_FORMAT = "modquad-plan/1"
 ALGORITHMS = ("steps", "distance", "reconfigure")
@@ -105,9 +108,10 @@ class Plan:
     def write(self, path: str | Path) -> None:
         # Write then rename, so an interrupted run never leaves half a plan behind.
         target = Path(path)
-        tmp = target.with_name(target.name + ".tmp")
-        tmp.write_text(self.to_json(), encoding="utf-8")
-        tmp.replace(target)
+        fd, tmp_name = tempfile.mkstemp(prefix=f".{target.name}.", dir=target.parent or ".")
+        with os.fdopen(fd, "w", encoding="utf-8") as tmp:
+            tmp.write(self.to_json())
+        Path(tmp_name).replace(target)
 
 
 def _module_dict(m: PlanModule) -> dict[str, Any]:
@@ -150,13 +154,11 @@ def load_plan(path: str | Path) -> Plan:
 
 
 def parse_plan(text: str, source: str = "plan") -> Plan:
+    data = decode_json(text, source, PlanFormatError)
     try:
-        data = json.loads(text)
-    except json.JSONDecodeError as exc:
-        raise PlanFormatError(
-            f"{source}:{exc.lineno}:{exc.colno}: invalid JSON: {exc.msg}"
-        ) from None
-    return plan_from_dict(data, source)
+        return plan_from_dict(data, source)
+    except RecursionError:
+        raise PlanFormatError(f"{source}: cannot be read: nested too deeply") from None
 
 
 def plan_from_dict(data: Any, source: str = "plan") -> Plan:
@@ -164,7 +166,7 @@ def plan_from_dict(data: Any, source: str = "plan") -> Plan:
     if not isinstance(data, dict):
         r.fail("", "expected a JSON object")
     if data.get("format") != PLAN_FORMAT:
-        r.fail("format", f"expected {PLAN_FORMAT!r}, got {json.dumps(data.get('format'))}")
+        r.fail("format", f"expected {PLAN_FORMAT!r}, got {_short(data.get('format'))}")
     algorithm = r.get(data, "algorithm", str, "")
     if algorithm not in ALGORITHMS:
         r.fail("algorithm", f"expected one of {', '.join(ALGORITHMS)}, got {algorithm!r}")
@@ -186,6 +188,15 @@ def plan_from_dict(data: Any, source: str = "plan") -> Plan:
     return Plan(algorithm, modules, master, steps, width, initial, metrics)
 
 
+def _short(value: Any) -> str:
+    """A JSON rendering of a bad value, cut short so an error stays one readable line."""
+    try:
+        text = json.dumps(value)
+    except (ValueError, RecursionError):
+        text = type(value).__name__
+    return text if len(text) <= 60 else text[:57] + "..."
+
+
 class _Reader:
     """Typed field access that fails with the JSON path of the offending field."""
 
@@ -204,22 +215,24 @@ class _Reader:
             self.fail(path, "missing")
         value = obj[key]
         if not isinstance(value, kind) or isinstance(value, bool):
-            self.fail(path, f"expected {kind.__name__}, got {json.dumps(value)}")
+            self.fail(path, f"expected {kind.__name__}, got {_short(value)}")
         return value
 
     def integer(self, value: Any, where: str) -> int:
         if not isinstance(value, int) or isinstance(value, bool):
-            self.fail(where, f"expected an integer, got {json.dumps(value)}")
+            self.fail(where, f"expected an integer, got {_short(value)}")
         return value
 
     def number(self, value: Any, where: str) -> float:
-        if (
-            not isinstance(value, int | float)
-            or isinstance(value, bool)
-            or not math.isfinite(value)
-        ):
-            self.fail(where, f"expected a finite number, got {json.dumps(value)}")
-        return float(value)
+        if not isinstance(value, int | float) or isinstance(value, bool):
+            self.fail(where, f"expected a finite number, got {_short(value)}")
+        try:
+            number = float(value)
+        except OverflowError:  # an integer beyond float range
+            number = math.inf
+        if not math.isfinite(number):
+            self.fail(where, f"expected a finite number, got {_short(value)}")
+        return number
 
     def ids(self, value: Any, where: str) -> list[int]:
         if not isinstance(value, list) or not value:
@@ -228,7 +241,7 @@ class _Reader:
 
     def cell(self, value: Any, where: str) -> Cell:
         if not isinstance(value, list) or len(value) != 2:
-            self.fail(where, f"expected [x, y], got {json.dumps(value)}")
+            self.fail(where, f"expected [x, y], got {_short(value)}")
         return (self.integer(value[0], f"{where}[0]"), self.integer(value[1], f"{where}[1]"))
 
     def direction(self, value: Any, where: str) -> Direction:

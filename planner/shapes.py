@@ -15,6 +15,7 @@ from typing import Any
 
 from planner.errors import ShapeError
 from planner.geometry import Cell, Direction, components
+from planner.jsonio import decode_json
 
 SHAPE_SUFFIXES = (".txt", ".json")
 
@@ -79,7 +80,9 @@ def load_shape(name_or_path: str) -> Shape:
             if entry.is_file():
                 return parse_shape(entry.read_text(encoding="utf-8"), name_or_path)
     path = Path(name_or_path)
-    if not path.exists():
+    if path.is_dir():
+        raise ShapeError(f"{name_or_path}: cannot read (is a directory)")
+    if not name_or_path or not path.is_file():
         known = ", ".join(bundled_shape_names())
         raise ShapeError(f"{name_or_path}: no such shape file or bundled shape (bundled: {known})")
     return parse_shape(_read_text(path), str(path), name=path.stem)
@@ -88,7 +91,8 @@ def load_shape(name_or_path: str) -> Shape:
 def parse_shape(text: str, source: str, name: str | None = None) -> Shape:
     """Parse shape text; `source` names the file in error messages."""
     shape_name = name or source
-    if text.lstrip().startswith("{"):
+    text = text.removeprefix("\ufeff")  # a UTF-8 byte-order mark is not part of the shape
+    if text.lstrip().startswith(("{", "[")):
         data = _parse_json(text, source)
         if isinstance(data, dict) and "modules" in data and "cells" not in data:
             return structure_from_data(data, source, shape_name).shape
@@ -159,10 +163,7 @@ def _read_text(path: Path) -> str:
 
 
 def _parse_json(text: str, source: str) -> Any:
-    try:
-        return json.loads(text)
-    except json.JSONDecodeError as exc:
-        raise ShapeError(f"{source}:{exc.lineno}:{exc.colno}: invalid JSON: {exc.msg}") from None
+    return decode_json(text, source, ShapeError)
 
 
 def _cell(value: Any, where: str) -> Cell:

@@ -250,7 +250,7 @@ UNDECODABLE = {
 }
 
 
-@pytest.mark.xfail(strict=True, raises=(RecursionError, ValueError, OverflowError), reason="plan.py bug")  # fmt: skip
+
 @pytest.mark.parametrize("name", sorted(UNDECODABLE))
 def test_undecodable_json_is_a_plan_format_error(name: str) -> None:
     with pytest.raises(PlanFormatError):

@@ -267,7 +267,6 @@ def test_good_target_file_through_the_cli(tmp_path: Path) -> None:
 # Known bugs in planner/shapes.py (reported to the lead): the JSON decoder's RecursionError and
 # ValueError escape as tracebacks. The CLI guards against them (above); parse_shape does not.
 # Strict: these start failing once shapes.py is fixed, so the marks get removed.
-@pytest.mark.xfail(strict=True, reason="shapes.py lets RecursionError/ValueError escape", raises=(RecursionError, ValueError))  # fmt: skip
 @pytest.mark.parametrize("name", ["deep-json", "huge-int"])
 def test_parse_shape_raises_shape_error_for_undecodable_json(name: str) -> None:
     content, _ = BAD_SHAPES[name]
@@ -276,7 +275,7 @@ def test_parse_shape_raises_shape_error_for_undecodable_json(name: str) -> None:
 
 
 # The same bad shapes reach `modquad-gcs plan` through load_shape (except the two undecodable
-# JSON cases above, which plan does not guard against: see the xfail).
+# JSON cases above).
 @pytest.mark.parametrize("name", sorted(set(BAD_SHAPES) - {"deep-json", "huge-int"}))
 def test_bad_shape_to_plan_gives_one_line_and_exit_2(tmp_path: Path, name: str) -> None:
     content, expected = BAD_SHAPES[name]

@@ -7,10 +7,8 @@ Prints one line per violation, then a summary line. Exit 0: valid; 1: invalid;
 from __future__ import annotations
 
 import argparse
-from collections.abc import Callable
 from typing import Any, TypeVar
 
-from planner.errors import InputError, PlanFormatError, ShapeError
 from planner.plan import Plan, load_plan
 from planner.shapes import Shape, load_shape
 from planner.validate import validate_plan
@@ -39,27 +37,15 @@ def register(subparsers: Any) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    plan: Plan = _guarded(load_plan, args.plan, PlanFormatError)
+    plan: Plan = load_plan(args.plan)
     target: Shape | None = None
     if args.target is not None:
-        target = _guarded(load_shape, args.target, ShapeError)
+        target = load_shape(args.target)
     violations = validate_plan(plan, target)
     for violation in violations:
         print(violation)
     print(_summary(args.plan, plan, target, len(violations)))
     return EXIT_INVALID if violations else EXIT_VALID
-
-
-def _guarded(read: Callable[[str], T], path: str, error: type[InputError]) -> T:
-    """Call a reader, turning the JSON decoder's non-InputError failures (nesting too deep,
-    integers too long) into one-line input errors."""
-    try:
-        return read(path)
-    except InputError:
-        raise
-    except (RecursionError, ValueError, OverflowError) as exc:
-        reason = "nested too deeply" if isinstance(exc, RecursionError) else str(exc)
-        raise error(f"{path}: cannot be read: {reason.splitlines()[0]}") from None
 
 
 def _summary(source: str, plan: Plan, target: Shape | None, count: int) -> str:
