@@ -19,16 +19,17 @@ Structures
 Dynamics (per structure, numpy-vectorised over the fleet; internal step <= ``MAX_SUBSTEP_S`` 10 ms)
     setpoint   ``MotionTarget`` per axis: a position (tracked by a P loop on the master's GPS
                ESTIMATE, velocity feed-forward added if given) or else a velocity (tracked on
-               true velocity) or else hold (the estimate captured when the command arrived).
-               NaN components mean "not set" on that axis, so mixed position/velocity setpoints
-               (e.g. velocity horizontally, altitude held) work. Yaw likewise: yaw (P on the
+               true velocity) or else hold (the estimate when that axis became unset; at start
+               and on arming, where the module is). NaN (or inf) components mean "not set" on
+               that axis, so mixed position/velocity setpoints (velocity horizontally, altitude
+               held) work. Yaw likewise: yaw (P on the
                compass estimate) + yaw_rate feed-forward, or yaw_rate alone, or hold.
     position   ``KP_XY`` = ``KP_Z`` = 1.0 /s -> velocity setpoint, clipped to ``MAX_SPEED_XY``
                2.0 m/s horizontal (norm) and ``MAX_SPEED_Z`` 1.0 m/s vertical.
     velocity   PI on true velocity: ``KV`` 4.0 /s, ``KI`` 2.0 /s^2 (integrating only velocity
-               errors < 0.1 m/s, clipped to 1 m/s^2) -> acceleration clipped to ``MAX_ACCEL_XY`` 3.0 m/s^2 (norm) and
-               ``MAX_ACCEL_Z`` 3.0 m/s^2. The same limits for any structure size (every module
-               brings its own thrust).
+               errors < 0.1 m/s, clipped to 1 m/s^2) -> acceleration clipped to
+               ``MAX_ACCEL_XY`` 3.0 m/s^2 (norm) and ``MAX_ACCEL_Z`` 3.0 m/s^2. The same limits
+               for any structure size (every module brings its own thrust).
     yaw        ``KYAW`` 2.0 /s -> yaw rate clipped to ``MAX_YAW_RATE`` 60 deg/s and to
                ``MAX_TIP_SPEED`` 1.0 m/s at the structure's outermost corner (big structures turn
                slower), reached with ``MAX_YAW_ACCEL`` 180 deg/s^2. Structures turn about their
@@ -40,8 +41,9 @@ Dynamics (per structure, numpy-vectorised over the fleet; internal step <= ``MAX
                velocity loop holds a hovering module to ~3 cm/s and ~3 cm std (peaks ~0.1 m/s,
                ~0.1 m), measured with GPS noise 0. GPS drift on top moves the estimate-held
                position by ~2-3 cm/s (see gps.py).
-    ground     armed and landed: stays on the ground until the vertical velocity setpoint
-               exceeds ``LIFTOFF_SPEED`` 0.2 m/s (so GPS drift alone never lifts a module).
+    ground     armed and landed: stays on the ground until an explicit vertical setpoint
+               (position or velocity on z) asks for more than ``LIFTOFF_SPEED`` 0.2 m/s up (so
+               GPS drift under a hold never lifts a module).
                Touching z = 0 stops the structure: ``landed`` is true. Disarmed (the master's
                state counts for a structure): free fall under gravity, horizontal drag, stops on
                the ground.
@@ -69,9 +71,9 @@ Docking (magnets; checked each internal step for nearby module pairs of differen
 Collisions
     Footprints (squares, separating-axis test) overlapping while the heights overlap (|dz| < module
     height) is a contact. A contact that does not snap is a "collision" event (once per new
-    contact: bodies pressed together or sliding along each other stay one contact until they have
-    been 20 mm apart; its ``reasons`` say which tolerance failed); the two structures are pushed apart
-    along the contact normal by the penetration (split by mass; landed structures do not move)
+    contact: bodies pressed together or sliding along each other stay one contact until they
+    have been ``CONTACT_HYSTERESIS_M`` 20 mm apart; its ``reasons`` say which tolerance failed);
+    the two structures are pushed apart along the contact normal by the penetration (split by mass; landed structures do not move)
     and their normal relative velocity is reversed with restitution ``RESTITUTION`` 0.3.
     Candidates come from a k-d tree over module centres (scipy ``cKDTree.query_pairs``), so only
     nearby pairs are examined.
