@@ -121,9 +121,11 @@ def main() -> None:
         square = Shape(frozenset((x, y) for x in range(side) for y in range(side)), f"square{side}")
         rows.append(single(square, f"square {side}x{side}"))
         print(f"square {side} done", flush=True)
+    load = ", ".join(f"{v:.1f}" for v in os.getloadavg())
     machine = (
         f"{platform.python_implementation()} {platform.python_version()}, {os.cpu_count()} cores "
-        f"(shared with other work), {platform.machine()}, {time.strftime('%Y-%m-%d', time.gmtime())}"
+        f"(shared with other work; load average at the end {load}), {platform.machine()}, "
+        f"{time.strftime('%Y-%m-%d', time.gmtime())}"
     )
     text = "\n".join(
         [
@@ -135,6 +137,11 @@ def main() -> None:
             "Planning time includes master selection; peak memory is tracemalloc's peak of the",
             "planning call (Python allocations). Random rows: seeded `random_polyomino(n, seed)`,"
             f" seeds {seeds.start}..{seeds.stop - 1}.",
+            "Sizes just below a power of two (16, 30, 120) are tight: every split must nearly halve.",
+            "Where such a shape misses ceil(log2 n), the bound is not reachable with its master: a",
+            "brute force over every valid split agrees with the planner on all tested small shapes",
+            "(tests/test_assembly.py::test_small_shapes_reach_the_exact_optimum_for_their_master;",
+            "also checked by hand for the n = 16 and n = 30 rows, seeds 0..9 and 0..6).",
             "",
             table(rows),
             "",

@@ -111,11 +111,6 @@ def _connected(cells: list[Cell] | frozenset[Cell]) -> bool:
     return len(seen) == len(cell_set)
 
 
-def _plus(cell: Cell, d: Direction) -> Cell:
-    dx, dy = d.vector
-    return (cell[0] + dx, cell[1] + dy)
-
-
 def _perp(d: Direction) -> Cell:
     dx, dy = d.vector
     return (-dy, dx)

@@ -104,6 +104,14 @@ def test_unknown_shape_and_unknown_algorithm_exit_2(tmp_path: Path) -> None:
     assert "invalid choice: 'fastest'" in line
 
 
+def test_unwritable_outputs_fail_before_planning_in_one_line(tmp_path: Path) -> None:
+    line = one_error_line(gcs("plan", "square3", "--out", "nodir/plan.json", cwd=tmp_path))
+    assert "nodir/plan.json: cannot write the plan: no such directory" in line
+    line = one_error_line(gcs("plan", "square3", "--plot", "nodir/p.png", cwd=tmp_path))
+    assert "nodir/p.png: cannot write the plot" in line
+    assert not (tmp_path / "plan.json").exists()
+
+
 # ---------------------------------------------------------------- STARTS.json reader
 
 

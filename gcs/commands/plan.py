@@ -12,13 +12,15 @@ import argparse
 import sys
 from collections.abc import Iterator
 from contextlib import contextmanager
+from pathlib import Path
 
 from planner.api import make_plan
 from planner.assembly import ProgressFn
-from planner.errors import PlanningError
+from planner.errors import InputError, PlanningError
 from planner.plan import ALGORITHMS, Plan
 from planner.shapes import Shape, bundled_shape_names, load_shape
 from planner.starts import load_starts
+from planner.validate import validate_plan
 
 PROGRESS_MIN_MODULES = 500
 EXIT_PLANNER_BUG = 1
@@ -52,6 +54,9 @@ def run(args: argparse.Namespace) -> int:
     if not args.shape:
         print("modquad-gcs plan: error: a SHAPE is required (or --list)", file=sys.stderr)
         return 2
+    _check_writable(args.out, "plan")
+    if args.plot:
+        _check_writable(args.plot, "plot")
     shape = load_shape(args.shape)
     starts = load_starts(args.starts, len(shape)) if args.starts else None
     try:
@@ -68,7 +73,10 @@ def run(args: argparse.Namespace) -> int:
             file=sys.stderr,
         )
         return EXIT_PLANNER_BUG
-    plan.write(args.out)
+    try:
+        plan.write(args.out)
+    except OSError as exc:
+        raise InputError(f"{args.out}: cannot write the plan ({exc.strerror})") from None
     metrics = plan.metrics
     print(f"{shape.name}: {len(shape)} modules, master {plan.master} -> {args.out}")
     print(
@@ -85,17 +93,25 @@ def run(args: argparse.Namespace) -> int:
     if args.plot:
         from planner.plot import plot_plan  # matplotlib only when a plot is asked for
 
-        plot_plan(plan, args.plot, shape.name)
+        try:
+            plot_plan(plan, args.plot, shape.name)
+        except OSError as exc:
+            raise InputError(f"{args.plot}: cannot write the plot ({exc.strerror})") from None
         print(f"  plot -> {args.plot}")
     return 0
 
 
 def _validate(plan: Plan, shape: Shape) -> list[str]:
-    try:
-        from planner.validate import validate_plan
-    except ImportError as exc:  # the validator is a separate part; say so rather than fail
-        raise PlanningError(f"cannot validate the plan: {exc}") from None
     return [v.message for v in validate_plan(plan, shape)]
+
+
+def _check_writable(path: str, what: str) -> None:
+    """Fail before planning (which can take seconds) if the output cannot be written."""
+    folder = Path(path).resolve().parent
+    if not folder.is_dir():
+        raise InputError(f"{path}: cannot write the {what}: no such directory {folder}")
+    if Path(path).is_dir():
+        raise InputError(f"{path}: cannot write the {what}: it is a directory")
 
 
 @contextmanager
