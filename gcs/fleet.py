@@ -14,6 +14,7 @@ Time comes from an injectable clock (``time.monotonic`` by default) so tests can
 
 from __future__ import annotations
 
+import logging
 import threading
 import time
 from collections.abc import Callable, Iterator
@@ -24,9 +25,11 @@ from pymavlink.dialects.v20 import common as mavlink
 
 from gcs.commands_rt import DEFAULT_ATTEMPTS, DEFAULT_INTERVAL_S, CommandSender
 from gcs.events import EventLog
-from gcs.link import FastHandler, LinkHub, Peer
+from gcs.link import FastHandler, LinkHub, MessageHandler, Peer
 from gcs.tlog import TlogWriter
 from onboard.phases import AGENT_COMPONENT, NO_SEQ, DockState, ModeWord, PhaseKind
+
+_log = logging.getLogger(__name__)
 
 AGENT_COMPONENT_ID = AGENT_COMPONENT  # 191
 LOST_AFTER_S = 3.0
@@ -37,6 +40,7 @@ _CUSTOM_MODE_ENABLED = mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
 _AUTOPILOT_INVALID = mavlink.MAV_AUTOPILOT_INVALID
 _AUTOPILOT_PX4 = mavlink.MAV_AUTOPILOT_PX4
 _TYPE_GCS = mavlink.MAV_TYPE_GCS
+_STATUSTEXT = mavlink.MAVLINK_MSG_ID_STATUSTEXT
 
 # PX4 custom_mode: main mode in bits 16-23, sub mode in bits 24-31 (px4_custom_mode.h).
 PX4_MAIN_MODES = {
@@ -94,6 +98,11 @@ def mode_name(autopilot: int, base_mode: int, custom_mode: int) -> str:
     if base_mode & _CUSTOM_MODE_ENABLED:
         return f"custom(0x{custom_mode:08x})"
     return f"base(0x{base_mode:02x})"
+
+
+def _severity_name(severity: int) -> str:
+    entry = mavlink.enums["MAV_SEVERITY"].get(severity)
+    return entry.name.removeprefix("MAV_SEVERITY_") if entry else str(severity)
 
 
 def agent_mode_word(custom_mode: int) -> ModeWord | None:
@@ -185,6 +194,7 @@ class Vehicle:
     attitude: tuple[float, float, float] | None = None  # roll, pitch, yaw (rad)
     landed_state: int = 0
     home: tuple[float, float, float] | None = None  # lat, lon (deg), alt (m)
+    last_text: tuple[int, str] | None = None  # (MAV_SEVERITY, STATUSTEXT text)
     autopilot_link: ComponentLink = field(default_factory=ComponentLink)
     # Other components of the system (camera, gimbal...): each numbers its packets itself.
     component_links: dict[int, ComponentLink] = field(default_factory=dict)
@@ -220,7 +230,7 @@ class Vehicle:
 
 @dataclass(frozen=True)
 class FleetEvent:
-    kind: str  # discovered | lost | regained | agent_discovered | phase
+    kind: str  # discovered | lost | regained | agent_discovered | phase | statustext
     vehicle: Vehicle
     detail: str = ""
 
@@ -249,6 +259,7 @@ class Fleet:
             mavlink.MAVLINK_MSG_ID_GPS_RAW_INT: self._gps_raw,
             mavlink.MAVLINK_MSG_ID_EXTENDED_SYS_STATE: self._extended_sys_state,
             mavlink.MAVLINK_MSG_ID_HOME_POSITION: self._home_position,
+            mavlink.MAVLINK_MSG_ID_STATUSTEXT: self._statustext,
         }
 
     # -- queries ---------------------------------------------------------------------------
@@ -287,6 +298,8 @@ class Fleet:
         if compid == AGENT_COMPONENT_ID:
             if msg_id == 0:
                 self._agent_heartbeat(vehicle, msg)
+            elif msg_id == _STATUSTEXT:
+                self._statustext(vehicle, compid, msg)
         elif msg_id == 0:
             self._heartbeat(vehicle, compid, msg)
         else:
@@ -432,6 +445,12 @@ class Fleet:
     def _extended_sys_state(self, v: Vehicle, compid: int, msg: mavlink.MAVLink_message) -> None:
         v.landed_state = msg.landed_state
 
+    def _statustext(self, v: Vehicle, compid: int, msg: mavlink.MAVLink_message) -> None:
+        text = msg.text.decode("utf-8", "replace") if isinstance(msg.text, bytes) else msg.text
+        v.last_text = (msg.severity, text)
+        who = "agent" if compid == AGENT_COMPONENT_ID else f"component {compid}"
+        self._emit("statustext", v, f"{who} [{_severity_name(msg.severity)}] {text}")
+
     def _home_position(self, v: Vehicle, compid: int, msg: mavlink.MAVLink_message) -> None:
         v.home = (msg.latitude * 1e-7, msg.longitude * 1e-7, msg.altitude * 1e-3)
 
@@ -498,6 +517,7 @@ class FleetSession:
         self.intake_cpu_s = 0.0  # CPU time of the intake thread alone
         self.intake_wall_s = 0.0
         self._stop = threading.Event()
+        self._listeners: dict[int, list[MessageHandler]] = {}
         self._thread: threading.Thread | None = None
         for link in hub.links:
             for message_type, handler in self.fleet.fast_paths().items():
@@ -525,6 +545,14 @@ class FleetSession:
     def __exit__(self, *exc: object) -> None:
         self.stop()
 
+    def add_listener(self, message_id: int, listener: MessageHandler) -> None:
+        """Also hand every message with this id (e.g. MISSION_ACK) to ``listener``, in the intake
+        thread, after the fleet model has seen it. Not for the fast-path telemetry ids. Add
+        listeners before ``start()``."""
+        if any(message_id == t.id for t in self.fleet.fast_paths()):
+            raise ValueError(f"message {message_id} takes the fast path; read it from the fleet")
+        self._listeners.setdefault(message_id, []).append(listener)
+
     def intake_cpu_time(self) -> float:
         """CPU seconds the intake thread has used so far (readable from any thread)."""
         if self._thread is None or self._thread.ident is None or not self._thread.is_alive():
@@ -545,12 +573,20 @@ class FleetSession:
         commands = self.commands
         ack_id = mavlink.MAVLINK_MSG_ID_COMMAND_ACK
 
+        listeners = self._listeners
+
         def on_message(
             link: int, peer: Peer, sysid: int, compid: int, seq: int, msg: mavlink.MAVLink_message
         ) -> None:
             fleet_on_message(link, peer, sysid, compid, seq, msg)
-            if msg.get_msgId() == ack_id:
+            msg_id = msg.get_msgId()
+            if msg_id == ack_id:
                 commands.on_message(link, peer, sysid, compid, seq, msg)
+            for listener in listeners.get(msg_id, ()):
+                try:
+                    listener(link, peer, sysid, compid, seq, msg)
+                except Exception:  # a listener's bug must not stop the intake
+                    _log.exception("listener for message %d failed", msg_id)
 
         cpu0, wall0 = time.thread_time(), time.monotonic()
         next_tick = next_heartbeat = 0.0
@@ -585,8 +621,11 @@ class FleetSession:
         if self.events is None:
             return
         v = event.vehicle
+        # An error reported by a vehicle or agent is a failure record: to disk at once.
+        error = event.kind == "statustext" and v.last_text is not None and v.last_text[0] <= 3
         self.events.record(
             event.kind,
+            durable=error,
             link=v.link,
             sysid=v.system_id,
             peer=f"{v.peer[0]}:{v.peer[1]}",

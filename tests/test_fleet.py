@@ -225,6 +225,19 @@ def test_agent_is_component_191_with_its_phase(fleet: Fleet, events) -> None:
     assert [e.detail for e in events if e.kind == "phase"][-1] == "DONE #5 LAND"
 
 
+def test_statustext_from_autopilot_and_agent_becomes_an_event(fleet: Fleet, events) -> None:
+    autopilot, agent = Vehicle(fleet, 11), Vehicle(fleet, 11, compid=191)
+    autopilot.heartbeat()
+    autopilot.send(mavlink.MAVLink_statustext_message(4, b"Failsafe activated", 0, 0))
+    agent.send(mavlink.MAVLink_statustext_message(3, b"DOCK failed after 3 attempts", 0, 0))
+    texts = [e.detail for e in events if e.kind == "statustext"]
+    assert texts == [
+        "component 1 [WARNING] Failsafe activated",
+        "agent [ERROR] DOCK failed after 3 attempts",
+    ]
+    assert fleet.get(0, 11).last_text == (3, "DOCK failed after 3 attempts")
+
+
 # -------------------------------------------------------------------------- real time
 
 

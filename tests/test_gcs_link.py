@@ -148,6 +148,30 @@ def test_the_ground_station_heartbeats_every_vehicle_it_hears(session: FleetSess
         peer.close()
 
 
+def test_listeners_get_the_messages_the_fleet_model_does_not_keep() -> None:
+    hub = LinkHub.open(["udpin:127.0.0.1:0"])
+    session = FleetSession(hub)
+    got: list[tuple[int, int, str]] = []
+    session.add_listener(
+        mavlink.MAVLINK_MSG_ID_MISSION_ACK,
+        lambda link, peer, sysid, compid, seq, msg: got.append((sysid, compid, msg.get_type())),
+    )
+    with pytest.raises(ValueError, match="fast path"):
+        session.add_listener(mavlink.MAVLINK_MSG_ID_ATTITUDE, lambda *a: None)
+    peer = udp_peer()
+    try:
+        session.start()
+        mav = encoder(14, 191)
+        peer.sendto(heartbeat(mav), hub.links[0].address)
+        ack = mav.mission_ack_encode(255, 190, mavlink.MAV_MISSION_ACCEPTED)
+        peer.sendto(ack.pack(mav), hub.links[0].address)
+        assert wait_until(lambda: got == [(14, 191, "MISSION_ACK")])
+    finally:
+        session.stop()
+        hub.close()
+        peer.close()
+
+
 # -------------------------------------------------------------------------- bad bytes
 
 
