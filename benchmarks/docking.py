@@ -28,7 +28,8 @@ sys.path[:] = [p for p in sys.path if Path(p or ".").resolve() != Path(__file__)
 import numpy as np  # noqa: E402
 
 from onboard.docking import BodyVelocity, DockingSession, RelPose  # noqa: E402
-from onboard.tag_filter import TagFilter  # noqa: E402
+from onboard.phases import Dock  # noqa: E402
+from onboard.tag_filter import FilterConfig, FilteredPose, TagFilter  # noqa: E402
 from onboard.vision import TagDetector  # noqa: E402
 from sitl_mock.bodies import Face  # noqa: E402
 from sitl_mock.calibration import default_calibration  # noqa: E402
@@ -38,7 +39,7 @@ from sitl_mock.world import MotionTarget, World  # noqa: E402
 FRAME_S = 1.0 / 30.0
 ALTITUDE_M = 1.5
 STANDOFF_M = 3.0  # staging: this far in front of the tag face (GPS), square to it
-DOCK_TIMEOUT_S = 90.0
+DOCK_TIMEOUT_S = Dock.default_timeout_s
 RESULTS = Path(__file__).resolve().parent / "results" / "docking.md"
 
 
@@ -147,9 +148,9 @@ def run_trial(seed: int, kind: str = "pair", gps_noise_m: float = 1.0, wind: boo
     calibration = default_calibration()
     renderer = Renderer(calibration, SensorModel(seed=seed))
     detector = TagDetector(calibration)
-    tag_filter = TagFilter()
+    tag_filter = TagFilter(FilterConfig(lost_timeout_s=1.5))  # predicts across the blind leg
     tag_id = calibration.tag_id(roles["tag_module"], roles["face"])
-    session = DockingSession(max_attempts=3)
+    session = DockingSession(max_attempts=Dock.max_attempts)
     acquired_at: float | None = None
     t_end = world.t + DOCK_TIMEOUT_S
     while world.t < t_end:
@@ -159,10 +160,9 @@ def run_trial(seed: int, kind: str = "pair", gps_noise_m: float = 1.0, wind: boo
         if detection is not None:
             tag_filter.update(world.t, detection.relative)
             acquired_at = acquired_at if acquired_at is not None else world.t
-        filtered = tag_filter.estimate(world.t) if detection is not None else None
-        pose = None if filtered is None else RelPose(*_fields(filtered.pose))
-        latched = bool(world.latched(docker))
-        status = session.step(world.t, pose, latched)
+        pose = to_rel_pose(tag_filter.estimate(world.t), detection)
+        latched = "front" in world.latched(docker)  # our camera face, not the pre-built latches
+        status = session.step(world.t, pose, latched, fresh=detection is not None)
         if session.done:
             break
         est = world.estimate(docker)
@@ -195,8 +195,17 @@ def _find(detector: TagDetector, frame: np.ndarray, tag_id: int) -> object:
 _DETECTOR_ERRORS: list[int] = []
 
 
-def _fields(pose: object) -> tuple[float, float, float, float]:
-    return (pose.lateral_m, pose.vertical_m, pose.distance_m, pose.yaw_rad)  # type: ignore[attr-defined]
+def to_rel_pose(filtered: FilteredPose | None, detection: object = None) -> RelPose | None:
+    """The docking controller's input: position from this frame's detection when there is one
+    (millimetre-good and without the filter's lag), yaw and rates from the tag filter (the
+    single-frame yaw is degree-noisy), the filter's prediction between frames."""
+    if filtered is None:
+        return None
+    p, v = filtered.pose, filtered.velocity
+    if detection is not None:
+        m = detection.relative  # type: ignore[attr-defined]
+        return RelPose(m.lateral_m, m.vertical_m, m.distance_m, p.yaw_rad, v[0], v[1])
+    return RelPose(p.lateral_m, p.vertical_m, p.distance_m, p.yaw_rad, v[0], v[1])
 
 
 def detection_fps(frames: int = 200) -> float:

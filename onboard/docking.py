@@ -27,6 +27,8 @@ class RelPose:
     vertical_m: float
     distance_m: float
     yaw_rad: float
+    lateral_rate: float = 0.0  # m/s, from the tag filter (0 if unknown)
+    vertical_rate: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -60,11 +62,18 @@ class LineError:
     cross: float
     vertical: float
     yaw: float
+    cross_rate: float = 0.0
+    vertical_rate: float = 0.0
 
     @classmethod
     def from_pose(cls, pose: RelPose) -> LineError:
         return cls(
-            along=pose.distance_m, cross=pose.lateral_m, vertical=pose.vertical_m, yaw=pose.yaw_rad
+            along=pose.distance_m,
+            cross=pose.lateral_m,
+            vertical=pose.vertical_m,
+            yaw=pose.yaw_rad,
+            cross_rate=pose.lateral_rate,
+            vertical_rate=pose.vertical_rate,
         )
 
     def body(self, along_speed: float, cross_speed: float, up: float, yaw: float) -> BodyVelocity:
@@ -76,15 +85,24 @@ class DockingConfig:
     """Gains and limits. Speeds must stay below the simulator's capture closing speed at the
     end (sitl_mock.world: the magnets catch only slow, aligned contacts)."""
 
-    k_cross: float = 1.5  # 1/s
-    k_vertical: float = 1.5  # 1/s
+    k_cross: float = 6.0  # 1/s
+    k_vertical: float = 6.0  # 1/s
+    kd_cross: float = 0.3  # s: damping on the filter's rate of the lateral/vertical offsets
+    ki_cross: float = 3.0  # 1/s^2: integral on the lateral/vertical offsets (wind)
+    max_integral_m_s: float = 0.05  # clamp of the integral's (m*s) contribution
     k_yaw: float = 1.0  # fraction of the yaw error commanded per step (autopilot yaw loop)
     k_along: float = 0.45  # 1/s: approach speed per metre of gap
     max_speed: float = 0.6  # m/s, any axis
     max_cross_speed: float = 0.3
     approach_min_speed: float = 0.1  # m/s: the slowest useful approach outside the blind zone
-    final_speed: float = 0.15  # m/s: blind final approach, half the capture closing speed
-    blind_m: float = 0.17  # below this gap the tag overfills the image: fly the line blind
+    final_speed: float = 0.22  # m/s: blind final approach, below the 0.3 m/s capture speed
+    blind_m: float = 0.2  # below this gap the tag overfills the image: fly the line blind
+    final_cross_tol_m: float = 0.0025  # to start the blind leg
+    final_vertical_tol_m: float = 0.003
+    final_yaw_tol_rad: float = math.radians(0.8)
+    final_rate_tol: float = 0.015  # m/s of lateral/vertical drift
+    settle_speed: float = 0.05  # m/s: gap-holding speed limit at the blind-entry gap
+    k_gap: float = 2.0  # 1/s: gap hold there
     contact_m: float = 0.01  # gap at which the faces touch (camera sits in the front face)
     # Funnel: the alignment needed to keep closing shrinks with the gap.
     cross_tol_m: float = 0.003
@@ -139,13 +157,36 @@ class DockingController:
             return c.final_speed
         return min(c.max_speed, max(c.approach_min_speed, c.k_along * gap))
 
-    def command(self, err: LineError, closing: bool) -> BodyVelocity:
-        """Steer onto the line; close the gap only when `closing` (aligned enough)."""
+    def lateral(
+        self, err: LineError, integral: tuple[float, float] = (0.0, 0.0)
+    ) -> tuple[float, float]:
+        """PID on the tag's image position: (right, up) speeds that centre it. `integral` is
+        the caller's running integral of (cross, vertical) errors: it cancels the steady part
+        of the wind's push on both modules."""
         c = self.config
-        cross = _clamp(c.k_cross * err.cross, c.max_cross_speed)
-        up = _clamp(c.k_vertical * err.vertical, c.max_cross_speed)
+        right = c.k_cross * err.cross + c.kd_cross * err.cross_rate + c.ki_cross * integral[0]
+        up = c.k_vertical * err.vertical + c.kd_cross * err.vertical_rate + c.ki_cross * integral[1]
+        return _clamp(right, c.max_cross_speed), _clamp(up, c.max_cross_speed)
+
+    def command(
+        self, err: LineError, closing: bool, integral: tuple[float, float] = (0.0, 0.0)
+    ) -> BodyVelocity:
+        """Steer onto the line; close the gap only when `closing` (aligned enough)."""
+        right, up = self.lateral(err, integral)
         along = self.approach_speed(err.along) if closing else 0.0
-        return err.body(along, cross, up, c.k_yaw * err.yaw)
+        return err.body(along, right, up, self.config.k_yaw * err.yaw)
+
+    def ready_for_final(self, err: LineError) -> bool:
+        """Tight enough to fly the blind last centimetres: centred, square and steady."""
+        c = self.config
+        return (
+            err.along - c.contact_m <= c.blind_m
+            and abs(err.cross) <= c.final_cross_tol_m
+            and abs(err.vertical) <= c.final_vertical_tol_m
+            and abs(err.yaw) <= c.final_yaw_tol_rad
+            and abs(err.cross_rate) <= c.final_rate_tol
+            and abs(err.vertical_rate) <= c.final_rate_tol
+        )
 
 
 @dataclass
@@ -161,10 +202,11 @@ class DockStatus:
 class DockingSession:
     """One DOCK phase: the state machine around the controller.
 
-    step(now, pose, latched) with `pose` the latest filtered measurement of the target tag (None
-    if none is fresh) and `latched` the contact signal. Lost tag outside the blind zone -> back
-    off along the approach line and reacquire; each back-off uses one attempt; more than
-    `max_attempts` -> FAILED (hover and report).
+    step(now, pose, latched, fresh): `pose` is the tag filter's estimate of the target tag at
+    `now` (a prediction between frames, None once the filter lost the track), `fresh` says a
+    measurement arrived this frame, `latched` is the contact signal. No fresh measurement for
+    `lost_after_s` outside the blind leg -> back off along the approach line and reacquire; each
+    back-off uses one attempt; more than `max_attempts` -> FAILED (hover and report).
     """
 
     max_attempts: int = 3
@@ -175,10 +217,12 @@ class DockingSession:
     _controller: DockingController = field(init=False)
     _started: float | None = None
     _state_since: float = 0.0
-    _last_seen: float | None = None
+    _last_fresh: float | None = None
     _last_error: LineError | None = None
     _blind_deadline: float = 0.0
     _backoff_until: float = 0.0
+    _integral: tuple[float, float] = (0.0, 0.0)
+    _last_step: float | None = None
 
     def __post_init__(self) -> None:
         self._controller = DockingController(self.config)
@@ -193,7 +237,9 @@ class DockingSession:
         if reason:
             self.reason = reason
 
-    def step(self, now: float, pose: RelPose | None, latched: bool) -> DockStatus:
+    def step(
+        self, now: float, pose: RelPose | None, latched: bool, fresh: bool = True
+    ) -> DockStatus:
         if self._started is None:
             self._started = self._state_since = now
         if latched and self.state is not DockState.FAILED:
@@ -201,8 +247,16 @@ class DockingSession:
         if self.done:
             return self._status(HOVER)
         err = LineError.from_pose(pose) if pose is not None else None
+        dt = 0.0 if self._last_step is None else min(max(now - self._last_step, 0.0), 0.2)
+        self._last_step = now
         if err is not None:
-            self._last_seen, self._last_error = now, err
+            self._last_error = err
+            if fresh:
+                self._last_fresh = now
+                if self.state is not DockState.FINAL:
+                    self._integrate(err, dt)
+        if self.state in (DockState.SEARCH, DockState.BACKOFF):
+            self._integral = (0.0, 0.0)
         handler = {
             DockState.SEARCH: self._search,
             DockState.ALIGN: self._track,
@@ -211,17 +265,24 @@ class DockingSession:
             DockState.CONTACT: self._contact,
             DockState.BACKOFF: self._backoff,
         }[self.state]
-        return self._status(handler(now, err))
+        return self._status(handler(now, err, fresh and err is not None))
+
+    def _integrate(self, err: LineError, dt: float) -> None:
+        limit = self.config.max_integral_m_s
+        self._integral = (
+            _clamp(self._integral[0] + err.cross * dt, limit),
+            _clamp(self._integral[1] + err.vertical * dt, limit),
+        )
 
     def _status(self, command: BodyVelocity) -> DockStatus:
         return DockStatus(self.state, self.attempts, self._last_error, command, self.reason)
 
     # -- states
 
-    def _search(self, now: float, err: LineError | None) -> BodyVelocity:
-        if err is not None:
+    def _search(self, now: float, err: LineError | None, fresh: bool) -> BodyVelocity:
+        if fresh and err is not None:
             self._enter(DockState.ALIGN, now)
-            return self._track(now, err)
+            return self._track(now, err, fresh)
         elapsed = now - self._state_since
         if elapsed > self.config.search_timeout_s:
             self._start_backoff(now, "tag not in view")
@@ -243,47 +304,57 @@ class DockingSession:
             return c.sweep_offset
         return 0.0
 
-    def _track(self, now: float, err: LineError | None) -> BodyVelocity:
+    def _track(self, now: float, err: LineError | None, fresh: bool) -> BodyVelocity:
         c = self.config
-        if err is None:
-            assert self._last_seen is not None
-            last = self._last_error
-            if last is not None and last.along - c.contact_m <= c.blind_m * 1.15:
-                return self._enter_final(now, last)
-            if now - self._last_seen > c.lost_after_s:
-                self._start_backoff(now, "tag lost")
-            return HOVER if self.state is not DockState.BACKOFF else self._backoff(now, None)
-        if err.along - c.contact_m <= c.blind_m and self._controller.aligned(err):
+        if self._last_fresh is None or now - self._last_fresh > c.lost_after_s or err is None:
+            self._start_backoff(now, "tag lost")
+            return self._backoff(now, None, False)
+        ctl = self._controller
+        if ctl.ready_for_final(err):
             return self._enter_final(now, err)
-        closing = self._controller.aligned(err)
+        closing = ctl.aligned(err)
         self._enter(DockState.APPROACH if closing else DockState.ALIGN, now)
-        return self._controller.command(err, closing)
+        command = ctl.command(err, closing, self._integral)
+        gap = err.along - c.contact_m
+        if gap <= c.blind_m + 0.03:
+            # At the blind-entry gap: hold the gap (the wind pushes both modules) and settle
+            # until centred and steady; creep in only when aligned.
+            target = c.blind_m - 0.01 if closing else c.blind_m + 0.02
+            forward = _clamp(c.k_gap * (gap - target), c.settle_speed)
+            command = err.body(forward, command.right, command.up, command.yaw_offset)
+        return command
 
     def _enter_final(self, now: float, err: LineError) -> BodyVelocity:
         c = self.config
         gap = max(err.along - c.contact_m, 0.0)
-        self._blind_deadline = now + c.blind_margin * gap / c.final_speed + 0.5
+        self._blind_deadline = now + c.blind_margin * gap / c.final_speed + 0.3
         self._enter(DockState.FINAL, now)
-        return self._final(now, None)
+        return self._final(now, err, False)
 
-    def _final(self, now: float, err: LineError | None) -> BodyVelocity:
+    def _final(self, now: float, err: LineError | None, fresh: bool) -> BodyVelocity:
         c = self.config
         if now > self._blind_deadline:
             self._enter(DockState.CONTACT, now)
-            return self._contact(now, None)
-        if err is not None and err.along - c.contact_m > c.blind_m * 1.3:
-            # Seen again and further than the blind leg started: we drifted back; re-track.
+            return self._contact(now, None, False)
+        if fresh and err is not None and err.along - c.contact_m > c.blind_m * 1.5:
+            # Seen again well behind where the blind leg started: we drifted back; re-track.
             self._enter(DockState.ALIGN, now)
-            return self._track(now, err)
-        # Straight ahead at the final speed, holding the line we locked onto.
-        return BodyVelocity(forward=c.final_speed)
+            return self._track(now, err, fresh)
+        # Straight on at the final speed. No steering on the filter's prediction (its constant
+        # velocity model does not know our own corrections: steering on it runs away); the
+        # integral term, frozen, keeps cancelling the steady wind.
+        return BodyVelocity(
+            forward=c.final_speed,
+            right=_clamp(c.ki_cross * self._integral[0], c.max_cross_speed),
+            up=_clamp(c.ki_cross * self._integral[1], c.max_cross_speed),
+        )
 
-    def _contact(self, now: float, err: LineError | None) -> BodyVelocity:
+    def _contact(self, now: float, err: LineError | None, fresh: bool) -> BodyVelocity:
         c = self.config
         if now - self._state_since > c.contact_timeout_s:
             self._start_backoff(now, "no latch at the face")
-            return self._backoff(now, None)
-        return BodyVelocity(forward=c.final_speed * 0.5)  # lean on the face, gently
+            return self._backoff(now, None, False)
+        return BodyVelocity(forward=c.final_speed * 0.3)  # lean on the face, gently
 
     def _start_backoff(self, now: float, reason: str) -> None:
         self.attempts += 1
@@ -294,21 +365,21 @@ class DockingSession:
         self._backoff_until = now + min(c.backoff_max_s, c.backoff_m / c.backoff_speed)
         self._enter(DockState.BACKOFF, now, reason)
 
-    def _backoff(self, now: float, err: LineError | None) -> BodyVelocity:
+    def _backoff(self, now: float, err: LineError | None, fresh: bool) -> BodyVelocity:
         if self.state is DockState.FAILED:
             return HOVER
         c = self.config
         min_backoff = 0.3 * (c.backoff_m / c.backoff_speed)
-        if err is not None and now - self._state_since > min_backoff:
-            gap = err.along - c.contact_m
-            if gap > c.blind_m * 2:
-                self._enter(DockState.ALIGN, now)
-                return self._track(now, err)
+        far_enough = err is not None and err.along - c.contact_m > c.blind_m * 2
+        if fresh and far_enough and now - self._state_since > min_backoff:
+            self._enter(DockState.ALIGN, now)
+            return self._track(now, err, fresh)
         if now > self._backoff_until:
             self._enter(DockState.SEARCH, now)
             return HOVER
-        # Back along the approach line we last saw (straight back if we never saw it).
-        line = self._last_error
-        if line is None:
-            return BodyVelocity(forward=-c.backoff_speed)
-        return line.body(-c.backoff_speed, 0.0, 0.0, 0.0)
+        # Straight back along the camera axis (the approach line when we were aligned),
+        # still centring on the tag if we see it.
+        if err is not None:
+            right, up = self._controller.lateral(err)
+            return BodyVelocity(forward=-c.backoff_speed, right=right, up=up)
+        return BodyVelocity(forward=-c.backoff_speed)
