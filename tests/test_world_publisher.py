@@ -12,9 +12,8 @@ from typing import Any
 import pytest
 import zenoh
 
-from sitl_mock import world_publisher
 from sitl_mock.bodies import EVENTS_KEY, KEY_PREFIX, WORLD_KEY, WorldSnapshot
-from sitl_mock.calibration import default_calibration, fetch_calibration
+from sitl_mock.calibration import CalibrationError, default_calibration, fetch_calibration
 from sitl_mock.world import MotionTarget, World
 from sitl_mock.world_publisher import LATCH_KEY_FORMAT, WorldPublisher, latch_key
 from sitl_mock.zenoh_session import open_session
@@ -113,18 +112,24 @@ def test_snapshots_arrive_at_50_hz_or_more_while_the_world_steps(sessions) -> No
     assert snaps[-1].pose(3).z > 0.5  # they are taking off
 
 
-def test_dock_events_and_latch_states_reach_a_subscriber(sessions, monkeypatch) -> None:
+def test_dock_events_and_latch_states_reach_a_subscriber(sessions) -> None:
     sim, viewer = sessions
-    monkeypatch.setattr(world_publisher, "LATCH_REFRESH_S", 1e6)  # only the first full refresh
     # Two modules laid out 5 mm apart face to face: the magnets snap on the first step.
     world = World(2, layout=[(0.0, 0.0), (0.505, 0.0)], gps_noise_m=0.0, wind=False)
-    publisher = WorldPublisher(sim, max_rate_hz=1000.0)
+    now = [0.0]  # the publisher's clock, advanced one 60 Hz period per publish
+
+    def publish() -> bool:
+        now[0] += 1 / 60
+        return publisher.publish(world.snapshot())
+
+    publisher = WorldPublisher(sim, clock=lambda: now[0])
     sub_events, events_q = collect(viewer, EVENTS_KEY)
     sub_latch, latch_q = collect(viewer, LATCH_KEY_FORMAT.format(id="*"))
     sub_world, world_q = collect(viewer, WORLD_KEY)
     try:
-        wait_until_matched(publisher, world, world_q)
-        wait_for(lambda: latch_q.qsize() >= 2, "initial latch states")
+        wait_for(lambda: publish() and not world_q.empty(), "a first snapshot")
+        # Every module's state is re-sent each (publisher clock) second: a late joiner learns it.
+        wait_for(lambda: publish() and latch_q.qsize() >= 2, "the periodic latch states")
         initial = {json.loads(p)["id"]: json.loads(p) for _, _, p in drain(latch_q)}
         assert initial[1]["faces"] == {"front": None, "left": None, "back": None, "right": None}
         events = world.step(0.005)
@@ -136,25 +141,22 @@ def test_dock_events_and_latch_states_reach_a_subscriber(sessions, monkeypatch) 
         dock = json.loads(payload)
         assert dock["type"] == "dock" and sorted(dock["ids"]) == [1, 2]
         assert dock["gap_mm"] == pytest.approx(5.0, abs=0.01)
-
-        def latched() -> bool:
-            publisher.publish(world.snapshot())
-            return latch_q.qsize() >= 2
-
-        wait_for(latched, "the changed latch states")
+        # A change goes out with the next snapshot, not a second later.
+        publish()
+        wait_for(lambda: latch_q.qsize() >= 2, "the changed latch states")
         states = {json.loads(p)["id"]: (k, json.loads(p)) for _, k, p in drain(latch_q)}
         key1, state1 = states[1]
         assert key1 == latch_key(1) == f"{KEY_PREFIX}/latch/1"
         assert state1["faces"]["front"] == 2 and state1["faces"]["back"] is None
         assert states[2][1]["faces"]["back"] == 1
         assert state1["structure"] == [1, 2] and state1["master"] == states[2][1]["master"]
-        # Unchanged latches are not re-sent with every snapshot (only on change or once a second):
-        # two more snapshots arrive (after anything sent before them), no latch sample.
+        # Unchanged latches are not re-sent with every snapshot: 30 snapshots (half a second),
+        # at most one periodic refresh of both modules.
         drain(world_q)
-        for _ in range(2):
-            wait_for(lambda: publisher.publish(world.snapshot()), "the rate limit")
-        wait_for(lambda: world_q.qsize() >= 2, "two more snapshots")
-        assert latch_q.empty()
+        for _ in range(30):
+            assert publish()
+        wait_for(lambda: world_q.qsize() >= 30, "30 more snapshots")
+        assert latch_q.qsize() <= 2
     finally:
         for sub in (sub_events, sub_latch, sub_world):
             sub.undeclare()
@@ -171,7 +173,7 @@ def test_calibration_queryable_serves_the_camera_calibration(sessions) -> None:
             nonlocal calibration
             try:
                 calibration = fetch_calibration(viewer, timeout_s=1.0)
-            except Exception:
+            except CalibrationError:
                 return False
             return True
 
