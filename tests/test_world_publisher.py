@@ -104,7 +104,7 @@ def test_snapshots_arrive_at_50_hz_or_more_while_the_world_steps(sessions) -> No
     stamps = [t for t, _, _ in samples]
     rate = (len(stamps) - 1) / (stamps[-1] - stamps[0])
     assert rate >= 50.0, f"{len(samples)} snapshots, {rate:.1f} Hz"
-    assert rate <= 61.0  # rate-limited to 60 Hz wall
+    assert len(samples) <= 2.0 * 60 + 2  # rate-limited to 60 Hz wall
     snaps = [WorldSnapshot.from_bytes(p) for _, _, p in samples]
     sim_times = [s.t for s in snaps]
     assert sim_times == sorted(sim_times)
