@@ -36,6 +36,7 @@ RESULTS = Path(__file__).resolve().parent / "results" / "planner.md"
 RANDOM_SIZES = (10, 16, 25, 30, 50, 60, 100, 120, 150, 200)
 RANDOM_SEEDS = range(10)
 SQUARE_SIDES = (10, 20, 32, 50, 71, 100)
+LARGE_RANDOM = ((2000, 1), (10_000, 1))  # (n, seed), one blob each
 
 
 @dataclass
@@ -117,6 +118,9 @@ def main() -> None:
     for n in RANDOM_SIZES:
         rows.append(random_group(n, seeds))
         print(f"random {n} done", flush=True)
+    for n, seed in LARGE_RANDOM if not args.quick else ():
+        rows.append(single(random_polyomino(n, seed, "blob"), f"random blob s{seed}"))
+        print(f"random blob {n} done", flush=True)
     for side in sides:
         square = Shape(frozenset((x, y) for x in range(side) for y in range(side)), f"square{side}")
         rows.append(single(square, f"square {side}x{side}"))

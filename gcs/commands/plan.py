@@ -1,7 +1,8 @@
 """`modquad-gcs plan SHAPE`: plan the assembly of a shape, write the plan (and a picture).
 
 SHAPE is a bundled shape name (`modquad-gcs plan --list`) or a shape file (ASCII or JSON).
-Prints a short summary; shows progress on stderr for shapes above PROGRESS_MIN_MODULES.
+Prints a short summary; shows progress on stderr (when it is a terminal) for shapes above
+PROGRESS_MIN_MODULES modules.
 The plan is checked by the validator before it is written: a plan breaking a rule is a
 planner bug, reported with exit code 1 and never written.
 """
@@ -60,7 +61,9 @@ def run(args: argparse.Namespace) -> int:
     shape = load_shape(args.shape)
     starts = load_starts(args.starts, len(shape)) if args.starts else None
     try:
-        with _progress(len(shape) > PROGRESS_MIN_MODULES) as progress:
+        # A bar only where someone watches: large shapes, stderr a terminal.
+        show = len(shape) > PROGRESS_MIN_MODULES and sys.stderr.isatty()
+        with _progress(show) as progress:
             plan = make_plan(shape, args.algorithm, starts, progress)
         problems = _validate(plan, shape)
     except PlanningError as exc:
