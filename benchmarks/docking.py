@@ -27,9 +27,9 @@ sys.path[:] = [p for p in sys.path if Path(p or ".").resolve() != Path(__file__)
 
 import numpy as np  # noqa: E402
 
-from onboard.docking import BodyVelocity, DockingSession, RelPose  # noqa: E402
+from onboard.docking import DOCKING_FILTER, BodyVelocity, DockingSession, to_rel_pose  # noqa: E402
 from onboard.phases import Dock  # noqa: E402
-from onboard.tag_filter import FilterConfig, FilteredPose, TagFilter  # noqa: E402
+from onboard.tag_filter import TagFilter  # noqa: E402
 from onboard.vision import TagDetector  # noqa: E402
 from sitl_mock.bodies import Face  # noqa: E402
 from sitl_mock.calibration import default_calibration  # noqa: E402
@@ -148,7 +148,7 @@ def run_trial(seed: int, kind: str = "pair", gps_noise_m: float = 1.0, wind: boo
     calibration = default_calibration()
     renderer = Renderer(calibration, SensorModel(seed=seed))
     detector = TagDetector(calibration)
-    tag_filter = TagFilter(FilterConfig(lost_timeout_s=1.5))  # predicts across the blind leg
+    tag_filter = TagFilter(DOCKING_FILTER)
     tag_id = calibration.tag_id(roles["tag_module"], roles["face"])
     session = DockingSession(max_attempts=Dock.max_attempts)
     acquired_at: float | None = None
@@ -193,19 +193,6 @@ def _find(detector: TagDetector, frame: np.ndarray, tag_id: int) -> object:
 
 
 _DETECTOR_ERRORS: list[int] = []
-
-
-def to_rel_pose(filtered: FilteredPose | None, detection: object = None) -> RelPose | None:
-    """The docking controller's input: position from this frame's detection when there is one
-    (millimetre-good and without the filter's lag), yaw and rates from the tag filter (the
-    single-frame yaw is degree-noisy), the filter's prediction between frames."""
-    if filtered is None:
-        return None
-    p, v = filtered.pose, filtered.velocity
-    if detection is not None:
-        m = detection.relative  # type: ignore[attr-defined]
-        return RelPose(m.lateral_m, m.vertical_m, m.distance_m, p.yaw_rad, v[0], v[1])
-    return RelPose(p.lateral_m, p.vertical_m, p.distance_m, p.yaw_rad, v[0], v[1])
 
 
 def detection_fps(frames: int = 200) -> float:

@@ -33,7 +33,13 @@ from onboard.autopilot import (
     VelocitySetpoint,
     check_autopilot_url,
 )
-from onboard.docking import BodyVelocity, DockingSession, DockStatus, RelPose
+from onboard.docking import (
+    DOCKING_FILTER,
+    BodyVelocity,
+    DockingSession,
+    DockStatus,
+    to_rel_pose,
+)
 from onboard.gcs_link import GcsLink, LinkUrlError, parse_gcs_url
 from onboard.phases import (
     ABORT_COMMAND,
@@ -116,6 +122,7 @@ class Agent:
         self.dock_status: DockStatus | None = None
         self.passive = False
         self._phase_task: asyncio.Task[None] | None = None
+        self.autopilot_connected = False
         self._loop: asyncio.AbstractEventLoop | None = None
         self._hold_heading: float | None = None
         self.zenoh: Any = None
@@ -154,6 +161,8 @@ class Agent:
             return mavlink.MAV_RESULT_TEMPORARILY_REJECTED, f"start {seq}: busy with {self.seq}"
         if self.status is AgentStatus.LANDING:
             return mavlink.MAV_RESULT_DENIED, "start: landing"
+        if not self.autopilot_connected:
+            return mavlink.MAV_RESULT_TEMPORARILY_REJECTED, "start: autopilot not connected yet"
         self.seq = seq
         self._run_current()
         return mavlink.MAV_RESULT_ACCEPTED, None
@@ -376,25 +385,22 @@ class Agent:
 
         tag_id = self._calibration.tag_id(phase.tag_module, phase.tag_face)
         session = DockingSession(max_attempts=phase.max_attempts)
-        tag_filter = TagFilter()
+        tag_filter = TagFilter(DOCKING_FILTER)
+        self.dock_status = None
         try:
             while True:
                 ok, frame = await asyncio.to_thread(self._camera.read)
                 now = time.monotonic()
                 detection = None
                 if ok and frame is not None:
-                    try:
+                    with contextlib.suppress(ValueError):  # degenerate corners: no detection
                         detection = await asyncio.to_thread(self._detector.find, frame, tag_id)
-                    except ValueError:
-                        detection = None
-                pose = None
                 if detection is not None:
                     tag_filter.update(now, detection.relative)
-                    est = tag_filter.estimate(now)
-                    if est is not None:
-                        p = est.pose
-                        pose = RelPose(p.lateral_m, p.vertical_m, p.distance_m, p.yaw_rad)
-                status = session.step(now, pose, self.latch.latched(Face.FRONT))
+                pose = to_rel_pose(tag_filter.estimate(now), detection)
+                status = session.step(
+                    now, pose, self.latch.latched(Face.FRONT), fresh=detection is not None
+                )
                 self.dock_status = status
                 if session.state is DockState.DOCKED:
                     break
@@ -497,6 +503,7 @@ class Agent:
         ]
         try:
             await self.autopilot.connect(30.0)
+            self.autopilot_connected = True
             self.gcs.statustext(f"agent {self.id}: autopilot connected")
             await stop.wait()
         finally:

@@ -15,8 +15,13 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from typing import Any
 
 from onboard.phases import DockState
+from onboard.tag_filter import FilterConfig, FilteredPose
+
+# The tag filter as the docking loop uses it: it keeps predicting across the blind leg.
+DOCKING_FILTER = FilterConfig(lost_timeout_s=1.5)
 
 
 @dataclass(frozen=True)
@@ -29,6 +34,17 @@ class RelPose:
     yaw_rad: float
     lateral_rate: float = 0.0  # m/s, from the tag filter (0 if unknown)
     vertical_rate: float = 0.0
+
+
+def to_rel_pose(filtered: FilteredPose | None, detection: Any = None) -> RelPose | None:
+    """The controller's input: position from this frame's detection when there is one
+    (millimetre-good and without the filter's lag), yaw and rates from the tag filter (a
+    single frame's yaw is degree-noisy); the filter's prediction between frames."""
+    if filtered is None:
+        return None
+    p, v = filtered.pose, filtered.velocity
+    m = p if detection is None else detection.relative
+    return RelPose(m.lateral_m, m.vertical_m, m.distance_m, p.yaw_rad, v[0], v[1])
 
 
 @dataclass(frozen=True)

@@ -65,6 +65,7 @@ class AgentHarness:
         )
         self.mav: Any = self.conn.mav
         self.got = Received()
+        self._chunks: dict[int, dict[int, str]] = {}
 
     @property
     def url(self) -> str:
@@ -82,13 +83,25 @@ class AgentHarness:
         if kind == "HEARTBEAT":
             self.got.heartbeats.append(ModeWord.decode(msg.custom_mode))
         elif kind == "STATUSTEXT":
-            self.got.statustexts.append((msg.severity, msg.text))
+            self._statustext(msg)
         elif kind == "MISSION_ITEM_REACHED":
             self.got.reached.append(msg.seq)
         elif kind == "MISSION_CURRENT":
             self.got.mission_current = msg
         elif kind == "NAMED_VALUE_INT" and msg.name == DOCK_STATE_NAME:
             self.got.dock_states.append(DockState(msg.value))
+
+    def _statustext(self, msg: Any) -> None:
+        """Record a STATUSTEXT, joining MAVLink 2 chunks (same id != 0) into one text."""
+        if msg.id == 0:
+            self.got.statustexts.append((msg.severity, msg.text))
+            return
+        parts = self._chunks.setdefault(msg.id, {})
+        parts[msg.chunk_seq] = msg.text
+        if len(msg.text) < 50:  # the last chunk is short (pymavlink strips the NUL padding)
+            text = "".join(parts[i] for i in sorted(parts))
+            del self._chunks[msg.id]
+            self.got.statustexts.append((msg.severity, text))
 
     def recv(
         self, types: Sequence[str], timeout: float, match: Callable[[Any], bool] = bool
@@ -120,11 +133,16 @@ class AgentHarness:
         )
 
     def wait_text(self, needle: str, timeout: float) -> str | None:
-        for _, text in self.got.statustexts:
-            if needle in text:
-                return text
-        msg = self.recv(["STATUSTEXT"], timeout, lambda m: needle in m.text)
-        return None if msg is None else msg.text
+        """A (joined) STATUSTEXT containing `needle`, received before or within `timeout`."""
+        deadline = time.monotonic() + timeout
+        while True:
+            for _, text in self.got.statustexts:
+                if needle in text:
+                    return text
+            left = deadline - time.monotonic()
+            if left <= 0:
+                return None
+            self.recv(["STATUSTEXT"], min(left, 0.2))
 
     # ------------------------------------------------------------------ mission protocol
 

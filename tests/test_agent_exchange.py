@@ -1,0 +1,172 @@
+"""The agent's MAVLink exchange with the ground station, against a real `modquad-agent` process.
+
+No vehicle here (the agent waits for its autopilot meanwhile): mission upload, download, clear,
+rejections with a MISSION_ACK error plus a STATUSTEXT, the barrier command's refusals, and the
+command line's refusal of the MAVSDK URL traps.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import subprocess
+import sys
+from collections.abc import Iterator
+
+import pytest
+from agent_harness import AgentHarness, free_udp_port
+from pymavlink.dialects.v20 import common as mavlink
+
+from onboard.phases import (
+    AgentStatus,
+    Dock,
+    DockedInto,
+    Land,
+    Stage,
+    Takeoff,
+    encode_phase,
+)
+from sitl_mock.bodies import Face
+
+AGENT_ID = 7
+
+
+@pytest.fixture(scope="module")
+def agent() -> Iterator[AgentHarness]:
+    harness = AgentHarness(AGENT_ID)
+    dead_autopilot = free_udp_port()  # nobody sends there: the agent keeps waiting
+    process = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "onboard.agent",
+            "--id",
+            str(AGENT_ID),
+            "--autopilot",
+            f"udpin://127.0.0.1:{dead_autopilot}",
+            "--gcs",
+            harness.url,
+        ],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    try:
+        assert harness.wait_status(AgentStatus.IDLE, None, 15) is not None, "no agent heartbeat"
+        yield harness
+    finally:
+        process.terminate()
+        try:
+            process.wait(10)
+        except subprocess.TimeoutExpired:
+            process.kill()
+            process.wait(5)
+        harness.close()
+
+
+MISSION = [
+    Takeoff(altitude_m=1.5),
+    Stage(
+        latitude_deg=47.3977, longitude_deg=8.5456, altitude_m=1.5, heading_deg=90.0, barrier=False
+    ),
+    Dock(tag_module=1, tag_face=Face.BACK),
+    Land(),
+]
+
+
+def test_heartbeat_identifies_an_onboard_controller_of_the_vehicle(agent: AgentHarness) -> None:
+    msg = agent.recv(["HEARTBEAT"], 3)
+    assert msg is not None
+    assert msg.get_srcSystem() == AGENT_ID and msg.get_srcComponent() == 191
+    assert msg.type == mavlink.MAV_TYPE_ONBOARD_CONTROLLER
+    assert msg.autopilot == mavlink.MAV_AUTOPILOT_INVALID
+
+
+def test_upload_then_download_returns_the_same_phases(agent: AgentHarness) -> None:
+    assert agent.upload(MISSION) == mavlink.MAV_MISSION_ACCEPTED
+    assert agent.download() == MISSION
+    word = agent.wait_status(AgentStatus.WAITING, 0, 3)
+    assert word is not None and word.kind == 1  # waiting at the barrier of phase 0, TAKEOFF
+    current = agent.recv(["MISSION_CURRENT"], 3)
+    assert current is not None and current.total == len(MISSION)
+    assert current.mission_state == mavlink.MISSION_STATE_PAUSED
+
+
+def test_unknown_phase_is_nacked_with_a_statustext_and_the_old_mission_kept(
+    agent: AgentHarness,
+) -> None:
+    assert agent.upload(MISSION) == mavlink.MAV_MISSION_ACCEPTED
+    bad = dataclasses.replace(encode_phase(Land()), param1=42.0)
+    items = [encode_phase(Takeoff(altitude_m=1.5)), bad]
+    assert agent.upload_items(items) == mavlink.MAV_MISSION_INVALID_PARAM1
+    text = agent.wait_text("unknown phase kind 42", 3)
+    assert text is not None and "item 1" in text
+    assert agent.download() == MISSION
+
+
+def test_bad_params_name_the_parameter(agent: AgentHarness) -> None:
+    bad = dataclasses.replace(encode_phase(DockedInto(docking_master=2)), param3=9.0)
+    assert agent.upload_items([bad]) == mavlink.MAV_MISSION_INVALID_PARAM3
+    assert agent.wait_text("face code 9 unknown", 3) is not None
+
+
+def test_out_of_order_item_is_nacked(agent: AgentHarness) -> None:
+    items = [encode_phase(p) for p in MISSION]
+    result = agent.upload_items(items, seq_of=lambda seq: 3 if seq == 1 else seq)
+    assert result == mavlink.MAV_MISSION_INVALID_SEQUENCE
+    assert agent.wait_text("out of order", 3) is not None
+
+
+def test_barrier_start_is_refused_for_a_bad_step_and_without_an_autopilot(
+    agent: AgentHarness,
+) -> None:
+    assert agent.upload(MISSION) == mavlink.MAV_MISSION_ACCEPTED
+    assert agent.start(9) == mavlink.MAV_RESULT_DENIED
+    assert agent.wait_text("no phase 9", 3) is not None
+    assert agent.start(0) == mavlink.MAV_RESULT_TEMPORARILY_REJECTED
+    assert agent.wait_text("autopilot not connected", 3) is not None
+
+
+def test_unknown_command_is_unsupported(agent: AgentHarness) -> None:
+    assert agent.command(mavlink.MAV_CMD_DO_SET_SERVO, [1, 1500]) == mavlink.MAV_RESULT_UNSUPPORTED
+
+
+def test_clear_empties_the_mission(agent: AgentHarness) -> None:
+    assert agent.upload(MISSION) == mavlink.MAV_MISSION_ACCEPTED
+    assert agent.clear() == mavlink.MAV_MISSION_ACCEPTED
+    assert agent.download() == []
+    assert agent.wait_status(AgentStatus.IDLE, None, 3) is not None
+
+
+@pytest.mark.parametrize(
+    ("args", "words"),
+    [
+        (["--autopilot", "udp://127.0.0.1:14540"], "SENDS instead of listening"),
+        (["--autopilot", "udpin://:14540"], "no network interface"),
+        (["--autopilot", "udpin://localhost:14540"], "not an IPv4 address"),
+        (["--autopilot", "serial:/dev/ttyUSB0"], "expected SCHEME://"),
+        (["--gcs", "tcp:127.0.0.1:5760"], "expected udpout:IP:PORT"),
+        (["--gcs", "udpout:127.0.0.1:99999"], "port must be 1..65535"),
+        (["--id", "0"], "module id must be 1..255"),
+        (["--camera", "sim"], "needs --zenoh"),
+    ],
+)
+def test_bad_command_line_is_one_line_and_exit_2(args: list[str], words: str) -> None:
+    base = {
+        "--id": "1",
+        "--autopilot": "udpin://127.0.0.1:14541",
+        "--gcs": "udpout:127.0.0.1:14550",
+    }
+    argv: list[str] = []
+    given = dict(zip(args[::2], args[1::2], strict=True))
+    for key, value in {**base, **given}.items():
+        argv += [key, value]
+    result = subprocess.run(
+        [sys.executable, "-m", "onboard.agent", *argv],
+        capture_output=True,
+        text=True,
+        timeout=20,
+        check=False,
+    )
+    assert result.returncode == 2
+    lines = result.stderr.strip().splitlines()
+    assert len(lines) == 1 and words in lines[0], result.stderr
