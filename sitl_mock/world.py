@@ -98,7 +98,7 @@ Latch sensor stand-in
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Collection, Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -227,7 +227,8 @@ class World:
     with at least ``spacing`` between modules, seeded yaw), or a sequence of (x, y) or
     (x, y, yaw) start positions, one per vehicle (an extension, handy for tests and demos).
     Extensions beyond the agreed interface: ``alt_noise_m``, ``compass_noise_deg`` (see gps.py),
-    ``latched``, ``armed``, ``split``, ``module_ids``.
+    ``wind`` as a number (gust std, m/s^2), ``latched``, ``armed``, ``split``, ``module_ids``,
+    and the attributes ``n``, ``width``, ``height``, ``origin``, ``gps`` (the ``GpsModel``).
     """
 
     def __init__(
@@ -897,8 +898,8 @@ def _finite_or_nan(value: float | None) -> float:
 def _reachable(
     start: int,
     latch: list[dict[Face, int]],
-    banned: set[tuple[int, int]] = frozenset(),
-    allowed: set[int] | None = None,
+    banned: Collection[tuple[int, int]] = frozenset(),
+    allowed: Collection[int] | None = None,
 ) -> set[int]:
     seen, todo = {start}, [start]
     while todo:
