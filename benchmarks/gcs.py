@@ -27,6 +27,7 @@ import os
 import random
 import selectors
 import socket
+import struct
 import subprocess
 import sys
 import time
@@ -41,6 +42,7 @@ _HERE = Path(__file__).resolve().parent
 sys.path[:] = [p for p in sys.path if not p or Path(p).resolve() != _HERE]
 
 SYSTEMS_PER_LINK = 250
+SO_TIMESTAMPNS = 35  # Linux; the socket module does not export it (SCM_TIMESTAMPNS is the same)
 SOCKETS_PER_TARGET = 5
 TICK_S = 0.1
 SLOTS_PER_TICK = 10  # each tick is sent in 10 evenly spaced slots of 10 ms
@@ -126,6 +128,14 @@ def _frame(system: _SimSystem, kind: str) -> bytearray:
     return frame
 
 
+def _kernel_time_ns(ancillary: list[tuple[int, int, bytes]]) -> int | None:
+    for level, kind, payload in ancillary:
+        if level == socket.SOL_SOCKET and kind == SO_TIMESTAMPNS and len(payload) >= 16:
+            seconds, nanoseconds = struct.unpack("qq", payload[:16])
+            return seconds * 1_000_000_000 + nanoseconds
+    return None
+
+
 def _telemetry_kinds(tick: int) -> tuple[str, str, str]:
     # 3 messages per 10 Hz tick; once a second SYS_STATUS and GPS_RAW_INT replace ATTITUDE.
     phase = tick % 10
@@ -151,6 +161,8 @@ class LoadGenerator:
                 sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
                 sock.bind(("127.0.0.1", 0))
                 sock.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, 4 * 1024 * 1024)
+                with contextlib.suppress(OSError):
+                    sock.setsockopt(socket.SOL_SOCKET, SO_TIMESTAMPNS, 1)
                 sock.setblocking(False)
                 socks.append(sock)
             self.sockets.extend(socks)
@@ -192,14 +204,16 @@ class LoadGenerator:
             sock: socket.socket = key.fileobj  # type: ignore[assignment]
             while True:
                 try:
-                    data, peer = sock.recvfrom(65535)
+                    data, ancillary, _, peer = sock.recvmsg(65535, 64)
                 except (BlockingIOError, InterruptedError):
                     break
                 except OSError:
                     continue
-                self._answer(sock, data, peer)
+                self._answer(sock, data, peer, _kernel_time_ns(ancillary))
 
-    def _answer(self, sock: socket.socket, data: bytes, peer: tuple[str, int]) -> None:
+    def _answer(
+        self, sock: socket.socket, data: bytes, peer: tuple[str, int], arrived_ns: int | None
+    ) -> None:
         try:
             msg = self._decoder.decode(bytearray(data))
         except Exception:
@@ -210,11 +224,14 @@ class LoadGenerator:
         if system is None:
             return
         self.commands += 1
+        # result_param2 carries how long the command sat in this process (µs, from the kernel's
+        # arrival timestamp), so the benchmark can tell our share of the round trip from its own.
+        held_us = 0 if arrived_ns is None else (time.time_ns() - arrived_ns) // 1000
         ack = mavlink.MAVLink_command_ack_message(
             msg.command,
             mavlink.MAV_RESULT_ACCEPTED,
             0,
-            0,
+            min(max(held_us, 0), 2**31 - 1),
             msg.get_srcSystem(),
             msg.get_srcComponent(),
         )
@@ -289,6 +306,8 @@ class Row:
     rtt_p50_ms: float
     rtt_p99_ms: float
     rtt_max_ms: float
+    held_p99_ms: float  # the generator's share: command arrival (kernel) to ACK sent
+    ours_p99_ms: float  # RTT minus that share: ground station + loopback
     commands: int
     timeouts: int
     discovered: int
@@ -319,13 +338,14 @@ def measure(vehicles: int, duration: float, with_tlog: bool, tmpdir: Path) -> Ro
         cmd += ["--target", target]
     gen = subprocess.Popen(cmd, stdout=subprocess.PIPE, text=True)
     rtts: list[float] = []
+    held: list[float] = []
     timeouts = 0
     try:
         assert gen.stdout is not None
         json.loads(gen.stdout.readline())  # ready
         cpu0, wall0 = session.intake_cpu_time(), time.monotonic()
         proc0 = time.process_time()
-        rtts, timeouts = _command_load(session, duration)
+        rtts, held, timeouts = _command_load(session, duration)
         stats = json.loads(gen.stdout.readline())
         cpu1, wall1 = session.intake_cpu_time(), time.monotonic()
         proc1 = time.process_time()
@@ -357,6 +377,8 @@ def measure(vehicles: int, duration: float, with_tlog: bool, tmpdir: Path) -> Ro
         rtt_p50_ms=1e3 * _percentile(rtts, 0.50),
         rtt_p99_ms=1e3 * _percentile(rtts, 0.99),
         rtt_max_ms=1e3 * max(rtts, default=math.nan),
+        held_p99_ms=1e3 * _percentile(held, 0.99),
+        ours_p99_ms=1e3 * _percentile([r - h for r, h in zip(rtts, held, strict=True)], 0.99),
         commands=len(rtts) + timeouts,
         timeouts=timeouts,
         discovered=len(session.fleet),
@@ -364,8 +386,14 @@ def measure(vehicles: int, duration: float, with_tlog: bool, tmpdir: Path) -> Ro
     )
 
 
-def _command_load(session, duration: float, rate_hz: float = 20.0) -> tuple[list[float], int]:
-    """Send COMMAND_LONG to random discovered vehicles at ``rate_hz`` for ``duration`` seconds."""
+def _command_load(
+    session, duration: float, rate_hz: float = 20.0
+) -> tuple[list[float], list[float], int]:
+    """Send COMMAND_LONG to random discovered vehicles at ``rate_hz`` for ``duration`` seconds.
+
+    Returns the round trips, the generator's share of each (its hold time, from the ACK's
+    result_param2) and the number of timeouts.
+    """
     rng = random.Random(6)
     results = []
     end = time.monotonic() + duration - 0.5  # leave the generator time to answer the last ones
@@ -386,7 +414,7 @@ def _command_load(session, duration: float, rate_hz: float = 20.0) -> tuple[list
                 (mavlink.MAVLINK_MSG_ID_AUTOPILOT_VERSION,),
             )
         )
-    rtts, timeouts = [], 0
+    rtts, held, timeouts = [], [], 0
     for future in results:
         try:
             outcome = future.result(timeout=5.0)
@@ -397,15 +425,17 @@ def _command_load(session, duration: float, rate_hz: float = 20.0) -> tuple[list
             timeouts += 1
         else:
             rtts.append(outcome.rtt_s)
-    return rtts, timeouts
+            held.append(outcome.result_param2 * 1e-6)
+    return rtts, held, timeouts
 
 
 def format_table(rows: list[Row], duration: float) -> str:
     lines = [
         "| vehicles | links | tlog | msg/s offered | msg/s received | loss % | seq loss % "
         "| intake CPU % | process CPU % | generator CPU % | RTT p50 ms | RTT p99 ms "
-        "| RTT max ms | commands (timeouts) | load avg |",
-        "|---:|---:|:---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
+        "| RTT max ms | generator hold p99 ms | RTT - hold p99 ms | commands (timeouts) "
+        "| load avg |",
+        "|---:|---:|:---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
     ]
     for r in rows:
         lines.append(
@@ -413,6 +443,7 @@ def format_table(rows: list[Row], duration: float) -> str:
             f"| {r.received_rate:,.0f} | {r.loss_pct:.3f} | {r.seq_loss_pct:.3f} "
             f"| {r.intake_cpu_pct:.1f} | {r.process_cpu_pct:.1f} | {r.generator_cpu_pct:.1f} "
             f"| {r.rtt_p50_ms:.2f} | {r.rtt_p99_ms:.2f} | {r.rtt_max_ms:.2f} "
+            f"| {r.held_p99_ms:.2f} | {r.ours_p99_ms:.2f} "
             f"| {r.commands} ({r.timeouts}) | {r.load_average:.1f} |"
         )
     return "\n".join(lines)
@@ -447,8 +478,11 @@ def bench_main(args: argparse.Namespace) -> int:
         "Columns: loss = 1 - received/sent; seq loss from MAVLink sequence numbers as the "
         "fleet model sees them; intake CPU = CPU time of the intake thread / wall time "
         "(`pthread_getcpuclockid`); process CPU = the whole ground-station process; "
-        "RTT = first send to matched COMMAND_ACK, measured in the intake thread; tlog = "
-        "every received and sent packet also written to a .tlog.\n\n"
+        "RTT = first send to matched COMMAND_ACK, measured in the intake thread; generator "
+        "hold = how long each command sat in the generator process (kernel arrival timestamp, "
+        "`SO_TIMESTAMPNS`, to its ACK send; reported back in the ACK's result_param2); "
+        "RTT - hold = the rest: ground station (send, wake-up, queue, match) and loopback; "
+        "tlog = every received and sent packet also written to a .tlog.\n\n"
         f"Machine: {_cpu_count()} cores shared with other engineers' work, Python "
         f"{sys.version.split()[0]}. The load average column is the machine's 1-minute load at "
         "the end of each row: above ~2 (the core count) the ground station, the generator and "
