@@ -1,0 +1,123 @@
+"""The docking controller and state machine (pure), on synthetic tag measurements, and one
+seeded docking flown in-process against the simulator's world with the real camera pipeline."""
+
+from __future__ import annotations
+
+import importlib.util
+import math
+import sys
+from pathlib import Path
+
+import pytest
+
+from onboard.docking import (
+    DockingConfig,
+    DockingController,
+    DockingSession,
+    LineError,
+    RelPose,
+)
+from onboard.phases import DockState
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def pose(lateral=0.0, vertical=0.0, distance=1.0, yaw_deg=0.0) -> RelPose:
+    return RelPose(lateral, vertical, distance, math.radians(yaw_deg))
+
+
+def test_controller_centres_the_tag_and_squares_up_before_closing() -> None:
+    ctl = DockingController()
+    err = LineError.from_pose(pose(lateral=0.2, vertical=-0.1, distance=1.0, yaw_deg=10.0))
+    assert not ctl.aligned(err)
+    cmd = ctl.command(err, closing=ctl.aligned(err))
+    assert cmd.forward == 0.0  # misaligned: no closing
+    assert cmd.right > 0 and cmd.up < 0  # towards the tag: right and down
+    assert cmd.yaw_offset > 0  # counter-clockwise, as the tag's yaw says
+
+
+def test_approach_speed_falls_as_the_gap_closes_and_the_blind_leg_stays_below_capture() -> None:
+    ctl = DockingController()
+    seen = [ctl.approach_speed(d) for d in (2.0, 1.0, 0.6, 0.4, 0.3, 0.25)]
+    assert seen == sorted(seen, reverse=True) and seen[-1] < seen[0] / 3
+    # The blind leg is brisk (wind drift grows with time) but below the 0.3 m/s the
+    # simulator's magnets accept.
+    assert ctl.approach_speed(0.1) < 0.3
+
+
+def test_aligned_pose_closes_in_then_flies_the_blind_leg_and_docks_on_latch() -> None:
+    session = DockingSession()
+    t = 0.0
+    status = session.step(t, pose(distance=1.0), latched=False)
+    assert status.state is DockState.APPROACH and status.command.forward > 0
+    for distance in (0.6, 0.4, 0.25, 0.21, 0.205):
+        t += 0.1
+        status = session.step(t, pose(distance=distance), latched=False)
+    assert status.state is DockState.FINAL
+    t += 0.1
+    status = session.step(t, None, latched=False, fresh=False)  # tag overfills the image
+    assert status.state is DockState.FINAL and 0 < status.command.forward < 0.3
+    status = session.step(t + 0.1, None, latched=True, fresh=False)
+    assert status.state is DockState.DOCKED and session.done
+
+
+def test_lost_tag_backs_off_then_reacquires() -> None:
+    session = DockingSession()
+    session.step(0.0, pose(distance=0.8), latched=False)
+    status = session.step(1.0, None, latched=False, fresh=False)  # gone for 1 s at 0.8 m
+    assert status.state is DockState.BACKOFF and status.attempts == 2
+    assert status.command.forward < 0  # back along the approach line
+    assert "lost" in status.reason
+    status = session.step(2.5, pose(distance=1.2), latched=False)  # seen again, far enough
+    assert status.state in (DockState.ALIGN, DockState.APPROACH)
+
+
+def test_no_tag_at_all_sweeps_then_backs_off_and_finally_fails() -> None:
+    config = DockingConfig()
+    session = DockingSession(max_attempts=2, config=config)
+    yaw_offsets = []
+    t = 0.0
+    while t < config.search_timeout_s - 0.1:
+        yaw_offsets.append(session.step(t, None, latched=False, fresh=False).command.yaw_offset)
+        t += 0.1
+    assert max(yaw_offsets) > 0 > min(yaw_offsets)  # looked both ways
+    status = session.step(t + 0.2, None, latched=False, fresh=False)
+    assert status.state is DockState.BACKOFF
+    t += 0.2
+    while not session.done and t < 60:
+        t += 0.1
+        status = session.step(t, None, latched=False, fresh=False)
+    assert status.state is DockState.FAILED
+    assert "gave up after 2 tries" in status.reason
+    assert status.command.speed == 0.0  # hover while reporting
+
+
+def test_no_latch_at_the_face_retries() -> None:
+    config = DockingConfig()
+    session = DockingSession(config=config)
+    session.step(0.0, pose(distance=0.2), latched=False)
+    t = 0.0
+    while session.state is not DockState.BACKOFF and t < 20:
+        t += 0.1
+        session.step(t, None, latched=False, fresh=False)
+    assert session.state is DockState.BACKOFF
+    assert session.reason == "no latch at the face"
+
+
+def _benchmark():
+    spec = importlib.util.spec_from_file_location(
+        "docking_benchmark", ROOT / "benchmarks" / "docking.py"
+    )
+    assert spec is not None and spec.loader is not None
+    module = importlib.util.module_from_spec(spec)
+    sys.modules["docking_benchmark"] = module
+    spec.loader.exec_module(module)
+    return module
+
+
+@pytest.mark.slow
+def test_one_seeded_docking_in_process_snaps_within_the_capture_window() -> None:
+    bench = _benchmark()
+    trial = bench.run_trial(4, "pair")  # GPS noise 1 m and wind on; seeded, so repeatable
+    assert trial.success, trial.reason
+    assert trial.lateral_mm <= 10 and trial.vertical_mm <= 10 and trial.yaw_deg <= 2
