@@ -1,0 +1,294 @@
+"""From a plan to one phased mission per agent (onboard/phases.py), and where everyone stages.
+
+Geometry (ENU metres around a local origin; the plan's grid x = east, y = north):
+
+- Expanded configuration. Module m stages at ``centre + (cell(m) - mid) * pitch``, heading its
+  final heading: the final structure blown up so that neighbours hover ``pitch`` apart. The
+  pitch leaves the docking stand-off plus a module between neighbours, so a docker never
+  starts inside its partner's GPS error ellipse.
+- A component hovers where its anchor staged: the anchor is the module that never moved (it
+  waited in every dock of the component), and in the simulator, as in the plan, the waiting
+  side's master commands the merged structure. Every other member sits at its cell offset
+  from the anchor, one module width per cell.
+- Docking. Before each dock the docking master re-stages (a barrier STAGE) by GPS to the
+  stand-off pose: its docked place moved back ``standoff`` metres against the docking
+  direction, camera along it, so the tag is ahead in the camera's view; then DOCK follows at
+  once (autocontinue) and the camera closes the gap. The stand-off covers the two vehicles'
+  GPS errors: > 2 x sqrt(2) x sigma (the relative error of two independent fixes) + margin.
+
+Per step each module gets exactly one barrier phase (the docking master's barrier phase is
+its STAGE, followed by DOCK): DOCK for docking masters, DOCKED_INTO for tag modules, HOLD for
+the master of a component that is otherwise idle (it keeps its structure hovering), RIDE for
+everyone else (passive members of a structure another module commands).
+
+Seq 0 is TAKEOFF (a barrier: nobody lifts before the ground station says so), seq 1 the
+initial STAGE (autocontinue). An optional LAND closes every mission.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+
+from onboard.phases import (
+    Dock,
+    DockedInto,
+    Hold,
+    Land,
+    Phase,
+    Ride,
+    Stage,
+    Takeoff,
+    offset_to_global,
+)
+from planner.errors import InputError
+from planner.geometry import Cell, Direction
+from planner.plan import DockAction, Plan, UndockAction
+from sitl_mock.bodies import Face
+
+EN = tuple[float, float]
+
+MIN_STANDOFF_M = 2.5
+STANDOFF_MARGIN_M = 0.5
+STAGE_TIMEOUT_S = 120.0
+DOCK_TIMEOUT_S = 120.0
+DOCK_ATTEMPTS = 4
+
+
+@dataclass(frozen=True)
+class StagingConfig:
+    """Where and how the modules stage."""
+
+    altitude_m: float = 2.5
+    gps_sigma_m: float = 1.0  # per-axis GPS error of one vehicle
+    acceptance_radius_m: float = 0.3
+    land_at_end: bool = False
+    takeoff: bool = True
+
+    @property
+    def standoff_m(self) -> float:
+        """Gap between the docking master's camera and the tag face when it starts DOCK."""
+        return max(MIN_STANDOFF_M, 2 * math.sqrt(2) * self.gps_sigma_m + STANDOFF_MARGIN_M)
+
+    def pitch_m(self, module_width_m: float) -> float:
+        """Distance between neighbouring modules in the expanded configuration."""
+        return self.standoff_m + 2 * module_width_m + STANDOFF_MARGIN_M
+
+
+@dataclass
+class AgentMission:
+    """One agent's phases and which seqs belong to which step (0 = takeoff + staging)."""
+
+    vehicle: int  # the agent's module id = MAVLink system id
+    module: int  # the plan's module id
+    phases: list[Phase] = field(default_factory=list)
+    steps: dict[int, tuple[int, int]] = field(default_factory=dict)  # step -> (first, last) seq
+    roles: dict[int, str] = field(default_factory=dict)  # step -> role name
+
+    def add(self, step: int, role: str, *phases: Phase) -> None:
+        first = len(self.phases)
+        self.phases.extend(phases)
+        self.steps[step] = (first, len(self.phases) - 1)
+        self.roles[step] = role
+
+
+@dataclass
+class MissionSet:
+    missions: dict[int, AgentMission]  # by plan module id
+    staging: dict[int, EN]  # plan module id -> staging east/north (m)
+    origin: tuple[float, float]  # lat, lon of the ENU origin
+    config: StagingConfig
+    first_step: int  # the plan step the missions start at (1 unless resumed)
+
+    def by_vehicle(self) -> dict[int, AgentMission]:
+        return {m.vehicle: m for m in self.missions.values()}
+
+
+# ---------------------------------------------------------------- geometry
+
+
+def face_towards(heading: Direction, world: Direction) -> Face:
+    """The face of a module with camera `heading` whose outward normal points along `world`."""
+    turn = round((world.yaw_deg - heading.yaw_deg) % 360.0) // 90
+    return (Face.FRONT, Face.LEFT, Face.BACK, Face.RIGHT)[turn]
+
+
+def heading_deg(direction: Direction) -> float:
+    """Compass heading (0 = north, clockwise) of a grid direction (x east, y north)."""
+    return (90.0 - direction.yaw_deg) % 360.0
+
+
+def staging_layout(plan: Plan, centre: EN, pitch_m: float) -> dict[int, EN]:
+    """Expanded configuration centred on `centre`."""
+    cells = [m.cell for m in plan.modules]
+    mid_x = (min(c[0] for c in cells) + max(c[0] for c in cells)) / 2
+    mid_y = (min(c[1] for c in cells) + max(c[1] for c in cells)) / 2
+    return {
+        m.id: (centre[0] + (m.cell[0] - mid_x) * pitch_m, centre[1] + (m.cell[1] - mid_y) * pitch_m)
+        for m in plan.modules
+    }
+
+
+@dataclass
+class _Components:
+    """Components during the plan: members, the commanding master, and the anchor position."""
+
+    of: dict[int, int]  # module -> component key (its master)
+    members: dict[int, set[int]]
+    anchor: dict[int, int]  # component key -> module that never moved
+    position: dict[int, EN]  # anchor -> where it hovers
+
+    @classmethod
+    def singletons(cls, staging: Mapping[int, EN]) -> _Components:
+        ids = list(staging)
+        return cls({i: i for i in ids}, {i: {i} for i in ids}, {i: i for i in ids}, dict(staging))
+
+    def master(self, module: int) -> int:
+        return self.of[module]
+
+    def where(self, module: int, cell: Mapping[int, Cell], width: float) -> EN:
+        anchor = self.anchor[self.of[module]]
+        ax, ay = self.position[anchor]
+        dx, dy = cell[module][0] - cell[anchor][0], cell[module][1] - cell[anchor][1]
+        return ax + dx * width, ay + dy * width
+
+    def dock(self, docking_master: int, tag_module: int) -> None:
+        moving, staying = self.of[docking_master], self.of[tag_module]
+        for m in self.members.pop(moving):
+            self.of[m] = staying
+            self.members[staying].add(m)
+        self.anchor.pop(moving)
+
+
+# ---------------------------------------------------------------- missions
+
+
+def build_missions(
+    plan: Plan,
+    assignment: Mapping[int, int],
+    origin: tuple[float, float],
+    centre: EN,
+    config: StagingConfig = StagingConfig(),
+) -> MissionSet:
+    """Missions for an assembly plan. `assignment`: plan module id -> vehicle (system) id;
+    `origin` is the (lat, lon) of the ENU frame `centre` is given in."""
+    if any(s.kind != "dock" for s in plan.steps):
+        raise InputError("assembly missions take dock steps only (use reconfigure for undocks)")
+    _check_assignment(plan, assignment)
+    staging = staging_layout(plan, centre, config.pitch_m(plan.module_width_m))
+    missions = {m.id: AgentMission(vehicle=assignment[m.id], module=m.id) for m in plan.modules}
+    for m in plan.modules:
+        lat, lon = _to_global(origin, *staging[m.id])
+        phases: list[Phase] = []
+        if config.takeoff:
+            phases.append(Takeoff(altitude_m=config.altitude_m, barrier=True))
+        phases.append(
+            Stage(
+                latitude_deg=lat,
+                longitude_deg=lon,
+                altitude_m=config.altitude_m,
+                heading_deg=heading_deg(m.heading),
+                acceptance_radius_m=config.acceptance_radius_m,
+                timeout_s=STAGE_TIMEOUT_S,
+                barrier=not config.takeoff,
+            )
+        )
+        missions[m.id].add(0, "stage", *phases)
+    components = _Components.singletons(staging)
+    add_dock_steps(plan, missions, components, assignment, origin, config, 1)
+    if config.land_at_end:
+        for mission in missions.values():
+            mission.add(len(plan.steps) + 1, "land", Land(barrier=True))
+    return MissionSet(missions, staging, origin, config, 1)
+
+
+def add_dock_steps(
+    plan: Plan,
+    missions: Mapping[int, AgentMission],
+    components: _Components,
+    assignment: Mapping[int, int],
+    origin: tuple[float, float],
+    config: StagingConfig,
+    first_step: int,
+) -> None:
+    """Append one barrier phase per step (from `first_step`) to every module's mission."""
+    cell = {m.id: m.cell for m in plan.modules}
+    heading = {m.id: m.heading for m in plan.modules}
+    width = plan.module_width_m
+    for number, step in enumerate(plan.steps, start=1):
+        if number < first_step:
+            for action in step.actions:
+                assert isinstance(action, DockAction)
+                components.dock(action.docking_master, action.tag_module)
+            continue
+        busy: set[int] = set()
+        for action in step.actions:
+            if isinstance(action, UndockAction):  # pragma: no cover - refused above
+                raise InputError("undock steps are not supported here")
+            a, b, d = action.docking_master, action.tag_module, action.direction
+            if components.master(a) != a:
+                raise InputError(
+                    f"step {number}: docking master {a} does not command its structure "
+                    f"(its master is {components.master(a)}); the simulator moves a structure "
+                    "by its master only"
+                )
+            bx, by = components.where(b, cell, width)
+            dx, dy = d.vector
+            back = width + config.standoff_m
+            lat, lon = _to_global(origin, bx - dx * back, by - dy * back)
+            stage = Stage(
+                latitude_deg=lat,
+                longitude_deg=lon,
+                altitude_m=config.altitude_m,
+                heading_deg=heading_deg(heading[a]),
+                acceptance_radius_m=config.acceptance_radius_m,
+                timeout_s=STAGE_TIMEOUT_S,
+                barrier=True,
+            )
+            dock = Dock(
+                tag_module=assignment[b],
+                tag_face=face_towards(heading[b], d.opposite),
+                max_attempts=DOCK_ATTEMPTS,
+                timeout_s=DOCK_TIMEOUT_S,
+                barrier=False,
+            )
+            missions[a].add(number, "dock", stage, dock)
+            missions[b].add(
+                number,
+                "docked_into",
+                DockedInto(
+                    docking_master=assignment[a],
+                    face=face_towards(heading[b], d.opposite),
+                    timeout_s=DOCK_TIMEOUT_S + STAGE_TIMEOUT_S,
+                ),
+            )
+            busy.update((a, b))
+        for module, mission in missions.items():
+            if module in busy:
+                continue
+            master = components.master(module)
+            if master == module:
+                mission.add(number, "hold", Hold(duration_s=0.0))
+            else:
+                mission.add(number, "ride", Ride(master=assignment[master]))
+        for action in step.actions:
+            assert isinstance(action, DockAction)
+            components.dock(action.docking_master, action.tag_module)
+
+
+def _to_global(origin: tuple[float, float], east: float, north: float) -> tuple[float, float]:
+    """Latitude/longitude at the 1e-7 degree grain of MISSION_ITEM_INT (what the agent gets)."""
+    lat, lon = offset_to_global(origin[0], origin[1], east, north)
+    return round(lat * 1e7) / 1e7, round(lon * 1e7) / 1e7
+
+
+def _check_assignment(plan: Plan, assignment: Mapping[int, int]) -> None:
+    ids = {m.id for m in plan.modules}
+    if set(assignment) != ids:
+        raise InputError(f"assignment covers modules {sorted(assignment)}, plan has {sorted(ids)}")
+    vehicles = list(assignment.values())
+    if len(set(vehicles)) != len(vehicles):
+        raise InputError("two modules assigned to one vehicle")
+    if any(not 1 <= v <= 255 for v in vehicles):
+        raise InputError("vehicle ids must be 1..255")

@@ -1,0 +1,305 @@
+"""Plans -> per-agent phased missions (gcs/missions.py), and their upload with read-back
+(gcs/mission_upload.py) against the agent's real GCS-link component over real UDP, with loss."""
+
+from __future__ import annotations
+
+import math
+import select
+import socket
+import threading
+import time
+from collections.abc import Callable, Iterator
+
+import pytest
+from pymavlink.dialects.v20 import common as mavlink
+
+from gcs.fleet import FleetSession
+from gcs.link import LinkHub
+from gcs.mission_upload import AgentLink, same_item
+from gcs.missions import StagingConfig, build_missions, face_towards, staging_layout
+from onboard.gcs_link import GcsLink
+from onboard.phases import (
+    NO_SEQ,
+    AgentStatus,
+    Dock,
+    DockedInto,
+    DockState,
+    Hold,
+    ModeWord,
+    Phase,
+    Ride,
+    Stage,
+    Takeoff,
+    decode_item,
+    encode_phase,
+    global_to_offset,
+)
+from planner.api import make_plan
+from planner.geometry import Direction, step
+from planner.plan import DockAction
+from planner.shapes import load_shape
+from sitl_mock.bodies import Face
+
+ORIGIN = (47.397742, 8.545594)
+
+
+def _missions(shape: str, offset: int = 0):
+    plan = make_plan(load_shape(shape), "steps")
+    assignment = {m.id: m.id + offset for m in plan.modules}
+    return plan, build_missions(plan, assignment, ORIGIN, (10.0, -5.0), StagingConfig())
+
+
+@pytest.mark.parametrize("shape", ["t5", "square3", "plus5", "hourglass41"])
+def test_every_module_gets_stage_and_one_barrier_phase_per_step(shape: str) -> None:
+    plan, ms = _missions(shape, offset=20)
+    assert set(ms.missions) == {m.id for m in plan.modules}
+    for mission in ms.missions.values():
+        assert mission.vehicle == mission.module + 20
+        assert isinstance(mission.phases[0], Takeoff) and mission.phases[0].barrier
+        assert isinstance(mission.phases[1], Stage) and not mission.phases[1].barrier
+        assert sorted(mission.steps) == list(range(len(plan.steps) + 1))
+        for k in range(1, len(plan.steps) + 1):
+            first, last = mission.steps[k]
+            assert mission.phases[first].barrier  # the ground station starts each step
+            assert all(not p.barrier for p in mission.phases[first + 1 : last + 1])
+        # Through the wire format and back, unchanged.
+        for phase in mission.phases:
+            assert decode_item(encode_phase(phase)) == phase
+
+
+@pytest.mark.parametrize("shape", ["t5", "square3", "hourglass41"])
+def test_roles_follow_the_plan(shape: str) -> None:
+    plan, ms = _missions(shape, offset=20)
+    heading = {m.id: m.heading for m in plan.modules}
+    for k, plan_step in enumerate(plan.steps, start=1):
+        masters, tags = set(), set()
+        for action in plan_step.actions:
+            assert isinstance(action, DockAction)
+            a, b = action.docking_master, action.tag_module
+            masters.add(a)
+            tags.add(b)
+            first, last = ms.missions[a].steps[k]
+            stage, dock = ms.missions[a].phases[first : last + 1]
+            assert isinstance(stage, Stage) and isinstance(dock, Dock)
+            assert dock.tag_module == b + 20
+            face = dock.tag_face
+            assert face is not Face.FRONT
+            assert face is face_towards(heading[b], action.direction.opposite)
+            # The stand-off pose is behind the docked place, along the docking direction.
+            assert stage.heading_deg == pytest.approx((90 - action.direction.yaw_deg) % 360)
+            (into,) = ms.missions[b].phases[
+                ms.missions[b].steps[k][0] : ms.missions[b].steps[k][1] + 1
+            ]
+            assert isinstance(into, DockedInto)
+            assert into.docking_master == a + 20 and into.face is face
+        for module, mission in ms.missions.items():
+            if module in masters | tags:
+                continue
+            (phase,) = mission.phases[mission.steps[k][0] : mission.steps[k][1] + 1]
+            assert isinstance(phase, Hold | Ride)
+
+
+def test_tag_face_is_the_one_facing_the_docker() -> None:
+    # A module facing north (+y) docked into from the west (docker travels +x): its left face.
+    assert face_towards(Direction.PY, Direction.NX) is Face.LEFT
+    assert face_towards(Direction.PY, Direction.PX) is Face.RIGHT
+    assert face_towards(Direction.PX, Direction.NX) is Face.BACK
+    assert face_towards(Direction.NY, Direction.NY) is Face.FRONT
+
+
+def test_staging_keeps_docking_partners_apart_beyond_gps_error() -> None:
+    plan, ms = _missions("square3")
+    cfg = ms.config
+    pos = ms.staging
+    ids = list(pos)
+    closest = min(math.dist(pos[a], pos[b]) for a in ids for b in ids if a < b)
+    assert closest >= 2 * math.sqrt(2) * cfg.gps_sigma_m + plan.module_width_m
+    # The docking master of step 1 stages on its approach line, `standoff` from the tag face.
+    action = plan.steps[0].actions[0]
+    assert isinstance(action, DockAction)
+    first, _ = ms.missions[action.docking_master].steps[1]
+    stage = ms.missions[action.docking_master].phases[first]
+    assert isinstance(stage, Stage)
+    east, north = global_to_offset(*ORIGIN, stage.latitude_deg, stage.longitude_deg)
+    bx, by = pos[action.tag_module]
+    dx, dy = action.direction.vector
+    gap = (bx - east) * dx + (by - north) * dy - plan.module_width_m
+    assert gap == pytest.approx(cfg.standoff_m, abs=0.01)
+    assert abs((bx - east) * dy - (by - north) * dx) < 0.01  # on the line, no sideways offset
+    layout = staging_layout(plan, (0.0, 0.0), 4.0)
+    cell = {m.id: m.cell for m in plan.modules}
+    a, b = 1, next(i for i in ids if cell[i] == step(cell[1], Direction.PX))
+    assert layout[b][0] - layout[a][0] == pytest.approx(4.0)
+
+
+def test_unknown_assignment_is_one_clear_error() -> None:
+    from planner.errors import InputError
+
+    plan = make_plan(load_shape("t5"), "steps")
+    with pytest.raises(InputError, match="assignment"):
+        build_missions(plan, {1: 1}, ORIGIN, (0.0, 0.0))
+
+
+# ---------------------------------------------------------------- upload over real UDP
+
+
+class _Handler:
+    """Stands in for the agent's decisions: accepts every mission, records starts."""
+
+    def __init__(self) -> None:
+        self.missions: list[list[Phase]] = []
+        self.starts: list[int] = []
+
+    def accept_mission(self, phases: list[Phase]) -> str | None:
+        self.missions.append(phases)
+        return None
+
+    def clear_mission(self) -> str | None:
+        return None
+
+    def start_phase(self, seq: int) -> tuple[int, str | None]:
+        self.starts.append(seq)
+        return mavlink.MAV_RESULT_ACCEPTED, None
+
+    def command(self, command: int, params: tuple[float, ...]) -> tuple[int, str | None]:
+        return mavlink.MAV_RESULT_ACCEPTED, None
+
+
+class _LossyRelay:
+    """UDP relay between the agent and the ground station that drops chosen datagrams."""
+
+    def __init__(self, gcs_port: int, drop: Callable[[bytes, bool], bool]) -> None:
+        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.sock.bind(("127.0.0.1", 0))
+        self.port = self.sock.getsockname()[1]
+        self.gcs = ("127.0.0.1", gcs_port)
+        self.agent: tuple[str, int] | None = None
+        self.drop = drop
+        self.dropped = 0
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, daemon=True)
+        self._thread.start()
+
+    def _run(self) -> None:
+        while not self._stop.is_set():
+            ready, _, _ = select.select([self.sock], [], [], 0.05)
+            if not ready:
+                continue
+            data, addr = self.sock.recvfrom(65535)
+            to_gcs = addr != self.gcs
+            if to_gcs:
+                self.agent = addr
+            if self.drop(data, to_gcs):
+                self.dropped += 1
+                continue
+            target = self.gcs if to_gcs else self.agent
+            if target is not None:
+                self.sock.sendto(data, target)
+
+    def close(self) -> None:
+        self._stop.set()
+        self._thread.join()
+        self.sock.close()
+
+
+def _msg_id(data: bytes) -> int:
+    return data[7] | data[8] << 8 | data[9] << 16 if data[0] == 0xFD else data[5]
+
+
+@pytest.fixture
+def ground() -> Iterator[tuple[FleetSession, AgentLink]]:
+    hub = LinkHub.open(["udpin:127.0.0.1:0"])
+    session = FleetSession(hub)
+    link = AgentLink(session)
+    session.start()
+    try:
+        yield session, link
+    finally:
+        link.close()
+        session.stop()
+        hub.close()
+
+
+def _agent(
+    device: str, system_id: int
+) -> tuple[GcsLink, _Handler, threading.Event, threading.Thread]:
+    handler = _Handler()
+    gcs = GcsLink(device, system_id, handler)
+    stop = threading.Event()
+
+    def loop() -> None:
+        word = ModeWord(NO_SEQ, 0, AgentStatus.IDLE, DockState.IDLE)
+        last = 0.0
+        while not stop.is_set():
+            gcs.poll()
+            if time.monotonic() - last > 0.2:
+                gcs.send_heartbeat(word, mavlink.MAV_STATE_ACTIVE)
+                last = time.monotonic()
+            time.sleep(0.005)
+
+    thread = threading.Thread(target=loop, daemon=True)
+    thread.start()
+    return gcs, handler, stop, thread
+
+
+def _run_upload(ground, relay_drop: Callable[[bytes, bool], bool] | None, full: bool = True):
+    session, link = ground
+    port = session.hub.links[0].address[1]
+    relay = _LossyRelay(port, relay_drop) if relay_drop else None
+    target = relay.port if relay else port
+    gcs, handler, stop, thread = _agent(f"udpout:127.0.0.1:{target}", 7)
+    try:
+        assert session.wait_for(lambda f: link.peer_of(0, 7) is not None, 5.0)
+        _plan, ms = _missions("t5", offset=0)
+        phases = ms.missions[2].phases
+        result = link.upload_verified((0, 7), phases)
+        if not full:
+            return result, handler, phases, None, None, relay
+        back = link.read_back((0, 7))
+        start = link.start_phase((0, 7), 2).result(timeout=5)
+        return result, handler, phases, back, start, relay
+    finally:
+        stop.set()
+        thread.join()
+        gcs.close()
+        if relay:
+            relay.close()
+
+
+def test_upload_with_read_back(ground) -> None:
+    result, handler, phases, back, start, _ = _run_upload(ground, None)
+    assert result.ok and result.attempts == 1, result
+    got = [encode_phase(p) for p in handler.missions[-1]]
+    assert all(map(same_item, got, [encode_phase(p) for p in phases]))
+    assert back is not None and all(map(same_item, back, [encode_phase(p) for p in phases]))
+    assert start.accepted and handler.starts == [2]
+
+
+def test_upload_survives_a_lost_item_and_a_lost_ack(ground) -> None:
+    lost = {"item1": 0, "ack": 0}
+
+    def drop(data: bytes, to_gcs: bool) -> bool:
+        mid = _msg_id(data)
+        if not to_gcs and mid == mavlink.MAVLINK_MSG_ID_MISSION_ITEM_INT and lost["item1"] < 2:
+            seq = data[10 + 28] | data[10 + 29] << 8  # MISSION_ITEM_INT: seq after 7 x 4 bytes
+            if seq == 1:
+                lost["item1"] += 1
+                return True
+        if to_gcs and mid == mavlink.MAVLINK_MSG_ID_MISSION_ACK and lost["ack"] < 1:
+            lost["ack"] += 1
+            return True
+        return False
+
+    result, handler, phases, back, start, relay = _run_upload(ground, drop)
+    assert lost == {"item1": 2, "ack": 1}
+    assert result.ok, result
+    got = [encode_phase(p) for p in handler.missions[-1]]  # the agent holds the mission sent
+    assert len(got) == len(phases)
+    assert all(map(same_item, got, [encode_phase(p) for p in phases]))
+    assert back is not None and len(back) == len(phases)
+    assert start.accepted
+
+
+def test_upload_to_a_silent_agent_fails_with_a_reason(ground) -> None:
+    result, *_ = _run_upload(ground, lambda data, to_gcs: to_gcs and _msg_id(data) != 0, full=False)
+    assert not result.ok and "no answer" in result.reason
