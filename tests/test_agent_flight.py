@@ -1,0 +1,176 @@
+"""Agents flying `modquad-sitl` vehicles, all as separate processes over real MAVLink and Zenoh.
+
+A phased mission goes to each agent over the documented exchange (tests/agent_harness.py);
+the simulator's own ground-station link shows what the vehicles do (offboard mode kept, no
+failsafe while the agents wait at a barrier), and its Zenoh event stream shows the dock.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import subprocess
+import sys
+import threading
+import time
+from collections.abc import Iterator
+from dataclasses import dataclass, field
+from typing import Any
+
+import pytest
+from agent_harness import AgentHarness, free_udp_port
+from pymavlink.dialects.v20 import common as mavlink
+from sitl_helpers import GroundStation, Sitl, px4_mode, running_sitl
+
+from onboard.phases import (
+    AgentStatus,
+    Dock,
+    DockedInto,
+    DockState,
+    Stage,
+    Takeoff,
+    offset_to_global,
+)
+from sitl_mock.bodies import EVENTS_KEY, Face
+from sitl_mock.zenoh_session import open_session
+
+ORIGIN = (47.397742, 8.545594)  # the simulator's default origin (sitl_mock/world.py)
+ALTITUDE = 1.5
+PX4_OFFBOARD = 6
+
+
+@dataclass
+class Fleet:
+    sitl: Sitl
+    zenoh_endpoint: str
+    harness: dict[int, AgentHarness]
+    agents: dict[int, subprocess.Popen[str]]
+    events: list[dict[str, Any]] = field(default_factory=list)
+
+
+def _start_agent(sitl: Sitl, vid: int, harness: AgentHarness, zenoh: str) -> subprocess.Popen[str]:
+    return subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "onboard.agent",
+            "--id",
+            str(vid),
+            "--autopilot",
+            f"udpin://127.0.0.1:{sitl.offboard_port(vid)}",
+            "--gcs",
+            harness.url,
+            "--zenoh",
+            zenoh,
+            "--camera",
+            "sim",
+        ],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+        text=True,
+    )
+
+
+@contextlib.contextmanager
+def fleet(vehicles: int, seed: int) -> Iterator[Fleet]:
+    endpoint = f"tcp/127.0.0.1:{free_udp_port()}"
+    with running_sitl(vehicles, "--zenoh", endpoint, "--seed", str(seed)) as sitl:
+        session = open_session(connect=[endpoint], mode="client")
+        events: list[dict[str, Any]] = []
+        lock = threading.Lock()
+
+        def on_event(sample: Any) -> None:
+            with lock:
+                events.append(json.loads(sample.payload.to_bytes()))
+
+        subscriber = session.declare_subscriber(EVENTS_KEY, on_event)
+        harness = {vid: AgentHarness(vid) for vid in range(1, vehicles + 1)}
+        agents = {vid: _start_agent(sitl, vid, harness[vid], endpoint) for vid in harness}
+        try:
+            yield Fleet(sitl, endpoint, harness, agents, events)
+        finally:
+            for process in agents.values():
+                process.terminate()
+            for process in agents.values():
+                try:
+                    process.wait(10)
+                except subprocess.TimeoutExpired:
+                    process.kill()
+                    process.wait(5)
+            for h in harness.values():
+                h.close()
+            subscriber.undeclare()
+            session.close()
+
+
+def _stage_latlon(east: float, north: float) -> tuple[float, float]:
+    return offset_to_global(ORIGIN[0], ORIGIN[1], east, north)
+
+
+def _watch_vehicles(gcs_port: int, seconds: float, vids: list[int]) -> tuple[set[int], list[str]]:
+    """PX4 main modes seen in the vehicles' HEARTBEATs, and their failsafe STATUSTEXTs."""
+    modes: set[int] = set()
+    texts: list[str] = []
+    with GroundStation(gcs_port) as gcs:
+        deadline = time.monotonic() + seconds
+        while (left := deadline - time.monotonic()) > 0:
+            for m in gcs._receive(left):
+                if m.get_srcSystem() not in vids or m.get_srcComponent() != 1:
+                    continue
+                if m.get_type() == "HEARTBEAT":
+                    modes.add(px4_mode(m)[0])
+                elif m.get_type() == "STATUSTEXT" and "ailsafe" in m.text:
+                    texts.append(m.text)
+    return modes, texts
+
+
+@pytest.mark.slow
+def test_two_modules_dock_by_camera_and_never_drop_the_setpoint_stream() -> None:
+    with fleet(2, seed=4) as f:
+        h1, h2 = f.harness[1], f.harness[2]
+        # Module 1 (0, 0) heading east waits; module 2 (2, 0) stages 3.5 m north of it, but
+        # turned 50 deg off the face: the tag starts out of view, the agent must look for it.
+        lat, lon = _stage_latlon(0.0, 3.5)
+        m1 = [Takeoff(altitude_m=ALTITUDE), DockedInto(docking_master=2, face=Face.LEFT)]
+        m2 = [
+            Takeoff(altitude_m=ALTITUDE),
+            Stage(
+                latitude_deg=lat,
+                longitude_deg=lon,
+                altitude_m=ALTITUDE,
+                heading_deg=230.0,
+                barrier=False,
+            ),
+            Dock(tag_module=1, tag_face=Face.LEFT, max_attempts=8, timeout_s=240.0),
+        ]
+        for h, mission in ((h1, m1), (h2, m2)):
+            assert h.wait_status(AgentStatus.IDLE, None, 20) is not None, "agent not up"
+            assert h.upload(mission) == mavlink.MAV_MISSION_ACCEPTED
+        for h in (h1, h2):
+            deadline = time.monotonic() + 20
+            while h.start(0) != mavlink.MAV_RESULT_ACCEPTED:  # until MAVSDK has connected
+                assert time.monotonic() < deadline, "start of phase 0 never accepted"
+                time.sleep(0.5)
+        assert h1.wait_status(AgentStatus.WAITING, 1, 60) is not None, h1.got.statustexts
+        assert h2.wait_status(AgentStatus.WAITING, 2, 90) is not None, h2.got.statustexts
+
+        # Both wait at the barrier: their 20 Hz setpoint streams must keep the vehicles in
+        # offboard (COM_OF_LOSS_T is 1 s: a stalled stream would trip the failsafe).
+        modes, failsafes = _watch_vehicles(f.sitl.gcs_port, 6.0, [1, 2])
+        assert modes == {PX4_OFFBOARD} and failsafes == []
+
+        assert h1.start(1) == mavlink.MAV_RESULT_ACCEPTED
+        assert h2.start(2) == mavlink.MAV_RESULT_ACCEPTED
+        word = h2.wait_mode(lambda w: w.status in (AgentStatus.DONE, AgentStatus.FAILED), 240)
+        assert word is not None and word.status is AgentStatus.DONE, h2.got.statustexts[-6:]
+        assert word.dock is DockState.DOCKED
+        assert h1.wait_status(AgentStatus.DONE, 1, 10) is not None
+        docks = [e for e in f.events if e.get("type") == "dock"]
+        assert docks, f"no dock event; events: {f.events[-3:]}"
+        assert docks[0]["docking"] == 2 and docks[0]["waiting"] == 1
+        assert docks[0]["docking_face"] == "front" and docks[0]["waiting_face"] == "left"
+        # The agent looked for the tag first (it was out of view), then tracked it in.
+        states = h2.got.dock_states
+        assert DockState.SEARCH in states
+        assert states.index(DockState.SEARCH) < states.index(DockState.ALIGN)
+        assert 2 in h2.got.reached  # MISSION_ITEM_REACHED for the DOCK phase
