@@ -547,8 +547,8 @@ class FleetSession:
 
     def add_listener(self, message_id: int, listener: MessageHandler) -> None:
         """Also hand every message with this id (e.g. MISSION_ACK) to ``listener``, in the intake
-        thread, after the fleet model has seen it. Not for the fast-path telemetry ids. Add
-        listeners before ``start()``."""
+        thread, after the fleet model has seen it. Not for the fast-path telemetry ids. May be
+        called while the session runs (the intake picks the listener up on the next message)."""
         if any(message_id == t.id for t in self.fleet.fast_paths()):
             raise ValueError(f"message {message_id} takes the fast path; read it from the fleet")
         self._listeners.setdefault(message_id, []).append(listener)
