@@ -9,9 +9,11 @@ import time
 from pathlib import Path
 
 import pytest
+from pymavlink import mavutil
 from pymavlink.dialects.v20 import common as mavlink
 
 from gcs import cli
+from gcs.events import read_events
 from gcs.fleet import Fleet, FleetEvent, FleetSession, px4_mode_name
 from gcs.link import LinkHub
 from onboard.phases import AgentStatus, DockState, ModeWord, PhaseKind
@@ -278,20 +280,12 @@ def test_a_real_agent_link_is_discovered_as_component_191_with_its_phase() -> No
 # -------------------------------------------------------------------------- the CLI
 
 
-def test_fleet_command_shows_the_generated_vehicles() -> None:
+def test_fleet_command_shows_the_generated_vehicles(tmp_path: Path) -> None:
+    tlog, events = tmp_path / "fleet.tlog", tmp_path / "events.jsonl"
+    links = ["--link", "udpin:127.0.0.1:0", "--link", "udpin:127.0.0.1:0"]
+    logs = ["--tlog", str(tlog), "--events", str(events)]
     gcs = subprocess.Popen(
-        [
-            sys.executable,
-            "-m",
-            "gcs.cli",
-            "fleet",
-            "--link",
-            "udpin:127.0.0.1:0",
-            "--link",
-            "udpin:127.0.0.1:0",
-            "--duration",
-            "3",
-        ],
+        [sys.executable, "-m", "gcs.cli", "fleet", "--duration", "5", *links, *logs],
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
         text=True,
@@ -301,15 +295,14 @@ def test_fleet_command_shows_the_generated_vehicles() -> None:
         assert gcs.stderr is not None
         listening = gcs.stderr.readline()
         assert listening.startswith("listening on "), listening
-        targets = [url.removeprefix("udpin:") for url in listening.split()[2:]]
-        targets = [t.rstrip(",") for t in targets]
+        targets = [url.removeprefix("udpin:").rstrip(",") for url in listening.split()[2:]]
         cmd = [sys.executable, str(ROOT / "benchmarks" / "gcs.py"), "generate", "--systems", "3"]
         for target in targets:
             cmd += ["--target", target]
         generator = subprocess.Popen(
-            [*cmd, "--duration", "4", "--agents"], stdout=subprocess.DEVNULL
+            [*cmd, "--duration", "6", "--agents"], stdout=subprocess.DEVNULL
         )
-        out, err = gcs.communicate(timeout=30)
+        out, err = gcs.communicate(timeout=60)
     finally:
         for proc in (gcs, generator):
             if proc is not None and proc.poll() is None:
@@ -317,6 +310,15 @@ def test_fleet_command_shows_the_generated_vehicles() -> None:
                 proc.wait()
     assert gcs.returncode == 0, err
     assert "6 vehicles (0 lost, 6 with agents) on 2 link(s)" in out
+    discovered = [e for e in read_events(events).events if e["kind"] == "discovered"]
+    assert sorted((e["link"], e["sysid"]) for e in discovered) == [
+        (link, sysid) for link in (0, 1) for sysid in (1, 2, 3)
+    ]
+    log = mavutil.mavlink_connection(str(tlog))
+    heartbeats = {(m.get_srcSystem(), m.get_srcComponent()) for m in iter(log.recv_msg, None)
+                  if m.get_type() == "HEARTBEAT"}  # fmt: skip
+    log.close()
+    assert {(1, 1), (1, 191), (255, 190)} <= heartbeats  # vehicles, agents and our own
     rows = [line for line in out.splitlines() if "POSCTL" in line]
     assert len(rows) == 6
     assert all("ARMED" in r and "3D 14sat" in r and "WAITING #0 HOLD" in r for r in rows)
