@@ -54,6 +54,7 @@ class Row:
     rtf: float
     cpu_percent: float
     startup_s: float
+    load: float  # 1-minute load average of the machine when the row was measured
 
     @property
     def mode(self) -> str:
@@ -139,7 +140,7 @@ def measure(vehicles: int, light: bool, speed: float, window: float) -> Row:
             log_path.unlink()
     rtf = (last[0] - first[0]) / (last[1] - first[1])
     cpu = 100.0 * (cpu1 - cpu0) / (wall1 - wall0)
-    return Row(vehicles, light, speed, rtf, cpu, startup)
+    return Row(vehicles, light, speed, rtf, cpu, startup, os.getloadavg()[0])
 
 
 def telemetry_rate(light: bool) -> float:
@@ -151,28 +152,29 @@ def telemetry_rate(light: bool) -> float:
 def table(rows: list[Row]) -> str:
     lines = [
         "| vehicles | mode | --speed | achieved RTF | CPU (% of one core) "
-        "| MAVLink msg/s sent | startup s |",
-        "|---:|---|---:|---:|---:|---:|---:|",
+        "| MAVLink msg/s sent | startup s | machine load |",
+        "|---:|---|---:|---:|---:|---:|---:|---:|",
     ]
     for r in rows:
         rate = telemetry_rate(r.light) * r.vehicles
         lines.append(
             f"| {r.vehicles} | {r.mode} | {r.speed:g} | {r.rtf:.2f} | {r.cpu_percent:.0f} | "
-            f"{rate:,.0f} | {r.startup_s:.1f} |"
+            f"{rate:,.0f} | {r.startup_s:.1f} | {r.load:.1f} |"
         )
     return "\n".join(lines)
 
 
 def write_results(rows: list[Row], window: float) -> None:
-    load = os.getloadavg()
     section = "\n".join(
         [
             SECTION_START,
             "## Real-time factor (`benchmarks/sitl.py`)",
             "",
             f"{platform.python_implementation()} {platform.python_version()}, "
-            f"{os.cpu_count()} cores shared with other work (load average at the end "
-            f"{load[0]:.1f}); window {window:g} s per row after warm-up. Physics 100 Hz "
+            f"{os.cpu_count()} cores shared with other engineers' work (machine load = 1-minute "
+            "load average during the row: above 2 the simulator does not get a whole core, so "
+            "CPU % is what it got, not what it wanted); window "
+            f"{window:g} s per row after warm-up. Physics 100 Hz "
             "(light: 50 Hz, no wind), autopilot control 50 Hz, telemetry at PX4-like default "
             "rates on both links (light: GCS link only, offboard links off). `--speed 1000` "
             "means as fast as the CPU allows.",

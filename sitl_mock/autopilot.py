@@ -1107,8 +1107,6 @@ class Autopilot:
         )
 
     def _on_mission_request_int(self, state: LinkState, message: Message, now: float) -> None:
-        if self._upload is not None and message.get_type() == "MISSION_REQUEST":
-            return
         partner = (message.get_srcSystem(), message.get_srcComponent())
         if message.mission_type != 0 or not 0 <= message.seq < len(self.mission):
             ack = mavlink.MAV_MISSION_INVALID_SEQUENCE

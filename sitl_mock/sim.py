@@ -24,7 +24,7 @@ import signal
 import sys
 import time
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from types import FrameType
 from typing import Any
 
@@ -40,6 +40,7 @@ CONTROL_HZ = 50.0
 RTF_REPORT_S = 5.0  # a stderr line this often
 RTF_WINDOW_S = 1.0  # the achieved real-time factor is measured over this much wall time
 MAX_CATCH_UP_S = 1.0  # sim lagging further behind than this is given up (RTF drops below K)
+MAX_STEP_BURST_S = 0.02  # wall time spent stepping physics before sockets are served again
 
 
 class CliError(Exception):
@@ -87,7 +88,6 @@ class Options:
     bind: str = "127.0.0.1"
     zenoh: str | None = None
     light: bool = False
-    extra: dict[str, Any] = field(default_factory=dict)
 
 
 def parse_options(argv: Sequence[str] | None) -> Options:
@@ -222,11 +222,14 @@ class Simulator:
             if sim_target - self.world.t > MAX_CATCH_UP_S * max(1.0, o.speed):
                 wall0, sim0 = now, self.world.t  # too far behind: give the debt up
                 sim_target = sim0
+            burst_end = now + MAX_STEP_BURST_S
             while self.world.t + self.physics_dt <= sim_target + 1e-9 and not self._stop:
                 self._step_physics()
                 steps += 1
                 if steps % self.control_every == 0:
                     self._control(time.monotonic())
+                if time.monotonic() > burst_end:
+                    break  # serve sockets and telemetry between bursts of catching up
             self._run_telemetry(time.monotonic())
             if self._publisher is not None and self._publisher.due():
                 self._publisher.publish(extra=self._snapshot_extra())

@@ -160,6 +160,8 @@ class GroundStation:
 
     def __init__(self, port: int, system_id: int = 255, component_id: int = 190) -> None:
         self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        # A test that idles for a while must not find replies dropped behind a full buffer.
+        self.sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4 << 20)
         self.sock.bind(("127.0.0.1", port))
         self.mav = mavlink.MAVLink(None, srcSystem=system_id, srcComponent=component_id)
         self.mav.robust_parsing = True
@@ -215,6 +217,12 @@ class GroundStation:
 
         return self.wait(accept, timeout, f"{msg_type} {fields} from {system_id}")
 
+    def drain(self) -> None:
+        """Read and forget everything already received (keeping `latest` and addresses)."""
+        self._queue.clear()
+        while select.select([self.sock], [], [], 0.0)[0]:
+            self._receive(0.0)
+
     def pump(self, seconds: float) -> None:
         """Receive (and remember the latest of each message) for `seconds`."""
         deadline = time.monotonic() + seconds
@@ -244,6 +252,7 @@ class GroundStation:
         self, system_id: int, command: int, *params: float, timeout: float = 3.0
     ) -> mavlink.MAVLink_message:
         """COMMAND_LONG to the autopilot; returns its COMMAND_ACK."""
+        self.drain()  # a reply must not queue behind (or be dropped after) an old backlog
         values = [*params, *([0.0] * (7 - len(params)))]
         self.send(
             system_id, mavlink.MAVLink_command_long_message(system_id, 1, command, 0, *values)

@@ -7,6 +7,7 @@ arm/takeoff of every vehicle, and the offboard-loss failsafe.
 
 from __future__ import annotations
 
+import contextlib
 import math
 import socket
 import threading
@@ -38,6 +39,8 @@ ORIGIN = (47.397742, 8.545594, 488.0)
 def sitl() -> Iterator[Sitl]:
     with running_sitl(len(VEHICLES), "--seed", "5") as sim:
         yield sim
+        assert sim.alive(), sim.stderr_text()
+        assert "Traceback" not in sim.stderr_text(), sim.stderr_text()
 
 
 @pytest.fixture(scope="module")
@@ -319,3 +322,54 @@ def test_undock_command_releases_the_magnets() -> None:
             simulator.close()
     assert world.structure_of(1) == [1]
     assert world.structure_of(2) == [2]
+
+
+def count_messages(gcs: GroundStation, sysid: int, msg_type: str, seconds: float) -> int:
+    seen = 0
+
+    def accept(m: mavlink.MAVLink_message) -> bool:
+        nonlocal seen
+        if m.get_srcSystem() == sysid and m.get_type() == msg_type:
+            seen += 1
+        return False
+
+    with contextlib.suppress(TimeoutError):
+        gcs.wait(accept, seconds)
+    return seen
+
+
+def test_set_message_interval_changes_the_rate_on_this_link(gcs: GroundStation) -> None:
+    sysid, local = 4, mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED
+    interval = mavlink.MAV_CMD_SET_MESSAGE_INTERVAL
+    assert gcs.command(sysid, interval, local, 50_000).result == ACCEPTED  # 20 Hz
+    gcs.pump(0.2)
+    assert 14 <= count_messages(gcs, sysid, "LOCAL_POSITION_NED", 1.0) <= 26
+    assert gcs.command(sysid, interval, local, -1).result == ACCEPTED  # off
+    gcs.pump(0.2)
+    assert count_messages(gcs, sysid, "LOCAL_POSITION_NED", 1.0) == 0
+    assert gcs.command(sysid, interval, local, 0).result == ACCEPTED  # default: 2 Hz here
+    gcs.pump(0.6)
+    assert 1 <= count_messages(gcs, sysid, "LOCAL_POSITION_NED", 1.5) <= 5
+    ack = gcs.command(sysid, mavlink.MAV_CMD_GET_MESSAGE_INTERVAL, local)
+    assert ack.result == ACCEPTED
+    assert gcs.wait_type(sysid, "MESSAGE_INTERVAL").interval_us == 500_000
+
+
+def test_timesync_and_ping_are_answered(gcs: GroundStation) -> None:
+    gcs.send(2, mavlink.MAVLink_timesync_message(0, 123_456_789))
+    reply = gcs.wait_type(2, "TIMESYNC", ts1=123_456_789)
+    assert reply.tc1 > 0  # the vehicle's clock (ns of sim time)
+    gcs.send(2, mavlink.MAVLink_ping_message(42, 7, 0, 0))
+    pong = gcs.wait_type(2, "PING", seq=7)
+    assert (pong.time_usec, pong.target_system, pong.target_component) == (42, 255, 190)
+
+
+def test_speed_runs_sim_time_faster_than_wall_time() -> None:
+    with running_sitl(1, "--speed", "3", "--no-wind") as sim, GroundStation(sim.gcs_port) as station:  # fmt: skip
+        first = station.wait_type(1, "ATTITUDE", timeout=5)
+        wall0 = time.monotonic()
+        station.pump(2.0)
+        last = station.wait_type(1, "ATTITUDE", timeout=2)
+        wall = time.monotonic() - wall0
+    factor = (last.time_boot_ms - first.time_boot_ms) / 1000.0 / wall
+    assert 1.5 < factor < 3.5  # 3 when the CPU allows; the machine is shared
