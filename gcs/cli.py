@@ -15,6 +15,7 @@ COMMAND_MODULES = (
     "gcs.commands.plan",
     "gcs.commands.validate",
     "gcs.commands.fleet",
+    "gcs.commands.reconfigure_plan",
 )
 
 EXIT_BAD_INPUT = 2

@@ -32,7 +32,7 @@ from __future__ import annotations
 import time
 from collections.abc import Iterator
 from dataclasses import dataclass, field
-from itertools import combinations
+from itertools import combinations, islice
 
 from planner.assembly import (
     HeadingConstraints,
@@ -363,8 +363,7 @@ def _split_piece(
     best: tuple[tuple[int, int], list[frozenset[int]]] | None = None
     # Any cell can be the 'master' of an undock split; the first in reading order is.
     anchor = min(cells, key=lambda c: (-c[1], c[0]))
-    seen = 0
-    for split in candidate_splits(cells, anchor):
+    for split in islice(candidate_splits(cells, anchor), PLACEMENT_SPLITS):
         parts = [
             frozenset(owner[c] for c in split.docking),
             frozenset(owner[c] for c in split.waiting),
@@ -376,9 +375,6 @@ def _split_piece(
         score = (placeable if prefer_placeable else 0, -abs(len(parts[0]) - len(parts[1])))
         if best is None or score > best[0]:
             best = (score, parts)
-        seen += 1
-        if seen >= PLACEMENT_SPLITS:
-            break
     if best is None:
         raise PlanningError(f"cannot split a piece of {len(piece)} modules (planner bug)")
     return best[1]
