@@ -1,0 +1,192 @@
+"""Distance-minimal assembly: valid plans, the distance reference, the CLI."""
+
+from __future__ import annotations
+
+import json
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from planner.api import make_plan
+from planner.assignment import assign, cell_positions, reference_placement
+from planner.distance import hamiltonian_path, path_length, plan_distance
+from planner.distance_model import module_positions_after, total_distance_m
+from planner.errors import InputError
+from planner.plan import Plan, load_plan
+from planner.random_shapes import random_polyomino
+from planner.shapes import Shape, load_shape
+from planner.validate import validate_plan
+
+PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
+# Not a theorem: the largest ratio seen over many random instances was well below this;
+# the benchmark (benchmarks/distance.py) tracks the real figures and the 1.10 goal.
+RATIO_BOUND = 1.6
+
+
+def random_starts(n: int, seed: int, box_m: float = 50.0) -> dict[int, tuple[float, float, float]]:
+    rng = np.random.default_rng(seed)
+    xy = rng.uniform(0.0, box_m, size=(n, 2))
+    z = rng.uniform(1.0, 3.0, size=n)
+    return {i + 1: (float(xy[i, 0]), float(xy[i, 1]), float(z[i])) for i in range(n)}
+
+
+def assert_valid(plan: Plan, shape: Shape) -> None:
+    violations = validate_plan(plan, shape)
+    assert violations == [], "\n".join(v.message for v in violations[:5])
+
+
+@settings(max_examples=25, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(n=st.integers(2, 10), shape_seed=st.integers(0, 10_000), start_seed=st.integers(0, 10_000))
+def test_random_instances_give_valid_plans_near_the_reference(
+    n: int, shape_seed: int, start_seed: int
+) -> None:
+    shape = random_polyomino(n, shape_seed)
+    starts = random_starts(n, start_seed)
+    plan = make_plan(shape, "distance", starts)
+    assert_valid(plan, shape)
+    metrics = plan.metrics
+    assert metrics["total_distance_m"] == pytest.approx(total_distance_m(plan))
+    # Every module keeps its own start (ids are the starts' ids).
+    assert all(m.start == pytest.approx(starts[m.id]) for m in plan.modules)
+    # The reference is attained by straight flights to some placement: no plan beats it.
+    assert metrics["distance_ratio"] >= 1.0 - 1e-9
+    assert metrics["distance_ratio"] <= RATIO_BOUND
+
+
+def test_the_final_master_never_moves_and_the_structure_ends_at_its_start() -> None:
+    shape = load_shape("square3")
+    starts = random_starts(9, 3)
+    plan = make_plan(shape, "distance", starts)
+    final = module_positions_after(plan)
+    assert final is not None
+    master = plan.module(plan.master)
+    assert final[master.id] == pytest.approx(starts[master.id])
+    for m in plan.modules:
+        expected_x = starts[master.id][0] + (m.cell[0] - master.cell[0]) * plan.module_width_m
+        assert final[m.id][0] == pytest.approx(expected_x)
+
+
+def test_modules_already_in_place_fly_nowhere() -> None:
+    shape = load_shape("t5")
+    cells = shape.sorted_cells()
+    # Module i starts on cell i of the target (shuffled ids would still be assigned back).
+    starts = {i + 1: (c[0] * 0.5 + 10.0, c[1] * 0.5, 2.0) for i, c in enumerate(cells)}
+    plan = make_plan(shape, "distance", starts)
+    assert_valid(plan, shape)
+    assert plan.metrics["total_distance_m"] == pytest.approx(0.0, abs=1e-9)
+
+
+def test_distance_plan_beats_the_step_plan_on_spread_starts() -> None:
+    shape = load_shape("bridge24")
+    starts = random_starts(24, 0)
+    steps_plan = make_plan(shape, "steps", starts)
+    distance_plan = make_plan(shape, "distance", starts)
+    assert distance_plan.metrics["total_distance_m"] < 0.8 * steps_plan.metrics["total_distance_m"]
+    assert distance_plan.docking_steps <= steps_plan.docking_steps + 2
+
+
+def test_reference_search_finds_the_exact_optimum_of_a_translated_copy() -> None:
+    cells = load_shape("l6").sorted_cells()
+    offsets = cell_positions(cells, 0.5)
+    shift = np.array([12.3, -4.0, 1.5])
+    starts = offsets[::-1] + shift  # a permutation of the target, translated
+    reference = reference_placement(starts, cells, 0.5)
+    assert reference.cost_m == pytest.approx(0.0, abs=1e-6)
+    # And for a fixed translation the assignment is the optimal one (by brute force on 4).
+    few = cells[:4]
+    pts = np.random.default_rng(1).uniform(0, 5, (4, 3))
+    best = assign(pts, cell_positions(few, 0.5), np.zeros(3))
+    from itertools import permutations
+
+    brute = min(
+        sum(np.linalg.norm(pts[i] - cell_positions(few, 0.5)[p[i]]) for i in range(4))
+        for p in permutations(range(4))
+    )
+    assert best.cost_m == pytest.approx(brute)
+
+
+@pytest.mark.parametrize("name", ["square3", "bridge24", "plus5"])
+def test_paper_path_strategy_gives_valid_plans(name: str) -> None:
+    shape = load_shape(name)
+    starts = random_starts(len(shape), 7)
+    plan = plan_distance(shape, starts, strategy="path")
+    assert_valid(plan, shape)
+    assert plan.metrics["distance_ratio"] >= 1.0 - 1e-9
+
+
+def test_hamiltonian_path_visits_every_start_once() -> None:
+    points = np.random.default_rng(5).uniform(0, 50, (15, 3))
+    path = hamiltonian_path(points)
+    assert sorted(path) == list(range(15))
+    # No worse than visiting them in index order (a weak but failing-capable sanity bound).
+    assert path_length(points, path) < path_length(points, list(range(15)))
+
+
+def test_make_plan_distance_needs_starts() -> None:
+    with pytest.raises(InputError, match="needs start positions"):
+        make_plan(load_shape("t5"), "distance")
+
+
+# ---------------------------------------------------------------- CLI
+
+
+def gcs(*args: str, cwd: Path) -> subprocess.CompletedProcess[str]:
+    exe = shutil.which("modquad-gcs")
+    command = [exe] if exe else [sys.executable, "-m", "gcs.cli"]
+    return subprocess.run(
+        [*command, *args], cwd=cwd, capture_output=True, text=True, timeout=120, check=False
+    )
+
+
+def write_starts(path: Path, starts: dict[int, tuple[float, float, float]]) -> None:
+    path.write_text(json.dumps({"starts": {str(k): list(v) for k, v in starts.items()}}))
+
+
+def test_cli_distance_plan_with_plot(tmp_path: Path) -> None:
+    write_starts(tmp_path / "starts.json", random_starts(9, 2))
+    result = gcs(
+        "plan", "square3", "--algorithm", "distance", "--starts", "starts.json",
+        "--out", "plan.json", "--plot", "plan.png", cwd=tmp_path,
+    )  # fmt: skip
+    assert result.returncode == 0, result.stderr
+    plan = load_plan(tmp_path / "plan.json")
+    assert plan.algorithm == "distance"
+    assert_valid(plan, load_shape("square3"))
+    assert f"total distance {plan.metrics['total_distance_m']:.2f} m" in result.stdout
+    assert f"distance ratio {plan.metrics['distance_ratio']:.3f} x reference" in result.stdout
+    assert f"docking steps {plan.docking_steps}" in result.stdout
+    png = (tmp_path / "plan.png").read_bytes()
+    assert png.startswith(PNG_MAGIC) and len(png) > 10_000
+
+
+@pytest.mark.parametrize(
+    ("starts", "expected"),
+    [
+        ({i: (float(i), 0.0, 1.0) for i in range(1, 5)}, "no start for module 5"),
+        ({i: (float(i), 0.0, 1.0) for i in range(1, 7)}, "unknown module"),
+    ],
+)
+def test_cli_starts_not_matching_the_shape_is_one_line_exit_2(
+    tmp_path: Path, starts: dict[int, tuple[float, float, float]], expected: str
+) -> None:
+    write_starts(tmp_path / "starts.json", starts)
+    result = gcs("plan", "t5", "--algorithm", "distance", "--starts", "starts.json", cwd=tmp_path)
+    assert result.returncode == 2
+    lines = result.stderr.strip().splitlines()
+    assert len(lines) == 1 and expected in lines[0]
+    assert not (tmp_path / "plan.json").exists()
+
+
+def test_cli_distance_without_starts_or_with_bad_json_is_exit_2(tmp_path: Path) -> None:
+    result = gcs("plan", "t5", "--algorithm", "distance", cwd=tmp_path)
+    assert result.returncode == 2 and "--starts" in result.stderr
+    (tmp_path / "bad.json").write_text("{not json")
+    result = gcs("plan", "t5", "--algorithm", "distance", "--starts", "bad.json", cwd=tmp_path)
+    assert result.returncode == 2
+    assert len(result.stderr.strip().splitlines()) == 1 and "invalid JSON" in result.stderr

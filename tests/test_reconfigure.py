@@ -1,0 +1,164 @@
+"""Least-breaking reconfiguration: valid plans, kept pieces, never worse than breaking all."""
+
+from __future__ import annotations
+
+import json
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from planner.api import make_plan
+from planner.errors import InputError
+from planner.plan import Plan, load_plan
+from planner.random_shapes import random_polyomino
+from planner.reconfigure import plan_reconfiguration
+from planner.shapes import Shape, Structure, StructureModule, load_shape
+from planner.validate import validate_plan
+
+
+def structure_of(shape: Shape) -> Structure:
+    """The structure a steps plan of `shape` leaves behind (cells and headings)."""
+    plan = make_plan(shape)
+    return Structure(tuple(StructureModule(m.id, m.cell, m.heading) for m in plan.modules))
+
+
+def assert_valid(plan: Plan, target: Shape) -> None:
+    violations = validate_plan(plan, target)
+    assert violations == [], "\n".join(v.message for v in violations[:5])
+
+
+def kept_attached(plan: Plan) -> set[int]:
+    """Modules never alone during the plan: they end with their initial heading and
+    neighbours."""
+    return {
+        i
+        for i in range(1, len(plan.modules) + 1)
+        if not any(
+            s.kind == "undock" and any(a.moving == [i] or a.staying == [i] for a in s.actions)
+            for s in plan.steps
+        )
+    }
+
+
+def test_square_to_double_horseshoe_beats_the_paper() -> None:
+    target = load_shape("horseshoe9")
+    plan = plan_reconfiguration(structure_of(load_shape("square3")), target)
+    assert_valid(plan, target)
+    m = plan.metrics
+    # Paper: 8 steps (4 undock + 4 dock) against 9 for full disassembly.
+    assert m["total_steps"] <= 8
+    assert m["total_steps"] < m["full_disassembly_steps"]
+    assert m["kept_modules"] >= 4
+    assert m["undocking_steps"] + m["docking_steps"] == len(plan.steps)
+
+
+def test_same_shape_elsewhere_needs_no_step() -> None:
+    shape = load_shape("bridge24")
+    structure = structure_of(shape)
+    moved = Structure(
+        tuple(
+            StructureModule(m.id, (m.cell[0] + 7, m.cell[1] - 3), m.heading)
+            for m in structure.modules
+        )
+    )
+    plan = plan_reconfiguration(moved, shape)
+    assert_valid(plan, shape)
+    assert plan.steps == []
+    assert plan.metrics["kept_modules"] == 24
+
+
+def test_kept_modules_keep_their_heading_and_relative_place() -> None:
+    structure = structure_of(load_shape("square3"))
+    target = load_shape("horseshoe9")
+    plan = plan_reconfiguration(structure, target)
+    initial = {m.id: m for m in structure.modules}
+    final = {m.id: m for m in plan.modules}
+    kept = kept_attached(plan)
+    assert len(kept) >= 4
+    for i in kept:
+        assert final[i].heading == initial[i].heading
+
+
+@settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(n=st.integers(2, 14), seed_a=st.integers(0, 10_000), seed_b=st.integers(0, 10_000))
+def test_random_pairs_valid_and_never_worse_than_full_disassembly(
+    n: int, seed_a: int, seed_b: int
+) -> None:
+    current = structure_of(random_polyomino(n, seed_a))
+    target = random_polyomino(n, seed_b)
+    plan = plan_reconfiguration(current, target)
+    assert_valid(plan, target)
+    m = plan.metrics
+    assert m["total_steps"] <= m["full_disassembly_steps"]
+    assert m["docking_steps"] == sum(1 for s in plan.steps if s.kind == "dock")
+    kinds = [s.kind for s in plan.steps]
+    assert kinds == sorted(kinds, key=lambda k: k == "dock")  # undock steps first
+
+
+def test_mismatched_sizes_are_input_errors() -> None:
+    with pytest.raises(InputError, match="9 modules.*5 cells"):
+        plan_reconfiguration(structure_of(load_shape("square3")), load_shape("plus5"))
+
+
+# ---------------------------------------------------------------- CLI
+
+
+def gcs(*args: str, cwd: Path) -> subprocess.CompletedProcess[str]:
+    exe = shutil.which("modquad-gcs")
+    command = [exe] if exe else [sys.executable, "-m", "gcs.cli"]
+    return subprocess.run(
+        [*command, *args], cwd=cwd, capture_output=True, text=True, timeout=120, check=False
+    )
+
+
+def test_cli_from_an_earlier_plan(tmp_path: Path) -> None:
+    first = gcs("plan", "square3", "--out", "square.json", cwd=tmp_path)
+    assert first.returncode == 0, first.stderr
+    result = gcs(
+        "reconfigure-plan", "--from", "square.json", "--to", "horseshoe9",
+        "--out", "re.json", "--plot", "re.png", cwd=tmp_path,
+    )  # fmt: skip
+    assert result.returncode == 0, result.stderr
+    plan = load_plan(tmp_path / "re.json")
+    assert plan.algorithm == "reconfigure"
+    assert_valid(plan, load_shape("horseshoe9"))
+    m = plan.metrics
+    assert f"steps {m['total_steps']} ({m['undocking_steps']} undock" in result.stdout
+    assert f"vs {m['full_disassembly_steps']} for full disassembly" in result.stdout
+    assert f"modules kept attached {m['kept_modules']}" in result.stdout
+    assert (tmp_path / "re.png").read_bytes().startswith(b"\x89PNG")
+
+
+def test_cli_from_a_structure_file(tmp_path: Path) -> None:
+    modules = [{"id": i + 1, "cell": [i, 0], "heading": "+x"} for i in range(5)]
+    (tmp_path / "line.json").write_text(json.dumps({"modules": modules}))
+    result = gcs("reconfigure-plan", "--from", "line.json", "--to", "l6", cwd=tmp_path)
+    assert result.returncode == 2  # 5 modules, 6 cells
+    result = gcs("reconfigure-plan", "--from", "line.json", "--to", "t5", cwd=tmp_path)
+    assert result.returncode == 0, result.stderr
+    assert_valid(load_plan(tmp_path / "plan.json"), load_shape("t5"))
+
+
+@pytest.mark.parametrize(
+    ("content", "expected"),
+    [
+        ("{oops", "invalid JSON"),
+        (json.dumps({"modules": [{"id": 1, "cell": [0, 0], "heading": "+x"},
+                                 {"id": 2, "cell": [3, 0], "heading": "+x"}]}),
+         "not 4-connected"),
+        (json.dumps({"modules": [{"id": 1, "cell": [0, 0], "heading": "+x"}]}),
+         "1 modules, the target"),
+    ],
+)  # fmt: skip
+def test_cli_bad_current_is_one_line_exit_2(tmp_path: Path, content: str, expected: str) -> None:
+    (tmp_path / "current.json").write_text(content)
+    result = gcs("reconfigure-plan", "--from", "current.json", "--to", "t5", cwd=tmp_path)
+    assert result.returncode == 2
+    lines = result.stderr.strip().splitlines()
+    assert len(lines) == 1 and expected in lines[0], result.stderr
+    assert not (tmp_path / "plan.json").exists()
