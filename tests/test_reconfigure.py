@@ -101,7 +101,7 @@ def test_random_pairs_valid_and_never_worse_than_full_disassembly(
 
 
 def test_mismatched_sizes_are_input_errors() -> None:
-    with pytest.raises(InputError, match="9 modules.*5 cells"):
+    with pytest.raises(InputError, match=r"9 modules.*5 cells"):
         plan_reconfiguration(structure_of(load_shape("square3")), load_shape("plus5"))
 
 
