@@ -16,6 +16,10 @@ COMMAND_MODULES = (
     "gcs.commands.validate",
     "gcs.commands.fleet",
     "gcs.commands.reconfigure_plan",
+    "gcs.commands.assemble",
+    "gcs.commands.reconfigure",
+    "gcs.commands.abort",
+    "gcs.commands.demo",
 )
 
 EXIT_BAD_INPUT = 2

@@ -155,7 +155,7 @@ class AgentLink:
 
     def upload(self, key: AgentKey, items: Sequence[MissionItemFields]) -> UploadResult:
         """MISSION_COUNT, then the items as requested, until the agent's MISSION_ACK."""
-        link, sysid = key
+        _link, sysid = key
         self._drain(key)
         count = mavlink.MAVLink_mission_count_message(
             sysid, AGENT_COMPONENT, len(items), MISSION_TYPE
@@ -191,7 +191,7 @@ class AgentLink:
 
     def read_back(self, key: AgentKey) -> list[MissionItemFields] | None:
         """The agent's mission, item by item (MISSION_REQUEST_LIST / REQUEST_INT), or None."""
-        link, sysid = key
+        _link, sysid = key
         self._drain(key)
         request = mavlink.MAVLink_mission_request_list_message(sysid, AGENT_COMPONENT, MISSION_TYPE)
         count = self._exchange(key, request, lambda m: m.get_type() == "MISSION_COUNT")

@@ -54,6 +54,9 @@ STANDOFF_MARGIN_M = 0.5
 STAGE_TIMEOUT_S = 120.0
 DOCK_TIMEOUT_S = 120.0
 DOCK_ATTEMPTS = 4
+TRANSIT_LAYER_M = 0.5  # two module heights: crossing paths pass above/below each other
+TRANSIT_LAYERS = 5
+TRANSIT_RADIUS_M = 1.0
 
 
 @dataclass(frozen=True)
@@ -178,25 +181,14 @@ def build_missions(
     _check_assignment(plan, assignment)
     staging = staging_layout(plan, centre, config.pitch_m(plan.module_width_m))
     missions = {m.id: AgentMission(vehicle=assignment[m.id], module=m.id) for m in plan.modules}
-    for m in plan.modules:
-        lat, lon = _to_global(origin, *staging[m.id])
-        phases: list[Phase] = []
-        if config.takeoff:
-            phases.append(Takeoff(altitude_m=config.altitude_m, barrier=True))
-        phases.append(
-            Stage(
-                latitude_deg=lat,
-                longitude_deg=lon,
-                altitude_m=config.altitude_m,
-                heading_deg=heading_deg(m.heading),
-                acceptance_radius_m=config.acceptance_radius_m,
-                timeout_s=STAGE_TIMEOUT_S,
-                barrier=not config.takeoff,
-            )
+    for rank, m in enumerate(plan.modules):
+        missions[m.id].add(
+            0,
+            "stage",
+            *_stage_phases(config, staging[m.id], m.heading, origin, rank, config.takeoff),
         )
-        missions[m.id].add(0, "stage", *phases)
     components = _Components.singletons(staging)
-    add_dock_steps(plan, missions, components, assignment, origin, config, 1)
+    add_dock_steps(plan, missions, components, assignment, origin, config, 1, set())
     if config.land_at_end:
         for mission in missions.values():
             mission.add(len(plan.steps) + 1, "land", Land(barrier=True))
@@ -211,8 +203,11 @@ def add_dock_steps(
     origin: tuple[float, float],
     config: StagingConfig,
     first_step: int,
+    done: set[tuple[int, int]],
 ) -> None:
-    """Append one barrier phase per step (from `first_step`) to every module's mission."""
+    """Append one barrier phase per step (from `first_step`) to every module's mission; mission
+    step k is plan step first_step + k - 1. `done`: (plan step, action index) of docks already
+    made in `first_step` (they are left out; their modules hold or ride)."""
     cell = {m.id: m.cell for m in plan.modules}
     heading = {m.id: m.heading for m in plan.modules}
     width = plan.module_width_m
@@ -222,8 +217,16 @@ def add_dock_steps(
                 assert isinstance(action, DockAction)
                 components.dock(action.docking_master, action.tag_module)
             continue
+        key = number - first_step + 1
+        todo = []
+        for index, action in enumerate(step.actions):
+            assert isinstance(action, DockAction)
+            if (number, index) in done:
+                components.dock(action.docking_master, action.tag_module)
+            else:
+                todo.append(action)
         busy: set[int] = set()
-        for action in step.actions:
+        for action in todo:
             if isinstance(action, UndockAction):  # pragma: no cover - refused above
                 raise InputError("undock steps are not supported here")
             a, b, d = action.docking_master, action.tag_module, action.direction
@@ -253,9 +256,9 @@ def add_dock_steps(
                 timeout_s=DOCK_TIMEOUT_S,
                 barrier=False,
             )
-            missions[a].add(number, "dock", stage, dock)
+            missions[a].add(key, "dock", stage, dock)
             missions[b].add(
-                number,
+                key,
                 "docked_into",
                 DockedInto(
                     docking_master=assignment[a],
@@ -269,12 +272,72 @@ def add_dock_steps(
                 continue
             master = components.master(module)
             if master == module:
-                mission.add(number, "hold", Hold(duration_s=0.0))
+                mission.add(key, "hold", Hold(duration_s=0.0))
             else:
-                mission.add(number, "ride", Ride(master=assignment[master]))
-        for action in step.actions:
-            assert isinstance(action, DockAction)
+                mission.add(key, "ride", Ride(master=assignment[master]))
+        for action in todo:
             components.dock(action.docking_master, action.tag_module)
+
+
+def resume_missions(
+    plan: Plan,
+    assignment: Mapping[int, int],
+    origin: tuple[float, float],
+    previous: MissionSet,
+    first_step: int,
+    done: set[tuple[int, int]],
+    replaced: set[int],
+) -> MissionSet:
+    """Missions that go on from plan step `first_step` after a failure: modules in `replaced`
+    have a new (spare) vehicle, which takes off and stages at the module's staging place in
+    mission step 0 while everyone else holds; then the remaining docks, as planned."""
+    config = previous.config
+    missions = {m.id: AgentMission(vehicle=assignment[m.id], module=m.id) for m in plan.modules}
+    for rank, m in enumerate(plan.modules):
+        if m.id in replaced:
+            missions[m.id].add(
+                0,
+                "stage",
+                *_stage_phases(config, previous.staging[m.id], m.heading, origin, rank, True),
+            )
+        else:
+            missions[m.id].add(0, "hold", Hold(duration_s=0.0))
+    components = _Components.singletons(previous.staging)
+    add_dock_steps(plan, missions, components, assignment, origin, config, first_step, done)
+    if config.land_at_end:
+        for mission in missions.values():
+            mission.add(len(plan.steps) - first_step + 2, "land", Land(barrier=True))
+    return MissionSet(missions, previous.staging, origin, config, first_step)
+
+
+def _stage_phases(
+    config: StagingConfig,
+    where: EN,
+    heading: Direction,
+    origin: tuple[float, float],
+    rank: int,
+    takeoff: bool,
+) -> list[Phase]:
+    """Take off, fly to the staging place at a transit altitude of one's own layer (so paths
+    that cross do not meet), then settle at the common staging altitude."""
+    transit = config.altitude_m + TRANSIT_LAYER_M * (1 + rank % TRANSIT_LAYERS)
+    lat, lon = _to_global(origin, *where)
+    phases: list[Phase] = []
+    if takeoff:
+        phases.append(Takeoff(altitude_m=transit, barrier=True))
+    for n, altitude in enumerate((transit, config.altitude_m)):
+        phases.append(
+            Stage(
+                latitude_deg=lat,
+                longitude_deg=lon,
+                altitude_m=altitude,
+                heading_deg=heading_deg(heading),
+                acceptance_radius_m=config.acceptance_radius_m if n else TRANSIT_RADIUS_M,
+                timeout_s=STAGE_TIMEOUT_S,
+                barrier=not takeoff and n == 0,
+            )
+        )
+    return phases
 
 
 def _to_global(origin: tuple[float, float], east: float, north: float) -> tuple[float, float]:

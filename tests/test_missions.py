@@ -290,7 +290,7 @@ def test_upload_survives_a_lost_item_and_a_lost_ack(ground) -> None:
             return True
         return False
 
-    result, handler, phases, back, start, relay = _run_upload(ground, drop)
+    result, handler, phases, back, start, _relay = _run_upload(ground, drop)
     assert lost == {"item1": 2, "ack": 1}
     assert result.ok, result
     got = [encode_phase(p) for p in handler.missions[-1]]  # the agent holds the mission sent

@@ -1,0 +1,516 @@
+"""One assembly run: wait for the fleet, plan, assign, upload, run the phases with barriers.
+
+The ground station never flies anything itself: every vehicle is commanded by its onboard agent,
+which executes the phased mission it was given (gcs/missions.py) and reports through its
+heartbeat's mode word. The run:
+
+1. Wait until enough vehicles are heard, each with a GPS position and an agent.
+2. Read their positions, plan (`distance`: the positions are the starts), assign vehicles to
+   module ids (`steps`: optimal assignment of vehicles to staging places, scipy
+   linear_sum_assignment on the distance; the rest are spares, left on the ground).
+3. Upload each agent's mission with read-back (gcs/mission_upload.py), in parallel.
+4. Barriers: step 0 (take off + stage), then each docking step k: every agent is told to start
+   its first phase of step k; step k+1 starts when every agent has completed its phases of
+   step k (each docking master reported DOCKED, each tag module felt the latch). Timeout per
+   step.
+5. Faults: an agent silent for 3 s, or FAILED (a failed dock, a phase timeout), fails its module.
+   With a spare, and the failed module still alone (not docked yet), the failed vehicle is sent
+   to land, everyone holds, the spare takes the module's place and the remaining steps are
+   issued again (new missions from the current step, the actions already docked left out).
+   Otherwise everything holds and the operator is told what failed and what to do.
+6. Ctrl-C / abort: every agent holds, then lands (the agent's abort command).
+
+Every decision, phase change and failure goes to the event log.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import math
+import threading
+import time
+from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+from pymavlink.dialects.v20 import common as mavlink
+from scipy.optimize import linear_sum_assignment
+
+from gcs.events import EventLog
+from gcs.fleet import FleetSession, Vehicle
+from gcs.mission_upload import AgentKey, AgentLink
+from gcs.missions import (
+    AgentMission,
+    MissionSet,
+    StagingConfig,
+    build_missions,
+    resume_missions,
+    staging_layout,
+)
+from onboard.phases import NO_SEQ, AgentStatus, global_to_offset
+from planner.api import make_plan
+from planner.plan import DockAction, Plan
+from planner.shapes import Shape
+
+SILENT_AFTER_S = 3.0
+START_TRIES = 3
+START_RETRY_S = 1.0
+POLL_S = 0.1
+
+
+class AssemblyFailed(RuntimeError):
+    """The run stopped; the message says what failed and what the operator can do."""
+
+
+@dataclass
+class AssemblyOptions:
+    shape: Shape
+    algorithm: str = "steps"
+    spares: int = 0
+    config: StagingConfig = field(default_factory=StagingConfig)
+    wait_timeout_s: float = 60.0
+    stage_timeout_s: float = 240.0
+    step_timeout_s: float = 240.0
+    silent_after_s: float = SILENT_AFTER_S
+
+
+@dataclass
+class StepRecord:
+    step: int
+    started: float
+    ended: float | None = None
+    done: int = 0
+    total: int = 0
+
+
+@dataclass
+class Failure:
+    module: int
+    vehicle: int
+    step: int
+    reason: str
+    replaced_by: int | None = None
+
+    def to_dict(self) -> dict[str, Any]:
+        return dict(vars(self))
+
+
+@dataclass
+class AssemblyState:
+    """What the progress view and the report read (updated by the run's thread)."""
+
+    phase: str = "waiting for vehicles"
+    plan: Plan | None = None
+    missions: MissionSet | None = None
+    assignment: dict[int, int] = field(default_factory=dict)  # module -> vehicle
+    keys: dict[int, AgentKey] = field(default_factory=dict)  # vehicle -> (link, sysid)
+    spares: list[int] = field(default_factory=list)
+    step: int = -1
+    steps: list[StepRecord] = field(default_factory=list)
+    failures: list[Failure] = field(default_factory=list)
+    started: float = field(default_factory=time.monotonic)
+    ended: float | None = None
+    success: bool = False
+    message: str = ""
+
+
+class Assembly:
+    def __init__(
+        self,
+        session: FleetSession,
+        agents: AgentLink,
+        options: AssemblyOptions,
+        events: EventLog | None = None,
+    ) -> None:
+        self.session = session
+        self.agents = agents
+        self.options = options
+        self.events = events
+        self.state = AssemblyState()
+        self._abort = threading.Event()
+        self.on_step: Callable[[int], None] | None = None  # called as each step starts
+        self._origin: tuple[float, float] = (0.0, 0.0)
+
+    # -- helpers ---------------------------------------------------------------------------
+
+    def log(self, kind: str, durable: bool = False, **fields: Any) -> None:
+        if self.events is not None:
+            self.events.record(kind, durable=durable, **fields)
+
+    def request_abort(self) -> None:
+        self._abort.set()
+
+    def _vehicle(self, vehicle_id: int) -> Vehicle | None:
+        key = self.state.keys.get(vehicle_id)
+        return None if key is None else self.session.fleet.get(*key)
+
+    def _ready(self, v: Vehicle) -> bool:
+        return (
+            not v.lost
+            and v.lat is not None
+            and v.lon is not None
+            and v.agent is not None
+            and v.agent.mode_word is not None
+            and self.agents.peer_of(v.link, v.system_id) is not None
+        )
+
+    # -- the run ---------------------------------------------------------------------------
+
+    def run(self) -> AssemblyState:
+        s = self.state
+        try:
+            vehicles = self._wait_for_fleet()
+            self._plan_and_assign(vehicles)
+            self._upload(s.missions, list(s.assignment.values()))
+            self._run_steps(0)
+            s.success = True
+            s.phase = "assembled"
+            s.message = f"assembled {self.options.shape.name} ({len(s.assignment)} modules)"
+            self.log("mission_end", success=True, message=s.message)
+        except AssemblyFailed as exc:
+            s.phase = "failed"
+            s.message = str(exc)
+            self.log("mission_end", success=False, message=s.message)
+        except KeyboardInterrupt:
+            s.phase = "aborted"
+            s.message = "interrupted: every vehicle holds, then lands"
+            self.abort_all()
+            self.log("mission_end", success=False, message=s.message)
+        finally:
+            s.ended = time.monotonic()
+        return s
+
+    def _wait_for_fleet(self) -> list[Vehicle]:
+        need = len(self.options.shape) + self.options.spares
+        self.state.phase = f"waiting for {need} vehicles with agents"
+        self.log("decision", what="wait_for_fleet", need=need)
+        deadline = time.monotonic() + self.options.wait_timeout_s
+        while True:
+            ready = [v for v in self.session.fleet if self._ready(v)]
+            if len(ready) >= need:
+                break
+            if time.monotonic() > deadline:
+                raise AssemblyFailed(
+                    f"only {len(ready)} of {need} vehicles with GPS and an onboard agent heard "
+                    f"within {self.options.wait_timeout_s:g} s; start more vehicles/agents, or "
+                    "check their --gcs URL points at this ground station's --link"
+                )
+            self._sleep(POLL_S)
+        ready.sort(key=lambda v: v.key)
+        return ready[: need + 0]
+
+    def _plan_and_assign(self, vehicles: list[Vehicle]) -> None:
+        s = self.state
+        opts = self.options
+        n = len(opts.shape)
+        first = vehicles[0]
+        assert first.lat is not None and first.lon is not None
+        self._origin = (first.lat, first.lon)
+        pos = {v.system_id: self._en(v) for v in vehicles}
+        s.keys = {v.system_id: v.key for v in vehicles}
+        centre = tuple(np.mean(list(pos.values()), axis=0))
+        s.phase = "planning"
+        if opts.algorithm == "distance":
+            # The distance planner gives module i the cell it assigns it: choose the n
+            # vehicles nearest the centre, module i = the i-th of them.
+            chosen = sorted(pos, key=lambda vid: math.dist(pos[vid], centre))[:n]
+            chosen.sort()
+            starts = {i + 1: (*pos[vid], 0.0) for i, vid in enumerate(chosen)}
+            plan = make_plan(opts.shape, "distance", starts=starts)
+            assignment = {i + 1: vid for i, vid in enumerate(chosen)}
+        else:
+            plan = make_plan(opts.shape, opts.algorithm)
+            assignment = self._assign(plan, pos, centre)
+        s.plan = plan
+        s.assignment = assignment
+        s.spares = sorted(set(pos) - set(assignment.values()))
+        s.missions = build_missions(plan, assignment, self._origin, centre, opts.config)
+        self.log(
+            "decision",
+            what="plan",
+            algorithm=plan.algorithm,
+            docking_steps=plan.docking_steps,
+            assignment={str(k): v for k, v in assignment.items()},
+            spares=s.spares,
+        )
+
+    def _assign(
+        self, plan: Plan, pos: dict[int, tuple[float, float]], centre: Any
+    ) -> dict[int, int]:
+        """Vehicles to module ids: least total distance to the staging places."""
+        pitch = self.options.config.pitch_m(plan.module_width_m)
+        staging = staging_layout(plan, centre, pitch)
+        modules = sorted(staging)
+        vids = sorted(pos)
+        cost = np.array([[math.dist(pos[v], staging[m]) for m in modules] for v in vids])
+        rows, cols = linear_sum_assignment(cost)
+        return {modules[c]: vids[r] for r, c in zip(rows, cols, strict=True)}
+
+    def _en(self, v: Vehicle) -> tuple[float, float]:
+        assert v.lat is not None and v.lon is not None
+        return global_to_offset(self._origin[0], self._origin[1], v.lat, v.lon)
+
+    def _upload(self, missions: MissionSet | None, vehicles: list[int]) -> None:
+        assert missions is not None
+        self.state.phase = "uploading missions"
+        by_vehicle = missions.by_vehicle()
+
+        def one(vid: int) -> tuple[int, Any]:
+            return vid, self.agents.upload_verified(self.state.keys[vid], by_vehicle[vid].phases)
+
+        with ThreadPoolExecutor(max_workers=min(16, len(vehicles))) as pool:
+            results = list(pool.map(one, vehicles))
+        bad = []
+        for vid, result in results:
+            self.log(
+                "upload",
+                vehicle=vid,
+                ok=result.ok,
+                items=len(by_vehicle[vid].phases),
+                attempts=result.attempts,
+                resends=result.resends,
+                reason=result.reason,
+            )
+            if not result.ok:
+                bad.append(f"vehicle {vid}: {result.reason}")
+        if bad:
+            raise AssemblyFailed("mission upload failed: " + "; ".join(bad))
+
+    # -- barriers --------------------------------------------------------------------------
+
+    def _run_steps(self, first_step: int) -> None:
+        s = self.state
+        assert s.missions is not None and s.plan is not None
+        k = first_step
+        while k <= max(max(m.steps) for m in s.missions.missions.values()):
+            failure = self._run_step(k)
+            if failure is None:
+                k += 1
+                continue
+            k = self._recover(failure)
+
+    def _step_timeout(self, k: int) -> float:
+        return self.options.stage_timeout_s if k == 0 else self.options.step_timeout_s
+
+    def _run_step(self, k: int) -> Failure | None:
+        """Start step k everywhere and wait for it; the first failure, or None when done."""
+        s = self.state
+        assert s.missions is not None
+        missions = [m for m in s.missions.missions.values() if k in m.steps]
+        s.step = k
+        plan_step = s.missions.first_step + k - 1 if k > 0 else 0
+        s.phase = "staging" if k == 0 else f"step {plan_step}"
+        record = StepRecord(k, time.monotonic(), total=len(missions))
+        s.steps.append(record)
+        self.log("phase_change", step=k, plan_step=plan_step, modules=len(missions))
+        pending = {}
+        self._start_tries: dict[int, int] = {}
+        self._retry_at: dict[int, float] = {}
+        for mission in missions:
+            key = s.keys[mission.vehicle]
+            pending[mission.vehicle] = self.agents.start_phase(key, mission.steps[k][0])
+        if self.on_step is not None:
+            self.on_step(k)
+        deadline = time.monotonic() + self._step_timeout(k)
+        done: set[int] = set()
+        while len(done) < len(missions):
+            if self._abort.is_set():
+                raise KeyboardInterrupt
+            for mission in missions:
+                failure = self._check(mission, k, pending)
+                if failure is not None:
+                    record.ended = time.monotonic()
+                    return failure
+                if mission.vehicle not in done and self._completed(mission, k):
+                    done.add(mission.vehicle)
+                    self.log("step_done", step=k, vehicle=mission.vehicle)
+            record.done = len(done)
+            if time.monotonic() > deadline:
+                late = sorted(m.vehicle for m in missions if m.vehicle not in done)
+                record.ended = time.monotonic()
+                mission = next(m for m in missions if m.vehicle == late[0])
+                return Failure(
+                    mission.module,
+                    mission.vehicle,
+                    k,
+                    f"step {k} not done after {self._step_timeout(k):g} s (vehicles {late})",
+                )
+            self._sleep(POLL_S)
+        record.ended = time.monotonic()
+        self.log("step_complete", step=k, seconds=round(record.ended - record.started, 3))
+        return None
+
+    def _completed(self, mission: AgentMission, k: int) -> bool:
+        v = self._vehicle(mission.vehicle)
+        word = None if v is None or v.agent is None else v.agent.mode_word
+        return word is not None and word.completed(mission.steps[k][1])
+
+    def _check(self, mission: AgentMission, k: int, pending: dict[int, Any]) -> Failure | None:
+        v = self._vehicle(mission.vehicle)
+        now = self.session.clock()
+        if v is None or v.agent is None:
+            return Failure(mission.module, mission.vehicle, k, "vehicle not heard")
+        age = now - v.agent.last_heartbeat
+        if age > self.options.silent_after_s:
+            return Failure(mission.module, mission.vehicle, k, f"agent silent for {age:.1f} s")
+        word = v.agent.mode_word
+        if word is not None and word.status is AgentStatus.FAILED:
+            text = v.last_text[1] if v.last_text else ""
+            return Failure(
+                mission.module, mission.vehicle, k, f"agent FAILED phase {word.seq}: {text}"
+            )
+        future = pending.get(mission.vehicle)
+        if future is not None and future.done():
+            pending.pop(mission.vehicle)
+            result = future.result() if future.exception() is None else None
+            if result is not None and result.accepted:
+                return None
+            first = mission.steps[k][0]
+            # A retry of a start the agent already acted on is refused as busy: not a fault.
+            started = word is not None and word.seq != NO_SEQ and word.seq >= first
+            if started and word.status is not AgentStatus.IDLE:
+                return None
+            name = "no route" if result is None else result.name
+            busy = result is not None and result.result == mavlink.MAV_RESULT_TEMPORARILY_REJECTED
+            if not busy:  # "not yet" (e.g. autopilot still connecting) is retried until timeout
+                tries = self._start_tries.get(mission.vehicle, 0) + 1
+                self._start_tries[mission.vehicle] = tries
+                if tries >= START_TRIES:
+                    return Failure(mission.module, mission.vehicle, k, f"start refused: {name}")
+            self.log("decision", what="restart_phase", vehicle=mission.vehicle, result=name)
+            self._retry_at[mission.vehicle] = time.monotonic() + START_RETRY_S
+        retry = self._retry_at.get(mission.vehicle)
+        if retry is not None and time.monotonic() >= retry:
+            del self._retry_at[mission.vehicle]
+            first = mission.steps[k][0]
+            pending[mission.vehicle] = self.agents.start_phase(
+                self.state.keys[mission.vehicle], first
+            )
+        return None
+
+    # -- faults ----------------------------------------------------------------------------
+
+    def _recover(self, failure: Failure) -> int:
+        """Replace the failed module by a spare and return the step to go on with, or raise."""
+        s = self.state
+        assert s.plan is not None and s.missions is not None
+        s.failures.append(failure)
+        self.log("failure", durable=True, **failure.to_dict())
+        self.hold_all(exclude={failure.vehicle})
+        plan_step = s.missions.first_step + failure.step - 1 if failure.step > 0 else 0
+        alone = self._alone(failure.module, plan_step)
+        if s.spares and alone:
+            spare = s.spares.pop(0)
+            failure.replaced_by = spare
+            self._land_vehicle(failure.vehicle)
+            s.assignment[failure.module] = spare
+            done = self._done_actions(plan_step)
+            self.log(
+                "decision",
+                what="replace",
+                module=failure.module,
+                failed=failure.vehicle,
+                spare=spare,
+                resume_step=max(plan_step, 1),
+                actions_done=[list(a) for a in sorted(done)],
+            )
+            s.missions = resume_missions(
+                s.plan,
+                s.assignment,
+                self._origin,
+                s.missions,
+                max(plan_step, 1),
+                done,
+                replaced={failure.module},
+            )
+            self._upload(s.missions, sorted(s.assignment.values()))
+            return 0
+        what = (
+            "no spare left"
+            if not s.spares
+            else f"module {failure.module} is already part of a structure"
+        )
+        raise AssemblyFailed(
+            f"module {failure.module} (vehicle {failure.vehicle}) failed in step {plan_step}: "
+            f"{failure.reason}; {what}, so every vehicle holds. To go on: `modquad-gcs abort` "
+            "lands everything; or bring the vehicle's agent back and run the assembly again "
+            "(with --spares K to replace failures automatically)"
+        )
+
+    def _alone(self, module: int, plan_step: int) -> bool:
+        """True if `module` has not docked with anything before `plan_step` (its docks in that
+        step count only when they completed, which a failed module's did not)."""
+        s = self.state
+        assert s.plan is not None
+        for number, step in enumerate(s.plan.steps, start=1):
+            if number >= max(plan_step, 1):
+                break
+            for action in step.actions:
+                assert isinstance(action, DockAction)
+                if module in action.docking or module in action.waiting:
+                    return False
+        return True
+
+    def _done_actions(self, plan_step: int) -> set[tuple[int, int]]:
+        """(step, action index) of the docks of `plan_step` whose docking master is done."""
+        s = self.state
+        assert s.plan is not None and s.missions is not None
+        if plan_step < 1:
+            return set()
+        k = plan_step - s.missions.first_step + 1
+        done = set()
+        step = s.plan.steps[plan_step - 1]
+        for index, action in enumerate(step.actions):
+            assert isinstance(action, DockAction)
+            mission = s.missions.missions[action.docking_master]
+            if k in mission.steps and self._completed(mission, k):
+                done.add((plan_step, index))
+        return done
+
+    def _land_vehicle(self, vehicle: int) -> None:
+        key = s_key = self.state.keys.get(vehicle)
+        if key is None:
+            return
+        v = self.session.fleet.get(*s_key)
+        comp = v.component_id if v is not None and v.component_id else 1
+        self.session.commands.send(key[0], key[1], comp, mavlink.MAV_CMD_NAV_LAND)
+        self.log("decision", what="land_failed_vehicle", vehicle=vehicle)
+
+    def hold_all(self, exclude: set[int] = frozenset()) -> None:  # type: ignore[assignment]
+        futures = [
+            self.agents.hold(key) for vid, key in self.state.keys.items() if vid not in exclude
+        ]
+        self.log("decision", what="hold_all", vehicles=len(futures))
+        for f in futures:
+            # A vehicle we cannot reach is reported by its silence.
+            with contextlib.suppress(Exception):
+                f.result(timeout=5.0)
+
+    def abort_all(self) -> None:
+        self.log("abort", vehicles=len(self.state.keys))
+        futures = [self.agents.abort(key) for key in self.state.keys.values()]
+        for f in futures:
+            with contextlib.suppress(Exception):
+                f.result(timeout=5.0)
+
+    def _sleep(self, seconds: float) -> None:
+        if self._abort.wait(seconds):
+            raise KeyboardInterrupt
+
+
+def abort_fleet(
+    agents: AgentLink, keys: list[AgentKey], log: Callable[..., Any] | None = None
+) -> dict[AgentKey, str]:
+    """Every agent holds, then lands. Returns each agent's command result name."""
+    futures = {key: agents.abort(key) for key in keys}
+    out = {}
+    for key, future in futures.items():
+        try:
+            out[key] = future.result(timeout=5.0).name
+        except Exception as exc:
+            out[key] = str(exc)
+    if log is not None:
+        log("abort", agents={f"{k[0]}:{k[1]}": r for k, r in out.items()})
+    return out

@@ -1,0 +1,76 @@
+"""`modquad-gcs abort [--link URL ...]`: every onboard agent heard holds, then lands.
+
+Listens for the agents' heartbeats (1 Hz) for --listen seconds, then sends each agent the abort
+command (onboard/phases.py ABORT_COMMAND; retried until acknowledged) and prints one line per
+agent. Exit 0 if every agent heard acknowledged, 1 if one did not or none was heard, 2 for bad
+input.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import sys
+import time
+from typing import Any
+
+from gcs.assembly import abort_fleet
+from gcs.events import EventLog
+from gcs.fleet import FleetSession
+from gcs.link import DEFAULT_URL, LinkHub
+from gcs.mission_upload import AgentLink
+from gcs.tlog import TlogWriter
+from planner.errors import InputError
+
+
+def register(subparsers: Any) -> None:
+    parser = subparsers.add_parser(
+        "abort",
+        help="every vehicle's agent holds, then lands",
+        description="Send the abort command (hold, then land) to every onboard agent heard.",
+    )
+    parser.add_argument(
+        "--link",
+        metavar="URL",
+        action="append",
+        help=f"udpin:HOST:PORT (default {DEFAULT_URL}); repeatable",
+    )
+    parser.add_argument(
+        "--listen",
+        type=float,
+        default=2.5,
+        metavar="S",
+        help="how long to listen for agents first (default 2.5 s)",
+    )
+    parser.add_argument("--tlog", metavar="PATH")
+    parser.add_argument("--events", metavar="PATH")
+    parser.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    if not (math.isfinite(args.listen) and args.listen > 0):
+        raise InputError(f"--listen must be a positive number of seconds, got {args.listen:g}")
+    hub = LinkHub.open(args.link or [DEFAULT_URL])
+    tlog = TlogWriter(args.tlog) if args.tlog else None
+    events = EventLog(args.events) if args.events else None
+    session = FleetSession(hub, tlog=tlog, events=events)
+    agents = AgentLink(session)
+    try:
+        session.start()
+        time.sleep(args.listen)
+        keys = agents.agents()
+        if not keys:
+            print("modquad-gcs abort: no agent heard", file=sys.stderr)
+            return 1
+        results = abort_fleet(agents, keys, events.record if events else None)
+        for (link, sysid), name in sorted(results.items()):
+            print(f"link {link} agent {sysid}: {name}")
+        return 0 if all(r == "ACCEPTED" for r in results.values()) else 1
+    finally:
+        agents.close()
+        session.stop()
+        hub.close()
+        if tlog is not None:
+            tlog.close()
+        if events is not None:
+            events.close()

@@ -1,0 +1,139 @@
+"""`modquad-gcs assemble SHAPE`: assemble a structure with the fleet heard on the links.
+
+    modquad-gcs assemble SHAPE [--algorithm steps|distance] [--spares K] [--link URL ...]
+                         [--plot plan.png] [--report report.json] [--tlog run.tlog]
+                         [--events events.jsonl] [--land]
+
+Waits for enough vehicles with onboard agents, plans, assigns vehicles to module ids, uploads
+each agent's phased mission with read-back and runs the phases with barriers (gcs/assembly.py).
+Exit 0 when assembled, 1 when the run failed or was aborted (every vehicle holds; the message
+says what failed and what to do), 2 for bad input. Ctrl-C: every vehicle holds, then lands.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import sys
+import time
+from typing import Any
+
+from gcs.assembly import Assembly, AssemblyOptions
+from gcs.events import EventLog
+from gcs.fleet import FleetSession
+from gcs.link import DEFAULT_URL, LinkHub
+from gcs.mission_upload import AgentLink
+from gcs.missions import StagingConfig
+from gcs.progress import ProgressView
+from gcs.report import build_report, write_report
+from gcs.tlog import TlogWriter
+from planner.errors import InputError
+from planner.shapes import load_shape
+
+
+def add_run_arguments(parser: argparse.ArgumentParser) -> None:
+    """Arguments shared by assemble and reconfigure."""
+    parser.add_argument(
+        "--link",
+        metavar="URL",
+        action="append",
+        help=f"udpin:HOST:PORT to listen on; repeat for more links (default {DEFAULT_URL})",
+    )
+    parser.add_argument("--spares", type=int, default=0, metavar="K", help="spare vehicles")
+    parser.add_argument("--report", metavar="PATH", help="write report.json here")
+    parser.add_argument("--tlog", metavar="PATH", help="MAVLink telemetry log")
+    parser.add_argument("--events", metavar="PATH", help="event log (JSON lines)")
+    parser.add_argument(
+        "--gps-sigma",
+        type=float,
+        default=1.0,
+        metavar="M",
+        help="per-axis GPS error of one vehicle, for the staging distances",
+    )
+    parser.add_argument("--altitude", type=float, default=2.5, metavar="M")
+    parser.add_argument(
+        "--wait",
+        type=float,
+        default=60.0,
+        metavar="S",
+        help="how long to wait for the vehicles (default 60 s)",
+    )
+    parser.add_argument("--step-timeout", type=float, default=240.0, metavar="S")
+    parser.add_argument("--land", action="store_true", help="land the structure at the end")
+
+
+def register(subparsers: Any) -> None:
+    parser = subparsers.add_parser(
+        "assemble",
+        help="assemble a shape with the vehicles and agents heard on the links",
+        description="Plan, assign, upload phased missions and run the assembly of SHAPE.",
+    )
+    parser.add_argument("shape", help="bundled shape name (e.g. square3) or shape file")
+    parser.add_argument("--algorithm", default="steps", choices=("steps", "distance"))
+    parser.add_argument("--plot", metavar="PNG", help="draw the plan (Fig. 4 style)")
+    add_run_arguments(parser)
+    parser.set_defaults(func=run)
+
+
+def check_run_arguments(args: argparse.Namespace) -> None:
+    if args.spares < 0:
+        raise InputError(f"--spares must be >= 0, got {args.spares}")
+    for name in ("gps_sigma", "altitude", "wait", "step_timeout"):
+        value = getattr(args, name)
+        if not (math.isfinite(value) and value > 0):
+            raise InputError(f"--{name.replace('_', '-')} must be a positive number, got {value:g}")
+
+
+def run(args: argparse.Namespace) -> int:
+    check_run_arguments(args)
+    shape = load_shape(args.shape)
+    options = AssemblyOptions(
+        shape=shape,
+        algorithm=args.algorithm,
+        spares=args.spares,
+        config=StagingConfig(
+            altitude_m=args.altitude, gps_sigma_m=args.gps_sigma, land_at_end=args.land
+        ),
+        wait_timeout_s=args.wait,
+        step_timeout_s=args.step_timeout,
+    )
+    return execute(args, lambda session, agents, events: Assembly(session, agents, options, events))
+
+
+def execute(args: argparse.Namespace, make: Any) -> int:
+    """Open links and logs, run the assembly made by `make`, report; shared with reconfigure."""
+    hub = LinkHub.open(args.link or [DEFAULT_URL])
+    tlog = TlogWriter(args.tlog) if args.tlog else None
+    events = EventLog(args.events) if args.events else None
+    session = FleetSession(hub, tlog=tlog, events=events)
+    agents = AgentLink(session)
+    print(f"listening on {', '.join(link.url for link in hub.links)}", file=sys.stderr, flush=True)
+    wall0 = time.monotonic()
+    try:
+        session.start()
+        assembly = make(session, agents, events)
+        try:
+            with ProgressView(assembly):
+                state = assembly.run()
+        except KeyboardInterrupt:
+            assembly.abort_all()
+            raise
+        report = build_report(
+            state, getattr(args, "shape", "structure"), None, time.monotonic() - wall0
+        )
+        if args.report:
+            write_report(report, args.report)
+        if getattr(args, "plot", None) and state.plan is not None:
+            from planner.plot import plot_plan
+
+            plot_plan(state.plan, args.plot)
+        print(f"modquad-gcs: {state.message}", file=sys.stderr)
+        return 0 if state.success else 1
+    finally:
+        agents.close()
+        session.stop()
+        hub.close()
+        if tlog is not None:
+            tlog.close()
+        if events is not None:
+            events.close()

@@ -1,0 +1,75 @@
+"""`modquad-gcs demo [SHAPE]`: simulator + agents + ground station, assembling SHAPE.
+
+    modquad-gcs demo [SHAPE] [--algorithm steps|distance] [--speed K] [--seed S] [--spares K]
+                     [--report report.json] [--plot plan.png] [--connections conn.png]
+                     [--events events.jsonl] [--tlog run.tlog]
+
+Everything it starts is stopped at the end, also on Ctrl-C or failure (gcs/demo.py).
+Exit 0 on success, 1 if the assembly failed, 2 for bad input.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+from typing import Any
+
+from gcs.demo import DemoOptions, run_demo
+from planner.errors import InputError
+from planner.shapes import load_shape
+
+
+def register(subparsers: Any) -> None:
+    parser = subparsers.add_parser(
+        "demo",
+        help="simulate a fleet with agents and assemble a shape, end to end",
+        description="Start modquad-sitl, one modquad-agent per vehicle and the ground station; "
+        "assemble SHAPE; write report.json and the pictures; stop everything.",
+    )
+    parser.add_argument("shape", nargs="?", default="square3", help="bundled name or file")
+    parser.add_argument("--algorithm", default="steps", choices=("steps", "distance"))
+    parser.add_argument("--speed", type=float, default=1.0, help="sim time / wall time")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--spares", type=int, default=0)
+    parser.add_argument("--gps-noise", type=float, default=1.0, metavar="SIGMA_M")
+    parser.add_argument("--report", default="report.json", metavar="PATH")
+    parser.add_argument("--plot", default="plan.png", metavar="PNG")
+    parser.add_argument("--connections", default="connections.png", metavar="PNG")
+    parser.add_argument("--events", metavar="PATH")
+    parser.add_argument("--tlog", metavar="PATH")
+    parser.add_argument("--step-timeout", type=float, default=240.0, metavar="S")
+    parser.add_argument("--logs", metavar="DIR", help="keep the processes' logs here")
+    parser.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    for name in ("speed", "step_timeout"):
+        value = getattr(args, name)
+        if not (math.isfinite(value) and value > 0):
+            raise InputError(f"--{name.replace('_', '-')} must be a positive number, got {value:g}")
+    if args.spares < 0 or not (math.isfinite(args.gps_noise) and args.gps_noise >= 0):
+        raise InputError("--spares and --gps-noise must be >= 0")
+    load_shape(args.shape)  # a bad shape is one line before anything starts
+    report = run_demo(
+        DemoOptions(
+            shape=args.shape,
+            algorithm=args.algorithm,
+            spares=args.spares,
+            speed=args.speed,
+            seed=args.seed,
+            gps_noise_m=args.gps_noise,
+            report=args.report,
+            plot=args.plot,
+            connections_plot=args.connections,
+            events=args.events,
+            tlog=args.tlog,
+            step_timeout_s=args.step_timeout,
+            log_dir=args.logs,
+        )
+    )
+    print(
+        f"modquad-gcs demo: {args.shape}: {'success' if report['success'] else 'FAILED'}, "
+        f"{report['docking_steps']} docking steps, wall {report['wall_time_s']:.1f} s, "
+        f"sim {report['sim_time_s']} s; report {args.report}"
+    )
+    return 0 if report["success"] else 1

@@ -1,0 +1,296 @@
+"""`modquad-gcs demo`: simulator + one agent per vehicle + this ground station, one command.
+
+Starts `modquad-sitl` (N vehicles on free UDP ports, its own Zenoh endpoint on a free TCP port),
+one `modquad-agent` per vehicle (simulated camera, latch signal over Zenoh), runs the assembly
+in-process, writes the report and pictures, and shuts everything down: each child runs in its
+own process group; at the end (also on Ctrl-C, failure or interpreter exit) every group gets
+SIGINT, then SIGKILL after a timeout. No process is left behind.
+"""
+
+from __future__ import annotations
+
+import atexit
+import contextlib
+import os
+import random
+import select
+import signal
+import socket
+import subprocess
+import sys
+import tempfile
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from gcs.assembly import Assembly, AssemblyOptions
+from gcs.events import EventLog
+from gcs.fleet import FleetSession
+from gcs.link import LinkHub
+from gcs.mission_upload import AgentLink
+from gcs.missions import StagingConfig
+from gcs.report import WorldObserver, build_report, plot_connections, write_report
+from gcs.tlog import TlogWriter
+from planner.shapes import load_shape
+
+READY_PREFIX = "modquad-sitl: ready"
+SITL_READY_TIMEOUT_S = 30.0
+STOP_TIMEOUT_S = 5.0
+
+
+# ---------------------------------------------------------------- ports
+
+
+def _udp_free(ports: list[int]) -> bool:
+    sockets = []
+    try:
+        for port in ports:
+            s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+            sockets.append(s)
+            s.bind(("127.0.0.1", port))
+        return True
+    except OSError:
+        return False
+    finally:
+        for s in sockets:
+            s.close()
+
+
+def free_udp_block(count: int) -> int:
+    """A base such that base+1..base+count are free UDP ports on 127.0.0.1."""
+    rng = random.Random()
+    for _ in range(200):
+        base = rng.randrange(20000, 60000 - count)
+        if _udp_free(list(range(base + 1, base + count + 1))):
+            return base
+    raise RuntimeError(f"no block of {count} free UDP ports")
+
+
+def free_tcp_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+# ---------------------------------------------------------------- processes
+
+
+@dataclass
+class Child:
+    name: str
+    process: subprocess.Popen[bytes]
+    log_path: Path
+
+
+@dataclass
+class Processes:
+    """Children in their own process groups; stop() ends them all (idempotent)."""
+
+    log_dir: Path
+    children: list[Child] = field(default_factory=list)
+
+    def __post_init__(self) -> None:
+        atexit.register(self.stop)
+
+    def start(self, name: str, command: list[str], stdout: int | None = None) -> Child:
+        log_path = self.log_dir / f"{name}.log"
+        with open(log_path, "wb") as log:
+            process = subprocess.Popen(
+                command,
+                stdout=stdout if stdout is not None else log,
+                stderr=log,
+                start_new_session=True,  # its own process group: signals reach its children
+            )
+        child = Child(name, process, log_path)
+        self.children.append(child)
+        return child
+
+    def kill(self, child: Child) -> None:
+        """Kill one child at once (a fault injected by a test)."""
+        with contextlib.suppress(ProcessLookupError):
+            os.killpg(child.process.pid, signal.SIGKILL)
+        child.process.wait(STOP_TIMEOUT_S)
+
+    def stop(self) -> None:
+        alive = [c for c in self.children if c.process.poll() is None]
+        for child in alive:
+            with contextlib.suppress(ProcessLookupError):
+                os.killpg(child.process.pid, signal.SIGINT)
+        deadline = time.monotonic() + STOP_TIMEOUT_S
+        for child in alive:
+            try:
+                child.process.wait(max(0.1, deadline - time.monotonic()))
+            except subprocess.TimeoutExpired:
+                with contextlib.suppress(ProcessLookupError):
+                    os.killpg(child.process.pid, signal.SIGKILL)
+                child.process.wait(STOP_TIMEOUT_S)
+        for child in self.children:
+            # A group may outlive its leader (grandchildren): make sure it is gone.
+            with contextlib.suppress(ProcessLookupError, PermissionError):
+                os.killpg(child.process.pid, signal.SIGKILL)
+            if child.process.stdout is not None:
+                child.process.stdout.close()
+
+
+def _wait_ready(child: Child, timeout: float) -> str:
+    assert child.process.stdout is not None
+    fd = child.process.stdout.fileno()
+    deadline = time.monotonic() + timeout
+    buffer = b""
+    while time.monotonic() < deadline:
+        if child.process.poll() is not None:
+            raise RuntimeError(
+                f"modquad-sitl exited with {child.process.returncode}: "
+                + child.log_path.read_text(errors="replace").strip()[-300:]
+            )
+        ready, _, _ = select.select([fd], [], [], 0.1)
+        if ready:
+            buffer += os.read(fd, 4096)
+            for line in buffer.decode(errors="replace").splitlines():
+                if line.startswith(READY_PREFIX):
+                    return line
+    raise TimeoutError(f"modquad-sitl not ready within {timeout:g} s")
+
+
+# ---------------------------------------------------------------- the demo
+
+
+@dataclass
+class DemoOptions:
+    shape: str = "square3"
+    algorithm: str = "steps"
+    spares: int = 0
+    speed: float = 1.0
+    seed: int = 0
+    gps_noise_m: float = 1.0
+    report: str | None = "report.json"
+    plot: str | None = None
+    connections_plot: str | None = None
+    events: str | None = None
+    tlog: str | None = None
+    step_timeout_s: float = 240.0
+    log_dir: str | None = None
+
+
+@dataclass
+class DemoRun:
+    """What a running demo exposes (to hooks and tests)."""
+
+    processes: Processes
+    agents: dict[int, Child]
+    sitl: Child
+    assembly: Assembly | None = None
+
+
+def run_demo(
+    options: DemoOptions,
+    on_step: Callable[[DemoRun, int], None] | None = None,
+    log: Callable[[str], None] = lambda line: print(line, file=sys.stderr, flush=True),
+) -> dict[str, Any]:
+    """Run the whole demo; returns the report (also written to options.report)."""
+    shape = load_shape(options.shape)
+    n = len(shape) + options.spares
+    log_dir = Path(options.log_dir or tempfile.mkdtemp(prefix="modquad-demo-"))
+    log_dir.mkdir(parents=True, exist_ok=True)
+    processes = Processes(log_dir)
+    wall0 = time.monotonic()
+    hub = LinkHub.open(["udpin:127.0.0.1:0"])
+    tlog = TlogWriter(options.tlog) if options.tlog else None
+    events = EventLog(options.events) if options.events else None
+    session = FleetSession(hub, tlog=tlog, events=events)
+    agent_link = AgentLink(session)
+    observer: WorldObserver | None = None
+    try:
+        gcs_port = hub.links[0].address[1]
+        base = free_udp_block(n)
+        zenoh = f"tcp/127.0.0.1:{free_tcp_port()}"
+        session.start()
+        sitl = processes.start(
+            "sitl",
+            [
+                sys.executable,
+                "-m",
+                "sitl_mock.sim",
+                "--vehicles",
+                str(n),
+                "--offboard-port-base",
+                str(base),
+                "--gcs-port",
+                str(gcs_port),
+                "--zenoh",
+                zenoh,
+                "--speed",
+                str(options.speed),
+                "--seed",
+                str(options.seed),
+                "--gps-noise",
+                str(options.gps_noise_m),
+            ],
+            stdout=subprocess.PIPE,
+        )
+        _wait_ready(sitl, SITL_READY_TIMEOUT_S)
+        log(f"modquad-gcs demo: simulator up ({n} vehicles, zenoh {zenoh}, logs in {log_dir})")
+        observer = WorldObserver(zenoh)
+        agents = {
+            i: processes.start(
+                f"agent{i}",
+                [
+                    sys.executable,
+                    "-m",
+                    "onboard.agent",
+                    "--id",
+                    str(i),
+                    "--autopilot",
+                    f"udpin://127.0.0.1:{base + i}",
+                    "--gcs",
+                    f"udpout:127.0.0.1:{gcs_port}",
+                    "--camera",
+                    "sim",
+                    "--zenoh",
+                    zenoh,
+                ],
+            )
+            for i in range(1, n + 1)
+        }
+        run = DemoRun(processes, agents, sitl)
+        assembly = Assembly(
+            session,
+            agent_link,
+            AssemblyOptions(
+                shape=shape,
+                algorithm=options.algorithm,
+                spares=options.spares,
+                config=StagingConfig(gps_sigma_m=max(options.gps_noise_m, 0.3)),
+                step_timeout_s=options.step_timeout_s,
+            ),
+            events,
+        )
+        run.assembly = assembly
+        if on_step is not None:
+            assembly.on_step = lambda k: on_step(run, k)
+        state = assembly.run()
+        time.sleep(0.5)  # the last dock event and snapshot are on their way
+        report = build_report(state, options.shape, observer, time.monotonic() - wall0)
+        log(f"modquad-gcs demo: {'SUCCESS' if report['success'] else 'FAILED'}: {state.message}")
+        if options.report:
+            write_report(report, options.report)
+        if options.plot and state.plan is not None:
+            from planner.plot import plot_plan
+
+            plot_plan(state.plan, options.plot, title=f"{options.shape} ({state.plan.algorithm})")
+        if options.connections_plot:
+            plot_connections(report, options.connections_plot, len(shape) - 1)
+        return report
+    finally:
+        if observer is not None:
+            observer.close()
+        processes.stop()
+        agent_link.close()
+        session.stop()
+        hub.close()
+        if tlog is not None:
+            tlog.close()
+        if events is not None:
+            events.close()

@@ -1,0 +1,231 @@
+"""The run's report (report.json) and pictures, with the simulator's truth when there is one.
+
+`WorldObserver` subscribes to the simulator's Zenoh world snapshots and events
+(sitl_mock/bodies.py WORLD_KEY / EVENTS_KEY): the final cells and the docking errors in the
+report come from there, never from the vehicles' own estimates. Without a simulator (a real
+fleet) those fields are left empty.
+
+report.json: {"success", "shape", "n", "algorithm", "docking_steps", "final_cells": [[x, y]...],
+"sim_time_s", "wall_time_s", "total_distance_m", "dockings": [{"step", "docking", "waiting",
+"lateral_error_mm", "yaw_error_deg", "time_s"}], "failures": [...], "message"}.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import math
+import os
+import tempfile
+import threading
+from pathlib import Path
+from typing import Any
+
+from gcs.assembly import AssemblyState
+from planner.plan import DockAction, Plan
+from sitl_mock.bodies import EVENTS_KEY, WORLD_KEY, WorldSnapshot
+
+
+class WorldObserver:
+    """Latest world snapshot and every world event, from the simulator's Zenoh endpoint."""
+
+    def __init__(self, endpoint: str) -> None:
+        from sitl_mock.zenoh_session import open_session
+
+        self.session: Any = open_session(connect=[endpoint], mode="client")
+        self.snapshot: WorldSnapshot | None = None
+        self.events: list[dict[str, Any]] = []
+        self.first_t: float | None = None
+        self._lock = threading.Lock()
+        self._subs = [
+            self.session.declare_subscriber(WORLD_KEY, self._on_world),
+            self.session.declare_subscriber(EVENTS_KEY, self._on_event),
+        ]
+
+    def _on_world(self, sample: Any) -> None:
+        try:
+            snap = WorldSnapshot.from_bytes(sample.payload.to_bytes())
+        except (ValueError, TypeError, KeyError):
+            return
+        with self._lock:
+            self.snapshot = snap
+            if self.first_t is None:
+                self.first_t = snap.t
+
+    def _on_event(self, sample: Any) -> None:
+        try:
+            event = json.loads(sample.payload.to_bytes())
+        except ValueError:
+            return
+        if isinstance(event, dict):
+            with self._lock:
+                self.events.append(event)
+
+    def docks(self) -> list[dict[str, Any]]:
+        with self._lock:
+            return [e for e in self.events if e.get("type") == "dock"]
+
+    def latest(self) -> WorldSnapshot | None:
+        with self._lock:
+            return self.snapshot
+
+    def close(self) -> None:
+        for sub in self._subs:
+            with contextlib.suppress(Exception):
+                sub.undeclare()
+        with contextlib.suppress(Exception):
+            self.session.close()
+
+
+def final_cells(snapshot: WorldSnapshot, modules: list[int]) -> list[list[int]]:
+    """Grid cells of `modules` in the frame of the first one (module widths), from true poses:
+    rotated into that module's heading, so the cells read like the plan's up to a translation
+    and the structure's turn."""
+    poses = {m.id: m for m in snapshot.modules if m.id in modules}
+    if not poses:
+        return []
+    ref = poses[min(poses)]
+    w = snapshot.module_width_m
+    c, s = math.cos(-ref.yaw), math.sin(-ref.yaw)
+    out = []
+    for mid in sorted(poses):
+        p = poses[mid]
+        dx, dy = p.x - ref.x, p.y - ref.y
+        out.append([round((c * dx - s * dy) / w), round((s * dx + c * dy) / w)])
+    return out
+
+
+def same_shape(cells: list[list[int]], plan: Plan) -> bool:
+    """True if `cells` are the plan's final cells up to a translation and quarter turns."""
+    target = {tuple(m.cell) for m in plan.modules}
+    got = [tuple(c) for c in cells]
+    for _ in range(4):
+        mx, my = min(c[0] for c in got), min(c[1] for c in got)
+        tx, ty = min(c[0] for c in target), min(c[1] for c in target)
+        if {(c[0] - mx + tx, c[1] - my + ty) for c in got} == target:
+            return True
+        got = [(-c[1], c[0]) for c in got]
+    return False
+
+
+def build_report(
+    state: AssemblyState,
+    shape_name: str,
+    observer: WorldObserver | None,
+    wall_time_s: float,
+) -> dict[str, Any]:
+    plan = state.plan
+    vehicles = sorted(state.assignment.values())
+    snapshot = observer.latest() if observer is not None else None
+    cells = final_cells(snapshot, vehicles) if snapshot is not None and vehicles else []
+    structure_ok = None
+    if snapshot is not None and plan is not None and vehicles:
+        one = any(set(vehicles) <= set(s) for s in snapshot.structures)
+        structure_ok = one and same_shape(cells, plan)
+    docks = _dockings(state, observer)
+    sim_time = None
+    if snapshot is not None and observer is not None and observer.first_t is not None:
+        sim_time = round(snapshot.t - observer.first_t, 3)
+    success = state.success and (structure_ok is not False)
+    return {
+        "success": bool(success),
+        "shape": shape_name,
+        "n": len(plan.modules) if plan else 0,
+        "algorithm": plan.algorithm if plan else None,
+        "docking_steps": plan.docking_steps if plan else None,
+        "final_cells": cells,
+        "final_structure_matches": structure_ok,
+        "sim_time_s": sim_time,
+        "wall_time_s": round(wall_time_s, 3),
+        "total_distance_m": plan.metrics.get("total_distance_m") if plan else None,
+        "assignment": {str(k): v for k, v in sorted(state.assignment.items())},
+        "dockings": docks,
+        "failures": [f.to_dict() for f in state.failures],
+        "collisions": _collisions(observer),
+        "message": state.message,
+    }
+
+
+def _dockings(state: AssemblyState, observer: WorldObserver | None) -> list[dict[str, Any]]:
+    """One entry per dock event the simulator reported, matched to the plan's step."""
+    if observer is None or state.plan is None:
+        return []
+    step_of: dict[frozenset[int], int] = {}
+    vehicle = state.assignment
+    for number, step in enumerate(state.plan.steps, start=1):
+        for action in step.actions:
+            if isinstance(action, DockAction):
+                key = frozenset((vehicle[action.docking_master], vehicle[action.tag_module]))
+                step_of[key] = number
+    t0 = observer.first_t or 0.0
+    out = []
+    for e in observer.docks():
+        ids = e.get("ids", [])
+        out.append(
+            {
+                "step": step_of.get(frozenset(ids)),
+                "docking": [e.get("docking")],
+                "waiting": [e.get("waiting")],
+                "structure": e.get("structure", []),
+                "lateral_error_mm": round(float(e.get("lateral_mm", math.nan)), 3),
+                "vertical_error_mm": round(float(e.get("vertical_mm", math.nan)), 3),
+                "yaw_error_deg": round(float(e.get("yaw_error_deg", math.nan)), 3),
+                "time_s": round(float(e.get("t", 0.0)) - t0, 3),
+            }
+        )
+    return out
+
+
+def _collisions(observer: WorldObserver | None) -> list[dict[str, Any]]:
+    """Contacts that did not snap, with the tolerance that failed (the simulator's reasons)."""
+    if observer is None:
+        return []
+    t0 = observer.first_t or 0.0
+    with observer._lock:
+        events = [e for e in observer.events if e.get("type") == "collision"]
+    return [
+        {
+            "ids": e.get("ids", []),
+            "reasons": e.get("reasons", []),
+            "time_s": round(float(e.get("t", 0.0)) - t0, 3),
+        }
+        for e in events
+    ]
+
+
+def write_report(report: dict[str, Any], path: str | Path) -> None:
+    """Write then rename, so an interrupted run never leaves half a report."""
+    target = Path(path)
+    fd, tmp = tempfile.mkstemp(prefix=f".{target.name}.", dir=target.parent or ".")
+    with os.fdopen(fd, "w", encoding="utf-8") as f:
+        json.dump(report, f, indent=1)
+        f.write("\n")
+    Path(tmp).replace(target)
+
+
+def plot_connections(report: dict[str, Any], path: str | Path, total: int | None) -> None:
+    """Magnetic connections over (simulated) time, one step per dock event."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    times = sorted(d["time_s"] for d in report["dockings"])
+    fig = Figure(figsize=(6, 3.5))
+    FigureCanvasAgg(fig)
+    ax = fig.add_subplot(1, 1, 1)
+    xs, ys = [0.0], [0]
+    for i, t in enumerate(times, start=1):
+        xs += [t, t]
+        ys += [i - 1, i]
+    end = report.get("sim_time_s") or (times[-1] if times else 0.0)
+    xs.append(max(end, xs[-1]))
+    ys.append(ys[-1])
+    ax.plot(xs, ys, color="#4e79a7")
+    if total is not None:
+        ax.axhline(total, color="grey", linestyle="--", linewidth=1)
+    ax.set_xlabel("simulated time (s)")
+    ax.set_ylabel("docks made")
+    ax.set_title(
+        f"{report['shape']}: docks over time ({'success' if report['success'] else 'failed'})"
+    )
+    fig.tight_layout()
+    fig.savefig(str(path))
