@@ -524,7 +524,7 @@ class FleetSession:
                 link.add_fast_path(message_type, handler)
             if tlog is not None:
                 link.on_received = tlog.write
-                link.on_sent = tlog.write
+                link.on_sent = tlog.write_sent
 
     def start(self) -> FleetSession:
         self._thread = threading.Thread(target=self._run, name="gcs-intake", daemon=True)

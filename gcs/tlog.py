@@ -3,8 +3,9 @@
 Each record is an 8-byte big-endian timestamp (microseconds since the Unix epoch) followed by the
 raw MAVLink packet, nothing else, so ``mavlogdump.py``, ``mavutil.mavlink_connection(path)``,
 MAVProxy and QGroundControl read it. As in MAVProxy, the two low bits of the timestamp carry the
-link number (mavutil reads them back as ``_link``); that shifts a time by at most 3 µs.
-Received and sent packets go to the same file, in the order they were handled.
+link number of a received packet and 3 for a sent one (mavutil reads them back as ``_link``);
+that shifts a time by at most 3 µs. Received and sent packets go to the same file, in the order
+they were handled.
 """
 
 from __future__ import annotations
@@ -17,6 +18,7 @@ from pathlib import Path
 from typing import BinaryIO
 
 _TIMESTAMP = struct.Struct(">Q")
+SENT_LINK_BITS = 3  # MAVProxy's mark for packets it sent
 FLUSH_INTERVAL_S = 1.0
 
 
@@ -38,6 +40,10 @@ class TlogWriter:
             self._file.write(_TIMESTAMP.pack(stamp))
             self._file.write(packet)
             self.records += 1
+
+    def write_sent(self, link: int, packet: bytes | bytearray) -> None:
+        """Log one packet we sent (on any link), marked as MAVProxy marks its own."""
+        self.write(SENT_LINK_BITS, packet)
 
     def flush(self) -> None:
         with self._lock:

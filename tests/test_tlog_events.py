@@ -76,6 +76,7 @@ def test_tlog_reads_back_with_mavutil_with_the_same_messages(tmp_path: Path) -> 
     # Our own command is logged too, as MAVProxy does.
     ours = [m for _, m in logged if m.get_srcSystem() == 255]
     assert [m.get_type() for m in ours] == ["COMMAND_LONG"]
+    assert ours[0]._link == 3 and {m._link for m in received} == {0}  # MAVProxy's marks
     assert ours[0].command == mavlink.MAV_CMD_NAV_LAND
     stamps = [t for t, _ in logged]
     assert stamps == sorted(stamps) and t0 - 1 <= stamps[0] and stamps[-1] <= t1 + 1
