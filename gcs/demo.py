@@ -105,6 +105,8 @@ class Processes:
             )
         child = Child(name, process, log_path)
         self.children.append(child)
+        with open(self.log_dir / "pids", "a", encoding="utf-8") as pids:  # for whoever checks
+            pids.write(f"{process.pid} {name}\n")
         return child
 
     def kill(self, child: Child) -> None:

@@ -12,6 +12,8 @@ from __future__ import annotations
 
 import argparse
 import math
+import signal
+from types import FrameType
 from typing import Any
 
 from gcs.demo import DemoOptions, run_demo
@@ -42,6 +44,10 @@ def register(subparsers: Any) -> None:
     parser.set_defaults(func=run)
 
 
+def _interrupt(signum: int, frame: FrameType | None) -> None:
+    raise KeyboardInterrupt
+
+
 def run(args: argparse.Namespace) -> int:
     for name in ("speed", "step_timeout"):
         value = getattr(args, name)
@@ -50,6 +56,8 @@ def run(args: argparse.Namespace) -> int:
     if args.spares < 0 or not (math.isfinite(args.gps_noise) and args.gps_noise >= 0):
         raise InputError("--spares and --gps-noise must be >= 0")
     load_shape(args.shape)  # a bad shape is one line before anything starts
+    # SIGTERM ends the demo like Ctrl-C: vehicles hold and land, every child process is stopped.
+    signal.signal(signal.SIGTERM, _interrupt)
     report = run_demo(
         DemoOptions(
             shape=args.shape,

@@ -1,0 +1,125 @@
+"""End to end: modquad-sitl + one modquad-agent per vehicle + the ground station (gcs/demo.py),
+real processes, real UDP MAVLink and Zenoh on free ports. Docking is by each agent's camera
+only; the results are checked against the simulator's truth (report.json from its Zenoh world
+and dock events). Slow (each run is a minute or more of simulated flight), still in CI."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+import pytest
+from pymavlink import mavutil
+
+from gcs.demo import DemoOptions, DemoRun, run_demo
+from gcs.events import read_events
+
+pytestmark = pytest.mark.slow
+
+# The assembly's own budget (per docking step) keeps a broken run from hanging the suite.
+STEP_TIMEOUT_S = 150.0
+
+
+def _demo(tmp_path: Path, shape: str, hook: Any = None, **kw: Any) -> tuple[dict, list[DemoRun]]:
+    runs: list[DemoRun] = []
+
+    def on_step(run: DemoRun, k: int) -> None:
+        if not runs:
+            runs.append(run)
+        if hook is not None:
+            hook(run, k)
+
+    options = DemoOptions(
+        shape=shape,
+        report=str(tmp_path / "report.json"),
+        plot=str(tmp_path / "plan.png"),
+        connections_plot=str(tmp_path / "connections.png"),
+        events=str(tmp_path / "events.jsonl"),
+        tlog=str(tmp_path / "run.tlog"),
+        step_timeout_s=STEP_TIMEOUT_S,
+        log_dir=str(tmp_path / "logs"),
+        **kw,
+    )
+    report = run_demo(options, on_step=on_step, log=lambda line: None)
+    assert json.loads((tmp_path / "report.json").read_text()) == report
+    for run in runs:  # everything the demo started is gone
+        assert run.sitl.process.poll() is not None
+        assert all(a.process.poll() is not None for a in run.agents.values())
+    return report, runs
+
+
+def _assert_assembled(report: dict, n: int) -> None:
+    assert report["success"], report["message"]
+    assert report["final_structure_matches"] is True
+    assert report["n"] == n and len(report["final_cells"]) == n
+    assert len(report["dockings"]) == n - 1  # one snap per dock action, from the sim's events
+    for dock in report["dockings"]:
+        assert dock["lateral_error_mm"] <= 10.0 and dock["yaw_error_deg"] <= 2.0
+    assert report["failures"] == []
+
+
+def test_t5_assembles_by_local_vision(tmp_path: Path) -> None:
+    """The paper's experiment: five modules assemble a T, each dock closed by camera."""
+    report, _ = _demo(tmp_path, "t5")
+    _assert_assembled(report, 5)
+    assert report["docking_steps"] == 3
+    assert sorted({d["step"] for d in report["dockings"]}) == [1, 2, 3]
+    events = read_events(tmp_path / "events.jsonl").events
+    kinds = {e["kind"] for e in events}
+    assert {"decision", "upload", "phase_change", "phase", "mission_end"} <= kinds
+    assert [e["step"] for e in events if e["kind"] == "step_complete"] == [0, 1, 2, 3]
+    log = mavutil.mavlink_connection(str(tmp_path / "run.tlog"))
+    types = set()
+    while (msg := log.recv_match()) is not None:
+        types.add(msg.get_type())
+    assert {"MISSION_ITEM_INT", "MISSION_ACK", "COMMAND_LONG", "HEARTBEAT"} <= types
+    assert (tmp_path / "plan.png").stat().st_size > 0
+    assert (tmp_path / "connections.png").stat().st_size > 0
+
+
+@pytest.mark.parametrize("algorithm", ["steps", "distance"])
+def test_square3_assembles(tmp_path: Path, algorithm: str) -> None:
+    report, _ = _demo(tmp_path, "square3", algorithm=algorithm)
+    _assert_assembled(report, 9)
+    assert report["algorithm"] == algorithm
+
+
+def _kill_module(module: int, at_step: int):
+    def hook(run: DemoRun, k: int) -> None:
+        assembly = run.assembly
+        assert assembly is not None
+        if k == at_step and not getattr(hook, "done", False):
+            hook.done = True  # type: ignore[attr-defined]
+            vehicle = assembly.state.assignment[module]
+            run.processes.kill(run.agents[vehicle])
+
+    return hook
+
+
+def test_a_spare_replaces_a_killed_agent(tmp_path: Path) -> None:
+    # Module 3 of t5 stays alone until the last step: killed at step 1, a spare takes over.
+    report, _ = _demo(tmp_path, "t5", hook=_kill_module(3, 1), spares=1)
+    assert report["success"], report["message"]
+    (failure,) = report["failures"]
+    assert failure["module"] == 3 and "silent" in failure["reason"]
+    assert failure["replaced_by"] is not None and failure["replaced_by"] != failure["vehicle"]
+    assert report["assignment"]["3"] == failure["replaced_by"]
+    assert report["final_structure_matches"] is True
+
+
+def test_without_a_spare_everything_holds_and_the_failure_is_reported(tmp_path: Path) -> None:
+    report, _ = _demo(tmp_path, "t5", hook=_kill_module(3, 1))
+    assert not report["success"]
+    (failure,) = report["failures"]
+    assert failure["module"] == 3 and failure["replaced_by"] is None
+    assert "holds" in report["message"] and "modquad-gcs abort" in report["message"]
+    events = read_events(tmp_path / "events.jsonl").events
+    failed_at = next(e["t"] for e in events if e["kind"] == "failure")
+    held = {
+        e["sysid"]
+        for e in events
+        if e["kind"] == "phase" and e["t"] > failed_at and e["detail"].startswith("HELD")
+    }
+    alive = set(report["assignment"].values()) - {failure["vehicle"]}
+    assert held == alive

@@ -1,0 +1,102 @@
+"""`modquad-gcs demo` as a user runs it: bad input is one line and exit 2; Ctrl-C (or SIGTERM)
+in the middle of a run stops every process the demo started."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _gcs(*args: str, timeout: float = 30.0) -> subprocess.CompletedProcess[str]:
+    return subprocess.run(
+        [sys.executable, "-m", "gcs.cli", *args],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+    )
+
+
+@pytest.mark.parametrize(
+    ("args", "needle"),
+    [
+        (["demo", "no-such-shape"], "no such shape"),
+        (["demo", "t5", "--speed", "0"], "--speed"),
+        (["demo", "t5", "--speed", "nan"], "--speed"),
+        (["demo", "t5", "--algorithm", "magic"], "invalid choice"),
+        (["assemble", "t5", "--spares", "-1"], "--spares"),
+        (["assemble", "t5", "--link", "udpin:999.1.1.1:5"], "udpin"),
+        (["abort", "--listen", "-1"], "--listen"),
+    ],
+)
+def test_bad_input_is_one_line_and_exit_2(args: list[str], needle: str) -> None:
+    result = _gcs(*args)
+    assert result.returncode == 2, result.stderr
+    lines = result.stderr.strip().splitlines()
+    assert len(lines) == 1 and needle in lines[0], result.stderr
+    assert "Traceback" not in result.stderr
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    stat = Path(f"/proc/{pid}/stat")
+    return stat.exists() and stat.read_text().split()[2] != "Z"
+
+
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
+def test_interrupting_the_demo_stops_every_process(tmp_path: Path, sig: signal.Signals) -> None:
+    logs = tmp_path / "logs"
+    demo = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "gcs.cli",
+            "demo",
+            "t5",
+            "--logs",
+            str(logs),
+            "--report",
+            str(tmp_path / "r.json"),
+            "--plot",
+            str(tmp_path / "p.png"),
+            "--connections",
+            str(tmp_path / "c.png"),
+        ],
+        cwd=ROOT,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    pids_file = logs / "pids"
+    try:
+        deadline = time.monotonic() + 60
+        while time.monotonic() < deadline:  # simulator + 5 agents started
+            if pids_file.exists() and len(pids_file.read_text().splitlines()) == 6:
+                break
+            assert demo.poll() is None, demo.communicate()
+            time.sleep(0.2)
+        else:
+            pytest.fail("the demo did not start its processes within 60 s")
+        pids = [int(line.split()[0]) for line in pids_file.read_text().splitlines()]
+        assert all(_alive(pid) for pid in pids)
+        time.sleep(3.0)  # let the agents come up and the ground station start planning
+        demo.send_signal(sig)
+        _out, err = demo.communicate(timeout=60)
+    finally:
+        if demo.poll() is None:
+            demo.kill()
+            demo.wait()
+    assert demo.returncode in (1, 130), err
+    assert "Traceback" not in err
+    assert not [pid for pid in pids if _alive(pid)]
