@@ -1,0 +1,90 @@
+"""Demo benchmark: `modquad-gcs demo` end to end (simulator + one agent per vehicle + ground
+station, real processes), per shape: success, docking steps, docks made, wall and sim time.
+
+    python3 benchmarks/demo.py [--shapes square3 hourglass41] [--speed 1] [--seed 0]
+                               [--step-timeout 240]
+
+Prints a table and writes benchmarks/results/demo.md.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+# Run as a script, this directory comes first on sys.path, where benchmarks/planner.py would
+# shadow the planner package: take it off.
+sys.path[:] = [p for p in sys.path if Path(p or ".").resolve() != Path(__file__).resolve().parent]
+
+from gcs.demo import DemoOptions, run_demo  # noqa: E402
+
+RESULTS = Path(__file__).resolve().parent / "results" / "demo.md"
+
+
+def one(shape: str, speed: float, seed: int, step_timeout: float) -> dict:
+    with tempfile.TemporaryDirectory(prefix="demo-bench-") as tmp:
+        t0 = time.monotonic()
+        report = run_demo(
+            DemoOptions(
+                shape=shape,
+                speed=speed,
+                seed=seed,
+                report=os.path.join(tmp, "report.json"),
+                step_timeout_s=step_timeout,
+                log_dir=os.path.join(tmp, "logs"),
+            ),
+            log=lambda line: print(line, file=sys.stderr, flush=True),
+        )
+        report["measured_wall_s"] = time.monotonic() - t0
+    return report
+
+
+def main() -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--shapes", nargs="+", default=["square3", "hourglass41"])
+    p.add_argument("--speed", type=float, default=1.0)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--step-timeout", type=float, default=240.0)
+    args = p.parse_args()
+    rows = []
+    for shape in args.shapes:
+        r = one(shape, args.speed, args.seed, args.step_timeout)
+        load = os.getloadavg()[0]
+        docks = len(r["dockings"])
+        lateral = max((d["lateral_error_mm"] for d in r["dockings"]), default=float("nan"))
+        rows.append(
+            f"| {shape} | {r['n']} | {r['docking_steps']} | {'yes' if r['success'] else 'no'} | "
+            f"{docks}/{r['n'] - 1} | {r['wall_time_s']:.0f} | {r['sim_time_s']} | "
+            f"{lateral:.1f} | {len(r['collisions'])} | {load:.1f} | {r['message'][:90]} |"
+        )
+        print(rows[-1], flush=True)
+    table = "\n".join(
+        [
+            "# Demo: end-to-end assembly (modquad-gcs demo)",
+            "",
+            f"`python3 benchmarks/demo.py --shapes {' '.join(args.shapes)} --speed {args.speed:g}"
+            f" --seed {args.seed}` on the shared 2-core machine (other engineers' work running;"
+            " load average in the table). One run per shape: simulator, one agent process per"
+            " vehicle (simulated camera, docking by camera only), the ground station in-process."
+            " docks = dock events the simulator reported / dock actions needed; lateral = worst"
+            " lateral error of a snap (simulator truth); collisions = contacts that did not snap.",
+            "",
+            "| shape | n | docking steps | success | docks | wall s | sim s | worst lateral mm |"
+            " collisions | load | message |",
+            "|---|---:|---:|---|---:|---:|---:|---:|---:|---:|---|",
+            *rows,
+            "",
+        ]
+    )
+    RESULTS.parent.mkdir(exist_ok=True)
+    RESULTS.write_text(table)
+    print(table)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
