@@ -100,3 +100,16 @@ def test_interrupting_the_demo_stops_every_process(tmp_path: Path, sig: signal.S
     assert demo.returncode in (1, 130), err
     assert "Traceback" not in err
     assert not [pid for pid in pids if _alive(pid)]
+
+
+def test_assemble_without_vehicles_says_what_is_missing(tmp_path: Path) -> None:
+    report = tmp_path / "report.json"
+    result = _gcs(
+        "assemble", "t5", "--link", "udpin:127.0.0.1:0", "--wait", "1.5", "--report", str(report)
+    )
+    assert result.returncode == 1, result.stderr
+    assert "only 0 of 5 vehicles" in result.stderr and "--gcs" in result.stderr
+    import json
+
+    data = json.loads(report.read_text())
+    assert data["success"] is False and "only 0 of 5" in data["message"]

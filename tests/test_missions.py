@@ -303,3 +303,89 @@ def test_upload_survives_a_lost_item_and_a_lost_ack(ground) -> None:
 def test_upload_to_a_silent_agent_fails_with_a_reason(ground) -> None:
     result, *_ = _run_upload(ground, lambda data, to_gcs: to_gcs and _msg_id(data) != 0, full=False)
     assert not result.ok and "no answer" in result.reason
+
+
+# ---------------------------------------------------------------- abort over real UDP
+
+
+class _RecordingHandler(_Handler):
+    def __init__(self) -> None:
+        super().__init__()
+        self.commands: list[int] = []
+
+    def command(self, command: int, params: tuple[float, ...]) -> tuple[int, str | None]:
+        self.commands.append(command)
+        return mavlink.MAV_RESULT_ACCEPTED, None
+
+
+def test_abort_command_reaches_every_agent(tmp_path) -> None:
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    from onboard.phases import ABORT_COMMAND
+    from tests.agent_harness import free_udp_port
+
+    port = free_udp_port()
+    agents = []
+    for sysid in (3, 4):
+        gcs, handler, stop, thread = _agent(f"udpout:127.0.0.1:{port}", sysid)
+        recording = _RecordingHandler()
+        gcs.handler = recording
+        agents.append((gcs, recording, stop, thread))
+    try:
+        result = subprocess.run(
+            [
+                sys.executable,
+                "-m",
+                "gcs.cli",
+                "abort",
+                "--link",
+                f"udpin:127.0.0.1:{port}",
+                "--listen",
+                "1.5",
+                "--events",
+                str(tmp_path / "ev.jsonl"),
+            ],
+            cwd=Path(__file__).resolve().parents[1],
+            capture_output=True,
+            text=True,
+            timeout=30,
+        )
+    finally:
+        for gcs, _h, stop, thread in agents:
+            stop.set()
+            thread.join()
+            gcs.close()
+    assert result.returncode == 0, result.stderr
+    assert sorted(result.stdout.split("\n")[:2]) == [
+        "link 0 agent 3: ACCEPTED",
+        "link 0 agent 4: ACCEPTED",
+    ]
+    for _gcs, handler, _s, _t in agents:
+        assert handler.commands == [ABORT_COMMAND]
+
+
+def test_abort_with_no_agent_says_so() -> None:
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    result = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "gcs.cli",
+            "abort",
+            "--link",
+            "udpin:127.0.0.1:0",
+            "--listen",
+            "0.5",
+        ],
+        cwd=Path(__file__).resolve().parents[1],
+        capture_output=True,
+        text=True,
+        timeout=30,
+    )
+    assert result.returncode == 1
+    assert "no agent heard" in result.stderr
