@@ -27,8 +27,12 @@ from onboard.phases import (
     Dock,
     DockedInto,
     DockState,
+    Hold,
+    Land,
+    Ride,
     Stage,
     Takeoff,
+    Undock,
     offset_to_global,
 )
 from sitl_mock.bodies import EVENTS_KEY, Face
@@ -125,23 +129,24 @@ def _watch_vehicles(gcs_port: int, seconds: float, vids: list[int]) -> tuple[set
 
 
 @pytest.mark.slow
-def test_two_modules_dock_by_camera_and_never_drop_the_setpoint_stream() -> None:
+@pytest.mark.timeout(600)
+def test_two_modules_dock_by_camera_undock_and_land() -> None:
     with fleet(2, seed=4) as f:
         h1, h2 = f.harness[1], f.harness[2]
         # Module 1 (0, 0) heading east waits; module 2 (2, 0) stages 3.5 m north of it, but
         # turned 50 deg off the face: the tag starts out of view, the agent must look for it.
-        lat, lon = _stage_latlon(0.0, 3.5)
-        m1 = [Takeoff(altitude_m=ALTITUDE), DockedInto(docking_master=2, face=Face.LEFT)]
+        m1 = [
+            Takeoff(altitude_m=ALTITUDE),
+            DockedInto(docking_master=2, face=Face.LEFT),
+            Hold(duration_s=3.0),  # while 2 undocks and backs away
+            Land(),
+        ]
         m2 = [
             Takeoff(altitude_m=ALTITUDE),
-            Stage(
-                latitude_deg=lat,
-                longitude_deg=lon,
-                altitude_m=ALTITUDE,
-                heading_deg=230.0,
-                barrier=False,
-            ),
+            _stage(0.0, 3.5, 230.0),
             Dock(tag_module=1, tag_face=Face.LEFT, max_attempts=8, timeout_s=240.0),
+            Undock(face=Face.FRONT, retreat_m=1.0),
+            Land(barrier=False),
         ]
         for h, mission in ((h1, m1), (h2, m2)):
             assert h.wait_status(AgentStatus.IDLE, None, 20) is not None, "agent not up"
@@ -161,10 +166,10 @@ def test_two_modules_dock_by_camera_and_never_drop_the_setpoint_stream() -> None
 
         assert h1.start(1) == mavlink.MAV_RESULT_ACCEPTED
         assert h2.start(2) == mavlink.MAV_RESULT_ACCEPTED
-        word = h2.wait_mode(lambda w: w.status in (AgentStatus.DONE, AgentStatus.FAILED), 240)
-        assert word is not None and word.status is AgentStatus.DONE, h2.got.statustexts[-6:]
+        word = h2.wait_mode(lambda w: w.seq == 3 or w.status is AgentStatus.FAILED, 240)
+        assert word is not None and word.status is AgentStatus.PASSIVE, h2.got.statustexts[-6:]
         assert word.dock is DockState.DOCKED
-        assert h1.wait_status(AgentStatus.DONE, 1, 10) is not None
+        assert h1.wait_status(AgentStatus.WAITING, 2, 10) is not None
         docks = [e for e in f.events if e.get("type") == "dock"]
         assert docks, f"no dock event; events: {f.events[-3:]}"
         assert docks[0]["docking"] == 2 and docks[0]["waiting"] == 1
@@ -174,3 +179,100 @@ def test_two_modules_dock_by_camera_and_never_drop_the_setpoint_stream() -> None
         assert DockState.SEARCH in states
         assert states.index(DockState.SEARCH) < states.index(DockState.ALIGN)
         assert 2 in h2.got.reached  # MISSION_ITEM_REACHED for the DOCK phase
+
+        # Undock (the vehicle releases the latch, 2 backs away), then both land.
+        assert h1.start(2) == mavlink.MAV_RESULT_ACCEPTED
+        assert h2.start(3) == mavlink.MAV_RESULT_ACCEPTED
+        assert h1.wait_status(AgentStatus.WAITING, 3, 20) is not None, h1.got.statustexts[-4:]
+        assert h1.start(3) == mavlink.MAV_RESULT_ACCEPTED
+        for h in (h1, h2):
+            word = h.wait_mode(lambda w: w.status in (AgentStatus.DONE, AgentStatus.FAILED), 60)
+            assert word is not None and word.status is AgentStatus.DONE, h.got.statustexts[-4:]
+        undocks = [e for e in f.events if e.get("type") == "undock"]
+        assert undocks, f"no undock event; events: {f.events[-3:]}"
+
+
+def _stage(east: float, north: float, heading: float, barrier: bool = False) -> Stage:
+    lat, lon = _stage_latlon(east, north)
+    return Stage(
+        latitude_deg=lat,
+        longitude_deg=lon,
+        altitude_m=ALTITUDE,
+        heading_deg=heading,
+        barrier=barrier,
+    )
+
+
+def _dock(module: int, face: Face) -> Dock:
+    return Dock(tag_module=module, tag_face=face, max_attempts=8, timeout_s=240.0)
+
+
+def _start_all(harness: dict[int, AgentHarness], seqs: dict[int, int]) -> None:
+    for vid, seq in seqs.items():
+        assert harness[vid].start(seq) == mavlink.MAV_RESULT_ACCEPTED, harness[vid].got.statustexts
+
+
+def _wait_barrier(harness: dict[int, AgentHarness], seqs: dict[int, int], timeout: float) -> None:
+    """Every agent waiting (hovering or riding) at the barrier of its phase `seqs[vid]`."""
+    deadline = time.monotonic() + timeout
+    for vid, seq in seqs.items():
+        word = harness[vid].wait_mode(
+            lambda w, s=seq: w.seq == s and w.status in (AgentStatus.WAITING, AgentStatus.PASSIVE),
+            max(0.1, deadline - time.monotonic()),
+        )
+        assert word is not None, (
+            f"agent {vid} not at barrier {seq}: {harness[vid].got.statustexts[-4:]}"
+        )
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(900)
+def test_a_three_module_structure_docks_onto_a_pair() -> None:
+    """Grid start: 1 (0,0), 2 (2,0), 3 (4,0), 4 (0,2), 5 (2,2), all heading east.
+    Step 1 (parallel): 4 docks onto 1's left face (pair 1+4); 5 onto 2's left and 3 onto 2's
+    right (trio 2+5+3, master 2). Step 2: the trio's master flies the trio round and docks it,
+    by camera, onto 1's back face; 5 meets 4 on the way in."""
+    with fleet(5, seed=5) as f:
+        h = f.harness
+        up = Takeoff(altitude_m=ALTITUDE)
+        stage, dock = _stage, _dock
+        missions = {
+            1: [
+                up,
+                DockedInto(docking_master=4, face=Face.LEFT),
+                DockedInto(docking_master=2, face=Face.BACK),
+            ],
+            4: [up, stage(0.0, 3.5, 180.0), dock(1, Face.LEFT), Ride(master=1)],
+            2: [
+                up,
+                DockedInto(docking_master=5, face=Face.LEFT),
+                DockedInto(docking_master=3, face=Face.RIGHT, barrier=False),
+                stage(2.0, -3.0, 90.0, barrier=True),
+                stage(-3.5, -3.0, 90.0),
+                stage(-3.5, 0.0, 90.0),
+                dock(1, Face.BACK),
+            ],
+            5: [up, stage(2.0, 3.5, 180.0), dock(2, Face.LEFT), Ride(master=2)],
+            3: [up, stage(2.0, -3.5, 0.0), dock(2, Face.RIGHT), Ride(master=2)],
+        }
+        for vid, mission in missions.items():
+            assert h[vid].wait_status(AgentStatus.IDLE, None, 30) is not None, f"agent {vid} not up"
+            assert h[vid].upload(mission) == mavlink.MAV_MISSION_ACCEPTED
+        deadline = time.monotonic() + 30
+        for vid in missions:
+            while h[vid].start(0) != mavlink.MAV_RESULT_ACCEPTED:
+                assert time.monotonic() < deadline, f"agent {vid}: start never accepted"
+                time.sleep(0.5)
+        step1 = {1: 1, 4: 2, 2: 1, 5: 2, 3: 2}
+        _wait_barrier(h, step1, 120)
+        _start_all(h, step1)
+        step2 = {1: 2, 4: 3, 2: 3, 5: 3, 3: 3}
+        _wait_barrier(h, step2, 300)
+        assert sorted(len(e["structure"]) for e in f.events if e.get("type") == "dock") == [2, 2, 3]
+        _start_all(h, step2)
+        word = h[2].wait_mode(lambda w: w.status in (AgentStatus.DONE, AgentStatus.FAILED), 300)
+        assert word is not None and word.status is AgentStatus.DONE, h[2].got.statustexts[-6:]
+        final = [e for e in f.events if e.get("type") == "dock"][-1]
+        assert final["docking"] == 2 and final["waiting"] == 1
+        assert final["structure"] == [1, 2, 3, 4, 5] and final["master"] == 1
+        assert len(final["latched"]) >= 2  # 2 onto 1 and, on the same contact, 5 onto 4
