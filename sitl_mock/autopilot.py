@@ -65,6 +65,7 @@ ESTIMATE_MAX_AGE_S = 0.01  # GPS fixes come at 5 Hz: a 10 ms old estimate is as 
 BATTERY_DRAIN_PER_S = 0.001  # armed; PX4 SITL's battery also stops at a floor
 BATTERY_FLOOR = 0.5
 MIN_SATELLITES = 6
+STATUSTEXT_MAX_BYTES = 200
 
 
 class Mode(Enum):
@@ -343,6 +344,7 @@ class Autopilot:
         self._last_yaw = 0.0
         self._last_sim_t = world.t
         self.errors = 0
+        self._statustext_id = 0
         self._handlers: dict[str, Callable[[LinkState, Message, float], None]] = {
             "HEARTBEAT": self._on_heartbeat,
             "COMMAND_LONG": self._on_command_long,
@@ -404,9 +406,19 @@ class Autopilot:
         return (home.x + east, home.y + north, home.z - down)
 
     def notify(self, text: str, severity: int = mavlink.MAV_SEVERITY_INFO) -> None:
-        """STATUSTEXT on every link (PX4 sends its messages to all links)."""
-        for state in self.links:
-            state.link.send(mavlink.MAVLink_statustext_message(severity, text[:50].encode(), 0, 0))
+        """STATUSTEXT on every link (PX4 sends its messages to all links).
+
+        Texts over 50 bytes go out in chunks sharing a nonzero id (MAVLink 2 chunking)."""
+        data = text.encode()[:STATUSTEXT_MAX_BYTES]
+        chunks = [data[i : i + 50] for i in range(0, len(data), 50)] or [b""]
+        text_id = 0
+        if len(chunks) > 1:
+            self._statustext_id = self._statustext_id % 65535 + 1
+            text_id = self._statustext_id
+        for seq, chunk in enumerate(chunks):
+            message = mavlink.MAVLink_statustext_message(severity, chunk, text_id, seq)
+            for state in self.links:
+                state.link.send(message)
 
     def close(self) -> None:
         for state in self.links:

@@ -21,7 +21,7 @@ from sitl_helpers import GroundStation, Sitl, free_udp_port, px4_mode, running_s
 
 from sitl_mock.bodies import WORLD_KEY, WorldSnapshot
 from sitl_mock.gps import geodetic_to_enu
-from sitl_mock.params import float_bytes_to_int
+from sitl_mock.params import float_bytes_to_int, int_to_float_bytes
 from sitl_mock.sim import Options, Simulator
 from sitl_mock.world import World
 from sitl_mock.zenoh_session import open_session
@@ -373,3 +373,38 @@ def test_speed_runs_sim_time_faster_than_wall_time() -> None:
         wall = time.monotonic() - wall0
     factor = (last.time_boot_ms - first.time_boot_ms) / 1000.0 / wall
     assert 1.5 < factor < 3.5  # 3 when the CPU allows; the machine is shared
+
+
+def set_int_param(gcs: GroundStation, sysid: int, name: str, value: int) -> None:
+    wire = int_to_float_bytes(value)
+    gcs.send(sysid, mavlink.MAVLink_param_set_message(sysid, 1, name.encode(), wire, mavlink.MAV_PARAM_TYPE_INT32))  # fmt: skip
+    echo = gcs.wait_type(sysid, "PARAM_VALUE", param_id=name)
+    assert float_bytes_to_int(echo.param_value) == value
+
+
+def test_gcs_heartbeat_loss_runs_the_data_link_failsafe(gcs: GroundStation) -> None:
+    sysid = 1
+    set_int_param(gcs, sysid, "NAV_DLL_ACT", 3)  # land
+    set_int_param(gcs, sysid, "COM_DL_LOSS_T", 5)
+    try:
+        gcs.heartbeat()  # PX4 counts a ground station from its first heartbeat
+        take_off(gcs, sysid)
+        deadline = time.monotonic() + 15
+        while relative_altitude(gcs, sysid) < 2.0:
+            assert time.monotonic() < deadline, "no takeoff"
+            gcs.heartbeat()
+            gcs.pump(0.3)
+        gcs.heartbeat()
+        last_beat = time.monotonic()
+        text = gcs.wait(
+            lambda m: (
+                m.get_srcSystem() == sysid and "no connection to ground" in getattr(m, "text", "")
+            ),
+            timeout=8,
+            what="data-link-loss STATUSTEXT",
+        )
+        assert 4.5 < time.monotonic() - last_beat < 6.5  # COM_DL_LOSS_T = 5 s
+        assert text.severity <= mavlink.MAV_SEVERITY_WARNING
+        wait_mode(gcs, sysid, (4, 6))  # AUTO.LAND
+    finally:
+        set_int_param(gcs, sysid, "NAV_DLL_ACT", 0)
