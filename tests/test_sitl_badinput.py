@@ -7,13 +7,15 @@ from __future__ import annotations
 
 import math
 import random
+import shutil
+import signal
 import subprocess
 import sys
 from collections.abc import Iterator
 
 import pytest
 from pymavlink.dialects.v20 import common as mavlink
-from sitl_helpers import ROOT, GroundStation, Sitl, running_sitl
+from sitl_helpers import ROOT, GroundStation, Sitl, free_udp_port, running_sitl
 
 SYSID = 1
 NAN = math.nan
@@ -178,3 +180,32 @@ def test_bad_command_line_exits_2_with_one_line(args: list[str], needle: str) ->
     assert len(lines) == 1, result.stderr
     assert needle in lines[0]
     assert result.stdout == ""
+
+
+def test_installed_entry_point_starts_and_stops_on_sigterm() -> None:
+    executable = shutil.which("modquad-sitl")
+    if executable is None:
+        pytest.skip("modquad-sitl is not installed (pip install -e .)")
+    gcs = free_udp_port()
+    process = subprocess.Popen(
+        [executable, "--vehicles", "2", "--offboard-port-base", "0", "--gcs-port", str(gcs)],
+        cwd=ROOT,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    try:
+        assert process.stdout is not None
+        ready = process.stdout.readline()  # bounded by the test timeout
+        assert ready.startswith("modquad-sitl: ready 2 vehicles")
+        with GroundStation(gcs) as station:
+            station.discover([1, 2])
+        process.send_signal(signal.SIGTERM)
+        _, stderr = process.communicate(timeout=10)
+    finally:
+        if process.poll() is None:
+            process.kill()
+            process.communicate()
+    assert process.returncode == 0
+    assert "Traceback" not in stderr
+    assert "modquad-sitl: stopped" in stderr
