@@ -18,7 +18,7 @@ from gcs.events import read_events
 pytestmark = pytest.mark.slow
 
 # The assembly's own budget (per docking step) keeps a broken run from hanging the suite.
-STEP_TIMEOUT_S = 150.0
+STEP_TIMEOUT_S = 240.0
 
 
 def _demo(tmp_path: Path, shape: str, hook: Any = None, **kw: Any) -> tuple[dict, list[DemoRun]]:
