@@ -721,7 +721,7 @@ class Autopilot:
         self._set_mode(Mode.AUTO_LOITER)
         self.speed_override = p[0] if p[0] > 0 else None
         if math.isfinite(p[3]):
-            self.yaw_target = yaw_ned_to_enu(math.radians(p[3]))
+            self.yaw_target = yaw_ned_to_enu(p[3])  # DO_REPOSITION's yaw is in radians
         self.target = (x, y, z)
         self.task = Task.GOTO
         return mavlink.MAV_RESULT_ACCEPTED, None, None

@@ -194,6 +194,30 @@ def test_mission_flight_visits_waypoints_and_returns_home(drone: Drone) -> None:
     drone.run(drone.mission.clear_mission())
 
 
+def test_goto_location_then_return_to_launch(drone: Drone) -> None:
+    drone.run(drone.action.set_return_to_launch_altitude(3.0))
+    drone.run(drone.action.arm())
+    drone.run(drone.action.takeoff())
+    start = drone.wait_until(drone.telemetry.position, lambda p: p.relative_altitude_m > 2.5, 15)
+    target_lat = start.latitude_deg + 3.0 / 111_132.0
+    drone.run(drone.action.goto_location(target_lat, start.longitude_deg, start.absolute_altitude_m, 90.0))  # fmt: skip
+    drone.wait_until(
+        drone.telemetry.position,
+        lambda p: (
+            ground_distance_m(p.latitude_deg, p.longitude_deg, target_lat, start.longitude_deg)
+            < 0.5
+        ),
+        timeout=15,
+    )
+    heading = drone.wait_until(drone.telemetry.heading, lambda h: abs(h.heading_deg - 90) < 5, 10)
+    assert abs(heading.heading_deg - 90.0) < 5.0  # facing east, as asked
+    drone.run(drone.action.return_to_launch())
+    drone.wait_until(drone.telemetry.armed, lambda armed: not armed, timeout=30)
+    home = drone.run(drone.telemetry.home())
+    here = drone.run(drone.telemetry.position())
+    assert ground_distance_m(home.latitude_deg, home.longitude_deg, here.latitude_deg, here.longitude_deg) < 1.0  # fmt: skip
+
+
 def test_arm_takeoff_offboard_velocity_land_disarm(drone: Drone) -> None:
     telemetry = drone.telemetry
     drone.run(drone.action.arm())
