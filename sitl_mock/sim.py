@@ -336,7 +336,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         options = parse_options(argv)
         simulator = Simulator(options)
-    except CliError as error:
+    except (CliError, ValueError) as error:  # ValueError: the World refused the layout
         print(f"modquad-sitl: error: {error}", file=sys.stderr)
         return 2
     except OSError as error:
