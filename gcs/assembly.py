@@ -131,6 +131,9 @@ class Assembly:
         self.state = AssemblyState()
         self._abort = threading.Event()
         self.on_step: Callable[[int], None] | None = None  # called as each step starts
+        self._acked: dict[int, float] = {}
+        self._start_tries: dict[int, int] = {}
+        self._retry_at: dict[int, float] = {}
         self._origin: tuple[float, float] = (0.0, 0.0)
 
     # -- helpers ---------------------------------------------------------------------------
@@ -308,6 +311,7 @@ class Assembly:
         pending = {}
         self._start_tries: dict[int, int] = {}
         self._retry_at: dict[int, float] = {}
+        self._acked: dict[int, float] = {}  # vehicle -> when its start was acknowledged
         for mission in missions:
             key = s.keys[mission.vehicle]
             pending[mission.vehicle] = self.agents.start_phase(key, mission.steps[k][0])
@@ -343,9 +347,15 @@ class Assembly:
         return None
 
     def _completed(self, mission: AgentMission, k: int) -> bool:
+        """Phases of step k done, by a heartbeat sent after the agent took the start (an older
+        one may still describe a previous mission)."""
         v = self._vehicle(mission.vehicle)
-        word = None if v is None or v.agent is None else v.agent.mode_word
-        return word is not None and word.completed(mission.steps[k][1])
+        if v is None or v.agent is None or v.agent.mode_word is None:
+            return False
+        acked = self._acked.get(mission.vehicle)
+        if acked is None or v.agent.last_heartbeat <= acked:
+            return False
+        return v.agent.mode_word.completed(mission.steps[k][1])
 
     def _check(self, mission: AgentMission, k: int, pending: dict[int, Any]) -> Failure | None:
         v = self._vehicle(mission.vehicle)
@@ -366,11 +376,13 @@ class Assembly:
             pending.pop(mission.vehicle)
             result = future.result() if future.exception() is None else None
             if result is not None and result.accepted:
+                self._acked[mission.vehicle] = now
                 return None
             first = mission.steps[k][0]
             # A retry of a start the agent already acted on is refused as busy: not a fault.
             started = word is not None and word.seq != NO_SEQ and word.seq >= first
             if started and word.status is not AgentStatus.IDLE:
+                self._acked[mission.vehicle] = now
                 return None
             name = "no route" if result is None else result.name
             busy = result is not None and result.result == mavlink.MAV_RESULT_TEMPORARILY_REJECTED
@@ -479,9 +491,8 @@ class Assembly:
         self.log("decision", what="land_failed_vehicle", vehicle=vehicle)
 
     def hold_all(self, exclude: set[int] = frozenset()) -> None:  # type: ignore[assignment]
-        futures = [
-            self.agents.hold(key) for vid, key in self.state.keys.items() if vid not in exclude
-        ]
+        flying = set(self.state.assignment.values()) - set(exclude)  # spares stay on the ground
+        futures = [self.agents.hold(key) for vid, key in self.state.keys.items() if vid in flying]
         self.log("decision", what="hold_all", vehicles=len(futures))
         for f in futures:
             # A vehicle we cannot reach is reported by its silence.
