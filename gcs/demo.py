@@ -167,6 +167,7 @@ class DemoOptions:
     speed: float = 1.0
     seed: int = 0
     gps_noise_m: float = 1.0
+    wind: bool = True
     report: str | None = "report.json"
     plot: str | None = None
     connections_plot: str | None = None
@@ -229,6 +230,7 @@ def run_demo(
                 str(options.seed),
                 "--gps-noise",
                 str(options.gps_noise_m),
+                *([] if options.wind else ["--no-wind"]),
             ],
             stdout=subprocess.PIPE,
         )
@@ -283,7 +285,10 @@ def run_demo(
 
             plot_plan(state.plan, options.plot, title=f"{options.shape} ({state.plan.algorithm})")
         if options.connections_plot:
-            plot_connections(report, options.connections_plot, len(shape) - 1)
+            from planner.plot import connections_by_step
+
+            total = connections_by_step(state.plan)[1] if state.plan is not None else None
+            plot_connections(report, options.connections_plot, total)
         return report
     finally:
         if observer is not None:

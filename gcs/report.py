@@ -171,6 +171,7 @@ def _dockings(state: AssemblyState, observer: WorldObserver | None) -> list[dict
                 "vertical_error_mm": round(float(e.get("vertical_mm", math.nan)), 3),
                 "yaw_error_deg": round(float(e.get("yaw_error_deg", math.nan)), 3),
                 "time_s": round(float(e.get("t", 0.0)) - t0, 3),
+                "connections": len(e.get("latched", [])) or 1,  # face pairs latched by it
             }
         )
     return out
@@ -208,15 +209,15 @@ def plot_connections(report: dict[str, Any], path: str | Path, total: int | None
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
 
-    times = sorted(d["time_s"] for d in report["dockings"])
+    made = sorted((d["time_s"], d.get("connections", 1)) for d in report["dockings"])
     fig = Figure(figsize=(6, 3.5))
     FigureCanvasAgg(fig)
     ax = fig.add_subplot(1, 1, 1)
     xs, ys = [0.0], [0]
-    for i, t in enumerate(times, start=1):
+    for t, count in made:
         xs += [t, t]
-        ys += [i - 1, i]
-    end = report.get("sim_time_s") or (times[-1] if times else 0.0)
+        ys += [ys[-1], ys[-1] + count]
+    end = report.get("sim_time_s") or (made[-1][0] if made else 0.0)
     xs.append(max(end, xs[-1]))
     ys.append(ys[-1])
     ax.plot(xs, ys, color="#4e79a7")

@@ -113,3 +113,60 @@ def test_assemble_without_vehicles_says_what_is_missing(tmp_path: Path) -> None:
 
     data = json.loads(report.read_text())
     assert data["success"] is False and "only 0 of 5" in data["message"]
+
+
+def test_report_reads_the_final_structure_from_true_poses() -> None:
+    import math
+
+    from gcs.assembly import AssemblyState
+    from gcs.report import build_report, final_cells, same_shape
+    from planner.api import make_plan
+    from planner.shapes import load_shape
+    from sitl_mock.bodies import ModulePose, WorldSnapshot
+
+    plan = make_plan(load_shape("t5"), "steps")
+    vehicle = {m.id: m.id + 10 for m in plan.modules}
+    # The T built, turned by 90 degrees and shifted, as the simulator would report it.
+    yaw = math.pi / 2
+    poses = []
+    for m in plan.modules:
+        x, y = m.cell[0] * 0.5, m.cell[1] * 0.5
+        poses.append(
+            ModulePose(vehicle[m.id], 7 - y, 3 + x, 2.5, yaw + m.heading.yaw_deg * math.pi / 180)
+        )
+    snap = WorldSnapshot(t=42.0, modules=poses, structures=[sorted(vehicle.values())])
+    cells = final_cells(snap, sorted(vehicle.values()))
+    assert same_shape(cells, plan)
+    broken = [list(c) for c in cells]
+    broken[0][0] += 1
+    assert not same_shape(broken, plan)
+
+    class Observer:
+        first_t = 10.0
+
+        def latest(self) -> WorldSnapshot:
+            return snap
+
+        def docks(self) -> list:
+            return [
+                {
+                    "ids": [11, 12],
+                    "docking": 11,
+                    "waiting": 12,
+                    "lateral_mm": 3.2,
+                    "vertical_mm": 1.0,
+                    "yaw_error_deg": 0.4,
+                    "t": 20.0,
+                    "latched": [[11, "front", 12, "left"]],
+                }
+            ]
+
+        _lock = __import__("threading").Lock()
+        events = ()  # no collisions
+
+    state = AssemblyState(plan=plan, assignment=vehicle, success=True, message="ok")
+    report = build_report(state, "t5", Observer(), 12.5)  # type: ignore[arg-type]
+    assert report["success"] and report["final_structure_matches"]
+    assert report["sim_time_s"] == 32.0 and report["n"] == 5 and report["docking_steps"] == 3
+    (dock,) = report["dockings"]
+    assert dock["step"] == 1 and dock["lateral_error_mm"] == 3.2 and dock["time_s"] == 10.0

@@ -34,6 +34,7 @@ def register(subparsers: Any) -> None:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--spares", type=int, default=0)
     parser.add_argument("--gps-noise", type=float, default=1.0, metavar="SIGMA_M")
+    parser.add_argument("--no-wind", action="store_true", help="simulate without wind")
     parser.add_argument("--report", default="report.json", metavar="PATH")
     parser.add_argument("--plot", default="plan.png", metavar="PNG")
     parser.add_argument("--connections", default="connections.png", metavar="PNG")
@@ -66,6 +67,7 @@ def run(args: argparse.Namespace) -> int:
             speed=args.speed,
             seed=args.seed,
             gps_noise_m=args.gps_noise,
+            wind=not args.no_wind,
             report=args.report,
             plot=args.plot,
             connections_plot=args.connections,
