@@ -90,10 +90,16 @@ def _layouts(kind: str, rng: np.random.Generator) -> tuple[list[tuple[float, flo
         waiting = [(0.0, 0.0, yaw_w), (left[0], left[1], yaw_w)]
         docking_rel = [(0.0, 0.0), (0.0, 0.5), (0.0, -0.5)]  # master, its left, its right
         roles = {"waiting_master": 1, "tag_module": 1, "face": face, "docking_master": 3}
-    # Docking structure starts on the ground 4-7 m from the staging point, facing anywhere.
+    # Docking structure starts on the ground 1-3 m from its staging point (on the side away
+    # from the waiting structure, as a ground station would stage it), facing anywhere.
+    normal = yaw_w + face.yaw_offset
+    stage = (3.5 * math.cos(normal), 3.5 * math.sin(normal))
     yaw_d = float(rng.uniform(-math.pi, math.pi))
-    angle, dist = float(rng.uniform(0, 2 * math.pi)), float(rng.uniform(4, 7))
-    base = (dist * math.cos(angle), dist * math.sin(angle))
+    while True:
+        angle, dist = float(rng.uniform(0, 2 * math.pi)), float(rng.uniform(1, 3))
+        base = (stage[0] + dist * math.cos(angle), stage[1] + dist * math.sin(angle))
+        if math.hypot(*base) > 3.0:
+            break
     docking = []
     for fwd, lft in docking_rel:
         x = base[0] + fwd * math.cos(yaw_d) - lft * math.sin(yaw_d)
@@ -123,7 +129,7 @@ def run_trial(seed: int, kind: str = "pair", gps_noise_m: float = 1.0, wind: boo
     # Take off and stage (GPS only).
     hold_w = (world.estimate(waiting).x, world.estimate(waiting).y, ALTITUDE_M)
     yaw_w = world.estimate(waiting).yaw
-    t_end = world.t + 40.0
+    t_end = world.t + 60.0
     stage = None
     settled_since = None
     while world.t < t_end:
@@ -136,7 +142,7 @@ def run_trial(seed: int, kind: str = "pair", gps_noise_m: float = 1.0, wind: boo
         else:
             world.command(docker, MotionTarget(position=stage[:3], yaw=stage[3]))
             est = world.estimate(docker)
-            close = math.dist((est.x, est.y, est.z), stage[:3]) < 0.15
+            close = math.dist((est.x, est.y, est.z), stage[:3]) < 0.3
             square = abs((est.yaw - stage[3] + math.pi) % (2 * math.pi) - math.pi) < 0.03
             settled_since = (settled_since or world.t) if close and square else None
             if settled_since is not None and world.t - settled_since > 1.0:

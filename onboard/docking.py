@@ -111,8 +111,8 @@ class DockingConfig:
     max_speed: float = 0.6  # m/s, any axis
     max_cross_speed: float = 0.3
     approach_min_speed: float = 0.1  # m/s: the slowest useful approach outside the blind zone
-    final_speed: float = 0.22  # m/s: blind final approach, below the 0.3 m/s capture speed
-    blind_m: float = 0.2  # below this gap the tag overfills the image: fly the line blind
+    final_speed: float = 0.26  # m/s: blind final approach, below the 0.3 m/s capture speed
+    blind_m: float = 0.18  # below this gap the tag overfills the image: fly the line blind
     final_cross_tol_m: float = 0.0025  # to start the blind leg
     final_vertical_tol_m: float = 0.003
     final_yaw_tol_rad: float = math.radians(0.8)
@@ -132,6 +132,9 @@ class DockingConfig:
     backoff_speed: float = 0.25
     backoff_m: float = 0.6
     backoff_max_s: float = 6.0
+    near_m: float = 0.35  # a tag lost closer than this is "near the face"
+    near_backoff_m: float = 0.25
+    max_near_losses: int = 4  # per attempt; then a near loss counts as a failed attempt
     search_timeout_s: float = 7.0  # no tag after a full sweep: back off to find it
     sweep_pause_s: float = 0.5
     sweep_turn_s: float = 1.5  # each leg of the sweep (about 40 deg at the autopilot's yaw gain)
@@ -239,6 +242,7 @@ class DockingSession:
     _backoff_until: float = 0.0
     _integral: tuple[float, float] = (0.0, 0.0)
     _last_step: float | None = None
+    _near_losses: int = 0
 
     def __post_init__(self) -> None:
         self._controller = DockingController(self.config)
@@ -323,7 +327,15 @@ class DockingSession:
     def _track(self, now: float, err: LineError | None, fresh: bool) -> BodyVelocity:
         c = self.config
         if self._last_fresh is None or now - self._last_fresh > c.lost_after_s or err is None:
-            self._start_backoff(now, "tag lost")
+            last = self._last_error
+            near = last is not None and last.along - c.contact_m < c.near_m
+            if near and self._near_losses < c.max_near_losses:
+                # Lost at the face (the tag overfills the image when we drift): a short
+                # back-off to see it whole again; not a failed attempt.
+                self._near_losses += 1
+                self._start_backoff(now, "tag lost near the face", counts=False)
+            else:
+                self._start_backoff(now, "tag lost")
             return self._backoff(now, None, False)
         ctl = self._controller
         if ctl.ready_for_final(err):
@@ -356,9 +368,10 @@ class DockingSession:
             # Seen again well behind where the blind leg started: we drifted back; re-track.
             self._enter(DockState.ALIGN, now)
             return self._track(now, err, fresh)
-        # Straight on at the final speed. No steering on the filter's prediction (its constant
-        # velocity model does not know our own corrections: steering on it runs away); the
-        # integral term, frozen, keeps cancelling the steady wind.
+        # Straight on at the final speed, steering on real measurements while the tag still
+        # fits the image, never on the filter's prediction (its constant-velocity model does
+        # not know our own corrections: steering on it runs away); blind, the frozen integral
+        # term keeps cancelling the steady wind.
         return BodyVelocity(
             forward=c.final_speed,
             right=_clamp(c.ki_cross * self._integral[0], c.max_cross_speed),
@@ -372,21 +385,24 @@ class DockingSession:
             return self._backoff(now, None, False)
         return BodyVelocity(forward=c.final_speed * 0.3)  # lean on the face, gently
 
-    def _start_backoff(self, now: float, reason: str) -> None:
-        self.attempts += 1
+    def _start_backoff(self, now: float, reason: str, counts: bool = True) -> None:
+        c = self.config
+        if counts:
+            self.attempts += 1
+            self._near_losses = 0
         if self.attempts > self.max_attempts:
             self._enter(DockState.FAILED, now, f"{reason}; gave up after {self.max_attempts} tries")
             return
-        c = self.config
-        self._backoff_until = now + min(c.backoff_max_s, c.backoff_m / c.backoff_speed)
+        distance = c.backoff_m if counts else c.near_backoff_m
+        self._backoff_until = now + min(c.backoff_max_s, distance / c.backoff_speed)
         self._enter(DockState.BACKOFF, now, reason)
 
     def _backoff(self, now: float, err: LineError | None, fresh: bool) -> BodyVelocity:
         if self.state is DockState.FAILED:
             return HOVER
         c = self.config
-        min_backoff = 0.3 * (c.backoff_m / c.backoff_speed)
-        far_enough = err is not None and err.along - c.contact_m > c.blind_m * 2
+        min_backoff = 0.3 * (c.near_backoff_m / c.backoff_speed)
+        far_enough = err is not None and err.along - c.contact_m > c.blind_m * 1.5
         if fresh and far_enough and now - self._state_since > min_backoff:
             self._enter(DockState.ALIGN, now)
             return self._track(now, err, fresh)

@@ -209,10 +209,10 @@ class Dock(Phase):
     """Be the docking master: track the tag on `tag_face` of `tag_module`, fly our structure on."""
 
     kind: ClassVar[PhaseKind] = PhaseKind.DOCK
-    default_timeout_s: ClassVar[float] = 150.0
+    default_timeout_s: ClassVar[float] = 240.0
     tag_module: int = 0
     tag_face: Face = Face.BACK
-    max_attempts: int = 5
+    max_attempts: int = 8
 
     def _fields(self) -> dict[str, Any]:
         return {

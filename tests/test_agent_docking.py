@@ -50,7 +50,7 @@ def test_aligned_pose_closes_in_then_flies_the_blind_leg_and_docks_on_latch() ->
     t = 0.0
     status = session.step(t, pose(distance=1.0), latched=False)
     assert status.state is DockState.APPROACH and status.command.forward > 0
-    for distance in (0.6, 0.4, 0.25, 0.21, 0.205):
+    for distance in (0.6, 0.4, 0.25, 0.2, 0.19, 0.185):
         t += 0.1
         status = session.step(t, pose(distance=distance), latched=False)
     assert status.state is DockState.FINAL
@@ -59,6 +59,14 @@ def test_aligned_pose_closes_in_then_flies_the_blind_leg_and_docks_on_latch() ->
     assert status.state is DockState.FINAL and 0 < status.command.forward < 0.3
     status = session.step(t + 0.1, None, latched=True, fresh=False)
     assert status.state is DockState.DOCKED and session.done
+
+
+def test_tag_lost_at_the_face_backs_off_a_little_without_using_an_attempt() -> None:
+    session = DockingSession()
+    session.step(0.0, pose(lateral=0.02, distance=0.25), latched=False)  # not centred yet
+    status = session.step(1.0, None, latched=False, fresh=False)
+    assert status.state is DockState.BACKOFF and status.attempts == 1
+    assert status.reason == "tag lost near the face"
 
 
 def test_lost_tag_backs_off_then_reacquires() -> None:
@@ -95,7 +103,8 @@ def test_no_tag_at_all_sweeps_then_backs_off_and_finally_fails() -> None:
 def test_no_latch_at_the_face_retries() -> None:
     config = DockingConfig()
     session = DockingSession(config=config)
-    session.step(0.0, pose(distance=0.2), latched=False)
+    session.step(0.0, pose(distance=0.185), latched=False)  # centred, square: blind leg
+    assert session.state is DockState.FINAL
     t = 0.0
     while session.state is not DockState.BACKOFF and t < 20:
         t += 0.1
