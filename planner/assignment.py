@@ -10,8 +10,10 @@ never shorter than the straight line, and every plan's final structure is some t
 the target. The minimum over all translations is not computed exactly (it is a minimum of
 convex Weber problems over n! assignments); we search
   1. the candidates "target cell c on module i's start" (T = s_i - w*c) for every (i, c) when
-     n * n <= FULL_CANDIDATES_MAX, else the CANDIDATES_LARGE best of them ranked by a cheap
-     proxy (the target shrunk to its centroid), plus "centroid on the geometric median";
+     n * n <= FULL_CANDIDATES_MAX, else for the NEAR modules nearest the geometric median of
+     the starts and the NEAR cells nearest the target's centroid, the CANDIDATES_LARGE best
+     of those by a cheap proxy (the target shrunk to its centroid); plus "centroid on the
+     geometric median";
   2. from the best REFINE_FROM of those, alternating refinement: the best continuous T for
      the current assignment (minimise the sum of distances, scipy.optimize.minimize), then
      the best assignment for that T, until the cost stops falling.
@@ -31,6 +33,7 @@ from planner.geometry import Cell
 
 FULL_CANDIDATES_MAX = 64 * 64
 CANDIDATES_LARGE = 24
+NEAR = 12  # large instances: modules nearest the median x cells nearest the centroid
 REFINE_FROM = 3
 MAX_REFINE_ROUNDS = 12
 IMPROVEMENT_TOL = 1e-9
@@ -115,10 +118,14 @@ def candidate_translations(starts: np.ndarray, offsets: np.ndarray) -> np.ndarra
     extra = (median - centroid)[None, :]
     if n * n <= FULL_CANDIDATES_MAX:
         return np.vstack([extra, all_t])
-    # Proxy: the whole target shrunk to its centroid, so the cost is sum |s_j - (T + centroid)|.
-    proxy = cdist(all_t + centroid, starts).sum(axis=1)
+    # Large: modules near the median on cells near the centroid (the rest cannot be best by
+    # much), ranked by a proxy: the whole target shrunk to its centroid.
+    near_modules = np.argsort(np.linalg.norm(starts - median, axis=1))[:NEAR]
+    near_cells = np.argsort(np.linalg.norm(offsets - centroid, axis=1))[:NEAR]
+    some_t = (starts[near_modules][:, None, :] - offsets[near_cells][None, :, :]).reshape(-1, 3)
+    proxy = cdist(some_t + centroid, starts).sum(axis=1)
     keep = np.argsort(proxy, kind="stable")[:CANDIDATES_LARGE]
-    return np.vstack([extra, all_t[keep]])
+    return np.vstack([extra, some_t[keep]])
 
 
 def reference_placement(starts: np.ndarray, cells: list[Cell], width: float) -> Placement:

@@ -80,6 +80,9 @@ SWAP_NEIGHBOURS = 12
 SWAP_PASSES = 12
 TREE_ROUNDS = 3  # build tree -> swap -> rebuild ...
 EPS = 1e-9
+LOOKAHEAD = 3  # options completed and compared exactly per node (1: pure greedy)
+LOOKAHEAD_MIN_CELLS = 4
+LOOKAHEAD_MAX_MODULES = 30  # above, lookahead costs minutes (measured: 64 modules 115-160 s)
 
 
 @dataclass
@@ -225,7 +228,11 @@ class _Assignment:
 class _TreeBuilder:
     """Top-down split tree over the target cells, scored by the distance estimate."""
 
-    def __init__(self, cells: list[Cell], assignment: _Assignment, splits_per_node: int):
+    def __init__(
+        self, cells: list[Cell], assignment: _Assignment, splits_per_node: int, lookahead: int
+    ):
+        self.lookahead = lookahead
+        self.memo: dict[tuple[frozenset[Cell], Cell, int], tuple[float, MetaModule | None]] = {}
         self.index = {c: k for k, c in enumerate(cells)}
         self.x = assignment.x
         self.splits_per_node = splits_per_node
@@ -270,21 +277,42 @@ class _TreeBuilder:
         return scored
 
     def build(self, cells: frozenset[Cell], master: Cell, budget: int) -> MetaModule | None:
+        return self.best(cells, master, budget)[1]
+
+    def best(
+        self, cells: frozenset[Cell], master: Cell, budget: int
+    ) -> tuple[float, MetaModule | None]:
+        """(exact cost of the subtree's docks, subtree): the best of the `lookahead` best
+        estimated feasible options, each completed the same way (memoised)."""
         if len(cells) == 1:
-            return MetaModule(cells, master)
+            return 0.0, MetaModule(cells, master)
+        key = (cells, master, budget)
+        if key in self.memo:
+            return self.memo[key]
+        width = self.lookahead if len(cells) >= LOOKAHEAD_MIN_CELLS else 1
+        result: tuple[float, MetaModule | None] = (math.inf, None)
+        tried = 0
+        xm = self.x[self.index[master]]
         for _score, _order, split in self.options(cells, master, budget):
+            if tried >= width:
+                break
             if not (
                 self.feasible(split.docking, split.docking_master, budget - 1)
                 and self.feasible(split.waiting, master, budget - 1)
             ):
                 continue
-            docking = self.build(split.docking, split.docking_master, budget - 1)
-            waiting = self.build(split.waiting, master, budget - 1)
+            d_cost, docking = self.best(split.docking, split.docking_master, budget - 1)
+            w_cost, waiting = self.best(split.waiting, master, budget - 1)
             if docking is None or waiting is None:
                 continue  # only if a feasibility check was optimistic
-            steps = 1 + max(docking.steps, waiting.steps)
-            return MetaModule(cells, master, split, docking, waiting, steps)
-        return None
+            tried += 1
+            vm = self.x[self.index[split.docking_master]]
+            cost = len(split.docking) * float(np.linalg.norm(vm - xm)) + d_cost + w_cost
+            if cost < result[0] - EPS:
+                steps = 1 + max(docking.steps, waiting.steps)
+                result = (cost, MetaModule(cells, master, split, docking, waiting, steps))
+        self.memo[key] = result
+        return result
 
 
 def _swap_partners(points: np.ndarray) -> list[np.ndarray] | None:
@@ -377,6 +405,7 @@ def _assign_strategy(
     offsets = cell_positions(cells, width)
     large = n > LARGE_MODULES
     splits_per_node = SPLITS_LARGE if large else SPLITS_SMALL
+    lookahead = 1 if n > LOOKAHEAD_MAX_MODULES else LOOKAHEAD
     base_steps = plan_assembly(Shape(frozenset(cells))).docking_steps
     roots = _root_candidates(cells, points, offsets, reference, 1 if large else ROOT_CANDIDATES)
     partners = _swap_partners(points)
@@ -387,7 +416,16 @@ def _assign_strategy(
                 done = (budget - base_steps) * len(roots) + r_index
                 progress("distance search", done / ((extra_steps + 1) * len(roots)))
             found = _plan_for_root(
-                cells, points, offsets, width, module, cell, budget, splits_per_node, partners
+                cells,
+                points,
+                offsets,
+                width,
+                module,
+                cell,
+                budget,
+                splits_per_node,
+                partners,
+                lookahead,
             )
             if found is None:
                 continue
@@ -423,6 +461,7 @@ def _plan_for_root(
     budget: int,
     splits_per_node: int,
     partners: list[np.ndarray] | None,
+    lookahead: int,
 ) -> tuple[float, Plan] | None:
     translation = points[root_module] - offsets[root_cell]
     placed = assign_fixing(points, offsets, translation, root_module, root_cell)
@@ -430,7 +469,7 @@ def _plan_for_root(
     master = cells[root_cell]
     best: tuple[float, MetaModule, _Assignment] | None = None
     for _ in range(TREE_ROUNDS):
-        builder = _TreeBuilder(cells, assignment, splits_per_node)
+        builder = _TreeBuilder(cells, assignment, splits_per_node, lookahead)
         root = builder.build(frozenset(cells), master, budget)
         if root is None:
             return None

@@ -1,0 +1,148 @@
+"""Benchmark of the distance-minimal planner (make_plan, algorithm "distance").
+
+Per shape and seed: random starts in a 50 m x 50 m box (heights 1..3 m), then
+  - the default strategy ("assign": optimal assignment, distance-scored split tree, swaps),
+  - the paper's strategy ("path": Christofides path split by distance),
+  - the steps planner with the same starts (ids in reading order),
+each as total distance / reference (best placement found, straight flights: a lower bound,
+see planner/assignment.py) and docking steps. Then planning time for 1,000 modules.
+Prints a table and writes it to benchmarks/results/distance.md.
+
+    python3 benchmarks/distance.py [--quick]
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import platform
+import statistics
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+# Run as a script, this file's folder comes first on sys.path and would shadow `planner`.
+_HERE = Path(__file__).resolve().parent
+sys.path[:] = [p for p in sys.path if Path(p or ".").resolve() != _HERE]
+
+from planner.api import make_plan  # noqa: E402
+from planner.distance import plan_distance  # noqa: E402
+from planner.random_shapes import random_polyomino  # noqa: E402
+from planner.shapes import Shape, load_shape  # noqa: E402
+
+RESULTS = _HERE / "results" / "distance.md"
+SEEDS = (0, 1, 2)
+BOX_M = 50.0
+GOAL = 1.10
+
+
+def starts_for(n: int, seed: int) -> dict[int, tuple[float, float, float]]:
+    rng = np.random.default_rng(seed)
+    xy = rng.uniform(0.0, BOX_M, size=(n, 2))
+    z = rng.uniform(1.0, 3.0, size=n)
+    return {i + 1: (float(xy[i, 0]), float(xy[i, 1]), float(z[i])) for i in range(n)}
+
+
+def shapes(quick: bool) -> list[Shape]:
+    chosen = [load_shape("square3"), load_shape("bridge24"), load_shape("hourglass41")]
+    chosen += [random_polyomino(25, 1), random_polyomino(64, 2)]
+    return chosen[:3] if quick else chosen
+
+
+def row(shape: Shape, seed: int, with_path: bool) -> tuple[str, float]:
+    n = len(shape)
+    starts = starts_for(n, seed)
+    started = time.perf_counter()
+    plan = make_plan(shape, "distance", starts)
+    elapsed = time.perf_counter() - started
+    m = plan.metrics
+    reference = m["reference_distance_m"]
+    steps_plan = make_plan(shape, "steps", starts)
+    steps_ratio = steps_plan.metrics["total_distance_m"] / reference
+    path = "-"
+    if with_path:
+        p = plan_distance(shape, starts, strategy="path")
+        path = f"{p.metrics['total_distance_m'] / reference:.3f} / {p.docking_steps}"
+    ratio = m["distance_ratio"]
+    line = (
+        f"| {shape.name} | {n} | {seed} | {reference:.1f} | **{ratio:.3f}** | "
+        f"{m['docking_steps']} | {path} | {steps_ratio:.3f} / {steps_plan.docking_steps} | "
+        f"{m['lower_bound_steps']} | {elapsed:.2f} |"
+    )
+    return line, ratio
+
+
+def timing(n: int) -> str:
+    shape = random_polyomino(n, 0, "blob")
+    starts = starts_for(n, 0)
+    started = time.perf_counter()
+    plan = make_plan(shape, "distance", starts)
+    elapsed = time.perf_counter() - started
+    m = plan.metrics
+    return (
+        f"| {shape.name} | {n} | 0 | {m['reference_distance_m']:.1f} | "
+        f"**{m['distance_ratio']:.3f}** | {m['docking_steps']} | - | - | "
+        f"{m['lower_bound_steps']} | {elapsed:.1f} |"
+    )
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--quick", action="store_true", help="bundled shapes only, no 1,000")
+    parser.add_argument("--large", type=int, default=1000, help="modules of the timing run")
+    args = parser.parse_args()
+    lines = [
+        "| shape | n | seed | reference (m) | ratio (assign) | docking steps | "
+        "paper path: ratio / steps | steps planner: ratio / steps | ceil(log2 n) | time (s) |",
+        "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
+    ]
+    ratios = []
+    for shape in shapes(args.quick):
+        for seed in SEEDS:
+            line, ratio = row(shape, seed, with_path=len(shape) <= 64)
+            lines.append(line)
+            ratios.append(ratio)
+            print(line, flush=True)
+    if not args.quick:
+        line = timing(args.large)
+        lines.append(line)
+        print(line, flush=True)
+    within = sum(1 for r in ratios if r <= GOAL)
+    load = ", ".join(f"{v:.1f}" for v in os.getloadavg())
+    machine = (
+        f"{platform.python_implementation()} {platform.python_version()}, {os.cpu_count()} cores "
+        f"(shared with other work; load average at the end {load}), "
+        f"{time.strftime('%Y-%m-%d', time.gmtime())}"
+    )
+    text = "\n".join(
+        [
+            "# Distance-minimal assembly (`make_plan`, algorithm distance)",
+            "",
+            f"Machine: {machine}. Command: `python3 benchmarks/distance.py`"
+            + (" --quick" if args.quick else "")
+            + ".",
+            "",
+            f"Random starts in a {BOX_M:.0f} m box (heights 1..3 m, numpy seed = `seed`); module "
+            "width 0.5 m. Ratio = total distance (planner/distance_model.py) / reference, the "
+            "reference being the best placement found with each module flying straight to its "
+            "optimally assigned cell (a lower bound up to the placement search, see "
+            "planner/assignment.py). 'paper path' is Algorithm 2 as published (Christofides "
+            "path split by distance, no step budget); 'steps planner' is Algorithm 1 with the "
+            "same starts (ids in reading order).",
+            "",
+            *lines,
+            "",
+            f"Goal ratio <= {GOAL}: met in {within}/{len(ratios)} instances "
+            f"(median {statistics.median(ratios):.3f}, worst {max(ratios):.3f}).",
+            "",
+        ]
+    )
+    RESULTS.parent.mkdir(parents=True, exist_ok=True)
+    RESULTS.write_text(text, encoding="utf-8")
+    print(f"-> {RESULTS}")
+
+
+if __name__ == "__main__":
+    main()
