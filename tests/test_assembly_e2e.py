@@ -123,3 +123,102 @@ def test_without_a_spare_everything_holds_and_the_failure_is_reported(tmp_path: 
     }
     alive = set(report["assignment"].values()) - {failure["vehicle"]}
     assert held == alive
+
+
+def test_ctrl_c_during_assemble_holds_then_lands_every_vehicle(tmp_path: Path) -> None:
+    """`modquad-gcs assemble` as its own process against a running simulator and agents."""
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    from gcs.demo import Processes, _wait_ready, free_tcp_port, free_udp_block
+    from gcs.report import WorldObserver
+    from tests.sitl_helpers import free_udp_port
+
+    n = 5
+    processes = Processes(tmp_path)
+    observer = None
+    try:
+        gcs_port, base = free_udp_port(), free_udp_block(n)
+        zenoh = f"tcp/127.0.0.1:{free_tcp_port()}"
+        sitl = processes.start(
+            "sitl",
+            [
+                sys.executable,
+                "-m",
+                "sitl_mock.sim",
+                "--vehicles",
+                str(n),
+                "--offboard-port-base",
+                str(base),
+                "--gcs-port",
+                str(gcs_port),
+                "--zenoh",
+                zenoh,
+            ],
+            stdout=subprocess.PIPE,
+        )
+        _wait_ready(sitl, 30.0)
+        observer = WorldObserver(zenoh)
+        for i in range(1, n + 1):
+            processes.start(
+                f"agent{i}",
+                [
+                    sys.executable,
+                    "-m",
+                    "onboard.agent",
+                    "--id",
+                    str(i),
+                    "--autopilot",
+                    f"udpin://127.0.0.1:{base + i}",
+                    "--gcs",
+                    f"udpout:127.0.0.1:{gcs_port}",
+                    "--camera",
+                    "sim",
+                    "--zenoh",
+                    zenoh,
+                ],
+            )
+        events = tmp_path / "events.jsonl"
+        gcs = processes.start(
+            "assemble",
+            [
+                sys.executable,
+                "-m",
+                "gcs.cli",
+                "assemble",
+                "t5",
+                "--link",
+                f"udpin:127.0.0.1:{gcs_port}",
+                "--events",
+                str(events),
+            ],
+        )
+        deadline = time.monotonic() + 120
+        while time.monotonic() < deadline:  # staged: every module flying at its place
+            if events.exists() and '"step_complete","step":0' in events.read_text():
+                break
+            assert gcs.process.poll() is None, gcs.log_path.read_text()
+            time.sleep(0.5)
+        else:
+            pytest.fail("staging did not complete within 120 s")
+        snap = observer.latest()
+        assert snap is not None and not set(snap.extra.get("landed", [])) & set(range(1, n + 1))
+        gcs.process.send_signal(signal.SIGINT)
+        assert gcs.process.wait(30) in (1, 130)
+        assert "Traceback" not in gcs.log_path.read_text()
+        deadline = time.monotonic() + 60
+        while time.monotonic() < deadline:
+            snap = observer.latest()
+            if snap is not None and set(range(1, n + 1)) <= set(snap.extra.get("landed", [])):
+                break
+            time.sleep(0.5)
+        else:
+            pytest.fail(f"not every vehicle landed: {observer.latest().extra.get('landed')}")
+        log = read_events(events).events
+        assert any(e["kind"] == "abort" for e in log)
+    finally:
+        if observer is not None:
+            observer.close()
+        processes.stop()
