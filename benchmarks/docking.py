@@ -212,6 +212,11 @@ def detection_fps(frames: int = 200) -> float:
     return frames / (time.perf_counter() - start)
 
 
+def _logged(trial: Trial) -> Trial:
+    print(f"trial {trial}", file=sys.stderr, flush=True)
+    return trial
+
+
 def _p(values: list[float], q: float) -> float:
     return float(np.percentile(values, q)) if values else math.nan
 
@@ -239,11 +244,12 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--big-trials", type=int, default=30)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--no-write", action="store_true")
+    parser.add_argument("--out", type=Path, default=RESULTS, help="where to write the table")
     args = parser.parse_args(argv)
     fps = detection_fps()
     start = time.perf_counter()
-    pairs = [run_trial(args.seed + i, "pair") for i in range(args.trials)]
-    bigs = [run_trial(args.seed + 1000 + i, "big") for i in range(args.big_trials)]
+    pairs = [_logged(run_trial(args.seed + i, "pair")) for i in range(args.trials)]
+    bigs = [_logged(run_trial(args.seed + 1000 + i, "big")) for i in range(args.big_trials)]
     wall = time.perf_counter() - start
     failures = [t for t in pairs + bigs if not t.success]
     lines = [
@@ -275,8 +281,8 @@ def main(argv: list[str] | None = None) -> int:
     text = "\n".join(lines)
     print(text)
     if not args.no_write:
-        RESULTS.parent.mkdir(parents=True, exist_ok=True)
-        RESULTS.write_text(text, encoding="utf-8")
+        args.out.parent.mkdir(parents=True, exist_ok=True)
+        args.out.write_text(text, encoding="utf-8")
     return 0
 
 
