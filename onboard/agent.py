@@ -71,6 +71,7 @@ STAGE_GAIN = 0.8  # 1/s
 STAGE_MAX_SPEED = 1.5  # m/s
 ALT_GAIN = 1.0  # 1/s
 ABORT_HOLD_S = 2.0
+CONNECT_WAIT_S = 30.0
 
 
 class PhaseFailed(RuntimeError):
@@ -500,17 +501,31 @@ class Agent:
         tasks = [
             asyncio.create_task(self.gcs_loop()),
             asyncio.create_task(self.report_loop()),
+            asyncio.create_task(self._connect()),
         ]
         try:
-            await self.autopilot.connect(30.0)
-            self.autopilot_connected = True
-            self.gcs.statustext(f"agent {self.id}: autopilot connected")
             await stop.wait()
         finally:
             self._interrupt()
             for task in tasks:
                 task.cancel()
+            for task in tasks:
+                with contextlib.suppress(asyncio.CancelledError, Exception):
+                    await asyncio.wait_for(task, 2.0)
             await self.autopilot.close()
+
+    async def _connect(self) -> None:
+        """Wait for the autopilot as long as it takes (the ground station sees us meanwhile)."""
+        while True:
+            try:
+                await self.autopilot.connect(CONNECT_WAIT_S)
+            except AutopilotError as exc:
+                self.gcs.statustext(f"agent {self.id}: {exc}; still waiting")
+                await self.autopilot.close()
+                continue
+            self.autopilot_connected = True
+            self.gcs.statustext(f"agent {self.id}: autopilot connected")
+            return
 
     def close(self) -> None:
         if self._camera is not None:

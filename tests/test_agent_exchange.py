@@ -8,6 +8,7 @@ command line's refusal of the MAVSDK URL traps.
 from __future__ import annotations
 
 import dataclasses
+import signal
 import subprocess
 import sys
 from collections.abc import Iterator
@@ -170,3 +171,35 @@ def test_bad_command_line_is_one_line_and_exit_2(args: list[str], words: str) ->
     assert result.returncode == 2
     lines = result.stderr.strip().splitlines()
     assert len(lines) == 1 and words in lines[0], result.stderr
+
+
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM], ids=["SIGINT", "SIGTERM"])
+def test_signal_stops_the_agent_cleanly(sig: signal.Signals) -> None:
+    harness = AgentHarness(AGENT_ID + 1)
+    process = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "onboard.agent",
+            "--id",
+            str(AGENT_ID + 1),
+            "--autopilot",
+            f"udpin://127.0.0.1:{free_udp_port()}",
+            "--gcs",
+            harness.url,
+        ],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    try:
+        assert harness.wait_status(AgentStatus.IDLE, None, 15) is not None
+        process.send_signal(sig)
+        _, stderr = process.communicate(timeout=10)
+        assert process.returncode == 0
+        assert "Traceback" not in stderr
+    finally:
+        if process.poll() is None:
+            process.kill()
+            process.wait(5)
+        harness.close()
