@@ -268,6 +268,8 @@ def run_demo(
                 spares=options.spares,
                 config=StagingConfig(gps_sigma_m=max(options.gps_noise_m, 0.3)),
                 step_timeout_s=options.step_timeout_s,
+                # 41 agents importing OpenCV, MAVSDK and Zenoh on two busy cores take a while.
+                wait_timeout_s=60.0 + 4.0 * n,
             ),
             events,
         )
