@@ -20,8 +20,10 @@ the structure that fit the target as they are stay attached; the rest is broken 
    the final master is the step planner's choice when its camera can face out, else another
    boundary cell. Modules alone get their headings from the tree (docking masters face their
    docking direction).
-If the pieces admit no dock tree (a kept heading in the way, interlocking pieces), the
-largest kept piece is split further and everything is retried; full disassembly (every
+If the pieces admit no dock tree (a kept heading in the way, interlocking pieces), pieces
+are split further (the largest placeable one, then every piece above a size cap halved per
+retry) and everything is retried, for at most MAX_RETRIES piece sets and RETRY_TIME_S
+seconds (so the result can depend on machine speed for large, hard pairs); full disassembly (every
 module alone, the step planner's trees) always works and is the fallback. The plan with
 fewer total steps of (least breaking, full disassembly) is returned, so a reconfiguration
 never takes more steps than breaking everything.
@@ -66,8 +68,9 @@ EXHAUSTIVE_PIECES_MAX = 10  # up to this many pieces every bipartition is a cand
 EXTRA_BUDGETS = 2
 MAX_NODE_EXPANSIONS = 600  # per budget try
 MAX_FREE_EXPANSIONS = 1500  # the budget-free try: beyond this the pieces count as stuck
-MAX_MASTER_CHOICES = 4
-MAX_RETRIES = 4  # piece sets tried (each splitting one more kept piece) before giving up
+MAX_MASTER_CHOICES = 3
+RETRY_TIME_S = 20.0  # no new piece set is tried after this long (full disassembly stands)
+MAX_RETRIES = 12  # piece sets tried (each splitting one more kept piece) before giving up
 PLACEMENT_SPLITS = 40  # candidate splits of an unplaceable piece that are looked at
 
 
@@ -302,11 +305,12 @@ def choose_pieces(
     headings: dict[int, Direction],
     target: frozenset[Cell],
     forced_splits: int = 0,
+    max_piece: int | None = None,
 ) -> list[tuple[frozenset[int], Cell]]:
     """Pieces of the existing structure (module id sets) and their translations into target.
 
-    `forced_splits`: split that many of the largest placed pieces further (a retry when the
-    pieces admit no dock tree).
+    Retries when the pieces admit no dock tree: `forced_splits` splits that many of the
+    largest placeable pieces further, `max_piece` splits every piece above that size.
     """
     free = set(target)
     queue: list[frozenset[int]] = [frozenset(current)]
@@ -317,13 +321,14 @@ def choose_pieces(
         piece = queue.pop()
         cells = sorted(current[i] for i in piece)
         offsets = _placements(piece, current, headings, free, target)
-        must_split = len(piece) > 1 and splits_left > 0 and bool(offsets)
+        too_big = max_piece is not None and len(piece) > max_piece
+        must_split = len(piece) > 1 and bool(offsets) and (splits_left > 0 or too_big)
         if offsets and not must_split:
             off = _best_offset(cells, free, offsets)
             free -= {(c[0] + off[0], c[1] + off[1]) for c in cells}
             placed.append((piece, off))
             continue
-        if must_split:
+        if must_split and not too_big:
             splits_left -= 1
         queue += _split_piece(piece, current, headings, free, target, not must_split)
     return placed
@@ -407,8 +412,11 @@ def plan_reconfiguration(structure: Structure, target: Shape) -> Plan:
     target_cells = _normalised(target.cells)
     full = _full_disassembly(current, headings, target_cells)
     best = full
-    for forced in range(MAX_RETRIES):
-        pieces = choose_pieces(current, headings, target_cells, forced)
+    deadline = time.perf_counter() + RETRY_TIME_S
+    for cap, forced in _retries(n):
+        if time.perf_counter() > deadline:
+            break
+        pieces = choose_pieces(current, headings, target_cells, forced, cap)
         if all(len(p) == 1 for p, _ in pieces):
             break
         attempt = _plan_with_pieces(current, headings, target_cells, pieces)
@@ -430,6 +438,16 @@ def plan_reconfiguration(structure: Structure, target: Shape) -> Plan:
         "planning_time_s": round(time.perf_counter() - started, 4),
     }
     return plan
+
+
+def _retries(n: int) -> list[tuple[int, int]]:
+    """(largest piece allowed, forced splits) per attempt: halve the cap until pairs."""
+    attempts = []
+    cap = n
+    while cap >= 2:
+        attempts += [(cap, 0), (cap, 1)]
+        cap //= 2
+    return attempts[:MAX_RETRIES]
 
 
 def _total_steps(plan: Plan) -> int:

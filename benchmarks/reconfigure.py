@@ -1,0 +1,121 @@
+"""Benchmark of least-breaking reconfiguration (planner/reconfigure.py).
+
+The existing structure is what a steps plan of the first shape leaves (cells and camera
+headings); it is reconfigured into the second shape. Per pair: total steps (undock + dock),
+modules kept attached and pieces, against full disassembly (every module alone: undock along
+the step planner's tree, then the step planner's assembly). Bundled pairs of equal size,
+then seeded random pairs of 12, 25 and 64 modules, then planning time at 1,000 modules.
+Prints a table and writes it to benchmarks/results/reconfigure.md.
+
+    python3 benchmarks/reconfigure.py [--quick]
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import platform
+import sys
+import time
+from pathlib import Path
+
+_HERE = Path(__file__).resolve().parent
+sys.path[:] = [p for p in sys.path if Path(p or ".").resolve() != _HERE]
+
+from planner.api import make_plan  # noqa: E402
+from planner.random_shapes import random_polyomino  # noqa: E402
+from planner.reconfigure import plan_reconfiguration  # noqa: E402
+from planner.shapes import Shape, Structure, StructureModule, load_shape  # noqa: E402
+from planner.validate import validate_plan  # noqa: E402
+
+RESULTS = _HERE / "results" / "reconfigure.md"
+BUNDLED_PAIRS = (
+    ("square3", "horseshoe9"),
+    ("horseshoe9", "square3"),
+    ("t5", "plus5"),
+    ("plus5", "line5"),
+    ("line5", "t5"),
+)
+RANDOM_SIZES = (12, 25, 64)
+SEEDS = (0, 1, 2)
+
+
+def structure_of(shape: Shape) -> Structure:
+    plan = make_plan(shape)
+    modules = tuple(StructureModule(m.id, m.cell, m.heading) for m in plan.modules)
+    return Structure(modules, shape.name)
+
+
+def row(current: Shape, target: Shape) -> tuple[str, int, int]:
+    started = time.perf_counter()
+    plan = plan_reconfiguration(structure_of(current), target)
+    elapsed = time.perf_counter() - started
+    assert validate_plan(plan, target) == [], "planner bug: invalid plan"
+    m = plan.metrics
+    saved = m["full_disassembly_steps"] - m["total_steps"]
+    line = (
+        f"| {current.name} | {target.name} | {len(target)} | **{m['total_steps']}** "
+        f"({m['undocking_steps']} + {m['docking_steps']}) | {m['full_disassembly_steps']} | "
+        f"{saved} | {m['kept_modules']} | {m['pieces']} | {m['largest_piece']} | {elapsed:.2f} |"
+    )
+    return line, m["total_steps"], m["full_disassembly_steps"]
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--quick", action="store_true", help="bundled pairs only")
+    parser.add_argument("--large", type=int, default=1000, help="modules of the timing pair")
+    args = parser.parse_args()
+    lines = [
+        "| from | to | n | steps (undock + dock) | full disassembly | saved | kept attached "
+        "| pieces | largest piece | time (s) |",
+        "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|",
+    ]
+    pairs = [(load_shape(a), load_shape(b)) for a, b in BUNDLED_PAIRS]
+    if not args.quick:
+        pairs += [(load_shape("ring12"), random_polyomino(12, s)) for s in SEEDS]
+        pairs += [(load_shape("bridge24"), random_polyomino(24, s)) for s in SEEDS]
+        for n in RANDOM_SIZES:
+            pairs += [(random_polyomino(n, 100 + s), random_polyomino(n, 200 + s)) for s in SEEDS]
+        large = (random_polyomino(args.large, 1, "blob"), random_polyomino(args.large, 2, "blob"))
+        pairs.append(large)
+    totals = []
+    for current, target in pairs:
+        line, total, full = row(current, target)
+        lines.append(line)
+        totals.append((total, full))
+        print(line, flush=True)
+    better = sum(1 for t, f in totals if t < f)
+    load = ", ".join(f"{v:.1f}" for v in os.getloadavg())
+    machine = (
+        f"{platform.python_implementation()} {platform.python_version()}, {os.cpu_count()} cores "
+        f"(shared with other work; load average at the end {load}), "
+        f"{time.strftime('%Y-%m-%d', time.gmtime())}"
+    )
+    text = "\n".join(
+        [
+            "# Least-breaking reconfiguration (`modquad-gcs reconfigure-plan`)",
+            "",
+            f"Machine: {machine}. Command: `python3 benchmarks/reconfigure.py`"
+            + (" --quick" if args.quick else "")
+            + ".",
+            "",
+            "The existing structure is the final structure of a steps plan of `from` (its "
+            "headings included). 'kept attached' counts modules never alone (in pieces of 2 or "
+            "more); 'full disassembly' breaks every module off and assembles from singletons. "
+            "Paper (Fig. 5): 9-module square to double horseshoe in 8 steps (4 + 4) against 9.",
+            "",
+            *lines,
+            "",
+            f"Fewer steps than full disassembly in {better}/{len(totals)} pairs; never more "
+            "(by construction: the better of the two plans is returned).",
+            "",
+        ]
+    )
+    RESULTS.parent.mkdir(parents=True, exist_ok=True)
+    RESULTS.write_text(text, encoding="utf-8")
+    print(f"-> {RESULTS}")
+
+
+if __name__ == "__main__":
+    main()
