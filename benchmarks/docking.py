@@ -30,10 +30,10 @@ import numpy as np  # noqa: E402
 from onboard.docking import DOCKING_FILTER, BodyVelocity, DockingSession, to_rel_pose  # noqa: E402
 from onboard.phases import Dock  # noqa: E402
 from onboard.tag_filter import TagFilter  # noqa: E402
-from onboard.vision import TagDetector  # noqa: E402
-from sitl_mock.bodies import Face  # noqa: E402
+from onboard.vision import RelativePose, TagDetector  # noqa: E402
+from sitl_mock.bodies import Face, WorldSnapshot  # noqa: E402
 from sitl_mock.calibration import default_calibration  # noqa: E402
-from sitl_mock.camera import Renderer, SensorModel  # noqa: E402
+from sitl_mock.camera import Renderer, SensorModel, camera_pose  # noqa: E402
 from sitl_mock.world import MotionTarget, World  # noqa: E402
 
 FRAME_S = 1.0 / 30.0
@@ -53,6 +53,7 @@ class Trial:
     acquisition_to_snap_s: float = math.nan
     attempts: int = 0
     reason: str = ""
+    camera: str = "render"
 
 
 def body_to_enu(cmd: BodyVelocity, yaw: float) -> tuple[float, float, float]:
@@ -117,7 +118,55 @@ def staging_pose(world: World, tag_module: int, face: Face) -> tuple[float, floa
     return (est.x + reach * math.cos(normal), est.y + reach * math.sin(normal), normal + math.pi)
 
 
-def run_trial(seed: int, kind: str = "pair", gps_noise_m: float = 1.0, wind: bool = True) -> Trial:
+class ModelCamera:
+    """A measurement model of camera + detector, for many trials at low cost: the target tag's
+    true relative pose (from the world) with Gaussian noise at the detector's measured accuracy
+    (docs/notes: ~1 mm lateral per metre, depth ~4 mm at 1 m, single-frame yaw 0.5-1.5 deg),
+    seen only when the whole tag plus its quiet zone is in the image and in front of the camera.
+    """
+
+    LATERAL_SIGMA_PER_M = 0.0012
+    DEPTH_SIGMA_PER_M = 0.004
+    YAW_SIGMA_RAD = math.radians(1.2)
+
+    def __init__(self, seed: int, tag_module: int, face: Face) -> None:
+        self.calibration = default_calibration()
+        self.rng = np.random.default_rng([seed, 99])
+        self.tag_module, self.face = tag_module, face
+
+    def measure(self, snapshot: WorldSnapshot, viewer: int) -> RelativePose | None:
+        cal = self.calibration
+        cam = camera_pose(snapshot.pose(viewer), cal)
+        target = snapshot.pose(self.tag_module)
+        x, y, z = cam.to_camera(np.array([target.face_centre(self.face)]))[0]
+        half = cal.tag_size_m / 2 + cal.tag_margin_m
+        if z <= 0 or abs(x) + half > z * cal.cx / cal.fx or abs(y) + half > z * cal.cy / cal.fy:
+            return None
+        normal_angle = target.yaw + self.face.yaw_offset
+        nx, _, nz = cam.rotation @ np.array([math.cos(normal_angle), math.sin(normal_angle), 0.0])
+        if nz >= -0.2:  # seen edge-on or from behind: no detection
+            return None
+        n = self.rng.normal(size=4)
+        return RelativePose(
+            lateral_m=float(x) + n[0] * self.LATERAL_SIGMA_PER_M * z,
+            vertical_m=float(-y) + n[1] * self.LATERAL_SIGMA_PER_M * z,
+            distance_m=float(z) + n[2] * self.DEPTH_SIGMA_PER_M * z,
+            yaw_rad=math.atan2(nx, -nz) + n[3] * self.YAW_SIGMA_RAD,
+        )
+
+
+@dataclass(frozen=True)
+class _Measured:
+    relative: RelativePose
+
+
+def run_trial(
+    seed: int,
+    kind: str = "pair",
+    gps_noise_m: float = 1.0,
+    wind: bool = True,
+    camera: str = "render",
+) -> Trial:
     rng = np.random.default_rng([seed, 77])
     layout, roles = _layouts(kind, rng)
     world = World(len(layout), layout=layout, seed=seed, gps_noise_m=gps_noise_m, wind=wind)
@@ -149,11 +198,12 @@ def run_trial(seed: int, kind: str = "pair", gps_noise_m: float = 1.0, wind: boo
                 break
         world.step(FRAME_S)
     else:
-        return Trial(seed, False, reason="staging timed out")
+        return Trial(seed, False, reason="staging timed out", camera=camera)
 
     calibration = default_calibration()
     renderer = Renderer(calibration, SensorModel(seed=seed))
     detector = TagDetector(calibration)
+    model = ModelCamera(seed, roles["tag_module"], roles["face"]) if camera == "model" else None
     tag_filter = TagFilter(DOCKING_FILTER)
     tag_id = calibration.tag_id(roles["tag_module"], roles["face"])
     session = DockingSession(max_attempts=Dock.max_attempts)
@@ -162,7 +212,11 @@ def run_trial(seed: int, kind: str = "pair", gps_noise_m: float = 1.0, wind: boo
     while world.t < t_end:
         world.command(waiting, hover_target(world, waiting, hold_w, yaw_w))
         snapshot = world.snapshot()
-        detection = _find(detector, renderer.render(snapshot, docker), tag_id)
+        if model is not None:
+            measured = model.measure(snapshot, docker)
+            detection = None if measured is None else _Measured(measured)
+        else:
+            detection = _find(detector, renderer.render(snapshot, docker), tag_id)
         if detection is not None:
             tag_filter.update(world.t, detection.relative)
             acquired_at = acquired_at if acquired_at is not None else world.t
@@ -186,8 +240,11 @@ def run_trial(seed: int, kind: str = "pair", gps_noise_m: float = 1.0, wind: boo
                     yaw_deg=event["yaw_error_deg"],
                     acquisition_to_snap_s=world.t - (acquired_at or world.t),
                     attempts=session.attempts,
+                    camera=camera,
                 )
-    return Trial(seed, False, attempts=session.attempts, reason=session.reason or "timeout")
+    return Trial(
+        seed, False, attempts=session.attempts, reason=session.reason or "timeout", camera=camera
+    )
 
 
 def _find(detector: TagDetector, frame: np.ndarray, tag_id: int) -> object:
@@ -212,7 +269,7 @@ def detection_fps(frames: int = 200) -> float:
     return frames / (time.perf_counter() - start)
 
 
-def _logged(trial: Trial) -> Trial:
+def _logged(trial: Trial) -> Trial:  # progress on stderr; --log reads these lines back
     print(f"trial {trial}", file=sys.stderr, flush=True)
     return trial
 
@@ -238,44 +295,87 @@ def summarise(name: str, trials: list[Trial]) -> list[str]:
     ]
 
 
+def load_log(path: Path) -> list[Trial]:
+    """Trials from the progress lines ("trial Trial(...)") of an earlier run's stderr."""
+    trials = []
+    for line in path.read_text(encoding="utf-8").splitlines():
+        if line.startswith("trial Trial("):
+            trials.append(eval(line[6:], {"Trial": Trial, "nan": math.nan}))  # our own log
+    return trials
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("--trials", type=int, default=100)
-    parser.add_argument("--big-trials", type=int, default=30)
+    parser.add_argument("--trials", type=int, default=100, help="1-onto-1, camera model")
+    parser.add_argument("--big-trials", type=int, default=30, help="3-onto-2, camera model")
+    parser.add_argument("--render-trials", type=int, default=20, help="1-onto-1, rendered")
+    parser.add_argument("--render-big-trials", type=int, default=5, help="3-onto-2, rendered")
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument(
+        "--log",
+        type=Path,
+        action="append",
+        default=[],
+        help="summarise the trials logged on an earlier run's stderr instead of running more",
+    )
     parser.add_argument("--no-write", action="store_true")
     parser.add_argument("--out", type=Path, default=RESULTS, help="where to write the table")
     args = parser.parse_args(argv)
     fps = detection_fps()
     start = time.perf_counter()
-    pairs = [_logged(run_trial(args.seed + i, "pair")) for i in range(args.trials)]
-    bigs = [_logged(run_trial(args.seed + 1000 + i, "big")) for i in range(args.big_trials)]
+    s0 = args.seed
+    rows = {
+        "1 onto 1, camera model": [
+            _logged(run_trial(s0 + i, "pair", camera="model")) for i in range(args.trials)
+        ],
+        "3 onto 2, camera model": [
+            _logged(run_trial(s0 + 1000 + i, "big", camera="model")) for i in range(args.big_trials)
+        ],
+    }
+    if args.log:
+        logged = [t for log in args.log for t in load_log(log)]
+        for camera, label in (("model", "camera model"), ("render", "rendered camera")):
+            rows[f"1 onto 1, {label}"] = [t for t in logged if t.camera == camera and t.seed < 1000]
+            rows[f"3 onto 2, {label}"] = [
+                t for t in logged if t.camera == camera and t.seed >= 1000
+            ]
+    else:
+        rows["1 onto 1, rendered camera"] = [
+            _logged(run_trial(s0 + i, "pair")) for i in range(args.render_trials)
+        ]
+        rows["3 onto 2, rendered camera"] = [
+            _logged(run_trial(s0 + 1000 + i, "big")) for i in range(args.render_big_trials)
+        ]
     wall = time.perf_counter() - start
-    failures = [t for t in pairs + bigs if not t.success]
     lines = [
         "# Docking benchmark (benchmarks/docking.py)",
         "",
-        f"In-process: sitl_mock.World (GPS noise 1 m per axis per vehicle, wind on) + SimCamera "
-        f"renderer + TagDetector + TagFilter + onboard.docking.DockingSession; staging by GPS "
-        f"{STANDOFF_M:g} m in front of the tag face. Simulated time; {wall:.0f} s wall for all "
-        f"trials on this machine (2 shared cores).",
+        "In-process: sitl_mock.World (GPS noise 1 m per axis per vehicle, wind on), the docking "
+        "structure staged by GPS "
+        f"{STANDOFF_M:g} m in front of the tag face, then TagFilter + onboard.docking."
+        "DockingSession fly it in (simulated time, camera at 30 Hz). *Rendered camera*: SimCamera's "
+        "renderer + TagDetector on every frame (the real pipeline). *Camera model*: the target "
+        "tag's true relative pose with the detector's measured noise and field-of-view limits "
+        "(ModelCamera), ~10x cheaper, for the many-trial statistics. "
+        f"{wall:.0f} s wall on this machine (2 shared cores).",
         "",
         f"Detection + pose on a rendered 640x480 frame (one tag, one core): **{fps:.0f} fps**.",
         "",
         "| case | snapped | lateral mm p50 / p95 / max | vertical mm p50 / max "
         "| yaw deg p50 / p95 / max | tag acquired -> snap s p50 / p95 | trials needing a retry |",
         "|---|---|---|---|---|---|---|",
-        *summarise("1 onto 1", pairs),
-        *summarise("3 onto 2", bigs),
+        *[line for name, trials in rows.items() if trials for line in summarise(name, trials)],
         "",
         "Alignment errors are the simulator's own measurement at the snap (its capture window is "
         "10 mm lateral/vertical, 2 deg yaw, 0.3 m/s closing). Goals: >= 99 % snapped, < 5 mm, "
-        "< 1 deg.",
+        "< 1 deg. A retry is a back-off and new approach after a lost tag or a contact without "
+        "latch (up to 8 per DOCK phase).",
         "",
     ]
+    failures = [(name, t) for name, trials in rows.items() for t in trials if not t.success]
     if failures:
         lines += ["Failures:", ""] + [
-            f"- seed {t.seed}: {t.reason} (attempts {t.attempts})" for t in failures
+            f"- {name}, seed {t.seed}: {t.reason} (attempts {t.attempts})" for name, t in failures
         ]
         lines.append("")
     text = "\n".join(lines)
