@@ -51,6 +51,7 @@ from gcs.missions import (
 )
 from onboard.phases import NO_SEQ, AgentStatus, global_to_offset
 from planner.api import make_plan
+from planner.errors import InputError, PlanningError
 from planner.plan import DockAction, Plan
 from planner.shapes import Shape
 
@@ -172,7 +173,7 @@ class Assembly:
             s.phase = "assembled"
             s.message = f"assembled {self.options.shape.name} ({len(s.assignment)} modules)"
             self.log("mission_end", success=True, message=s.message)
-        except AssemblyFailed as exc:
+        except (AssemblyFailed, InputError, PlanningError) as exc:
             s.phase = "failed"
             s.message = str(exc)
             self.log("mission_end", success=False, message=s.message)
@@ -202,7 +203,11 @@ class Assembly:
                 )
             self._sleep(POLL_S)
         ready.sort(key=lambda v: v.key)
-        return ready[: need + 0]
+        ids = [v.system_id for v in ready]
+        if len(set(ids)) != len(ids):
+            # Phases name partners by module id = system id: one assembly, one id space.
+            raise AssemblyFailed(f"system ids heard twice on different links: {sorted(ids)}")
+        return ready[:need]
 
     def _plan_and_assign(self, vehicles: list[Vehicle]) -> None:
         s = self.state
