@@ -189,3 +189,33 @@ def test_reconfigure_plans_and_names_the_docks_the_simulator_cannot_fly(
     assert "cannot fly: step 4: docking master 9" in out
     assert "not implemented yet" in err
     assert out_plan.exists()
+
+
+def test_progress_view_shows_steps_and_vehicles() -> None:
+    from rich.console import Console
+
+    from gcs.assembly import Assembly, AssemblyOptions, StepRecord
+    from gcs.fleet import FleetSession
+    from gcs.link import LinkHub
+    from gcs.mission_upload import AgentLink
+    from gcs.progress import view
+    from planner.shapes import load_shape
+
+    with LinkHub.open(["udpin:127.0.0.1:0"]) as hub:
+        session = FleetSession(hub)
+        agents = AgentLink(session)
+        try:
+            assembly = Assembly(session, agents, AssemblyOptions(shape=load_shape("t5")))
+            s = assembly.state
+            s.phase = "step 1"
+            s.assignment = {1: 7, 2: 8}
+            s.keys = {7: (0, 7), 8: (0, 8), 9: (0, 9)}
+            s.steps = [StepRecord(0, 0.0, 12.0, 3, 3), StepRecord(1, 12.0, None, 1, 3)]
+            console = Console(record=True, width=120)
+            console.print(view(assembly))
+            text = console.export_text()
+        finally:
+            agents.close()
+    assert "assembly: step 1" in text
+    assert "3/3" in text and "1/3" in text
+    assert "spare" in text  # vehicle 9 has no module
