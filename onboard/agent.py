@@ -60,7 +60,8 @@ from onboard.phases import (
     global_to_offset,
 )
 from onboard.state_publisher import StatePublisher
-from sitl_mock.bodies import WORLD_KEY, Face
+from sitl_mock.bodies import Face
+from sitl_mock.world_publisher import latch_key
 
 log = logging.getLogger("modquad-agent")
 EXIT_BAD_INPUT = 2
@@ -79,25 +80,26 @@ class PhaseFailed(RuntimeError):
 
 
 class LatchSource:
-    """The contact signal. In simulation: the world snapshot's latch map on Zenoh (it stands in
-    for a latch sensor on hardware). Latest {face name: other module id} for our module."""
+    """The contact signal. In simulation: the simulator's latch sensor on Zenoh
+    (`modquad/sim/latch/<id>`: {"faces": {face: other id or null}, "master", ...}, sent on
+    change and every second); on hardware a latch sensor would publish the same."""
 
     def __init__(self, session: Any, module_id: int) -> None:
         self.module_id = module_id
         self.latches: dict[str, int] = {}
         self.master: int | None = None
         self._lock = threading.Lock()
-        self._sub = session.declare_subscriber(WORLD_KEY, self._on_sample)
+        self._sub = session.declare_subscriber(latch_key(module_id), self._on_sample)
 
     def _on_sample(self, sample: Any) -> None:
         try:
-            extra = json.loads(sample.payload.to_bytes()).get("extra", {})
-            latches = extra.get("latches", {}).get(str(self.module_id), {})
-            master = extra.get("masters", {}).get(str(self.module_id))
+            data = json.loads(sample.payload.to_bytes())
+            faces = {f: o for f, o in data.get("faces", {}).items() if o is not None}
+            master = data.get("master")
         except (ValueError, AttributeError):
             return
         with self._lock:
-            self.latches = dict(latches)
+            self.latches = faces
             self.master = master
 
     def latched(self, face: Face | None = None) -> bool:
