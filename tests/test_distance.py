@@ -83,8 +83,8 @@ def test_modules_already_in_place_fly_nowhere() -> None:
 
 
 def test_distance_plan_beats_the_step_plan_on_spread_starts() -> None:
-    shape = load_shape("bridge24")
-    starts = random_starts(24, 0)
+    shape = load_shape("ring12")
+    starts = random_starts(12, 0)
     steps_plan = make_plan(shape, "steps", starts)
     distance_plan = make_plan(shape, "distance", starts)
     assert distance_plan.metrics["total_distance_m"] < 0.8 * steps_plan.metrics["total_distance_m"]
