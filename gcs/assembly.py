@@ -49,7 +49,7 @@ from gcs.missions import (
     resume_missions,
     staging_layout,
 )
-from onboard.phases import NO_SEQ, AgentStatus, global_to_offset
+from onboard.phases import NO_SEQ, AgentStatus, ModeWord, global_to_offset
 from planner.api import make_plan
 from planner.errors import InputError, PlanningError
 from planner.plan import DockAction, Plan
@@ -385,8 +385,7 @@ class Assembly:
                 return None
             first = mission.steps[k][0]
             # A retry of a start the agent already acted on is refused as busy: not a fault.
-            started = word is not None and word.seq != NO_SEQ and word.seq >= first
-            if started and word.status is not AgentStatus.IDLE:
+            if _started(word, first):
                 self._acked[mission.vehicle] = now
                 return None
             name = "no route" if result is None else result.name
@@ -514,6 +513,17 @@ class Assembly:
     def _sleep(self, seconds: float) -> None:
         if self._abort.wait(seconds):
             raise KeyboardInterrupt
+
+
+_RUN_STATES = (AgentStatus.RUNNING, AgentStatus.DONE, AgentStatus.FAILED, AgentStatus.LANDING)
+
+
+def _started(word: ModeWord | None, first: int) -> bool:
+    """True if the agent is running phase `first` or is past it (before its start it waits,
+    or is held, at `first`)."""
+    if word is None or word.seq == NO_SEQ or word.status is AgentStatus.IDLE:
+        return False
+    return word.seq > first or (word.seq == first and word.status in _RUN_STATES)
 
 
 def abort_fleet(

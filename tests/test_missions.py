@@ -389,3 +389,18 @@ def test_abort_with_no_agent_says_so() -> None:
     )
     assert result.returncode == 1
     assert "no agent heard" in result.stderr
+
+
+def test_a_start_counts_as_taken_only_when_the_agent_runs_or_passed_the_phase() -> None:
+    from gcs.assembly import _started
+
+    def word(seq: int, status: AgentStatus) -> ModeWord:
+        return ModeWord(seq, 1, status, DockState.IDLE)
+
+    assert not _started(word(0, AgentStatus.WAITING), 0)  # uploaded, waiting for its start
+    assert not _started(word(2, AgentStatus.HELD), 2)
+    assert not _started(word(NO_SEQ, AgentStatus.IDLE), 0)
+    assert not _started(None, 0)
+    assert _started(word(0, AgentStatus.RUNNING), 0)
+    assert _started(word(1, AgentStatus.RUNNING), 0)  # autocontinued to the next phase
+    assert _started(word(3, AgentStatus.WAITING), 2)  # done with it already
