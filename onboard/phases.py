@@ -237,7 +237,7 @@ class DockedInto(Phase):
     """Hover steady while `docking_master`'s structure docks onto our `face`."""
 
     kind: ClassVar[PhaseKind] = PhaseKind.DOCKED_INTO
-    default_timeout_s: ClassVar[float] = 90.0
+    default_timeout_s: ClassVar[float] = 300.0  # longer than a DOCK with all its retries
     docking_master: int = 0
     face: Face = Face.BACK
 

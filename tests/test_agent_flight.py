@@ -239,14 +239,14 @@ def test_a_three_module_structure_docks_onto_a_pair() -> None:
         missions = {
             1: [
                 up,
-                DockedInto(docking_master=4, face=Face.LEFT),
-                DockedInto(docking_master=2, face=Face.BACK),
+                DockedInto(docking_master=4, face=Face.LEFT, timeout_s=300.0),
+                DockedInto(docking_master=2, face=Face.BACK, timeout_s=300.0),
             ],
             4: [up, stage(0.0, 3.5, 180.0), dock(1, Face.LEFT), Ride(master=1)],
             2: [
                 up,
-                DockedInto(docking_master=5, face=Face.LEFT),
-                DockedInto(docking_master=3, face=Face.RIGHT, barrier=False),
+                DockedInto(docking_master=5, face=Face.LEFT, timeout_s=300.0),
+                DockedInto(docking_master=3, face=Face.RIGHT, barrier=False, timeout_s=300.0),
                 stage(2.0, -3.0, 90.0, barrier=True),
                 stage(-3.5, -3.0, 90.0),
                 stage(-3.5, 0.0, 90.0),
