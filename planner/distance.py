@@ -80,6 +80,9 @@ SWAP_NEIGHBOURS = 12
 SWAP_PASSES = 12
 TREE_ROUNDS = 3  # build tree -> swap -> rebuild ...
 EPS = 1e-9
+KICKS_SMALL = 10  # iterated local search restarts (up to LOOKAHEAD_MAX_MODULES modules)
+KICKS_LARGE = 2
+KICK_SWAPS = 3
 LOOKAHEAD = 3  # options completed and compared exactly per node (1: pure greedy)
 LOOKAHEAD_MIN_CELLS = 4
 LOOKAHEAD_MAX_MODULES = 30  # above, lookahead costs minutes (measured: 64 modules 115-160 s)
@@ -364,6 +367,32 @@ def _local_search(
             break
 
 
+def _iterated_local_search(
+    tree: _Tree, assignment: _Assignment, root: int, partners: list[np.ndarray] | None
+) -> _Assignment:
+    """Local search, then KICKS times: a few random swaps (a fixed seed: plans are
+    reproducible) and local search again, keeping the result when the total falls. Escapes
+    the optimum where a far module holds a hub cell that a near module should hold."""
+    _local_search(tree, assignment, root, partners)
+    n = len(assignment.x)
+    kicks = KICKS_SMALL if n <= LOOKAHEAD_MAX_MODULES else KICKS_LARGE
+    if n < 4:
+        return assignment
+    rng = np.random.default_rng(n)
+    best_cost = tree.cost(assignment.x)
+    movable = np.array([c for c in range(n) if c != root])
+    for _ in range(kicks):
+        trial = assignment.copy()
+        for _ in range(KICK_SWAPS):
+            a, b = rng.choice(movable, size=2, replace=False)
+            trial.swap(int(a), int(b))
+        _local_search(tree, trial, root, partners)
+        cost = tree.cost(trial.x)
+        if cost < best_cost - EPS:
+            assignment, best_cost = trial, cost
+    return assignment
+
+
 def _root_candidates(
     cells: list[Cell], points: np.ndarray, offsets: np.ndarray, reference: Placement, count: int
 ) -> list[tuple[int, int]]:
@@ -477,7 +506,7 @@ def _plan_for_root(
         before = tree.cost(assignment.x)
         if best is None or before < best[0] - EPS:
             best = (before, root, assignment.copy())
-        _local_search(tree, assignment, root_cell, partners)
+        assignment = _iterated_local_search(tree, assignment, root_cell, partners)
         after = tree.cost(assignment.x)
         if after < best[0] - EPS:
             best = (after, root, assignment.copy())
