@@ -203,8 +203,8 @@ def _stage(east: float, north: float, heading: float, barrier: bool = False) -> 
     )
 
 
-def _dock(module: int, face: Face) -> Dock:
-    return Dock(tag_module=module, tag_face=face, max_attempts=8, timeout_s=240.0)
+def _dock(module: int, face: Face, barrier: bool = True) -> Dock:
+    return Dock(tag_module=module, tag_face=face, max_attempts=8, timeout_s=240.0, barrier=barrier)
 
 
 def _start_all(harness: dict[int, AgentHarness], seqs: dict[int, int]) -> None:
@@ -250,7 +250,7 @@ def test_a_three_module_structure_docks_onto_a_pair() -> None:
                 stage(2.0, -3.0, 90.0, barrier=True),
                 stage(-3.5, -3.0, 90.0),
                 stage(-3.5, 0.0, 90.0),
-                dock(1, Face.BACK),
+                dock(1, Face.BACK, barrier=False),
             ],
             5: [up, stage(2.0, 3.5, 180.0), dock(2, Face.LEFT), Ride(master=2)],
             3: [up, stage(2.0, -3.5, 0.0), dock(2, Face.RIGHT), Ride(master=2)],
