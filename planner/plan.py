@@ -16,7 +16,7 @@ from typing import Any
 
 from planner.errors import PlanFormatError
 from planner.geometry import Cell, Direction
-from planner.jsonio import decode_json
+from planner.jsonio import decode_json, read_text
 
 PLAN_FORMAT = "modquad-plan/1"
 ALGORITHMS = ("steps", "distance", "reconfigure")
@@ -141,16 +141,7 @@ def _action_dict(a: DockAction | UndockAction) -> dict[str, Any]:
 
 
 def load_plan(path: str | Path) -> Plan:
-    source = str(path)
-    try:
-        text = Path(path).read_text(encoding="utf-8")
-    except FileNotFoundError:
-        raise PlanFormatError(f"{source}: no such file") from None
-    except UnicodeDecodeError as exc:
-        raise PlanFormatError(f"{source}: not a text file ({exc.reason})") from None
-    except OSError as exc:
-        raise PlanFormatError(f"{source}: cannot read ({exc.strerror})") from None
-    return parse_plan(text, source)
+    return parse_plan(read_text(path, PlanFormatError), str(path))
 
 
 def parse_plan(text: str, source: str = "plan") -> Plan:

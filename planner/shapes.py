@@ -15,7 +15,7 @@ from typing import Any
 
 from planner.errors import ShapeError
 from planner.geometry import Cell, Direction, components
-from planner.jsonio import decode_json
+from planner.jsonio import decode_json, read_text
 
 SHAPE_SUFFIXES = (".txt", ".json")
 
@@ -85,7 +85,7 @@ def load_shape(name_or_path: str) -> Shape:
     if not name_or_path or not path.is_file():
         known = ", ".join(bundled_shape_names())
         raise ShapeError(f"{name_or_path}: no such shape file or bundled shape (bundled: {known})")
-    return parse_shape(_read_text(path), str(path), name=path.stem)
+    return parse_shape(read_text(path, ShapeError), str(path), name=path.stem)
 
 
 def parse_shape(text: str, source: str, name: str | None = None) -> Shape:
@@ -106,7 +106,7 @@ def load_structure(path_text: str) -> Structure:
     path = Path(path_text)
     if not path.exists():
         raise ShapeError(f"{path_text}: no such file")
-    data = _parse_json(_read_text(path), path_text)
+    data = _parse_json(read_text(path, ShapeError), path_text)
     if not isinstance(data, dict) or "modules" not in data:
         raise ShapeError(
             f'{path_text}: expected a JSON object with "modules" (a structure or a plan)'
@@ -151,15 +151,6 @@ def structure_from_data(data: dict[str, Any], source: str, name: str) -> Structu
             f"is cut off from the rest ({len(pieces)} pieces)"
         )
     return Structure(tuple(sorted(modules, key=lambda m: m.id)), name)
-
-
-def _read_text(path: Path) -> str:
-    try:
-        return path.read_text(encoding="utf-8")
-    except UnicodeDecodeError as exc:
-        raise ShapeError(f"{path}: not a text file ({exc.reason} at byte {exc.start})") from None
-    except OSError as exc:
-        raise ShapeError(f"{path}: cannot read ({exc.strerror})") from None
 
 
 def _parse_json(text: str, source: str) -> Any:

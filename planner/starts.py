@@ -15,6 +15,7 @@ from pathlib import Path
 from typing import Any
 
 from planner.errors import InputError
+from planner.jsonio import decode_json, read_text
 from planner.plan import Point
 
 FORM = '{"starts": {"1": [x, y, z], ...}} (metres)'
@@ -25,24 +26,12 @@ class StartsError(InputError):
 
 
 def load_starts(path: str | Path, module_count: int) -> dict[int, Point]:
-    source = str(path)
-    try:
-        text = Path(path).read_text(encoding="utf-8")
-    except FileNotFoundError:
-        raise StartsError(f"{source}: no such file") from None
-    except UnicodeDecodeError as exc:
-        raise StartsError(f"{source}: not a text file ({exc.reason} at byte {exc.start})") from None
-    except OSError as exc:
-        raise StartsError(f"{source}: cannot read ({exc.strerror})") from None
-    return parse_starts(text, source, module_count)
+    return parse_starts(read_text(path, StartsError), str(path), module_count)
 
 
 def parse_starts(text: str, source: str, module_count: int) -> dict[int, Point]:
     """Start positions by module id; `source` names the file in error messages."""
-    try:
-        data = json.loads(text, object_pairs_hook=_pairs(source))
-    except json.JSONDecodeError as exc:
-        raise StartsError(f"{source}:{exc.lineno}:{exc.colno}: invalid JSON: {exc.msg}") from None
+    data = decode_json(text, source, StartsError, object_pairs_hook=_pairs(source))
     if not isinstance(data, dict) or not isinstance(data.get("starts"), dict):
         raise StartsError(f"{source}: expected {FORM}")
     starts: dict[int, Point] = {}
