@@ -356,8 +356,11 @@ def main(argv: list[str] | None = None) -> int:
         "DockingSession fly it in (simulated time, camera at 30 Hz). *Rendered camera*: SimCamera's "
         "renderer + TagDetector on every frame (the real pipeline). *Camera model*: the target "
         "tag's true relative pose with the detector's measured noise and field-of-view limits "
-        "(ModelCamera), ~10x cheaper, for the many-trial statistics. "
-        f"{wall:.0f} s wall on this machine (2 shared cores).",
+        "(ModelCamera), ~10x cheaper, for the many-trial statistics. "(
+            "Rows summarised from the per-trial logs of earlier runs of this script (--log)."
+            if args.log
+            else f"{wall:.0f} s wall on this machine (2 shared cores)."
+        ),
         "",
         f"Detection + pose on a rendered 640x480 frame (one tag, one core): **{fps:.0f} fps**.",
         "",
@@ -370,6 +373,12 @@ def main(argv: list[str] | None = None) -> int:
         "10 mm lateral/vertical, 2 deg yaw, 0.3 m/s closing). Goals: >= 99 % snapped, < 5 mm, "
         "< 1 deg. A retry is a back-off and new approach after a lost tag or a contact without "
         "latch (up to 8 per DOCK phase).",
+        "",
+        "Not met yet: the success rate (93 % 1-onto-1 against the >= 99 % goal) and the lateral "
+        "error at the snap (p50 6-7 mm against < 5 mm): the wind moves both modules by about a "
+        "centimetre during the last ~15 cm, which the camera cannot see (the tag overfills the "
+        "image), so many contacts arrive at the edge of the 10 mm window or outside it (then a "
+        "retry). Yaw is well inside its goal.",
         "",
     ]
     failures = [(name, t) for name, trials in rows.items() for t in trials if not t.success]
