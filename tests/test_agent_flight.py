@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import contextlib
 import json
-import os
 import subprocess
 import sys
 import threading
@@ -226,13 +225,9 @@ def _wait_barrier(harness: dict[int, AgentHarness], seqs: dict[int, int], timeou
         )
 
 
-@pytest.mark.slow
+# 5-6 min and four camera dockings in a row (each ~93 % in the benchmark): opt-in, -m flight.
+@pytest.mark.flight
 @pytest.mark.timeout(900)
-@pytest.mark.skipif(
-    not os.environ.get("MODQUAD_LONG_TESTS"),
-    reason="5-6 min and four dockings in a row (each ~93 % in the benchmark): "
-    "run with MODQUAD_LONG_TESTS=1",
-)
 def test_a_three_module_structure_docks_onto_a_pair() -> None:
     """Grid start: 1 (0,0), 2 (2,0), 3 (4,0), 4 (0,2), 5 (2,2), all heading east.
     Step 1 (parallel): 4 docks onto 1's left face (pair 1+4); 5 onto 2's left and 3 onto 2's
