@@ -186,7 +186,7 @@ class AgentLink:
             if kind in ("MISSION_REQUEST_INT", "MISSION_REQUEST"):
                 if not 0 <= msg.seq < len(items):
                     continue
-                last_sent = _item_message(sysid, msg.seq, items[msg.seq])
+                last_sent = items[msg.seq].to_message(sysid, AGENT_COMPONENT, msg.seq)
                 self._send(key, last_sent)
 
     def read_back(self, key: AgentKey) -> list[MissionItemFields] | None:
@@ -263,23 +263,3 @@ class AgentLink:
     def abort(self, key: AgentKey) -> Future[CommandResult]:
         """Hold, then land (the agent's ABORT_COMMAND)."""
         return self.command(key, ABORT_COMMAND)
-
-
-def _item_message(sysid: int, seq: int, item: MissionItemFields) -> Any:
-    return mavlink.MAVLink_mission_item_int_message(
-        sysid,
-        AGENT_COMPONENT,
-        seq,
-        item.frame,
-        item.command,
-        0,
-        item.autocontinue,
-        item.param1,
-        item.param2,
-        item.param3,
-        item.param4,
-        item.x,
-        item.y,
-        item.z,
-        item.mission_type,
-    )

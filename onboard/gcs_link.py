@@ -242,22 +242,7 @@ class GcsLink:
             )
             return
         item = self.items[msg.seq]
-        self.mav.mission_item_int_send(
-            *self._peer(msg),
-            msg.seq,
-            item.frame,
-            item.command,
-            0,
-            item.autocontinue,
-            item.param1,
-            item.param2,
-            item.param3,
-            item.param4,
-            item.x,
-            item.y,
-            item.z,
-            item.mission_type,
-        )
+        self.mav.send(item.to_message(*self._peer(msg), msg.seq))
 
     def _on_clear(self, msg: Any) -> None:
         self._upload = None

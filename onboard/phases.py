@@ -95,6 +95,26 @@ class MissionItemFields:
         """From a pymavlink MISSION_ITEM_INT message (or anything with those attributes)."""
         return cls(**{f.name: getattr(msg, f.name) for f in fields(cls)})
 
+    def to_message(self, target_system: int, target_component: int, seq: int) -> Any:
+        """The MISSION_ITEM_INT message carrying this item (current = 0)."""
+        return mavlink.MAVLink_mission_item_int_message(
+            target_system,
+            target_component,
+            seq,
+            self.frame,
+            self.command,
+            0,
+            self.autocontinue,
+            self.param1,
+            self.param2,
+            self.param3,
+            self.param4,
+            self.x,
+            self.y,
+            self.z,
+            self.mission_type,
+        )
+
 
 # ---------------------------------------------------------------- phases
 

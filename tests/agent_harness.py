@@ -170,22 +170,7 @@ class AgentHarness:
             if msg.get_type() == "MISSION_ACK":
                 return msg.type
             item = items[msg.seq]
-            self.mav.mission_item_int_send(
-                *self._target(),
-                seq_of(msg.seq),
-                item.frame,
-                item.command,
-                0,
-                item.autocontinue,
-                item.param1,
-                item.param2,
-                item.param3,
-                item.param4,
-                item.x,
-                item.y,
-                item.z,
-                item.mission_type,
-            )
+            self.mav.send(item.to_message(*self._target(), seq_of(msg.seq)))
         return None
 
     def download(self, timeout: float = 5.0) -> list[Phase] | None:
