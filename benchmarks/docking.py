@@ -356,7 +356,8 @@ def main(argv: list[str] | None = None) -> int:
         "DockingSession fly it in (simulated time, camera at 30 Hz). *Rendered camera*: SimCamera's "
         "renderer + TagDetector on every frame (the real pipeline). *Camera model*: the target "
         "tag's true relative pose with the detector's measured noise and field-of-view limits "
-        "(ModelCamera), ~10x cheaper, for the many-trial statistics. "(
+        "(ModelCamera), ~10x cheaper, for the many-trial statistics. "
+        + (
             "Rows summarised from the per-trial logs of earlier runs of this script (--log)."
             if args.log
             else f"{wall:.0f} s wall on this machine (2 shared cores)."
