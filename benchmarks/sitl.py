@@ -36,6 +36,9 @@ _HERE = Path(__file__).resolve().parent
 sys.path[:] = [p for p in sys.path if not p or Path(p).resolve() != _HERE]
 
 from sitl_mock.autopilot import GCS_LINK_RATES, OFFBOARD_LINK_RATES  # noqa: E402
+from sitl_mock.bodies import MODULE_WIDTH_M, ModulePose, WorldSnapshot  # noqa: E402
+from sitl_mock.calibration import default_calibration  # noqa: E402
+from sitl_mock.camera import Renderer, SensorModel  # noqa: E402
 from sitl_mock.sim import READY_PREFIX, SYSIDS_PER_GCS_PORT  # noqa: E402
 
 ROOT = _HERE.parent
@@ -167,7 +170,6 @@ def table(rows: list[Row]) -> str:
 def write_results(rows: list[Row], window: float) -> None:
     section = "\n".join(
         [
-            SECTION_START,
             "## Real-time factor (`benchmarks/sitl.py`)",
             "",
             f"{platform.python_implementation()} {platform.python_version()}, "
@@ -180,13 +182,18 @@ def write_results(rows: list[Row], window: float) -> None:
             "means as fast as the CPU allows.",
             "",
             table(rows),
-            SECTION_END,
         ]
     )
+    write_section(SECTION_START, SECTION_END, section)
+
+
+def write_section(start: str, end: str, body: str) -> None:
+    """Replace (or append) one marked section of the results file; others' sections stay."""
+    section = f"{start}\n{body}\n{end}"
     text = RESULTS.read_text() if RESULTS.exists() else "# Simulator benchmarks\n"
-    if SECTION_START in text and SECTION_END in text:
-        before, rest = text.split(SECTION_START, 1)
-        after = rest.split(SECTION_END, 1)[1]
+    if start in text and end in text:
+        before, rest = text.split(start, 1)
+        after = rest.split(end, 1)[1]
         text = before + section + after
     else:
         text = text.rstrip("\n") + "\n\n" + section + "\n"
@@ -194,11 +201,63 @@ def write_results(rows: list[Row], window: float) -> None:
     RESULTS.write_text(text)
 
 
+CAMERA_START, CAMERA_END = "<!-- sitl-camera:start -->", "<!-- sitl-camera:end -->"
+
+
+def camera_scenes() -> dict[str, WorldSnapshot]:
+    """Module 1 looks east at the back-face tags of: one module 1 m ahead; a 3x3 block of modules 1.5-2.5 m ahead."""
+    viewer = ModulePose(1, 0.0, 0.0, 1.0, 0.0)
+    one = [viewer, ModulePose(2, 1.0 + MODULE_WIDTH_M, 0.0, 1.0, 0.0)]
+    block = [viewer] + [
+        ModulePose(2 + i, 1.5 + 0.5 * (i % 3), 0.5 * (i // 3 - 1), 1.0, 0.0) for i in range(9)
+    ]
+    return {
+        "1 module in view": WorldSnapshot(0.0, one, [[m.id] for m in one]),
+        "3x3 block in view": WorldSnapshot(0.0, block, [[m.id] for m in block]),
+    }
+
+
+def camera_rows(frames: int) -> list[tuple[str, float]]:
+    """Frames rendered per CPU second (= per core) of module 1's front camera, per scene."""
+    renderer = Renderer(default_calibration(), SensorModel(seed=1))
+    rows = []
+    for name, snapshot in camera_scenes().items():
+        renderer.render(snapshot, 1)  # warm-up: tag templates
+        cpu = time.process_time()
+        for _ in range(frames):
+            renderer.render(snapshot, 1)
+        rows.append((name, frames / (time.process_time() - cpu)))
+    return rows
+
+
+def write_camera_results(rows: list[tuple[str, float]], frames: int) -> None:
+    lines = [
+        "## Camera frames rendered per second per core (`benchmarks/sitl.py --camera`)",
+        "",
+        f"`sitl_mock.camera.Renderer`, 640x480 grey with sensor noise, {frames} frames per scene,"
+        " CPU time of this process (one core). Tag detection speed is in docking_vision.md.",
+        "",
+        "| scene | frames/s per core |",
+        "|---|---:|",
+        *(f"| {name} | {rate:,.0f} |" for name, rate in rows),
+    ]
+    write_section(CAMERA_START, CAMERA_END, "\n".join(lines))
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--window", type=float, default=10.0, help="seconds measured per row")
     parser.add_argument("--quick", action="store_true", help="only 1 and 41 vehicles")
+    parser.add_argument("--camera", action="store_true", help="only the camera rendering rate")
+    parser.add_argument("--frames", type=int, default=300, help="camera frames per scene")
     args = parser.parse_args()
+    camera = camera_rows(args.frames)
+    for name, rate in camera:
+        print(f"camera, {name}: {rate:,.0f} frames/s per core", flush=True)
+    write_camera_results(camera, args.frames)
+    if args.camera:
+        print(f"wrote {RESULTS.relative_to(ROOT)}")
+        return
     sizes = [1, 41] if args.quick else [1, 9, 41, 100]
     plan = [(n, False, s) for n in sizes for s in (1.0, 1000.0)]
     if not args.quick:
