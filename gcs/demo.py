@@ -34,8 +34,8 @@ from gcs.missions import StagingConfig
 from gcs.report import WorldObserver, build_report, plot_connections, write_report
 from gcs.tlog import TlogWriter
 from planner.shapes import load_shape
+from sitl_mock.sim import READY_PREFIX  # the simulator defines its ready line
 
-READY_PREFIX = "modquad-sitl: ready"
 SITL_READY_TIMEOUT_S = 30.0
 STOP_TIMEOUT_S = 5.0
 
@@ -43,7 +43,7 @@ STOP_TIMEOUT_S = 5.0
 # ---------------------------------------------------------------- ports
 
 
-def _udp_free(ports: list[int]) -> bool:
+def udp_ports_free(ports: list[int]) -> bool:
     sockets = []
     try:
         for port in ports:
@@ -63,7 +63,7 @@ def free_udp_block(count: int) -> int:
     rng = random.Random()
     for _ in range(200):
         base = rng.randrange(20000, 60000 - count)
-        if _udp_free(list(range(base + 1, base + count + 1))):
+        if udp_ports_free(list(range(base + 1, base + count + 1))):
             return base
     raise RuntimeError(f"no block of {count} free UDP ports")
 

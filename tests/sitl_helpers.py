@@ -10,7 +10,6 @@ from __future__ import annotations
 import collections
 import contextlib
 import os
-import random
 import select
 import signal
 import socket
@@ -25,41 +24,17 @@ from typing import Any
 
 from pymavlink.dialects.v20 import common as mavlink
 
+from gcs.demo import free_udp_block, udp_ports_free
 from sitl_mock.sim import READY_PREFIX
 
 ROOT = Path(__file__).resolve().parents[1]
 READY_TIMEOUT_S = 20.0
 
 
-def _udp_ports_free(ports: list[int]) -> bool:
-    sockets = []
-    try:
-        for port in ports:
-            s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-            sockets.append(s)
-            s.bind(("127.0.0.1", port))
-        return True
-    except OSError:
-        return False
-    finally:
-        for s in sockets:
-            s.close()
-
-
 def free_udp_port() -> int:
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
         s.bind(("127.0.0.1", 0))
         return s.getsockname()[1]
-
-
-def free_port_block(count: int, rng: random.Random | None = None) -> int:
-    """A base such that base+1..base+count are free UDP ports on 127.0.0.1."""
-    rng = rng or random.Random()
-    for _ in range(200):
-        base = rng.randrange(20000, 60000 - count)
-        if _udp_ports_free(list(range(base + 1, base + count + 1))):
-            return base
-    raise RuntimeError(f"no block of {count} free UDP ports found")
 
 
 @dataclass
@@ -119,9 +94,9 @@ def _wait_ready(process: subprocess.Popen[str], timeout: float) -> str:
 def running_sitl(vehicles: int, *args: str, offboard: bool = True) -> Iterator[Sitl]:
     """`modquad-sitl --vehicles N` on free ports; extra CLI args pass through."""
     for _ in range(5):
-        base = free_port_block(vehicles + 1) if offboard else 0
+        base = free_udp_block(vehicles + 1) if offboard else 0
         gcs = base + vehicles + 1 if offboard else free_udp_port()
-        if _udp_ports_free([gcs]):
+        if udp_ports_free([gcs]):
             break
     command = [
         sys.executable,
