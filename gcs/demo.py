@@ -26,13 +26,10 @@ from pathlib import Path
 from typing import Any
 
 from gcs.assembly import Assembly, AssemblyOptions
-from gcs.events import EventLog
 from gcs.fleet import FleetSession
-from gcs.link import LinkHub
 from gcs.mission_upload import AgentLink
 from gcs.missions import StagingConfig
 from gcs.report import WorldObserver, build_report, plot_connections, write_report
-from gcs.tlog import TlogWriter
 from planner.shapes import load_shape
 from sitl_mock.sim import READY_PREFIX  # the simulator defines its ready line
 
@@ -199,10 +196,8 @@ def run_demo(
     log_dir.mkdir(parents=True, exist_ok=True)
     processes = Processes(log_dir)
     wall0 = time.monotonic()
-    hub = LinkHub.open(["udpin:127.0.0.1:0"])
-    tlog = TlogWriter(options.tlog) if options.tlog else None
-    events = EventLog(options.events) if options.events else None
-    session = FleetSession(hub, tlog=tlog, events=events)
+    session = FleetSession.open(["udpin:127.0.0.1:0"], options.tlog, options.events)
+    hub, events = session.hub, session.events
     agent_link = AgentLink(session)
     observer: WorldObserver | None = None
     try:
@@ -297,9 +292,4 @@ def run_demo(
             observer.close()
         processes.stop()
         agent_link.close()
-        session.stop()
-        hub.close()
-        if tlog is not None:
-            tlog.close()
-        if events is not None:
-            events.close()
+        session.close()

@@ -526,6 +526,26 @@ class FleetSession:
                 link.on_received = tlog.write
                 link.on_sent = tlog.write_sent
 
+    @classmethod
+    def open(
+        cls, urls: list[str], tlog_path: str | None = None, events_path: str | None = None
+    ) -> FleetSession:
+        """A session on new links for `urls`, with a tlog and an event log where paths are
+        given; `close()` ends all of them."""
+        hub = LinkHub.open(urls)
+        tlog = TlogWriter(tlog_path) if tlog_path else None
+        events = EventLog(events_path) if events_path else None
+        return cls(hub, tlog=tlog, events=events)
+
+    def close(self) -> None:
+        """Stop the intake, then close the links and the logs."""
+        self.stop()
+        self.hub.close()
+        if self.tlog is not None:
+            self.tlog.close()
+        if self.events is not None:
+            self.events.close()
+
     def start(self) -> FleetSession:
         self._thread = threading.Thread(target=self._run, name="gcs-intake", daemon=True)
         self._thread.start()

@@ -15,11 +15,9 @@ import time
 from typing import Any
 
 from gcs.assembly import abort_fleet
-from gcs.events import EventLog
 from gcs.fleet import FleetSession
-from gcs.link import DEFAULT_URL, LinkHub
+from gcs.link import DEFAULT_URL
 from gcs.mission_upload import AgentLink
-from gcs.tlog import TlogWriter
 from planner.errors import InputError
 
 
@@ -50,10 +48,8 @@ def register(subparsers: Any) -> None:
 def run(args: argparse.Namespace) -> int:
     if not (math.isfinite(args.listen) and args.listen > 0):
         raise InputError(f"--listen must be a positive number of seconds, got {args.listen:g}")
-    hub = LinkHub.open(args.link or [DEFAULT_URL])
-    tlog = TlogWriter(args.tlog) if args.tlog else None
-    events = EventLog(args.events) if args.events else None
-    session = FleetSession(hub, tlog=tlog, events=events)
+    session = FleetSession.open(args.link or [DEFAULT_URL], args.tlog, args.events)
+    events = session.events
     agents = AgentLink(session)
     try:
         session.start()
@@ -68,9 +64,4 @@ def run(args: argparse.Namespace) -> int:
         return 0 if all(r == "ACCEPTED" for r in results.values()) else 1
     finally:
         agents.close()
-        session.stop()
-        hub.close()
-        if tlog is not None:
-            tlog.close()
-        if events is not None:
-            events.close()
+        session.close()

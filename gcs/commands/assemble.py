@@ -19,14 +19,12 @@ import time
 from typing import Any
 
 from gcs.assembly import Assembly, AssemblyOptions
-from gcs.events import EventLog
 from gcs.fleet import FleetSession
-from gcs.link import DEFAULT_URL, LinkHub
+from gcs.link import DEFAULT_URL
 from gcs.mission_upload import AgentLink
 from gcs.missions import StagingConfig
 from gcs.progress import ProgressView
 from gcs.report import build_report, write_report
-from gcs.tlog import TlogWriter
 from planner.errors import InputError
 from planner.shapes import load_shape
 
@@ -102,10 +100,8 @@ def run(args: argparse.Namespace) -> int:
 
 def execute(args: argparse.Namespace, make: Any) -> int:
     """Open links and logs, run the assembly made by `make`, report; shared with reconfigure."""
-    hub = LinkHub.open(args.link or [DEFAULT_URL])
-    tlog = TlogWriter(args.tlog) if args.tlog else None
-    events = EventLog(args.events) if args.events else None
-    session = FleetSession(hub, tlog=tlog, events=events)
+    session = FleetSession.open(args.link or [DEFAULT_URL], args.tlog, args.events)
+    hub, events = session.hub, session.events
     agents = AgentLink(session)
     print(f"listening on {', '.join(link.url for link in hub.links)}", file=sys.stderr, flush=True)
     wall0 = time.monotonic()
@@ -131,9 +127,4 @@ def execute(args: argparse.Namespace, make: Any) -> int:
         return 0 if state.success else 1
     finally:
         agents.close()
-        session.stop()
-        hub.close()
-        if tlog is not None:
-            tlog.close()
-        if events is not None:
-            events.close()
+        session.close()

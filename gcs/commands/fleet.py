@@ -20,10 +20,8 @@ from rich.console import Console
 from rich.live import Live
 from rich.table import Table
 
-from gcs.events import EventLog
 from gcs.fleet import FleetSession, Vehicle
-from gcs.link import DEFAULT_URL, LinkHub
-from gcs.tlog import TlogWriter
+from gcs.link import DEFAULT_URL
 from planner.errors import InputError
 
 GPS_FIX_NAMES = {0: "none", 1: "no fix", 2: "2D", 3: "3D", 4: "DGPS", 5: "RTK float", 6: "RTK"}
@@ -58,10 +56,8 @@ def run(args: argparse.Namespace) -> int:
     duration = args.duration
     if duration is not None and not (math.isfinite(duration) and duration > 0):
         raise InputError(f"--duration must be a positive number of seconds, got {duration:g}")
-    hub = LinkHub.open(args.link or [DEFAULT_URL])
-    tlog = TlogWriter(args.tlog) if args.tlog else None
-    events = EventLog(args.events) if args.events else None
-    session = FleetSession(hub, tlog=tlog, events=events)
+    session = FleetSession.open(args.link or [DEFAULT_URL], args.tlog, args.events)
+    hub = session.hub
     console = Console() if Console().is_terminal else Console(width=170)
     # Say where we listen (port 0 picks a free port), so scripts can point vehicles at it.
     print(f"listening on {', '.join(link.url for link in hub.links)}", file=sys.stderr, flush=True)
@@ -69,12 +65,7 @@ def run(args: argparse.Namespace) -> int:
         session.start()
         _watch(session, console, duration)
     finally:
-        session.stop()
-        hub.close()
-        if tlog is not None:
-            tlog.close()
-        if events is not None:
-            events.close()
+        session.close()
     console.print(fleet_table(session))
     console.print(_summary(session))
     return 0
