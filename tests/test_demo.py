@@ -12,17 +12,9 @@ from pathlib import Path
 
 import pytest
 
+from tests.cli_helpers import run_gcs
+
 ROOT = Path(__file__).resolve().parents[1]
-
-
-def _gcs(*args: str, timeout: float = 30.0) -> subprocess.CompletedProcess[str]:
-    return subprocess.run(
-        [sys.executable, "-m", "gcs.cli", *args],
-        cwd=ROOT,
-        capture_output=True,
-        text=True,
-        timeout=timeout,
-    )
 
 
 @pytest.mark.parametrize(
@@ -38,7 +30,7 @@ def _gcs(*args: str, timeout: float = 30.0) -> subprocess.CompletedProcess[str]:
     ],
 )
 def test_bad_input_is_one_line_and_exit_2(args: list[str], needle: str) -> None:
-    result = _gcs(*args)
+    result = run_gcs(*args, timeout=30.0)
     assert result.returncode == 2, result.stderr
     lines = result.stderr.strip().splitlines()
     assert len(lines) == 1 and needle in lines[0], result.stderr
@@ -104,8 +96,16 @@ def test_interrupting_the_demo_stops_every_process(tmp_path: Path, sig: signal.S
 
 def test_assemble_without_vehicles_says_what_is_missing(tmp_path: Path) -> None:
     report = tmp_path / "report.json"
-    result = _gcs(
-        "assemble", "t5", "--link", "udpin:127.0.0.1:0", "--wait", "1.5", "--report", str(report)
+    result = run_gcs(
+        "assemble",
+        "t5",
+        "--link",
+        "udpin:127.0.0.1:0",
+        "--wait",
+        "1.5",
+        "--report",
+        str(report),
+        timeout=30.0,
     )
     assert result.returncode == 1, result.stderr
     assert "only 0 of 5 vehicles" in result.stderr and "--gcs" in result.stderr

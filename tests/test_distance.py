@@ -3,9 +3,6 @@
 from __future__ import annotations
 
 import json
-import shutil
-import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -22,6 +19,7 @@ from planner.plan import Plan, load_plan
 from planner.random_shapes import random_polyomino
 from planner.shapes import Shape, load_shape
 from planner.validate import validate_plan
+from tests.cli_helpers import run_gcs
 
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 # Not a theorem: the largest ratio seen over many random instances was well below this;
@@ -136,21 +134,13 @@ def test_make_plan_distance_needs_starts() -> None:
 # ---------------------------------------------------------------- CLI
 
 
-def gcs(*args: str, cwd: Path) -> subprocess.CompletedProcess[str]:
-    exe = shutil.which("modquad-gcs")
-    command = [exe] if exe else [sys.executable, "-m", "gcs.cli"]
-    return subprocess.run(
-        [*command, *args], cwd=cwd, capture_output=True, text=True, timeout=120, check=False
-    )
-
-
 def write_starts(path: Path, starts: dict[int, tuple[float, float, float]]) -> None:
     path.write_text(json.dumps({"starts": {str(k): list(v) for k, v in starts.items()}}))
 
 
 def test_cli_distance_plan_with_plot(tmp_path: Path) -> None:
     write_starts(tmp_path / "starts.json", random_starts(9, 2))
-    result = gcs(
+    result = run_gcs(
         "plan", "square3", "--algorithm", "distance", "--starts", "starts.json",
         "--out", "plan.json", "--plot", "plan.png", cwd=tmp_path,
     )  # fmt: skip
@@ -176,7 +166,9 @@ def test_cli_starts_not_matching_the_shape_is_one_line_exit_2(
     tmp_path: Path, starts: dict[int, tuple[float, float, float]], expected: str
 ) -> None:
     write_starts(tmp_path / "starts.json", starts)
-    result = gcs("plan", "t5", "--algorithm", "distance", "--starts", "starts.json", cwd=tmp_path)
+    result = run_gcs(
+        "plan", "t5", "--algorithm", "distance", "--starts", "starts.json", cwd=tmp_path
+    )
     assert result.returncode == 2
     lines = result.stderr.strip().splitlines()
     assert len(lines) == 1 and expected in lines[0]
@@ -184,9 +176,9 @@ def test_cli_starts_not_matching_the_shape_is_one_line_exit_2(
 
 
 def test_cli_distance_without_starts_or_with_bad_json_is_exit_2(tmp_path: Path) -> None:
-    result = gcs("plan", "t5", "--algorithm", "distance", cwd=tmp_path)
+    result = run_gcs("plan", "t5", "--algorithm", "distance", cwd=tmp_path)
     assert result.returncode == 2 and "--starts" in result.stderr
     (tmp_path / "bad.json").write_text("{not json")
-    result = gcs("plan", "t5", "--algorithm", "distance", "--starts", "bad.json", cwd=tmp_path)
+    result = run_gcs("plan", "t5", "--algorithm", "distance", "--starts", "bad.json", cwd=tmp_path)
     assert result.returncode == 2
     assert len(result.stderr.strip().splitlines()) == 1 and "invalid JSON" in result.stderr

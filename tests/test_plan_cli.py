@@ -3,9 +3,7 @@
 from __future__ import annotations
 
 import json
-import shutil
 import subprocess
-import sys
 from pathlib import Path
 
 import pytest
@@ -15,20 +13,13 @@ from planner.plan import load_plan
 from planner.shapes import load_shape
 from planner.starts import parse_starts
 from planner.validate import validate_plan
+from tests.cli_helpers import run_gcs
 
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 
 
-def gcs(*args: str, cwd: Path) -> subprocess.CompletedProcess[str]:
-    exe = shutil.which("modquad-gcs")
-    command = [exe] if exe else [sys.executable, "-m", "gcs.cli"]
-    return subprocess.run(
-        [*command, *args], cwd=cwd, capture_output=True, text=True, timeout=120, check=False
-    )
-
-
 def test_readme_command_writes_a_valid_plan_and_a_png(tmp_path: Path) -> None:
-    result = gcs("plan", "square3", "--out", "plan.json", "--plot", "plan.png", cwd=tmp_path)
+    result = run_gcs("plan", "square3", "--out", "plan.json", "--plot", "plan.png", cwd=tmp_path)
     assert result.returncode == 0, result.stderr
     assert "9 modules" in result.stdout
     assert "docking steps 4 (lower bound 4)" in result.stdout
@@ -41,7 +32,7 @@ def test_readme_command_writes_a_valid_plan_and_a_png(tmp_path: Path) -> None:
 
 def test_default_out_is_plan_json_and_a_shape_file_works(tmp_path: Path) -> None:
     (tmp_path / "zig.txt").write_text("##.\n.##\n..#\n", encoding="utf-8")
-    result = gcs("plan", "zig.txt", cwd=tmp_path)
+    result = run_gcs("plan", "zig.txt", cwd=tmp_path)
     assert result.returncode == 0, result.stderr
     plan = load_plan(tmp_path / "plan.json")
     assert len(plan.modules) == 5
@@ -51,7 +42,7 @@ def test_default_out_is_plan_json_and_a_shape_file_works(tmp_path: Path) -> None
 def test_starts_add_the_total_distance(tmp_path: Path) -> None:
     starts = {"starts": {str(i): [2.0 * i, 0.0, 1.5] for i in range(1, 6)}}
     (tmp_path / "starts.json").write_text(json.dumps(starts), encoding="utf-8")
-    result = gcs(
+    result = run_gcs(
         "plan",
         "line5",
         "--starts",
@@ -71,7 +62,7 @@ def test_starts_add_the_total_distance(tmp_path: Path) -> None:
 
 
 def test_list_names_the_bundled_shapes(tmp_path: Path) -> None:
-    result = gcs("plan", "--list", cwd=tmp_path)
+    result = run_gcs("plan", "--list", cwd=tmp_path)
     assert result.returncode == 0
     assert "hourglass41" in result.stdout and "41 modules" in result.stdout
 
@@ -86,28 +77,28 @@ def one_error_line(result: subprocess.CompletedProcess[str]) -> str:
 
 def test_bad_shape_file_is_one_line_naming_file_line_and_column(tmp_path: Path) -> None:
     (tmp_path / "bad.txt").write_text("###\n#x#\n", encoding="utf-8")
-    line = one_error_line(gcs("plan", "bad.txt", cwd=tmp_path))
+    line = one_error_line(run_gcs("plan", "bad.txt", cwd=tmp_path))
     assert "bad.txt:2:2:" in line and "'x'" in line
     assert not (tmp_path / "plan.json").exists()
 
 
 def test_bad_starts_is_one_line_naming_file_and_key(tmp_path: Path) -> None:
     (tmp_path / "s.json").write_text('{"starts": {"1": [0, 0, 1], "2": [0, "up", 1]}}')
-    line = one_error_line(gcs("plan", "l6", "--starts", "s.json", cwd=tmp_path))
+    line = one_error_line(run_gcs("plan", "l6", "--starts", "s.json", cwd=tmp_path))
     assert 's.json: starts["2"][1]: expected a finite number' in line
     assert not (tmp_path / "plan.json").exists()
 
 
 def test_unknown_shape_and_unknown_algorithm_exit_2(tmp_path: Path) -> None:
-    assert "no such shape file" in one_error_line(gcs("plan", "nonesuch", cwd=tmp_path))
-    line = one_error_line(gcs("plan", "t5", "--algorithm", "fastest", cwd=tmp_path))
+    assert "no such shape file" in one_error_line(run_gcs("plan", "nonesuch", cwd=tmp_path))
+    line = one_error_line(run_gcs("plan", "t5", "--algorithm", "fastest", cwd=tmp_path))
     assert "invalid choice: 'fastest'" in line
 
 
 def test_unwritable_outputs_fail_before_planning_in_one_line(tmp_path: Path) -> None:
-    line = one_error_line(gcs("plan", "square3", "--out", "nodir/plan.json", cwd=tmp_path))
+    line = one_error_line(run_gcs("plan", "square3", "--out", "nodir/plan.json", cwd=tmp_path))
     assert "nodir/plan.json: cannot write the plan: no such directory" in line
-    line = one_error_line(gcs("plan", "square3", "--plot", "nodir/p.png", cwd=tmp_path))
+    line = one_error_line(run_gcs("plan", "square3", "--plot", "nodir/p.png", cwd=tmp_path))
     assert "nodir/p.png: cannot write the plot" in line
     assert not (tmp_path / "plan.json").exists()
 

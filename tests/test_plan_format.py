@@ -250,7 +250,6 @@ UNDECODABLE = {
 }
 
 
-
 @pytest.mark.parametrize("name", sorted(UNDECODABLE))
 def test_undecodable_json_is_a_plan_format_error(name: str) -> None:
     with pytest.raises(PlanFormatError):

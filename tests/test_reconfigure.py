@@ -3,9 +3,6 @@
 from __future__ import annotations
 
 import json
-import shutil
-import subprocess
-import sys
 from pathlib import Path
 
 import pytest
@@ -19,6 +16,7 @@ from planner.random_shapes import random_polyomino
 from planner.reconfigure import plan_reconfiguration
 from planner.shapes import Shape, Structure, StructureModule, load_shape
 from planner.validate import validate_plan
+from tests.cli_helpers import run_gcs
 
 
 def structure_of(shape: Shape) -> Structure:
@@ -108,18 +106,10 @@ def test_mismatched_sizes_are_input_errors() -> None:
 # ---------------------------------------------------------------- CLI
 
 
-def gcs(*args: str, cwd: Path) -> subprocess.CompletedProcess[str]:
-    exe = shutil.which("modquad-gcs")
-    command = [exe] if exe else [sys.executable, "-m", "gcs.cli"]
-    return subprocess.run(
-        [*command, *args], cwd=cwd, capture_output=True, text=True, timeout=120, check=False
-    )
-
-
 def test_cli_from_an_earlier_plan(tmp_path: Path) -> None:
-    first = gcs("plan", "square3", "--out", "square.json", cwd=tmp_path)
+    first = run_gcs("plan", "square3", "--out", "square.json", cwd=tmp_path)
     assert first.returncode == 0, first.stderr
-    result = gcs(
+    result = run_gcs(
         "reconfigure-plan", "--from", "square.json", "--to", "horseshoe9",
         "--out", "re.json", "--plot", "re.png", cwd=tmp_path,
     )  # fmt: skip
@@ -137,9 +127,9 @@ def test_cli_from_an_earlier_plan(tmp_path: Path) -> None:
 def test_cli_from_a_structure_file(tmp_path: Path) -> None:
     modules = [{"id": i + 1, "cell": [i, 0], "heading": "+x"} for i in range(5)]
     (tmp_path / "line.json").write_text(json.dumps({"modules": modules}))
-    result = gcs("reconfigure-plan", "--from", "line.json", "--to", "l6", cwd=tmp_path)
+    result = run_gcs("reconfigure-plan", "--from", "line.json", "--to", "l6", cwd=tmp_path)
     assert result.returncode == 2  # 5 modules, 6 cells
-    result = gcs("reconfigure-plan", "--from", "line.json", "--to", "t5", cwd=tmp_path)
+    result = run_gcs("reconfigure-plan", "--from", "line.json", "--to", "t5", cwd=tmp_path)
     assert result.returncode == 0, result.stderr
     assert_valid(load_plan(tmp_path / "plan.json"), load_shape("t5"))
 
@@ -157,7 +147,7 @@ def test_cli_from_a_structure_file(tmp_path: Path) -> None:
 )  # fmt: skip
 def test_cli_bad_current_is_one_line_exit_2(tmp_path: Path, content: str, expected: str) -> None:
     (tmp_path / "current.json").write_text(content)
-    result = gcs("reconfigure-plan", "--from", "current.json", "--to", "t5", cwd=tmp_path)
+    result = run_gcs("reconfigure-plan", "--from", "current.json", "--to", "t5", cwd=tmp_path)
     assert result.returncode == 2
     lines = result.stderr.strip().splitlines()
     assert len(lines) == 1 and expected in lines[0], result.stderr

@@ -3,17 +3,12 @@ every bad input giving one line and exit code 2 through the command line."""
 
 from __future__ import annotations
 
-import contextlib
-import io
 import json
-import subprocess
-import sys
 from pathlib import Path
 
 import pytest
 
 import planner
-from gcs.cli import main as cli_main
 from planner.errors import ShapeError
 from planner.geometry import Direction, is_connected
 from planner.shapes import (
@@ -23,6 +18,7 @@ from planner.shapes import (
     load_structure,
     parse_shape,
 )
+from tests.cli_helpers import run_gcs, run_main
 
 BUNDLED_SIZES = {
     "bridge24": 24,
@@ -197,28 +193,6 @@ BAD_SHAPES: dict[str, tuple[str | bytes, str]] = {
 }
 
 
-def run_cli(*args: str) -> subprocess.CompletedProcess[str]:
-    """`modquad-gcs ARGS` as a user runs it: a separate process."""
-    return subprocess.run(
-        [sys.executable, "-m", "gcs.cli", *args],
-        capture_output=True,
-        text=True,
-        timeout=60,
-        check=False,
-    )
-
-
-def run_main(*args: str) -> subprocess.CompletedProcess[str]:
-    """The same entry point in this process (fast, for the many bad-input cases)."""
-    out, err = io.StringIO(), io.StringIO()
-    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
-        try:
-            code = cli_main(list(args))
-        except SystemExit as exc:  # argparse's way out
-            code = int(exc.code or 0)
-    return subprocess.CompletedProcess(list(args), code, out.getvalue(), err.getvalue())
-
-
 @pytest.mark.parametrize("name", sorted(BAD_SHAPES))
 def test_bad_target_gives_one_line_and_exit_2(tmp_path: Path, name: str) -> None:
     content, expected = BAD_SHAPES[name]
@@ -258,7 +232,7 @@ def test_good_target_file_through_the_cli(tmp_path: Path) -> None:
     plan.write_text(json.dumps(PLAN), encoding="utf-8")
     shape = tmp_path / "pair.txt"
     shape.write_text("##\n", encoding="utf-8")
-    assert run_cli("validate", str(plan), "--target", str(shape)).returncode == 0
+    assert run_gcs("validate", str(plan), "--target", str(shape)).returncode == 0
     shape.write_text("#\n#\n", encoding="utf-8")  # same size, turned: not a translation
     result = run_main("validate", str(plan), "--target", str(shape))
     assert result.returncode == 1 and result.stdout.startswith("target-shape: ")
@@ -292,8 +266,8 @@ def test_bad_shape_to_plan_gives_one_line_and_exit_2(tmp_path: Path, name: str) 
 
 def test_planned_bundled_shape_validates_against_itself(tmp_path: Path) -> None:
     out = tmp_path / "plan.json"
-    planned = run_cli("plan", "t5", "--out", str(out))
+    planned = run_gcs("plan", "t5", "--out", str(out))
     assert planned.returncode == 0, planned.stderr
-    result = run_cli("validate", str(out), "--target", "t5")
+    result = run_gcs("validate", str(out), "--target", "t5")
     assert result.returncode == 0, result.stdout
     assert run_main("validate", str(out), "--target", "plus5").returncode == 1

@@ -3,14 +3,10 @@ and is reported with that rule id, naming the right step, action and modules."""
 
 from __future__ import annotations
 
-import contextlib
 import copy
-import io
 import json
 import random
 import re
-import subprocess
-import sys
 import tempfile
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -29,6 +25,7 @@ from planner.plan import DockAction, Plan, Step, UndockAction, load_plan, plan_f
 from planner.random_shapes import random_polyomino
 from planner.shapes import Shape, load_shape
 from planner.validate import RULES, Violation, validate_plan
+from tests.cli_helpers import run_gcs, run_main
 
 # ---------------------------------------------------------------- plan builders
 
@@ -733,31 +730,9 @@ def write(tmp: Path, name: str, content: str | bytes) -> str:
     return str(path)
 
 
-def run_cli(*args: str) -> subprocess.CompletedProcess[str]:
-    """`modquad-gcs ARGS` as a user runs it: a separate process."""
-    return subprocess.run(
-        [sys.executable, "-m", "gcs.cli", *args],
-        capture_output=True,
-        text=True,
-        timeout=60,
-        check=False,
-    )
-
-
-def run_main(*args: str) -> subprocess.CompletedProcess[str]:
-    """The same entry point in this process (fast, for the many bad-input cases)."""
-    out, err = io.StringIO(), io.StringIO()
-    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
-        try:
-            code = cli_main(list(args))
-        except SystemExit as exc:  # argparse's way out
-            code = int(exc.code or 0)
-    return subprocess.CompletedProcess(list(args), code, out.getvalue(), err.getvalue())
-
-
 def test_cli_valid_plan_exits_0(tmp_path: Path) -> None:
     path = write(tmp_path, "sq.json", json.dumps(square()))
-    result = run_cli("validate", path)
+    result = run_gcs("validate", path)
     assert result.returncode == 0, result.stderr
     assert result.stdout.strip().splitlines() == [f"{path}: valid (4 modules, 2 steps (2 dock))"]
     shifted = write(tmp_path, "sq.txt", "##\n##\n")
@@ -769,7 +744,7 @@ def test_cli_invalid_plan_prints_each_violation_and_exits_1(tmp_path: Path) -> N
     data["steps"][0]["actions"][1]["direction"] = "+y"
     data["metrics"]["docking_steps"] = 5
     path = write(tmp_path, "bad.json", json.dumps(data))
-    result = run_cli("validate", path)
+    result = run_gcs("validate", path)
     assert result.returncode == 1
     lines = result.stdout.strip().splitlines()
     assert lines[0].startswith("camera-direction: step 1 action 2: docking master 3")
@@ -815,7 +790,7 @@ def test_cli_unreadable_plan_exits_2_with_one_line(
 
 def test_cli_process_never_shows_a_traceback_for_undecodable_json(tmp_path: Path) -> None:
     path = write(tmp_path, "deep.json", "[" * 100_000)
-    result = run_cli("validate", path)
+    result = run_gcs("validate", path)
     assert result.returncode == 2
     assert result.stderr == f"modquad-gcs: error: {path}: cannot be read: nested too deeply\n"
 
