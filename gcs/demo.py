@@ -74,6 +74,27 @@ def free_tcp_port() -> int:
 # ---------------------------------------------------------------- processes
 
 
+def sitl_command(
+    vehicles: int, offboard_base: int, gcs_port: int, zenoh: str, extra: list[str] | None = None
+) -> list[str]:
+    """The simulator process: vehicle i's offboard link on offboard_base + i."""
+    return [
+        *(sys.executable, "-m", "sitl_mock.sim", "--vehicles", str(vehicles)),
+        *("--offboard-port-base", str(offboard_base), "--gcs-port", str(gcs_port)),
+        *("--zenoh", zenoh),
+        *(extra or []),
+    ]
+
+
+def agent_command(module_id: int, offboard_base: int, gcs_port: int, zenoh: str) -> list[str]:
+    """The agent of vehicle `module_id`, on its simulated camera."""
+    return [
+        *(sys.executable, "-m", "onboard.agent", "--id", str(module_id)),
+        *("--autopilot", f"udpin://127.0.0.1:{offboard_base + module_id}"),
+        *("--gcs", f"udpout:127.0.0.1:{gcs_port}", "--camera", "sim", "--zenoh", zenoh),
+    ]
+
+
 @dataclass
 class Child:
     name: str
@@ -205,52 +226,21 @@ def run_demo(
         base = free_udp_block(n)
         zenoh = f"tcp/127.0.0.1:{free_tcp_port()}"
         session.start()
+        sim_options = [
+            *("--speed", str(options.speed), "--seed", str(options.seed)),
+            *("--gps-noise", str(options.gps_noise_m)),
+            *([] if options.wind else ["--no-wind"]),
+        ]
         sitl = processes.start(
             "sitl",
-            [
-                sys.executable,
-                "-m",
-                "sitl_mock.sim",
-                "--vehicles",
-                str(n),
-                "--offboard-port-base",
-                str(base),
-                "--gcs-port",
-                str(gcs_port),
-                "--zenoh",
-                zenoh,
-                "--speed",
-                str(options.speed),
-                "--seed",
-                str(options.seed),
-                "--gps-noise",
-                str(options.gps_noise_m),
-                *([] if options.wind else ["--no-wind"]),
-            ],
+            sitl_command(n, base, gcs_port, zenoh, sim_options),
             stdout=subprocess.PIPE,
         )
         _wait_ready(sitl, SITL_READY_TIMEOUT_S)
         log(f"modquad-gcs demo: simulator up ({n} vehicles, zenoh {zenoh}, logs in {log_dir})")
         observer = WorldObserver(zenoh)
         agents = {
-            i: processes.start(
-                f"agent{i}",
-                [
-                    sys.executable,
-                    "-m",
-                    "onboard.agent",
-                    "--id",
-                    str(i),
-                    "--autopilot",
-                    f"udpin://127.0.0.1:{base + i}",
-                    "--gcs",
-                    f"udpout:127.0.0.1:{gcs_port}",
-                    "--camera",
-                    "sim",
-                    "--zenoh",
-                    zenoh,
-                ],
-            )
+            i: processes.start(f"agent{i}", agent_command(i, base, gcs_port, zenoh))
             for i in range(1, n + 1)
         }
         run = DemoRun(processes, agents, sitl)

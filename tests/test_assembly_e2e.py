@@ -139,7 +139,14 @@ def test_ctrl_c_during_assemble_holds_then_lands_every_vehicle(tmp_path: Path) -
     import sys
     import time
 
-    from gcs.demo import Processes, _wait_ready, free_tcp_port, free_udp_block
+    from gcs.demo import (
+        Processes,
+        _wait_ready,
+        agent_command,
+        free_tcp_port,
+        free_udp_block,
+        sitl_command,
+    )
     from gcs.report import WorldObserver
     from tests.sitl_helpers import free_udp_port
 
@@ -150,43 +157,12 @@ def test_ctrl_c_during_assemble_holds_then_lands_every_vehicle(tmp_path: Path) -
         gcs_port, base = free_udp_port(), free_udp_block(n)
         zenoh = f"tcp/127.0.0.1:{free_tcp_port()}"
         sitl = processes.start(
-            "sitl",
-            [
-                sys.executable,
-                "-m",
-                "sitl_mock.sim",
-                "--vehicles",
-                str(n),
-                "--offboard-port-base",
-                str(base),
-                "--gcs-port",
-                str(gcs_port),
-                "--zenoh",
-                zenoh,
-            ],
-            stdout=subprocess.PIPE,
+            "sitl", sitl_command(n, base, gcs_port, zenoh), stdout=subprocess.PIPE
         )
         _wait_ready(sitl, 30.0)
         observer = WorldObserver(zenoh)
         for i in range(1, n + 1):
-            processes.start(
-                f"agent{i}",
-                [
-                    sys.executable,
-                    "-m",
-                    "onboard.agent",
-                    "--id",
-                    str(i),
-                    "--autopilot",
-                    f"udpin://127.0.0.1:{base + i}",
-                    "--gcs",
-                    f"udpout:127.0.0.1:{gcs_port}",
-                    "--camera",
-                    "sim",
-                    "--zenoh",
-                    zenoh,
-                ],
-            )
+            processes.start(f"agent{i}", agent_command(i, base, gcs_port, zenoh))
         events = tmp_path / "events.jsonl"
         gcs = processes.start(
             "assemble",
