@@ -26,7 +26,7 @@ from pymavlink.dialects.v20 import common as mavlink
 from sitl_mock.gps import geodetic_to_enu
 from sitl_mock.links import AUTOPILOT_COMPONENT, UdpLink
 from sitl_mock.params import ParamStore
-from sitl_mock.world import MotionTarget
+from sitl_mock.world import Estimate, MotionTarget
 
 if TYPE_CHECKING:
     from sitl_mock.world import World
@@ -243,34 +243,6 @@ _ITEM_FIELDS = ("frame", "command", "current", "autocontinue", "param1", "param2
 _ITEM_FIELDS += ("param4", "x", "y", "z")
 
 
-@dataclass
-class Estimate:
-    """The autopilot's own view of one estimate (adapter over World.estimate())."""
-
-    x: float
-    y: float
-    z: float
-    vx: float
-    vy: float
-    vz: float
-    yaw: float
-    lat: float
-    lon: float
-    alt: float
-    fix_type: int
-    satellites: int
-    eph: float
-    epv: float
-
-
-def read_estimate(world: World, vid: int) -> Estimate:
-    e = world.estimate(vid)
-    return Estimate(
-        e.x, e.y, e.z, e.vx, e.vy, e.vz, e.yaw, e.lat_deg, e.lon_deg, e.alt_m,
-        e.fix_type, e.satellites, e.eph_m, e.epv_m,
-    )  # fmt: skip
-
-
 class Task(Enum):
     """What the navigator is doing inside the current mode."""
 
@@ -391,7 +363,7 @@ class Autopilot:
         t = self.world.t
         cache = self._estimate_cache
         if cache is None or not 0 <= t - cache[0] < ESTIMATE_MAX_AGE_S:
-            cache = self._estimate_cache = (t, read_estimate(self.world, self.vid))
+            cache = self._estimate_cache = (t, self.world.estimate(self.vid))
         return cache[1]
 
     def landed(self) -> bool:
@@ -634,9 +606,9 @@ class Autopilot:
         if math.isnan(altitude):
             relative = self.params["MIS_TAKEOFF_ALT"]
         else:
-            relative = altitude if rel else altitude - self.home.alt
+            relative = altitude if rel else altitude - self.home.alt_m
         if not 0.0 < relative <= 1000.0:
-            amsl = self.home.alt + relative
+            amsl = self.home.alt_m + relative
             return (
                 mavlink.MAV_RESULT_DENIED,
                 f"Takeoff denied: {amsl:.1f} m AMSL is not above home",
@@ -1372,14 +1344,14 @@ class Autopilot:
         est = self.estimate()
         if est.fix_type < 2:
             return None
-        home_alt = self.home.alt if self.home else est.alt
+        home_alt = self.home.alt_m if self.home else est.alt_m
         heading = math.degrees(yaw_enu_to_ned(est.yaw)) % 360.0
         return mavlink.MAVLink_global_position_int_message(
             self.time_boot_ms,
-            round(est.lat * 1e7),
-            round(est.lon * 1e7),
-            round(est.alt * 1000),
-            round((est.alt - home_alt) * 1000),
+            round(est.lat_deg * 1e7),
+            round(est.lon_deg * 1e7),
+            round(est.alt_m * 1000),
+            round((est.alt_m - home_alt) * 1000),
             _clamp16(est.vy * 100),
             _clamp16(est.vx * 100),
             _clamp16(-est.vz * 100),
@@ -1410,17 +1382,17 @@ class Autopilot:
         return mavlink.MAVLink_gps_raw_int_message(
             int(self.world.t * 1e6),
             est.fix_type,
-            round(est.lat * 1e7),
-            round(est.lon * 1e7),
-            round(est.alt * 1000),
-            _clamp_u16(est.eph * 100),
-            _clamp_u16(est.epv * 100),
+            round(est.lat_deg * 1e7),
+            round(est.lon_deg * 1e7),
+            round(est.alt_m * 1000),
+            _clamp_u16(est.eph_m * 100),
+            _clamp_u16(est.epv_m * 100),
             _clamp_u16(speed * 100),
             int(course * 100) % 36000,
             est.satellites,
-            round(est.alt * 1000),
-            int(est.eph * 1000),
-            int(est.epv * 1000),
+            round(est.alt_m * 1000),
+            int(est.eph_m * 1000),
+            int(est.epv_m * 1000),
             100,
             0,
             0,
@@ -1431,9 +1403,9 @@ class Autopilot:
         if home is None:
             return None
         return mavlink.MAVLink_home_position_message(
-            round(home.lat * 1e7),
-            round(home.lon * 1e7),
-            round(home.alt * 1000),
+            round(home.lat_deg * 1e7),
+            round(home.lon_deg * 1e7),
+            round(home.alt_m * 1000),
             0.0,
             0.0,
             0.0,
