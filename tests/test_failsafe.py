@@ -1,0 +1,259 @@
+"""The agent's lost-ground-station failsafe (onboard/failsafe.py): the state machine on a fake
+clock, and one process test: a real agent flying a `modquad-sitl` vehicle holds, then lands,
+when the ground station's heartbeats stop."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+import threading
+import time
+from collections.abc import Iterator
+
+import pytest
+from agent_harness import AgentHarness
+from pymavlink.dialects.v20 import common as mavlink
+from sitl_helpers import GroundStation, running_sitl
+
+from onboard.failsafe import (
+    Action,
+    FailsafeConfig,
+    GcsLossMonitor,
+    LinkState,
+)
+from onboard.phases import AgentStatus, Hold, Takeoff
+
+CONFIG = FailsafeConfig(loss_timeout_s=5.0, land_after_s=10.0)
+
+
+def _fly(monitor: GcsLossMonitor, t0: float, t1: float, **kw: bool) -> list[tuple[float, Action]]:
+    """update() every 0.25 s from t0 to t1; the actions taken, with their times."""
+    out = []
+    t = t0
+    while t <= t1:
+        d = monitor.update(
+            t, kw.get("in_air", True), kw.get("passive", False), kw.get("landing", False)
+        )
+        if d.action is not Action.NONE:
+            out.append((t, d.action))
+        t = round(t + 0.25, 6)
+    return out
+
+
+def test_never_heard_ground_station_never_fires() -> None:
+    m = GcsLossMonitor(CONFIG)
+    assert _fly(m, 0.0, 100.0) == []
+    assert m.state is LinkState.NEVER_HEARD
+
+
+def test_silence_holds_after_the_timeout_then_lands_after_the_further_time() -> None:
+    m = GcsLossMonitor(CONFIG)
+    assert m.heard(0.0).action is Action.REPORT  # "connected", nothing commanded
+    actions = _fly(m, 0.0, 60.0)
+    assert actions == [(5.25, Action.HOLD), (15.25, Action.LAND)]
+    assert m.state is LinkState.LOST_LANDING
+
+
+def test_heartbeats_keep_it_quiet() -> None:
+    m = GcsLossMonitor(CONFIG)
+    for t in range(100):
+        m.heard(float(t))
+        assert m.update(t + 0.9, True, False).action is Action.NONE
+    assert m.state is LinkState.CONNECTED
+
+
+def test_regained_before_landing_stays_held_and_does_not_land() -> None:
+    m = GcsLossMonitor(CONFIG)
+    m.heard(0.0)
+    assert _fly(m, 0.0, 8.0) == [(5.25, Action.HOLD)]
+    regained = m.heard(8.0)
+    assert regained.action is Action.REPORT and "holding" in regained.reason
+    for t in range(9, 40):  # the ground station is back: no landing, no new hold
+        m.heard(float(t))
+        assert m.update(t + 0.5, True, False).action is Action.NONE
+    # Lost again (last heard at 39): a new hold, and the land clock starts again.
+    assert _fly(m, 40.0, 60.0) == [(44.25, Action.HOLD), (54.25, Action.LAND)]
+
+
+def test_on_the_ground_nothing_happens() -> None:
+    m = GcsLossMonitor(CONFIG)
+    m.heard(0.0)
+    assert _fly(m, 0.0, 60.0, in_air=False) == []
+    assert m.state is LinkState.CONNECTED
+
+
+def test_a_passive_rider_reports_but_never_commands() -> None:
+    m = GcsLossMonitor(CONFIG)
+    m.heard(0.0)
+    actions = _fly(m, 0.0, 60.0, passive=True)
+    assert [a for _, a in actions] == [Action.REPORT, Action.REPORT]
+    assert m.state is LinkState.LOST_LANDING
+
+
+def test_a_landing_goes_on_and_is_not_turned_into_a_hold() -> None:
+    m = GcsLossMonitor(CONFIG)
+    m.heard(0.0)
+    assert _fly(m, 0.0, 60.0, landing=True) == [(5.25, Action.REPORT)]
+
+
+def test_negative_land_after_holds_forever() -> None:
+    m = GcsLossMonitor(FailsafeConfig(5.0, -1.0))
+    m.heard(0.0)
+    assert _fly(m, 0.0, 600.0) == [(5.25, Action.HOLD)]
+
+
+@pytest.mark.parametrize("timeout", [0.0, -1.0, float("nan"), float("inf")])
+def test_bad_config_is_refused(timeout: float) -> None:
+    with pytest.raises(ValueError):
+        FailsafeConfig(loss_timeout_s=timeout)
+
+
+@pytest.mark.parametrize(
+    "args",
+    [["--gcs-loss-timeout", "0"], ["--gcs-loss-timeout", "x"], ["--gcs-loss-land-after", "nan"]],
+)
+def test_bad_failsafe_arguments_exit_2_with_one_line(args: list[str]) -> None:
+    cmd = [sys.executable, "-m", "onboard.agent", "--id", "1", "--autopilot",
+           "udpin://127.0.0.1:1", "--gcs", "udpout:127.0.0.1:2", *args]  # fmt: skip
+    done = subprocess.run(cmd, capture_output=True, text=True, timeout=30)
+    assert done.returncode == 2
+    assert len(done.stderr.strip().splitlines()) == 1 and "Traceback" not in done.stderr
+
+
+# ---------------------------------------------------------------- process test
+
+
+class Beater:
+    """GCS HEARTBEATs to the agent at 1 Hz from the harness's socket, until stopped."""
+
+    def __init__(self, harness: AgentHarness) -> None:
+        self.harness = harness
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, daemon=True)
+
+    def _run(self) -> None:
+        while not self._stop.wait(0.0):
+            self.harness.mav.heartbeat_send(
+                mavlink.MAV_TYPE_GCS, mavlink.MAV_AUTOPILOT_INVALID, 0, 0, mavlink.MAV_STATE_ACTIVE
+            )
+            self._stop.wait(1.0)
+
+    def __enter__(self) -> Beater:
+        self._thread.start()
+        return self
+
+    def stop(self) -> None:
+        self._stop.set()
+        self._thread.join(5.0)
+
+    def __exit__(self, *exc: object) -> None:
+        self.stop()
+
+
+@pytest.fixture
+def flying_agent() -> Iterator[tuple[AgentHarness, GroundStation, int]]:
+    """One vehicle and its agent (failsafe 2 s hold, 3 s more to land); the harness is the
+    agent's ground station, a GroundStation on the simulator's GCS port watches the vehicle."""
+    with running_sitl(1) as sitl:
+        harness = AgentHarness(1)
+        watcher = GroundStation(sitl.gcs_port)
+        agent = subprocess.Popen(
+            [
+                sys.executable,
+                "-m",
+                "onboard.agent",
+                "--id",
+                "1",
+                "--autopilot",
+                f"udpin://127.0.0.1:{sitl.offboard_port(1)}",
+                "--gcs",
+                harness.url,
+                "--gcs-loss-timeout",
+                "2",
+                "--gcs-loss-land-after",
+                "3",
+            ],
+            stdout=subprocess.DEVNULL,
+            stderr=subprocess.PIPE,
+            text=True,
+        )
+        try:
+            yield harness, watcher, agent.pid
+        finally:
+            agent.terminate()
+            try:
+                agent.wait(10)
+            except subprocess.TimeoutExpired:
+                agent.kill()
+                agent.wait(5)
+            if agent.stderr is not None:
+                agent.stderr.close()
+            watcher.close()
+            harness.close()
+
+
+def _landed_state(watcher: GroundStation, timeout: float) -> int:
+    """The vehicle's landed state now (not from a message queued earlier)."""
+    watcher.drain()
+    return watcher.wait_type(1, "EXTENDED_SYS_STATE", timeout).landed_state
+
+
+def test_lost_ground_station_holds_then_lands_a_flying_vehicle(
+    flying_agent: tuple[AgentHarness, GroundStation, int],
+) -> None:
+    harness, watcher, _ = flying_agent
+    with Beater(harness) as beater:
+        assert harness.wait_status(AgentStatus.IDLE, None, 20.0) is not None
+        assert harness.upload([Takeoff(altitude_m=1.5), Hold(duration_s=600.0, barrier=False)]) == 0
+        deadline = time.monotonic() + 30
+        while harness.start(0) != mavlink.MAV_RESULT_ACCEPTED:  # autopilot may still connect
+            assert time.monotonic() < deadline, "start refused for 30 s"
+            time.sleep(0.5)
+        # Flying the long HOLD phase, heartbeats flowing: well past the timeout, still flying.
+        assert harness.wait_mode(lambda w: w.seq == 1 and w.status is AgentStatus.RUNNING, 40.0)
+        watcher.discover([1], 10.0)
+        # Longer than the 2 s timeout: the heartbeats keep the failsafe quiet.
+        assert harness.wait_text("failsafe: ground station lost", 3.0) is None
+        assert _landed_state(watcher, 5.0) == mavlink.MAV_LANDED_STATE_IN_AIR
+        beater.stop()
+        lost_at = time.monotonic()
+        # Stage 1: HOLD (the running phase is interrupted), reported by STATUSTEXT.
+        held = harness.wait_status(AgentStatus.HELD, 1, 10.0)
+        assert held is not None
+        assert harness.wait_text("failsafe: ground station lost", 5.0) is not None
+        assert time.monotonic() - lost_at >= 1.5
+        assert _landed_state(watcher, 5.0) == mavlink.MAV_LANDED_STATE_IN_AIR
+        # Stage 2: land, and the vehicle (not only the agent) is on the ground.
+        assert harness.wait_status(AgentStatus.LANDING, None, 10.0) is not None
+        deadline = time.monotonic() + 40
+        while _landed_state(watcher, 5.0) != mavlink.MAV_LANDED_STATE_ON_GROUND:
+            assert time.monotonic() < deadline, "the vehicle did not land"
+
+
+def test_ground_station_back_before_landing_keeps_it_held(
+    flying_agent: tuple[AgentHarness, GroundStation, int],
+) -> None:
+    harness, watcher, _ = flying_agent
+    with Beater(harness) as beater:
+        assert harness.wait_status(AgentStatus.IDLE, None, 20.0) is not None
+        assert harness.upload([Takeoff(altitude_m=1.5), Hold(duration_s=600.0, barrier=False)]) == 0
+        deadline = time.monotonic() + 30
+        while harness.start(0) != mavlink.MAV_RESULT_ACCEPTED:
+            assert time.monotonic() < deadline, "start refused for 30 s"
+            time.sleep(0.5)
+        assert harness.wait_mode(lambda w: w.seq == 1 and w.status is AgentStatus.RUNNING, 40.0)
+        beater.stop()
+        assert harness.wait_status(AgentStatus.HELD, 1, 10.0) is not None
+    with Beater(harness):  # back within the 3 s before landing
+        assert harness.wait_text("ground station regained", 5.0) is not None
+        watcher.discover([1], 10.0)
+        end = time.monotonic() + 6.0  # past when it would have landed
+        while time.monotonic() < end:
+            word = harness.wait_mode(lambda w: True, 2.0)
+            assert word is not None and word.status is AgentStatus.HELD
+        assert _landed_state(watcher, 5.0) == mavlink.MAV_LANDED_STATE_IN_AIR
+        # Only the ground station's command resumes the phase.
+        assert (
+            harness.command(mavlink.MAV_CMD_DO_PAUSE_CONTINUE, [1]) == mavlink.MAV_RESULT_ACCEPTED
+        )
+        assert harness.wait_status(AgentStatus.RUNNING, 1, 5.0) is not None
