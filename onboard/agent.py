@@ -60,7 +60,6 @@ from onboard.phases import (
     describe,
     global_to_offset,
 )
-from onboard.signing import load_key
 from onboard.state_publisher import StatePublisher
 from sitl_mock.bodies import Face
 from sitl_mock.world_publisher import latch_key
@@ -120,8 +119,7 @@ class Agent:
         self.id: int = args.id
         self.args = args
         self.autopilot = Autopilot(args.autopilot)
-        key = load_key(args.key) if args.key else None  # signs the ground-station link
-        self.gcs = GcsLink(parse_gcs_url(args.gcs), self.id, self, key=key)
+        self.gcs = GcsLink(parse_gcs_url(args.gcs), self.id, self)
         self.failsafe = FailsafeDriver(self, config_from_args(args))  # lost ground station
         self.phases: list[Phase] = []
         self.seq = NO_SEQ
@@ -390,6 +388,7 @@ class Agent:
         await self._ensure_offboard()
         from onboard.tag_filter import TagFilter
 
+        tag_id = self._calibration.tag_id(phase.tag_module, phase.tag_face)
         session = DockingSession(max_attempts=phase.max_attempts)
         tag_filter = TagFilter(DOCKING_FILTER)
         self.dock_status = None
@@ -400,9 +399,7 @@ class Agent:
                 detection = None
                 if ok and frame is not None:
                     with contextlib.suppress(ValueError):  # degenerate corners: no detection
-                        detection = await asyncio.to_thread(
-                            self._detector.find_face, frame, phase.tag_module, phase.tag_face
-                        )
+                        detection = await asyncio.to_thread(self._detector.find, frame, tag_id)
                 if detection is not None:
                     tag_filter.update(now, detection.relative)
                 pose = to_rel_pose(tag_filter.estimate(now), detection)
@@ -571,7 +568,6 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--camera", help='"sim" (simulated, needs --zenoh) or a device (0, /dev/video0)')
     p.add_argument("--config", help="camera/tag calibration JSON (default: the bundled one)")
     p.add_argument("--zenoh", help="Zenoh endpoint to connect to, e.g. tcp/127.0.0.1:7447")
-    p.add_argument("--key", metavar="FILE", help="fleet key: sign the ground-station link")
     add_failsafe_arguments(p)
     p.add_argument("-v", "--verbose", action="store_true")
     return p
@@ -582,8 +578,6 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         check_autopilot_url(args.autopilot)
         parse_gcs_url(args.gcs)
-        if args.key:
-            load_key(args.key)  # missing, open to others or malformed: one line, exit 2
         if args.camera == "sim" and not args.zenoh:
             raise ValueError("--camera sim needs --zenoh (the simulator's world state)")
     except (AutopilotUrlError, LinkUrlError, ValueError) as exc:
