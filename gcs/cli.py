@@ -20,6 +20,7 @@ COMMAND_MODULES = (
     "gcs.commands.reconfigure",
     "gcs.commands.abort",
     "gcs.commands.demo",
+    "gcs.commands.keys",
 )
 
 EXIT_BAD_INPUT = 2

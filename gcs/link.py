@@ -9,6 +9,11 @@ to the next datagram, which may come from another peer.
 MAVLink 1 frames are accepted (decoded and delivered like MAVLink 2 ones) and counted in
 ``LinkStats.mavlink1``. Garbage bytes, bad-CRC frames, truncated frames and unknown message ids
 are counted and skipped; no input stops the intake.
+
+With a fleet key (`UdpLink.enable_signing`, onboard/signing.py) every frame sent is signed and
+every frame received must be signed with that key and newer than its stream's last: unsigned,
+badly signed and replayed frames are dropped and counted in ``LinkStats.signing``, on the fast
+path too. MAVLink 1 frames cannot be signed and are dropped then.
 """
 
 from __future__ import annotations
@@ -23,6 +28,7 @@ from typing import Any
 
 from pymavlink.dialects.v20 import common as mavlink
 
+from onboard.signing import FleetKey, SigningCounts, Verifier, enable_signing
 from planner.errors import InputError
 
 DEFAULT_HOST = "127.0.0.1"
@@ -107,6 +113,7 @@ class LinkStats:
     unknown_ids: int = 0  # CRC unverifiable: message id not in our dialect
     sent: int = 0
     send_errors: int = 0
+    signing: SigningCounts = field(default_factory=SigningCounts)  # refusals with a key set
 
 
 @dataclass
@@ -130,7 +137,8 @@ class UdpLink:
         self._address: Peer = self._sock.getsockname()
         # Decoder and encoder: decode() keeps no stream state; the encoder owns our sequence.
         self.mav = mavlink.MAVLink(None, srcSystem=GCS_SYSTEM_ID, srcComponent=GCS_COMPONENT_ID)
-        self._decode = mavlink.MAVLink(None).decode
+        self._decoder = mavlink.MAVLink(None)
+        self._verifier: Verifier | None = None
         self._send_lock = threading.Lock()
         self._fast: dict[int, _FastPath] = {}
         # Raw-frame hooks (link index, packet), e.g. the tlog: every accepted frame, every send.
@@ -150,6 +158,18 @@ class UdpLink:
         self._fast[message_type.id] = _FastPath(
             bytes([message_type.crc_extra]), message_type.unpacker, handler
         )
+
+    def enable_signing(self, key: FleetKey) -> None:
+        """Sign what this link sends; accept only frames signed with `key` (see module doc)."""
+        name = f"gcs link {self.url}"
+        link_id = self.index + 1
+        enable_signing(self.mav, key, self.stats.signing, link_id, name)
+        self._verifier = enable_signing(self._decoder, key, self.stats.signing, link_id, name)
+
+    @property
+    def signing(self) -> Verifier | None:
+        """The signature check of incoming frames, None when the link is unsigned."""
+        return self._verifier
 
     @property
     def address(self) -> Peer:
@@ -195,7 +215,8 @@ class UdpLink:
         resynchronising inside the same corrupt region are not counted again.
         """
         stats = self.stats
-        decode = self._decode
+        decode = self._decoder.decode
+        verifier = self._verifier
         fast_paths = self._fast
         on_received = self.on_received
         end = len(data)
@@ -233,9 +254,14 @@ class UdpLink:
                         i = self._skip_garbage(data, i + 1, counted=False)
                     continue
             frame = bytearray(data[i : i + length])
+            refused = verifier.counts.rejected if verifier is not None else 0
             try:
                 msg = decode(frame)
             except Exception:  # pymavlink raises more than MAVError on hostile bytes
+                if verifier is not None and verifier.counts.rejected != refused:
+                    i += length  # a whole frame, only not signed with our key: skip it
+                    resyncing = False
+                    continue
                 if not resyncing:
                     stats.bad_frames += 1
                 resyncing = True
@@ -262,6 +288,9 @@ class UdpLink:
         crc = _x25crc(data[i + 1 : crc_at] + fast.crc_extra).crc
         if crc != data[crc_at] | data[crc_at + 1] << 8:
             return False
+        verifier = self._verifier
+        if verifier is not None and not verifier.verify_frame(data[i : i + length]):
+            return True  # a sound frame, refused (and counted) by signing: skip it
         payload = data[i + _V2_HEADER : crc_at]
         size = fast.unpacker.size
         if payload_len < size:  # MAVLink 2 strips trailing zero bytes
@@ -287,7 +316,8 @@ class UdpLink:
     # -- sending ---------------------------------------------------------------------------
 
     def send(self, peer: Peer, msg: mavlink.MAVLink_message) -> bytes:
-        """Encode ``msg`` as MAVLink 2 from the ground station and send it to ``peer``."""
+        """Encode ``msg`` as MAVLink 2 from the ground station (signed when a key is set) and
+        send it to ``peer``."""
         with self._send_lock:
             buf = msg.pack(self.mav)
             self.mav.seq = (self.mav.seq + 1) % 256
@@ -333,6 +363,22 @@ class LinkHub:
 
     def send(self, link: int, peer: Peer, msg: mavlink.MAVLink_message) -> bytes:
         return self.links[link].send(peer, msg)
+
+    def enable_signing(self, key: FleetKey) -> None:
+        """Every link signs with `key` and refuses what is not signed with it."""
+        for link in self.links:
+            link.enable_signing(key)
+
+    def signing_counts(self) -> SigningCounts:
+        """Refusals summed over the links (all zero when unsigned)."""
+        total = SigningCounts()
+        for link in self.links:
+            c = link.stats.signing
+            total.accepted += c.accepted
+            total.unsigned += c.unsigned
+            total.bad_signature += c.bad_signature
+            total.replayed += c.replayed
+        return total
 
     def close(self) -> None:
         self._selector.close()

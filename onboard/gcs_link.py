@@ -6,13 +6,20 @@ download, clear), the barrier's "start phase k" (MAV_CMD_DO_SET_MISSION_CURRENT 
 MISSION_SET_CURRENT) and the hold / land / abort commands, and reports its progress. What the
 messages mean is defined in onboard/phases.py and docs/PROTOCOL.md; this module only moves them.
 
+With a fleet key (onboard/signing.py) everything sent is signed and every frame not signed with
+that key (unsigned, badly signed, replayed) is dropped before it is looked at; the refusals are
+counted (`signing_counts`), logged and reported to the ground station as a STATUSTEXT at most
+every REPORT_EVERY_S.
+
 Single-threaded: the owner calls `poll()` often (every ~20 ms); the sockets never block.
 """
 
 from __future__ import annotations
 
 import ipaddress
+import math
 import os
+import sys
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -36,6 +43,7 @@ from onboard.phases import (
     PhaseItemError,
     decode_item,
 )
+from onboard.signing import REPORT_EVERY_S, FleetKey, SigningCounts, Verifier, enable_signing
 
 MAX_ITEMS = 200  # seq must fit the 8 bits it has in the HEARTBEAT mode word
 REQUEST_RETRY_S = 0.25  # re-request a missing item this often (PX4 does the same)
@@ -105,6 +113,7 @@ class GcsLink:
         system_id: int,
         handler: AgentHandler,
         clock: Callable[[], float] = time.monotonic,
+        key: FleetKey | None = None,
     ) -> None:
         self.system_id = system_id
         self.handler = handler
@@ -113,21 +122,42 @@ class GcsLink:
             device, source_system=system_id, source_component=AGENT_COMPONENT, dialect="common"
         )
         self.mav: Any = self.conn.mav
+        self.signing_counts = SigningCounts()
+        self._verifier: Verifier | None = None
+        if key is not None:
+            name = f"agent {system_id} gcs link"
+            self._verifier = enable_signing(self.mav, key, self.signing_counts, 1, name)
+        self._signing_reported = -float("inf")
         self.items: list[MissionItemFields] = []  # the accepted mission, verbatim, for download
         self._upload: _Upload | None = None
         self._boot = clock()
         self._text_id = 0
+        self.errors = 0  # messages whose handling raised (a bug: logged, then ignored)
 
     # ------------------------------------------------------------------ receive
 
     def poll(self, max_messages: int = 200) -> None:
         """Handle every message waiting on the socket, then any due retry."""
         for _ in range(max_messages):
-            msg = self.conn.recv_match(blocking=False)
-            if msg is None:
-                break
-            self._handle(msg)
+            try:
+                msg = self.conn.recv_match(blocking=False)
+                if msg is None:
+                    break
+                self._handle(msg)
+            except Exception as error:  # one hostile message must never make the agent deaf
+                self.errors += 1
+                print(f"modquad-agent: message ignored: {error!r}", file=sys.stderr, flush=True)
         self._retry_upload()
+        self._report_refusals()
+
+    def _report_refusals(self) -> None:
+        """Tell the ground station what signing refused (first time at once, then rate-limited)."""
+        if self._verifier is None or self.clock() - self._signing_reported < REPORT_EVERY_S:
+            return
+        report = self._verifier.take_report()
+        if report is not None:
+            self._signing_reported = self.clock()
+            self.statustext(report, mavlink.MAV_SEVERITY_WARNING)
 
     def _for_us(self, msg: Any) -> bool:
         return (
@@ -270,7 +300,7 @@ class GcsLink:
         )
         if msg.command == mavlink.MAV_CMD_DO_SET_MISSION_CURRENT:
             seq = params[0]
-            if seq != int(seq):
+            if not math.isfinite(seq) or seq != int(seq):  # int(NaN) would raise
                 result, reason = mavlink.MAV_RESULT_DENIED, f"start: seq {seq:g} not an integer"
             else:
                 result, reason = self.handler.start_phase(int(seq))

@@ -5,15 +5,21 @@ A link binds its own local UDP port (ephemeral unless given), sends to a default
 address last sent it a valid MAVLink 2 frame. Every datagram is parsed on its own: a truncated or
 corrupt frame never swallows the start of the next datagram. Outgoing messages are batched into
 datagrams of up to MAX_DATAGRAM_BYTES (PX4 does the same), sent by `flush`.
+
+With a fleet key (`enable_signing`, onboard/signing.py) the link signs what it sends and drops
+every frame not signed with that key (unsigned, badly signed, replayed), counting them in
+`LinkStats.signing`; such frames never count as "heard" and never move the peer address.
 """
 
 from __future__ import annotations
 
 import errno
 import socket
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 from pymavlink.dialects.v20 import common as mavlink
+
+from onboard.signing import FleetKey, SigningCounts, Verifier, enable_signing
 
 AUTOPILOT_COMPONENT = mavlink.MAV_COMP_ID_AUTOPILOT1
 MAX_DATAGRAM_BYTES = 1400  # below the Ethernet MTU, as PX4 packs its UDP datagrams
@@ -29,6 +35,7 @@ class LinkStats:
     rx_mavlink1: int = 0  # dropped: the simulator speaks MAVLink 2 only
     tx_messages: int = 0
     tx_dropped: int = 0
+    signing: SigningCounts = field(default_factory=SigningCounts)  # refusals with a key set
 
 
 class UdpLink:
@@ -52,8 +59,14 @@ class UdpLink:
         self._parser = mavlink.MAVLink(None, srcSystem=system_id, srcComponent=AUTOPILOT_COMPONENT)
         self._parser.robust_parsing = True
         self.peer_heard = False  # a valid frame arrived at least once
+        self.signing: Verifier | None = None
         self._outbox: list[bytes] = []
         self._outbox_bytes = 0
+
+    def enable_signing(self, key: FleetKey, link_id: int, name: str) -> None:
+        """Sign everything sent; accept only frames signed with `key`."""
+        enable_signing(self._encoder, key, self.stats.signing, link_id, name)
+        self.signing = enable_signing(self._parser, key, self.stats.signing, link_id, name)
 
     @property
     def local_address(self) -> tuple[str, int]:
@@ -125,6 +138,8 @@ class UdpLink:
         valid = []
         for message in parsed:
             msg_id = message.get_msgId()
+            if msg_id < 0 and getattr(message, "reason", "") == "Invalid signature":
+                continue  # counted in stats.signing
             if msg_id < 0 or isinstance(message, mavlink.MAVLink_unknown):
                 self.stats.rx_bad += 1
             elif message.get_msgbuf()[0] == mavlink.PROTOCOL_MARKER_V1:

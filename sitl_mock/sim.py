@@ -10,6 +10,10 @@ has system id ((i - 1) mod 240) + 1 and sends its GCS link to gcs-port + (i - 1)
 
 One thread: a selector over all sockets, physics at a fixed sim step, the autopilots' control
 at CONTROL_HZ sim time, telemetry scheduled per message on wall time.
+
+--key FILE (a fleet key, onboard/signing.py): the ground-station links sign and accept only
+signed frames. The offboard links stay unsigned: they stand for the vehicle's local link to its
+companion computer, and MAVSDK does not sign (docs/SECURITY.md).
 """
 
 from __future__ import annotations
@@ -28,6 +32,7 @@ from dataclasses import dataclass
 from types import FrameType
 from typing import Any
 
+from onboard.signing import FleetKey, load_key
 from sitl_mock.autopilot import Autopilot
 from sitl_mock.links import UdpLink
 from sitl_mock.world import World
@@ -71,6 +76,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--bind", default="127.0.0.1", help="local address of every link")
     p.add_argument("--zenoh", metavar="ENDPOINT", help="publish world truth, listening here")
     p.add_argument("--light", action="store_true", help="cheap physics, lazy offboard links")
+    p.add_argument("--key", metavar="FILE", help="fleet key: sign the GCS links, refuse unsigned")
     return p
 
 
@@ -88,6 +94,7 @@ class Options:
     bind: str = "127.0.0.1"
     zenoh: str | None = None
     light: bool = False
+    key: str | None = None
 
 
 def parse_options(argv: Sequence[str] | None) -> Options:
@@ -161,6 +168,7 @@ class Simulator:
         self._stop = False
         self._wall_start = time.monotonic()
         self._publisher: Any = None
+        self.key: FleetKey | None = load_key(options.key) if options.key else None
         _raise_fd_limit(2 * options.vehicles + 64)
         now = time.monotonic()
         rng = random.Random(options.seed)
@@ -181,6 +189,8 @@ class Simulator:
             offboard = UdpLink("offboard", sysid, ("127.0.0.1", o.offboard_port_base + index), o.bind)  # fmt: skip
         if o.gcs_port:
             gcs = UdpLink("gcs", sysid, ("127.0.0.1", gcs_port_of(o, index)), o.bind)
+            if self.key is not None:
+                gcs.enable_signing(self.key, link_id=1, name=f"vehicle {index} gcs link")
         autopilot = Autopilot(index, sysid, self.world, offboard, gcs, now=now, light=o.light, rng=rng)  # fmt: skip
         for state in autopilot.links:
             self.selector.register(state.link.sock, selectors.EVENT_READ, (autopilot, state))
@@ -248,6 +258,8 @@ class Simulator:
             parts.append(f"offboard udp 127.0.0.1:{o.offboard_port_base + 1}..{last}")
         if o.gcs_port:
             parts.append(f"gcs udp 127.0.0.1:{o.gcs_port}")
+        if self.key is not None:
+            parts.append(f"gcs links signed (key {self.key.fingerprint})")
         return ", ".join(parts)
 
     def _report_rtf(self) -> None:
@@ -255,10 +267,19 @@ class Simulator:
         print(
             f"modquad-sitl: t={self.world.t:.2f} s wall={time.monotonic() - self._wall_start:.2f} s "
             f"rtf={self.rtf:.2f} "
-            f"(target {o.speed:g}) vehicles={o.vehicles}",
+            f"(target {o.speed:g}) vehicles={o.vehicles}{self._signing_report()}",
             file=sys.stderr,
             flush=True,
         )
+
+    def _signing_report(self) -> str:
+        if self.key is None:
+            return ""
+        links = [s.link.stats.signing for a in self.autopilots for s in a.links]
+        unsigned = sum(c.unsigned for c in links)
+        bad = sum(c.bad_signature for c in links)
+        replayed = sum(c.replayed for c in links)
+        return f" signing: rejected unsigned={unsigned} bad_signature={bad} replayed={replayed}"
 
     def _next_telemetry_due(self) -> float:
         return self._due_heap[0][0] if self._due_heap else math.inf

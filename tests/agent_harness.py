@@ -2,7 +2,8 @@
 
 It listens on a free UDP port on 127.0.0.1 (the agent's `--gcs udpout:127.0.0.1:<port>`), so
 every agent under test gets its own harness and replies always reach the right agent. Every
-wait has a timeout; everything received is recorded for assertions.
+wait has a timeout; everything received is recorded for assertions. With a fleet key it signs
+what it sends and accepts only what is signed with that key, like the ground station.
 """
 
 from __future__ import annotations
@@ -31,6 +32,7 @@ from onboard.phases import (
     decode_item,
     encode_phase,
 )
+from onboard.signing import FleetKey, SigningCounts, enable_signing
 
 GCS_SYSTEM = 255
 GCS_COMPONENT = mavlink.MAV_COMP_ID_MISSIONPLANNER
@@ -54,7 +56,7 @@ class Received:
 class AgentHarness:
     """One agent's ground station. `url` is what to pass to the agent's --gcs."""
 
-    def __init__(self, agent_id: int, port: int | None = None) -> None:
+    def __init__(self, agent_id: int, port: int | None = None, key: FleetKey | None = None) -> None:
         self.agent_id = agent_id
         self.port = port or free_udp_port()
         self.conn: Any = mavutil.mavlink_connection(
@@ -66,6 +68,13 @@ class AgentHarness:
         self.mav: Any = self.conn.mav
         self.got = Received()
         self._chunks: dict[int, dict[int, str]] = {}
+        self.signing_counts = SigningCounts()
+        if key is not None:
+            self.use_key(key)
+
+    def use_key(self, key: FleetKey) -> None:
+        """From now on sign with `key` and accept only what is signed with it."""
+        enable_signing(self.mav, key, self.signing_counts, link_id=1, name="agent harness")
 
     @property
     def url(self) -> str:

@@ -1,4 +1,4 @@
-"""`modquad-gcs abort [--link URL ...]`: every onboard agent heard holds, then lands.
+"""`modquad-gcs abort [--link URL ...] [--key FILE]`: every onboard agent heard holds, then lands.
 
 Listens for the agents' heartbeats (1 Hz) for --listen seconds, then sends each agent the abort
 command (onboard/phases.py ABORT_COMMAND; retried until acknowledged) and prints one line per
@@ -15,8 +15,7 @@ import time
 from typing import Any
 
 from gcs.assembly import abort_fleet
-from gcs.fleet import FleetSession
-from gcs.link import DEFAULT_URL
+from gcs.commands.link_args import add_link_arguments, open_session
 from gcs.mission_upload import AgentLink
 from planner.errors import InputError
 
@@ -27,12 +26,7 @@ def register(subparsers: Any) -> None:
         help="every vehicle's agent holds, then lands",
         description="Send the abort command (hold, then land) to every onboard agent heard.",
     )
-    parser.add_argument(
-        "--link",
-        metavar="URL",
-        action="append",
-        help=f"udpin:HOST:PORT (default {DEFAULT_URL}); repeatable",
-    )
+    add_link_arguments(parser)
     parser.add_argument(
         "--listen",
         type=float,
@@ -48,7 +42,7 @@ def register(subparsers: Any) -> None:
 def run(args: argparse.Namespace) -> int:
     if not (math.isfinite(args.listen) and args.listen > 0):
         raise InputError(f"--listen must be a positive number of seconds, got {args.listen:g}")
-    session = FleetSession.open(args.link or [DEFAULT_URL], args.tlog, args.events)
+    session = open_session(args)
     events = session.events
     agents = AgentLink(session)
     try:

@@ -2,7 +2,7 @@
 
     modquad-gcs assemble SHAPE [--algorithm steps|distance] [--spares K] [--link URL ...]
                          [--plot plan.png] [--report report.json] [--tlog run.tlog]
-                         [--events events.jsonl] [--land]
+                         [--events events.jsonl] [--key FILE] [--land]
 
 Waits for enough vehicles with onboard agents, plans, assigns vehicles to module ids, uploads
 each agent's phased mission with read-back and runs the phases with barriers (gcs/assembly.py).
@@ -19,8 +19,7 @@ import time
 from typing import Any
 
 from gcs.assembly import Assembly, AssemblyOptions
-from gcs.fleet import FleetSession
-from gcs.link import DEFAULT_URL
+from gcs.commands.link_args import add_link_arguments, open_session
 from gcs.mission_upload import AgentLink
 from gcs.missions import StagingConfig
 from gcs.progress import ProgressView
@@ -31,12 +30,7 @@ from planner.shapes import load_shape
 
 def add_run_arguments(parser: argparse.ArgumentParser) -> None:
     """Arguments shared by assemble and reconfigure."""
-    parser.add_argument(
-        "--link",
-        metavar="URL",
-        action="append",
-        help=f"udpin:HOST:PORT to listen on; repeat for more links (default {DEFAULT_URL})",
-    )
+    add_link_arguments(parser)
     parser.add_argument("--spares", type=int, default=0, metavar="K", help="spare vehicles")
     parser.add_argument("--report", metavar="PATH", help="write report.json here")
     parser.add_argument("--tlog", metavar="PATH", help="MAVLink telemetry log")
@@ -100,7 +94,7 @@ def run(args: argparse.Namespace) -> int:
 
 def execute(args: argparse.Namespace, make: Any) -> int:
     """Open links and logs, run the assembly made by `make`, report; shared with reconfigure."""
-    session = FleetSession.open(args.link or [DEFAULT_URL], args.tlog, args.events)
+    session = open_session(args)
     hub, events = session.hub, session.events
     agents = AgentLink(session)
     print(f"listening on {', '.join(link.url for link in hub.links)}", file=sys.stderr, flush=True)

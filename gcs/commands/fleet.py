@@ -1,4 +1,4 @@
-"""`modquad-gcs fleet [--link URL ...] [--duration S]`: a live table of every vehicle heard.
+"""`modquad-gcs fleet [--link URL ...] [--key FILE] [--duration S]`: a live table of every vehicle heard.
 
 Listens on each link (default udpin:127.0.0.1:14550; give --link once per port for fleets above
 ~250 vehicles), discovers vehicles by HEARTBEAT and shows per vehicle: link, system id, PX4 mode,
@@ -20,8 +20,8 @@ from rich.console import Console
 from rich.live import Live
 from rich.table import Table
 
+from gcs.commands.link_args import add_link_arguments, open_session
 from gcs.fleet import FleetSession, Vehicle
-from gcs.link import DEFAULT_URL
 from planner.errors import InputError
 
 GPS_FIX_NAMES = {0: "none", 1: "no fix", 2: "2D", 3: "3D", 4: "DGPS", 5: "RTK float", 6: "RTK"}
@@ -35,12 +35,7 @@ def register(subparsers: Any) -> None:
         description="Listen on one or more UDP MAVLink links and show every vehicle: mode, "
         "armed, battery, GPS, link health and its onboard agent's phase.",
     )
-    parser.add_argument(
-        "--link",
-        metavar="URL",
-        action="append",
-        help=f"udpin:HOST:PORT to listen on; repeat for more links (default {DEFAULT_URL})",
-    )
+    add_link_arguments(parser)
     parser.add_argument(
         "--duration",
         metavar="S",
@@ -56,7 +51,7 @@ def run(args: argparse.Namespace) -> int:
     duration = args.duration
     if duration is not None and not (math.isfinite(duration) and duration > 0):
         raise InputError(f"--duration must be a positive number of seconds, got {duration:g}")
-    session = FleetSession.open(args.link or [DEFAULT_URL], args.tlog, args.events)
+    session = open_session(args)
     hub = session.hub
     console = Console() if Console().is_terminal else Console(width=170)
     # Say where we listen (port 0 picks a free port), so scripts can point vehicles at it.
@@ -156,8 +151,11 @@ def _summary(session: FleetSession) -> str:
     rejected = sum(s.bad_frames + s.truncated + s.unknown_ids for s in stats)
     lost = sum(1 for v in session.fleet if v.lost)
     agents = sum(1 for v in session.fleet if v.agent is not None)
+    signed = any(link.signing is not None for link in session.hub.links)
+    signing = f"; signing on: {session.hub.signing_counts().describe()}" if signed else ""
     return (
         f"{len(session.fleet)} vehicles ({lost} lost, {agents} with agents) on "
         f"{len(stats)} link(s); {sum(s.messages for s in stats)} messages, "
         f"{rejected} frames rejected, {sum(s.garbage_bytes for s in stats)} garbage bytes"
+        f"{signing}"
     )
