@@ -60,6 +60,7 @@ from onboard.phases import (
     describe,
     global_to_offset,
 )
+from onboard.signing import load_key
 from onboard.state_publisher import StatePublisher
 from sitl_mock.bodies import Face
 from sitl_mock.world_publisher import latch_key
@@ -119,7 +120,8 @@ class Agent:
         self.id: int = args.id
         self.args = args
         self.autopilot = Autopilot(args.autopilot)
-        self.gcs = GcsLink(parse_gcs_url(args.gcs), self.id, self)
+        key = load_key(args.key) if args.key else None  # signs the ground-station link
+        self.gcs = GcsLink(parse_gcs_url(args.gcs), self.id, self, key=key)
         self.failsafe = FailsafeDriver(self, config_from_args(args))  # lost ground station
         self.phases: list[Phase] = []
         self.seq = NO_SEQ
@@ -568,6 +570,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--camera", help='"sim" (simulated, needs --zenoh) or a device (0, /dev/video0)')
     p.add_argument("--config", help="camera/tag calibration JSON (default: the bundled one)")
     p.add_argument("--zenoh", help="Zenoh endpoint to connect to, e.g. tcp/127.0.0.1:7447")
+    p.add_argument("--key", metavar="FILE", help="fleet key: sign the ground-station link")
     add_failsafe_arguments(p)
     p.add_argument("-v", "--verbose", action="store_true")
     return p
@@ -578,6 +581,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         check_autopilot_url(args.autopilot)
         parse_gcs_url(args.gcs)
+        if args.key:
+            load_key(args.key)  # missing, open to others or malformed: one line, exit 2
         if args.camera == "sim" and not args.zenoh:
             raise ValueError("--camera sim needs --zenoh (the simulator's world state)")
     except (AutopilotUrlError, LinkUrlError, ValueError) as exc:
