@@ -100,6 +100,26 @@ def mode_name(autopilot: int, base_mode: int, custom_mode: int) -> str:
     return f"base(0x{base_mode:02x})"
 
 
+def _enum_values(name: str) -> frozenset[int]:
+    return frozenset(v for v, e in mavlink.enums[name].items() if not e.name.endswith("_ENUM_END"))
+
+
+_HEARTBEAT_ENUMS = (
+    ("type", _enum_values("MAV_TYPE")),
+    ("autopilot", _enum_values("MAV_AUTOPILOT")),
+    ("system_status", _enum_values("MAV_STATE")),
+)
+
+
+def plausible_heartbeat(msg: mavlink.MAVLink_message) -> bool:
+    """A HEARTBEAT a real MAVLink system would send: mavlink_version 3 (set by the protocol) and
+    type, autopilot and system status inside their enums. Anything else (garbage with a valid
+    CRC) must neither create a vehicle nor change one."""
+    return msg.mavlink_version == 3 and all(
+        getattr(msg, name) in values for name, values in _HEARTBEAT_ENUMS
+    )
+
+
 def _severity_name(severity: int) -> str:
     entry = mavlink.enums["MAV_SEVERITY"].get(severity)
     return entry.name.removeprefix("MAV_SEVERITY_") if entry else str(severity)
@@ -250,6 +270,7 @@ class Fleet:
         self._by_link: list[list[Vehicle | None]] = []
         self._order: list[Vehicle] = []
         self.undiscovered_messages = 0  # telemetry from systems not yet seen in a heartbeat
+        self.invalid_heartbeats = 0  # HEARTBEATs with values no real system sends: ignored
         self._handlers: dict[int, Callable[[Vehicle, int, mavlink.MAVLink_message], None]] = {
             mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT: self._global_position,
             mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED: self._local_position,
@@ -290,6 +311,9 @@ class Fleet:
     ) -> None:
         """Update the fleet from one message (the LinkHub handler signature)."""
         msg_id = msg.get_msgId()  # not msg.id: BATTERY_STATUS has a field named id
+        if msg_id == 0 and not plausible_heartbeat(msg):
+            self.invalid_heartbeats += 1
+            return
         if msg_id == 0 and self.get(link, sysid) is None:
             self._discover(link, peer, sysid, compid, msg)
         vehicle = self._note(link, peer, sysid, compid, seq)
