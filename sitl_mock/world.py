@@ -87,6 +87,19 @@ Undocking
     master holds its current estimate until its autopilot's next command. The two faces cannot
     re-snap until their gap has opened beyond ``RESNAP_GAP_M`` 30 mm. An "undock" event is
     returned by the next ``step``.
+    ``undock(vid, face, partial=True)`` is one module's share of a cut that crosses several
+    latches (each module on the cut opens its own magnets): the latch opens even when the
+    structure stays connected (a "release" event; the structure is unchanged and stays rigid),
+    and the release that disconnects it splits it as above (no straight-line cut).
+
+Taking command
+    ``take_command(vid)`` makes ``vid`` its structure's master (the structure's command source):
+    the structure is re-rooted in its frame, the previous master becomes a passive member (its
+    commands stored and ignored), and the new master holds where the structure is until its
+    autopilot's next command. Refused (False) for a disarmed module of an armed structure (the
+    master's arming state counts, so it would drop the structure); True without change for the
+    master itself. A "take_command" event (ids, master, previous, structure) is returned by the
+    next ``step``.
 
 Latch sensor stand-in
     ``latched(vid)`` gives {face name: other module id} for the latched faces of a module;
@@ -312,6 +325,9 @@ class World:
             self._wind = PerVehicleNormals(n, 3, seed, stream=202, block=1).next() * self._wind_std
         self._contacts: set[tuple[int, int]] = set()
         self._no_resnap: set[tuple[int, int]] = set()
+        # Latches opened by partial undocks while their structure held together: (row, other
+        # row, face, other face); they re-snap only after the split and the RESNAP gap.
+        self._opened: set[tuple[int, int, Face, Face]] = set()
         self._pending: list[dict] = []
         for i in range(n):
             self._hold_here(i)
@@ -391,7 +407,7 @@ class World:
     def latched(self, vid: int) -> dict[str, int]:
         return {f.value: other + 1 for f, other in self._latch[self._row(vid)].items()}
 
-    def undock(self, vid: int, face: str) -> bool:
+    def undock(self, vid: int, face: str, partial: bool = False) -> bool:
         """Release the latch on ``face`` of ``vid`` and split its structure; see module doc."""
         i = self._row(vid)
         f = Face(face)
@@ -399,7 +415,11 @@ class World:
         if other is None:
             return False
         members = self._members[int(self._master[i])]
-        cut = self._cut_single(i, other, members) or self._cut_line(i, f, members)
+        cut = self._cut_single(i, other, members)
+        if cut is None and partial:
+            self._open_latch(i, f, other)
+            return True
+        cut = cut or self._cut_line(i, f, members)
         if cut is None:
             return False
         side_i, side_other = cut
@@ -438,6 +458,37 @@ class World:
         return self._split(
             detached, new_master, event_ids=(new_master, (across or [new_master])[0])
         )
+
+    def take_command(self, vid: int) -> bool:
+        """Make ``vid`` the master of its structure; see module doc ("Taking command")."""
+        new = self._row(vid)
+        old = int(self._master[new])
+        if new == old:
+            return True
+        if self._armed[old] and not self._armed[new]:
+            return False
+        rows = self._members.pop(old)
+        self._members[new] = rows
+        self._reroot(rows, new)
+        self._pos[new], self._vel[new] = self._tpos[new], self._tvel[new]
+        self._yaw[new], self._yaw_rate[new] = self._tyaw[new], self._yaw_rate[old]
+        self._integ[new], self._vsp[new] = self._integ[old], self._vsp[old]
+        self._landed[new] = self._landed[old]
+        self._wind[new] = self._wind[old]
+        self._refresh_structure(new)
+        self._update_truth()
+        self._hold_here(new)
+        self._pending.append(
+            {
+                "type": "take_command",
+                "t": self.t,
+                "ids": [new + 1, old + 1],
+                "master": new + 1,
+                "previous": old + 1,
+                "structure": sorted(r + 1 for r in rows),
+            }
+        )
+        return True
 
     def snapshot(self) -> WorldSnapshot:
         pos, vel, yaw = self._tpos.tolist(), self._tvel.tolist(), self._tyaw.tolist()
@@ -847,14 +898,13 @@ class World:
                     del self._latch[r][f], self._latch[o][of]
                     released.append([r + 1, f.value, o + 1, of.value])
                     self._no_resnap.add((min(r, o), max(r, o)))
+        for pair in [p for p in self._opened if (p[0] in part_set) != (p[1] in part_set)]:
+            self._opened.discard(pair)
+            self._no_resnap.add((min(pair[0], pair[1]), max(pair[0], pair[1])))
+            released.append([pair[0] + 1, pair[2].value, pair[1] + 1, pair[3].value])
         self._members[old] = [m for m in self._members[old] if m not in part_set]
         self._members[new_master] = sorted(part)
-        base_cell, base_q = self._cell[new_master].copy(), int(self._quarter[new_master])
-        for r in part:
-            rel = (int(self._cell[r, 0] - base_cell[0]), int(self._cell[r, 1] - base_cell[1]))
-            self._cell[r] = _rot_quarter(rel, -base_q)
-            self._quarter[r] = (int(self._quarter[r]) - base_q) % 4
-            self._master[r] = new_master
+        self._reroot(part, new_master)
         nm = new_master
         self._pos[nm], self._vel[nm] = self._tpos[nm], self._tvel[nm]
         self._yaw[nm], self._yaw_rate[nm] = self._tyaw[nm], self._yaw_rate[old]
@@ -879,6 +929,30 @@ class World:
             }
         )
         return True
+
+    def _reroot(self, rows: Sequence[int], master: int) -> None:
+        """Cells and quarter-turns of ``rows`` relative to ``master``, which commands them."""
+        base_cell, base_q = self._cell[master].copy(), int(self._quarter[master])
+        for r in rows:
+            rel = (int(self._cell[r, 0] - base_cell[0]), int(self._cell[r, 1] - base_cell[1]))
+            self._cell[r] = _rot_quarter(rel, -base_q)
+            self._quarter[r] = (int(self._quarter[r]) - base_q) % 4
+            self._master[r] = master
+
+    def _open_latch(self, i: int, face: Face, other: int) -> None:
+        """Open one latch of a structure that stays connected without it (partial undock)."""
+        other_face = next(k for k, v in self._latch[other].items() if v == i)
+        del self._latch[i][face], self._latch[other][other_face]
+        self._opened.add((i, other, face, other_face))
+        self._pending.append(
+            {
+                "type": "release",
+                "t": self.t,
+                "ids": [i + 1, other + 1],
+                "faces": [face.value, other_face.value],
+                "structure": self.structure_of(i + 1),
+            }
+        )
 
 
 def _vector_or_nan(v: Sequence[float] | None) -> np.ndarray:
