@@ -16,6 +16,7 @@ sent (`-s` shows it) and asserts the counts are not trivial.
 
 from __future__ import annotations
 
+import contextlib
 import math
 import socket
 import subprocess
@@ -27,6 +28,7 @@ import pytest
 from agent_harness import AgentHarness, free_udp_port
 from mavlink_fuzz import Fuzzer, FuzzReport, Message
 from pymavlink.dialects.v20 import common as mavlink
+from sitl_helpers import GroundStation, running_sitl
 
 from onboard.phases import (
     AGENT_COMPONENT,
@@ -201,3 +203,206 @@ def test_agent_logged_no_handler_error(agent: tuple[AgentHarness, subprocess.Pop
     _, stderr = process.communicate(timeout=10)
     assert "Traceback" not in stderr, stderr[-3000:]
     assert "ignored:" not in stderr, stderr[-3000:]
+
+
+# ---------------------------------------------------------------- the simulator
+
+SIM = (1, 1)  # vehicle 1's autopilot
+SIM_TARGETS = (SIM, (1, 0), (0, 0))  # addressed to it, to any component, to everyone
+ARM = mavlink.MAV_CMD_COMPONENT_ARM_DISARM
+BAD_ARM_PARAM = (NAN, INF, -INF, 7.0, -1.0, 0.5, 2.0, 1e9, 3.4e38)
+# Commands refused or without effect on a disarmed vehicle on the ground whatever the params.
+SIM_HARMLESS_COMMANDS = (
+    mavlink.MAV_CMD_NAV_TAKEOFF,
+    mavlink.MAV_CMD_NAV_LAND,
+    mavlink.MAV_CMD_NAV_RETURN_TO_LAUNCH,
+    mavlink.MAV_CMD_DO_REPOSITION,
+    mavlink.MAV_CMD_GET_MESSAGE_INTERVAL,
+    mavlink.MAV_CMD_REQUEST_MESSAGE,
+    mavlink.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES,
+    mavlink.MAV_CMD_USER_1,  # undock: nothing is docked
+)
+SIM_MISSION = [  # (frame, command, x, y, z): two waypoints
+    (mavlink.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT, mavlink.MAV_CMD_NAV_WAYPOINT, 473977420, 85455940, 5.0),
+    (mavlink.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT, mavlink.MAV_CMD_NAV_WAYPOINT, 473977520, 85455940, 5.0),
+]  # fmt: skip
+
+
+def sim_bad_params(f: Fuzzer, command: int) -> list[float]:
+    """Seven COMMAND_LONG params that make `command` invalid for the simulator."""
+    params = [f.float_value() for _ in range(7)]
+    if command == ARM:
+        params[0] = f.rng.choice(BAD_ARM_PARAM)
+    elif command == mavlink.MAV_CMD_DO_SET_MODE:  # no custom-mode flag, or no such PX4 mode
+        params[0] = f.rng.choice((0.0, 4.0, NAN, -1.0)) if f.rng.random() < 0.5 else 1.0
+        params[1] = f.rng.choice((0.0, 11.0, 200.0, NAN, -1.0, 3.4e38))
+    elif command == mavlink.MAV_CMD_DO_SET_MISSION_CURRENT:
+        params[0] = f.rng.choice((NAN, -1.0, float(len(SIM_MISSION)), 65535.0, 3.4e38))
+    elif command == mavlink.MAV_CMD_DO_CHANGE_SPEED:
+        params[1] = f.rng.choice((NAN, INF, 0.0, -5.0, 1e9, -3.4e38))
+    elif command == mavlink.MAV_CMD_SET_MESSAGE_INTERVAL:
+        params[1] = f.rng.choice((NAN, INF, -5.0, -3.4e38))
+    return params
+
+
+def sim_invalid(f: Fuzzer) -> Message:
+    """One message to the simulated vehicle that must leave it disarmed, in place, with its
+    mode, mission and parameters unchanged."""
+    target = f.rng.choice(SIM_TARGETS)
+    r = f.rng.randrange(10)
+    if r in (0, 1, 2):
+        command = f.rng.choice(
+            (ARM, ARM, mavlink.MAV_CMD_DO_SET_MODE, mavlink.MAV_CMD_DO_SET_MISSION_CURRENT,
+             mavlink.MAV_CMD_DO_CHANGE_SPEED, mavlink.MAV_CMD_SET_MESSAGE_INTERVAL,
+             *SIM_HARMLESS_COMMANDS, f.rng.randrange(65536))
+        )  # fmt: skip
+        if command == mavlink.MAV_CMD_MISSION_START:
+            command = ARM  # would switch a disarmed vehicle with a mission to Mission mode
+        params = sim_bad_params(f, command)
+        if r == 2:
+            frame = f.rng.randrange(256)
+            x, y = f.int_value("int32_t"), f.int_value("int32_t")
+            return mavlink.MAVLink_command_int_message(
+                *target, frame, command, 0, 0, *params[:4], x, y, params[6]
+            )
+        return mavlink.MAVLink_command_long_message(*target, command, 0, *params)
+    if r == 3:
+        return mavlink.MAVLink_mission_count_message(*target, f.rng.choice((1001, 65535)), 0)
+    if r == 4:  # an upload that never completes: its items are out of sequence or unsupported
+        return mavlink.MAVLink_mission_count_message(*target, f.rng.randint(1, 1000), 0)
+    if r == 5:
+        frame = f.rng.choice((mavlink.MAV_FRAME_LOCAL_NED, mavlink.MAV_FRAME_BODY_FRD, 255))
+        seq = f.rng.randrange(0, 65536) if frame == 255 else f.rng.randrange(2000, 65536)
+        item = mavlink.MAVLink_mission_item_int_message(
+            *target, seq, frame, f.rng.randrange(65536), 0, 1, *[f.float_value() for _ in range(4)],
+            f.int_value("int32_t"), f.int_value("int32_t"), f.float_value(), 0,
+        )  # fmt: skip
+        return item
+    if r == 6:
+        return f.rng.choice(
+            (
+                mavlink.MAVLink_mission_clear_all_message(*target, f.rng.choice((1, 2, 254))),
+                mavlink.MAVLink_mission_set_current_message(*target, f.rng.randrange(2, 65536)),
+                mavlink.MAVLink_mission_request_int_message(*target, f.rng.randrange(65536), 0),
+                mavlink.MAVLink_mission_request_list_message(*target, f.rng.randrange(256)),
+            )
+        )
+    if r == 7:  # a real parameter name with a value it refuses, or a name that does not exist
+        name = f.rng.choice(
+            (b"COM_ARM_WO_GPS", b"MPC_XY_VEL_MAX", b"NAV_DLL_ACT", b"NO_SUCH_PARAM_")
+        )
+        value = f.rng.choice((NAN, INF, -INF, 3.4e38, -3.4e38))
+        kind = f.rng.choice((mavlink.MAV_PARAM_TYPE_REAL32, mavlink.MAV_PARAM_TYPE_INT32, 0, 200))
+        if name == b"NO_SUCH_PARAM_":
+            value = f.float_value()
+        return mavlink.MAVLink_param_set_message(*target, name, value, kind)
+    if r == 8:  # a setpoint: the vehicle is disarmed and not in Offboard
+        return f.poisoned(
+            mavlink.MAVLink_set_position_target_local_ned_message(
+                0, *target, mavlink.MAV_FRAME_LOCAL_NED, 0, *([0.0] * 11)
+            ),
+            *f.rng.sample(["x", "y", "z", "vx", "vy", "vz", "yaw", "type_mask", "coordinate_frame"], 4),
+        )  # fmt: skip
+    return f.hostile_message(
+        f.rng.choice((mavlink.MAVLink_param_request_read_message, mavlink.MAVLink_timesync_message,
+                      mavlink.MAVLink_ping_message, mavlink.MAVLink_param_request_list_message))
+    )  # fmt: skip
+
+
+def sim_state(gcs: GroundStation) -> dict[str, object]:
+    """What must not change: armed flag, mode, landed state, position, mission, parameters."""
+    gcs.drain()
+    beat = gcs.wait_type(1, "HEARTBEAT", timeout=3)
+    position = gcs.wait_type(1, "GLOBAL_POSITION_INT", timeout=3)
+    landed = gcs.wait_type(1, "EXTENDED_SYS_STATE", timeout=3)
+    gcs.send(1, mavlink.MAVLink_mission_request_list_message(*SIM, 0))
+    count = gcs.wait_type(1, "MISSION_COUNT", timeout=3).count
+    items = []
+    for seq in range(count):
+        gcs.send(1, mavlink.MAVLink_mission_request_int_message(*SIM, seq, 0))
+        item = gcs.wait_type(1, "MISSION_ITEM_INT", timeout=3, seq=seq)
+        items.append((item.frame, item.command, item.x, item.y, item.z))
+    gcs.send(1, mavlink.MAVLink_mission_ack_message(*SIM, 0, 0))
+    params: dict[str, float] = {}
+    gcs.send(1, mavlink.MAVLink_param_request_list_message(*SIM))
+    first = gcs.wait_type(1, "PARAM_VALUE", timeout=3)
+    params[first.param_id] = first.param_value
+    while len(params) < first.param_count:
+        value = gcs.wait_type(1, "PARAM_VALUE", timeout=3)
+        params[value.param_id] = value.param_value
+    return {
+        "armed": bool(beat.base_mode & mavlink.MAV_MODE_FLAG_SAFETY_ARMED),
+        "mode": (beat.base_mode, beat.custom_mode),
+        "landed": landed.landed_state,
+        "position": (position.lat, position.lon, round(position.relative_alt / 100)),  # 0.1 m
+        "mission": items,
+        "params": params,
+    }
+
+
+def count_replies(gcs: GroundStation, types: tuple[str, ...], quiet_s: float = 0.5) -> int:
+    """How many messages of `types` arrive until the link has been quiet for `quiet_s`."""
+    count = 0
+
+    def accept(message: mavlink.MAVLink_message) -> bool:
+        nonlocal count
+        count += message.get_type() in types
+        return False
+
+    for _ in range(100):  # at most 100 * quiet_s: the fuzz's replies are finite
+        before = count
+        with contextlib.suppress(TimeoutError):
+            gcs.wait(accept, timeout=quiet_s)  # accepts nothing: counts for quiet_s
+        if count == before:
+            break
+    return count
+
+
+def upload_sim_mission(gcs: GroundStation) -> None:
+    gcs.send(1, mavlink.MAVLink_mission_count_message(*SIM, len(SIM_MISSION), 0))
+    for seq, (frame, command, x, y, z) in enumerate(SIM_MISSION):
+        gcs.wait_type(1, "MISSION_REQUEST_INT", seq=seq)
+        gcs.send(1, mavlink.MAVLink_mission_item_int_message(
+            *SIM, seq, frame, command, 0, 1, 0, 0, 0, NAN, x, y, z, 0))  # fmt: skip
+    assert gcs.wait_type(1, "MISSION_ACK").type == mavlink.MAV_MISSION_ACCEPTED
+
+
+def test_simulator_survives_fuzz_on_both_links_unchanged() -> None:
+    with (
+        running_sitl(1, "--gps-noise", "0", "--no-wind") as sim,
+        GroundStation(sim.gcs_port) as gcs,
+    ):
+        gcs.discover([1])
+        upload_sim_mission(gcs)
+        before = sim_state(gcs)
+        assert before["armed"] is False and len(before["mission"]) == 2
+        offboard, send_offboard = udp_sender(("127.0.0.1", sim.offboard_port(1)))
+        try:
+            reports = []
+            for name, send, seed in (
+                ("modquad-sitl GCS link", lambda d: gcs.send_bytes(1, d), SEED + 1),
+                ("modquad-sitl offboard link", send_offboard, SEED + 2),
+            ):
+                fuzzer = Fuzzer(seed, protect=[SIM])
+                reports.append(fuzzer.run(send, 4000, 10.0, sim_invalid, pace_every=20))
+                print(reports[-1].line(name))
+        finally:
+            offboard.close()
+        for report in reports:
+            assert_substantial(report, 3000)
+        acks = count_replies(gcs, ("COMMAND_ACK", "MISSION_ACK", "MISSION_REQUEST_INT"))
+        print(f"  the simulator answered the GCS-link fuzz with {acks} ACKs and requests")
+        assert acks >= 300  # it parsed and refused the invalid messages, not just dropped them
+        assert sim.alive(), "the simulator died"
+        # Still serving: a PING to everyone is answered, a valid command is acknowledged.
+        gcs.drain()
+        gcs.send(1, mavlink.MAVLink_ping_message(123456, 77, 0, 0))
+        assert gcs.wait_type(1, "PING", timeout=3, seq=77).time_usec == 123456
+        version = mavlink.MAVLINK_MSG_ID_AUTOPILOT_VERSION
+        assert gcs.command(1, mavlink.MAV_CMD_REQUEST_MESSAGE, version).result == 0
+        after = sim_state(gcs)
+        for key in before:
+            assert after[key] == before[key], key
+        stderr = sim.stderr_text()
+        assert "Traceback" not in stderr, stderr[-3000:]
+        assert "ignored:" not in stderr, stderr[-3000:]  # no handler raised
