@@ -1,0 +1,549 @@
+"""MAVLink 2 signing against real processes and sockets: the simulator, the agent, the ground
+station's links and the `modquad-gcs keys` command.
+
+A `modquad-sitl --key` vehicle obeys a pymavlink ground station signing with the fleet key
+(arm, mission upload, takeoff, reposition) and ignores the same commands unsigned, signed with
+another key, or replayed; a forged packet with a far-future timestamp does not lock the real
+ground station out. Everything the attackers try is checked through the telemetry the signed
+ground station receives (arm state, mode, mission count, position).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import math
+import os
+import signal
+import socket
+import stat
+import subprocess
+import sys
+import time
+from collections.abc import Iterator
+from pathlib import Path
+
+import pytest
+from agent_harness import AgentHarness, free_udp_port
+from cli_helpers import run_gcs, run_main
+from pymavlink.dialects.v20 import common as mavlink
+from sitl_helpers import GroundStation, Sitl, px4_mode, running_sitl
+
+from gcs.fleet import FleetSession
+from gcs.link import LinkHub
+from onboard.phases import AgentStatus, Land, Takeoff
+from onboard.signing import (
+    FleetKey,
+    enable_signing,
+    load_key,
+    new_key,
+    now_timestamp,
+    write_key,
+)
+
+NAN = math.nan
+ACCEPTED = mavlink.MAV_RESULT_ACCEPTED
+ARMED = mavlink.MAV_MODE_FLAG_SAFETY_ARMED
+HOLD = (4, 3)
+CUSTOM = mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
+FORCE = 21196.0  # PX4's magic number: arm/disarm whatever the checks say
+QUIET_S = 1.5  # how long the signed ground station watches for a reaction to an attack
+METRES_PER_DEG_LAT = 111_320.0
+
+
+@pytest.fixture(scope="module")
+def key(tmp_path_factory: pytest.TempPathFactory) -> FleetKey:
+    path = write_key(new_key(), tmp_path_factory.mktemp("keys") / "fleet.key")
+    return load_key(path)
+
+
+# ------------------------------------------------------------------ simulator
+
+
+@pytest.fixture(scope="module")
+def sitl(key: FleetKey) -> Iterator[Sitl]:
+    args = ("--key", str(key.path), "--gps-noise", "0", "--no-wind", "--seed", "3")
+    with running_sitl(1, *args, offboard=False) as sim:
+        yield sim
+        assert sim.alive(), sim.stderr_text()
+        assert "Traceback" not in sim.stderr_text(), sim.stderr_text()
+
+
+@pytest.fixture(scope="module")
+def signed(sitl: Sitl, key: FleetKey) -> Iterator[GroundStation]:
+    with GroundStation(sitl.gcs_port) as station:
+        enable_signing(station.mav, key, link_id=1, name="test ground station")
+        station.discover([1], timeout=10)
+        yield station
+
+
+@contextlib.contextmanager
+def attacker(signed: GroundStation, secret: FleetKey | None = None) -> Iterator[GroundStation]:
+    """A ground station on its own port aiming at vehicle 1: unsigned, or with `secret`."""
+    with GroundStation(free_udp_port()) as station:
+        if secret is not None:
+            enable_signing(station.mav, secret, link_id=1, name="attacker")
+        station.addresses[1] = signed.addresses[1]
+        yield station
+
+
+def collect(station: GroundStation, seconds: float) -> list[mavlink.MAVLink_message]:
+    """Everything from vehicle 1 during `seconds`."""
+    got: list[mavlink.MAVLink_message] = []
+    with contextlib.suppress(TimeoutError):
+        station.wait(lambda m: m.get_srcSystem() == 1 and bool(got.append(m)), seconds)
+    return got
+
+
+def of_type(messages: list[mavlink.MAVLink_message], kind: str) -> list[mavlink.MAVLink_message]:
+    return [m for m in messages if m.get_type() == kind]
+
+
+def armed_states(messages: list[mavlink.MAVLink_message]) -> set[bool]:
+    return {bool(m.base_mode & ARMED) for m in of_type(messages, "HEARTBEAT")}
+
+
+def arm_message(arm: bool, force: bool = False) -> mavlink.MAVLink_message:
+    return mavlink.MAVLink_command_long_message(
+        1, 1, mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 0, float(arm), FORCE if force else 0.0,
+        0, 0, 0, 0, 0,
+    )  # fmt: skip
+
+
+def mission_count(station: GroundStation) -> int:
+    station.drain()
+    station.send(1, mavlink.MAVLink_mission_request_list_message(1, 1, 0))
+    count = station.wait_type(1, "MISSION_COUNT", timeout=3).count
+    station.send(1, mavlink.MAVLink_mission_ack_message(1, 1, 0, 0))
+    return count
+
+
+def waypoint(seq: int, lat: float, lon: float) -> mavlink.MAVLink_message:
+    return mavlink.MAVLink_mission_item_int_message(
+        1, 1, seq, mavlink.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT, mavlink.MAV_CMD_NAV_WAYPOINT,
+        0, 1, 0, 0, 0, NAN, int(lat * 1e7), int(lon * 1e7), 3.0,
+    )  # fmt: skip
+
+
+def position(station: GroundStation) -> tuple[float, float, float]:
+    """Vehicle 1's (north m, east m, relative altitude m) from a fresh GLOBAL_POSITION_INT."""
+    station.drain()
+    m = station.wait_type(1, "GLOBAL_POSITION_INT", timeout=3)
+    lat = m.lat * 1e-7
+    east = m.lon * 1e-7 * METRES_PER_DEG_LAT * math.cos(math.radians(lat))
+    return lat * METRES_PER_DEG_LAT, east, m.relative_alt / 1000.0
+
+
+def settled_position(station: GroundStation, timeout: float = 15.0) -> tuple[float, ...]:
+    """The position once it changes by less than 5 cm over half a second."""
+    deadline = time.monotonic() + timeout
+    last = position(station)
+    while time.monotonic() < deadline:
+        station.pump(0.5)
+        now = position(station)
+        if math.dist(now, last) < 0.05:
+            return now
+        last = now
+    raise TimeoutError("the vehicle did not settle")
+
+
+def test_the_signed_ground_station_hears_verified_telemetry(
+    signed: GroundStation, sitl: Sitl, key: FleetKey
+) -> None:
+    beat = signed.wait_type(1, "HEARTBEAT", timeout=3)
+    assert beat._signed  # verified with the fleet key, not merely passed through
+    assert "gcs links signed" in sitl.ready_line and key.fingerprint in sitl.ready_line
+    signed.send(1, mavlink.MAVLink_param_request_read_message(1, 1, b"MIS_TAKEOFF_ALT", -1))
+    assert signed.wait_type(1, "PARAM_VALUE", param_id="MIS_TAKEOFF_ALT").param_value == 2.5
+
+
+def test_unsigned_and_wrong_key_clients_cannot_arm(signed: GroundStation) -> None:
+    for secret in (None, new_key()):
+        with attacker(signed, secret) as intruder:
+            intruder.send(1, arm_message(True))
+            intruder.send(1, arm_message(True, force=True))
+            seen = collect(signed, QUIET_S)
+            assert armed_states(seen) == {False}, f"armed by key {secret}"
+            assert not of_type(seen, "COMMAND_ACK")  # the vehicle did not even answer
+            assert not received_anything(intruder)  # and sent the intruder nothing
+
+
+def received_anything(station: GroundStation) -> bool:
+    station.sock.setblocking(False)
+    try:
+        station.sock.recv(65535)
+    except BlockingIOError:
+        return False
+    return True
+
+
+def test_unsigned_client_cannot_upload_a_mission_the_signed_one_can(
+    signed: GroundStation,
+) -> None:
+    here = signed.wait_type(1, "GLOBAL_POSITION_INT")
+    lat, lon = here.lat * 1e-7, here.lon * 1e-7
+    for secret in (None, new_key()):
+        with attacker(signed, secret) as intruder:
+            intruder.send(1, mavlink.MAVLink_mission_count_message(1, 1, 2, 0))
+            intruder.send(1, waypoint(0, lat + 1e-4, lon))
+            intruder.send(1, waypoint(1, lat + 2e-4, lon))
+            seen = collect(signed, QUIET_S)
+            assert not of_type(seen, "MISSION_REQUEST_INT") and not of_type(seen, "MISSION_ACK")
+    assert mission_count(signed) == 0
+
+    signed.drain()
+    signed.send(1, mavlink.MAVLink_mission_count_message(1, 1, 1, 0))
+    assert signed.wait_type(1, "MISSION_REQUEST_INT", timeout=3, seq=0) is not None
+    signed.send(1, waypoint(0, lat + 1e-4, lon))
+    assert signed.wait_type(1, "MISSION_ACK", timeout=3).type == mavlink.MAV_MISSION_ACCEPTED
+    assert mission_count(signed) == 1
+
+
+def test_a_replayed_signed_arm_command_is_rejected(signed: GroundStation) -> None:
+    signed.drain()
+    captured = arm_message(True).pack(signed.mav)  # what an eavesdropper records off the air
+    signed.mav.seq = (signed.mav.seq + 1) % 256
+    signed.send_bytes(1, captured)
+    ack = signed.wait_type(1, "COMMAND_ACK", command=mavlink.MAV_CMD_COMPONENT_ARM_DISARM)
+    assert ack.result == ACCEPTED
+    assert signed.command(1, mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 0).result == ACCEPTED
+    signed.wait(lambda m: m.get_type() == "HEARTBEAT" and not m.base_mode & ARMED, 3, "disarm")
+
+    with attacker(signed) as intruder:
+        intruder.send_bytes(1, captured)  # the very same signed bytes, again
+        seen = collect(signed, QUIET_S)
+    signed.send_bytes(1, captured)  # from the ground station's own address too
+    seen += collect(signed, QUIET_S)
+    assert armed_states(seen) == {False}
+    assert not of_type(seen, "COMMAND_ACK")
+
+
+def test_a_forged_far_future_timestamp_does_not_lock_the_ground_station_out(
+    signed: GroundStation,
+) -> None:
+    with attacker(signed, new_key()) as forger:
+        # Same system, component and link id as the real ground station, one day ahead: a
+        # receiver that recorded the timestamp before checking the signature would now
+        # refuse every genuine packet of that stream as "old".
+        forger.mav.signing.timestamp = now_timestamp() + 86_400 * 100_000
+        forger.send(1, arm_message(True))
+    assert signed.command(1, mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 0).result == ACCEPTED
+
+
+def test_unsigned_client_cannot_move_a_flying_vehicle_the_signed_one_can(
+    signed: GroundStation, sitl: Sitl
+) -> None:
+    assert signed.command(1, mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1).result == ACCEPTED
+    assert signed.command(1, mavlink.MAV_CMD_NAV_TAKEOFF, *([NAN] * 7)).result == ACCEPTED
+    signed.wait(
+        lambda m: m.get_type() == "GLOBAL_POSITION_INT" and m.relative_alt > 2300,
+        30,
+        "takeoff to 2.5 m",
+    )
+    signed.wait(lambda m: m.get_type() == "HEARTBEAT" and px4_mode(m) == HOLD, 10, "hold")
+    north, east, alt = settled_position(signed)
+    here = signed.latest[(1, "GLOBAL_POSITION_INT")]
+    local = signed.wait_type(1, "LOCAL_POSITION_NED", timeout=3)
+    far_lat, far_lon = here.lat + 2000, here.lon + 2000  # ~20 m away
+
+    for secret in (None, new_key()):
+        with attacker(signed, secret) as intruder:
+            intruder.send(1, mavlink.MAVLink_command_int_message(
+                1, 1, mavlink.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT, mavlink.MAV_CMD_DO_REPOSITION,
+                0, 0, -1, 0, 0, NAN, far_lat, far_lon, 6.0,
+            ))  # fmt: skip
+            for _ in range(20):  # offboard setpoints 10 m north, then a switch to offboard
+                intruder.send(1, mavlink.MAVLink_set_position_target_local_ned_message(
+                    0, 1, 1, mavlink.MAV_FRAME_LOCAL_NED, 0b110111111000,
+                    local.x + 10, local.y, local.z, 0, 0, 0, 0, 0, 0, 0, 0,
+                ))  # fmt: skip
+                time.sleep(0.05)
+            intruder.send(1, mavlink.MAVLink_command_long_message(
+                1, 1, mavlink.MAV_CMD_DO_SET_MODE, 0, CUSTOM, 6, 0, 0, 0, 0, 0,
+            ))  # fmt: skip
+            intruder.send(1, mavlink.MAVLink_command_long_message(
+                1, 1, mavlink.MAV_CMD_NAV_LAND, 0, 0, 0, 0, NAN, NAN, NAN, NAN,
+            ))  # fmt: skip
+            intruder.send(1, arm_message(False, force=True))
+            seen = collect(signed, QUIET_S)
+        assert armed_states(seen) == {True}
+        assert {px4_mode(m) for m in of_type(seen, "HEARTBEAT")} == {HOLD}
+        assert not of_type(seen, "COMMAND_ACK")
+        now_north, now_east, now_alt = position(signed)
+        assert math.dist((now_north, now_east), (north, east)) < 0.5
+        assert abs(now_alt - alt) < 0.3
+
+    signed.drain()
+    signed.send(1, mavlink.MAVLink_command_int_message(
+        1, 1, mavlink.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT, mavlink.MAV_CMD_DO_REPOSITION,
+        0, 0, -1, 0, 0, NAN, here.lat + 500, here.lon, alt,
+    ))  # fmt: skip
+    assert signed.wait_type(1, "COMMAND_ACK", command=mavlink.MAV_CMD_DO_REPOSITION).result == 0
+    signed.wait(
+        lambda m: m.get_type() == "GLOBAL_POSITION_INT" and m.lat > here.lat + 200,
+        15,
+        "the signed reposition moving the vehicle north",
+    )
+
+
+def test_the_simulator_logs_what_signing_rejected(sitl: Sitl) -> None:
+    deadline = time.monotonic() + 8.0  # the periodic report comes every 5 s
+    while "signing: rejected" not in sitl.stderr_text() and time.monotonic() < deadline:
+        time.sleep(0.2)
+    text = sitl.stderr_text()
+    assert "vehicle 1 gcs link: signing on:" in text  # the first refusal, logged at once
+    last = [line for line in text.splitlines() if "signing: rejected" in line][-1]
+    counts = dict(part.split("=") for part in last.split("signing: rejected ")[1].split())
+    assert int(counts["unsigned"]) > 0 and int(counts["bad_signature"]) > 0
+    assert int(counts["replayed"]) >= 2
+
+
+def test_the_simulator_refuses_a_key_file_others_can_read(key: FleetKey, tmp_path: Path) -> None:
+    open_key = tmp_path / "open.key"
+    open_key.write_bytes(Path(str(key.path)).read_bytes())
+    open_key.chmod(0o644)
+    result = subprocess.run(
+        [sys.executable, "-m", "sitl_mock.sim", "--vehicles", "1", "--key", str(open_key)],
+        capture_output=True, text=True, timeout=30, check=False,
+    )  # fmt: skip
+    assert result.returncode == 2
+    assert result.stderr.strip().count("\n") == 0 and "chmod 600" in result.stderr
+
+
+# ------------------------------------------------------------------ ground-station links
+
+
+def global_position(mav: mavlink.MAVLink, lat_deg: float) -> bytes:
+    msg = mav.global_position_int_encode(0, int(lat_deg * 1e7), 85000000, 0, 2000, 0, 0, 0, 0)
+    data = msg.pack(mav)
+    mav.seq = (mav.seq + 1) % 256
+    return data
+
+
+def beat(mav: mavlink.MAVLink) -> bytes:
+    msg = mav.heartbeat_encode(mavlink.MAV_TYPE_QUADROTOR, mavlink.MAV_AUTOPILOT_PX4, 0, 0, 0, 3)
+    data = msg.pack(mav)
+    mav.seq = (mav.seq + 1) % 256
+    return data
+
+
+def wait_for(condition, timeout: float = 5.0) -> bool:  # type: ignore[no-untyped-def]
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if condition():
+            return True
+        time.sleep(0.02)
+    return condition()
+
+
+def test_ground_station_links_refuse_unsigned_frames_on_the_fast_path_too(key: FleetKey) -> None:
+    hub = LinkHub.open(["udpin:127.0.0.1:0"])
+    hub.enable_signing(key)
+    session = FleetSession(hub, send_heartbeats=False).start()
+    vehicle = mavlink.MAVLink(None, srcSystem=5, srcComponent=1)
+    enable_signing(vehicle, key, link_id=1)
+    stranger = mavlink.MAVLink(None, srcSystem=6, srcComponent=1)  # unsigned
+    spoofer = mavlink.MAVLink(None, srcSystem=5, srcComponent=1)  # vehicle 5's ids, no key
+    forger = mavlink.MAVLink(None, srcSystem=5, srcComponent=1)
+    enable_signing(forger, new_key(), link_id=1)
+    counts = hub.links[0].stats.signing
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as sock:
+        sock.bind(("127.0.0.1", 0))
+        try:
+            address = hub.links[0].address
+            sock.sendto(beat(vehicle), address)
+            recorded = global_position(vehicle, 47.5)
+            sock.sendto(recorded, address)
+            assert wait_for(lambda: session.fleet.get(0, 5) is not None)
+            assert wait_for(lambda: session.fleet.get(0, 5).lat == pytest.approx(47.5))
+            # GLOBAL_POSITION_INT takes the fast path: unsigned, forged and replayed frames of it
+            # must be refused there as well as the decoded ones.
+            for data in (
+                beat(stranger),
+                global_position(stranger, 10.0),
+                global_position(spoofer, 11.0),
+                global_position(forger, 12.0),
+                recorded,
+            ):
+                sock.sendto(data, address)
+            assert wait_for(lambda: counts.rejected == 5)
+            assert (counts.unsigned, counts.bad_signature, counts.replayed) == (3, 1, 1)
+            assert session.fleet.get(0, 6) is None
+            assert session.fleet.get(0, 5).lat == pytest.approx(47.5)
+            sock.sendto(global_position(vehicle, 47.6), address)  # the real one still gets in
+            assert wait_for(lambda: session.fleet.get(0, 5).lat == pytest.approx(47.6))
+            assert hub.links[0].stats.bad_frames == 0  # refusals are not counted as corruption
+
+            # What the ground station sends is signed with the fleet key.
+            hub.send(0, sock.getsockname(), mavlink.MAVLink_command_long_message(
+                5, 1, mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 0, 1, 0, 0, 0, 0, 0, 0,
+            ))  # fmt: skip
+            sock.settimeout(3)
+            data, _ = sock.recvfrom(65535)
+            checker = mavlink.MAVLink(None)
+            enable_signing(checker, key)
+            assert checker.decode(bytearray(data))._signed
+        finally:
+            session.close()
+
+
+def test_fleet_command_with_a_key_sees_the_signed_vehicle_and_counts_refusals(
+    key: FleetKey,
+) -> None:
+    with running_sitl(1, "--key", str(key.path), offboard=False) as sim:
+        port = sim.gcs_port
+        fleet = subprocess.Popen(
+            [sys.executable, "-m", "gcs.cli", "fleet", "--link", f"udpin:127.0.0.1:{port}",
+             "--key", str(key.path), "--duration", "3"],
+            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+        )  # fmt: skip
+        try:
+            out, err = fleet.communicate(timeout=60)
+        finally:
+            if fleet.poll() is None:
+                fleet.send_signal(signal.SIGINT)
+                fleet.wait(10)
+    assert fleet.returncode == 0, err
+    assert "1 vehicles" in out and "signing on: 0 packets rejected" in out
+
+
+# ------------------------------------------------------------------ agent
+
+
+@pytest.fixture(scope="module")
+def agent_and_harness(key: FleetKey) -> Iterator[tuple[subprocess.Popen[str], AgentHarness]]:
+    harness = AgentHarness(9)  # no key yet: the test adds it after the unsigned attempts
+    command = [
+        sys.executable, "-m", "onboard.agent", "--id", "9",
+        "--autopilot", f"udpin://127.0.0.1:{free_udp_port()}",  # nobody there: agent waits
+        "--gcs", harness.url, "--key", str(key.path),
+    ]  # fmt: skip
+    process = subprocess.Popen(
+        command, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True
+    )
+    try:
+        assert harness.wait_status(AgentStatus.IDLE, None, 20) is not None, "no agent heartbeat"
+        yield process, harness
+    finally:
+        process.terminate()
+        try:
+            process.wait(10)
+        except subprocess.TimeoutExpired:
+            process.kill()
+            process.wait(5)
+        harness.close()
+
+
+def test_agent_rejects_an_unsigned_mission_and_accepts_the_signed_one(
+    agent_and_harness: tuple[subprocess.Popen[str], AgentHarness], key: FleetKey
+) -> None:
+    process, harness = agent_and_harness
+    mission = [Takeoff(altitude_m=1.5), Land()]
+    # Unsigned: not even a MISSION_REQUEST_INT comes back, and nothing was stored.
+    assert harness.upload(mission, timeout=2.0) is None
+    assert harness.download(timeout=1.0) is None
+    # The first refusal is reported at once (signed, so even this keyless harness reads it).
+    report = harness.wait_text("packets rejected", 5.0)
+    assert report is not None and "agent 9" in report, harness.got.statustexts
+    assert " 0 unsigned" not in report
+    harness.use_key(new_key())  # the wrong key is no better
+    assert harness.upload(mission, timeout=2.0) is None
+
+    harness.use_key(key)
+    assert harness.upload(mission) == mavlink.MAV_MISSION_ACCEPTED
+    assert harness.download() == mission
+    assert process.poll() is None
+
+
+def test_agent_refuses_a_key_file_others_can_read(tmp_path: Path, key: FleetKey) -> None:
+    open_key = tmp_path / "open.key"
+    open_key.write_bytes(Path(str(key.path)).read_bytes())
+    open_key.chmod(0o640)
+    result = subprocess.run(
+        [sys.executable, "-m", "onboard.agent", "--id", "1", "--autopilot",
+         "udpin://127.0.0.1:14541", "--gcs", "udpout:127.0.0.1:14550", "--key", str(open_key)],
+        capture_output=True, text=True, timeout=30, check=False,
+    )  # fmt: skip
+    assert result.returncode == 2
+    assert len(result.stderr.strip().splitlines()) == 1 and "chmod 600" in result.stderr
+
+
+# ------------------------------------------------------------------ keys command
+
+
+def mode_of(path: Path) -> int:
+    return stat.S_IMODE(path.stat().st_mode)
+
+
+def test_keys_new_show_install(tmp_path: Path) -> None:
+    path = tmp_path / "conf" / "fleet.key"
+    created = run_gcs("keys", "new", "--key", str(path))
+    assert created.returncode == 0, created.stderr
+    assert mode_of(path) == 0o600 and mode_of(path.parent) == 0o700
+    key = load_key(path)
+    assert key.secret.hex() not in created.stdout + created.stderr  # never printed
+    assert key.fingerprint in created.stdout
+
+    shown = run_main("keys", "show", "--key", str(path))
+    assert shown.returncode == 0 and key.fingerprint in shown.stdout and str(path) in shown.stdout
+    assert key.secret.hex() not in shown.stdout + shown.stderr
+    assert key.secret.hex() not in repr(key) and key.secret.hex() not in str(key)
+
+    vehicle_dir = tmp_path / "vehicle7"
+    vehicle_dir.mkdir()
+    installed = run_main("keys", "install", str(vehicle_dir), "--key", str(path))
+    assert installed.returncode == 0, installed.stderr
+    copy = vehicle_dir / "fleet.key"
+    assert mode_of(copy) == 0o600 and load_key(copy).secret == key.secret
+
+    again = run_main("keys", "new", "--key", str(path))  # never overwritten by accident
+    assert again.returncode == 2 and "--force" in again.stderr
+    assert load_key(path).secret == key.secret
+    assert run_main("keys", "new", "--key", str(path), "--force").returncode == 0
+    assert load_key(path).secret != key.secret
+
+
+def test_keys_new_uses_the_default_path_under_home(tmp_path: Path) -> None:
+    env = {**os.environ, "HOME": str(tmp_path)}
+    result = subprocess.run(
+        [sys.executable, "-m", "gcs.cli", "keys", "new"],
+        capture_output=True, text=True, timeout=30, check=False, env=env,
+    )  # fmt: skip
+    assert result.returncode == 0, result.stderr
+    assert mode_of(tmp_path / ".config" / "modquad" / "fleet.key") == 0o600
+
+
+@pytest.mark.parametrize(
+    ("content", "mode", "needle"),
+    [
+        (None, 0o600, "not found"),
+        (b'{"format": "modquad-key/1", "key": "00"}', 0o600, "64 hex digits"),
+        (b'{"format": "modquad-key/1", "key": "' + b"zz" * 32 + b'"}', 0o600, "64 hex digits"),
+        (b'{"key": "' + b"00" * 32 + b'"}', 0o600, "format"),
+        (b"\xff\xfe not json", 0o600, "not JSON"),
+        (b'["a list"]', 0o600, "format"),
+        (b'{"format": "modquad-key/1", "key": "' + b"00" * 32 + b'"}', 0o644, "chmod 600"),
+        (b'{"format": "modquad-key/1", "key": "' + b"00" * 32 + b'"}', 0o604, "chmod 600"),
+    ],
+)
+def test_bad_key_files_are_one_line_and_exit_2(
+    tmp_path: Path, content: bytes | None, mode: int, needle: str
+) -> None:
+    path = tmp_path / "bad.key"
+    if content is not None:
+        path.write_bytes(content)
+        path.chmod(mode)
+    for args in (("keys", "show"), ("keys", "install", str(tmp_path / "copy")), ("fleet",)):
+        result = run_main(*args, "--key", str(path))
+        assert result.returncode == 2, (args, result)
+        assert len(result.stderr.strip().splitlines()) == 1 and needle in result.stderr, result
+    assert not (tmp_path / "copy").exists()
+
+
+def test_key_arguments_of_the_commands_that_talk_to_vehicles(tmp_path: Path) -> None:
+    missing = str(tmp_path / "none.key")
+    for args in (("fleet",), ("abort",), ("assemble", "square3"), ("demo",)):
+        result = run_main(*args, "--key", missing)
+        assert result.returncode == 2, (args, result)
+        assert "not found" in result.stderr and len(result.stderr.strip().splitlines()) == 1
+    assert run_main("keys").returncode == 2
+    assert run_main("keys", "rotate").returncode == 2
