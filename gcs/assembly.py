@@ -13,26 +13,37 @@ heartbeat's mode word. The run:
    its first phase of step k; step k+1 starts when every agent has completed its phases of
    step k (each docking master reported DOCKED, each tag module felt the latch). Timeout per
    step.
-5. Faults: an agent silent for 3 s, or FAILED (a failed dock, a phase timeout), fails its module.
+5. Faults: an agent silent for 3 s (nothing at all heard from it), or FAILED (a failed dock, a
+   phase timeout), fails its module.
    With a spare, and the failed module still alone (not docked yet), the failed vehicle is sent
    to land, everyone holds, the spare takes the module's place and the remaining steps are
    issued again (new missions from the current step, the actions already docked left out).
    Otherwise everything holds and the operator is told what failed and what to do.
 6. Ctrl-C / abort: every agent holds, then lands (the agent's abort command).
+7. An agent that restarts (its heartbeat comes back with no mission, IDLE) gets the phases it
+   has left, from the first phase of the current step (or the next step, if it had finished
+   this one), re-numbered from 0, and is started again.
 
-Every decision, phase change and failure goes to the event log.
+While a run lasts the ground station sends a 1 Hz GCS HEARTBEAT to every agent: the agents'
+lost-ground-station failsafe (onboard/failsafe.py) holds, then lands, when they stop.
+
+Every decision, phase change and failure goes to the event log; what a restart needs (the plan,
+the assignment, the staging geometry, each upload's seq map, every step and dock completed) is
+fsync'ed as it happens, so `modquad-gcs resume` (gcs/commands/resume.py) can go on from it:
+`run_from` is the one runner both use.
 """
 
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import math
 import threading
 import time
 from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from pymavlink.dialects.v20 import common as mavlink
@@ -40,7 +51,7 @@ from scipy.optimize import linear_sum_assignment
 
 from gcs.events import EventLog
 from gcs.fleet import FleetSession, Vehicle
-from gcs.mission_upload import AgentKey, AgentLink
+from gcs.mission_upload import COMMAND_WAIT_S, AgentKey, AgentLink
 from gcs.missions import (
     AgentMission,
     MissionSet,
@@ -55,10 +66,15 @@ from planner.errors import InputError, PlanningError
 from planner.plan import DockAction, Plan
 from planner.shapes import Shape
 
+if TYPE_CHECKING:
+    from gcs.commands.resume import SavedRun
+
 SILENT_AFTER_S = 3.0
 START_TRIES = 3
 START_RETRY_S = 1.0
 POLL_S = 0.1
+COMMANDER_HEARTBEAT_S = 1.0
+FRESH_REPORT_TIMEOUT_S = 5.0
 
 
 class AssemblyFailed(RuntimeError):
@@ -136,6 +152,10 @@ class Assembly:
         self._start_tries: dict[int, int] = {}
         self._retry_at: dict[int, float] = {}
         self._origin: tuple[float, float] = (0.0, 0.0)
+        self._centre: tuple[float, float] = (0.0, 0.0)
+        self._beating = threading.Event()  # set: stop the agents' heartbeat
+        self._uploaded_at: dict[int, float] = {}  # vehicle -> when its mission was confirmed
+        self._step_done: set[int] = set()  # vehicles done with the current step
 
     # -- helpers ---------------------------------------------------------------------------
 
@@ -163,16 +183,99 @@ class Assembly:
     # -- the run ---------------------------------------------------------------------------
 
     def run(self) -> AssemblyState:
+        """Wait for the fleet, plan, assign, and run the assembly from its start."""
+        return self._guarded(self._assemble)
+
+    def resume(self, saved: SavedRun) -> AssemblyState:
+        """Go on with a run the event log describes (after the ground station died)."""
+        return self._guarded(lambda: self._resume(saved))
+
+    def _assemble(self) -> None:
+        vehicles = self._wait_for_fleet()
+        missions = self._plan_and_assign(vehicles)
+        self.run_from(missions)
+
+    def run_from(self, missions: MissionSet) -> None:
+        """Upload `missions` (which start at plan step missions.first_step, mission step 0 being
+        staging or holding) to every assigned vehicle and run them to the end, with the fault
+        handling; the one runner of assemble and resume."""
         s = self.state
+        s.missions = missions
+        self._record_missions()
+        self._upload(missions, sorted(s.assignment.values()))
+        self._run_steps(0)
+        s.success = True
+        s.phase = "assembled"
+        s.message = f"assembled {self.options.shape.name} ({len(s.assignment)} modules)"
+        self.log("mission_end", success=True, message=s.message)
+
+    def _resume(self, saved: SavedRun) -> None:
+        """Find the fleet of the logged run, hold it, read what each agent has done, and run
+        the rest: the steps not completed, without the docks already made."""
+        s = self.state
+        s.plan, s.assignment, s.spares = saved.plan, dict(saved.assignment), list(saved.spares)
+        self._origin = saved.origin
+        self.log("decision", durable=True, what="resume", log=saved.source,
+                 missions_first_step=saved.first_step)  # fmt: skip
+        assigned = sorted(s.assignment.values())
+        s.keys = self._wait_for_vehicles(assigned, optional=s.spares)
+        s.spares = [v for v in s.spares if v in s.keys]
+        landing = [vid for vid in assigned if _status(self._vehicle(vid)) is AgentStatus.LANDING]
+        if landing:
+            raise AssemblyFailed(
+                f"vehicles {landing} are landing (their lost-ground-station failsafe, or an "
+                "abort): the run cannot go on; land everything with `modquad-gcs abort` and "
+                "assemble again"
+            )
+        since = self.session.clock()
+        self.hold_all()
+        point = saved.resume_point(self._fresh_words(assigned, since))
+        self.log("decision", durable=True, what="resume_point", first_step=point.first_step,
+                 done=[list(a) for a in sorted(point.done)], restage=sorted(point.restage),
+                 docks_done=len(point.all_done))  # fmt: skip
+        previous = MissionSet({}, saved.staging, saved.origin, saved.config, saved.first_step)
+        missions = resume_missions(
+            s.plan, s.assignment, self._origin, previous, point.first_step, point.done,
+            point.restage,
+        )  # fmt: skip
+        self.run_from(missions)
+
+    def _wait_for_vehicles(self, vehicles: list[int], optional: list[int]) -> dict[int, AgentKey]:
+        """The fleet keys of these system ids (any link), once each is heard with its agent."""
+        self.state.phase = f"waiting for vehicles {vehicles}"
+        deadline = time.monotonic() + self.options.wait_timeout_s
+        while True:
+            keys = {v.system_id: v.key for v in self.session.fleet if self._ready(v)}
+            missing = sorted(set(vehicles) - set(keys))
+            if not missing:
+                return {vid: key for vid, key in keys.items() if vid in {*vehicles, *optional}}
+            if time.monotonic() > deadline:
+                raise AssemblyFailed(
+                    f"vehicles {missing} of the logged run not heard with their agents within "
+                    f"{self.options.wait_timeout_s:g} s; start them (same --link as before)"
+                )
+            self._sleep(POLL_S)
+
+    def _fresh_words(self, vehicles: list[int], since: float) -> dict[int, ModeWord | None]:
+        """Each agent's mode word from a heartbeat sent after `since` (None if none came)."""
+        deadline = time.monotonic() + FRESH_REPORT_TIMEOUT_S
+        while True:
+            words: dict[int, ModeWord | None] = {}
+            for vid in vehicles:
+                v = self._vehicle(vid)
+                fresh = v is not None and v.agent is not None and v.agent.last_heartbeat > since
+                words[vid] = v.agent.mode_word if fresh and v and v.agent else None
+            if all(w is not None for w in words.values()) or time.monotonic() > deadline:
+                return words
+            self._sleep(POLL_S)
+
+    def _guarded(self, body: Callable[[], None]) -> AssemblyState:
+        s = self.state
+        beat = threading.Thread(target=self._beat_agents, name="gcs-agent-heartbeat", daemon=True)
+        self._beating.clear()
+        beat.start()
         try:
-            vehicles = self._wait_for_fleet()
-            self._plan_and_assign(vehicles)
-            self._upload(s.missions, list(s.assignment.values()))
-            self._run_steps(0)
-            s.success = True
-            s.phase = "assembled"
-            s.message = f"assembled {self.options.shape.name} ({len(s.assignment)} modules)"
-            self.log("mission_end", success=True, message=s.message)
+            body()
         except (AssemblyFailed, InputError, PlanningError) as exc:
             s.phase = "failed"
             s.message = str(exc)
@@ -184,7 +287,23 @@ class Assembly:
             self.log("mission_end", success=False, message=s.message)
         finally:
             s.ended = time.monotonic()
+            self._beating.set()
+            beat.join(timeout=2.0)
         return s
+
+    def _beat_agents(self) -> None:
+        """The agents' commander is alive: GCS HEARTBEAT to each agent at 1 Hz (the fleet
+        session heartbeats the autopilots; the agents listen on their own ports)."""
+        msg = mavlink.MAVLink_heartbeat_message(
+            mavlink.MAV_TYPE_GCS, mavlink.MAV_AUTOPILOT_INVALID, 0, 0, mavlink.MAV_STATE_ACTIVE, 3
+        )
+        while not self._beating.is_set():
+            for link, sysid in self.agents.agents():
+                peer = self.agents.peer_of(link, sysid)
+                if peer is not None:
+                    with contextlib.suppress(OSError):
+                        self.session.hub.send(link, peer, msg)
+            self._beating.wait(COMMANDER_HEARTBEAT_S)
 
     def _wait_for_fleet(self) -> list[Vehicle]:
         need = len(self.options.shape) + self.options.spares
@@ -209,7 +328,7 @@ class Assembly:
             raise AssemblyFailed(f"system ids heard twice on different links: {sorted(ids)}")
         return ready[:need]
 
-    def _plan_and_assign(self, vehicles: list[Vehicle]) -> None:
+    def _plan_and_assign(self, vehicles: list[Vehicle]) -> MissionSet:
         s = self.state
         opts = self.options
         n = len(opts.shape)
@@ -218,7 +337,8 @@ class Assembly:
         self._origin = (first.lat, first.lon)
         pos = {v.system_id: self._en(v) for v in vehicles}
         s.keys = {v.system_id: v.key for v in vehicles}
-        centre = tuple(np.mean(list(pos.values()), axis=0))
+        centre = tuple(float(c) for c in np.mean(list(pos.values()), axis=0))
+        self._centre = (centre[0], centre[1])
         s.phase = "planning"
         if opts.algorithm == "distance":
             # The distance planner gives module i the cell it assigns it: choose the n
@@ -234,7 +354,7 @@ class Assembly:
         s.plan = plan
         s.assignment = assignment
         s.spares = sorted(set(pos) - set(assignment.values()))
-        s.missions = build_missions(plan, assignment, self._origin, centre, opts.config)
+        missions = build_missions(plan, assignment, self._origin, centre, opts.config)
         self.log(
             "decision",
             what="plan",
@@ -242,6 +362,47 @@ class Assembly:
             docking_steps=plan.docking_steps,
             assignment={str(k): v for k, v in assignment.items()},
             spares=s.spares,
+        )
+        self._record_start(missions)
+        return missions
+
+    def _record_start(self, missions: MissionSet) -> None:
+        """What `modquad-gcs resume` needs to rebuild the run (fsync'ed)."""
+        s = self.state
+        assert s.plan is not None
+        self.log(
+            "mission_start",
+            shape=self.options.shape.name,
+            plan=s.plan.to_dict(),
+            assignment={str(k): v for k, v in s.assignment.items()},
+            spares=s.spares,
+            keys={str(v): list(key) for v, key in s.keys.items()},
+            origin=list(missions.origin),
+            staging={str(m): list(en) for m, en in missions.staging.items()},
+            config=dataclasses.asdict(missions.config),
+        )
+
+    def _record_missions(self, rejoin: bool = False) -> None:
+        """Each mission set as uploaded: which seqs are which step, per vehicle (fsync'ed).
+        `rejoin`: the same set, one restarted agent's mission renumbered."""
+        s = self.state
+        assert s.missions is not None
+        self.log(
+            "missions",
+            durable=True,
+            rejoin=rejoin,
+            first_step=s.missions.first_step,
+            assignment={str(k): v for k, v in s.assignment.items()},
+            spares=s.spares,
+            missions={
+                str(m.vehicle): {
+                    "module": m.module,
+                    "items": len(m.phases),
+                    "steps": {str(k): list(r) for k, r in m.steps.items()},
+                    "roles": {str(k): r for k, r in m.roles.items()},
+                }
+                for m in s.missions.missions.values()
+            },
         )
 
     def _assign(
@@ -283,6 +444,8 @@ class Assembly:
             )
             if not result.ok:
                 bad.append(f"vehicle {vid}: {result.reason}")
+            else:
+                self._uploaded_at[vid] = self.session.clock()
         if bad:
             raise AssemblyFailed("mission upload failed: " + "; ".join(bad))
 
@@ -306,7 +469,8 @@ class Assembly:
         """Start step k everywhere and wait for it; the first failure, or None when done."""
         s = self.state
         assert s.missions is not None
-        missions = [m for m in s.missions.missions.values() if k in m.steps]
+        modules = [m.module for m in s.missions.missions.values() if k in m.steps]
+        missions = [s.missions.missions[module] for module in modules]
         s.step = k
         plan_step = s.missions.first_step + k - 1 if k > 0 else 0
         s.phase = "staging" if k == 0 else f"step {plan_step}"
@@ -323,18 +487,26 @@ class Assembly:
         if self.on_step is not None:
             self.on_step(k)
         deadline = time.monotonic() + self._step_timeout(k)
-        done: set[int] = set()
-        while len(done) < len(missions):
+        done = self._step_done = set()
+        while len(done) < len(modules):
             if self._abort.is_set():
                 raise KeyboardInterrupt
-            for mission in missions:
+            for module in modules:
+                mission = s.missions.missions[module]  # a rejoined agent's is renumbered
                 failure = self._check(mission, k, pending)
                 if failure is not None:
                     record.ended = time.monotonic()
                     return failure
                 if mission.vehicle not in done and self._completed(mission, k):
                     done.add(mission.vehicle)
-                    self.log("step_done", step=k, vehicle=mission.vehicle)
+                    self.log(
+                        "step_done",
+                        step=k,
+                        plan_step=plan_step,
+                        vehicle=mission.vehicle,
+                        module=module,
+                        role=mission.roles.get(k, ""),
+                    )
             record.done = len(done)
             if time.monotonic() > deadline:
                 late = sorted(m.vehicle for m in missions if m.vehicle not in done)
@@ -348,7 +520,8 @@ class Assembly:
                 )
             self._sleep(POLL_S)
         record.ended = time.monotonic()
-        self.log("step_complete", step=k, seconds=round(record.ended - record.started, 3))
+        seconds = round(record.ended - record.started, 3)
+        self.log("step_complete", step=k, plan_step=plan_step, seconds=seconds)
         return None
 
     def _completed(self, mission: AgentMission, k: int) -> bool:
@@ -367,10 +540,15 @@ class Assembly:
         now = self.session.clock()
         if v is None or v.agent is None:
             return Failure(mission.module, mission.vehicle, k, "vehicle not heard")
-        age = now - v.agent.last_heartbeat
+        # Any message counts (MISSION_CURRENT comes at 4 Hz): at 30% loss three 1 Hz heartbeats
+        # in a row are lost every ~40 s, which is a lossy link, not a silent agent.
+        heard = self.agents.last_heard(self.state.keys[mission.vehicle]) or 0.0
+        age = now - max(v.agent.last_heartbeat, heard)
         if age > self.options.silent_after_s:
             return Failure(mission.module, mission.vehicle, k, f"agent silent for {age:.1f} s")
         word = v.agent.mode_word
+        if self._restarted(mission.vehicle, v):
+            return self._rejoin(mission, k, pending)
         if word is not None and word.status is AgentStatus.FAILED:
             text = v.last_text[1] if v.last_text else ""
             return Failure(
@@ -406,6 +584,49 @@ class Assembly:
             )
         return None
 
+    # -- restarted agents ------------------------------------------------------------------
+
+    def _restarted(self, vehicle: int, v: Vehicle) -> bool:
+        """The agent reports no mission in a heartbeat sent after it had confirmed one."""
+        word = v.agent.mode_word if v.agent is not None else None
+        uploaded = self._uploaded_at.get(vehicle)
+        return (
+            word is not None
+            and word.status is AgentStatus.IDLE
+            and uploaded is not None
+            and v.agent is not None
+            and v.agent.last_heartbeat > uploaded
+        )
+
+    def _rejoin(self, mission: AgentMission, k: int, pending: dict[int, Any]) -> Failure | None:
+        """Upload a restarted agent's remaining phases and start it where the others are."""
+        s = self.state
+        assert s.missions is not None
+        vid = mission.vehicle
+        first = k if vid not in self._step_done else k + 1
+        if first not in mission.steps:  # it had finished everything: nothing left to give it
+            self._uploaded_at[vid] = self.session.clock()
+            return None
+        remaining = remaining_mission(mission, first)
+        self.log("decision", durable=True, what="rejoin", vehicle=vid, module=mission.module,
+                 from_step=first, items=len(remaining.phases))  # fmt: skip
+        result = self.agents.upload_verified(s.keys[vid], remaining.phases)
+        self.log("upload", vehicle=vid, ok=result.ok, items=len(remaining.phases),
+                 attempts=result.attempts, resends=result.resends, reason=result.reason,
+                 rejoin=True)  # fmt: skip
+        if not result.ok:
+            return Failure(
+                mission.module, vid, k, f"restarted agent: upload failed: {result.reason}"
+            )
+        s.missions.missions[mission.module] = remaining
+        self._uploaded_at[vid] = self.session.clock()
+        self._record_missions(rejoin=True)
+        for table in (self._acked, self._start_tries, self._retry_at):
+            table.pop(vid, None)
+        if first == k:
+            pending[vid] = self.agents.start_phase(s.keys[vid], remaining.steps[k][0])
+        return None
+
     # -- faults ----------------------------------------------------------------------------
 
     def _recover(self, failure: Failure) -> int:
@@ -425,6 +646,7 @@ class Assembly:
             done = self._done_actions(plan_step)
             self.log(
                 "decision",
+                durable=True,
                 what="replace",
                 module=failure.module,
                 failed=failure.vehicle,
@@ -432,15 +654,11 @@ class Assembly:
                 resume_step=max(plan_step, 1),
                 actions_done=[list(a) for a in sorted(done)],
             )
+            restage = {failure.module} | self._not_staged(failure.step)
             s.missions = resume_missions(
-                s.plan,
-                s.assignment,
-                self._origin,
-                s.missions,
-                max(plan_step, 1),
-                done,
-                replaced={failure.module},
+                s.plan, s.assignment, self._origin, s.missions, max(plan_step, 1), done, restage
             )
+            self._record_missions()
             self._upload(s.missions, sorted(s.assignment.values()))
             return 0
         what = (
@@ -454,6 +672,18 @@ class Assembly:
             "lands everything; or bring the vehicle's agent back and run the assembly again "
             "(with --spares K to replace failures automatically)"
         )
+
+    def _not_staged(self, step: int) -> set[int]:
+        """Modules whose staging (mission step 0) was cut short: they stage again."""
+        s = self.state
+        assert s.missions is not None
+        if step != 0:
+            return set()
+        return {
+            m.module
+            for m in s.missions.missions.values()
+            if m.roles.get(0) == "stage" and m.vehicle not in self._step_done
+        }
 
     def _alone(self, module: int, plan_step: int) -> bool:
         """True if `module` has not docked with anything before `plan_step` (its docks in that
@@ -501,21 +731,38 @@ class Assembly:
         for f in futures:
             # A vehicle we cannot reach is reported by its silence.
             with contextlib.suppress(Exception):
-                f.result(timeout=5.0)
+                f.result(timeout=COMMAND_WAIT_S)
 
     def abort_all(self) -> None:
         self.log("abort", vehicles=len(self.state.keys))
         futures = [self.agents.abort(key) for key in self.state.keys.values()]
         for f in futures:
             with contextlib.suppress(Exception):
-                f.result(timeout=5.0)
+                f.result(timeout=COMMAND_WAIT_S)
 
     def _sleep(self, seconds: float) -> None:
         if self._abort.wait(seconds):
             raise KeyboardInterrupt
 
 
+def remaining_mission(mission: AgentMission, first_step: int) -> AgentMission:
+    """The phases of `mission` from step `first_step` on, renumbered from seq 0."""
+    offset = mission.steps[first_step][0]
+    out = AgentMission(vehicle=mission.vehicle, module=mission.module)
+    out.phases = list(mission.phases[offset:])
+    out.steps = {
+        k: (a - offset, b - offset) for k, (a, b) in mission.steps.items() if k >= first_step
+    }
+    out.roles = {k: r for k, r in mission.roles.items() if k >= first_step}
+    return out
+
+
 _RUN_STATES = (AgentStatus.RUNNING, AgentStatus.DONE, AgentStatus.FAILED, AgentStatus.LANDING)
+
+
+def _status(v: Vehicle | None) -> AgentStatus | None:
+    word = v.agent.mode_word if v is not None and v.agent is not None else None
+    return None if word is None else word.status
 
 
 def _started(word: ModeWord | None, first: int) -> bool:
@@ -534,7 +781,7 @@ def abort_fleet(
     out = {}
     for key, future in futures.items():
         try:
-            out[key] = future.result(timeout=5.0).name
+            out[key] = future.result(timeout=COMMAND_WAIT_S).name
         except Exception as exc:
             out[key] = str(exc)
     if log is not None:

@@ -11,6 +11,10 @@ Loss: the agent re-requests a missing item every 0.25 s (as PX4 does); we resend
 when no request comes, the last item when its ACK is lost (the agent answers a duplicate last
 item with the ACK again), and retry the read-back per item. After the upload every item is read
 back and compared field by field (as float32, the wire format); a mismatch uploads again.
+
+Sized for 30% loss each way with 100 +- 50 ms delay (tests/test_lossy_links.py): one exchange
+then succeeds with p = 0.49, so MAX_RESENDS silences in a row (6 s: the agent is gone) happen
+with p = 0.51^12 = 3e-4, and the same holds for agent commands (AGENT_COMMAND_ATTEMPTS).
 """
 
 from __future__ import annotations
@@ -26,7 +30,7 @@ from typing import Any
 
 from pymavlink.dialects.v20 import common as mavlink
 
-from gcs.commands_rt import CommandResult, CommandSender
+from gcs.commands_rt import DEFAULT_INTERVAL_S, CommandResult, CommandSender
 from gcs.fleet import FleetSession
 from gcs.link import Peer
 from onboard.phases import (
@@ -47,10 +51,17 @@ _MISSION_IDS = (
     mavlink.MAVLINK_MSG_ID_MISSION_COUNT,
     mavlink.MAVLINK_MSG_ID_MISSION_ITEM_INT,
 )
-REPLY_TIMEOUT_S = 0.6  # no answer this long: resend
-MAX_RESENDS = 8
+REPLY_TIMEOUT_S = 0.5  # no answer this long: resend (a round trip is <= 0.3 s at 150 ms)
+MAX_RESENDS = 12  # silences in a row before the agent counts as gone
 VERIFY_ATTEMPTS = 3
 TICK_S = 0.02
+AGENT_COMMAND_ATTEMPTS = 12  # sends of one command, DEFAULT_INTERVAL_S apart
+# How long a caller waits for a command's future: it resolves (ACK or timeout) within this.
+COMMAND_WAIT_S = AGENT_COMMAND_ATTEMPTS * DEFAULT_INTERVAL_S + 1.0
+# The agent gave up waiting for an item (its link is lossy, not broken): upload again.
+_RETRYABLE = {mavlink.MAV_MISSION_OPERATION_CANCELLED}
+# Messages the agent sends often (MISSION_CURRENT at 4 Hz): signs of life between heartbeats.
+_LIFE_IDS = (mavlink.MAVLINK_MSG_ID_MISSION_CURRENT, mavlink.MAVLINK_MSG_ID_STATUSTEXT)
 
 
 @dataclass(frozen=True)
@@ -59,6 +70,7 @@ class UploadResult:
     attempts: int  # uploads tried
     resends: int  # messages sent again after a silence
     reason: str = ""
+    retryable: bool = False  # the failure may pass on its own (e.g. the agent timed out)
 
 
 def _f32(value: float) -> float:
@@ -80,10 +92,15 @@ class AgentLink:
     def __init__(self, session: FleetSession) -> None:
         self.session = session
         self._peers: dict[AgentKey, Peer] = {}
+        self._heard: dict[AgentKey, float] = {}
         self._queues: dict[AgentKey, queue.Queue[Any]] = {}
         self._lock = threading.Lock()
-        self.commands = CommandSender(session.hub.send, self.peer_of, session.clock)
+        self.commands = CommandSender(
+            session.hub.send, self.peer_of, session.clock, AGENT_COMMAND_ATTEMPTS
+        )
         session.add_listener(mavlink.MAVLINK_MSG_ID_HEARTBEAT, self._on_heartbeat)
+        for message_id in _LIFE_IDS:
+            session.add_listener(message_id, self._on_life)
         session.add_listener(mavlink.MAVLINK_MSG_ID_COMMAND_ACK, self._on_ack)
         for message_id in _MISSION_IDS:
             session.add_listener(message_id, self._on_mission)
@@ -103,9 +120,15 @@ class AgentLink:
     ) -> None:
         if compid == AGENT_COMPONENT:
             self._peers[(link, sysid)] = peer
+            self._heard[(link, sysid)] = self.session.clock()
+
+    def _on_life(self, link: int, peer: Peer, sysid: int, compid: int, seq: int, msg: Any) -> None:
+        if compid == AGENT_COMPONENT:
+            self._heard[(link, sysid)] = self.session.clock()
 
     def _on_ack(self, link: int, peer: Peer, sysid: int, compid: int, seq: int, msg: Any) -> None:
         if compid == AGENT_COMPONENT:
+            self._heard[(link, sysid)] = self.session.clock()
             self.commands.on_message(link, peer, sysid, compid, seq, msg)
 
     def _on_mission(
@@ -113,6 +136,7 @@ class AgentLink:
     ) -> None:
         if compid != AGENT_COMPONENT or getattr(msg, "mission_type", MISSION_TYPE) != MISSION_TYPE:
             return
+        self._heard[(link, sysid)] = self.session.clock()
         self._queue((link, sysid)).put(msg)
 
     def _tick(self) -> None:
@@ -123,6 +147,11 @@ class AgentLink:
 
     def peer_of(self, link: int, sysid: int) -> Peer | None:
         return self._peers.get((link, sysid))
+
+    def last_heard(self, key: AgentKey) -> float | None:
+        """When the agent last sent anything (session clock): heartbeats come at 1 Hz, its
+        MISSION_CURRENT at 4 Hz, so a lossy link does not look like a silent agent."""
+        return self._heard.get(key)
 
     def agents(self) -> list[AgentKey]:
         return sorted(self._peers)
@@ -162,15 +191,17 @@ class AgentLink:
         )
         self._send(key, count)
         last_sent: Any = count
-        resends = 0
+        resends = silences = 0
         while True:
             msg = self._wait(key, REPLY_TIMEOUT_S)
             if msg is None:
-                if resends >= MAX_RESENDS:
+                if silences >= MAX_RESENDS:
                     return UploadResult(False, 1, resends, "no answer from the agent")
                 resends += 1
+                silences += 1
                 self._send(key, last_sent)
                 continue
+            silences = 0
             kind = msg.get_type()
             if kind == "MISSION_ACK":
                 if msg.type == mavlink.MAV_MISSION_ACCEPTED:
@@ -182,7 +213,9 @@ class AgentLink:
                     if msg.type in mavlink.enums["MAV_MISSION_RESULT"]
                     else str(msg.type)
                 )
-                return UploadResult(False, 1, resends, f"agent rejected the mission: {name}")
+                return UploadResult(
+                    False, 1, resends, f"agent rejected the mission: {name}", msg.type in _RETRYABLE
+                )
             if kind in ("MISSION_REQUEST_INT", "MISSION_REQUEST"):
                 if not 0 <= msg.seq < len(items):
                     continue
@@ -234,7 +267,7 @@ class AgentLink:
             resends += result.resends
             if not result.ok:
                 reason = result.reason
-                if "rejected" in reason or "no answer" in reason:
+                if not result.retryable:
                     return UploadResult(False, attempt, resends, reason)
                 continue
             back = self.read_back(key)
