@@ -35,7 +35,8 @@ Message = mavlink.MAVLink_message
 Vec3 = tuple[float, float, float]
 
 UNDOCK_COMMAND = mavlink.MAV_CMD_USER_1  # param1: face 0 front, 1 left, 2 back, 3 right
-UNDOCK_FACES = ("front", "left", "back", "right")
+UNDOCK_FACES = ("front", "left", "back", "right")  # param2 = 1: partial (one latch of a cut)
+TAKE_COMMAND = mavlink.MAV_CMD_USER_4  # this vehicle becomes its structure's master
 
 CAPABILITIES = (
     mavlink.MAV_PROTOCOL_CAPABILITY_MISSION_INT
@@ -749,9 +750,21 @@ class Autopilot:
         if face_index not in (0.0, 1.0, 2.0, 3.0):
             return mavlink.MAV_RESULT_DENIED, f"Undock: face {face_index:g} is not 0..3", None
         face = UNDOCK_FACES[int(face_index)]
-        if not self.world.undock(self.vid, face):
+        if not self.world.undock(self.vid, face, partial=p[1] == 1.0):
             return mavlink.MAV_RESULT_DENIED, f"Undock: nothing docked on the {face} face", None
         return mavlink.MAV_RESULT_ACCEPTED, f"Undocked {face} face", None
+
+    def _cmd_take_command(
+        self, state: LinkState, p: tuple[float, ...], rel: bool, now: float
+    ) -> Any:
+        if not self.world.take_command(self.vid):
+            return mavlink.MAV_RESULT_DENIED, "Take command: arm first (the structure flies)", None
+        if self.mode is Mode.OFFBOARD and self._offboard_sp is not None:
+            self.world.command(self.vid, self._offboard_sp)  # our stream flies it from now on
+        elif self.task is Task.HOLD:
+            self.yaw_target = None  # hold the structure where it is, not an old hold point
+            self._hold_here()
+        return mavlink.MAV_RESULT_ACCEPTED, None, None
 
     # --- modes and navigation ----------------------------------------------------------------
 
@@ -1506,4 +1519,5 @@ _COMMANDS: dict[int, Callable[..., Any]] = {
     mavlink.MAV_CMD_REQUEST_MESSAGE: Autopilot._cmd_request_message,
     mavlink.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES: Autopilot._cmd_capabilities,
     UNDOCK_COMMAND: Autopilot._cmd_undock,
+    TAKE_COMMAND: Autopilot._cmd_take_command,
 }

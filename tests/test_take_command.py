@@ -2,13 +2,20 @@
 
 from __future__ import annotations
 
+import contextlib
 import math
+import threading
+from collections.abc import Iterator
 
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
+from pymavlink.dialects.v20 import common as mavlink
+from sitl_helpers import GroundStation, free_udp_port
 from test_world import ALT, check_structure_invariants, only, polyomino, run_for, run_until
 
+from sitl_mock.autopilot import TAKE_COMMAND, UNDOCK_COMMAND
+from sitl_mock.sim import Options, Simulator
 from sitl_mock.world import MotionTarget, World
 
 NAN = math.nan
@@ -137,3 +144,59 @@ def test_any_member_can_take_command_without_moving_anything(data) -> None:
         run_for(world, 0.2)
     for v, pose in poses(world).items():
         assert pose == pytest.approx(before[v], abs=1e-3)
+
+
+# ---------------------------------------------------------------- over MAVLink
+
+
+@contextlib.contextmanager
+def simulated(world: World) -> Iterator[GroundStation]:
+    """The in-process simulator around `world`, one ground-station link."""
+    with GroundStation(free_udp_port()) as station:
+        port = station.sock.getsockname()[1]
+        options = Options(vehicles=world.n, offboard_port_base=0, gcs_port=port)
+        simulator = Simulator(options, world=world)
+        thread = threading.Thread(target=simulator.run, kwargs={"ready": False})
+        thread.start()
+        try:
+            station.discover(world.module_ids())
+            yield station
+        finally:
+            simulator.request_stop()
+            thread.join(5)
+            simulator.close()
+
+
+def statustext(station: GroundStation, sysid: int, needle: str) -> str:
+    def accept(m: mavlink.MAVLink_message) -> bool:
+        return m.get_srcSystem() == sysid and m.get_type() == "STATUSTEXT" and needle in m.text
+
+    return station.wait(accept, timeout=3, what=f"{needle!r} from {sysid}").text
+
+
+def test_take_command_over_mavlink_is_acked_announced_and_refused_when_disarmed() -> None:
+    world = docked([(0.0, 0.0, 0.0), (W, 0.0, 0.0)])
+    master = world.structure_master(1)
+    member = 3 - master
+    accepted, denied = mavlink.MAV_RESULT_ACCEPTED, mavlink.MAV_RESULT_DENIED
+    with simulated(world) as station:
+        assert station.command(member, TAKE_COMMAND).result == accepted
+        statustext(station, master, f"take_command with {member}")
+        assert world.structure_master(master) == member
+        assert station.command(member, TAKE_COMMAND).result == accepted  # a retry: no change
+        assert station.command(member, mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1).result == accepted
+        assert station.command(master, TAKE_COMMAND).result == denied  # disarmed: would drop it
+        assert world.structure_master(master) == member
+
+
+def test_partial_undock_over_mavlink_opens_a_latch_of_a_loop_without_splitting() -> None:
+    cells = [(1, 0), (2, 0), (1, 1), (0, 0), (0, 1)]  # 3 hangs on 1 (right face) and 5 (back)
+    world = docked([(x * W, y * W, 0.0) for x, y in cells])
+    right, back = 3.0, 2.0  # UNDOCK face codes
+    with simulated(world) as station:
+        assert station.command(3, UNDOCK_COMMAND, right, 1).result == mavlink.MAV_RESULT_ACCEPTED
+        statustext(station, 1, "release")
+        assert world.structure_of(3) == [1, 2, 3, 4, 5] and world.latched(3) == {"back": 5}
+        assert station.command(3, UNDOCK_COMMAND, back, 1).result == mavlink.MAV_RESULT_ACCEPTED
+        statustext(station, 5, "undock")
+        assert world.structure_of(3) == [3]
