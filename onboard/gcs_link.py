@@ -49,6 +49,7 @@ MAX_ITEMS = 200  # seq must fit the 8 bits it has in the HEARTBEAT mode word
 REQUEST_RETRY_S = 0.25  # re-request a missing item this often (PX4 does the same)
 REQUEST_RETRIES = 12  # then give the upload up (3 s of silence)
 STATUSTEXT_CHUNK = 50
+COMMAND_REPEAT_S = 10.0  # a resent command is a duplicate this long (the GCS resends for 6 s)
 
 
 class LinkUrlError(ValueError):
@@ -132,6 +133,7 @@ class GcsLink:
         self._upload: _Upload | None = None
         self._boot = clock()
         self._text_id = 0
+        self._last_command: tuple[Any, int, float] | None = None  # (sender+command, result, t)
         self.errors = 0  # messages whose handling raised (a bug: logged, then ignored)
 
     # ------------------------------------------------------------------ receive
@@ -199,8 +201,8 @@ class GcsLink:
             if msg.seq == len(self.items) - 1 and self.items:
                 self._mission_ack(msg, mavlink.MAV_MISSION_ACCEPTED)  # our final ACK was lost
             return
-        if msg.seq == upload.expected - 1:
-            return  # a duplicate of the item we already have; our request follows
+        if msg.seq < upload.expected:
+            return  # a late duplicate (we re-request every 0.25 s, a lossy link may be slower)
         if msg.seq != upload.expected:
             self._upload = None
             self._reject(
@@ -298,6 +300,14 @@ class GcsLink:
             msg.param6,
             msg.param7,
         )
+        # A resend (confirmation > 0) of the command just run means its ACK was lost: answer
+        # again, do not run it twice (a second abort would restart the hold before landing).
+        key = (self._peer(msg), msg.command, params)
+        last = self._last_command
+        repeat = last is not None and last[0] == key and self.clock() - last[2] < COMMAND_REPEAT_S
+        if msg.confirmation > 0 and last is not None and repeat:
+            self.mav.command_ack_send(msg.command, last[1], 0, 0, *self._peer(msg))
+            return
         if msg.command == mavlink.MAV_CMD_DO_SET_MISSION_CURRENT:
             seq = params[0]
             if not math.isfinite(seq) or seq != int(seq):  # int(NaN) would raise
@@ -306,6 +316,7 @@ class GcsLink:
                 result, reason = self.handler.start_phase(int(seq))
         else:
             result, reason = self.handler.command(msg.command, params)
+        self._last_command = (key, result, self.clock())
         self.mav.command_ack_send(msg.command, result, 0, 0, *self._peer(msg))
         if reason:
             self.statustext(reason, mavlink.MAV_SEVERITY_WARNING)
