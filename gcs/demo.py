@@ -5,6 +5,9 @@ one `modquad-agent` per vehicle (simulated camera, latch signal over Zenoh), run
 in-process, writes the report and pictures, and shuts everything down: each child runs in its
 own process group; at the end (also on Ctrl-C, failure or interpreter exit) every group gets
 SIGINT, then SIGKILL after a timeout. No process is left behind.
+
+Every MAVLink link the demo owns is signed: with --key FILE that fleet key, else a new key
+written (0600) to the log directory for this run only, given to the simulator and each agent.
 """
 
 from __future__ import annotations
@@ -30,6 +33,7 @@ from gcs.fleet import FleetSession
 from gcs.mission_upload import AgentLink
 from gcs.missions import StagingConfig
 from gcs.report import WorldObserver, build_report, plot_connections, write_report
+from onboard.signing import FleetKey, load_key, new_key, write_key
 from planner.shapes import load_shape
 from sitl_mock.sim import READY_PREFIX  # the simulator defines its ready line
 
@@ -86,13 +90,24 @@ def sitl_command(
     ]
 
 
-def agent_command(module_id: int, offboard_base: int, gcs_port: int, zenoh: str) -> list[str]:
-    """The agent of vehicle `module_id`, on its simulated camera."""
+def agent_command(
+    module_id: int, offboard_base: int, gcs_port: int, zenoh: str, key: str | None = None
+) -> list[str]:
+    """The agent of vehicle `module_id`, on its simulated camera (`key`: its fleet key file)."""
     return [
         *(sys.executable, "-m", "onboard.agent", "--id", str(module_id)),
         *("--autopilot", f"udpin://127.0.0.1:{offboard_base + module_id}"),
         *("--gcs", f"udpout:127.0.0.1:{gcs_port}", "--camera", "sim", "--zenoh", zenoh),
+        *(("--key", key) if key else ()),
     ]
+
+
+def demo_key(path: str | None, log_dir: Path) -> FleetKey:
+    """The fleet key at `path`, else a new one for this run, saved 0600 in the log directory."""
+    if path:
+        return load_key(path)
+    key = new_key()
+    return FleetKey(key.secret, write_key(key, log_dir / "fleet.key", overwrite=True))
 
 
 @dataclass
@@ -193,6 +208,7 @@ class DemoOptions:
     tlog: str | None = None
     step_timeout_s: float = 240.0
     log_dir: str | None = None
+    key: str | None = None  # fleet key file; None: a temporary key for this run
 
 
 @dataclass
@@ -215,9 +231,12 @@ def run_demo(
     n = len(shape) + options.spares
     log_dir = Path(options.log_dir or tempfile.mkdtemp(prefix="modquad-demo-"))
     log_dir.mkdir(parents=True, exist_ok=True)
+    key = demo_key(options.key, log_dir)
+    key_file = str(key.path)
     processes = Processes(log_dir)
     wall0 = time.monotonic()
     session = FleetSession.open(["udpin:127.0.0.1:0"], options.tlog, options.events)
+    session.hub.enable_signing(key)
     hub, events = session.hub, session.events
     agent_link = AgentLink(session)
     observer: WorldObserver | None = None
@@ -230,6 +249,7 @@ def run_demo(
             *("--speed", str(options.speed), "--seed", str(options.seed)),
             *("--gps-noise", str(options.gps_noise_m)),
             *([] if options.wind else ["--no-wind"]),
+            *("--key", key_file),
         ]
         sitl = processes.start(
             "sitl",
@@ -240,7 +260,7 @@ def run_demo(
         log(f"modquad-gcs demo: simulator up ({n} vehicles, zenoh {zenoh}, logs in {log_dir})")
         observer = WorldObserver(zenoh)
         agents = {
-            i: processes.start(f"agent{i}", agent_command(i, base, gcs_port, zenoh))
+            i: processes.start(f"agent{i}", agent_command(i, base, gcs_port, zenoh, key_file))
             for i in range(1, n + 1)
         }
         run = DemoRun(processes, agents, sitl)

@@ -17,6 +17,7 @@ from types import FrameType
 from typing import Any
 
 from gcs.demo import DemoOptions, run_demo
+from onboard.signing import load_key
 from planner.errors import InputError
 from planner.shapes import load_shape
 
@@ -42,6 +43,9 @@ def register(subparsers: Any) -> None:
     parser.add_argument("--tlog", metavar="PATH")
     parser.add_argument("--step-timeout", type=float, default=240.0, metavar="S")
     parser.add_argument("--logs", metavar="DIR", help="keep the processes' logs here")
+    parser.add_argument(
+        "--key", metavar="FILE", help="fleet signing key (default: a new key for this run)"
+    )
     parser.set_defaults(func=run)
 
 
@@ -57,6 +61,8 @@ def run(args: argparse.Namespace) -> int:
     if args.spares < 0 or not (math.isfinite(args.gps_noise) and args.gps_noise >= 0):
         raise InputError("--spares and --gps-noise must be >= 0")
     load_shape(args.shape)  # a bad shape is one line before anything starts
+    if args.key:
+        load_key(args.key)  # so is a bad key file
     # SIGTERM ends the demo like Ctrl-C: vehicles hold and land, every child process is stopped.
     signal.signal(signal.SIGTERM, _interrupt)
     report = run_demo(
@@ -75,6 +81,7 @@ def run(args: argparse.Namespace) -> int:
             tlog=args.tlog,
             step_timeout_s=args.step_timeout,
             log_dir=args.logs,
+            key=args.key,
         )
     )
     print(
