@@ -30,6 +30,8 @@ from mavlink_fuzz import Fuzzer, FuzzReport, Message
 from pymavlink.dialects.v20 import common as mavlink
 from sitl_helpers import GroundStation, running_sitl
 
+from gcs.fleet import FleetSession, plausible_heartbeat
+from gcs.link import LinkHub
 from onboard.phases import (
     AGENT_COMPONENT,
     MISSION_TYPE,
@@ -406,3 +408,158 @@ def test_simulator_survives_fuzz_on_both_links_unchanged() -> None:
         stderr = sim.stderr_text()
         assert "Traceback" not in stderr, stderr[-3000:]
         assert "ignored:" not in stderr, stderr[-3000:]  # no handler raised
+
+
+# ---------------------------------------------------------------- the ground station
+
+REAL = 42  # the one real vehicle on the link
+TELEMETRY = (
+    mavlink.MAVLink_global_position_int_message,
+    mavlink.MAVLink_attitude_message,
+    mavlink.MAVLink_local_position_ned_message,
+    mavlink.MAVLink_sys_status_message,
+    mavlink.MAVLink_battery_status_message,
+    mavlink.MAVLink_gps_raw_int_message,
+    mavlink.MAVLink_extended_sys_state_message,
+    mavlink.MAVLink_home_position_message,
+    mavlink.MAVLink_statustext_message,
+    mavlink.MAVLink_command_ack_message,
+    mavlink.MAVLink_mission_ack_message,
+    mavlink.MAVLink_mission_current_message,
+)
+
+
+def implausible_heartbeat(f: Fuzzer) -> mavlink.MAVLink_heartbeat_message:
+    """A HEARTBEAT with a valid CRC that no real system sends (checked with the GCS's rule)."""
+    real = mavlink.MAVLink_heartbeat_message(2, 12, 0, 0, 3, 3)  # a PX4 quadrotor, standby
+    while True:
+        names = f.rng.sample(["type", "autopilot", "system_status", "mavlink_version"], 2)
+        message = f.poisoned(real, *names, "base_mode", "custom_mode")
+        if not plausible_heartbeat(message):
+            return message
+
+
+def gcs_invalid(f: Fuzzer) -> tuple[Message, tuple[int, int]]:
+    """Garbage for the ground station: implausible heartbeats (also in the real vehicle's
+    name), telemetry from systems never announced, hostile telemetry from the real one."""
+    r = f.rng.randrange(3)
+    if r == 0:
+        system = f.rng.choice((REAL, f.rng.randrange(256)))
+        return implausible_heartbeat(f), (system, f.rng.choice((1, 191, 0)))
+    if r == 1:
+        while (system := f.rng.randrange(256)) == REAL:
+            pass
+        return f.hostile_message(f.rng.choice(TELEMETRY)), (system, f.rng.randrange(256))
+    return f.hostile_message(f.rng.choice(TELEMETRY)), (REAL, 1)
+
+
+class FakeVehicle:
+    """A real vehicle's heartbeat and position from its own UDP socket."""
+
+    def __init__(self, system_id: int, address: tuple[str, int]) -> None:
+        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.sock.bind(("127.0.0.1", 0))
+        self.sock.settimeout(0.1)
+        self.address = address
+        self.mav = mavlink.MAVLink(None, srcSystem=system_id, srcComponent=1)
+
+    def beat(self) -> None:
+        custom = mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
+        for message in (
+            mavlink.MAVLink_heartbeat_message(2, 12, custom, 3 << 16, 3, 3),  # POSCTL
+            mavlink.MAVLink_global_position_int_message(
+                0, 473977420, 85455940, 488000, 0, 0, 0, 0, 0
+            ),
+        ):
+            self.sock.sendto(message.pack(self.mav), self.address)
+
+    def heard_ground_station(self, timeout: float = 3.0) -> bool:
+        """Whether the ground station's 1 Hz HEARTBEAT reaches us."""
+        parser = mavlink.MAVLink(None)
+        parser.robust_parsing = True
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            with contextlib.suppress(TimeoutError):
+                data = self.sock.recv(65535)
+                for message in parser.parse_buffer(data) or []:
+                    if message.get_type() == "HEARTBEAT" and message.type == 6:
+                        return True
+        return False
+
+    def close(self) -> None:
+        self.sock.close()
+
+
+def test_ground_station_intake_survives_fuzz_without_phantom_vehicles() -> None:
+    session = FleetSession(LinkHub.open(["udpin:127.0.0.1:0"])).start()
+    address = session.hub.links[0].address
+    real = FakeVehicle(REAL, address)
+    sock, send = udp_sender(address)
+    try:
+        real.beat()
+        assert session.wait_for(lambda fleet: fleet.get(0, REAL) is not None, 3)
+        vehicle = session.fleet.get(0, REAL)
+        assert vehicle is not None and vehicle.mode == "POSCTL"
+        fuzzer = Fuzzer(SEED + 3, exclude_types=["HEARTBEAT"])  # heartbeats: gcs_invalid's
+        report = fuzzer.run(send, 20000, 10.0, gcs_invalid, pace_every=100)
+        print(report.line("modquad-gcs intake (in-process LinkHub)"))
+        assert_substantial(report, 15000)
+        stats = session.hub.links[0].stats
+        assert session.wait_for(lambda _: stats.datagrams >= report.total, 5), stats
+        fleet = session.fleet
+        print(f"  {stats}; {fleet.invalid_heartbeats} implausible heartbeats ignored")
+        assert session._thread is not None and session._thread.is_alive(), "intake died"
+        assert [v.key for v in fleet] == [(0, REAL)], "phantom vehicles"
+        assert fleet.invalid_heartbeats >= 1000
+        assert (vehicle.mode, vehicle.armed, vehicle.component_id) == ("POSCTL", False, 1)
+        assert min(stats.bad_frames, stats.truncated, stats.unknown_ids) > 0
+        # Still answering: a new vehicle is discovered, the real one hears our heartbeat.
+        newcomer = FakeVehicle(REAL + 1, address)
+        try:
+            newcomer.beat()
+            assert session.wait_for(lambda fleet: len(fleet) == 2, 3)
+        finally:
+            newcomer.close()
+        assert real.heard_ground_station()
+    finally:
+        sock.close()
+        real.close()
+        session.close()
+
+
+def test_fleet_command_process_survives_fuzz_and_shows_only_the_real_vehicle() -> None:
+    """`modquad-gcs fleet` as a user runs it: its final table lists the real vehicle only."""
+    command = [sys.executable, "-m", "gcs.cli", "fleet", "--link", "udpin:127.0.0.1:0"]
+    process = subprocess.Popen(
+        [*command, "--duration", "6"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True
+    )
+    try:
+        assert process.stderr is not None
+        line = process.stderr.readline()  # "listening on udpin:127.0.0.1:PORT" (test timeout)
+        assert line.startswith("listening on udpin:127.0.0.1:"), line
+        address = ("127.0.0.1", int(line.strip().rsplit(":", 1)[1]))
+        real = FakeVehicle(REAL, address)
+        sock, send = udp_sender(address)
+        try:
+            real.beat()
+            fuzzer = Fuzzer(SEED + 4, exclude_types=["HEARTBEAT"])
+            report = fuzzer.run(send, 6000, 3.0, gcs_invalid, pace_every=100)
+            print(report.line("modquad-gcs fleet (process)"))
+            deadline = time.monotonic() + 20
+            while process.poll() is None and time.monotonic() < deadline:
+                real.beat()  # alive until the end, as a real vehicle is
+                time.sleep(0.3)
+        finally:
+            sock.close()
+            real.close()
+        stdout, stderr = process.communicate(timeout=20)
+    finally:
+        if process.poll() is None:
+            process.kill()
+            process.communicate()
+    assert_substantial(report, 4000)
+    assert process.returncode == 0, stderr
+    assert "Traceback" not in stderr
+    assert "1 vehicles (0 lost" in stdout, stdout
+    rows = [row for row in stdout.splitlines() if "127.0.0.1" in row and "POSCTL" in row]
+    assert len(rows) == 1 and f" {REAL} " in rows[0], stdout
