@@ -51,6 +51,7 @@ from onboard.phases import (
     DockState,
     Hold,
     Land,
+    Lead,
     ModeWord,
     Phase,
     Ride,
@@ -69,6 +70,9 @@ log = logging.getLogger("modquad-agent")
 EXIT_BAD_INPUT = 2
 UNDOCK_COMMAND = mavlink.MAV_CMD_USER_1  # to the vehicle: param1 face 0 front 1 left 2 back 3 right
 UNDOCK_FACE_PARAM = {Face.FRONT: 0, Face.LEFT: 1, Face.BACK: 2, Face.RIGHT: 3}
+UNDOCK_PARTIAL = 1.0  # param2: open our latch only; the part splits when its last latch opens
+TAKE_COMMAND = mavlink.MAV_CMD_USER_4  # to the vehicle: become our structure's master
+SLIDE_SPEED = 0.3  # m/s, a part sliding clear after an undock (LEAD)
 REPORT_HZ = 4.0
 STAGE_GAIN = 0.8  # 1/s
 STAGE_MAX_SPEED = 1.5  # m/s
@@ -272,6 +276,7 @@ class Agent:
             Ride: self._do_ride,
             Undock: self._do_undock,
             Land: self._do_land,
+            Lead: self._do_lead,
         }[type(phase)]
         await runner(phase)  # type: ignore[operator]
 
@@ -356,7 +361,9 @@ class Agent:
             await asyncio.sleep(0.05)
 
     async def _do_undock(self, phase: Undock) -> None:
-        result = await self.autopilot.command_long(UNDOCK_COMMAND, [UNDOCK_FACE_PARAM[phase.face]])
+        result = await self.autopilot.command_long(
+            UNDOCK_COMMAND, [UNDOCK_FACE_PARAM[phase.face], UNDOCK_PARTIAL]
+        )
         if result != mavlink.MAV_RESULT_ACCEPTED:
             raise PhaseFailed(f"vehicle refused undock of {phase.face.value} (result {result})")
         if phase.retreat_m > 0:
@@ -374,6 +381,26 @@ class Agent:
             )
             await asyncio.sleep(phase.retreat_m / speed)
             self._hover(heading)
+
+    async def _do_lead(self, phase: Lead) -> None:
+        heading = self._heading()
+        self._hover(heading)  # streaming before the hand-over, so the structure hovers on
+        await self.autopilot.start_offboard()
+        result = await self.autopilot.command_long(TAKE_COMMAND, [])
+        if result != mavlink.MAV_RESULT_ACCEPTED:
+            raise PhaseFailed(f"vehicle refused to take command (result {result})")
+        if phase.slide_m > 0:
+            t = self.autopilot.telemetry
+            start = (t.latitude_deg, t.longitude_deg)
+            b = math.radians(phase.bearing_deg)
+            self.autopilot.set_velocity(
+                VelocitySetpoint(SLIDE_SPEED * math.cos(b), SLIDE_SPEED * math.sin(b), 0.0, heading)
+            )
+            while math.hypot(*global_to_offset(*start, t.latitude_deg, t.longitude_deg)) < (
+                phase.slide_m
+            ):
+                await asyncio.sleep(0.05)
+        self._hover(heading)
 
     async def _do_land(self, phase: Land) -> None:
         ap = self.autopilot

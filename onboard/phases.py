@@ -22,6 +22,7 @@ with x = y = 0 unless stated.
 | 6    | RIDE        | structure master id    | -                    | 0              | 0          |
 | 7    | UNDOCK      | our face code          | retreat distance m   | 0              | 0          |
 | 8    | LAND        | -                      | -                    | 0              | 0          |
+| 9    | LEAD        | slide bearing deg      | slide distance m     | 0              | 0          |
 
 For STAGE, y = longitude deg * 1e7. Face codes: 1 left, 2 right, 3 back, 4 front (the camera
 face; only UNDOCK and DOCKED_INTO accept it, since the front carries no tag).
@@ -52,6 +53,7 @@ FACE_BY_CODE: dict[int, Face] = {code: face for face, code in FACE_CODES.items()
 MAX_MODULE_ID = 255  # MAVLink system ids, and so module ids, stop here
 MAX_TIMEOUT_S = 3600.0
 MAX_ALTITUDE_M = 120.0
+MAX_SLIDE_M = 20.0
 
 
 class PhaseKind(IntEnum):
@@ -63,6 +65,7 @@ class PhaseKind(IntEnum):
     RIDE = 6
     UNDOCK = 7
     LAND = 8
+    LEAD = 9
 
 
 class PhaseItemError(ValueError):
@@ -314,8 +317,33 @@ class Land(Phase):
     default_timeout_s: ClassVar[float] = 60.0
 
 
+@dataclass(frozen=True)
+class Lead(Phase):
+    """Take command of our structure (we become its master, the previous one rides), then, if
+    slide_m > 0, fly it slide_m metres toward compass bearing `bearing_deg`, heading held (a part
+    sliding clear after an undock), and hover."""
+
+    kind: ClassVar[PhaseKind] = PhaseKind.LEAD
+    default_timeout_s: ClassVar[float] = 60.0
+    bearing_deg: float = 0.0
+    slide_m: float = 0.0
+
+    def _fields(self) -> dict[str, Any]:
+        return {"param2": self.bearing_deg, "param3": self.slide_m}
+
+    @classmethod
+    def _from_fields(cls, item: MissionItemFields, common: dict[str, Any]) -> Phase:
+        bearing = _finite(item.param2, 2)
+        if not 0.0 <= bearing < 360.0:
+            raise PhaseItemError(_invalid(2), f"LEAD bearing {bearing:g} deg outside [0, 360)")
+        slide = _finite(item.param3, 3)
+        if not 0.0 <= slide <= MAX_SLIDE_M:
+            raise PhaseItemError(_invalid(3), f"LEAD slide {slide:g} m not in 0..{MAX_SLIDE_M:g}")
+        return cls(bearing_deg=bearing, slide_m=slide, **common)
+
+
 PHASE_CLASSES: dict[PhaseKind, type[Phase]] = {
-    cls.kind: cls for cls in (Takeoff, Stage, Hold, Dock, DockedInto, Ride, Undock, Land)
+    cls.kind: cls for cls in (Takeoff, Stage, Hold, Dock, DockedInto, Ride, Undock, Land, Lead)
 }
 
 
@@ -350,7 +378,9 @@ def decode_item(item: MissionItemFields) -> Phase:
         )
     kind_value = _finite(item.param1, 1)
     if kind_value != int(kind_value) or int(kind_value) not in PHASE_CLASSES:
-        raise PhaseItemError(_invalid(1), f"unknown phase kind {kind_value:g} (expected 1..8)")
+        raise PhaseItemError(
+            _invalid(1), f"unknown phase kind {kind_value:g} (expected 1..{max(PHASE_CLASSES)})"
+        )
     cls = PHASE_CLASSES[PhaseKind(int(kind_value))]
     expected_frame = FRAME_POSITION if cls is Stage else FRAME_NONE
     if item.frame != expected_frame:

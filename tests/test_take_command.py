@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import math
 import threading
 from collections.abc import Iterator
@@ -14,6 +15,7 @@ from pymavlink.dialects.v20 import common as mavlink
 from sitl_helpers import GroundStation, free_udp_port
 from test_world import ALT, check_structure_invariants, only, polyomino, run_for, run_until
 
+from onboard.phases import Lead, PhaseItemError, decode_item, encode_phase
 from sitl_mock.autopilot import TAKE_COMMAND, UNDOCK_COMMAND
 from sitl_mock.sim import Options, Simulator
 from sitl_mock.world import MotionTarget, World
@@ -200,3 +202,23 @@ def test_partial_undock_over_mavlink_opens_a_latch_of_a_loop_without_splitting()
         assert station.command(3, UNDOCK_COMMAND, back, 1).result == mavlink.MAV_RESULT_ACCEPTED
         statustext(station, 5, "undock")
         assert world.structure_of(3) == [3]
+
+
+# ---------------------------------------------------------------- the agent's LEAD phase
+
+
+def test_lead_phase_round_trips_and_bad_fields_are_refused_by_name() -> None:
+    lead = Lead(bearing_deg=90.0, slide_m=1.5, timeout_s=40.0)
+    item = encode_phase(lead)
+    assert (item.param1, item.param2, item.param3, item.x, item.y) == (9.0, 90.0, 1.5, 0, 0)
+    assert decode_item(item) == lead
+    for changes, result, words in (
+        ({"param2": 360.0}, mavlink.MAV_MISSION_INVALID_PARAM2, "bearing"),
+        ({"param3": -0.5}, mavlink.MAV_MISSION_INVALID_PARAM3, "slide"),
+        ({"param3": math.inf}, mavlink.MAV_MISSION_INVALID_PARAM3, "finite"),
+        ({"x": 3}, mavlink.MAV_MISSION_INVALID_PARAM5_X, "x = 0"),
+    ):
+        bad = dataclasses.replace(item, **changes)
+        with pytest.raises(PhaseItemError) as info:
+            decode_item(bad)
+        assert info.value.result == result and words in str(info.value)
