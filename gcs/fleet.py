@@ -538,6 +538,9 @@ class FleetSession:
             hub.send, self.fleet.peer_of, clock, command_attempts, command_interval
         )
         self.clock = clock
+        # Optional fleet state + events on Zenoh (gcs.state_publisher.FleetStatePublisher);
+        # set before start(). Publishes from the intake thread at each tick.
+        self.publisher: Any = None
         self.intake_cpu_s = 0.0  # CPU time of the intake thread alone
         self.intake_wall_s = 0.0
         self._stop = threading.Event()
@@ -569,6 +572,8 @@ class FleetSession:
             self.tlog.close()
         if self.events is not None:
             self.events.close()
+        if self.publisher is not None:
+            self.publisher.close()
 
     def start(self) -> FleetSession:
         self._thread = threading.Thread(target=self._run, name="gcs-intake", daemon=True)
@@ -641,6 +646,8 @@ class FleetSession:
             if now >= next_tick:
                 next_tick = now + TICK_INTERVAL_S
                 self.fleet.tick(now)
+                if self.publisher is not None:
+                    self.publisher.publish_fleet(self.fleet, now)
                 if self.send_heartbeats and now >= next_heartbeat:
                     next_heartbeat = now + HEARTBEAT_INTERVAL_S
                     self._heartbeat_all()
@@ -662,6 +669,8 @@ class FleetSession:
             self.hub.send(link, peer, msg)
 
     def _on_fleet_event(self, event: FleetEvent) -> None:
+        if self.publisher is not None:
+            self.publisher.publish_event(event)
         if self.events is None:
             return
         v = event.vehicle

@@ -75,6 +75,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--gcs-port", type=int, default=14550, help="0: no GCS links")
     p.add_argument("--bind", default="127.0.0.1", help="local address of every link")
     p.add_argument("--zenoh", metavar="ENDPOINT", help="publish world truth, listening here")
+    p.add_argument(
+        "--zenoh-connect",
+        metavar="ENDPOINT",
+        help="publish world truth through the Zenoh router (or peer) there (e.g. another host)",
+    )
     p.add_argument("--light", action="store_true", help="cheap physics, lazy offboard links")
     p.add_argument("--key", metavar="FILE", help="fleet key: sign the GCS links, refuse unsigned")
     return p
@@ -93,6 +98,7 @@ class Options:
     gcs_port: int = 14550
     bind: str = "127.0.0.1"
     zenoh: str | None = None
+    zenoh_connect: str | None = None
     light: bool = False
     key: str | None = None
 
@@ -210,8 +216,9 @@ class Simulator:
 
     def open_publisher(self) -> None:
         """Start publishing world truth on Zenoh (if asked for; never in light mode)."""
-        if self.options.zenoh and not self.options.light:
-            self._publisher = _open_publisher(self.world, self.options.zenoh)
+        o = self.options
+        if (o.zenoh or o.zenoh_connect) and not o.light:
+            self._publisher = _open_publisher(self.world, o.zenoh, o.zenoh_connect)
 
     def run(self, ready: bool = True) -> None:
         o = self.options
@@ -341,10 +348,12 @@ class Simulator:
 # --- Zenoh world publisher (sitl_mock/world_publisher.py) ---------------------------------------
 
 
-def _open_publisher(world: World, endpoint: str) -> Any:
+def _open_publisher(world: World, listen: str | None, connect: str | None) -> Any:
     from sitl_mock.world_publisher import WorldPublisher  # zenoh only when asked for
 
-    return WorldPublisher(world, listen=[endpoint])
+    return WorldPublisher(
+        world, listen=[listen] if listen else None, connect=[connect] if connect else None
+    )
 
 
 def _raise_fd_limit(needed: int) -> None:
@@ -367,7 +376,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         simulator.open_publisher()
     except Exception as error:  # zenoh raises its own types for bad or busy endpoints
         simulator.close()
-        print(f"modquad-sitl: error: --zenoh {options.zenoh}: {error}", file=sys.stderr)
+        flag = f"--zenoh {options.zenoh}" if options.zenoh else f"--zenoh-connect {options.zenoh_connect}"  # fmt: skip
+        reason = str(error).split(" at /", 1)[0]  # zenoh appends its Rust source location
+        print(f"modquad-sitl: error: {flag}: {reason}", file=sys.stderr)
         return 2
 
     def stop(signum: int, frame: FrameType | None) -> None:

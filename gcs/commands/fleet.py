@@ -22,6 +22,7 @@ from rich.table import Table
 
 from gcs.commands.link_args import add_link_arguments, open_session
 from gcs.fleet import FleetSession, Vehicle
+from gcs.state_publisher import FleetStatePublisher
 from planner.errors import InputError
 
 GPS_FIX_NAMES = {0: "none", 1: "no fix", 2: "2D", 3: "3D", 4: "DGPS", 5: "RTK float", 6: "RTK"}
@@ -44,6 +45,12 @@ def register(subparsers: Any) -> None:
     )
     parser.add_argument("--tlog", metavar="PATH", help="also write a MAVLink telemetry log")
     parser.add_argument("--events", metavar="PATH", help="also append events (JSON lines)")
+    parser.add_argument(
+        "--zenoh",
+        metavar="ENDPOINT",
+        help="also publish fleet state and events on Zenoh (modquad/gcs/fleet, "
+        "modquad/gcs/events), connecting to a router there, e.g. tcp/127.0.0.1:7447",
+    )
     parser.set_defaults(func=run)
 
 
@@ -51,7 +58,14 @@ def run(args: argparse.Namespace) -> int:
     duration = args.duration
     if duration is not None and not (math.isfinite(duration) and duration > 0):
         raise InputError(f"--duration must be a positive number of seconds, got {duration:g}")
-    session = open_session(args)
+    publisher = FleetStatePublisher.open(args.zenoh) if args.zenoh else None  # before binding
+    try:
+        session = open_session(args)
+    except InputError:
+        if publisher is not None:
+            publisher.close()
+        raise
+    session.publisher = publisher
     hub = session.hub
     console = Console() if Console().is_terminal else Console(width=170)
     # Say where we listen (port 0 picks a free port), so scripts can point vehicles at it.
