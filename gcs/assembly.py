@@ -156,6 +156,7 @@ class Assembly:
         self._beating = threading.Event()  # set: stop the agents' heartbeat
         self._uploaded_at: dict[int, float] = {}  # vehicle -> when its mission was confirmed
         self._step_done: set[int] = set()  # vehicles done with the current step
+        self._start_sent: dict[int, float] = {}  # vehicle -> when its last start was sent
 
     # -- helpers ---------------------------------------------------------------------------
 
@@ -482,8 +483,7 @@ class Assembly:
         self._retry_at: dict[int, float] = {}
         self._acked: dict[int, float] = {}  # vehicle -> when its start was acknowledged
         for mission in missions:
-            key = s.keys[mission.vehicle]
-            pending[mission.vehicle] = self.agents.start_phase(key, mission.steps[k][0])
+            self._send_start(mission.vehicle, mission.steps[k][0], pending)
         if self.on_step is not None:
             self.on_step(k)
         deadline = time.monotonic() + self._step_timeout(k)
@@ -568,7 +568,13 @@ class Assembly:
                 return None
             name = "no route" if result is None else result.name
             busy = result is not None and result.result == mavlink.MAV_RESULT_TEMPORARILY_REJECTED
-            if not busy:  # "not yet" (e.g. autopilot still connecting) is retried until timeout
+            # Unanswered by an agent silent since: its silence (or its restart) decides.
+            away = result is None and v.agent.last_heartbeat <= self._start_sent.get(
+                mission.vehicle, 0.0
+            )
+            if not (
+                busy or away
+            ):  # "not yet" (autopilot still connecting) is retried until timeout
                 tries = self._start_tries.get(mission.vehicle, 0) + 1
                 self._start_tries[mission.vehicle] = tries
                 if tries >= START_TRIES:
@@ -578,11 +584,12 @@ class Assembly:
         retry = self._retry_at.get(mission.vehicle)
         if retry is not None and time.monotonic() >= retry:
             del self._retry_at[mission.vehicle]
-            first = mission.steps[k][0]
-            pending[mission.vehicle] = self.agents.start_phase(
-                self.state.keys[mission.vehicle], first
-            )
+            self._send_start(mission.vehicle, mission.steps[k][0], pending)
         return None
+
+    def _send_start(self, vehicle: int, seq: int, pending: dict[int, Any]) -> None:
+        self._start_sent[vehicle] = self.session.clock()
+        pending[vehicle] = self.agents.start_phase(self.state.keys[vehicle], seq)
 
     # -- restarted agents ------------------------------------------------------------------
 
@@ -624,7 +631,7 @@ class Assembly:
         for table in (self._acked, self._start_tries, self._retry_at):
             table.pop(vid, None)
         if first == k:
-            pending[vid] = self.agents.start_phase(s.keys[vid], remaining.steps[k][0])
+            self._send_start(vid, remaining.steps[k][0], pending)
         return None
 
     # -- faults ----------------------------------------------------------------------------

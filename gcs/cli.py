@@ -21,6 +21,7 @@ COMMAND_MODULES = (
     "gcs.commands.abort",
     "gcs.commands.demo",
     "gcs.commands.keys",
+    "gcs.commands.resume",
 )
 
 EXIT_BAD_INPUT = 2

@@ -24,9 +24,14 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, TextIO
 
-# Kinds that mark a phase change or a failure: fsync'ed as soon as written.
+# Kinds that mark a phase change, a failure, or what `modquad-gcs resume` rebuilds a run from
+# (the run's start, each mission set uploaded, each step and dock completed): fsync'ed as soon
+# as written.
 DURABLE_KINDS = frozenset(
-    {"phase", "phase_change", "failure", "fault", "lost", "abort", "mission_start", "mission_end"}
+    {
+        *("phase", "phase_change", "failure", "fault", "lost", "abort"),
+        *("mission_start", "missions", "step_done", "step_complete", "mission_end"),
+    }
 )
 
 
