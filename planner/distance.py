@@ -35,7 +35,7 @@ from __future__ import annotations
 
 import math
 import time
-from collections.abc import Mapping
+from collections.abc import Iterable, Mapping
 from dataclasses import dataclass
 from itertools import islice, pairwise
 
@@ -55,7 +55,9 @@ from planner.assembly import (
 )
 from planner.assignment import (
     Placement,
+    RootPlacement,
     assign_fixing,
+    best_root_placements,
     cell_positions,
     reference_placement,
 )
@@ -70,29 +72,21 @@ STRATEGIES = ("assign", "path")
 EXTRA_STEPS = 2  # budgets tried above the steps planner's count
 STEP_TRADE = 0.02  # one more docking step must save more than 2 % of the distance
 ROOT_CANDIDATES = 3  # final-master choices tried (1 above LARGE_MODULES)
-ROOT_POOL_MAX = 4096  # (module, cell) pairs whose placement cost is computed exactly
-ROOT_POOL_LARGE = 16
+ROOT_POOL = 12  # cheapest attainable placements found (the final master's are among them)
 LARGE_MODULES = 300
-SPLITS_SMALL = 64  # candidate splits scored per node (most balanced first)
-SPLITS_LARGE = 12
+SPLITS_SMALL = 24  # candidate splits scored per node (most balanced first)
+SPLITS_LARGE = 8
+HUB_CANDIDATES = 48  # hub modules tried per split: the members nearest the master
+VM_CANDIDATES = 3  # docking-master cells tried per split: the contact line's middle ones
 SWAP_ALL_PAIRS_MAX = 48  # up to this many modules every pair is tried; beyond, neighbours
 SWAP_NEIGHBOURS = 12
 SWAP_PASSES = 12
-TREE_ROUNDS = 3  # build tree -> swap -> rebuild ...
 EPS = 1e-9
-KICKS_SMALL = 10  # iterated local search restarts (up to LOOKAHEAD_MAX_MODULES modules)
-KICKS_LARGE = 2
+KICKS_SMALL = 10  # iterated local search restarts (up to KICKS_SMALL_MAX_MODULES modules)
+KICKS_SMALL_MAX_MODULES = 64
+KICKS_LARGE = 0
+POLISH = 2  # trees per step count that get the swap search (the cheapest as built)
 KICK_SWAPS = 3
-LOOKAHEAD = 3  # options completed and compared exactly per node (1: pure greedy)
-LOOKAHEAD_MIN_CELLS = 4
-LOOKAHEAD_MAX_MODULES = 30  # above, lookahead costs minutes (measured: 64 modules 115-160 s)
-
-
-@dataclass
-class DistancePlan:
-    plan: Plan
-    total_m: float
-    reference_m: float
 
 
 def plan_distance(
@@ -115,28 +109,38 @@ def plan_distance(
     if progress:
         progress("reference placement", 0.0)
     reference = reference_placement(points, cells, width)
+    offsets = cell_positions(cells, width)
+    placements = best_root_placements(points, offsets, ROOT_POOL, near=reference.translation)
     if n == 1:
-        result = _single(cells, points, width)
+        plan = _single(cells, points, width)
     elif strategy == "path":
-        result = _path_strategy(cells, points, width)
+        plan = _path_strategy(cells, points, width)
     else:
-        result = _assign_strategy(cells, points, width, reference, extra_steps, progress)
-    plan = result
+        roots = _root_candidates(cells, points, offsets, placements, reference)
+        plan = _assign_strategy(cells, points, width, roots, extra_steps, progress)
     total = total_distance_m(plan)
     assert total is not None
-    # The plan's own placement with straight flights is also a valid reference candidate.
+    # The plan's own placement with straight flights bounds both references from above
+    # (the attainable one is exact only up to EXACT_ROOTS_MAX modules).
     own = _own_placement_cost(plan, points, cells, width)
     reference_m = min(reference.cost_m, own)
+    attainable_m = min(placements[0].placement.cost_m, own)
     plan.metrics = {
         "docking_steps": plan.docking_steps,
         "lower_bound_steps": lower_bound_steps(n),
         "total_distance_m": total,
         "reference_distance_m": round(reference_m, 6),
-        "distance_ratio": round(total / reference_m, 6) if reference_m > 0 else 1.0,
+        "distance_ratio": _ratio(total, reference_m),
+        "placement_reference_m": round(attainable_m, 6),
+        "placement_ratio": _ratio(total, attainable_m),
         "strategy": strategy,
         "planning_time_s": round(time.perf_counter() - started, 4),
     }
     return plan
+
+
+def _ratio(total: float, reference: float) -> float:
+    return round(total / reference, 6) if reference > 0 else 1.0
 
 
 # ---------------------------------------------------------------- shared pieces
@@ -227,19 +231,51 @@ class _Assignment:
         self.x[a] = self.points[self.module_at[a]] - self.offsets[a]
         self.x[b] = self.points[self.module_at[b]] - self.offsets[b]
 
+    def cell_of_module(self) -> np.ndarray:
+        cell_of = np.empty(len(self.module_at), dtype=int)
+        cell_of[self.module_at] = np.arange(len(self.module_at))
+        return cell_of
 
-class _TreeBuilder:
-    """Top-down split tree over the target cells, scored by the distance estimate."""
+
+@dataclass(frozen=True)
+class _Option:
+    """A split of a node, the module group that goes to its docking part and that part's hub."""
+
+    score: float
+    order: int
+    split: Split
+    group: np.ndarray  # module indices of the docking part (the hub included)
+    hub: int  # module index on split.docking_master
+
+
+class _GroupBuilder:
+    """Top-down split tree that also decides which modules form each part.
+
+    At a node (cells, master cell, member modules, master module m) every candidate split D|W
+    and docking-master cell vm is scored with every hub module h (the module that will sit on
+    vm): the modules of D are h and the |D| - 1 members for which flying to h and then with
+    h's part to m is cheapest compared with flying straight to m,
+        cost_i(h) = |xD_i - x_h| + |x_h - x_m| - |xW_i - x_m|,
+    where xD_i / xW_i place module i on the centroid of D / W (its cell is not decided yet).
+    The option with the least sum (plus the straight cost of W) whose parts fit the budget is
+    taken, and both parts are built the same way. So a part forms at a hub lying between its
+    members and the master, and the members fly almost straight (see the module docstring).
+    """
 
     def __init__(
-        self, cells: list[Cell], assignment: _Assignment, splits_per_node: int, lookahead: int
-    ):
-        self.lookahead = lookahead
-        self.memo: dict[tuple[frozenset[Cell], Cell, int], tuple[float, MetaModule | None]] = {}
+        self,
+        cells: list[Cell],
+        points: np.ndarray,
+        width: float,
+        splits: int,
+        feasible_memo: dict[tuple[frozenset[Cell], Cell, int], bool],
+    ) -> None:
         self.index = {c: k for k, c in enumerate(cells)}
-        self.x = assignment.x
-        self.splits_per_node = splits_per_node
-        self.feasible_memo: dict[tuple[frozenset[Cell], Cell, int], bool] = {}
+        self.points = points
+        self.width = width
+        self.splits_per_node = splits
+        self.feasible_memo = feasible_memo  # shared by the builders of one instance
+        self.cell_of_module = np.full(len(points), -1)
 
     def feasible(self, cells: frozenset[Cell], master: Cell, budget: int) -> bool:
         if len(cells) == 1:
@@ -252,73 +288,88 @@ class _TreeBuilder:
             self.feasible_memo[key] = tree is not None
         return self.feasible_memo[key]
 
-    def gather(self, cells: frozenset[Cell], centre: Cell) -> float:
-        idx = [self.index[c] for c in cells]
-        diff = self.x[idx] - self.x[self.index[centre]]
-        return float(np.sqrt((diff * diff).sum(axis=1)).sum())
+    def _shifted(self, modules: np.ndarray, cell: tuple[float, float]) -> np.ndarray:
+        return self.points[modules] - self.width * np.array([cell[0], cell[1], 0.0])
 
-    def options(self, cells: frozenset[Cell], master: Cell, budget: int) -> list[tuple]:
-        xm = self.x[self.index[master]]
-        scored = []
-        seen: set[tuple[frozenset[Cell], Cell]] = set()
-        wait_cost: dict[frozenset[Cell], float] = {}
-        splits = candidate_splits(cells, master, 2 ** (budget - 1))
-        for split in islice(splits, self.splits_per_node):
-            if split.waiting not in wait_cost:
-                wait_cost[split.waiting] = self.gather(split.waiting, master)
-            dx, dy = split.direction.vector
-            for vm in split.docking:
-                tag = (vm[0] + dx, vm[1] + dy)
-                if tag not in split.waiting or (split.docking, vm) in seen:
-                    continue
-                seen.add((split.docking, vm))
-                fly = len(split.docking) * float(np.linalg.norm(self.x[self.index[vm]] - xm))
-                score = fly + self.gather(split.docking, vm) + wait_cost[split.waiting]
+    def options(
+        self, cells: frozenset[Cell], master: Cell, members: np.ndarray, m: int, budget: int
+    ) -> list[_Option]:
+        others = members[members != m]
+        x_m = self._shifted(np.array([m]), master)[0]
+        # Hubs worth trying lie near the master (a hub far out costs its whole part a detour).
+        near = np.argsort(np.linalg.norm(self.points[others] - x_m, axis=1), kind="stable")
+        hubs = others[near[:HUB_CANDIDATES]]
+        scored: list[_Option] = []
+        for split in islice(
+            candidate_splits(cells, master, 2 ** (budget - 1)), self.splits_per_node
+        ):
+            k = len(split.docking)
+            x_d = self._shifted(others, _centroid(split.docking))
+            straight_w = np.linalg.norm(
+                self._shifted(others, _centroid(split.waiting)) - x_m, axis=1
+            )
+            for vm, tag in _contact_cells(split)[:VM_CANDIDATES]:
+                x_h = self._shifted(hubs, vm)
+                hop = np.linalg.norm(x_h - x_m, axis=1)
+                via = np.linalg.norm(x_d[None, :, :] - x_h[:, None, :], axis=2)
+                cost = via + hop[:, None] - straight_w[None, :]
+                # The hub itself sits on vm (its own x_h), not on D's centroid.
+                hub_pos = np.searchsorted(others, hubs)  # members are kept sorted
+                cost[np.arange(len(hubs)), hub_pos] = -np.inf
+                smallest = np.partition(cost, k - 1, axis=1)[:, :k]  # the hub and k - 1 more
+                own = hop - straight_w[hub_pos]
+                sums = np.where(np.isinf(smallest), 0.0, smallest).sum(axis=1) + own
+                best = int(np.argmin(sums))
+                group = np.sort(others[np.argsort(cost[best], kind="stable")[:k]])
                 variant = Split(split.docking, split.waiting, split.direction, vm, tag)
-                scored.append((score, len(scored), variant))
-        scored.sort(key=lambda s: (s[0], s[1]))
+                score = float(sums[best] + straight_w.sum())
+                scored.append(_Option(score, len(scored), variant, group, int(hubs[best])))
+        scored.sort(key=lambda o: (o.score, o.order))
         return scored
 
-    def build(self, cells: frozenset[Cell], master: Cell, budget: int) -> MetaModule | None:
-        return self.best(cells, master, budget)[1]
-
-    def best(
-        self, cells: frozenset[Cell], master: Cell, budget: int
-    ) -> tuple[float, MetaModule | None]:
-        """(exact cost of the subtree's docks, subtree): the best of the `lookahead` best
-        estimated feasible options, each completed the same way (memoised)."""
+    def build(
+        self, cells: frozenset[Cell], master: Cell, members: np.ndarray, m: int, budget: int
+    ) -> MetaModule | None:
+        """The node's tree; records each module's cell in `cell_of_module`."""
         if len(cells) == 1:
-            return 0.0, MetaModule(cells, master)
-        key = (cells, master, budget)
-        if key in self.memo:
-            return self.memo[key]
-        width = self.lookahead if len(cells) >= LOOKAHEAD_MIN_CELLS else 1
-        result: tuple[float, MetaModule | None] = (math.inf, None)
-        tried = 0
-        xm = self.x[self.index[master]]
-        for _score, _order, split in self.options(cells, master, budget):
-            if tried >= width:
-                break
+            self.cell_of_module[m] = self.index[master]
+            return MetaModule(cells, master)
+        for option in self.options(cells, master, members, m, budget):
+            split = option.split
             if not (
                 self.feasible(split.docking, split.docking_master, budget - 1)
                 and self.feasible(split.waiting, master, budget - 1)
             ):
                 continue
-            d_cost, docking = self.best(split.docking, split.docking_master, budget - 1)
-            w_cost, waiting = self.best(split.waiting, master, budget - 1)
+            rest = np.setdiff1d(members, option.group, assume_unique=True)
+            docking = self.build(
+                split.docking, split.docking_master, option.group, option.hub, budget - 1
+            )
+            waiting = self.build(split.waiting, master, rest, m, budget - 1)
             if docking is None or waiting is None:
                 continue  # only if a feasibility check was optimistic
-            tried += 1
-            vm = self.x[self.index[split.docking_master]]
-            cost = len(split.docking) * float(np.linalg.norm(vm - xm)) + d_cost + w_cost
-            if cost < result[0] - EPS:
-                steps = 1 + max(docking.steps, waiting.steps)
-                result = (cost, MetaModule(cells, master, split, docking, waiting, steps))
-        self.memo[key] = result
-        return result
+            steps = 1 + max(docking.steps, waiting.steps)
+            return MetaModule(cells, master, split, docking, waiting, steps)
+        return None
 
 
-def _swap_partners(points: np.ndarray) -> list[np.ndarray] | None:
+def _centroid(cells: frozenset[Cell]) -> tuple[float, float]:
+    return (sum(c[0] for c in cells) / len(cells), sum(c[1] for c in cells) / len(cells))
+
+
+def _contact_cells(split: Split) -> list[tuple[Cell, Cell]]:
+    """(vm, tag) pairs of the split, the contact line's middle first (as assembly does)."""
+    dx, dy = split.direction.vector
+    px, py = -dy, dx
+    pairs = [(c, (c[0] + dx, c[1] + dy)) for c in split.docking]
+    pairs = [p for p in pairs if p[1] in split.waiting]
+    across = [p[0][0] * px + p[0][1] * py for p in pairs]
+    middle = (min(across) + max(across)) / 2
+    order = sorted(range(len(pairs)), key=lambda i: (abs(across[i] - middle), across[i]))
+    return [pairs[i] for i in order]
+
+
+def _swap_partners(points: np.ndarray) -> list[list[int]] | None:
     """Per module index the module indices worth swapping with (None: all pairs)."""
     n = len(points)
     if n <= SWAP_ALL_PAIRS_MAX:
@@ -328,56 +379,84 @@ def _swap_partners(points: np.ndarray) -> list[np.ndarray] | None:
     return [row[1:] for row in near]
 
 
-def _local_search(
-    tree: _Tree,
-    assignment: _Assignment,
-    root: int,
-    partners: list[np.ndarray] | None,
-) -> None:
-    """Swap modules between cells while the exact total falls (the root cell stays)."""
-    n = len(assignment.x)
-    x = assignment.x
+class _SwapSearch:
+    """Pairwise swaps of the modules on two cells of a fixed tree while the exact total falls.
 
-    def local(cells: tuple[int, ...]) -> float:
-        edges = {e[:2]: e[2] for c in cells for e in tree.incident(c)}
-        return sum(w * float(np.linalg.norm(x[a] - x[b])) for (a, b), w in edges.items())
+    Swapping the modules on cells a and b changes only the docks touching a or b, so each try
+    costs O(degree); plain floats (math.dist) since numpy is slow on 3-vectors.
+    """
 
-    for _ in range(SWAP_PASSES):
-        improved = False
-        for a in range(n):
-            if a == root:
-                continue
-            if partners is None:
-                others = range(a + 1, n)
-            else:
-                cell_of = np.empty(n, dtype=int)
-                cell_of[assignment.module_at] = np.arange(n)
-                others = cell_of[partners[assignment.module_at[a]]]
-            for b in others:
-                b = int(b)
-                if b in (root, a):
+    def __init__(self, tree: _Tree, root: int, partners: list[list[int]] | None) -> None:
+        n = len(tree.parent)
+        self.adjacent: list[list[tuple[int, float]]] = [[] for _ in range(n)]
+        for child in range(n):
+            parent = int(tree.parent[child])
+            if parent >= 0:
+                weight = float(tree.weight[child])
+                self.adjacent[child].append((parent, weight))
+                self.adjacent[parent].append((child, weight))
+        self.root = root
+        self.partners = partners
+
+    def run(self, assignment: _Assignment) -> None:
+        points = assignment.points.tolist()
+        offsets = assignment.offsets.tolist()
+        module_at = assignment.module_at.tolist()
+        cell_of = assignment.cell_of_module().tolist()
+        x = assignment.x.tolist()
+        n = len(module_at)
+        for _ in range(SWAP_PASSES):
+            improved = False
+            for a in range(n):
+                if a == self.root:
                     continue
-                before = local((a, b))
-                assignment.swap(a, b)
-                if local((a, b)) < before - EPS:
-                    improved = True
+                if self.partners is None:
+                    others: Iterable[int] = range(a + 1, n)
                 else:
-                    assignment.swap(a, b)
-        if not improved:
-            break
+                    others = [cell_of[m] for m in self.partners[module_at[a]]]
+                for b in others:
+                    if b == self.root or b == a:
+                        continue
+                    xa = _minus(points[module_at[b]], offsets[a])
+                    xb = _minus(points[module_at[a]], offsets[b])
+                    gain = self._local(a, b, x[a], x[b], x) - self._local(a, b, xa, xb, x)
+                    if gain > EPS:
+                        module_at[a], module_at[b] = module_at[b], module_at[a]
+                        cell_of[module_at[a]], cell_of[module_at[b]] = a, b
+                        x[a], x[b] = xa, xb
+                        improved = True
+            if not improved:
+                break
+        assignment.module_at[:] = module_at
+        assignment.x[:] = np.asarray(x)
+
+    def _local(self, a: int, b: int, xa: list[float], xb: list[float], x: list) -> float:
+        """The docks touching a or b, with a at xa and b at xb."""
+        total = 0.0
+        for other, weight in self.adjacent[a]:
+            total += weight * math.dist(xa, xb if other == b else x[other])
+        for other, weight in self.adjacent[b]:
+            if other != a:
+                total += weight * math.dist(xb, x[other])
+        return total
+
+
+def _minus(p: list[float], q: list[float]) -> list[float]:
+    return [p[0] - q[0], p[1] - q[1], p[2] - q[2]]
 
 
 def _iterated_local_search(
-    tree: _Tree, assignment: _Assignment, root: int, partners: list[np.ndarray] | None
+    tree: _Tree, assignment: _Assignment, root: int, partners: list[list[int]] | None
 ) -> _Assignment:
     """Local search, then KICKS times: a few random swaps (a fixed seed: plans are
     reproducible) and local search again, keeping the result when the total falls. Escapes
     the optimum where a far module holds a hub cell that a near module should hold."""
-    _local_search(tree, assignment, root, partners)
+    search = _SwapSearch(tree, root, partners)
+    search.run(assignment)
     n = len(assignment.x)
-    kicks = KICKS_SMALL if n <= LOOKAHEAD_MAX_MODULES else KICKS_LARGE
     if n < 4:
         return assignment
+    kicks = KICKS_SMALL if n <= KICKS_SMALL_MAX_MODULES else KICKS_LARGE
     rng = np.random.default_rng(n)
     best_cost = tree.cost(assignment.x)
     movable = np.array([c for c in range(n) if c != root])
@@ -386,7 +465,7 @@ def _iterated_local_search(
         for _ in range(KICK_SWAPS):
             a, b = rng.choice(movable, size=2, replace=False)
             trial.swap(int(a), int(b))
-        _local_search(tree, trial, root, partners)
+        search.run(trial)
         cost = tree.cost(trial.x)
         if cost < best_cost - EPS:
             assignment, best_cost = trial, cost
@@ -394,78 +473,61 @@ def _iterated_local_search(
 
 
 def _root_candidates(
-    cells: list[Cell], points: np.ndarray, offsets: np.ndarray, reference: Placement, count: int
+    cells: list[Cell],
+    points: np.ndarray,
+    offsets: np.ndarray,
+    placements: list[RootPlacement],
+    reference: Placement,
 ) -> list[tuple[int, int]]:
-    """(module index, cell index) pairs for the final master, by their placement's cost.
+    """(module index, cell index) pairs for the final master, cheapest placement first.
 
     The final structure ends where its master started, so the straight-line cost of that
-    placement bounds the plan from below: small instances try every (module, cell) pair,
-    large ones the modules whose implied translation lies nearest the reference's.
+    placement bounds the plan from below; the master needs a cell with a free face.
     """
-    allowed = [k for k, c in enumerate(cells) if c in _master_cells(cells)]
-    n = len(cells)
-    if n * len(allowed) <= ROOT_POOL_MAX:
-        pool = [(i, c) for i in range(n) for c in allowed]
-    else:
-        implied = points - offsets[reference.cell_of_module]
-        gap = np.linalg.norm(implied - reference.translation, axis=1)
-        allowed_set = set(allowed)
-        pool = []
-        for module in np.argsort(gap, kind="stable"):
-            cell = int(reference.cell_of_module[module])
-            if cell in allowed_set:
-                pool.append((int(module), cell))
-            if len(pool) == ROOT_POOL_LARGE:
-                break
-    costs = [assign_fixing(points, offsets, points[i] - offsets[c], i, c).cost_m for i, c in pool]
-    order = np.argsort(costs, kind="stable")[:count]
-    return [pool[k] for k in order]
+    count = 1 if len(cells) > LARGE_MODULES else ROOT_CANDIDATES
+    master_cells = _master_cells(cells)
+    allowed = {k for k, c in enumerate(cells) if c in master_cells}
+    chosen = [p for p in placements if p.cell in allowed][:count]
+    if not chosen:
+        chosen = best_root_placements(points, offsets, count, allowed, reference.translation)
+    return [(p.module, p.cell) for p in chosen]
 
 
 def _assign_strategy(
     cells: list[Cell],
     points: np.ndarray,
     width: float,
-    reference: Placement,
+    roots: list[tuple[int, int]],
     extra_steps: int,
     progress: ProgressFn | None,
 ) -> Plan:
     n = len(cells)
     offsets = cell_positions(cells, width)
     large = n > LARGE_MODULES
-    splits_per_node = SPLITS_LARGE if large else SPLITS_SMALL
-    lookahead = 1 if n > LOOKAHEAD_MAX_MODULES else LOOKAHEAD
     base_steps = plan_assembly(Shape(frozenset(cells))).docking_steps
-    roots = _root_candidates(cells, points, offsets, reference, 1 if large else ROOT_CANDIDATES)
+    splits = SPLITS_LARGE if large else SPLITS_SMALL
+    feasible_memo: dict[tuple[frozenset[Cell], Cell, int], bool] = {}
+    built: dict[int, list[_Built]] = {}
+    tries = [(b, r) for b in range(base_steps, base_steps + extra_steps + 1) for r in roots]
+    for done, (budget, (module, cell)) in enumerate(tries):
+        if progress:
+            progress("distance search", done / (len(tries) + 1))
+        found = _build_for_root(
+            cells, points, offsets, width, module, cell, budget, splits, feasible_memo
+        )
+        if found is not None:
+            built.setdefault(found.root.steps, []).append(found)
+    if not built:
+        raise PlanningError("no distance plan found within the step budgets (planner bug)")
+    if progress:
+        progress("swapping modules", len(tries) / (len(tries) + 1))
+    # The swap search is the slow part: only the POLISH best trees per step count get it.
     partners = _swap_partners(points)
     best_by_budget: dict[int, tuple[float, Plan]] = {}
-    for budget in range(base_steps, base_steps + extra_steps + 1):
-        for r_index, (module, cell) in enumerate(roots):
-            if progress:
-                done = (budget - base_steps) * len(roots) + r_index
-                progress("distance search", done / ((extra_steps + 1) * len(roots)))
-            found = _plan_for_root(
-                cells,
-                points,
-                offsets,
-                width,
-                module,
-                cell,
-                budget,
-                splits_per_node,
-                partners,
-                lookahead,
-            )
-            if found is None:
-                continue
-            total, plan = found
-            if (
-                plan.docking_steps not in best_by_budget
-                or total < best_by_budget[plan.docking_steps][0] - EPS
-            ):
-                best_by_budget[plan.docking_steps] = (total, plan)
-    if not best_by_budget:
-        raise PlanningError("no distance plan found within the step budgets (planner bug)")
+    for steps, candidates in built.items():
+        candidates.sort(key=lambda b: b.cost)
+        polished = [_polish(cells, width, b, partners) for b in candidates[:POLISH]]
+        best_by_budget[steps] = min(polished, key=lambda p: p[0])
     return _choose(best_by_budget)
 
 
@@ -480,7 +542,18 @@ def _choose(best_by_budget: dict[int, tuple[float, Plan]]) -> Plan:
     return best_by_budget[least_steps][1]
 
 
-def _plan_for_root(
+@dataclass
+class _Built:
+    """A split tree with the module assignment its builder chose, before the swap search."""
+
+    root: MetaModule
+    tree: _Tree
+    assignment: _Assignment
+    root_cell: int
+    cost: float
+
+
+def _build_for_root(
     cells: list[Cell],
     points: np.ndarray,
     offsets: np.ndarray,
@@ -488,39 +561,32 @@ def _plan_for_root(
     root_module: int,
     root_cell: int,
     budget: int,
-    splits_per_node: int,
-    partners: list[np.ndarray] | None,
-    lookahead: int,
-) -> tuple[float, Plan] | None:
-    translation = points[root_module] - offsets[root_cell]
-    placed = assign_fixing(points, offsets, translation, root_module, root_cell)
-    assignment = _Assignment(points, offsets, placed.cell_of_module)
-    master = cells[root_cell]
-    best: tuple[float, MetaModule, _Assignment] | None = None
-    for _ in range(TREE_ROUNDS):
-        builder = _TreeBuilder(cells, assignment, splits_per_node, lookahead)
-        root = builder.build(frozenset(cells), master, budget)
-        if root is None:
-            return None
-        tree = _Tree(root, builder.index)
-        before = tree.cost(assignment.x)
-        if best is None or before < best[0] - EPS:
-            best = (before, root, assignment.copy())
-        assignment = _iterated_local_search(tree, assignment, root_cell, partners)
-        after = tree.cost(assignment.x)
-        if after < best[0] - EPS:
-            best = (after, root, assignment.copy())
-        if after >= before - EPS:
-            break
-    assert best is not None
-    total, root, final = best
-    cell_of_module = np.empty(len(cells), dtype=int)
-    cell_of_module[final.module_at] = np.arange(len(cells))
-    order = [cells[k] for k in cell_of_module]
+    splits: int,
+    feasible_memo: dict[tuple[frozenset[Cell], Cell, int], bool],
+) -> _Built | None:
+    builder = _GroupBuilder(cells, points, width, splits, feasible_memo)
+    everyone = np.arange(len(cells))
+    root = builder.build(frozenset(cells), cells[root_cell], everyone, root_module, budget)
+    if root is None:
+        return None
+    assignment = _Assignment(points, offsets, builder.cell_of_module)
+    tree = _Tree(root, builder.index)
+    return _Built(root, tree, assignment, root_cell, tree.cost(assignment.x))
+
+
+def _polish(
+    cells: list[Cell], width: float, built: _Built, partners: list[list[int]] | None
+) -> tuple[float, Plan]:
+    """Swap search on the built tree, then the plan (ids = module index + 1)."""
+    assignment = _iterated_local_search(
+        built.tree, built.assignment.copy(), built.root_cell, partners
+    )
+    master = cells[built.root_cell]
+    order = [cells[k] for k in assignment.cell_of_module()]
     heading = orient_master(cells, master)
-    plan = tree_to_plan(root, order, master, heading, algorithm="distance")
+    plan = tree_to_plan(built.root, order, master, heading, algorithm="distance")
     plan.module_width_m = width
-    return total, _with_starts(plan, points)
+    return built.tree.cost(assignment.x), _with_starts(plan, built.assignment.points)
 
 
 # ---------------------------------------------------------------- strategy "path" (paper)
