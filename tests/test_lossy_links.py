@@ -1,0 +1,159 @@
+"""Mission upload, phase barriers and abort over a bad link: 30% loss, 100 ms delay, 50 ms jitter,
+both ways, between the ground station and the fleet (tests/fault_proxy.py).
+
+Real processes and sockets: modquad-sitl (light physics) with three vehicles, one modquad-agent
+per vehicle (no camera: nothing here docks), the ground station's real assembly code in this
+process, and `modquad-gcs abort` as the operator runs it. The run stops after the staging
+barrier and the first docking step's start: the dockings themselves are the camera's business
+(tests/test_assembly_e2e.py).
+"""
+
+from __future__ import annotations
+
+import sys
+import tempfile
+import time
+from collections.abc import Callable, Iterator
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass
+from pathlib import Path
+
+import pytest
+from cli_helpers import run_gcs
+from fault_proxy import FaultProxy, FaultSpec
+from pymavlink.dialects.v20 import common as mavlink
+from sitl_helpers import free_udp_port
+
+from gcs.assembly import Assembly, AssemblyOptions
+from gcs.demo import Child, Processes, _wait_ready, free_tcp_port, free_udp_block, sitl_command
+from gcs.events import read_events
+from gcs.fleet import FleetSession, Vehicle
+from gcs.mission_upload import AgentLink, same_item
+from onboard.phases import AgentStatus, encode_phase
+from planner.shapes import parse_shape
+
+pytestmark = pytest.mark.slow
+
+VEHICLES = 3
+LOSSY = FaultSpec(loss=0.3, delay_s=0.1, jitter_s=0.05)
+SEED = 7
+SHAPE = parse_shape("##\n#.\n", "<test>", "l3")  # three modules: staging needs no camera
+
+
+@dataclass
+class Rig:
+    session: FleetSession
+    agents: AgentLink
+    proxy: FaultProxy
+    processes: Processes
+    log_dir: Path
+
+    def vehicle(self, system_id: int) -> Vehicle:
+        v = self.session.fleet.get(0, system_id)
+        assert v is not None
+        return v
+
+    def wait(self, what: str, condition: Callable[[], bool], timeout: float) -> None:
+        deadline = time.monotonic() + timeout
+        while not condition():
+            if time.monotonic() > deadline:
+                raise AssertionError(f"not within {timeout:g} s: {what}; logs in {self.log_dir}")
+            time.sleep(0.1)
+
+
+def _agent_command(module_id: int, offboard_base: int, gcs_port: int) -> list[str]:
+    return [
+        *(sys.executable, "-m", "onboard.agent", "--id", str(module_id)),
+        *("--autopilot", f"udpin://127.0.0.1:{offboard_base + module_id}"),
+        *("--gcs", f"udpout:127.0.0.1:{gcs_port}"),
+    ]
+
+
+@pytest.fixture
+def rig() -> Iterator[Rig]:
+    log_dir = Path(tempfile.mkdtemp(prefix="lossy-links-"))
+    session = FleetSession.open(["udpin:127.0.0.1:0"], None, str(log_dir / "events.jsonl"))
+    agents = AgentLink(session)
+    proxy = FaultProxy(session.hub.links[0].address, LOSSY, LOSSY, SEED).start()
+    processes = Processes(log_dir)
+    try:
+        session.start()
+        base = free_udp_block(VEHICLES)
+        zenoh = f"tcp/127.0.0.1:{free_tcp_port()}"
+        sim_options = ["--light", "--seed", str(SEED)]
+        sitl: Child = processes.start(
+            "sitl", sitl_command(VEHICLES, base, proxy.port, zenoh, sim_options), stdout=-1
+        )
+        _wait_ready(sitl, 30.0)
+        for i in range(1, VEHICLES + 1):
+            processes.start(f"agent{i}", _agent_command(i, base, proxy.port))
+        yield Rig(session, agents, proxy, processes, log_dir)
+    finally:
+        processes.stop()
+        proxy.stop()
+        agents.close()
+        session.close()
+
+
+def test_upload_barrier_and_abort_survive_30_percent_loss(rig: Rig) -> None:
+    # The real run, up to where the camera is needed: upload with read-back, the staging barrier
+    # (take off + stage, every agent waits at the next barrier), then the first docking step's
+    # start, where the agents fail for want of a camera and the run stops with everyone held.
+    assembly = Assembly(
+        rig.session,
+        rig.agents,
+        AssemblyOptions(SHAPE, wait_timeout_s=60.0, stage_timeout_s=90.0),
+        rig.session.events,
+    )
+    state = assembly.run()
+    events = read_events(rig.log_dir / "events.jsonl").events
+    uploads = [e for e in events if e["kind"] == "upload"]
+    assert state.missions is not None, state.message
+    by_vehicle = state.missions.by_vehicle()
+    assert sorted(e["vehicle"] for e in uploads if e["ok"]) == sorted(by_vehicle), state.message
+    assert [e["step"] for e in events if e["kind"] == "step_complete"] == [0], state.message
+    assert [e["step"] for e in events if e["kind"] == "phase_change"] == [0, 1]
+    # Step 1's start reached the agents: one ran its docking phase and failed (no camera, no
+    # latch), which is what ended the run, not a silence, a lost upload or a refused start.
+    assert "failed in step 1: agent FAILED phase" in state.message, state.message
+    assert rig.proxy.stats["down"].dropped > 0 and rig.proxy.stats["up"].dropped > 0
+
+    # Every agent holds its own mission, item for item (read back again over the bad link).
+    with ThreadPoolExecutor(len(by_vehicle)) as pool:
+        backs = dict(
+            zip(
+                by_vehicle,
+                pool.map(rig.agents.read_back, (state.keys[v] for v in by_vehicle)),
+                strict=True,
+            )
+        )
+    for vid, mission in by_vehicle.items():
+        back = backs[vid]
+        assert back is not None, f"agent {vid}: read-back failed"
+        sent = [encode_phase(p) for p in mission.phases]
+        assert len(back) == len(sent) and all(map(same_item, back, sent)), f"agent {vid}"
+        assert (rig.vehicle(vid).relative_alt or 0.0) > 1.5  # staged, flying
+
+    # `modquad-gcs abort` through the same bad link: every agent acknowledges, holds, lands.
+    abort_port = free_udp_port()
+    rig.proxy.retarget(("127.0.0.1", abort_port))
+    result = run_gcs("abort", "--link", f"udpin:127.0.0.1:{abort_port}", "--listen", "5")
+    rig.proxy.retarget(rig.session.hub.links[0].address)
+    assert result.returncode == 0, result.stdout + result.stderr
+    for vid in by_vehicle:
+        assert f"agent {vid}: ACCEPTED" in result.stdout
+    rig.wait(
+        "every vehicle landed",
+        lambda: all(_landed(rig.vehicle(vid)) for vid in by_vehicle),
+        40.0,
+    )
+
+
+def _landed(v: Vehicle) -> bool:
+    word = v.agent.mode_word if v.agent is not None else None
+    return (
+        word is not None
+        and word.status is AgentStatus.LANDING
+        and v.landed_state == mavlink.MAV_LANDED_STATE_ON_GROUND
+        and (v.relative_alt or 0.0) < 0.3
+    )
