@@ -209,6 +209,9 @@ class DemoOptions:
     step_timeout_s: float = 240.0
     log_dir: str | None = None
     key: str | None = None  # fleet key file; None: a temporary key for this run
+    # Where the simulator and agents send, given the ground station's port (default: there).
+    # Tests and benchmarks put a fault proxy in between (tests/fault_proxy.py).
+    fleet_port: Callable[[int], int] | None = None
 
 
 @dataclass
@@ -242,6 +245,8 @@ def run_demo(
     observer: WorldObserver | None = None
     try:
         gcs_port = hub.links[0].address[1]
+        if options.fleet_port is not None:
+            gcs_port = options.fleet_port(gcs_port)
         base = free_udp_block(n)
         zenoh = f"tcp/127.0.0.1:{free_tcp_port()}"
         session.start()
