@@ -192,6 +192,10 @@ class GcsLink:
         if msg.count > MAX_ITEMS:
             self._reject(msg, mavlink.MAV_MISSION_NO_SPACE, f"mission of {msg.count} > {MAX_ITEMS}")
             return
+        upload = self._upload
+        if upload is not None and upload.peer == self._peer(msg) and upload.count == msg.count:
+            self._request_next()  # a resent COUNT (our request was late or lost): go on
+            return
         self._upload = _Upload(self._peer(msg), msg.count)
         self._request_next()
 
@@ -200,6 +204,8 @@ class GcsLink:
         if upload is None or self._peer(msg) != upload.peer:
             if msg.seq == len(self.items) - 1 and self.items:
                 self._mission_ack(msg, mavlink.MAV_MISSION_ACCEPTED)  # our final ACK was lost
+            else:  # we gave this transfer up and that ACK was lost: say so again
+                self._mission_ack(msg, mavlink.MAV_MISSION_OPERATION_CANCELLED)
             return
         if msg.seq < upload.expected:
             return  # a late duplicate (we re-request every 0.25 s, a lossy link may be slower)
