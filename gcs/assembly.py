@@ -73,7 +73,9 @@ SILENT_AFTER_S = 3.0
 START_TRIES = 3
 START_RETRY_S = 1.0
 POLL_S = 0.1
-COMMANDER_HEARTBEAT_S = 1.0
+# 4 Hz, not QGC's 1 Hz: the agents' failsafe holds after 5 s without one, and at 30% loss five
+# 1 Hz beats in a row are lost every ~7 min of flight per agent (0.3^5 a beat); 20 in a row never.
+COMMANDER_HEARTBEAT_S = 0.25
 FRESH_REPORT_TIMEOUT_S = 5.0
 
 
