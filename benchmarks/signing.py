@@ -6,7 +6,8 @@ signed with the fleet key (onboard/signing.py).
 Receive: `gcs.link.UdpLink.parse_datagram` on pre-encoded one-frame datagrams (no socket), with
 the fleet model's fast paths registered as in a FleetSession: GLOBAL_POSITION_INT takes the fast
 path (CRC + unpack, plus the signature check when signed), SYS_STATUS the full pymavlink decode.
-Send: `MAVLink_message.pack` of a COMMAND_LONG. One core, best of 3 runs.
+Send: `MAVLink_message.pack` of a COMMAND_LONG. CPU time of this process (the machine is
+shared, wall time is not), best of RUNS runs, unsigned and signed runs interleaved.
 """
 
 from __future__ import annotations
@@ -50,8 +51,13 @@ def _frames(key: FleetKey | None, count: int, kind: str) -> list[bytes]:
     return frames
 
 
-def _best(run: Callable[[], float]) -> float:
-    return min(run() for _ in range(RUNS))
+def _interleaved(measure: Callable[[FleetKey | None], float], key: FleetKey) -> tuple[float, float]:
+    """Best (unsigned, signed) of RUNS alternating runs, so load changes hit both alike."""
+    plain, signed = [], []
+    for _ in range(RUNS):
+        plain.append(measure(None))
+        signed.append(measure(key))
+    return min(plain), min(signed)
 
 
 def receive_us(key: FleetKey | None, count: int, kind: str) -> float:
@@ -64,16 +70,16 @@ def receive_us(key: FleetKey | None, count: int, kind: str) -> float:
             if key is not None:
                 link.enable_signing(key)
             peer = ("127.0.0.1", 1)
-            t0 = time.perf_counter()
+            t0 = time.process_time()
             for frame in frames:
                 link.parse_datagram(frame, peer, lambda *_: None)
-            elapsed = time.perf_counter() - t0
+            elapsed = time.process_time() - t0
             assert link.stats.messages == count, link.stats
             return elapsed / count * 1e6
         finally:
             link.close()
 
-    return _best(run)
+    return run()
 
 
 def send_us(key: FleetKey | None, count: int) -> float:
@@ -81,12 +87,12 @@ def send_us(key: FleetKey | None, count: int) -> float:
     msg = mavlink.MAVLink_command_long_message(5, 1, 400, 0, 1, 0, 0, 0, 0, 0, 0)
 
     def run() -> float:
-        t0 = time.perf_counter()
+        t0 = time.process_time()
         for _ in range(count):
             msg.pack(mav)
-        return (time.perf_counter() - t0) / count * 1e6
+        return (time.process_time() - t0) / count * 1e6
 
-    return _best(run)
+    return run()
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -96,13 +102,14 @@ def main(argv: list[str] | None = None) -> int:
     key = new_key()
     rows = []
     for kind, path in (("GLOBAL_POSITION_INT", "fast path"), ("SYS_STATUS", "pymavlink decode")):
-        plain, signed = receive_us(None, args.frames, kind), receive_us(key, args.frames, kind)
+        plain, signed = _interleaved(lambda k, kind=kind: receive_us(k, args.frames, kind), key)
         rows.append((f"receive {kind} ({path})", plain, signed))
-    rows.append(("send COMMAND_LONG (pack)", send_us(None, args.frames), send_us(key, args.frames)))
+    plain, signed = _interleaved(lambda k: send_us(k, args.frames), key)
+    rows.append(("send COMMAND_LONG (pack)", plain, signed))
     lines = [
         "# MAVLink signing cost (benchmarks/signing.py)",
         "",
-        f"{args.frames} frames per run, best of {RUNS}, one core of a shared 2-core machine.",
+        f"{args.frames} frames per run, CPU time, best of {RUNS} interleaved runs, shared 2-core machine.",
         "",
         "| operation | unsigned µs/frame | signed µs/frame | added µs |",
         "|---|---:|---:|---:|",
