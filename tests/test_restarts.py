@@ -367,3 +367,50 @@ def test_an_agent_killed_and_restarted_rejoins_with_its_remaining_phases(tmp_pat
     # without a camera.
     (failure,) = state.failures
     assert failure.vehicle == vid and "FAILED phase 1 DOCK" in failure.reason
+
+
+@pytest.mark.flight
+def test_resume_after_a_dock_does_not_dock_again(tmp_path: Path) -> None:
+    """Two modules by camera (minutes; camera docking not yet reliable): the ground station
+    hangs (SIGSTOP) while the dock is flown and is killed -9 once it is made, so only the
+    agents' reports know it; `resume` lands the structure without docking again."""
+    shape = tmp_path / "two.txt"
+    shape.write_text("##\n")
+    events = tmp_path / "events.jsonl"
+    port = free_udp_port()
+    link = f"udpin:127.0.0.1:{port}"
+    camera = ["--camera", "sim", "--gcs-loss-timeout", "300"]
+    with fleet(tmp_path, 2, port, camera) as f:
+        states = AgentStates(f.zenoh)
+        try:
+            gcs = f.processes.start("assemble", _gcs("assemble", str(shape), "--link", link,
+                                                     "--events", str(events), "--land"))  # fmt: skip
+
+            def docking() -> bool:
+                return any(a.get("phase") == "DOCK" for a in states.latest.values())
+
+            _wait_for(lambda: docking() or gcs.process.poll() is not None, 300.0, "docking")
+            assert gcs.process.poll() is None, gcs.log_path.read_text()
+            os.killpg(gcs.process.pid, signal.SIGSTOP)
+
+            def settled() -> bool:
+                status = [a["status"] for a in states.latest.values()]
+                ok = all(s in ("WAITING", "PASSIVE") for s in status) and not docking()
+                return ok or "FAILED" in status
+
+            _wait_for(settled, 600.0, "the dock")
+            assert not any(a["status"] == "FAILED" for a in states.latest.values())
+            f.processes.kill(gcs)
+        finally:
+            states.close()
+        before = _events(events)
+        assert not any(e["kind"] == "step_complete" and e["step"] == 1 for e in before)
+        resumed = f.processes.start("resume", _gcs("resume", str(events), "--link", link))
+        assert resumed.process.wait(300) == 0, resumed.log_path.read_text()
+    after = _events(events)[len(before) :]
+    (point,) = [e for e in after if e.get("what") == "resume_point"]
+    assert point["first_step"] == 2 and point["docks_done"] == 1
+    (missions,) = [e for e in after if e["kind"] == "missions"]
+    roles = [m["roles"] for m in missions["missions"].values()]
+    assert all("dock" not in r.values() and "docked_into" not in r.values() for r in roles)
+    assert after[-1]["kind"] == "mission_end" and after[-1]["success"] is True
