@@ -23,6 +23,17 @@ everyone else (passive members of a structure another module commands).
 
 Seq 0 is TAKEOFF (a barrier: nobody lifts before the ground station says so), seq 1 the
 initial STAGE (autocontinue). An optional LAND closes every mission.
+
+Reconfiguration (`build_reconfiguration_missions`, from a structure already flying): mission
+step 0 LEAD: the leader of each piece takes command of it (the simulator moves a structure by
+its master only, and which member that is after an assembly is the simulator's business); per
+undock step two mission steps: "release" (every module on the moving side of a cut opens each
+of its latches across it: UNDOCK, partial; the part splits off when its last latch opens) and
+"lead" (the leader of each part takes command, the moving part sliding SLIDE_M clear along the
+undock direction); then one "regroup" step (each part's leader flies it, at its own transit
+layer, to its leader's place in the target's expanded configuration); then the dock steps as
+in an assembly, a docking master that does not command its structure taking command first
+(LEAD before its STAGE). A part's leader is its next docking master, else its lowest id.
 """
 
 from __future__ import annotations
@@ -36,15 +47,17 @@ from onboard.phases import (
     DockedInto,
     Hold,
     Land,
+    Lead,
     Phase,
     Ride,
     Stage,
     Takeoff,
+    Undock,
     offset_to_global,
 )
 from planner.errors import InputError
-from planner.geometry import Cell, Direction
-from planner.plan import DockAction, Plan, UndockAction
+from planner.geometry import Cell, Direction, components
+from planner.plan import DockAction, Plan, Step, UndockAction
 from sitl_mock.bodies import Face
 
 EN = tuple[float, float]
@@ -57,6 +70,9 @@ DOCK_ATTEMPTS = 8
 TRANSIT_LAYER_M = 0.5  # two module heights: crossing paths pass above/below each other
 TRANSIT_LAYERS = 5
 TRANSIT_RADIUS_M = 1.0
+SLIDE_M = 1.5  # an undocked part slides this far clear before it regroups
+SLIDE_SPEED_MS = 0.3  # the agent's (onboard/agent.py SLIDE_SPEED)
+LEAD_TIMEOUT_S = 30.0
 
 
 @dataclass(frozen=True)
@@ -163,6 +179,28 @@ class _Components:
             self.members[staying].add(m)
         self.anchor.pop(moving)
 
+    def lead(self, module: int) -> None:
+        """`module` takes command of its component (same anchor, new key)."""
+        old = self.of[module]
+        if old == module:
+            return
+        self.members[module] = self.members.pop(old)
+        self.anchor[module] = self.anchor.pop(old)
+        for m in self.members[module]:
+            self.of[m] = module
+
+    def split(self, parts: list[tuple[set[int], int, EN]]) -> None:
+        """One component becomes `parts`: (members, leader = master and anchor, its place)."""
+        old = self.of[next(iter(parts[0][0]))]
+        self.members.pop(old)
+        self.anchor.pop(old)
+        for members, leader, where in parts:
+            self.members[leader] = set(members)
+            self.anchor[leader] = leader
+            self.position[leader] = where
+            for m in members:
+                self.of[m] = leader
+
 
 # ---------------------------------------------------------------- missions
 
@@ -204,10 +242,14 @@ def add_dock_steps(
     config: StagingConfig,
     first_step: int,
     done: set[tuple[int, int]],
+    key_base: int = 0,
+    take_command: bool = False,
 ) -> None:
     """Append one barrier phase per step (from `first_step`) to every module's mission; mission
-    step k is plan step first_step + k - 1. `done`: (plan step, action index) of docks already
-    made in `first_step` (they are left out; their modules hold or ride)."""
+    step k + key_base is plan step first_step + k - 1. `done`: (plan step, action index) of docks
+    already made in `first_step` (they are left out; their modules hold or ride).
+    `take_command`: a docking master that does not command its structure takes command (LEAD)
+    before it stages, instead of the plan being refused."""
     cell = {m.id: m.cell for m in plan.modules}
     heading = {m.id: m.heading for m in plan.modules}
     width = plan.module_width_m
@@ -217,7 +259,7 @@ def add_dock_steps(
                 assert isinstance(action, DockAction)
                 components.dock(action.docking_master, action.tag_module)
             continue
-        key = number - first_step + 1
+        key = number - first_step + 1 + key_base
         todo = []
         for index, action in enumerate(step.actions):
             assert isinstance(action, DockAction)
@@ -230,6 +272,10 @@ def add_dock_steps(
             if isinstance(action, UndockAction):  # pragma: no cover - refused above
                 raise InputError("undock steps are not supported here")
             a, b, d = action.docking_master, action.tag_module, action.direction
+            lead: list[Phase] = []
+            if components.master(a) != a and take_command:
+                lead = [Lead(timeout_s=LEAD_TIMEOUT_S, barrier=True)]
+                components.lead(a)
             if components.master(a) != a:
                 raise InputError(
                     f"step {number}: docking master {a} does not command its structure "
@@ -247,7 +293,7 @@ def add_dock_steps(
                 heading_deg=heading_deg(heading[a]),
                 acceptance_radius_m=config.acceptance_radius_m,
                 timeout_s=STAGE_TIMEOUT_S,
-                barrier=True,
+                barrier=not lead,
             )
             dock = Dock(
                 tag_module=assignment[b],
@@ -256,7 +302,7 @@ def add_dock_steps(
                 timeout_s=DOCK_TIMEOUT_S,
                 barrier=False,
             )
-            missions[a].add(key, "dock", stage, dock)
+            missions[a].add(key, "dock", *lead, stage, dock)
             missions[b].add(
                 key,
                 "docked_into",
@@ -355,3 +401,168 @@ def _check_assignment(plan: Plan, assignment: Mapping[int, int]) -> None:
         raise InputError("two modules assigned to one vehicle")
     if any(not 1 <= v <= 255 for v in vehicles):
         raise InputError("vehicle ids must be 1..255")
+
+
+# ---------------------------------------------------------------- reconfiguration
+
+
+def build_reconfiguration_missions(
+    plan: Plan,
+    assignment: Mapping[int, int],
+    origin: tuple[float, float],
+    positions: Mapping[int, EN],
+    centre: EN,
+    config: StagingConfig = StagingConfig(),
+) -> MissionSet:
+    """Missions that fly a reconfiguration plan (see the module doc) from the structure flying
+    now: `positions` are the modules' measured east/north (m, around `origin`); the target's
+    expanded configuration is centred on `centre`."""
+    if plan.initial is None:
+        raise InputError("a reconfiguration needs a plan with `initial` (the structure now)")
+    _check_assignment(plan, assignment)
+    cell0 = {m.id: m.cell for m in plan.initial}
+    heading0 = {m.id: m.heading for m in plan.initial}
+    missing = sorted(set(cell0) - set(positions))
+    if missing:
+        raise InputError(f"no position for modules {missing}")
+    undocks = [s for s in plan.steps if s.kind == "undock"]
+    docks = [s for s in plan.steps if s.kind == "dock"]
+    if plan.steps != undocks + docks:
+        raise InputError("a reconfiguration plan has its undock steps first, then its docks")
+    leaders = _Leaders(docks)
+    width = plan.module_width_m
+    comps = _initial_components(cell0, positions, width, leaders)
+    missions = {m.id: AgentMission(vehicle=assignment[m.id], module=m.id) for m in plan.modules}
+    key = 0
+    _add_roles(missions, comps, assignment, key, "lead", {k: [_lead()] for k in comps.members})
+    for step in undocks:
+        release = _releases(step, cell0, heading0)
+        _add_roles(missions, comps, assignment, key + 1, "release", release)
+        parts = {}
+        for action in step.actions:
+            assert isinstance(action, UndockAction)
+            parts.update(_undock_action(action, comps, cell0, width, leaders))
+        _add_roles(missions, comps, assignment, key + 2, "lead", parts)
+        key += 2
+    staging = staging_layout(plan, centre, config.pitch_m(width))
+    final_heading = {m.id: m.heading for m in plan.modules}
+    regroup = {}
+    for rank, leader in enumerate(sorted(comps.members)):
+        phases = _stage_phases(config, staging[leader], final_heading[leader], origin, rank, False)
+        regroup[leader] = phases
+        comps.anchor[leader] = leader
+        comps.position[leader] = staging[leader]
+    key += 1
+    _add_roles(missions, comps, assignment, key, "regroup", regroup)
+    docking_plan = Plan(plan.algorithm, plan.modules, plan.master, docks, width)
+    add_dock_steps(docking_plan, missions, comps, assignment, origin, config, 1, set(), key, True)
+    if config.land_at_end:
+        for mission in missions.values():
+            mission.add(key + len(docks) + 1, "land", Land(barrier=True))
+    return MissionSet(missions, staging, origin, config, 1)
+
+
+@dataclass
+class _Leaders:
+    """Who leads a part: its next docking master, else its lowest id."""
+
+    docks: list[Step]
+
+    def of(self, part: set[int]) -> int:
+        for step in self.docks:
+            for action in step.actions:
+                assert isinstance(action, DockAction)
+                if action.docking_master in part:
+                    return action.docking_master
+        return min(part)
+
+
+def _lead(bearing_deg: float = 0.0, slide_m: float = 0.0) -> Lead:
+    timeout = LEAD_TIMEOUT_S + slide_m / SLIDE_SPEED_MS
+    return Lead(bearing_deg=bearing_deg, slide_m=slide_m, timeout_s=timeout, barrier=True)
+
+
+def _initial_components(
+    cell0: Mapping[int, Cell], positions: Mapping[int, EN], width: float, leaders: _Leaders
+) -> _Components:
+    """The pieces of the initial structure, each led (and anchored) by its leader, placed by
+    the mean of its modules' measured positions (each one's GPS error averages out)."""
+    by_cell = {c: m for m, c in cell0.items()}
+    comps = _Components({}, {}, {}, {})
+    for piece in components(cell0.values()):
+        members = {by_cell[c] for c in piece}
+        leader = leaders.of(members)
+        ref = [
+            sum(
+                positions[m][axis] - (cell0[m][axis] - cell0[leader][axis]) * width for m in members
+            )
+            / len(members)
+            for axis in (0, 1)
+        ]
+        comps.members[leader] = members
+        comps.anchor[leader] = leader
+        comps.position[leader] = (ref[0], ref[1])
+        for m in members:
+            comps.of[m] = leader
+    return comps
+
+
+def _releases(
+    step: Step, cell0: Mapping[int, Cell], heading0: Mapping[int, Direction]
+) -> dict[int, list[Phase]]:
+    """Per module on the moving side of a cut: UNDOCK of each of its faces across it."""
+    out: dict[int, list[Phase]] = {}
+    for action in step.actions:
+        assert isinstance(action, UndockAction)
+        for m in sorted(action.moving):
+            for s in sorted(action.staying):
+                dx, dy = cell0[s][0] - cell0[m][0], cell0[s][1] - cell0[m][1]
+                if abs(dx) + abs(dy) != 1:
+                    continue
+                face = face_towards(heading0[m], Direction.from_vector((dx, dy)))
+                first = m not in out
+                out.setdefault(m, []).append(Undock(face=face, retreat_m=0.0, barrier=first))
+    return out
+
+
+def _undock_action(
+    action: UndockAction,
+    comps: _Components,
+    cell0: Mapping[int, Cell],
+    width: float,
+    leaders: _Leaders,
+) -> dict[int, list[Phase]]:
+    """Split the component in the GCS's model; the LEAD phases of both parts' leaders."""
+    moving, staying = set(action.moving), set(action.staying)
+    lead_moving, lead_staying = leaders.of(moving), leaders.of(staying)
+    dx, dy = action.direction.vector
+    mx, my = comps.where(lead_moving, cell0, width)
+    comps.split(
+        [
+            (moving, lead_moving, (mx + dx * SLIDE_M, my + dy * SLIDE_M)),
+            (staying, lead_staying, comps.where(lead_staying, cell0, width)),
+        ]
+    )
+    return {
+        lead_moving: [_lead(heading_deg(action.direction), SLIDE_M)],
+        lead_staying: [_lead()],
+    }
+
+
+def _add_roles(
+    missions: Mapping[int, AgentMission],
+    comps: _Components,
+    assignment: Mapping[int, int],
+    key: int,
+    role: str,
+    phases: Mapping[int, list[Phase]],
+) -> None:
+    """Mission step `key`: the given phases; every other module holds its component (its
+    master) or rides in it."""
+    for module, mission in missions.items():
+        if module in phases:
+            mission.add(key, role, *phases[module])
+        elif comps.master(module) == module:
+            mission.add(key, "hold", Hold(duration_s=0.0))
+        else:
+            mission.add(key, "ride", Ride(master=assignment[comps.master(module)]))

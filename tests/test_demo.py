@@ -172,25 +172,6 @@ def test_report_reads_the_final_structure_from_true_poses() -> None:
     assert dock["step"] == 1 and dock["lateral_error_mm"] == 3.2 and dock["time_s"] == 10.0
 
 
-def test_reconfigure_plans_and_names_the_docks_the_simulator_cannot_fly(
-    tmp_path: Path, capsys: pytest.CaptureFixture[str]
-) -> None:
-    from gcs.cli import main
-
-    plan = tmp_path / "square3.json"
-    assert main(["plan", "square3", "--out", str(plan)]) == 0
-    capsys.readouterr()
-    out_plan = tmp_path / "reconf.json"
-    assert (
-        main(["reconfigure", "horseshoe9", "--from", str(plan), "--plan-out", str(out_plan)]) == 1
-    )
-    out, err = capsys.readouterr()
-    assert "3 undock steps, 3 docking steps" in out
-    assert "cannot fly: step 4: docking master 9" in out
-    assert "not implemented yet" in err
-    assert out_plan.exists()
-
-
 def test_progress_view_shows_steps_and_vehicles() -> None:
     from rich.console import Console
 

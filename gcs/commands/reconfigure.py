@@ -1,28 +1,28 @@
 """`modquad-gcs reconfigure SHAPE --from STRUCTURE`: turn the structure flying now into SHAPE.
 
+    modquad-gcs reconfigure SHAPE --from PLAN_OR_STRUCTURE [--plan-out plan.json] [--plan-only]
+                            [--link URL ...] [--report report.json] [--tlog run.tlog]
+                            [--events events.jsonl] [--land] [--step-timeout S] ...
+
 STRUCTURE is the structure as the ground station knows it: the plan of the assembly that built
 it (its final cells and headings; module ids are the vehicles' system ids) or a structure file
-(planner/shapes.py load_structure). The reconfiguration planner (planner/reconfigure.py) gives
-undock steps, then docks.
-
-Not done yet: flying it. The command plans, prints the steps, checks which docks the
-simulator could fly and says so (exit 1). The simulator moves a structure only by its master
-(the waiting side's master after a dock, the old master's side keeps it after an undock, the
-module on the cut commands the other side), and a dock needs its docking master (the module
-whose camera faces the docking direction) to command its structure; there is no MAVLink way to
-hand command to another member, so a dock whose docking master is a member of a kept piece
-cannot be flown.
+(planner/shapes.py load_structure). The vehicles must report it: every module heard with its
+agent, flying, each where the structure puts it (GPS). The reconfiguration planner gives undock
+steps, then docks; gcs/reconfiguration.py flies them with the assembly's runner. `--plan-only`
+plans and prints without flying. Exit 0 when reconfigured (or planned), 1 when the run failed
+(every vehicle holds; the message says what failed and what to do), 2 for bad input.
 """
 
 from __future__ import annotations
 
 import argparse
-import json
-import sys
-from pathlib import Path
 from typing import Any
 
-from planner.plan import DockAction, Plan, UndockAction
+from gcs.assembly import AssemblyOptions
+from gcs.commands.assemble import add_run_arguments, check_run_arguments, execute
+from gcs.missions import StagingConfig
+from gcs.reconfiguration import Reconfiguration
+from planner.errors import InputError
 from planner.reconfigure import plan_reconfiguration
 from planner.shapes import load_shape, load_structure
 
@@ -30,8 +30,8 @@ from planner.shapes import load_shape, load_structure
 def register(subparsers: Any) -> None:
     parser = subparsers.add_parser(
         "reconfigure",
-        help="reconfigure the flying structure into another shape (planning only so far)",
-        description="Plan the reconfiguration of the structure flying now into SHAPE.",
+        help="reconfigure the flying structure into another shape",
+        description="Plan the reconfiguration of the structure flying now into SHAPE and fly it.",
     )
     parser.add_argument("shape", help="target: bundled shape name or shape file")
     parser.add_argument(
@@ -42,10 +42,16 @@ def register(subparsers: Any) -> None:
         help="the structure flying now: the assembly's plan.json or a structure file",
     )
     parser.add_argument("--plan-out", metavar="PATH", help="write the reconfiguration plan")
+    parser.add_argument("--plan-only", action="store_true", help="plan and print; fly nothing")
+    parser.add_argument("--plot", metavar="PNG", help="draw the reconfiguration plan")
+    add_run_arguments(parser)
     parser.set_defaults(func=run)
 
 
 def run(args: argparse.Namespace) -> int:
+    check_run_arguments(args)
+    if args.spares:
+        raise InputError("reconfigure takes no --spares (the structure's modules are the fleet)")
     structure = load_structure(args.structure)
     target = load_shape(args.shape)
     plan = plan_reconfiguration(structure, target)
@@ -56,57 +62,22 @@ def run(args: argparse.Namespace) -> int:
         f"reconfiguration of {len(structure.modules)} modules into {target.name}: "
         f"{undocks} undock steps, {plan.docking_steps} docking steps"
     )
-    master = _master_of(args.structure) or min(m.id for m in structure.modules)
-    for line in blocked_docks(plan, master):
-        print(f"  cannot fly: {line}")
-    print(
-        "modquad-gcs reconfigure: flying a reconfiguration is not implemented yet; plan only",
-        file=sys.stderr,
+    if args.plan_only:
+        return 0
+    options = AssemblyOptions(
+        shape=target,
+        config=StagingConfig(
+            altitude_m=args.altitude,
+            gps_sigma_m=args.gps_sigma,
+            land_at_end=args.land,
+            takeoff=False,
+        ),
+        wait_timeout_s=args.wait,
+        step_timeout_s=args.step_timeout,
     )
-    return 1
-
-
-def blocked_docks(plan: Plan, master: int) -> list[str]:
-    """Docks whose docking master would not command its structure in the simulator. Undocks
-    give the detached part to one of its modules on the cut: the one that docks next if it is
-    there (the ground station chooses which module releases the latch)."""
-    assert plan.initial is not None
-    cell = {m.id: m.cell for m in plan.initial}
-    of: dict[int, int] = {m.id: master for m in plan.initial}
-    later_masters = [a.docking_master for s in plan.steps if s.kind == "dock" for a in s.actions]
-    out = []
-    for number, step in enumerate(plan.steps, start=1):
-        for action in step.actions:
-            if isinstance(action, UndockAction):
-                moving, staying = set(action.moving), set(action.staying)
-                detached = staying if of[next(iter(moving))] in moving else moving
-                other = (moving | staying) - detached
-                cut = [m for m in detached if any(_adjacent(cell[m], cell[o]) for o in other)]
-                head = next((m for m in later_masters if m in cut), min(cut))
-                for m in detached:
-                    of[m] = head
-            elif isinstance(action, DockAction):
-                a = action.docking_master
-                if of[a] != a:
-                    out.append(
-                        f"step {number}: docking master {a} is not the master of its structure "
-                        f"(module {of[a]} commands it)"
-                    )
-                waiting_master = of[action.tag_module]
-                for m in [k for k, v in of.items() if v == of[a]]:
-                    of[m] = waiting_master
-    return out
-
-
-def _master_of(path: str) -> int | None:
-    """The structure's master when the file is a plan (its "master"), else None."""
-    try:
-        data = json.loads(Path(path).read_text(encoding="utf-8"))
-    except (OSError, ValueError):
-        return None
-    master = data.get("master") if isinstance(data, dict) else None
-    return master if isinstance(master, int) and not isinstance(master, bool) else None
-
-
-def _adjacent(a: tuple[int, int], b: tuple[int, int]) -> bool:
-    return abs(a[0] - b[0]) + abs(a[1] - b[1]) == 1
+    return execute(
+        args,
+        lambda session, agents, events: Reconfiguration(
+            session, agents, options, structure, events
+        ),
+    )

@@ -1,0 +1,140 @@
+"""One reconfiguration run: the structure flying now becomes another shape.
+
+The same runner as an assembly (gcs/assembly.py: upload, barriers, faults, abort); what differs
+is where it starts. The structure is given as the ground station knows it (the plan of the
+assembly that built it, or a structure file: module ids = system ids, cells, headings), and
+checked against what the vehicles report: every module heard with its agent, flying, and where
+the structure says it is (GPS, within the error the staging allows for). Then the
+reconfiguration planner (planner/reconfigure.py) gives undock steps and docks, and
+gcs/missions.py `build_reconfiguration_missions` turns them into phased missions (take command,
+release, slide clear, regroup at the target's expanded configuration, dock).
+
+No spares: a module that fails stops the run with every vehicle holding.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+
+import numpy as np
+from pymavlink.dialects.v20 import common as mavlink
+
+from gcs.assembly import POLL_S, Assembly, AssemblyFailed, AssemblyOptions, AssemblyState, Failure
+from gcs.events import EventLog
+from gcs.fleet import FleetSession, Vehicle
+from gcs.mission_upload import AgentLink
+from gcs.missions import MissionSet, build_reconfiguration_missions
+from planner.plan import DEFAULT_MODULE_WIDTH_M, Plan
+from planner.reconfigure import plan_reconfiguration
+from planner.shapes import Structure
+
+PLACE_TOLERANCE_SIGMAS = 4.0  # a module further than this from its place is not that structure
+MIN_PLACE_TOLERANCE_M = 2.0
+
+
+class Reconfiguration(Assembly):
+    def __init__(
+        self,
+        session: FleetSession,
+        agents: AgentLink,
+        options: AssemblyOptions,
+        structure: Structure,
+        events: EventLog | None = None,
+        plan: Plan | None = None,
+    ) -> None:
+        """`plan`: fly this reconfiguration plan (its `initial` is `structure`) instead of
+        planning one."""
+        super().__init__(session, agents, options, events)
+        self.structure = structure
+        self.given_plan = plan
+
+    def run(self) -> AssemblyState:
+        state = super().run()
+        if state.success:
+            state.message = (
+                f"reconfigured {len(self.structure.modules)} modules into {self.options.shape.name}"
+            )
+        return state
+
+    def _wait_for_fleet(self) -> list[Vehicle]:
+        ids = sorted(m.id for m in self.structure.modules)
+        self.state.phase = f"waiting for the structure's {len(ids)} vehicles"
+        self.log("decision", what="wait_for_structure", modules=ids)
+        deadline = time.monotonic() + self.options.wait_timeout_s
+        while True:
+            ready = {v.system_id: v for v in self.session.fleet if self._ready(v)}
+            missing = [i for i in ids if i not in ready]
+            if not missing:
+                break
+            if time.monotonic() > deadline:
+                raise AssemblyFailed(
+                    f"modules {missing} of the structure not heard with GPS and an onboard agent "
+                    f"within {self.options.wait_timeout_s:g} s (module ids are system ids); "
+                    "is this the structure flying now?"
+                )
+            self._sleep(POLL_S)
+        vehicles = [ready[i] for i in ids]
+        grounded = [
+            v.system_id for v in vehicles if v.landed_state != mavlink.MAV_LANDED_STATE_IN_AIR
+        ]
+        if grounded:
+            raise AssemblyFailed(f"modules {grounded} are not flying: take off first")
+        return vehicles
+
+    def _plan_and_assign(self, vehicles: list[Vehicle]) -> MissionSet:
+        s = self.state
+        first = vehicles[0]
+        assert first.lat is not None and first.lon is not None
+        self._origin = (first.lat, first.lon)
+        positions = {v.system_id: self._en(v) for v in vehicles}
+        s.keys = {v.system_id: v.key for v in vehicles}
+        self._check_places(positions)
+        s.phase = "planning"
+        plan = self.given_plan or plan_reconfiguration(self.structure, self.options.shape)
+        s.plan = plan
+        s.assignment = {m.id: m.id for m in plan.modules}
+        s.spares = []
+        centre = tuple(np.mean(list(positions.values()), axis=0))
+        missions = build_reconfiguration_missions(
+            plan, s.assignment, self._origin, positions, centre, self.options.config
+        )
+        undocks = sum(1 for step in plan.steps if step.kind == "undock")
+        self.log(
+            "decision",
+            what="plan",
+            algorithm=plan.algorithm,
+            undock_steps=undocks,
+            docking_steps=plan.docking_steps,
+            mission_steps=len(next(iter(missions.missions.values())).steps),
+        )
+        return missions
+
+    def _check_places(self, positions: dict[int, tuple[float, float]]) -> None:
+        """Each module near its place in the structure (as a rigid body fitted to the GPS)."""
+        width = DEFAULT_MODULE_WIDTH_M  # the planner plans structures at this cell size
+        cells = {m.id: m.cell for m in self.structure.modules}
+        offset = np.mean(
+            [np.subtract(positions[i], np.multiply(c, width)) for i, c in cells.items()], axis=0
+        )
+        tolerance = max(
+            MIN_PLACE_TOLERANCE_M, PLACE_TOLERANCE_SIGMAS * self.options.config.gps_sigma_m
+        )
+        for module, cell in sorted(cells.items()):
+            off = math.dist(positions[module], tuple(offset + np.multiply(cell, width)))
+            if off > tolerance:
+                raise AssemblyFailed(
+                    f"module {module} is {off:.1f} m from its place in the structure (GPS; "
+                    f"tolerance {tolerance:g} m): the structure given is not the one flying now"
+                )
+
+    def _recover(self, failure: Failure) -> int:
+        s = self.state
+        s.failures.append(failure)
+        self.log("failure", durable=True, **failure.to_dict())
+        self.hold_all(exclude={failure.vehicle})
+        raise AssemblyFailed(
+            f"module {failure.module} failed in mission step {failure.step}: {failure.reason}; "
+            "every vehicle holds. To go on: `modquad-gcs abort` lands everything; or bring the "
+            "agent back and run `modquad-gcs reconfigure` again from the structure as it is now"
+        )

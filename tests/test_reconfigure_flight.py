@@ -1,0 +1,325 @@
+"""Flying a reconfiguration: missions from a plan (gcs/missions.py), the command line, and real
+flights (modquad-sitl + one modquad-agent per vehicle + the ground station's runner, separate
+processes over real UDP MAVLink and Zenoh on free ports).
+
+The undock flight needs no camera: two modules are snapped together by GPS-exact flying (the
+simulator without GPS error or wind), then the ground station flies an undock-only plan: a
+member takes command of the structure, releases its latch, slides clear and flies off under
+its own command. The full square -> horseshoe reconfiguration needs six camera docks (minutes,
+not yet reliable): it is marked `flight` (opt-in, `python3 -m pytest -m flight`).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import threading
+import time
+from pathlib import Path
+from typing import Any
+
+import pytest
+from cli_helpers import run_main
+from pymavlink.dialects.v20 import common as mavlink
+from sitl_helpers import GroundStation, running_sitl
+
+from gcs.assembly import AssemblyOptions
+from gcs.demo import Processes, agent_command, free_tcp_port
+from gcs.fleet import FleetSession
+from gcs.mission_upload import AgentLink
+from gcs.missions import SLIDE_M, StagingConfig, build_reconfiguration_missions
+from onboard.phases import Lead, Ride, Stage, Undock
+from planner.geometry import Direction
+from planner.plan import InitialModule, Plan, PlanModule, Step, UndockAction, load_plan
+from planner.reconfigure import plan_reconfiguration
+from planner.shapes import Shape, Structure, StructureModule, load_shape
+from sitl_mock.bodies import EVENTS_KEY, WORLD_KEY, Face, WorldSnapshot
+from sitl_mock.gps import enu_to_geodetic
+from sitl_mock.zenoh_session import open_session
+
+ORIGIN = (47.397742, 8.545594, 488.0)  # the simulator's default geodetic origin
+PX = Direction.PX
+UNDOCK_CONFIG = StagingConfig(gps_sigma_m=0.3, takeoff=False)  # the simulator has no GPS error
+
+
+def square_plan(tmp_path: Path) -> Path:
+    path = tmp_path / "square3.json"
+    assert run_main("plan", "square3", "--out", str(path)).returncode == 0
+    return path
+
+
+# ---------------------------------------------------------------- missions
+
+
+def test_square_to_horseshoe_missions_give_every_piece_one_commander_per_step(
+    tmp_path: Path,
+) -> None:
+    square = load_plan(square_plan(tmp_path))
+    structure = Structure(tuple(StructureModule(m.id, m.cell, m.heading) for m in square.modules))
+    plan = plan_reconfiguration(structure, load_shape("horseshoe9"))
+    assert plan.initial is not None
+    positions = {m.id: (m.cell[0] * 0.5 + 10.0, m.cell[1] * 0.5) for m in plan.initial}
+    ids = {m.id: m.id for m in plan.modules}
+    missions = build_reconfiguration_missions(plan, ids, ORIGIN[:2], positions, (10.5, 0.5))
+    undocks = sum(1 for s in plan.steps if s.kind == "undock")
+    # take command, (release, lead) per undock step, regroup, then one step per dock step
+    n_steps = 1 + 2 * undocks + 1 + plan.docking_steps
+    for mission in missions.missions.values():
+        assert sorted(mission.steps) == list(range(n_steps))
+    by_step = {k: {m: missions.missions[m].roles[k] for m in ids} for k in range(n_steps)}
+    assert list(by_step[0].values()).count("lead") == 1  # one structure, one leader
+    # Every release step opens exactly the latches the plan cuts, from the moving side.
+    for number, step in enumerate(plan.steps[:undocks]):
+        k = 1 + 2 * number
+        opened = set()
+        for m in ids:
+            first, last = missions.missions[m].steps[k]
+            for phase in missions.missions[m].phases[first : last + 1]:
+                if isinstance(phase, Undock):
+                    opened.add(m)
+        moving = {i for a in step.actions for i in a.moving}  # type: ignore[union-attr]
+        assert opened and opened <= moving
+        # After it, each part gets a leader; a moving part slides along the undock direction.
+        leads = [
+            missions.missions[m].phases[missions.missions[m].steps[k + 1][0]]
+            for m in ids
+            if by_step[k + 1][m] == "lead"
+        ]
+        assert len(leads) == 2 * len(step.actions)
+        assert sum(1 for p in leads if isinstance(p, Lead) and p.slide_m == SLIDE_M) == len(
+            step.actions
+        )
+    # Riders name a master that is itself commanding in that step (no orphaned structure).
+    for k, roles in by_step.items():
+        for m, role in roles.items():
+            if role == "ride":
+                first, _ = missions.missions[m].steps[k]
+                ride = missions.missions[m].phases[first]
+                assert isinstance(ride, Ride) and roles[ride.master] != "ride", (k, m)
+
+
+def undock_only_plan() -> Plan:
+    """Modules 1 and 2 side by side (1 west of 2, both facing east); 1 undocks and leaves west."""
+    return Plan(
+        algorithm="reconfigure",
+        modules=[PlanModule(1, (0, 0), PX), PlanModule(2, (1, 0), PX)],
+        master=2,
+        steps=[Step(1, "undock", [UndockAction([1], [2], Direction.NX)])],
+        initial=[InitialModule(1, (0, 0), PX), InitialModule(2, (1, 0), PX)],
+    )
+
+
+def test_an_undock_only_plan_gives_take_command_release_slide_and_regroup() -> None:
+    plan = undock_only_plan()
+    missions = build_reconfiguration_missions(
+        plan, {1: 1, 2: 2}, ORIGIN[:2], {1: (1.5, 0.0), 2: (2.0, 0.0)}, (1.75, 0.0)
+    )
+    m1, m2 = missions.missions[1], missions.missions[2]
+    assert [m1.roles[k] for k in range(4)] == ["lead", "release", "lead", "regroup"]
+    assert [m2.roles[k] for k in range(4)] == ["ride", "ride", "lead", "regroup"]
+    assert m1.phases[1] == Undock(face=Face.FRONT, retreat_m=0.0, barrier=True)
+    slide = m1.phases[2]
+    assert isinstance(slide, Lead) and slide.slide_m == SLIDE_M and slide.bearing_deg == 270.0
+    assert isinstance(m1.phases[3], Stage) and isinstance(m2.phases[3], Stage)
+
+
+# ---------------------------------------------------------------- command line
+
+
+def test_plan_only_prints_the_steps_and_writes_the_plan(tmp_path: Path) -> None:
+    out = tmp_path / "reconf.json"
+    result = run_main(
+        "reconfigure", "horseshoe9", "--from", str(square_plan(tmp_path)), "--plan-only",
+        "--plan-out", str(out),
+    )  # fmt: skip
+    assert result.returncode == 0, result.stderr
+    assert "9 modules into horseshoe9: 3 undock steps, 3 docking steps" in result.stdout
+    assert load_plan(out).algorithm == "reconfigure"
+
+
+@pytest.mark.parametrize(
+    ("args", "words"),
+    [
+        (("horseshoe9", "--spares", "1"), "no --spares"),
+        (("nosuchshape",), "nosuchshape"),
+        (("t5",), "5"),  # 9 modules cannot become 5
+        (("horseshoe9", "--step-timeout", "0"), "--step-timeout"),
+    ],
+)
+def test_bad_input_is_one_line_and_exit_2(
+    tmp_path: Path, args: tuple[str, ...], words: str
+) -> None:
+    result = run_main("reconfigure", *args, "--from", str(square_plan(tmp_path)))
+    assert result.returncode == 2, result.stdout + result.stderr
+    lines = result.stderr.strip().splitlines()
+    assert len(lines) == 1 and words in lines[0]
+
+
+def test_without_the_structure_in_the_air_it_says_which_modules_it_did_not_hear(
+    tmp_path: Path,
+) -> None:
+    result = run_main(
+        "reconfigure", "horseshoe9", "--from", str(square_plan(tmp_path)),
+        "--link", "udpin:127.0.0.1:0", "--wait", "1",
+    )  # fmt: skip
+    assert result.returncode == 1
+    assert "modules [1, 2, 3, 4, 5, 6, 7, 8, 9] of the structure not heard" in result.stderr
+
+
+# ---------------------------------------------------------------- flights
+
+
+class WorldWatch:
+    """The simulator's Zenoh truth: latest snapshot and every world event."""
+
+    def __init__(self, endpoint: str) -> None:
+        self.session = open_session(connect=[endpoint], mode="client")
+        self.events: list[dict[str, Any]] = []
+        self.snapshot: WorldSnapshot | None = None
+        self._lock = threading.Lock()
+        self._subs = [
+            self.session.declare_subscriber(EVENTS_KEY, self._on_event),
+            self.session.declare_subscriber(WORLD_KEY, self._on_world),
+        ]
+
+    def _on_event(self, sample: Any) -> None:
+        with self._lock:
+            self.events.append(json.loads(sample.payload.to_bytes()))
+
+    def _on_world(self, sample: Any) -> None:
+        snapshot = WorldSnapshot.from_bytes(sample.payload.to_bytes())
+        with self._lock:
+            self.snapshot = snapshot
+
+    def of_type(self, kind: str) -> list[dict[str, Any]]:
+        with self._lock:
+            return [e for e in self.events if e.get("type") == kind]
+
+    def close(self) -> None:
+        for sub in self._subs:
+            sub.undeclare()
+        self.session.close()
+
+
+def _command_int(station: GroundStation, sysid: int, command: int, east: float, north: float):
+    lat, lon, _ = enu_to_geodetic(east, north, 0.0, ORIGIN)
+    message = mavlink.MAVLink_command_int_message(
+        sysid, 1, mavlink.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT, command, 0, 0,
+        -1, 0, 0, math.nan, round(lat * 1e7), round(lon * 1e7), 2.5,
+    )  # fmt: skip
+    station.send(sysid, message)
+
+
+def snap_side_by_side(gcs_port: int, watch: WorldWatch) -> None:
+    """Vehicles 1 (0, 0) and 2 (2, 0) take off; 1 flies exactly against 2's back face and the
+    magnets snap (possible only without GPS error: the test's way to a docked pair)."""
+    accepted = mavlink.MAV_RESULT_ACCEPTED
+    with GroundStation(gcs_port) as station:
+        station.discover([1, 2], timeout=10)
+        for v in (1, 2):
+            deadline = time.monotonic() + 15
+            while station.command(v, mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1).result != accepted:
+                assert time.monotonic() < deadline, "arming refused"
+                time.sleep(0.5)
+            assert station.command(v, mavlink.MAV_CMD_NAV_TAKEOFF, *[math.nan] * 7).result == (
+                accepted
+            )
+        deadline = time.monotonic() + 30
+        while not (watch.snapshot and min(m.z for m in watch.snapshot.modules) > 2.3):
+            assert time.monotonic() < deadline, "takeoff did not reach 2.3 m"
+            time.sleep(0.2)
+        _command_int(station, 1, mavlink.MAV_CMD_DO_REPOSITION, 1.5, 0.0)
+        deadline = time.monotonic() + 30
+        while not watch.of_type("dock"):
+            assert time.monotonic() < deadline, f"no snap; events {watch.events[-3:]}"
+            time.sleep(0.2)
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(300)
+def test_a_member_takes_command_undocks_and_flies_away_under_its_own_command(
+    tmp_path: Path,
+) -> None:
+    zenoh = f"tcp/127.0.0.1:{free_tcp_port()}"
+    sim_args = ("--zenoh", zenoh, "--gps-noise", "0", "--no-wind")
+    with running_sitl(2, *sim_args) as sitl:
+        watch = WorldWatch(zenoh)
+        processes = Processes(tmp_path)
+        try:
+            snap_side_by_side(sitl.gcs_port, watch)
+            (dock,) = watch.of_type("dock")
+            assert dock["master"] == 2  # 2 waited: the simulator made it the master
+            session = FleetSession.open([f"udpin:127.0.0.1:{sitl.gcs_port}"], None, None)
+            agents = AgentLink(session)
+            try:
+                session.start()
+                for v in (1, 2):
+                    processes.start(
+                        f"agent{v}", agent_command(v, sitl.offboard_base, sitl.gcs_port, zenoh)
+                    )
+                state = _fly_undock(session, agents)
+            finally:
+                agents.close()
+                session.close()
+        finally:
+            processes.stop()
+            watch.close()
+            assert sitl.alive(), sitl.stderr_text()[-500:]
+    assert state.success, state.message + _logs(tmp_path)
+    (take,) = watch.of_type("take_command")
+    assert take["master"] == 1 and take["previous"] == 2 and take["structure"] == [1, 2]
+    (undock,) = watch.of_type("undock")
+    assert sorted(undock["parts"]) == [[1], [2]]
+    assert watch.events.index(take) < watch.events.index(undock)
+    snapshot = watch.snapshot
+    assert snapshot is not None and snapshot.structures == [[1], [2]]
+    one, two = snapshot.pose(1), snapshot.pose(2)
+    # 1 slid west and flew to its place, the staging pitch west of 2 (within the 0.3 m
+    # acceptance radius of each); both hover.
+    assert one.x < 0.0 and abs(one.y) < 0.5
+    assert two.x - one.x == pytest.approx(UNDOCK_CONFIG.pitch_m(0.5), abs=0.6)
+    assert min(one.z, two.z) > 2.0
+    assert snapshot.extra["masters"] == {"1": 1, "2": 2}
+
+
+def _fly_undock(session: FleetSession, agents: AgentLink) -> Any:
+    from gcs.reconfiguration import Reconfiguration
+
+    plan = undock_only_plan()
+    structure = Structure(tuple(StructureModule(m.id, m.cell, m.heading) for m in plan.initial))
+    options = AssemblyOptions(
+        shape=Shape(frozenset(m.cell for m in plan.modules), "apart"),
+        config=UNDOCK_CONFIG,
+        wait_timeout_s=60.0,
+        stage_timeout_s=60.0,
+        step_timeout_s=60.0,
+    )
+    return Reconfiguration(session, agents, options, structure, plan=plan).run()
+
+
+def _logs(folder: Path) -> str:
+    return "".join(
+        f"\n--- {p.name}\n{p.read_text(errors='replace')[-1500:]}" for p in folder.glob("*.log")
+    )
+
+
+@pytest.mark.flight
+@pytest.mark.timeout(1800)
+def test_the_assembled_square_reconfigures_into_the_horseshoe(tmp_path: Path) -> None:
+    """Issue 6: the 3x3 square, assembled by camera, becomes the 9-module horseshoe."""
+    from gcs.demo import DemoOptions, run_demo
+
+    report = run_demo(
+        DemoOptions(
+            shape="square3",
+            reconfigure_to="horseshoe9",
+            report=str(tmp_path / "report.json"),
+            log_dir=str(tmp_path / "logs"),
+            events=str(tmp_path / "events.jsonl"),
+        ),
+        log=lambda line: None,
+    )
+    assert report["success"], report["message"]
+    reconfiguration = report["reconfiguration"]
+    assert reconfiguration["success"], reconfiguration["message"]
+    assert reconfiguration["final_structure_matches"] is True
