@@ -221,7 +221,7 @@ def test_lost_ground_station_holds_then_lands_a_flying_vehicle(
         held = harness.wait_status(AgentStatus.HELD, 1, 10.0)
         assert held is not None
         assert harness.wait_text("failsafe: ground station lost", 5.0) is not None
-        assert time.monotonic() - lost_at >= 1.5
+        assert time.monotonic() - lost_at >= 0.9  # 2 s after the last beat, <= 1 s before stop
         assert _landed_state(watcher, 5.0) == mavlink.MAV_LANDED_STATE_IN_AIR
         # Stage 2: land, and the vehicle (not only the agent) is on the ground.
         assert harness.wait_status(AgentStatus.LANDING, None, 10.0) is not None
