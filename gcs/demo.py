@@ -208,6 +208,7 @@ class DemoOptions:
     tlog: str | None = None
     step_timeout_s: float = 240.0
     log_dir: str | None = None
+    reconfigure_to: str | None = None  # then reconfigure the assembled structure into this
     key: str | None = None  # fleet key file; None: a temporary key for this run
     # Where the simulator and agents send, given the ground station's port (default: there).
     # Tests and benchmarks put a fault proxy in between (tests/fault_proxy.py).
@@ -290,6 +291,14 @@ def run_demo(
         time.sleep(0.5)  # the last dock event and snapshot are on their way
         report = build_report(state, options.shape, observer, time.monotonic() - wall0)
         log(f"modquad-gcs demo: {'SUCCESS' if report['success'] else 'FAILED'}: {state.message}")
+        if options.reconfigure_to and report["success"]:
+            from gcs.reconfiguration import reconfigure_assembled
+
+            again = reconfigure_assembled(assembly, load_shape(options.reconfigure_to))
+            time.sleep(0.5)
+            wall = time.monotonic() - wall0
+            report["reconfiguration"] = build_report(again, options.reconfigure_to, observer, wall)
+            log(f"modquad-gcs demo: reconfiguration: {again.message}")
         if options.report:
             write_report(report, options.report)
         if options.plot and state.plan is not None:

@@ -14,6 +14,7 @@ No spares: a module that fails stops the run with every vehicle holding.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import time
 
@@ -27,7 +28,7 @@ from gcs.mission_upload import AgentLink
 from gcs.missions import MissionSet, build_reconfiguration_missions
 from planner.plan import DEFAULT_MODULE_WIDTH_M, Plan
 from planner.reconfigure import plan_reconfiguration
-from planner.shapes import Structure
+from planner.shapes import Shape, Structure, StructureModule
 
 PLACE_TOLERANCE_SIGMAS = 4.0  # a module further than this from its place is not that structure
 MIN_PLACE_TOLERANCE_M = 2.0
@@ -138,3 +139,24 @@ class Reconfiguration(Assembly):
             "every vehicle holds. To go on: `modquad-gcs abort` lands everything; or bring the "
             "agent back and run `modquad-gcs reconfigure` again from the structure as it is now"
         )
+
+
+def reconfigure_assembled(assembly: Assembly, target: Shape) -> AssemblyState:
+    """Reconfigure the structure `assembly` has just built (its plan's final cells and headings,
+    module ids turned into the vehicles' ids) into `target`, on the same links and logs."""
+    s = assembly.state
+    if s.plan is None or not s.success:
+        raise AssemblyFailed("nothing assembled to reconfigure")
+    structure = Structure(
+        tuple(StructureModule(s.assignment[m.id], m.cell, m.heading) for m in s.plan.modules),
+        name=assembly.options.shape.name,
+    )
+    options = dataclasses.replace(
+        assembly.options,
+        shape=target,
+        spares=0,
+        config=dataclasses.replace(assembly.options.config, takeoff=False),
+    )
+    again = Reconfiguration(assembly.session, assembly.agents, options, structure, assembly.events)
+    again.on_step = assembly.on_step
+    return again.run()

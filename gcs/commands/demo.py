@@ -44,6 +44,9 @@ def register(subparsers: Any) -> None:
     parser.add_argument("--step-timeout", type=float, default=240.0, metavar="S")
     parser.add_argument("--logs", metavar="DIR", help="keep the processes' logs here")
     parser.add_argument(
+        "--reconfigure-to", metavar="SHAPE", help="then reconfigure the structure into SHAPE"
+    )
+    parser.add_argument(
         "--key", metavar="FILE", help="fleet signing key (default: a new key for this run)"
     )
     parser.set_defaults(func=run)
@@ -61,6 +64,8 @@ def run(args: argparse.Namespace) -> int:
     if args.spares < 0 or not (math.isfinite(args.gps_noise) and args.gps_noise >= 0):
         raise InputError("--spares and --gps-noise must be >= 0")
     load_shape(args.shape)  # a bad shape is one line before anything starts
+    if args.reconfigure_to:
+        _check_reconfiguration(args.shape, args.reconfigure_to)
     if args.key:
         load_key(args.key)  # so is a bad key file
     # SIGTERM ends the demo like Ctrl-C: vehicles hold and land, every child process is stopped.
@@ -81,6 +86,7 @@ def run(args: argparse.Namespace) -> int:
             tlog=args.tlog,
             step_timeout_s=args.step_timeout,
             log_dir=args.logs,
+            reconfigure_to=args.reconfigure_to,
             key=args.key,
         )
     )
@@ -89,4 +95,18 @@ def run(args: argparse.Namespace) -> int:
         f"{report['docking_steps']} docking steps, wall {report['wall_time_s']:.1f} s, "
         f"sim {report['sim_time_s']} s; report {args.report}"
     )
-    return 0 if report["success"] else 1
+    again = report.get("reconfiguration")
+    if again is not None:
+        print(f"modquad-gcs demo: reconfiguration into {args.reconfigure_to}: "
+              f"{'success' if again['success'] else 'FAILED'}: {again['message']}")  # fmt: skip
+    ok = report["success"] and (args.reconfigure_to is None or bool(again and again["success"]))
+    return 0 if ok else 1
+
+
+def _check_reconfiguration(shape: str, target: str) -> None:
+    """The target is readable and has as many cells as the shape (one line, exit 2, if not)."""
+    size, target_size = len(load_shape(shape)), len(load_shape(target))
+    if size != target_size:
+        raise InputError(
+            f"--reconfigure-to {target}: {target_size} modules, but {shape} has {size}"
+        )
