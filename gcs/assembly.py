@@ -234,7 +234,7 @@ class Assembly:
         self.hold_all()
         point = saved.resume_point(self._fresh_words(assigned, since))
         self.log("decision", durable=True, what="resume_point", first_step=point.first_step,
-                 done=[list(a) for a in sorted(point.done)], restage=sorted(point.restage),
+                 done=[list(a) for a in sorted(point.all_done)], restage=sorted(point.restage),
                  docks_done=len(point.all_done))  # fmt: skip
         previous = MissionSet({}, saved.staging, saved.origin, saved.config, saved.first_step)
         missions = resume_missions(

@@ -147,6 +147,26 @@ def test_a_replacement_in_the_log_changes_the_assignment(tmp_path: Path) -> None
     assert saved.assignment == {1: 11, 2: 99} and 99 in saved.missions
 
 
+def test_a_second_resume_knows_the_docks_the_first_one_found(tmp_path: Path) -> None:
+    """Docks only the agents had reported (the log never saw them) are in the first resume's
+    record, so a crash of the resumed run does not lose them."""
+    assembly, _missions, path = _logged_run(tmp_path, "####")
+    plan = assembly.state.plan
+    assert plan is not None
+    assembly.log("decision", what="resume_point", first_step=2, done=[[1, 0], [1, 1]],
+                 restage=[], docks_done=2)  # fmt: skip
+    from gcs.missions import resume_missions
+
+    assembly.state.missions = resume_missions(
+        plan, assembly.state.assignment, ORIGIN, _missions, 2, set(), set()
+    )
+    assembly._record_missions()
+    assert assembly.events is not None
+    assembly.events.close()
+    point = SavedRun.from_log(path).resume_point({})
+    assert point.first_step == 2 and {(1, 0), (1, 1)} <= point.all_done
+
+
 def test_the_records_resume_reads_are_fsynced_as_they_happen(tmp_path: Path) -> None:
     from gcs.events import DURABLE_KINDS
 
