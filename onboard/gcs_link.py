@@ -19,6 +19,7 @@ from __future__ import annotations
 import ipaddress
 import math
 import os
+import socket
 import sys
 import time
 from collections.abc import Callable
@@ -76,6 +77,16 @@ def parse_gcs_url(url: str) -> str:
     return f"{scheme}:{host}:{int(port_text)}"
 
 
+def _bind_toward(sock: socket.socket, destination: tuple[str, int]) -> None:
+    """Bind an unbound UDP socket to the one local address that routes to `destination`
+    (127.0.0.1 for a ground station on loopback). Left unbound, the first send would bind it to
+    0.0.0.0, and the agent would listen on every interface of the vehicle."""
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as probe:
+        probe.connect(destination)  # UDP connect sends nothing: it only picks the route
+        local = probe.getsockname()[0]
+    sock.bind((local, 0))
+
+
 class AgentHandler(Protocol):
     """What the agent decides; the link only carries the question and the answer."""
 
@@ -122,6 +133,8 @@ class GcsLink:
         self.conn: Any = mavutil.mavlink_connection(
             device, source_system=system_id, source_component=AGENT_COMPONENT, dialect="common"
         )
+        if device.startswith("udpout:"):
+            _bind_toward(self.conn.port, self.conn.destination_addr)
         self.mav: Any = self.conn.mav
         self.signing_counts = SigningCounts()
         self._verifier: Verifier | None = None

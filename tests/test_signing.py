@@ -30,6 +30,7 @@ from sitl_helpers import GroundStation, Sitl, px4_mode, running_sitl
 
 from gcs.fleet import FleetSession
 from gcs.link import LinkHub
+from onboard.gcs_link import GcsLink, parse_gcs_url
 from onboard.phases import AgentStatus, Land, Takeoff
 from onboard.signing import (
     FleetKey,
@@ -452,6 +453,14 @@ def test_agent_rejects_an_unsigned_mission_and_accepts_the_signed_one(
     assert harness.upload(mission) == mavlink.MAV_MISSION_ACCEPTED
     assert harness.download() == mission
     assert process.poll() is None
+
+
+def test_the_agents_ground_station_socket_is_bound_to_loopback_not_every_interface() -> None:
+    link = GcsLink(parse_gcs_url(f"udpout:127.0.0.1:{free_udp_port()}"), 3, handler=None)  # type: ignore[arg-type]
+    try:
+        assert link.conn.port.getsockname()[0] == "127.0.0.1"
+    finally:
+        link.close()
 
 
 def test_agent_refuses_a_key_file_others_can_read(tmp_path: Path, key: FleetKey) -> None:
