@@ -123,7 +123,8 @@ class AgentLink:
             self._heard[(link, sysid)] = self.session.clock()
 
     def _on_life(self, link: int, peer: Peer, sysid: int, compid: int, seq: int, msg: Any) -> None:
-        if compid == AGENT_COMPONENT:
+        if compid == AGENT_COMPONENT:  # also an address: `abort` finds agents whose beats were lost
+            self._peers[(link, sysid)] = peer
             self._heard[(link, sysid)] = self.session.clock()
 
     def _on_ack(self, link: int, peer: Peer, sysid: int, compid: int, seq: int, msg: Any) -> None:

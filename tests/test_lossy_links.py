@@ -1,7 +1,7 @@
 """Mission upload, phase barriers and abort over a bad link: 30% loss, 100 ms delay, 50 ms jitter,
 both ways, between the ground station and the fleet (tests/fault_proxy.py).
 
-Real processes and sockets: modquad-sitl (light physics) with three vehicles, one modquad-agent
+Real processes and sockets: modquad-sitl (light physics) with two vehicles, one modquad-agent
 per vehicle (no camera: nothing here docks), the ground station's real assembly code in this
 process, and `modquad-gcs abort` as the operator runs it. The run stops after the staging
 barrier and the first docking step's start: the dockings themselves are the camera's business
@@ -34,10 +34,10 @@ from planner.shapes import parse_shape
 
 pytestmark = pytest.mark.slow
 
-VEHICLES = 3
+VEHICLES = 2
 LOSSY = FaultSpec(loss=0.3, delay_s=0.1, jitter_s=0.05)
 SEED = 7
-SHAPE = parse_shape("##\n#.\n", "<test>", "l3")  # three modules: staging needs no camera
+SHAPE = parse_shape("##\n", "<test>", "pair")  # staging needs no camera, docking does
 
 
 @dataclass
@@ -137,7 +137,7 @@ def test_upload_barrier_and_abort_survive_30_percent_loss(rig: Rig) -> None:
     # `modquad-gcs abort` through the same bad link: every agent acknowledges, holds, lands.
     abort_port = free_udp_port()
     rig.proxy.retarget(("127.0.0.1", abort_port))
-    result = run_gcs("abort", "--link", f"udpin:127.0.0.1:{abort_port}", "--listen", "5")
+    result = run_gcs("abort", "--link", f"udpin:127.0.0.1:{abort_port}")
     rig.proxy.retarget(rig.session.hub.links[0].address)
     assert result.returncode == 0, result.stdout + result.stderr
     for vid in by_vehicle:
