@@ -99,8 +99,10 @@ def of_type(messages: list[mavlink.MAVLink_message], kind: str) -> list[mavlink.
     return [m for m in messages if m.get_type() == kind]
 
 
-def armed_states(messages: list[mavlink.MAVLink_message]) -> set[bool]:
-    return {bool(m.base_mode & ARMED) for m in of_type(messages, "HEARTBEAT")}
+def armed_states(station: GroundStation, seen: list[mavlink.MAVLink_message]) -> set[bool]:
+    """Arm states in the heartbeats `seen` during an attack plus the next one after it."""
+    beats = [*of_type(seen, "HEARTBEAT"), station.wait_type(1, "HEARTBEAT", timeout=3)]
+    return {bool(m.base_mode & ARMED) for m in beats}
 
 
 def arm_message(arm: bool, force: bool = False) -> mavlink.MAVLink_message:
@@ -163,7 +165,7 @@ def test_unsigned_and_wrong_key_clients_cannot_arm(signed: GroundStation) -> Non
             intruder.send(1, arm_message(True))
             intruder.send(1, arm_message(True, force=True))
             seen = collect(signed, QUIET_S)
-            assert armed_states(seen) == {False}, f"armed by key {secret}"
+            assert armed_states(signed, seen) == {False}, f"armed by key {secret}"
             assert not of_type(seen, "COMMAND_ACK")  # the vehicle did not even answer
             assert not received_anything(intruder)  # and sent the intruder nothing
 
@@ -214,7 +216,7 @@ def test_a_replayed_signed_arm_command_is_rejected(signed: GroundStation) -> Non
         seen = collect(signed, QUIET_S)
     signed.send_bytes(1, captured)  # from the ground station's own address too
     seen += collect(signed, QUIET_S)
-    assert armed_states(seen) == {False}
+    assert armed_states(signed, seen) == {False}
     assert not of_type(seen, "COMMAND_ACK")
 
 
@@ -266,8 +268,9 @@ def test_unsigned_client_cannot_move_a_flying_vehicle_the_signed_one_can(
             ))  # fmt: skip
             intruder.send(1, arm_message(False, force=True))
             seen = collect(signed, QUIET_S)
-        assert armed_states(seen) == {True}
-        assert {px4_mode(m) for m in of_type(seen, "HEARTBEAT")} == {HOLD}
+        assert armed_states(signed, seen) == {True}
+        assert {px4_mode(m) for m in of_type(seen, "HEARTBEAT")} <= {HOLD}
+        assert px4_mode(signed.wait_type(1, "HEARTBEAT", timeout=3)) == HOLD
         assert not of_type(seen, "COMMAND_ACK")
         now_north, now_east, now_alt = position(signed)
         assert math.dist((now_north, now_east), (north, east)) < 0.5
