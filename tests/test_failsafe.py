@@ -4,10 +4,12 @@ when the ground station's heartbeats stop."""
 
 from __future__ import annotations
 
+import json
 import subprocess
 import sys
 import threading
 import time
+import types
 from collections.abc import Iterator
 
 import pytest
@@ -18,6 +20,7 @@ from sitl_helpers import GroundStation, running_sitl
 from onboard.failsafe import (
     Action,
     FailsafeConfig,
+    FailsafeDriver,
     GcsLossMonitor,
     LinkState,
 )
@@ -118,6 +121,62 @@ def test_bad_failsafe_arguments_exit_2_with_one_line(args: list[str]) -> None:
     done = subprocess.run(cmd, capture_output=True, text=True, timeout=30)
     assert done.returncode == 2
     assert len(done.stderr.strip().splitlines()) == 1 and "Traceback" not in done.stderr
+
+
+class _Recorder:
+    """Stands in for the agent's surroundings (its GCS link, autopilot telemetry and Zenoh
+    session) so the driver's wiring can be checked on a fake clock."""
+
+    def __init__(self) -> None:
+        self.id = 7
+        self.passive = False
+        self.status = AgentStatus.RUNNING
+        self.texts: list[tuple[str, int]] = []
+        self.commands: list[int] = []
+        self.published: list[dict] = []
+        self.gcs = types.SimpleNamespace(
+            conn=types.SimpleNamespace(message_hooks=[]),
+            statustext=lambda text, severity: self.texts.append((text, severity)),
+        )
+        self.autopilot = types.SimpleNamespace(telemetry=types.SimpleNamespace(in_air=True))
+        publisher = types.SimpleNamespace(put=lambda data: self.published.append(json.loads(data)))
+        self.keys: list[str] = []
+        self.zenoh = types.SimpleNamespace(
+            declare_publisher=lambda key: self.keys.append(key) or publisher
+        )
+
+    def command(self, command: int, params: tuple[float, ...]) -> tuple[int, None]:
+        self.commands.append(command)
+        return mavlink.MAV_RESULT_ACCEPTED, None
+
+
+def test_the_driver_hears_gcs_heartbeats_and_commands_the_agent() -> None:
+    agent = _Recorder()
+    now = [100.0]
+    driver = FailsafeDriver(agent, FailsafeConfig(2.0, 3.0), clock=lambda: now[0])
+    (hook,) = agent.gcs.conn.message_hooks
+    gcs_beat = mavlink.MAVLink_heartbeat_message(
+        mavlink.MAV_TYPE_GCS, mavlink.MAV_AUTOPILOT_INVALID, 0, 0, 0, 3
+    )
+    vehicle_beat = mavlink.MAVLink_heartbeat_message(
+        mavlink.MAV_TYPE_QUADROTOR, mavlink.MAV_AUTOPILOT_PX4, 0, 0, 0, 3
+    )
+    hook(None, gcs_beat)
+    assert driver.monitor.state is LinkState.CONNECTED
+    for _ in range(12):  # only a ground station's heartbeat counts
+        now[0] += 0.25
+        hook(None, vehicle_beat)
+        driver.tick()
+    assert agent.commands == [mavlink.MAV_CMD_DO_PAUSE_CONTINUE]
+    assert "ground station lost" in agent.texts[-1][0]
+    assert agent.texts[-1][1] == mavlink.MAV_SEVERITY_CRITICAL
+    assert agent.keys == ["modquad/agent/7/failsafe"]
+    assert agent.published[-1]["state"] == "lost_holding"
+    assert agent.published[-1]["action"] == "hold"
+    now[0] += 3.0
+    driver.tick()
+    assert agent.commands[-1] == mavlink.MAV_CMD_NAV_LAND
+    assert agent.published[-1]["state"] == "lost_landing"
 
 
 # ---------------------------------------------------------------- process test
