@@ -18,6 +18,7 @@ path too. MAVLink 1 frames cannot be signed and are dropped then.
 
 from __future__ import annotations
 
+import logging
 import selectors
 import socket
 import struct
@@ -55,6 +56,7 @@ _UNKNOWN = mavlink.MAVLink_unknown
 _x25crc = mavlink.x25crc  # uses fastcrc (a pymavlink dependency) when present
 
 Peer = tuple[str, int]
+log = logging.getLogger("modquad.signing")
 # handler(link index, peer address, system id, component id, sequence number, message)
 MessageHandler = Callable[[int, Peer, int, int, int, mavlink.MAVLink_message], None]
 # fast handler(link index, peer, system id, component id, sequence, payload tuple in wire order)
@@ -114,6 +116,7 @@ class LinkStats:
     sent: int = 0
     send_errors: int = 0
     signing: SigningCounts = field(default_factory=SigningCounts)  # refusals with a key set
+    signed_without_key: int = 0  # signed frames heard by a link without a key (not checked)
 
 
 @dataclass
@@ -235,6 +238,8 @@ class UdpLink:
                 length += data[i + 1]
                 if magic == _V2_MAGIC and data[i + 2] & _IFLAG_SIGNED:
                     length += _SIGNATURE
+                    if verifier is None:
+                        self._signed_without_key()
             if i + header > end or i + length > end:
                 if not resyncing:
                     stats.truncated += 1
@@ -304,6 +309,16 @@ class UdpLink:
             self.index, peer, data[i + 5], data[i + 6], data[i + 4], fast.unpacker.unpack(payload)
         )
         return True
+
+    def _signed_without_key(self) -> None:
+        """Signing vehicles ignore an unsigned ground station: say so once per link."""
+        self.stats.signed_without_key += 1
+        if self.stats.signed_without_key == 1:
+            log.warning(
+                "%s: the vehicles sign their packets but no --key was given: "
+                "they will ignore our commands",
+                self.url,
+            )
 
     def _skip_garbage(self, data: bytes, start: int, counted: bool = True) -> int:
         """Index of the next possible frame start at or after ``start`` (or the end)."""

@@ -390,6 +390,24 @@ def test_ground_station_links_refuse_unsigned_frames_on_the_fast_path_too(key: F
             session.close()
 
 
+def test_a_ground_station_without_a_key_says_the_vehicles_sign(
+    key: FleetKey, caplog: pytest.LogCaptureFixture
+) -> None:
+    hub = LinkHub.open(["udpin:127.0.0.1:0"])
+    session = FleetSession(hub, send_heartbeats=False).start()
+    vehicle = mavlink.MAVLink(None, srcSystem=5, srcComponent=1)
+    enable_signing(vehicle, key, link_id=1)
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as sock:
+        try:
+            sock.sendto(beat(vehicle) + beat(vehicle), hub.links[0].address)
+            assert wait_for(lambda: hub.links[0].stats.signed_without_key == 2)
+            assert session.fleet.get(0, 5) is not None  # heard (signatures are not checked)
+        finally:
+            session.close()
+    warnings = [r for r in caplog.records if "no --key" in r.getMessage()]
+    assert len(warnings) == 1  # once per link, not per frame
+
+
 def test_fleet_command_with_a_key_sees_the_signed_vehicle_and_counts_refusals(
     key: FleetKey,
 ) -> None:

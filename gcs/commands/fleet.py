@@ -167,6 +167,9 @@ def _summary(session: FleetSession) -> str:
     agents = sum(1 for v in session.fleet if v.agent is not None)
     signed = any(link.signing is not None for link in session.hub.links)
     signing = f"; signing on: {session.hub.signing_counts().describe()}" if signed else ""
+    unchecked = sum(s.signed_without_key for s in stats)
+    if unchecked:
+        signing = f"; {unchecked} signed frames heard but no --key: vehicles ignore our commands"
     return (
         f"{len(session.fleet)} vehicles ({lost} lost, {agents} with agents) on "
         f"{len(stats)} link(s); {sum(s.messages for s in stats)} messages, "
