@@ -167,6 +167,25 @@ def test_a_second_resume_knows_the_docks_the_first_one_found(tmp_path: Path) -> 
     assert point.first_step == 2 and {(1, 0), (1, 1)} <= point.all_done
 
 
+def test_only_this_runs_events_count(tmp_path: Path) -> None:
+    """After the run's end, another run's mission sets (a reconfiguration in the same log) are
+    not taken for this one's; a resume of this run reopens it."""
+    assembly, _missions, path = _logged_run(tmp_path, "##")
+    assembly.log("mission_end", success=False, message="module 2 failed")
+    assembly.state.missions = build_missions(
+        assembly.state.plan, {1: 50, 2: 51}, ORIGIN, (0.0, 0.0)
+    )  # type: ignore[arg-type]
+    assembly._record_missions()  # not this run's
+    assert assembly.events is not None
+    saved = SavedRun.from_events(read_events(path).events)
+    assert set(saved.missions) == {11, 12} and saved.ended == "module 2 failed"
+    assembly.log("decision", what="resume", log=str(path))
+    assembly._record_missions()
+    assembly.events.close()
+    saved = SavedRun.from_log(path)
+    assert set(saved.missions) == {50, 51} and not saved.closed
+
+
 def test_the_records_resume_reads_are_fsynced_as_they_happen(tmp_path: Path) -> None:
     from gcs.events import DURABLE_KINDS
 

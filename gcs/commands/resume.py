@@ -79,6 +79,7 @@ class SavedRun:
     docks_done: set[Dock] = field(default_factory=set)
     ended: str | None = None  # the last mission_end's message, if the run ended
     succeeded: bool = False
+    closed: bool = False  # after mission_end, until a resume of this run: not this run's events
 
     @classmethod
     def from_log(cls, path: str | Path) -> SavedRun:
@@ -123,6 +124,10 @@ class SavedRun:
 
     def _apply(self, e: dict[str, Any]) -> None:
         kind = e.get("kind")
+        if kind == "decision" and e.get("what") == "resume":
+            self.closed = False
+        if self.closed:  # e.g. a reconfiguration run after this one, in the same log
+            return
         if kind == "missions":
             self._missions(e)
         elif kind == "step_complete":
@@ -139,6 +144,7 @@ class SavedRun:
         elif kind == "mission_end":
             self.ended = str(e.get("message", ""))
             self.succeeded = bool(e.get("success"))
+            self.closed = True
 
     def _missions(self, e: dict[str, Any]) -> None:
         if not e.get("rejoin"):  # a new set: its steps start over
