@@ -11,6 +11,7 @@ import threading
 import time
 import types
 from collections.abc import Iterator
+from pathlib import Path
 
 import pytest
 from agent_harness import AgentHarness
@@ -316,3 +317,42 @@ def test_ground_station_back_before_landing_keeps_it_held(
             harness.command(mavlink.MAV_CMD_DO_PAUSE_CONTINUE, [1]) == mavlink.MAV_RESULT_ACCEPTED
         )
         assert harness.wait_status(AgentStatus.RUNNING, 1, 5.0) is not None
+
+
+def test_with_a_fleet_key_an_unsigned_gcs_heartbeat_does_not_count(tmp_path: Path) -> None:
+    """A forged (unsigned) ground-station heartbeat can neither arm nor feed the failsafe."""
+    from cli_helpers import run_main
+
+    key = tmp_path / "keys" / "fleet.key"
+    key.parent.mkdir(mode=0o700)
+    assert run_main("keys", "new", "--key", str(key)).returncode == 0
+    harness = AgentHarness(1)  # unsigned
+    agent = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "onboard.agent",
+            "--id",
+            "1",
+            "--autopilot",
+            "udpin://127.0.0.1:1",
+            "--gcs",
+            harness.url,
+            "--key",
+            str(key),
+        ],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
+    try:
+        assert harness.wait_mode(lambda w: True, 30.0) is not None
+        for _ in range(3):
+            harness.mav.heartbeat_send(
+                mavlink.MAV_TYPE_GCS, mavlink.MAV_AUTOPILOT_INVALID, 0, 0, mavlink.MAV_STATE_ACTIVE
+            )
+        assert harness.wait_text("unsigned", 5.0) is not None  # the agent saw and refused them
+        assert harness.wait_text("failsafe: ground station connected", 0.5) is None
+    finally:
+        agent.terminate()
+        agent.wait(10)
+        harness.close()
