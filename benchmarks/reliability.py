@@ -1,0 +1,360 @@
+"""Mission upload and the end-to-end demo over lossy links (tests/fault_proxy.py).
+
+    python3 benchmarks/reliability.py                       # upload table, results file
+    python3 benchmarks/reliability.py --seeds 3 --sizes 9 41 --losses 0 0.1 0.3 0.5
+    python3 benchmarks/reliability.py --demo t5 --demo-seeds 3 --demo-losses 0 0.3
+
+Upload: the ground station's real upload path (gcs.assembly's parallel upload: AgentLink's
+MISSION_COUNT / items / ACK, then the read-back compared field by field) of the real missions
+for square3 (9 agents) or hourglass41 (41 agents), through the fault proxy with the same faults
+both ways. The agents' side is the real onboard/gcs_link.py (the agent's MAVLink component,
+one UDP socket each), all in one process polled every 20 ms, with a handler that accepts every
+mission: no autopilot, MAVSDK or camera. 41 full agent processes (each with MAVSDK's server)
+would measure two busy cores, not the link. Time = from the first MISSION_COUNT until every
+agent's mission is verified.
+
+Demo: `modquad-gcs demo SHAPE` (gcs.demo.run_demo) with the proxy inserted between the
+simulator + agents and the ground station (DemoOptions.fleet_port); success over seeds.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import os
+import statistics
+import sys
+import tempfile
+import threading
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+ROOT = Path(__file__).resolve().parents[1]
+# Run as a script, this file's folder leads sys.path and would shadow `gcs` and `planner`.
+_HERE = Path(__file__).resolve().parent
+sys.path[:] = [p for p in sys.path if Path(p or ".").resolve() != _HERE]
+sys.path.insert(0, str(ROOT))  # tests.fault_proxy
+
+from gcs.assembly import Assembly, AssemblyFailed, AssemblyOptions  # noqa: E402
+from gcs.fleet import FleetSession  # noqa: E402
+from gcs.mission_upload import AgentLink, same_item  # noqa: E402
+from gcs.missions import build_missions  # noqa: E402
+from onboard.gcs_link import GcsLink  # noqa: E402
+from onboard.phases import AgentStatus, ModeWord, Phase, encode_phase  # noqa: E402
+from planner.api import make_plan  # noqa: E402
+from planner.shapes import load_shape  # noqa: E402
+from tests.fault_proxy import FaultProxy, FaultSpec  # noqa: E402
+
+RESULTS = ROOT / "benchmarks" / "results" / "reliability.md"
+SHAPES = {9: "square3", 41: "hourglass41"}
+ORIGIN = (47.397742, 8.545594)  # the simulator's home
+DISCOVER_TIMEOUT_S = 60.0
+POLL_S = 0.02
+HEARTBEAT_S = 1.0
+
+
+def faults(loss: float) -> FaultSpec:
+    """The lossy rows add 100 ms delay with 50 ms jitter; the clean row has none."""
+    if loss == 0:
+        return FaultSpec()
+    return FaultSpec(loss=loss, delay_s=0.1, jitter_s=0.05)
+
+
+# ---------------------------------------------------------------- agents' side
+
+
+class _AcceptAll:
+    """An agent handler that takes every mission (what the real agent does when idle)."""
+
+    def __init__(self) -> None:
+        self.phases: list[Phase] = []
+
+    def accept_mission(self, phases: list[Phase]) -> str | None:
+        self.phases = phases
+        return None
+
+    def clear_mission(self) -> str | None:
+        self.phases = []
+        return None
+
+    def start_phase(self, seq: int) -> tuple[int, str | None]:
+        return 0, None
+
+    def command(self, command: int, params: tuple[float, ...]) -> tuple[int, str | None]:
+        return 0, None
+
+
+class AgentLinks:
+    """`count` agents' GcsLink components sending to `port`, polled by one thread."""
+
+    def __init__(self, count: int, port: int) -> None:
+        self.handlers = {i: _AcceptAll() for i in range(1, count + 1)}
+        self.links = {
+            i: GcsLink(f"udpout:127.0.0.1:{port}", i, h) for i, h in self.handlers.items()
+        }
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, name="agents", daemon=True)
+        self._thread.start()
+
+    def _run(self) -> None:
+        word = ModeWord(0, 0, AgentStatus.IDLE, 0)
+        next_beat = 0.0
+        while not self._stop.wait(POLL_S):
+            now = time.monotonic()
+            beat = now >= next_beat
+            if beat:
+                next_beat = now + HEARTBEAT_S
+            for link in self.links.values():
+                link.poll()
+                if beat:
+                    link.send_heartbeat(word, 4)
+
+    def close(self) -> None:
+        self._stop.set()
+        self._thread.join(timeout=5.0)
+        for link in self.links.values():
+            link.close()
+
+
+# ---------------------------------------------------------------- one upload run
+
+
+@dataclass
+class UploadRun:
+    agents: int
+    loss: float
+    seed: int
+    ok: bool
+    seconds: float
+    resends: int
+    attempts: int
+    reason: str = ""
+
+
+def upload_run(agents: int, loss: float, seed: int) -> UploadRun:
+    shape = load_shape(SHAPES[agents])
+    plan = make_plan(shape)
+    assignment = {m.id: m.id for m in plan.modules}
+    missions = build_missions(plan, assignment, ORIGIN, (0.0, 0.0))
+    with tempfile.TemporaryDirectory() as tmp:
+        events_path = os.path.join(tmp, "events.jsonl")
+        session = FleetSession.open(["udpin:127.0.0.1:0"], None, events_path)
+        agent_link = AgentLink(session)
+        spec = faults(loss)
+        proxy = FaultProxy(session.hub.links[0].address, spec, spec, seed).start()
+        fleet = AgentLinks(agents, proxy.port)
+        try:
+            session.start()
+            deadline = time.monotonic() + DISCOVER_TIMEOUT_S
+            while len(agent_link.agents()) < agents:
+                if time.monotonic() > deadline:
+                    return UploadRun(agents, loss, seed, False, 0.0, 0, 0, "agents not heard")
+                time.sleep(0.05)
+            assembly = Assembly(session, agent_link, AssemblyOptions(shape), session.events)
+            assembly.state.keys = {vid: (0, vid) for vid in assignment.values()}
+            t0 = time.monotonic()
+            reason = ""
+            try:
+                assembly._upload(missions, sorted(assignment.values()))  # what run() does
+            except AssemblyFailed as exc:
+                reason = str(exc)
+            seconds = time.monotonic() - t0
+        finally:
+            fleet.close()
+            proxy.stop()
+            agent_link.close()
+            session.close()
+        uploads = _upload_events(events_path)
+    # The agents hold exactly what was planned, as it travels (the read-back compared it too).
+    held = all(
+        len(fleet.links[v].items) == len(m.phases)
+        and all(map(same_item, fleet.links[v].items, map(encode_phase, m.phases)))
+        for v, m in missions.by_vehicle().items()
+    )
+    ok = not reason and held and len(uploads) == agents and all(u["ok"] for u in uploads)
+    return UploadRun(
+        agents,
+        loss,
+        seed,
+        ok,
+        seconds,
+        sum(u["resends"] for u in uploads),
+        sum(u["attempts"] for u in uploads),
+        reason or ("" if held else "an agent holds another mission"),
+    )
+
+
+def _upload_events(path: str) -> list[dict[str, Any]]:
+    from gcs.events import read_events
+
+    return [e for e in read_events(path).events if e["kind"] == "upload"]
+
+
+# ---------------------------------------------------------------- the demo through the proxy
+
+
+@dataclass
+class DemoRunResult:
+    shape: str
+    loss: float
+    seed: int
+    success: bool
+    wall_s: float
+    message: str
+    docks: str = "-"  # dock events the simulator reported / dock actions needed
+
+
+def demo_run(shape: str, loss: float, seed: int, speed: float, log_dir: Path) -> DemoRunResult:
+    from gcs.demo import DemoOptions, run_demo
+
+    spec = faults(loss)
+    proxies: list[FaultProxy] = []
+
+    def through_proxy(gcs_port: int) -> int:
+        proxy = FaultProxy(("127.0.0.1", gcs_port), spec, spec, seed).start()
+        proxies.append(proxy)
+        return proxy.port
+
+    options = DemoOptions(
+        shape=shape,
+        seed=seed,
+        speed=speed,
+        report=None,
+        log_dir=str(log_dir),
+        fleet_port=through_proxy,
+    )
+    t0 = time.monotonic()
+    try:
+        report = run_demo(options, log=lambda line: None)
+        success, message = bool(report["success"]), str(report.get("message", ""))
+        docks = f"{len(report['dockings'])}/{report['n'] - 1}"
+    except Exception as exc:  # a crashed run is a failed run, reported as such
+        success, message, docks = False, f"{type(exc).__name__}: {exc}", "-"
+    finally:
+        for proxy in proxies:
+            proxy.stop()
+    return DemoRunResult(shape, loss, seed, success, time.monotonic() - t0, message, docks)
+
+
+# ---------------------------------------------------------------- report
+
+
+def _loss_label(loss: float) -> str:
+    return f"{loss:.0%}" + ("" if loss == 0 else " + 100 ms +- 50 ms")
+
+
+def upload_table(runs: list[UploadRun]) -> list[str]:
+    lines = [
+        "| loss (both ways) | agents | success | median upload s | max s | resends/agent |",
+        "|---|---:|---:|---:|---:|---:|",
+    ]
+    keys = sorted({(r.loss, r.agents) for r in runs})
+    for loss, agents in keys:
+        rows = [r for r in runs if (r.loss, r.agents) == (loss, agents)]
+        good = [r for r in rows if r.ok]
+        med = f"{statistics.median(r.seconds for r in good):.2f}" if good else "-"
+        top = f"{max(r.seconds for r in good):.2f}" if good else "-"
+        resends = statistics.mean(r.resends / agents for r in rows)
+        lines.append(
+            f"| {_loss_label(loss)} | {agents} | {len(good)}/{len(rows)} | {med} | {top} "
+            f"| {resends:.1f} |"
+        )
+    return lines
+
+
+def demo_table(runs: list[DemoRunResult]) -> list[str]:
+    lines = [
+        "| shape | loss (both ways) | success | docks per run | wall s per run | outcome |",
+        "|---|---|---:|---|---|---|",
+    ]
+    for shape, loss in sorted({(r.shape, r.loss) for r in runs}):
+        rows = [r for r in runs if (r.shape, r.loss) == (shape, loss)]
+        good = sum(r.success for r in rows)
+        walls = ", ".join(f"{r.wall_s:.0f}" for r in rows)
+        docks = ", ".join(r.docks for r in rows)
+        outcome = "; ".join(f"seed {r.seed}: {r.message[:90]}" for r in rows if not r.success)
+        lines.append(
+            f"| {shape} | {_loss_label(loss)} | {good}/{len(rows)} | {docks} | {walls} "
+            f"| {outcome or 'ok'} |"
+        )
+    return lines
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--sizes", type=int, nargs="+", default=[9, 41], choices=sorted(SHAPES))
+    p.add_argument("--losses", type=float, nargs="+", default=[0.0, 0.1, 0.3, 0.5])
+    p.add_argument("--seeds", type=int, default=3)
+    p.add_argument("--demo", metavar="SHAPE", help="also run the demo through the proxy")
+    p.add_argument("--demo-losses", type=float, nargs="+", default=[0.0, 0.3])
+    p.add_argument("--demo-seeds", type=int, default=2)
+    p.add_argument("--speed", type=float, default=1.0, help="the demo's simulator speed")
+    p.add_argument("--no-upload", action="store_true", help="only the demo section")
+    p.add_argument("--no-write", action="store_true", help="print only")
+    args = p.parse_args(argv)
+
+    upload_runs = []
+    for loss in [] if args.no_upload else args.losses:
+        for agents in args.sizes:
+            for seed in range(args.seeds):
+                run = upload_run(agents, loss, seed)
+                upload_runs.append(run)
+                print(f"upload {run}", file=sys.stderr, flush=True)
+    demo_runs = []
+    if args.demo:
+        for loss in args.demo_losses:
+            for seed in range(args.demo_seeds):
+                with tempfile.TemporaryDirectory(prefix="reliability-demo-") as tmp:
+                    run = demo_run(args.demo, loss, seed, args.speed, Path(tmp))
+                demo_runs.append(run)
+                print(f"demo {run}", file=sys.stderr, flush=True)
+
+    sections = {}
+    when = f"on {os.cpu_count()} cores (shared), {time.strftime('%Y-%m-%d')}"
+    if upload_runs:
+        sections[UPLOAD_TITLE] = [
+            f"`python3 benchmarks/reliability.py --seeds {args.seeds}` {when}. Same faults both "
+            "ways; upload = gcs.assembly's parallel upload (16 at a time) with read-back, to the "
+            "agents' real MAVLink component (onboard/gcs_link.py), all in one process.",
+            "",
+            *upload_table(upload_runs),
+        ]
+    if demo_runs:
+        sections[DEMO_TITLE] = [
+            f"`python3 benchmarks/reliability.py --no-upload --demo {args.demo} --demo-seeds "
+            f"{args.demo_seeds} --speed {args.speed:g}` {when}: `modquad-gcs demo` with the proxy "
+            "between the simulator + agents and the ground station.",
+            "",
+            *demo_table(demo_runs),
+        ]
+    for title, body in sections.items():
+        print("\n".join([title, "", *body]) + "\n")
+    if not args.no_write:
+        write_sections(sections)
+    return 0
+
+
+UPLOAD_TITLE = "## Mission upload through the fault proxy"
+DEMO_TITLE = "## End-to-end demo through the fault proxy"
+
+
+def write_sections(sections: dict[str, list[str]]) -> None:
+    """Replace these sections of the results file, keep the others (and any notes in them
+    that follow a line `<!-- notes -->`)."""
+    old = RESULTS.read_text() if RESULTS.exists() else "# Reliability over lossy links\n"
+    head, *parts = old.split("\n## ")
+    kept = {"## " + part.split("\n", 1)[0]: "## " + part for part in parts}
+    for title, body in sections.items():
+        notes = kept.get(title, "").partition("<!-- notes -->")[2]
+        text = "\n".join([title, "", *body]) + "\n"
+        kept[title] = text + ("\n<!-- notes -->" + notes if notes else "")
+    order = [UPLOAD_TITLE, DEMO_TITLE] + [t for t in kept if t not in (UPLOAD_TITLE, DEMO_TITLE)]
+    body = "\n".join(kept[t].rstrip("\n") + "\n" for t in order if t in kept)
+    RESULTS.write_text(head.rstrip("\n") + "\n\n" + body)
+
+
+if __name__ == "__main__":
+    with contextlib.suppress(KeyboardInterrupt):
+        sys.exit(main())
