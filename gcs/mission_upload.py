@@ -10,7 +10,8 @@ peer lookup is that address (the session's sender routes to the autopilot).
 Loss: the agent re-requests a missing item every 0.25 s (as PX4 does); we resend MISSION_COUNT
 when no request comes, the last item when its ACK is lost (the agent answers a duplicate last
 item with the ACK again), and retry the read-back per item. After the upload every item is read
-back and compared field by field (as float32, the wire format); a mismatch uploads again.
+back and compared field by field (as float32, the wire format); a mismatch uploads again. The
+read-back asks for every missing item at once (up to READ_WINDOW), round after round.
 
 Sized for 30% loss each way with 100 +- 50 ms delay (tests/test_lossy_links.py): one exchange
 then succeeds with p = 0.49, so MAX_RESENDS silences in a row (6 s: the agent is gone) happen
@@ -55,6 +56,7 @@ REPLY_TIMEOUT_S = 0.5  # no answer this long: resend (a round trip is <= 0.3 s a
 MAX_RESENDS = 12  # silences in a row before the agent counts as gone
 VERIFY_ATTEMPTS = 3
 TICK_S = 0.02
+READ_WINDOW = 16  # read-back: items requested at once
 AGENT_COMMAND_ATTEMPTS = 12  # sends of one command, DEFAULT_INTERVAL_S apart
 # How long a caller waits for a command's future: it resolves (ACK or timeout) within this.
 COMMAND_WAIT_S = AGENT_COMMAND_ATTEMPTS * DEFAULT_INTERVAL_S + 1.0
@@ -231,22 +233,40 @@ class AgentLink:
         count = self._exchange(key, request, lambda m: m.get_type() == "MISSION_COUNT")
         if count is None:
             return None
-        items: list[MissionItemFields] = []
-        for seq in range(count.count):
-            ask = mavlink.MAVLink_mission_request_int_message(
-                sysid, AGENT_COMPONENT, seq, MISSION_TYPE
-            )
-            item = self._exchange(
-                key, ask, lambda m, s=seq: m.get_type() == "MISSION_ITEM_INT" and m.seq == s
-            )
-            if item is None:
-                return None
-            items.append(MissionItemFields.from_message(item))
+        items = self._request_items(key, count.count)
+        if items is None:
+            return None
         ack = mavlink.MAVLink_mission_ack_message(
             sysid, AGENT_COMPONENT, mavlink.MAV_MISSION_ACCEPTED, MISSION_TYPE
         )
         self._send(key, ack)
         return items
+
+    def _request_items(self, key: AgentKey, count: int) -> list[MissionItemFields] | None:
+        """Items 0..count-1: every missing one (READ_WINDOW at a time) is requested each round,
+        not one after the other, so a lossy link costs rounds, not round trips per item; None
+        after MAX_RESENDS rounds in a row that brought nothing."""
+        sysid = key[1]
+        items: dict[int, MissionItemFields] = {}
+        silences = 0
+        while len(items) < count:
+            missing = [seq for seq in range(count) if seq not in items][:READ_WINDOW]
+            for seq in missing:
+                ask = mavlink.MAVLink_mission_request_int_message(
+                    sysid, AGENT_COMPONENT, seq, MISSION_TYPE
+                )
+                self._send(key, ask)
+            before = len(items)
+            deadline = time.monotonic() + REPLY_TIMEOUT_S
+            while len(items) < before + len(missing) and (left := deadline - time.monotonic()) > 0:
+                reply = self._wait(key, left)
+                is_item = reply is not None and reply.get_type() == "MISSION_ITEM_INT"
+                if is_item and 0 <= reply.seq < count:  # duplicates overwrite their equals
+                    items[reply.seq] = MissionItemFields.from_message(reply)
+            silences = silences + 1 if len(items) == before else 0
+            if silences >= MAX_RESENDS:
+                return None
+        return [items[seq] for seq in range(count)]
 
     def _exchange(self, key: AgentKey, msg: Any, wanted: Any) -> Any | None:
         for _ in range(MAX_RESENDS):
