@@ -29,8 +29,9 @@ step 0 LEAD: the leader of each piece takes command of it (the simulator moves a
 its master only, and which member that is after an assembly is the simulator's business); per
 undock step two mission steps: "release" (every module on the moving side of a cut opens each
 of its latches across it: UNDOCK, partial; the part splits off when its last latch opens) and
-"lead" (the leader of each part takes command, the moving part sliding SLIDE_M clear along the
-undock direction); then one "regroup" step (each part's leader flies it, at its own transit
+"lead" (the leader of each part takes command, the moving part climbing RISE_M, out of reach of
+the faces it would slide past (they would snap), and sliding SLIDE_M clear along the undock
+direction); then one "regroup" step (each part's leader flies it, at its own transit
 layer, to its leader's place in the target's expanded configuration); then the dock steps as
 in an assembly, a docking master that does not command its structure taking command first
 (LEAD before its STAGE). A part's leader is its next docking master, else its lowest id.
@@ -71,6 +72,7 @@ TRANSIT_LAYER_M = 0.5  # two module heights: crossing paths pass above/below eac
 TRANSIT_LAYERS = 5
 TRANSIT_RADIUS_M = 1.0
 SLIDE_M = 1.5  # an undocked part slides this far clear before it regroups
+RISE_M = 0.4  # ...after climbing above the part it left (module height 0.25 m + margin)
 SLIDE_SPEED_MS = 0.3  # the agent's (onboard/agent.py SLIDE_SPEED)
 LEAD_TIMEOUT_S = 30.0
 
@@ -477,9 +479,11 @@ class _Leaders:
         return min(part)
 
 
-def _lead(bearing_deg: float = 0.0, slide_m: float = 0.0) -> Lead:
-    timeout = LEAD_TIMEOUT_S + slide_m / SLIDE_SPEED_MS
-    return Lead(bearing_deg=bearing_deg, slide_m=slide_m, timeout_s=timeout, barrier=True)
+def _lead(bearing_deg: float = 0.0, slide_m: float = 0.0, rise_m: float = 0.0) -> Lead:
+    timeout = LEAD_TIMEOUT_S + (slide_m + rise_m) / SLIDE_SPEED_MS
+    return Lead(
+        bearing_deg=bearing_deg, slide_m=slide_m, rise_m=rise_m, timeout_s=timeout, barrier=True
+    )
 
 
 def _initial_components(
@@ -544,7 +548,7 @@ def _undock_action(
         ]
     )
     return {
-        lead_moving: [_lead(heading_deg(action.direction), SLIDE_M)],
+        lead_moving: [_lead(heading_deg(action.direction), SLIDE_M, RISE_M)],
         lead_staying: [_lead()],
     }
 

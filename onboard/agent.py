@@ -389,8 +389,13 @@ class Agent:
         result = await self.autopilot.command_long(TAKE_COMMAND, [])
         if result != mavlink.MAV_RESULT_ACCEPTED:
             raise PhaseFailed(f"vehicle refused to take command (result {result})")
+        t = self.autopilot.telemetry
+        if phase.rise_m > 0:
+            top = t.relative_altitude_m + phase.rise_m
+            self.autopilot.set_velocity(VelocitySetpoint(0.0, 0.0, -SLIDE_SPEED, heading))
+            while t.relative_altitude_m < top:
+                await asyncio.sleep(0.05)
         if phase.slide_m > 0:
-            t = self.autopilot.telemetry
             start = (t.latitude_deg, t.longitude_deg)
             b = math.radians(phase.bearing_deg)
             self.autopilot.set_velocity(

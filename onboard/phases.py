@@ -22,7 +22,7 @@ with x = y = 0 unless stated.
 | 6    | RIDE        | structure master id    | -                    | 0              | 0          |
 | 7    | UNDOCK      | our face code          | retreat distance m   | 0              | 0          |
 | 8    | LAND        | -                      | -                    | 0              | 0          |
-| 9    | LEAD        | slide bearing deg      | slide distance m     | 0              | 0          |
+| 9    | LEAD        | slide bearing deg      | slide distance m     | 0              | rise m     |
 
 For STAGE, y = longitude deg * 1e7. Face codes: 1 left, 2 right, 3 back, 4 front (the camera
 face; only UNDOCK and DOCKED_INTO accept it, since the front carries no tag).
@@ -54,6 +54,7 @@ MAX_MODULE_ID = 255  # MAVLink system ids, and so module ids, stop here
 MAX_TIMEOUT_S = 3600.0
 MAX_ALTITUDE_M = 120.0
 MAX_SLIDE_M = 20.0
+MAX_RISE_M = 5.0
 
 
 class PhaseKind(IntEnum):
@@ -319,17 +320,19 @@ class Land(Phase):
 
 @dataclass(frozen=True)
 class Lead(Phase):
-    """Take command of our structure (we become its master, the previous one rides), then, if
-    slide_m > 0, fly it slide_m metres toward compass bearing `bearing_deg`, heading held (a part
-    sliding clear after an undock), and hover."""
+    """Take command of our structure (we become its master, the previous one rides); then climb
+    rise_m metres (out of the magnets' reach of the part we left: its faces would snap again as
+    ours slide past them) and, if slide_m > 0, fly it slide_m metres toward compass bearing
+    `bearing_deg`, heading held (a part sliding clear after an undock); then hover."""
 
     kind: ClassVar[PhaseKind] = PhaseKind.LEAD
     default_timeout_s: ClassVar[float] = 60.0
     bearing_deg: float = 0.0
     slide_m: float = 0.0
+    rise_m: float = 0.0
 
     def _fields(self) -> dict[str, Any]:
-        return {"param2": self.bearing_deg, "param3": self.slide_m}
+        return {"param2": self.bearing_deg, "param3": self.slide_m, "z": self.rise_m}
 
     @classmethod
     def _from_fields(cls, item: MissionItemFields, common: dict[str, Any]) -> Phase:
@@ -339,7 +342,10 @@ class Lead(Phase):
         slide = _finite(item.param3, 3)
         if not 0.0 <= slide <= MAX_SLIDE_M:
             raise PhaseItemError(_invalid(3), f"LEAD slide {slide:g} m not in 0..{MAX_SLIDE_M:g}")
-        return cls(bearing_deg=bearing, slide_m=slide, **common)
+        rise = _finite(item.z, 7)
+        if not 0.0 <= rise <= MAX_RISE_M:
+            raise PhaseItemError(_invalid(7), f"LEAD rise {rise:g} m not in 0..{MAX_RISE_M:g}")
+        return cls(bearing_deg=bearing, slide_m=slide, rise_m=rise, **common)
 
 
 PHASE_CLASSES: dict[PhaseKind, type[Phase]] = {

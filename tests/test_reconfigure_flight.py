@@ -5,29 +5,34 @@ processes over real UDP MAVLink and Zenoh on free ports).
 The undock flight needs no camera: two modules are snapped together by GPS-exact flying (the
 simulator without GPS error or wind), then the ground station flies an undock-only plan: a
 member takes command of the structure, releases its latch, slides clear and flies off under
-its own command. The full square -> horseshoe reconfiguration needs six camera docks (minutes,
-not yet reliable): it is marked `flight` (opt-in, `python3 -m pytest -m flight`).
+its own command. The full square -> horseshoe reconfiguration starts from the square docked
+on the ground (tests/docked_sitl.py) and needs four camera docks (minutes, not yet reliable):
+it is marked `flight` (opt-in, `python3 -m pytest -m flight`).
 """
 
 from __future__ import annotations
 
 import json
 import math
+import subprocess
+import sys
 import threading
 import time
 from pathlib import Path
 from typing import Any
 
 import pytest
-from cli_helpers import run_main
+from cli_helpers import run_gcs, run_main
 from pymavlink.dialects.v20 import common as mavlink
 from sitl_helpers import GroundStation, running_sitl
+from sitl_helpers import _wait_ready as wait_ready
 
 from gcs.assembly import AssemblyOptions
-from gcs.demo import Processes, agent_command, free_tcp_port
+from gcs.demo import Processes, agent_command, free_tcp_port, free_udp_block
 from gcs.fleet import FleetSession
 from gcs.mission_upload import AgentLink
-from gcs.missions import SLIDE_M, StagingConfig, build_reconfiguration_missions
+from gcs.missions import RISE_M, SLIDE_M, StagingConfig, build_reconfiguration_missions
+from gcs.report import final_cells, same_shape
 from onboard.phases import Lead, Ride, Stage, Undock
 from planner.geometry import Direction
 from planner.plan import InitialModule, Plan, PlanModule, Step, UndockAction, load_plan
@@ -120,6 +125,7 @@ def test_an_undock_only_plan_gives_take_command_release_slide_and_regroup() -> N
     assert m1.phases[1] == Undock(face=Face.FRONT, retreat_m=0.0, barrier=True)
     slide = m1.phases[2]
     assert isinstance(slide, Lead) and slide.slide_m == SLIDE_M and slide.bearing_deg == 270.0
+    assert slide.rise_m == RISE_M  # above 2's faces, which 1's would otherwise snap to
     assert isinstance(m1.phases[3], Stage) and isinstance(m2.phases[3], Stage)
 
 
@@ -303,23 +309,67 @@ def _logs(folder: Path) -> str:
     )
 
 
-@pytest.mark.flight
-@pytest.mark.timeout(1800)
-def test_the_assembled_square_reconfigures_into_the_horseshoe(tmp_path: Path) -> None:
-    """Issue 6: the 3x3 square, assembled by camera, becomes the 9-module horseshoe."""
-    from gcs.demo import DemoOptions, run_demo
+def take_off_together(gcs_port: int, ids: list[int], watch: WorldWatch) -> None:
+    """Arm every module of a docked structure and send each a takeoff: the structure's master
+    lifts it; the others' autopilots finish their takeoff as the structure reaches it."""
+    accepted = mavlink.MAV_RESULT_ACCEPTED
+    with GroundStation(gcs_port) as station:
+        station.discover(ids, timeout=20)
+        for v in ids:
+            deadline = time.monotonic() + 20
+            while station.command(v, mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1).result != accepted:
+                assert time.monotonic() < deadline, f"arming {v} refused"
+                time.sleep(0.5)
+        for v in ids:
+            result = station.command(v, mavlink.MAV_CMD_NAV_TAKEOFF, *[math.nan] * 7).result
+            assert result == accepted, v
+        deadline = time.monotonic() + 40
+        while not (watch.snapshot and min(m.z for m in watch.snapshot.modules) > 2.3):
+            assert time.monotonic() < deadline, "the structure did not climb to 2.3 m"
+            time.sleep(0.2)
 
-    report = run_demo(
-        DemoOptions(
-            shape="square3",
-            reconfigure_to="horseshoe9",
-            report=str(tmp_path / "report.json"),
-            log_dir=str(tmp_path / "logs"),
-            events=str(tmp_path / "events.jsonl"),
-        ),
-        log=lambda line: None,
-    )
-    assert report["success"], report["message"]
-    reconfiguration = report["reconfiguration"]
-    assert reconfiguration["success"], reconfiguration["message"]
-    assert reconfiguration["final_structure_matches"] is True
+
+@pytest.mark.flight
+@pytest.mark.timeout(2400)
+def test_the_square_reconfigures_into_the_horseshoe_by_camera(tmp_path: Path) -> None:
+    """Issue 6: the 3x3 square flying (started docked: its assembly is the other flight tests'
+    job) becomes the 9-module horseshoe through `modquad-gcs reconfigure`, four camera docks."""
+    square = square_plan(tmp_path)
+    n = 9
+    base = free_udp_block(n + 1)
+    gcs_port = base + n + 1
+    zenoh = f"tcp/127.0.0.1:{free_tcp_port()}"
+    processes = Processes(tmp_path)
+    watch: WorldWatch | None = None
+    try:
+        sitl = processes.start(
+            "sitl",
+            [sys.executable, str(Path(__file__).with_name("docked_sitl.py")), str(square),
+             "--offboard-port-base", str(base), "--gcs-port", str(gcs_port), "--zenoh", zenoh],
+            stdout=subprocess.PIPE,
+        )  # fmt: skip
+        wait_ready(sitl.process, 30)
+        watch = WorldWatch(zenoh)
+        deadline = time.monotonic() + 10
+        while not (watch.snapshot and watch.snapshot.structures == [list(range(1, n + 1))]):
+            assert time.monotonic() < deadline, "the square did not start docked"
+            time.sleep(0.2)
+        take_off_together(gcs_port, list(range(1, n + 1)), watch)
+        for v in range(1, n + 1):
+            processes.start(f"agent{v}", agent_command(v, base, gcs_port, zenoh))
+        plan_out = tmp_path / "reconf.json"
+        result = run_gcs(
+            "reconfigure", "horseshoe9", "--from", str(square), "--plan-out", str(plan_out),
+            "--link", f"udpin:127.0.0.1:{gcs_port}", "--wait", "120", "--step-timeout", "400",
+            "--events", str(tmp_path / "events.jsonl"), "--report", str(tmp_path / "r.json"),
+            timeout=2100,
+        )  # fmt: skip
+        time.sleep(1.0)  # the last snapshot
+        snapshot = watch.snapshot
+    finally:
+        if watch is not None:
+            watch.close()
+        processes.stop()
+    assert result.returncode == 0, result.stderr[-2000:] + _logs(tmp_path)
+    assert snapshot is not None and snapshot.structures == [list(range(1, n + 1))]
+    assert same_shape(final_cells(snapshot, list(range(1, n + 1))), load_plan(plan_out))

@@ -208,15 +208,17 @@ def test_partial_undock_over_mavlink_opens_a_latch_of_a_loop_without_splitting()
 
 
 def test_lead_phase_round_trips_and_bad_fields_are_refused_by_name() -> None:
-    lead = Lead(bearing_deg=90.0, slide_m=1.5, timeout_s=40.0)
+    lead = Lead(bearing_deg=90.0, slide_m=1.5, rise_m=0.5, timeout_s=40.0)
     item = encode_phase(lead)
-    assert (item.param1, item.param2, item.param3, item.x, item.y) == (9.0, 90.0, 1.5, 0, 0)
+    fields = (item.param1, item.param2, item.param3, item.x, item.y, item.z)
+    assert fields == (9.0, 90.0, 1.5, 0, 0, 0.5)
     assert decode_item(item) == lead
     for changes, result, words in (
         ({"param2": 360.0}, mavlink.MAV_MISSION_INVALID_PARAM2, "bearing"),
         ({"param3": -0.5}, mavlink.MAV_MISSION_INVALID_PARAM3, "slide"),
         ({"param3": math.inf}, mavlink.MAV_MISSION_INVALID_PARAM3, "finite"),
         ({"x": 3}, mavlink.MAV_MISSION_INVALID_PARAM5_X, "x = 0"),
+        ({"z": 6.0}, mavlink.MAV_MISSION_INVALID_PARAM7, "rise"),
     ):
         bad = dataclasses.replace(item, **changes)
         with pytest.raises(PhaseItemError) as info:
