@@ -10,8 +10,10 @@ barrier and the first docking step's start: the dockings themselves are the came
 
 from __future__ import annotations
 
+import select
+import socket
+import subprocess
 import sys
-import tempfile
 import time
 from collections.abc import Callable, Iterator
 from concurrent.futures import ThreadPoolExecutor
@@ -29,7 +31,15 @@ from gcs.demo import Child, Processes, _wait_ready, free_tcp_port, free_udp_bloc
 from gcs.events import read_events
 from gcs.fleet import FleetSession, Vehicle
 from gcs.mission_upload import AgentLink, same_item
-from onboard.phases import AgentStatus, encode_phase
+from onboard.gcs_link import GcsLink
+from onboard.phases import (
+    ABORT_COMMAND,
+    AGENT_COMPONENT,
+    MISSION_TYPE,
+    AgentStatus,
+    Takeoff,
+    encode_phase,
+)
 from planner.shapes import parse_shape
 
 pytestmark = pytest.mark.slow
@@ -37,6 +47,7 @@ pytestmark = pytest.mark.slow
 VEHICLES = 2
 LOSSY = FaultSpec(loss=0.3, delay_s=0.1, jitter_s=0.05)
 SEED = 7
+AGENT = AGENT_COMPONENT
 SHAPE = parse_shape("##\n", "<test>", "pair")  # staging needs no camera, docking does
 
 
@@ -70,8 +81,8 @@ def _agent_command(module_id: int, offboard_base: int, gcs_port: int) -> list[st
 
 
 @pytest.fixture
-def rig() -> Iterator[Rig]:
-    log_dir = Path(tempfile.mkdtemp(prefix="lossy-links-"))
+def rig(tmp_path: Path) -> Iterator[Rig]:
+    log_dir = tmp_path
     session = FleetSession.open(["udpin:127.0.0.1:0"], None, str(log_dir / "events.jsonl"))
     agents = AgentLink(session)
     proxy = FaultProxy(session.hub.links[0].address, LOSSY, LOSSY, SEED).start()
@@ -82,7 +93,9 @@ def rig() -> Iterator[Rig]:
         zenoh = f"tcp/127.0.0.1:{free_tcp_port()}"
         sim_options = ["--light", "--seed", str(SEED)]
         sitl: Child = processes.start(
-            "sitl", sitl_command(VEHICLES, base, proxy.port, zenoh, sim_options), stdout=-1
+            "sitl",
+            sitl_command(VEHICLES, base, proxy.port, zenoh, sim_options),
+            stdout=subprocess.PIPE,
         )
         _wait_ready(sitl, 30.0)
         for i in range(1, VEHICLES + 1):
@@ -157,3 +170,121 @@ def _landed(v: Vehicle) -> bool:
         and v.landed_state == mavlink.MAV_LANDED_STATE_ON_GROUND
         and (v.relative_alt or 0.0) < 0.3
     )
+
+
+# -- the agent's side of a bad link, message by message (onboard/gcs_link.py, in this process)
+
+
+class _Counting:
+    """An agent handler that accepts everything and counts the commands it ran."""
+
+    def __init__(self) -> None:
+        self.commands: list[int] = []
+        self.missions = 0
+
+    def accept_mission(self, phases: list) -> str | None:
+        self.missions += 1
+        return None
+
+    def clear_mission(self) -> str | None:
+        return None
+
+    def start_phase(self, seq: int) -> tuple[int, str | None]:
+        return mavlink.MAV_RESULT_ACCEPTED, None
+
+    def command(self, command: int, params: tuple[float, ...]) -> tuple[int, str | None]:
+        self.commands.append(command)
+        return mavlink.MAV_RESULT_ACCEPTED, None
+
+
+@dataclass
+class _Exchange:
+    link: GcsLink
+    handler: _Counting
+    gcs: socket.socket
+    mav: mavlink.MAVLink
+    agent: tuple[str, int] | None = None
+
+    def send(self, msg: mavlink.MAVLink_message) -> None:
+        assert self.agent is not None
+        self.gcs.sendto(msg.pack(self.mav), self.agent)
+
+    def replies(self, kind: str, quiet_s: float = 0.1) -> list[mavlink.MAVLink_message]:
+        """What the agent sends of this type until it has been quiet for quiet_s (the rest of
+        what it sent is read and dropped)."""
+        out, parser = [], mavlink.MAVLink(None)
+        deadline = time.monotonic() + 2.0
+        while time.monotonic() < deadline:
+            self.link.poll()
+            if not select.select([self.gcs], [], [], quiet_s)[0]:
+                break
+            data, self.agent = self.gcs.recvfrom(65535)
+            out += [m for m in parser.parse_buffer(data) or [] if m.get_type() == kind]
+        return out
+
+
+@pytest.fixture
+def exchange() -> Iterator[_Exchange]:
+    gcs = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    gcs.bind(("127.0.0.1", 0))
+    handler = _Counting()
+    link = GcsLink(f"udpout:127.0.0.1:{gcs.getsockname()[1]}", 7, handler)
+    ex = _Exchange(link, handler, gcs, mavlink.MAVLink(None, srcSystem=255, srcComponent=190))
+    link.statustext("hello")  # the ground station learns the agent's address
+    ex.replies("STATUSTEXT")
+    yield ex
+    link.close()
+    gcs.close()
+
+
+def _seqs(requests: list[mavlink.MAVLink_message]) -> list[int]:
+    """The items asked for (a slow machine may let the agent's 0.25 s re-request in too)."""
+    return sorted({m.seq for m in requests})
+
+
+def _item(seq: int) -> mavlink.MAVLink_message:
+    return encode_phase(Takeoff(altitude_m=2.0 + seq)).to_message(7, AGENT, seq)
+
+
+def test_late_duplicate_items_and_a_resent_count_do_not_break_an_upload(
+    exchange: _Exchange,
+) -> None:
+    ex = exchange
+    ex.send(mavlink.MAVLink_mission_count_message(7, AGENT, 3, MISSION_TYPE))
+    assert _seqs(ex.replies("MISSION_REQUEST_INT")) == [0]
+    ex.send(_item(0))
+    ex.send(_item(1))
+    assert _seqs(ex.replies("MISSION_REQUEST_INT")) == [1, 2]
+    ex.send(_item(0))  # late: two behind (was INVALID_SEQUENCE, ending the upload)
+    assert ex.replies("MISSION_ACK") == []
+    ex.send(mavlink.MAVLink_mission_count_message(7, AGENT, 3, MISSION_TYPE))  # a resent count
+    assert _seqs(ex.replies("MISSION_REQUEST_INT")) == [2]  # goes on, no restart
+    ex.send(_item(2))
+    (ack,) = ex.replies("MISSION_ACK")
+    assert ack.type == mavlink.MAV_MISSION_ACCEPTED and ex.handler.missions == 1
+    assert len(ex.link.items) == 3
+
+
+def test_an_item_after_the_agent_gave_the_transfer_up_is_answered_cancelled(
+    exchange: _Exchange,
+) -> None:
+    ex = exchange
+    ex.send(_item(1))  # no transfer open, no mission: the ground station must start again
+    (ack,) = ex.replies("MISSION_ACK")
+    assert ack.type == mavlink.MAV_MISSION_OPERATION_CANCELLED
+
+
+def test_a_resent_command_is_acknowledged_again_and_not_run_twice(exchange: _Exchange) -> None:
+    ex = exchange
+    for confirmation in (0, 1, 2):  # the ground station did not get the first two ACKs
+        ex.send(
+            mavlink.MAVLink_command_long_message(
+                7, AGENT, ABORT_COMMAND, confirmation, 0, 0, 0, 0, 0, 0, 0
+            )
+        )
+    acks = ex.replies("COMMAND_ACK")
+    assert [a.result for a in acks] == [mavlink.MAV_RESULT_ACCEPTED] * 3
+    assert ex.handler.commands == [ABORT_COMMAND]
+    ex.send(mavlink.MAVLink_command_long_message(7, AGENT, ABORT_COMMAND, 0, 0, 0, 0, 0, 0, 0, 0))
+    ex.replies("COMMAND_ACK")
+    assert ex.handler.commands == [ABORT_COMMAND] * 2  # a new command (confirmation 0) runs
