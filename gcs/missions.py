@@ -31,8 +31,9 @@ undock step two mission steps: "release" (every module on the moving side of a c
 of its latches across it: UNDOCK, partial; the part splits off when its last latch opens) and
 "lead" (the leader of each part takes command, the moving part climbing RISE_M, out of reach of
 the faces it would slide past (they would snap), and sliding SLIDE_M clear along the undock
-direction); then one "regroup" step (each part's leader flies it, at its own transit
-layer, to its leader's place in the target's expanded configuration); then the dock steps as
+direction); then "regroup" (each part's leader climbs it in place to a transit layer of its
+own, above every part, and flies it there to its leader's place in the target's expanded
+configuration) and "settle" (down to the staging altitude); then the dock steps as
 in an assembly, a docking master that does not command its structure taking command first
 (LEAD before its STAGE). A part's leader is its next docking master, else its lowest id.
 """
@@ -44,6 +45,7 @@ from collections.abc import Mapping
 from dataclasses import dataclass, field
 
 from onboard.phases import (
+    MAX_RISE_M,
     Dock,
     DockedInto,
     Hold,
@@ -415,10 +417,12 @@ def build_reconfiguration_missions(
     positions: Mapping[int, EN],
     centre: EN,
     config: StagingConfig = StagingConfig(),
+    altitude_m: float | None = None,
 ) -> MissionSet:
     """Missions that fly a reconfiguration plan (see the module doc) from the structure flying
-    now: `positions` are the modules' measured east/north (m, around `origin`); the target's
-    expanded configuration is centred on `centre`."""
+    now: `positions` are the modules' measured east/north (m, around `origin`), `altitude_m`
+    its height above home (default: the staging altitude); the target's expanded
+    configuration is centred on `centre`."""
     if plan.initial is None:
         raise InputError("a reconfiguration needs a plan with `initial` (the structure now)")
     _check_assignment(plan, assignment)
@@ -435,6 +439,7 @@ def build_reconfiguration_missions(
     width = plan.module_width_m
     comps = _initial_components(cell0, positions, width, leaders)
     missions = {m.id: AgentMission(vehicle=assignment[m.id], module=m.id) for m in plan.modules}
+    height = dict.fromkeys(cell0, config.altitude_m if altitude_m is None else altitude_m)
     key = 0
     _add_roles(missions, comps, assignment, key, "lead", {k: [_lead()] for k in comps.members})
     for step in undocks:
@@ -444,18 +449,35 @@ def build_reconfiguration_missions(
         for action in step.actions:
             assert isinstance(action, UndockAction)
             parts.update(_undock_action(action, comps, cell0, width, leaders))
+            for m in action.moving:
+                height[m] += RISE_M
         _add_roles(missions, comps, assignment, key + 2, "lead", parts)
         key += 2
     staging = staging_layout(plan, centre, config.pitch_m(width))
     final_heading = {m.id: m.heading for m in plan.modules}
-    regroup = {}
+    regroup, settle = {}, {}
+    top = max(height.values())
     for rank, leader in enumerate(sorted(comps.members)):
-        phases = _stage_phases(config, staging[leader], final_heading[leader], origin, rank, False)
-        regroup[leader] = phases
+        # Own layer (as in staging, 5 of them): paths that cross pass two module heights apart.
+        layer = top + TRANSIT_LAYER_M * (1 + rank % TRANSIT_LAYERS)
+        lat, lon = _to_global(origin, *staging[leader])
+        heading = heading_deg(final_heading[leader])
+        regroup[leader] = [
+            _lead(rise_m=min(layer - height[leader], MAX_RISE_M)),  # the STAGE does the rest
+            Stage(latitude_deg=lat, longitude_deg=lon, altitude_m=layer, heading_deg=heading,
+                  acceptance_radius_m=TRANSIT_RADIUS_M, timeout_s=STAGE_TIMEOUT_S,
+                  barrier=False),
+        ]  # fmt: skip
+        settle[leader] = [
+            Stage(latitude_deg=lat, longitude_deg=lon, altitude_m=config.altitude_m,
+                  heading_deg=heading, acceptance_radius_m=config.acceptance_radius_m,
+                  timeout_s=STAGE_TIMEOUT_S, barrier=True),
+        ]  # fmt: skip
         comps.anchor[leader] = leader
         comps.position[leader] = staging[leader]
-    key += 1
-    _add_roles(missions, comps, assignment, key, "regroup", regroup)
+    _add_roles(missions, comps, assignment, key + 1, "regroup", regroup)
+    _add_roles(missions, comps, assignment, key + 2, "settle", settle)
+    key += 2
     docking_plan = Plan(plan.algorithm, plan.modules, plan.master, docks, width)
     add_dock_steps(docking_plan, missions, comps, assignment, origin, config, 1, set(), key, True)
     if config.land_at_end:

@@ -97,9 +97,11 @@ class Reconfiguration(Assembly):
         s.assignment = {m.id: m.id for m in plan.modules}
         s.spares = []
         centre = tuple(np.mean(list(positions.values()), axis=0))
+        heights = [v.relative_alt for v in vehicles if v.relative_alt is not None]
         missions = build_reconfiguration_missions(
-            plan, s.assignment, self._origin, positions, centre, self.options.config
-        )
+            plan, s.assignment, self._origin, positions, centre, self.options.config,
+            altitude_m=float(np.mean(heights)) if heights else None,
+        )  # fmt: skip
         undocks = sum(1 for step in plan.steps if step.kind == "undock")
         self.log(
             "decision",
