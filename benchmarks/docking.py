@@ -32,7 +32,7 @@ from onboard.phases import Dock  # noqa: E402
 from onboard.tag_filter import TagFilter  # noqa: E402
 from onboard.vision import RelativePose, TagDetector  # noqa: E402
 from sitl_mock.bodies import Face, WorldSnapshot  # noqa: E402
-from sitl_mock.calibration import default_calibration  # noqa: E402
+from sitl_mock.calibration import TagMarker, default_calibration  # noqa: E402
 from sitl_mock.camera import Renderer, SensorModel, camera_pose  # noqa: E402
 from sitl_mock.world import MotionTarget, World  # noqa: E402
 
@@ -122,12 +122,16 @@ class ModelCamera:
     """A measurement model of camera + detector, for many trials at low cost: the target tag's
     true relative pose (from the world) with Gaussian noise at the detector's measured accuracy
     (docs/notes: ~1 mm lateral per metre, depth ~4 mm at 1 m, single-frame yaw 0.5-1.5 deg),
-    seen only when the whole tag plus its quiet zone is in the image and in front of the camera.
+    seen only when one of the face's markers (far or near) is whole in the image with its quiet
+    zone, big enough to decode, and in front of the camera.
     """
 
     LATERAL_SIGMA_PER_M = 0.0012
     DEPTH_SIGMA_PER_M = 0.004
-    YAW_SIGMA_RAD = math.radians(1.2)
+    YAW_SIGMA_RAD = math.radians(1.2)  # at YAW_SIGMA_SIDE_PX (the far marker at 1 m)
+    YAW_SIGMA_SIDE_PX = 64.0
+    MIN_RANGE_M = 0.025  # the near marker is detected down to this range (rendered)
+    MIN_SIDE_PX = 12.0  # smaller markers are not decoded
 
     def __init__(self, seed: int, tag_module: int, face: Face) -> None:
         self.calibration = default_calibration()
@@ -138,20 +142,47 @@ class ModelCamera:
         cal = self.calibration
         cam = camera_pose(snapshot.pose(viewer), cal)
         target = snapshot.pose(self.tag_module)
-        x, y, z = cam.to_camera(np.array([target.face_centre(self.face)]))[0]
-        half = cal.tag_size_m / 2 + cal.tag_margin_m
-        if z <= 0 or abs(x) + half > z * cal.cx / cal.fx or abs(y) + half > z * cal.cy / cal.fy:
-            return None
         normal_angle = target.yaw + self.face.yaw_offset
-        nx, _, nz = cam.rotation @ np.array([math.cos(normal_angle), math.sin(normal_angle), 0.0])
+        normal = np.array([math.cos(normal_angle), math.sin(normal_angle), 0.0])
+        nx, _, nz = cam.rotation @ normal
         if nz >= -0.2:  # seen edge-on or from behind: no detection
             return None
+        centre = np.array(target.face_centre(self.face))
+        right = np.cross([0.0, 0.0, 1.0], normal)  # to a viewer's right, facing the face
+        seen = [m for m in cal.markers if self._in_view(cam, centre + right * m.offset_right_m, m)]
+        if not seen:
+            return None
+        x, y, z = cam.to_camera(np.array([centre]))[0]
+        # As TagDetector.find_face: the near marker once it is big enough, else the far one.
+        near_side = min(m.size_m for m in seen) * cal.fx / z
+        marker = (
+            min(seen, key=lambda m: m.size_m)
+            if near_side >= 40
+            else max(seen, key=lambda m: m.size_m)
+        )
+        side_px = marker.size_m * cal.fx / z
         n = self.rng.normal(size=4)
         return RelativePose(
             lateral_m=float(x) + n[0] * self.LATERAL_SIGMA_PER_M * z,
             vertical_m=float(-y) + n[1] * self.LATERAL_SIGMA_PER_M * z,
             distance_m=float(z) + n[2] * self.DEPTH_SIGMA_PER_M * z,
-            yaw_rad=math.atan2(nx, -nz) + n[3] * self.YAW_SIGMA_RAD,
+            yaw_rad=math.atan2(nx, -nz) + n[3] * self.yaw_sigma(side_px),
+        )
+
+    def yaw_sigma(self, side_px: float) -> float:
+        """Single-frame yaw noise falls as the marker grows in the image (1.2 deg at 64 px)."""
+        return max(self.YAW_SIGMA_RAD * self.YAW_SIGMA_SIDE_PX / side_px, math.radians(0.05))
+
+    def _in_view(self, cam: object, marker_centre: np.ndarray, marker: TagMarker) -> bool:
+        """The whole marker plus its quiet zone in the image, beyond the near tag's range."""
+        cal = self.calibration
+        x, y, z = cam.to_camera(np.array([marker_centre]))[0]
+        half = marker.size_m / 2 + marker.margin_m
+        return bool(
+            z > self.MIN_RANGE_M
+            and abs(x) + half <= z * cal.cx / cal.fx
+            and abs(y) + half <= z * cal.cy / cal.fy
+            and 2 * half * cal.fx / z >= self.MIN_SIDE_PX
         )
 
 
@@ -205,7 +236,6 @@ def run_trial(
     detector = TagDetector(calibration)
     model = ModelCamera(seed, roles["tag_module"], roles["face"]) if camera == "model" else None
     tag_filter = TagFilter(DOCKING_FILTER)
-    tag_id = calibration.tag_id(roles["tag_module"], roles["face"])
     session = DockingSession(max_attempts=Dock.max_attempts)
     acquired_at: float | None = None
     t_end = world.t + DOCK_TIMEOUT_S
@@ -216,7 +246,9 @@ def run_trial(
             measured = model.measure(snapshot, docker)
             detection = None if measured is None else _Measured(measured)
         else:
-            detection = _find(detector, renderer.render(snapshot, docker), tag_id)
+            detection = _find(
+                detector, renderer.render(snapshot, docker), roles["tag_module"], roles["face"]
+            )
         if detection is not None:
             tag_filter.update(world.t, detection.relative)
             acquired_at = acquired_at if acquired_at is not None else world.t
@@ -247,9 +279,9 @@ def run_trial(
     )
 
 
-def _find(detector: TagDetector, frame: np.ndarray, tag_id: int) -> object:
+def _find(detector: TagDetector, frame: np.ndarray, module_id: int, face: Face) -> object:
     try:
-        return detector.find(frame, tag_id)
+        return detector.find_face(frame, module_id, face)
     except ValueError:  # onboard/vision.py can fail on degenerate corners: count as no tag
         _DETECTOR_ERRORS.append(1)
         return None

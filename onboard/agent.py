@@ -422,7 +422,6 @@ class Agent:
         await self._ensure_offboard()
         from onboard.tag_filter import TagFilter
 
-        tag_id = self._calibration.tag_id(phase.tag_module, phase.tag_face)
         session = DockingSession(max_attempts=phase.max_attempts)
         tag_filter = TagFilter(DOCKING_FILTER)
         self.dock_status = None
@@ -433,7 +432,9 @@ class Agent:
                 detection = None
                 if ok and frame is not None:
                     with contextlib.suppress(ValueError):  # degenerate corners: no detection
-                        detection = await asyncio.to_thread(self._detector.find, frame, tag_id)
+                        detection = await asyncio.to_thread(
+                            self._detector.find_face, frame, phase.tag_module, phase.tag_face
+                        )
                 if detection is not None:
                     tag_filter.update(now, detection.relative)
                 pose = to_rel_pose(tag_filter.estimate(now), detection)

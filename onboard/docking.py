@@ -8,7 +8,9 @@ Control (onboard/vision.py conventions): centre the tag (lateral, vertical) and 
 the face (yaw); only when those errors are inside a funnel that narrows with the gap does it
 close the distance, with the speed falling as the gap closes and a final approach slower than
 the magnets' capture speed.
-The last ~15 cm are flown blind (the tag then overfills the image): on the line, square, slow.
+Far away it steers on the face's far marker, in the last ~0.3 m on its near marker at the face
+centre (sitl_mock/calibration.py); only the last ~2 cm, where even that overfills the image, are
+flown blind: on the line, square, slow.
 """
 
 from __future__ import annotations
@@ -34,6 +36,7 @@ class RelPose:
     yaw_rad: float
     lateral_rate: float = 0.0  # m/s, from the tag filter (0 if unknown)
     vertical_rate: float = 0.0
+    distance_rate: float = 0.0
 
 
 def to_rel_pose(filtered: FilteredPose | None, detection: Any = None) -> RelPose | None:
@@ -44,7 +47,7 @@ def to_rel_pose(filtered: FilteredPose | None, detection: Any = None) -> RelPose
         return None
     p, v = filtered.pose, filtered.velocity
     m = p if detection is None else detection.relative
-    return RelPose(m.lateral_m, m.vertical_m, m.distance_m, p.yaw_rad, v[0], v[1])
+    return RelPose(m.lateral_m, m.vertical_m, m.distance_m, p.yaw_rad, v[0], v[1], v[2])
 
 
 @dataclass(frozen=True)
@@ -80,6 +83,7 @@ class LineError:
     yaw: float
     cross_rate: float = 0.0
     vertical_rate: float = 0.0
+    along_rate: float = 0.0
 
     @classmethod
     def from_pose(cls, pose: RelPose) -> LineError:
@@ -90,6 +94,17 @@ class LineError:
             yaw=pose.yaw_rad,
             cross_rate=pose.lateral_rate,
             vertical_rate=pose.vertical_rate,
+            along_rate=pose.distance_rate,
+        )
+
+    def target_velocity(self, own: BodyVelocity, limit: float, along_limit: float) -> BodyVelocity:
+        """The face's own velocity in our body frame: ours plus the tag's relative rates.
+        Steering on it is what keeps up with a drifting waiting module: a drift of 0.1 m/s
+        would otherwise cost ~2 cm of lag at our gains."""
+        return BodyVelocity(
+            forward=_clamp(own.forward + self.along_rate, along_limit),
+            right=_clamp(own.right + self.cross_rate, limit),
+            up=_clamp(own.up + self.vertical_rate, limit),
         )
 
     def body(self, along_speed: float, cross_speed: float, up: float, yaw: float) -> BodyVelocity:
@@ -107,12 +122,20 @@ class DockingConfig:
     ki_cross: float = 3.0  # 1/s^2: integral on the lateral/vertical offsets (wind)
     max_integral_m_s: float = 0.05  # clamp of the integral's (m*s) contribution
     k_yaw: float = 1.0  # fraction of the yaw error commanded per step (autopilot yaw loop)
+    # Near the face every yaw correction swings the camera sideways (it sits 0.25 m ahead of
+    # the turning axis: 4 mm per degree), so the yaw gain fades to this fraction at contact.
+    k_yaw_at_face: float = 0.25
+    yaw_fade_m: float = 0.15
     k_along: float = 0.45  # 1/s: approach speed per metre of gap
     max_speed: float = 0.6  # m/s, any axis
+    max_feedforward: float = 0.3  # m/s: the largest sideways target drift we follow
+    # Along the axis less: the blind leg's speed plus this stays below the capture speed.
+    max_along_feedforward: float = 0.08
+    autopilot_lag_s: float = 0.25  # time constant of the autopilot's velocity loop
     max_cross_speed: float = 0.3
     approach_min_speed: float = 0.1  # m/s: the slowest useful approach outside the blind zone
-    final_speed: float = 0.26  # m/s: blind final approach, below the 0.3 m/s capture speed
-    blind_m: float = 0.18  # below this gap the tag overfills the image: fly the line blind
+    final_speed: float = 0.2  # m/s: blind final approach; + feed-forward < 0.3 m/s capture
+    blind_m: float = 0.035  # the near tag is lost at ~0.027 m: start the blind leg while seen
     final_cross_tol_m: float = 0.0025  # to start the blind leg
     final_vertical_tol_m: float = 0.003
     final_yaw_tol_rad: float = math.radians(0.8)
@@ -177,23 +200,39 @@ class DockingController:
         return min(c.max_speed, max(c.approach_min_speed, c.k_along * gap))
 
     def lateral(
-        self, err: LineError, integral: tuple[float, float] = (0.0, 0.0)
+        self,
+        err: LineError,
+        integral: tuple[float, float] = (0.0, 0.0),
+        target: BodyVelocity = HOVER,
     ) -> tuple[float, float]:
-        """PID on the tag's image position: (right, up) speeds that centre it. `integral` is
-        the caller's running integral of (cross, vertical) errors: it cancels the steady part
-        of the wind's push on both modules."""
+        """PID on the tag's image position plus the target's own velocity: (right, up) speeds
+        that centre it. `integral` is the caller's running integral of (cross, vertical)
+        errors: it cancels what the feed-forward misses (its bias, the wind's steady push)."""
         c = self.config
         right = c.k_cross * err.cross + c.kd_cross * err.cross_rate + c.ki_cross * integral[0]
         up = c.k_vertical * err.vertical + c.kd_cross * err.vertical_rate + c.ki_cross * integral[1]
-        return _clamp(right, c.max_cross_speed), _clamp(up, c.max_cross_speed)
+        return (
+            _clamp(target.right + right, c.max_cross_speed),
+            _clamp(target.up + up, c.max_cross_speed),
+        )
 
     def command(
-        self, err: LineError, closing: bool, integral: tuple[float, float] = (0.0, 0.0)
+        self,
+        err: LineError,
+        closing: bool,
+        integral: tuple[float, float] = (0.0, 0.0),
+        target: BodyVelocity = HOVER,
     ) -> BodyVelocity:
-        """Steer onto the line; close the gap only when `closing` (aligned enough)."""
-        right, up = self.lateral(err, integral)
-        along = self.approach_speed(err.along) if closing else 0.0
-        return err.body(along, right, up, self.config.k_yaw * err.yaw)
+        """Steer onto the line and keep pace with the target; close the gap only when
+        `closing` (aligned enough)."""
+        right, up = self.lateral(err, integral, target)
+        along = target.forward + (self.approach_speed(err.along) if closing else 0.0)
+        return err.body(along, right, up, self.yaw_gain(err.along) * err.yaw)
+
+    def yaw_gain(self, along: float) -> float:
+        c = self.config
+        fade = min(max((along - c.contact_m) / c.yaw_fade_m, 0.0), 1.0)
+        return c.k_yaw * (c.k_yaw_at_face + (1.0 - c.k_yaw_at_face) * fade)
 
     def ready_for_final(self, err: LineError) -> bool:
         """Tight enough to fly the blind last centimetres: centred, square and steady."""
@@ -243,6 +282,9 @@ class DockingSession:
     _integral: tuple[float, float] = (0.0, 0.0)
     _last_step: float | None = None
     _near_losses: int = 0
+    _target: BodyVelocity = HOVER  # the face's velocity in our body frame (feed-forward)
+    _own: BodyVelocity = HOVER  # our velocity, modelled from our commands
+    _final_lateral: tuple[float, float] = (0.0, 0.0)  # (right, up) held on the blind leg
 
     def __post_init__(self) -> None:
         self._controller = DockingController(self.config)
@@ -271,6 +313,11 @@ class DockingSession:
         self._last_step = now
         if err is not None:
             self._last_error = err
+            if fresh or self.state is not DockState.FINAL:
+                c = self.config
+                self._target = err.target_velocity(
+                    self._own, c.max_feedforward, c.max_along_feedforward
+                )
             if fresh:
                 self._last_fresh = now
                 if self.state is not DockState.FINAL:
@@ -285,7 +332,21 @@ class DockingSession:
             DockState.CONTACT: self._contact,
             DockState.BACKOFF: self._backoff,
         }[self.state]
-        return self._status(handler(now, err, fresh and err is not None))
+        command = handler(now, err, fresh and err is not None)
+        self._follow_own_velocity(command, dt)
+        return self._status(command)
+
+    def _follow_own_velocity(self, command: BodyVelocity, dt: float) -> None:
+        """Our velocity as the autopilot's velocity loop makes it follow our commands (a
+        first-order lag). Why not the autopilot's own estimate: GPS-aided, its slow bias of a
+        few cm/s would become a steady push into (or away from) the face."""
+        a = 1.0 - math.exp(-dt / self.config.autopilot_lag_s) if dt > 0 else 0.0
+        own = self._own
+        self._own = BodyVelocity(
+            forward=own.forward + a * (command.forward - own.forward),
+            right=own.right + a * (command.right - own.right),
+            up=own.up + a * (command.up - own.up),
+        )
 
     def _integrate(self, err: LineError, dt: float) -> None:
         limit = self.config.max_integral_m_s
@@ -342,13 +403,13 @@ class DockingSession:
             return self._enter_final(now, err)
         closing = ctl.aligned(err)
         self._enter(DockState.APPROACH if closing else DockState.ALIGN, now)
-        command = ctl.command(err, closing, self._integral)
+        command = ctl.command(err, closing, self._integral, self._target)
         gap = err.along - c.contact_m
         if gap <= c.blind_m + 0.03:
             # At the blind-entry gap: hold the gap (the wind pushes both modules) and settle
             # until centred and steady; creep in only when aligned.
             target = c.blind_m - 0.01 if closing else c.blind_m + 0.02
-            forward = _clamp(c.k_gap * (gap - target), c.settle_speed)
+            forward = self._target.forward + _clamp(c.k_gap * (gap - target), c.settle_speed)
             command = err.body(forward, command.right, command.up, command.yaw_offset)
         return command
 
@@ -357,7 +418,7 @@ class DockingSession:
         gap = max(err.along - c.contact_m, 0.0)
         self._blind_deadline = now + c.blind_margin * gap / c.final_speed + 0.3
         self._enter(DockState.FINAL, now)
-        return self._final(now, err, False)
+        return self._final(now, err, True)
 
     def _final(self, now: float, err: LineError | None, fresh: bool) -> BodyVelocity:
         c = self.config
@@ -368,15 +429,14 @@ class DockingSession:
             # Seen again well behind where the blind leg started: we drifted back; re-track.
             self._enter(DockState.ALIGN, now)
             return self._track(now, err, fresh)
-        # Straight on at the final speed, steering on real measurements while the tag still
+        # Straight on at the final speed, steering on real measurements while the near tag still
         # fits the image, never on the filter's prediction (its constant-velocity model does
-        # not know our own corrections: steering on it runs away); blind, the frozen integral
-        # term keeps cancelling the steady wind.
-        return BodyVelocity(
-            forward=c.final_speed,
-            right=_clamp(c.ki_cross * self._integral[0], c.max_cross_speed),
-            up=_clamp(c.ki_cross * self._integral[1], c.max_cross_speed),
-        )
+        # not know our own corrections: steering on it runs away); blind, the last lateral
+        # command (feed-forward and integral included) is held.
+        if fresh and err is not None:
+            self._final_lateral = self._controller.lateral(err, self._integral, self._target)
+        right, up = self._final_lateral
+        return BodyVelocity(forward=c.final_speed + self._target.forward, right=right, up=up)
 
     def _contact(self, now: float, err: LineError | None, fresh: bool) -> BodyVelocity:
         c = self.config

@@ -1,8 +1,11 @@
 """Tag detection and tag pose for docking, the same for a real and a simulated camera.
 
 `TagDetector(calibration).detect(frame)` finds DICT_APRILTAG_36h11 markers (cv2.aruco), decodes
-each id to (module id, face) with the calibration's mapping, and measures the tag's pose in the
-camera frame with cv2.solvePnP(SOLVEPNP_IPPE_SQUARE).
+each id to (module id, face, marker) with the calibration's mapping, and measures the marker's
+pose in the camera frame with cv2.solvePnP(SOLVEPNP_IPPE_SQUARE). Every tag face carries a far
+and a near marker (sitl_mock/calibration.py); a detection's `relative` pose is that of the FACE
+CENTRE (the docking target) computed from whichever marker it saw, and
+`find_face(frame, module, face)` picks the better of the two for docking.
 
 Camera frame (OpenCV): x right, y down, z along the optical axis. Tag frame (OpenCV's square
 marker): origin at the tag centre, x to the tag's right, y up the tag, z out of the face (its
@@ -24,7 +27,11 @@ import cv2
 import numpy as np
 
 from sitl_mock.bodies import Face
-from sitl_mock.calibration import CameraCalibration
+from sitl_mock.calibration import CameraCalibration, TagMarker
+
+# The near marker is preferred once it is this big in the image: below, its corners are too few
+# pixels apart for a pose as good as the far marker's.
+NEAR_PREFERRED_SIDE_PX = 40.0
 
 
 @dataclass(frozen=True)
@@ -45,21 +52,31 @@ class TagDetection:
     face: Face | None
     corners_px: np.ndarray  # 4 x 2: tag top-left, top-right, bottom-right, bottom-left
     rvec: np.ndarray  # tag -> camera rotation (Rodrigues), shape (3,)
-    tvec: np.ndarray  # tag centre in the camera frame, metres, shape (3,)
-    relative: RelativePose
+    tvec: np.ndarray  # marker centre in the camera frame, metres, shape (3,)
+    relative: RelativePose  # of the face centre (the marker's offset on the face removed)
     reprojection_error_px: float
+    marker: str = "far"  # which marker of the face: "far" or "near"
+
+    @property
+    def side_px(self) -> float:
+        """The marker's shortest side in the image."""
+        c = self.corners_px
+        return float(np.min(np.linalg.norm(c - np.roll(c, 1, axis=0), axis=1)))
 
     @property
     def rotation(self) -> np.ndarray:
         return cv2.Rodrigues(self.rvec)[0]
 
 
-def relative_pose(rvec: np.ndarray, tvec: np.ndarray) -> RelativePose:
+def relative_pose(rvec: np.ndarray, tvec: np.ndarray, offset_right_m: float = 0.0) -> RelativePose:
+    """The pose of the point `offset_right_m` LEFT of the marker centre on its face (the face
+    centre, for a marker placed that far right of it)."""
     rotation = cv2.Rodrigues(np.asarray(rvec, dtype=float))[0]
     outward = rotation[:, 2]  # tag z axis (face normal, towards the camera) in the camera frame
     # Inward normal d = -outward; its heading left of the optical axis is atan2(-d_x, d_z).
     yaw = math.atan2(outward[0], -outward[2])
-    x, y, z = (float(v) for v in np.ravel(tvec))
+    centre = np.ravel(tvec) - rotation[:, 0] * offset_right_m
+    x, y, z = (float(v) for v in centre)
     return RelativePose(lateral_m=x, vertical_m=-y, distance_m=z, yaw_rad=yaw)
 
 
@@ -162,9 +179,13 @@ class TagDetector:
         self._detector = cv2.aruco.ArucoDetector(dictionary, make_detector_parameters(refinement))
         self.camera_matrix = np.array(calibration.camera_matrix, dtype=np.float64)
         self.distortion = np.array(calibration.distortion, dtype=np.float64)
-        half = calibration.tag_size_m / 2
-        # The corner order SOLVEPNP_IPPE_SQUARE requires, matching aruco's corner order.
-        self._object_points = np.array(
+        self._far = calibration.markers[0]
+
+    @staticmethod
+    def _object_points(marker: TagMarker) -> np.ndarray:
+        """The corner order SOLVEPNP_IPPE_SQUARE requires, matching aruco's corner order."""
+        half = marker.size_m / 2
+        return np.array(
             [[-half, half, 0.0], [half, half, 0.0], [half, -half, 0.0], [-half, -half, 0.0]]
         )
 
@@ -182,8 +203,19 @@ class TagDetector:
         return sorted(detections, key=lambda d: d.relative.distance_m)
 
     def find(self, frame: np.ndarray, tag_id: int) -> TagDetection | None:
-        """The detection of one tag (the docking target), or None."""
+        """The detection of one marker id, or None."""
         return next((d for d in self.detect(frame) if d.tag_id == tag_id), None)
+
+    def find_face(self, frame: np.ndarray, module_id: int, face: Face) -> TagDetection | None:
+        """The docking target: the face's near marker once it is big enough in the image (it
+        stays in view to ~2 cm, the far one leaves it below ~0.25 m), else the far marker."""
+        seen = {
+            d.marker: d for d in self.detect(frame) if d.module_id == module_id and d.face is face
+        }
+        near, far = seen.get("near"), seen.get("far")
+        if near is not None and (far is None or near.side_px >= NEAR_PREFERRED_SIDE_PX):
+            return near
+        return far
 
     def _refine(self, grey: np.ndarray, corners: np.ndarray) -> np.ndarray:
         refined = corners.astype(np.float64)
@@ -196,7 +228,9 @@ class TagDetector:
             refined = better
         return refined
 
-    def _solve(self, corners: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
+    def _solve(
+        self, corners: np.ndarray, object_points: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray] | None:
         """IPPE_SQUARE, then Levenberg-Marquardt on the reprojection error. IPPE is exact for
         perfect corners but not least-squares for noisy ones: near square-on views its yaw was
         off 1.6 deg RMS at 0.3 m for 0.1 px corner noise, 0.08 deg after refinement."""
@@ -204,30 +238,33 @@ class TagDetector:
         # iterative solver there (it converges fine in that case).
         for method in (cv2.SOLVEPNP_IPPE_SQUARE, cv2.SOLVEPNP_ITERATIVE):
             ok, rvec, tvec = cv2.solvePnP(
-                self._object_points, corners, self.camera_matrix, self.distortion, flags=method
+                object_points, corners, self.camera_matrix, self.distortion, flags=method
             )
             if ok and np.all(np.isfinite(rvec)) and np.all(np.isfinite(tvec)):
                 break
         else:
             return None
         rvec, tvec = cv2.solvePnPRefineLM(
-            self._object_points, corners, self.camera_matrix, self.distortion, rvec, tvec
+            object_points, corners, self.camera_matrix, self.distortion, rvec, tvec
         )
         if not (np.all(np.isfinite(rvec)) and np.all(np.isfinite(tvec))) or tvec[2, 0] <= 0:
             return None
         return rvec, tvec
 
     def _measure(self, tag_id: int, corners: np.ndarray) -> TagDetection | None:
-        solved = self._solve(corners.astype(np.float64))
+        decoded = self.calibration.decode_marker(tag_id)
+        # An id outside the mapping is measured as a far marker with no offset.
+        module_id, face, marker = decoded if decoded is not None else (None, None, self._far)
+        object_points = self._object_points(marker)
+        solved = self._solve(corners.astype(np.float64), object_points)
         if solved is None:
             return None
         rvec, tvec = solved
         projected, _ = cv2.projectPoints(
-            self._object_points, rvec, tvec, self.camera_matrix, self.distortion
+            object_points, rvec, tvec, self.camera_matrix, self.distortion
         )
         error = float(np.sqrt(np.mean(np.sum((projected.reshape(4, 2) - corners) ** 2, axis=1))))
-        decoded = self.calibration.decode_tag(tag_id)
-        module_id, face = decoded if decoded is not None else (None, None)
+        offset = marker.offset_right_m if decoded is not None else 0.0
         rvec, tvec = rvec.ravel(), tvec.ravel()
         return TagDetection(
             tag_id=tag_id,
@@ -236,6 +273,7 @@ class TagDetector:
             corners_px=corners.astype(np.float64),
             rvec=rvec,
             tvec=tvec,
-            relative=relative_pose(rvec, tvec),
+            relative=relative_pose(rvec, tvec, offset),
             reprojection_error_px=error,
+            marker=marker.name,
         )

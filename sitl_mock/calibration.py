@@ -6,9 +6,16 @@ mapping tag id <-> (module id, face)). The simulator renders with it; the onboar
 and measures with it, reading it from a JSON file (`--config`, format in docs/CAMERA.md) or from
 the simulator over Zenoh (CALIBRATION_KEY, see `fetch_calibration`).
 
-Tag ids: id = 3 * (module_id - 1) + face_index, face_index LEFT=0, RIGHT=1, BACK=2 (FRONT carries
-the camera, no tag). DICT_APRILTAG_36h11 has 587 ids, so modules 1..195 carry tags; modules
-outside that range are drawn without tags (and cannot be docked onto by vision).
+Each tag face carries two markers (`TagMarker`): a FAR tag (0.20 m) beside the face centre,
+seen from the staging stand-off down to ~0.25 m, and a NEAR tag (0.02 m) at the face centre,
+seen from ~0.4 m down to ~2.5 cm, where the far tag no longer fits the image. Why two: with one
+face-sized tag the last ~15 cm were flown blind and the waiting module's drift decided whether the
+magnets caught.
+
+Tag ids: far id = 3 * (module_id - 1) + face_index, face_index LEFT=0, RIGHT=1, BACK=2 (FRONT
+carries the camera, no tag); near id = far id + 3 * max_module_id. DICT_APRILTAG_36h11 has 587
+ids, so modules 1..97 carry tags; modules outside that range are drawn without tags (and cannot be
+docked onto by vision).
 """
 
 from __future__ import annotations
@@ -29,6 +36,23 @@ DEFAULT_CALIBRATION_PATH = Path(__file__).with_name("calibration.json")
 DICTIONARY_SIZES = {"DICT_APRILTAG_36h11": 587}
 
 TAG_FACE_ORDER: tuple[Face, ...] = TAG_FACES  # LEFT, RIGHT, BACK: face_index 0, 1, 2
+
+
+@dataclass(frozen=True)
+class TagMarker:
+    """One printed marker on every tag face: its size, quiet zone, place and id range."""
+
+    name: str  # "far" or "near"
+    size_m: float  # side of the outer black square
+    margin_m: float  # white quiet zone around it
+    offset_right_m: float  # marker centre, right of the face centre as seen from outside
+    id_base: int  # tag id = id_base + 3 * (module_id - 1) + face_index
+
+
+TAG_ID_RULE = (
+    "far: 3 * (module_id - 1) + face_index; near: far + 3 * max_module_id;"
+    " face_index left=0 right=1 back=2"
+)
 
 
 class CalibrationError(InputError):
@@ -63,8 +87,11 @@ class CameraCalibration:
     cy: float = 239.5
     distortion: tuple[float, ...] = (0.0, 0.0, 0.0, 0.0, 0.0)  # k1 k2 p1 p2 k3 (OpenCV order)
     fps: float = 30.0
-    tag_size_m: float = 0.20  # side of the marker's outer black square
-    tag_margin_m: float = 0.025  # white quiet zone, one bit cell: tag + zone = face height
+    tag_size_m: float = 0.20  # side of the far marker's outer black square
+    tag_margin_m: float = 0.025  # white quiet zone around it (one bit cell): fills the face height
+    tag_offset_m: float = 0.125  # far marker centre, right of the face centre (seen from outside)
+    near_tag_size_m: float = 0.02  # the near marker at the face centre; 0 = none
+    near_tag_margin_m: float = 0.0025  # one of its bit cells
     tag_dictionary: str = "DICT_APRILTAG_36h11"
     tags_per_module: int = 3
     mount: CameraMount = field(default_factory=CameraMount)
@@ -86,33 +113,58 @@ class CameraCalibration:
         return math.degrees(2 * math.atan((self.height / 2) / self.fy))
 
     @property
+    def markers_per_face(self) -> int:
+        return 2 if self.near_tag_size_m > 0 else 1
+
+    @property
     def max_module_id(self) -> int:
         """Highest module id whose every tag id fits in the dictionary."""
-        return DICTIONARY_SIZES[self.tag_dictionary] // self.tags_per_module
+        per_module = self.tags_per_module * self.markers_per_face
+        return DICTIONARY_SIZES[self.tag_dictionary] // per_module
+
+    @property
+    def markers(self) -> tuple[TagMarker, ...]:
+        """The markers on every tag face: far first, then near (if any)."""
+        far = TagMarker("far", self.tag_size_m, self.tag_margin_m, self.tag_offset_m, 0)
+        if self.near_tag_size_m <= 0:
+            return (far,)
+        ids_per_marker = self.tags_per_module * self.max_module_id
+        near = TagMarker("near", self.near_tag_size_m, self.near_tag_margin_m, 0.0, ids_per_marker)
+        return far, near
 
     # -- tag id mapping ------------------------------------------------------------------------
 
-    def tag_id(self, module_id: int, face: Face) -> int:
-        """The tag id on `face` of module `module_id`; ValueError for FRONT or an unmappable id."""
+    def tag_id(self, module_id: int, face: Face, marker: TagMarker | None = None) -> int:
+        """The id of `marker` (default: the far one) on `face` of module `module_id`;
+        ValueError for FRONT or an unmappable module id."""
         if face not in TAG_FACE_ORDER:
             raise ValueError(f"the {face.value} face carries no tag")
         if not 1 <= module_id <= self.max_module_id:
             raise ValueError(f"module id {module_id} outside 1..{self.max_module_id}: no tags")
-        return self.tags_per_module * (module_id - 1) + TAG_FACE_ORDER.index(face)
+        base = 0 if marker is None else marker.id_base
+        return base + self.tags_per_module * (module_id - 1) + TAG_FACE_ORDER.index(face)
+
+    def decode_marker(self, tag_id: int) -> tuple[int, Face, TagMarker] | None:
+        """(module_id, face, marker) for a tag id, None for an id outside the mapping."""
+        per_marker = self.tags_per_module * self.max_module_id
+        index, local = divmod(tag_id, per_marker)
+        markers = self.markers
+        if tag_id < 0 or index >= len(markers):
+            return None
+        module_index, face_index = divmod(local, self.tags_per_module)
+        return module_index + 1, TAG_FACE_ORDER[face_index], markers[index]
 
     def decode_tag(self, tag_id: int) -> tuple[int, Face] | None:
-        """(module_id, face) for a tag id, None for an id outside the mapping."""
-        if not 0 <= tag_id < self.tags_per_module * self.max_module_id:
-            return None
-        module_index, face_index = divmod(tag_id, self.tags_per_module)
-        return module_index + 1, TAG_FACE_ORDER[face_index]
+        """(module_id, face) for a tag id (far or near), None for an id outside the mapping."""
+        decoded = self.decode_marker(tag_id)
+        return None if decoded is None else decoded[:2]
 
     # -- serialisation -------------------------------------------------------------------------
 
     def to_dict(self) -> dict[str, Any]:
         data = asdict(self)
         data["distortion"] = list(self.distortion)
-        data["tag_id_rule"] = "3 * (module_id - 1) + face_index; face_index left=0 right=1 back=2"
+        data["tag_id_rule"] = TAG_ID_RULE
         return {"format": FORMAT, **data}
 
     @classmethod
@@ -186,8 +238,18 @@ def _check(cal: CameraCalibration, fail: Any) -> None:
         raise fail("fx, fy and fps must be positive")
     if cal.tag_size_m <= 0 or cal.tag_margin_m < 0:
         raise fail("tag_size_m must be positive and tag_margin_m not negative")
-    if cal.tag_size_m + 2 * cal.tag_margin_m > cal.module_height_m:
-        raise fail("tag plus margin must fit the face height")
+    if cal.near_tag_size_m < 0 or cal.near_tag_margin_m < 0:
+        raise fail("near_tag_size_m and near_tag_margin_m must not be negative")
+    for marker in cal.markers:
+        panel_half = marker.size_m / 2 + marker.margin_m
+        if 2 * panel_half > cal.module_height_m + 1e-9:
+            raise fail(f"{marker.name} tag plus margin must fit the face height")
+        if abs(marker.offset_right_m) + panel_half > cal.module_width_m / 2 + 1e-9:
+            raise fail(f"{marker.name} tag plus margin must fit the face width")
+    if len(cal.markers) == 2:
+        far, near = cal.markers
+        if abs(far.offset_right_m) - far.size_m / 2 < near.size_m / 2 + near.margin_m:
+            raise fail("the far tag must not cover the near tag's quiet zone")
     if cal.tags_per_module != len(TAG_FACE_ORDER):
         raise fail(f"tags_per_module must be {len(TAG_FACE_ORDER)}")
 

@@ -21,13 +21,13 @@ import math
 import threading
 import time
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import cv2
 import numpy as np
 
 from sitl_mock.bodies import TAG_FACES, WORLD_KEY, Face, ModulePose, WorldSnapshot
-from sitl_mock.calibration import CameraCalibration, default_calibration
+from sitl_mock.calibration import CameraCalibration, TagMarker, default_calibration
 
 log = logging.getLogger(__name__)
 
@@ -237,20 +237,20 @@ class TagTextures:
                 level = index
         return level
 
-    def margin_px(self, level: int) -> int:
+    @staticmethod
+    def margin_px(level: int, marker: TagMarker) -> int:
         marker_px = MIP_CELL_PX[level] * TAG_CELLS
-        cal = self.calibration
-        return max(1, round(cal.tag_margin_m / cal.tag_size_m * marker_px))
+        return max(1, round(marker.margin_m / marker.size_m * marker_px))
 
-    def get(self, tag_id: int, level: int, light: float) -> np.ndarray:
+    def get(self, tag_id: int, marker: TagMarker, level: int, light: float) -> np.ndarray:
         shade = round(light * 20)  # 5 % light steps keep the cache small
         key = (tag_id, level, shade)
         texture = self._cache.get(key)
         if texture is None:
             marker_px = MIP_CELL_PX[level] * TAG_CELLS
-            marker = cv2.aruco.generateImageMarker(self.dictionary, tag_id, marker_px)
-            m = self.margin_px(level)
-            panel = cv2.copyMakeBorder(marker, m, m, m, m, cv2.BORDER_CONSTANT, value=255)
+            image = cv2.aruco.generateImageMarker(self.dictionary, tag_id, marker_px)
+            m = self.margin_px(level, marker)
+            panel = cv2.copyMakeBorder(image, m, m, m, m, cv2.BORDER_CONSTANT, value=255)
             lut = np.linspace(TAG_BLACK, TAG_WHITE, 256) * (shade / 20)
             texture = lut.clip(0, 255).astype(np.uint8)[panel]
             self._cache[key] = texture
@@ -392,15 +392,30 @@ class Renderer:
         light: float,
     ) -> None:
         cal = self.calibration
-        try:
-            tag_id = cal.tag_id(module_id, face)
-        except ValueError:
-            if module_id not in self._warned_ids:
-                self._warned_ids.add(module_id)
-                log.warning("module %d is outside the tag id range: drawn without tags", module_id)
-            return
-        half = cal.tag_size_m / 2
-        tag_cam = pose.to_camera(geometry.corners(half, half))
+        for marker in cal.markers:
+            try:
+                tag_id = cal.tag_id(module_id, face, marker)
+            except ValueError:
+                if module_id not in self._warned_ids:
+                    self._warned_ids.add(module_id)
+                    log.warning(
+                        "module %d is outside the tag id range: drawn without tags", module_id
+                    )
+                return
+            self._draw_marker(frame, tag_id, marker, geometry, pose, light)
+
+    def _draw_marker(
+        self,
+        frame: np.ndarray,
+        tag_id: int,
+        marker: TagMarker,
+        geometry: FaceGeometry,
+        pose: CameraPose,
+        light: float,
+    ) -> None:
+        half = marker.size_m / 2
+        placed = replace(geometry, centre=geometry.centre + geometry.right * marker.offset_right_m)
+        tag_cam = pose.to_camera(placed.corners(half, half))
         # A tag cut by the near plane cannot be seen whole (so never detected): skip it.
         if np.any(tag_cam[:, 2] < NEAR_PLANE_M):
             return
@@ -410,13 +425,14 @@ class Renderer:
             return
         supersample = int(np.clip(math.ceil(SUPERSAMPLE_UP_TO_PX / side_px), 1, MAX_SUPERSAMPLE))
         level = self.textures.level_for(side_px * supersample)
-        texture = self.textures.get(tag_id, level, light)
-        self._warp(frame, texture, level, geometry, pose, tag_cam[0], supersample)
+        texture = self.textures.get(tag_id, marker, level, light)
+        self._warp(frame, texture, marker, level, placed, pose, tag_cam[0], supersample)
 
     def _warp(
         self,
         frame: np.ndarray,
         texture: np.ndarray,
+        marker: TagMarker,
         level: int,
         geometry: FaceGeometry,
         pose: CameraPose,
@@ -428,8 +444,8 @@ class Renderer:
 
         Small tags are drawn `supersample` times finer and area-averaged down, as a sensor
         integrates light over each pixel: point-sampled edges would be off by up to ~0.06 px."""
-        k = self.calibration.tag_size_m / (MIP_CELL_PX[level] * TAG_CELLS)
-        margin = self.textures.margin_px(level) * k
+        k = marker.size_m / (MIP_CELL_PX[level] * TAG_CELLS)
+        margin = self.textures.margin_px(level, marker) * k
         r_cam, u_cam = pose.rotation @ geometry.right, pose.rotation @ geometry.up
         origin = tag_top_left_cam - r_cam * margin + u_cam * margin
         h_metric = self.k @ np.column_stack([r_cam, -u_cam, origin])

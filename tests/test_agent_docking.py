@@ -50,12 +50,12 @@ def test_aligned_pose_closes_in_then_flies_the_blind_leg_and_docks_on_latch() ->
     t = 0.0
     status = session.step(t, pose(distance=1.0), latched=False)
     assert status.state is DockState.APPROACH and status.command.forward > 0
-    for distance in (0.6, 0.4, 0.25, 0.2, 0.19, 0.185):
+    for distance in (0.6, 0.4, 0.25, 0.2, 0.1, 0.06, 0.045, 0.04):
         t += 0.1
         status = session.step(t, pose(distance=distance), latched=False)
     assert status.state is DockState.FINAL
     t += 0.1
-    status = session.step(t, None, latched=False, fresh=False)  # tag overfills the image
+    status = session.step(t, None, latched=False, fresh=False)  # near tag overfills the image
     assert status.state is DockState.FINAL and 0 < status.command.forward < 0.3
     status = session.step(t + 0.1, None, latched=True, fresh=False)
     assert status.state is DockState.DOCKED and session.done
@@ -103,7 +103,7 @@ def test_no_tag_at_all_sweeps_then_backs_off_and_finally_fails() -> None:
 def test_no_latch_at_the_face_retries() -> None:
     config = DockingConfig()
     session = DockingSession(config=config)
-    session.step(0.0, pose(distance=0.185), latched=False)  # centred, square: blind leg
+    session.step(0.0, pose(distance=0.04), latched=False)  # centred, square: blind leg
     assert session.state is DockState.FINAL
     t = 0.0
     while session.state is not DockState.BACKOFF and t < 20:

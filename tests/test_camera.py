@@ -49,7 +49,9 @@ def detector() -> TagDetector:
 
 
 def seen_ids(detector: TagDetector, world: WorldSnapshot, viewer_id: int = 1) -> list[int]:
-    return sorted(d.tag_id for d in detector.detect(Renderer(CAL).render(world, viewer_id)))
+    """The far markers seen (every tag face also has a near one, seen only up close)."""
+    frame = Renderer(CAL).render(world, viewer_id)
+    return sorted(d.tag_id for d in detector.detect(frame) if d.marker == "far")
 
 
 # -- what is drawn ---------------------------------------------------------------------------
@@ -93,7 +95,7 @@ def test_the_frame_does_not_depend_on_the_order_modules_are_listed() -> None:
 
 
 def test_a_module_of_the_viewers_structure_blocks_the_view(detector: TagDetector) -> None:
-    target = ModulePose(2, 2.0, 1.0, Z, 0.0)  # back face 34 deg left of the optical axis
+    target = ModulePose(2, 1.75, 0.9, Z, 0.0)  # back face 30 deg left of the optical axis
     assert CAL.tag_id(2, Face.BACK) in seen_ids(detector, snapshot(viewer(), target))
     # An L-shaped structure: module 3 docked on the viewer's left, module 4 in front of module 3.
     left_mate, corner_mate = ModulePose(3, 0.0, 0.5, Z, 0.0), ModulePose(4, 0.5, 0.5, Z, 0.0)
@@ -257,13 +259,18 @@ def test_tag_id_mapping_round_trips_over_every_module_and_face() -> None:
             tag_id = CAL.tag_id(module_id, face)
             assert CAL.decode_tag(tag_id) == (module_id, face)
             ids.add(tag_id)
-    assert len(ids) == 3 * CAL.max_module_id == 585
+            near_id = CAL.tag_id(module_id, face, CAL.markers[1])
+            assert CAL.decode_marker(near_id) == (module_id, face, CAL.markers[1])
+            ids.update((tag_id, near_id))
+    # Far and near markers: two ids per tag face, all distinct, within the 587 of 36h11.
+    assert len(ids) == 2 * 3 * CAL.max_module_id == 582 and max(ids) == 581
     assert CAL.tag_id(1, Face.LEFT) == 0 and CAL.tag_id(2, Face.BACK) == 5
+    assert CAL.tag_id(2, Face.BACK, CAL.markers[1]) == 5 + 291
     with pytest.raises(ValueError, match="no tag"):
         CAL.tag_id(1, Face.FRONT)
     with pytest.raises(ValueError, match="outside"):
         CAL.tag_id(CAL.max_module_id + 1, Face.BACK)
-    assert CAL.decode_tag(585) is None and CAL.decode_tag(-1) is None
+    assert CAL.decode_tag(582) is None and CAL.decode_tag(-1) is None
 
 
 def test_calibration_file_round_trips_and_describes_the_camera(tmp_path: Path) -> None:

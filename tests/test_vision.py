@@ -68,20 +68,54 @@ def test_rendered_tag_pose_matches_the_snapshot_geometry(
     tol_z_mm: float,
     tol_yaw_deg: float,
 ) -> None:
+    """The FAR marker sits 0.125 m beside the face centre: its face-centre estimate also carries
+    that lever arm times the yaw error, mostly along the optical axis."""
     snapshot = docking_scene(distance, lateral, math.radians(yaw_deg))
     expected = truth(snapshot, 1, 2, Face.BACK)
     renderer = Renderer(CAL, SensorModel(seed=7))
+    lever_mm = 1000 * CAL.tag_offset_m * math.sin(math.radians(tol_yaw_deg))
     for _ in range(3):  # three noisy frames, each must be accurate on its own
-        found = detector.detect(renderer.render(snapshot, 1))
+        found = [d for d in detector.detect(renderer.render(snapshot, 1)) if d.marker == "far"]
         assert [d.tag_id for d in found] == [CAL.tag_id(2, Face.BACK)]
         tag = found[0]
         assert (tag.module_id, tag.face) == (2, Face.BACK)
         got = tag.relative
         assert abs(got.lateral_m - expected.lateral_m) * 1000 < tol_xy_mm
         assert abs(got.vertical_m - expected.vertical_m) * 1000 < tol_xy_mm
-        assert abs(got.distance_m - expected.distance_m) * 1000 < tol_z_mm
+        assert abs(got.distance_m - expected.distance_m) * 1000 < tol_z_mm + lever_mm
         assert abs(math.degrees(got.yaw_rad - expected.yaw_rad)) < tol_yaw_deg
-        assert np.allclose(tag.tvec, [got.lateral_m, -got.vertical_m, got.distance_m])
+        # relative = marker centre moved back along the marker's x axis to the face centre
+        face_centre = tag.tvec - tag.rotation[:, 0] * CAL.tag_offset_m
+        assert np.allclose(face_centre, [got.lateral_m, -got.vertical_m, got.distance_m])
+
+
+@pytest.mark.parametrize(("distance", "lateral"), [(0.04, 0.0), (0.1, 0.005), (0.2, 0.01)])
+def test_the_near_marker_measures_the_face_centre_up_close(
+    detector: TagDetector, distance: float, lateral: float
+) -> None:
+    """Below ~0.22 m the far marker is out of the image; the near one at the face centre stays
+    in view to ~2.5 cm and find_face picks it."""
+    snapshot = docking_scene(distance, lateral, math.radians(1.0))
+    expected = truth(snapshot, 1, 2, Face.BACK)
+    frame = Renderer(CAL, SensorModel(seed=3)).render(snapshot, 1)
+    tag = detector.find_face(frame, 2, Face.BACK)
+    assert tag is not None and tag.marker == "near"
+    assert tag.tag_id == CAL.tag_id(2, Face.BACK, CAL.markers[1])
+    got = tag.relative
+    assert abs(got.lateral_m - expected.lateral_m) * 1000 < 0.5
+    assert abs(got.vertical_m - expected.vertical_m) * 1000 < 0.5
+    assert abs(got.distance_m - expected.distance_m) * 1000 < 1.0
+    assert abs(math.degrees(got.yaw_rad - expected.yaw_rad)) < 1.0
+
+
+def test_find_face_prefers_the_far_marker_while_the_near_one_is_small(
+    detector: TagDetector,
+) -> None:
+    frame = Renderer(CAL, SensorModel(seed=3)).render(docking_scene(0.35), 1)
+    markers = {d.marker for d in detector.detect(frame)}
+    assert markers == {"far", "near"}  # both decoded at 0.35 m...
+    tag = detector.find_face(frame, 2, Face.BACK)
+    assert tag is not None and tag.marker == "far"  # ...the near one is only ~18 px
 
 
 def test_signs_of_the_relative_pose(detector: TagDetector) -> None:
@@ -97,7 +131,9 @@ def test_nothing_found_is_an_empty_list_and_bgr_frames_work(detector: TagDetecto
     assert detector.detect(empty) == []
     frame = Renderer(CAL).render(docking_scene(1.0), 1)
     bgr = cv2.cvtColor(frame, cv2.COLOR_GRAY2BGR)
-    assert [d.tag_id for d in detector.detect(bgr)] == [CAL.tag_id(2, Face.BACK)]
+    assert [d.tag_id for d in detector.detect(bgr) if d.marker == "far"] == [
+        CAL.tag_id(2, Face.BACK)
+    ]
     assert detector.find(bgr, CAL.tag_id(2, Face.LEFT)) is None
 
 
