@@ -9,12 +9,13 @@ bound on every plan's total distance, since a module's flight ends at its final 
 never shorter than the straight line, and every plan's final structure is some translation of
 the target. The minimum over all translations is not computed exactly (it is a minimum of
 convex Weber problems over n! assignments); we search
-  1. the candidates "target cell c on module i's start" (T = s_i - w*c) for every (i, c) when
-     n * n <= FULL_CANDIDATES_MAX, else for the NEAR modules nearest the geometric median of
+  1. the candidates "target cell c on module i's start" (T = s_i - w*c) for every (i, c) up
+     to EXACT_ROOTS_MAX modules (only the REFINE_FROM cheapest are assigned, found through the
+     bound described below), else for the NEAR modules nearest the geometric median of
      the starts and the NEAR cells nearest the target's centroid, the CANDIDATES_LARGE best
      of those by a cheap proxy (the target shrunk to its centroid); plus "centroid on the
      geometric median";
-  2. from the best REFINE_FROM of those, alternating refinement: the best continuous T for
+  2. from the best REFINE_FROM of those (1 above EXACT_ROOTS_MAX modules), alternating refinement: the best continuous T for
      the current assignment (minimise the sum of distances, scipy.optimize.minimize), then
      the best assignment for that T, until the cost stops falling.
 The result can only overestimate the true minimum (it is attained by an actual placement),
@@ -49,6 +50,7 @@ NEAR = 12  # large instances: modules nearest the median x cells nearest the cen
 REFINE_FROM = 3
 MAX_REFINE_ROUNDS = 12
 IMPROVEMENT_TOL = 1e-9
+IMPROVEMENT_REL = 1e-6  # a round must gain a millionth of the cost to go on
 EXACT_ROOTS_MAX = 128
 ROOTS_POOL_LARGE = 6
 LB_CHUNK = 2**20  # KD-tree queries per chunk (bounds memory)
@@ -117,7 +119,7 @@ def refine(starts: np.ndarray, offsets: np.ndarray, placement: Placement) -> Pla
         implied = starts - offsets[best.cell_of_module]
         translation = best_translation(implied, best.translation)
         candidate = assign(starts, offsets, translation)
-        if candidate.cost_m >= best.cost_m - IMPROVEMENT_TOL:
+        if candidate.cost_m >= best.cost_m * (1 - IMPROVEMENT_REL) - IMPROVEMENT_TOL:
             break
         best = candidate
     return best
@@ -170,7 +172,9 @@ def reference_placement(starts: np.ndarray, cells: list[Cell], width: float) -> 
     else:
         scored = [assign(starts, offsets, t) for t in candidate_translations(starts, offsets)]
     scored.sort(key=lambda p: p.cost_m)
-    refined = [refine(starts, offsets, p) for p in scored[:REFINE_FROM]]
+    # Large: each assignment is a dense n x n problem (about 0.5 s at 1,000 modules).
+    count = REFINE_FROM if len(starts) <= EXACT_ROOTS_MAX else 1
+    refined = [refine(starts, offsets, p) for p in scored[:count]]
     return min(refined, key=lambda p: p.cost_m)
 
 

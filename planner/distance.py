@@ -11,24 +11,33 @@ whose docking master is v flies |x(v) - x(m)| where m is the master it docks ont
 and the final structure ends where the final master started. The reference
 (planner/assignment.py) is the best placement and straight flights: sum |x(c) - T|.
 
+Writing T = x(final master) for where the structure ends, that is
+
+    total = sum_c |x(c) - T| + sum over docks |D| * (|x(vm) - x(m)| + |x(m) - T| - |x(vm) - T|)
+
+straight flights plus a detour per dock that vanishes when the hub x(m) lies on the line from
+x(vm) to T (a dock onto the final master's own part costs no detour at all). A part therefore
+has to form at a module that sits between its members and where they are going.
+
 Strategies:
-  - "path" (the paper): a short Hamiltonian path over the starts (networkx Christofides, the
-    longest edge of the tour dropped), split recursively into contiguous parts balanced by
-    path length whose sizes fit a valid split of the target; the module whose path edge was
-    cut becomes the docking part's virtual master (and takes the split's docking-master cell).
-    No step budget.
-  - "assign" (default): the final master and its cell are picked from the reference
-    placement (the module whose implied translation is nearest the best one), the other
-    modules get their optimal cells for that placement (linear_sum_assignment), then a split
-    tree within a step budget is built top-down over the TARGET cells, choosing at every node
-    the split and docking-master cell with the smallest estimate
-    |D| * |x(vm) - x(m)| + sum_D |x - x(vm)| + sum_W |x - x(m)| (the dock plus straight
-    gathering inside each part) among splits whose parts still fit the budget. Then a
-    pairwise-swap local search over which module sits on which cell lowers the exact total
-    (only the docks touching the two cells change), and the tree is rebuilt for the improved
-    assignment; the best of those rounds is kept. Budgets from the steps planner's count up to
-    +EXTRA_STEPS are tried and the plan with the least distance wins, except that a plan with
-    fewer steps is preferred while it is within STEP_TRADE of the best distance.
+  - "path" (the paper, kept as the baseline): a short Hamiltonian path over the starts
+    (networkx Christofides, the longest edge of the tour dropped), split recursively into
+    contiguous parts balanced by path length whose sizes fit a valid split of the target;
+    the module whose path edge was cut becomes the docking part's virtual master (and takes
+    the split's docking-master cell). No step budget.
+  - "assign" (default): the final master and its cell come from the cheapest attainable
+    placements (planner/assignment.py `best_root_placements`: the module left unmoved and
+    its cell, the others optimally assigned). Then the split tree is built top-down over the
+    target cells, and at each node it also decides which modules go to the docking part
+    (`_GroupBuilder`): for every candidate split, docking-master cell and hub module h (the
+    module that will sit on that cell), the part's modules are h and the members for which
+    flying via h is cheapest compared with flying straight to the node's master; the
+    cheapest option whose parts fit the step budget is taken. Trees are built for
+    ROOT_CANDIDATES final masters and the budgets from the steps planner's count up to
+    +EXTRA_STEPS; the POLISH cheapest per step count get a pairwise-swap local search over
+    which module sits on which cell (exact total; only the docks touching the two cells
+    change) with a few seeded random kicks. The plan with the least distance wins, except
+    that a plan with fewer steps is preferred while it is within STEP_TRADE of the best.
 """
 
 from __future__ import annotations
@@ -70,11 +79,12 @@ from planner.shapes import Shape
 
 STRATEGIES = ("assign", "path")
 EXTRA_STEPS = 2  # budgets tried above the steps planner's count
-STEP_TRADE = 0.02  # one more docking step must save more than 2 % of the distance
+EXTRA_STEPS_LARGE = 1  # above LARGE_MODULES (each tree there takes seconds)
+STEP_TRADE = 0.01  # one more docking step must save more than 1 % of the distance
 ROOT_CANDIDATES = 3  # final-master choices tried (1 above LARGE_MODULES)
 ROOT_POOL = 12  # cheapest attainable placements found (the final master's are among them)
 LARGE_MODULES = 300
-SPLITS_SMALL = 24  # candidate splits scored per node (most balanced first)
+SPLITS_SMALL = 64  # candidate splits scored per node (most balanced first)
 SPLITS_LARGE = 8
 HUB_CANDIDATES = 48  # hub modules tried per split: the members nearest the master
 VM_CANDIDATES = 3  # docking-master cells tried per split: the contact line's middle ones
@@ -248,6 +258,63 @@ class _Option:
     hub: int  # module index on split.docking_master
 
 
+@dataclass(frozen=True)
+class _Candidate:
+    """A split as the builder scores it: part centroids and docking-master cells in metres."""
+
+    split: Split
+    docking_shift: np.ndarray  # w * (centroid of D, 0)
+    waiting_shift: np.ndarray
+    contacts: list[tuple[Split, np.ndarray]]  # (split with that vm and tag, w * (vm, 0))
+
+
+class _SplitCache:
+    """Candidate splits and feasibility per (cells, master, budget), shared by the builders of
+    one instance (different final masters and budgets visit many of the same parts)."""
+
+    def __init__(self, width: float, count: int) -> None:
+        self.width = width
+        self.count = count
+        self.split_memo: dict[tuple[frozenset[Cell], Cell, int], list[_Candidate]] = {}
+        self.feasible_memo: dict[tuple[frozenset[Cell], Cell, int], bool] = {}
+
+    def splits(self, cells: frozenset[Cell], master: Cell, budget: int) -> list[_Candidate]:
+        key = (cells, master, budget)
+        if key not in self.split_memo:
+            found = islice(candidate_splits(cells, master, 2 ** (budget - 1)), self.count)
+            self.split_memo[key] = [self._candidate(split) for split in found]
+        return self.split_memo[key]
+
+    def _candidate(self, split: Split) -> _Candidate:
+        contacts = [
+            (
+                Split(split.docking, split.waiting, split.direction, vm, tag),
+                self._shift(vm),
+            )
+            for vm, tag in _contact_cells(split)[:VM_CANDIDATES]
+        ]
+        return _Candidate(
+            split,
+            self._shift(_centroid(split.docking)),
+            self._shift(_centroid(split.waiting)),
+            contacts,
+        )
+
+    def _shift(self, cell: tuple[float, float]) -> np.ndarray:
+        return self.width * np.array([cell[0], cell[1], 0.0])
+
+    def feasible(self, cells: frozenset[Cell], master: Cell, budget: int) -> bool:
+        if len(cells) == 1:
+            return True
+        if lower_bound_steps(len(cells)) > budget:
+            return False
+        key = (cells, master, budget)
+        if key not in self.feasible_memo:
+            tree = assemble(cells, master, Direction.PX, budget)
+            self.feasible_memo[key] = tree is not None
+        return self.feasible_memo[key]
+
+
 class _GroupBuilder:
     """Top-down split tree that also decides which modules form each part.
 
@@ -268,25 +335,14 @@ class _GroupBuilder:
         points: np.ndarray,
         width: float,
         splits: int,
-        feasible_memo: dict[tuple[frozenset[Cell], Cell, int], bool],
+        cache: _SplitCache,
     ) -> None:
         self.index = {c: k for k, c in enumerate(cells)}
         self.points = points
         self.width = width
         self.splits_per_node = splits
-        self.feasible_memo = feasible_memo  # shared by the builders of one instance
+        self.cache = cache  # shared by the builders of one instance
         self.cell_of_module = np.full(len(points), -1)
-
-    def feasible(self, cells: frozenset[Cell], master: Cell, budget: int) -> bool:
-        if len(cells) == 1:
-            return True
-        if lower_bound_steps(len(cells)) > budget:
-            return False
-        key = (cells, master, budget)
-        if key not in self.feasible_memo:
-            tree = assemble(cells, master, Direction.PX, budget)
-            self.feasible_memo[key] = tree is not None
-        return self.feasible_memo[key]
 
     def _shifted(self, modules: np.ndarray, cell: tuple[float, float]) -> np.ndarray:
         return self.points[modules] - self.width * np.array([cell[0], cell[1], 0.0])
@@ -295,50 +351,51 @@ class _GroupBuilder:
         self, cells: frozenset[Cell], master: Cell, members: np.ndarray, m: int, budget: int
     ) -> list[_Option]:
         others = members[members != m]
+        points = self.points[others]
         x_m = self._shifted(np.array([m]), master)[0]
         # Hubs worth trying lie near the master (a hub far out costs its whole part a detour).
-        near = np.argsort(np.linalg.norm(self.points[others] - x_m, axis=1), kind="stable")
-        hubs = others[near[:HUB_CANDIDATES]]
+        near = np.argsort(np.linalg.norm(points - x_m, axis=1), kind="stable")
+        hub_rows = np.sort(near[:HUB_CANDIDATES])
+        hubs = others[hub_rows]
+        hub_points = points[hub_rows]
+        rows = np.arange(len(hubs))
         scored: list[_Option] = []
-        for split in islice(
-            candidate_splits(cells, master, 2 ** (budget - 1)), self.splits_per_node
-        ):
-            k = len(split.docking)
-            x_d = self._shifted(others, _centroid(split.docking))
-            straight_w = np.linalg.norm(
-                self._shifted(others, _centroid(split.waiting)) - x_m, axis=1
-            )
-            for vm, tag in _contact_cells(split)[:VM_CANDIDATES]:
-                x_h = self._shifted(hubs, vm)
+        for candidate in self.cache.splits(cells, master, budget)[: self.splits_per_node]:
+            k = len(candidate.split.docking)
+            x_d = points - candidate.docking_shift
+            straight_w = np.linalg.norm(points - candidate.waiting_shift - x_m, axis=1)
+            base = float(straight_w.sum())
+            for variant, vm_shift in candidate.contacts:
+                x_h = hub_points - vm_shift
                 hop = np.linalg.norm(x_h - x_m, axis=1)
                 via = np.linalg.norm(x_d[None, :, :] - x_h[:, None, :], axis=2)
-                cost = via + hop[:, None] - straight_w[None, :]
+                cost = via + (hop[:, None] - straight_w[None, :])
                 # The hub itself sits on vm (its own x_h), not on D's centroid.
-                hub_pos = np.searchsorted(others, hubs)  # members are kept sorted
-                cost[np.arange(len(hubs)), hub_pos] = -np.inf
-                smallest = np.partition(cost, k - 1, axis=1)[:, :k]  # the hub and k - 1 more
-                own = hop - straight_w[hub_pos]
-                sums = np.where(np.isinf(smallest), 0.0, smallest).sum(axis=1) + own
+                cost[rows, hub_rows] = -np.inf
+                smallest = np.partition(cost, k - 1, axis=1)[:, 1:k]  # k - 1 besides the hub
+                sums = smallest.sum(axis=1) + hop - straight_w[hub_rows]
                 best = int(np.argmin(sums))
-                group = np.sort(others[np.argsort(cost[best], kind="stable")[:k]])
-                variant = Split(split.docking, split.waiting, split.direction, vm, tag)
-                score = float(sums[best] + straight_w.sum())
+                group = np.sort(others[np.argpartition(cost[best], k - 1)[:k]])
+                score = float(sums[best]) + base
                 scored.append(_Option(score, len(scored), variant, group, int(hubs[best])))
         scored.sort(key=lambda o: (o.score, o.order))
         return scored
 
     def build(
         self, cells: frozenset[Cell], master: Cell, members: np.ndarray, m: int, budget: int
-    ) -> MetaModule | None:
-        """The node's tree; records each module's cell in `cell_of_module`."""
+    ) -> tuple[float, MetaModule] | None:
+        """(exact cost of the node's docks, the node's tree) from the best-scored option whose
+        parts fit the budget; records each module's cell in `cell_of_module`. (Completing
+        the 3 best options and keeping the cheapest was measured: no better on the
+        benchmark, 3x slower.)"""
         if len(cells) == 1:
             self.cell_of_module[m] = self.index[master]
-            return MetaModule(cells, master)
+            return 0.0, MetaModule(cells, master)
         for option in self.options(cells, master, members, m, budget):
             split = option.split
             if not (
-                self.feasible(split.docking, split.docking_master, budget - 1)
-                and self.feasible(split.waiting, master, budget - 1)
+                self.cache.feasible(split.docking, split.docking_master, budget - 1)
+                and self.cache.feasible(split.waiting, master, budget - 1)
             ):
                 continue
             rest = np.setdiff1d(members, option.group, assume_unique=True)
@@ -348,8 +405,11 @@ class _GroupBuilder:
             waiting = self.build(split.waiting, master, rest, m, budget - 1)
             if docking is None or waiting is None:
                 continue  # only if a feasibility check was optimistic
-            steps = 1 + max(docking.steps, waiting.steps)
-            return MetaModule(cells, master, split, docking, waiting, steps)
+            hop = self._shifted(np.array([option.hub]), split.docking_master)[0]
+            hop -= self._shifted(np.array([m]), master)[0]
+            cost = len(split.docking) * float(np.linalg.norm(hop)) + docking[0] + waiting[0]
+            steps = 1 + max(docking[1].steps, waiting[1].steps)
+            return cost, MetaModule(cells, master, split, docking[1], waiting[1], steps)
         return None
 
 
@@ -505,16 +565,16 @@ def _assign_strategy(
     offsets = cell_positions(cells, width)
     large = n > LARGE_MODULES
     base_steps = plan_assembly(Shape(frozenset(cells))).docking_steps
+    if large:
+        extra_steps = min(extra_steps, EXTRA_STEPS_LARGE)
     splits = SPLITS_LARGE if large else SPLITS_SMALL
-    feasible_memo: dict[tuple[frozenset[Cell], Cell, int], bool] = {}
+    cache = _SplitCache(width, splits)
     built: dict[int, list[_Built]] = {}
     tries = [(b, r) for b in range(base_steps, base_steps + extra_steps + 1) for r in roots]
     for done, (budget, (module, cell)) in enumerate(tries):
         if progress:
             progress("distance search", done / (len(tries) + 1))
-        found = _build_for_root(
-            cells, points, offsets, width, module, cell, budget, splits, feasible_memo
-        )
+        found = _build_for_root(cells, points, offsets, width, module, cell, budget, splits, cache)
         if found is not None:
             built.setdefault(found.root.steps, []).append(found)
     if not built:
@@ -562,13 +622,14 @@ def _build_for_root(
     root_cell: int,
     budget: int,
     splits: int,
-    feasible_memo: dict[tuple[frozenset[Cell], Cell, int], bool],
+    cache: _SplitCache,
 ) -> _Built | None:
-    builder = _GroupBuilder(cells, points, width, splits, feasible_memo)
+    builder = _GroupBuilder(cells, points, width, splits, cache)
     everyone = np.arange(len(cells))
-    root = builder.build(frozenset(cells), cells[root_cell], everyone, root_module, budget)
-    if root is None:
+    built = builder.build(frozenset(cells), cells[root_cell], everyone, root_module, budget)
+    if built is None:
         return None
+    root = built[1]
     assignment = _Assignment(points, offsets, builder.cell_of_module)
     tree = _Tree(root, builder.index)
     return _Built(root, tree, assignment, root_cell, tree.cost(assignment.x))

@@ -11,7 +11,13 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from planner.api import make_plan
-from planner.assignment import assign, cell_positions, reference_placement
+from planner.assignment import (
+    assign,
+    assign_fixing,
+    best_root_placements,
+    cell_positions,
+    reference_placement,
+)
 from planner.distance import hamiltonian_path, path_length, plan_distance
 from planner.distance_model import module_positions_after, total_distance_m
 from planner.errors import InputError
@@ -55,6 +61,10 @@ def test_random_instances_give_valid_plans_near_the_reference(
     # The reference is attained by straight flights to some placement: no plan beats it.
     assert metrics["distance_ratio"] >= 1.0 - 1e-9
     assert metrics["distance_ratio"] <= RATIO_BOUND
+    # The attainable-placement bound is tighter than the continuous one and still no plan
+    # beats it.
+    assert metrics["placement_reference_m"] >= metrics["reference_distance_m"] - 1e-6
+    assert metrics["placement_ratio"] >= 1.0 - 1e-9
 
 
 def test_the_final_master_never_moves_and_the_structure_ends_at_its_start() -> None:
@@ -107,6 +117,35 @@ def test_reference_search_finds_the_exact_optimum_of_a_translated_copy() -> None
         for p in permutations(range(4))
     )
     assert best.cost_m == pytest.approx(brute)
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_attainable_placement_bound_is_the_minimum_over_every_module_and_cell(seed: int) -> None:
+    cells = random_polyomino(12, seed).sorted_cells()
+    offsets = cell_positions(cells, 0.5)
+    starts = np.array(list(random_starts(12, seed).values()))
+    brute = min(
+        assign_fixing(starts, offsets, starts[i] - offsets[c], i, c).cost_m
+        for i in range(12)
+        for c in range(12)
+    )
+    found = best_root_placements(starts, offsets, 3)
+    assert found[0].placement.cost_m == pytest.approx(brute)
+    assert [p.placement.cost_m for p in found] == sorted(p.placement.cost_m for p in found)
+    # The module left unmoved really sits on its cell at that translation.
+    best = found[0]
+    assert best.placement.cell_of_module[best.module] == best.cell
+
+
+@pytest.mark.parametrize("n", [4, 7, 8])
+def test_modules_strung_along_one_line_fly_straight(n: int) -> None:
+    # Starts on a line through the target row: a planner that gathers parts at hubs lying
+    # between their members and the master flies nobody off the line.
+    shape = Shape(frozenset((i, 0) for i in range(n)))
+    starts = {i + 1: (10.5 * i, 3.0, 2.0) for i in range(n)}
+    plan = make_plan(shape, "distance", starts)
+    assert_valid(plan, shape)
+    assert plan.metrics["placement_ratio"] == pytest.approx(1.0, abs=1e-9)
 
 
 @pytest.mark.parametrize("name", ["square3", "bridge24", "plus5"])
