@@ -62,8 +62,17 @@ AGENT_COMMAND_ATTEMPTS = 12  # sends of one command, DEFAULT_INTERVAL_S apart
 COMMAND_WAIT_S = AGENT_COMMAND_ATTEMPTS * DEFAULT_INTERVAL_S + 1.0
 # The agent gave up waiting for an item (its link is lossy, not broken): upload again.
 _RETRYABLE = {mavlink.MAV_MISSION_OPERATION_CANCELLED}
-# Messages the agent sends often (MISSION_CURRENT at 4 Hz): signs of life between heartbeats.
-_LIFE_IDS = (mavlink.MAVLINK_MSG_ID_MISSION_CURRENT, mavlink.MAVLINK_MSG_ID_STATUSTEXT)
+# Everything else the agent sends (MISSION_CURRENT and, docking, its dock reports at 4 Hz):
+# signs of life between heartbeats. All of them: with signing, a burst reordered by jitter
+# loses its overtaken packets as replays, so any one type alone may be missing for seconds.
+_LIFE_IDS = (
+    mavlink.MAVLINK_MSG_ID_MISSION_CURRENT,
+    mavlink.MAVLINK_MSG_ID_MISSION_ITEM_REACHED,
+    mavlink.MAVLINK_MSG_ID_STATUSTEXT,
+    mavlink.MAVLINK_MSG_ID_NAMED_VALUE_INT,
+    mavlink.MAVLINK_MSG_ID_NAMED_VALUE_FLOAT,
+    mavlink.MAVLINK_MSG_ID_DEBUG_VECT,
+)
 
 
 @dataclass(frozen=True)
