@@ -3,7 +3,9 @@
 Key `modquad/agent/<id>/state`, one JSON object per sample at the agent's report rate (4 Hz):
 {"id", "t" (unix s), "seq", "phase" (kind name or null), "status" (AgentStatus name),
  "passive", "dock": null or {"state", "attempts", "lateral_m", "vertical_m", "distance_m",
- "yaw_deg", "reason"}}.
+ "yaw_deg", "reason"}, "setpoints": {"sent", "max_gap_s"}} (the offboard setpoint stream toward
+the autopilot: how many were sent and the longest gap between two, which PX4's offboard
+failsafe would punish above 0.5 s).
 """
 
 from __future__ import annotations
@@ -44,6 +46,10 @@ def state_dict(agent: Any) -> dict[str, Any]:
         "status": agent.status.name,
         "passive": agent.passive,
         "dock": dock,
+        "setpoints": {
+            "sent": agent.autopilot.setpoints_sent,
+            "max_gap_s": round(agent.autopilot.max_setpoint_gap_s, 4),
+        },
     }
 
 
