@@ -1,9 +1,10 @@
 """Mission upload, phase barriers and abort over a bad link: 30% loss, 100 ms delay, 50 ms jitter,
 both ways, between the ground station and the fleet (tests/fault_proxy.py).
 
-Real processes and sockets: modquad-sitl (light physics) with two vehicles, one modquad-agent
-per vehicle (no camera: nothing here docks), the ground station's real assembly code in this
-process, and `modquad-gcs abort` as the operator runs it. The run stops after the staging
+Real processes and sockets, every link signed (a fleet key, as the demo does): modquad-sitl
+(light physics) with two vehicles, one modquad-agent per vehicle (no camera: nothing here
+docks), the ground station's real assembly code in this process, and `modquad-gcs abort` as the
+operator runs it. The run stops after the staging
 barrier and the first docking step's start: the dockings themselves are the camera's business
 (tests/test_assembly_e2e.py).
 """
@@ -27,7 +28,15 @@ from pymavlink.dialects.v20 import common as mavlink
 from sitl_helpers import free_udp_port
 
 from gcs.assembly import Assembly, AssemblyOptions
-from gcs.demo import Child, Processes, _wait_ready, free_tcp_port, free_udp_block, sitl_command
+from gcs.demo import (
+    Child,
+    Processes,
+    _wait_ready,
+    demo_key,
+    free_tcp_port,
+    free_udp_block,
+    sitl_command,
+)
 from gcs.events import read_events
 from gcs.fleet import FleetSession, Vehicle
 from gcs.mission_upload import AgentLink, same_item
@@ -58,6 +67,7 @@ class Rig:
     proxy: FaultProxy
     processes: Processes
     log_dir: Path
+    key: str
 
     def vehicle(self, system_id: int) -> Vehicle:
         v = self.session.fleet.get(0, system_id)
@@ -72,18 +82,20 @@ class Rig:
             time.sleep(0.1)
 
 
-def _agent_command(module_id: int, offboard_base: int, gcs_port: int) -> list[str]:
+def _agent_command(module_id: int, offboard_base: int, gcs_port: int, key: str) -> list[str]:
     return [
         *(sys.executable, "-m", "onboard.agent", "--id", str(module_id)),
         *("--autopilot", f"udpin://127.0.0.1:{offboard_base + module_id}"),
-        *("--gcs", f"udpout:127.0.0.1:{gcs_port}"),
+        *("--gcs", f"udpout:127.0.0.1:{gcs_port}", "--key", key),
     ]
 
 
 @pytest.fixture
 def rig(tmp_path: Path) -> Iterator[Rig]:
     log_dir = tmp_path
+    key = demo_key(None, log_dir)  # signed, as the demo and a real fleet run
     session = FleetSession.open(["udpin:127.0.0.1:0"], None, str(log_dir / "events.jsonl"))
+    session.hub.enable_signing(key)
     agents = AgentLink(session)
     proxy = FaultProxy(session.hub.links[0].address, LOSSY, LOSSY, SEED).start()
     processes = Processes(log_dir)
@@ -91,7 +103,7 @@ def rig(tmp_path: Path) -> Iterator[Rig]:
         session.start()
         base = free_udp_block(VEHICLES)
         zenoh = f"tcp/127.0.0.1:{free_tcp_port()}"
-        sim_options = ["--light", "--seed", str(SEED)]
+        sim_options = ["--light", "--seed", str(SEED), "--key", str(key.path)]
         sitl: Child = processes.start(
             "sitl",
             sitl_command(VEHICLES, base, proxy.port, zenoh, sim_options),
@@ -99,8 +111,8 @@ def rig(tmp_path: Path) -> Iterator[Rig]:
         )
         _wait_ready(sitl, 30.0)
         for i in range(1, VEHICLES + 1):
-            processes.start(f"agent{i}", _agent_command(i, base, proxy.port))
-        yield Rig(session, agents, proxy, processes, log_dir)
+            processes.start(f"agent{i}", _agent_command(i, base, proxy.port, str(key.path)))
+        yield Rig(session, agents, proxy, processes, log_dir, str(key.path))
     finally:
         processes.stop()
         proxy.stop()
@@ -150,7 +162,7 @@ def test_upload_barrier_and_abort_survive_30_percent_loss(rig: Rig) -> None:
     # `modquad-gcs abort` through the same bad link: every agent acknowledges, holds, lands.
     abort_port = free_udp_port()
     rig.proxy.retarget(("127.0.0.1", abort_port))
-    result = run_gcs("abort", "--link", f"udpin:127.0.0.1:{abort_port}")
+    result = run_gcs("abort", "--link", f"udpin:127.0.0.1:{abort_port}", "--key", rig.key)
     rig.proxy.retarget(rig.session.hub.links[0].address)
     assert result.returncode == 0, result.stdout + result.stderr
     for vid in by_vehicle:
