@@ -31,8 +31,8 @@ undock step two mission steps: "release" (every module on the moving side of a c
 of its latches across it: UNDOCK, partial; the part splits off when its last latch opens) and
 "lead" (the leader of each part takes command, the moving part climbing RISE_M, out of reach of
 the faces it would slide past (they would snap), and sliding SLIDE_M clear along the undock
-direction); then "regroup" (each part's leader climbs it in place to a transit layer of its
-own, above every part, and flies it there to its leader's place in the target's expanded
+direction); then "climb" (each part's leader climbs it in place to a transit layer of its
+own, above every part), "regroup" (at that layer to its leader's place in the target's expanded
 configuration) and "settle" (down to the staging altitude); then the dock steps as
 in an assembly, a docking master that does not command its structure taking command first
 (LEAD before its STAGE). A part's leader is its next docking master, else its lowest id.
@@ -455,18 +455,19 @@ def build_reconfiguration_missions(
         key += 2
     staging = staging_layout(plan, centre, config.pitch_m(width))
     final_heading = {m.id: m.heading for m in plan.modules}
-    regroup, settle = {}, {}
+    climb, regroup, settle = {}, {}, {}
     top = max(height.values())
     for rank, leader in enumerate(sorted(comps.members)):
         # Own layer (as in staging, 5 of them): paths that cross pass two module heights apart.
         layer = top + TRANSIT_LAYER_M * (1 + rank % TRANSIT_LAYERS)
         lat, lon = _to_global(origin, *staging[leader])
         heading = heading_deg(final_heading[leader])
+        # Everyone is on its layer before anyone flies: no part climbs through a crossing one.
+        climb[leader] = [_lead(rise_m=min(layer - height[leader], MAX_RISE_M))]
         regroup[leader] = [
-            _lead(rise_m=min(layer - height[leader], MAX_RISE_M)),  # the STAGE does the rest
             Stage(latitude_deg=lat, longitude_deg=lon, altitude_m=layer, heading_deg=heading,
                   acceptance_radius_m=TRANSIT_RADIUS_M, timeout_s=STAGE_TIMEOUT_S,
-                  barrier=False),
+                  barrier=True),
         ]  # fmt: skip
         settle[leader] = [
             Stage(latitude_deg=lat, longitude_deg=lon, altitude_m=config.altitude_m,
@@ -475,9 +476,10 @@ def build_reconfiguration_missions(
         ]  # fmt: skip
         comps.anchor[leader] = leader
         comps.position[leader] = staging[leader]
-    _add_roles(missions, comps, assignment, key + 1, "regroup", regroup)
-    _add_roles(missions, comps, assignment, key + 2, "settle", settle)
-    key += 2
+    _add_roles(missions, comps, assignment, key + 1, "climb", climb)
+    _add_roles(missions, comps, assignment, key + 2, "regroup", regroup)
+    _add_roles(missions, comps, assignment, key + 3, "settle", settle)
+    key += 3
     docking_plan = Plan(plan.algorithm, plan.modules, plan.master, docks, width)
     add_dock_steps(docking_plan, missions, comps, assignment, origin, config, 1, set(), key, True)
     if config.land_at_end:

@@ -67,8 +67,8 @@ def test_square_to_horseshoe_missions_give_every_piece_one_commander_per_step(
     ids = {m.id: m.id for m in plan.modules}
     missions = build_reconfiguration_missions(plan, ids, ORIGIN[:2], positions, (10.5, 0.5))
     undocks = sum(1 for s in plan.steps if s.kind == "undock")
-    # take command, (release, lead) per undock step, regroup, settle, one step per dock step
-    n_steps = 1 + 2 * undocks + 2 + plan.docking_steps
+    # take command, (release, lead) per undock step, climb, regroup, settle, one per dock step
+    n_steps = 1 + 2 * undocks + 3 + plan.docking_steps
     for mission in missions.missions.values():
         assert sorted(mission.steps) == list(range(n_steps))
     by_step = {k: {m: missions.missions[m].roles[k] for m in ids} for k in range(n_steps)}
@@ -120,15 +120,15 @@ def test_an_undock_only_plan_gives_take_command_release_slide_and_regroup() -> N
         plan, {1: 1, 2: 2}, ORIGIN[:2], {1: (1.5, 0.0), 2: (2.0, 0.0)}, (1.75, 0.0)
     )
     m1, m2 = missions.missions[1], missions.missions[2]
-    roles = ["lead", "release", "lead", "regroup", "settle"]
-    assert [m1.roles[k] for k in range(5)] == roles
-    assert [m2.roles[k] for k in range(5)] == ["ride", "ride", *roles[2:]]
+    roles = ["lead", "release", "lead", "climb", "regroup", "settle"]
+    assert [m1.roles[k] for k in range(6)] == roles
+    assert [m2.roles[k] for k in range(6)] == ["ride", "ride", *roles[2:]]
     assert m1.phases[1] == Undock(face=Face.FRONT, retreat_m=0.0, barrier=True)
     slide = m1.phases[2]
     assert isinstance(slide, Lead) and slide.slide_m == SLIDE_M and slide.bearing_deg == 270.0
     assert slide.rise_m == RISE_M  # above 2's faces, which 1's would otherwise snap to
-    # Regroup: each part climbs in place to a layer of its own above both, flies there, and
-    # settles at the staging altitude; 1 rose 0.4 m when it left.
+    # Each part climbs in place to a layer of its own above both (one step), flies there (the
+    # next), and settles at the staging altitude (the last); 1 rose 0.4 m when it left.
     rise1, rise2 = m1.phases[3], m2.phases[3]
     assert isinstance(rise1, Lead) and isinstance(rise2, Lead)
     assert rise1.slide_m == rise2.slide_m == 0.0
@@ -138,6 +138,7 @@ def test_an_undock_only_plan_gives_take_command_release_slide_and_regroup() -> N
     assert layer2.altitude_m - rise2.rise_m == pytest.approx(2.5)
     assert abs(layer1.altitude_m - layer2.altitude_m) >= 0.5  # two module heights apart
     assert min(layer1.altitude_m, layer2.altitude_m) > 2.5 + RISE_M
+    assert layer1.barrier and layer2.barrier
     settle = m1.phases[5]
     assert isinstance(settle, Stage) and settle.altitude_m == 2.5 and settle.barrier
 
