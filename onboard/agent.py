@@ -127,6 +127,7 @@ class Agent:
         key = load_key(args.key) if args.key else None  # signs the ground-station link
         self.gcs = GcsLink(parse_gcs_url(args.gcs), self.id, self, key=key)
         self.failsafe = FailsafeDriver(self, config_from_args(args))  # lost ground station
+        self._last_frame_time = 0.0
         self.phases: list[Phase] = []
         self.seq = NO_SEQ
         self.status = AgentStatus.IDLE
@@ -428,7 +429,7 @@ class Agent:
         try:
             while True:
                 ok, frame = await asyncio.to_thread(self._camera.read)
-                now = time.monotonic()
+                now = self._frame_time()
                 detection = None
                 if ok and frame is not None:
                     with contextlib.suppress(ValueError):  # degenerate corners: no detection
@@ -453,6 +454,18 @@ class Agent:
         # Snapped: the waiting structure's master commands us now.
         self.passive = True
         self.autopilot.stop_streaming()
+
+    def _frame_time(self) -> float:
+        """The docking loop's clock. In simulation the frame's simulated time stamp, so rates
+        and timeouts match the simulator's physics even when it runs slower than real time
+        (the last stamp while no frame arrives); on hardware the monotonic clock."""
+        from sitl_mock.camera import SimCamera
+
+        if not isinstance(self._camera, SimCamera):
+            return time.monotonic()
+        stamp_s = self._camera.get(0) / 1000.0  # 0 = cv2.CAP_PROP_POS_MSEC
+        self._last_frame_time = max(self._last_frame_time, stamp_s)
+        return self._last_frame_time
 
     def _command_body(self, cmd: BodyVelocity) -> None:
         h = math.radians(self._heading())
