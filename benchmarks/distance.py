@@ -1,11 +1,15 @@
 """Benchmark of the distance-minimal planner (make_plan, algorithm "distance").
 
 Per shape and seed: random starts in a 50 m x 50 m box (heights 1..3 m), then
-  - the default strategy ("assign": optimal assignment, distance-scored split tree, swaps),
+  - the default strategy ("assign": cheapest attainable placements, split tree whose parts
+    gather at hubs between their modules and the master, swaps),
   - the paper's strategy ("path": Christofides path split by distance),
   - the steps planner with the same starts (ids in reading order),
 each as total distance / reference (best placement found, straight flights: a lower bound,
-see planner/assignment.py) and docking steps. Then planning time for 1,000 modules.
+see planner/assignment.py) and docking steps; the default also against the attainable
+placement bound (the structure ends where its never-moving master started). Then planning
+time for 1,000 modules. Times are wall clock and CPU time of the process (the machine is
+shared, so wall clock varies with the load).
 Prints a table and writes it to benchmarks/results/distance.md.
 
     python3 benchmarks/distance.py [--quick]
@@ -29,6 +33,7 @@ sys.path[:] = [p for p in sys.path if Path(p or ".").resolve() != _HERE]
 
 from planner.api import make_plan  # noqa: E402
 from planner.distance import plan_distance  # noqa: E402
+from planner.plan import Plan  # noqa: E402
 from planner.random_shapes import random_polyomino  # noqa: E402
 from planner.shapes import Shape, load_shape  # noqa: E402
 
@@ -51,12 +56,16 @@ def shapes(quick: bool) -> list[Shape]:
     return chosen[:3] if quick else chosen
 
 
-def row(shape: Shape, seed: int, with_path: bool) -> tuple[str, float]:
+def timed_plan(shape: Shape, starts: dict) -> tuple[Plan, float, float]:
+    wall, cpu = time.perf_counter(), time.process_time()
+    plan = make_plan(shape, "distance", starts)
+    return plan, time.perf_counter() - wall, time.process_time() - cpu
+
+
+def row(shape: Shape, seed: int, with_path: bool) -> tuple[str, float, float]:
     n = len(shape)
     starts = starts_for(n, seed)
-    started = time.perf_counter()
-    plan = make_plan(shape, "distance", starts)
-    elapsed = time.perf_counter() - started
+    plan, wall, cpu = timed_plan(shape, starts)
     m = plan.metrics
     reference = m["reference_distance_m"]
     steps_plan = make_plan(shape, "steps", starts)
@@ -68,23 +77,22 @@ def row(shape: Shape, seed: int, with_path: bool) -> tuple[str, float]:
     ratio = m["distance_ratio"]
     line = (
         f"| {shape.name} | {n} | {seed} | {reference:.1f} | **{ratio:.3f}** | "
+        f"{m['placement_reference_m']:.1f} | {m['placement_ratio']:.3f} | "
         f"{m['docking_steps']} | {path} | {steps_ratio:.3f} / {steps_plan.docking_steps} | "
-        f"{m['lower_bound_steps']} | {elapsed:.2f} |"
+        f"{m['lower_bound_steps']} | {wall:.2f} / {cpu:.2f} |"
     )
-    return line, ratio
+    return line, ratio, m["placement_ratio"]
 
 
 def timing(n: int) -> str:
     shape = random_polyomino(n, 0, "blob")
-    starts = starts_for(n, 0)
-    started = time.perf_counter()
-    plan = make_plan(shape, "distance", starts)
-    elapsed = time.perf_counter() - started
+    plan, wall, cpu = timed_plan(shape, starts_for(n, 0))
     m = plan.metrics
     return (
         f"| {shape.name} | {n} | 0 | {m['reference_distance_m']:.1f} | "
-        f"**{m['distance_ratio']:.3f}** | {m['docking_steps']} | - | - | "
-        f"{m['lower_bound_steps']} | {elapsed:.1f} |"
+        f"**{m['distance_ratio']:.3f}** | {m['placement_reference_m']:.1f} | "
+        f"{m['placement_ratio']:.3f} | {m['docking_steps']} | - | - | "
+        f"{m['lower_bound_steps']} | {wall:.1f} / {cpu:.1f} |"
     )
 
 
@@ -94,22 +102,26 @@ def main() -> None:
     parser.add_argument("--large", type=int, default=1000, help="modules of the timing run")
     args = parser.parse_args()
     lines = [
-        "| shape | n | seed | reference (m) | ratio (assign) | docking steps | "
-        "paper path: ratio / steps | steps planner: ratio / steps | ceil(log2 n) | time (s) |",
-        "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
+        "| shape | n | seed | reference (m) | ratio (assign) | attainable (m) | "
+        "ratio to attainable | docking steps | paper path: ratio / steps | "
+        "steps planner: ratio / steps | ceil(log2 n) | time (s): wall / CPU |",
+        "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
     ]
     ratios = []
+    attainable = []
     for shape in shapes(args.quick):
         for seed in SEEDS:
-            line, ratio = row(shape, seed, with_path=len(shape) <= 64)
+            line, ratio, placement_ratio = row(shape, seed, with_path=len(shape) <= 64)
             lines.append(line)
             ratios.append(ratio)
+            attainable.append(placement_ratio)
             print(line, flush=True)
     if not args.quick:
         line = timing(args.large)
         lines.append(line)
         print(line, flush=True)
     within = sum(1 for r in ratios if r <= GOAL)
+    within_attainable = sum(1 for r in attainable if r <= GOAL)
     load = ", ".join(f"{v:.1f}" for v in os.getloadavg())
     machine = (
         f"{platform.python_implementation()} {platform.python_version()}, {os.cpu_count()} cores "
@@ -130,12 +142,18 @@ def main() -> None:
             "optimally assigned cell (a lower bound up to the placement search, see "
             "planner/assignment.py). 'paper path' is Algorithm 2 as published (Christofides "
             "path split by distance, no step budget); 'steps planner' is Algorithm 1 with the "
-            "same starts (ids in reading order).",
+            "same starts (ids in reading order). 'attainable' is the tighter lower bound over "
+            "the placements a plan can end in (the never-moving final master's start minus "
+            "its cell; exact up to 128 modules, see planner/assignment.py "
+            "`best_root_placements`): the gap between the two references is what no plan can "
+            "recover.",
             "",
             *lines,
             "",
             f"Goal ratio <= {GOAL}: met in {within}/{len(ratios)} instances "
-            f"(median {statistics.median(ratios):.3f}, worst {max(ratios):.3f}).",
+            f"(median {statistics.median(ratios):.3f}, worst {max(ratios):.3f}); against the "
+            f"attainable bound in {within_attainable}/{len(attainable)} (median "
+            f"{statistics.median(attainable):.3f}, worst {max(attainable):.3f}).",
             "",
         ]
     )

@@ -84,7 +84,8 @@ STEP_TRADE = 0.01  # one more docking step must save more than 1 % of the distan
 ROOT_CANDIDATES = 3  # final-master choices tried (1 above LARGE_MODULES)
 ROOT_POOL = 12  # cheapest attainable placements found (the final master's are among them)
 LARGE_MODULES = 300
-SPLITS_SMALL = 64  # candidate splits scored per node (most balanced first)
+SPLITS_SMALL = (24, 64)  # candidate splits scored per node (most balanced first), per tree
+VARIANTS_MAX_MODULES = 48  # beyond, only the last of SPLITS_SMALL
 SPLITS_LARGE = 8
 HUB_CANDIDATES = 48  # hub modules tried per split: the members nearest the master
 VM_CANDIDATES = 3  # docking-master cells tried per split: the contact line's middle ones
@@ -95,7 +96,7 @@ EPS = 1e-9
 KICKS_SMALL = 10  # iterated local search restarts (up to KICKS_SMALL_MAX_MODULES modules)
 KICKS_SMALL_MAX_MODULES = 64
 KICKS_LARGE = 0
-POLISH = 2  # trees per step count that get the swap search (the cheapest as built)
+POLISH = 4  # trees per step count that get the swap search (the cheapest as built)
 KICK_SWAPS = 3
 
 
@@ -372,8 +373,10 @@ class _GroupBuilder:
                 cost = via + (hop[:, None] - straight_w[None, :])
                 # The hub itself sits on vm (its own x_h), not on D's centroid.
                 cost[rows, hub_rows] = -np.inf
-                smallest = np.partition(cost, k - 1, axis=1)[:, 1:k]  # k - 1 besides the hub
-                sums = smallest.sum(axis=1) + hop - straight_w[hub_rows]
+                # The k smallest per row (unordered): the hub (-inf) and k - 1 more.
+                smallest = np.partition(cost, k - 1, axis=1)[:, :k]
+                others_sum = np.where(np.isfinite(smallest), smallest, 0.0).sum(axis=1)
+                sums = others_sum + hop - straight_w[hub_rows]
                 best = int(np.argmin(sums))
                 group = np.sort(others[np.argpartition(cost[best], k - 1)[:k]])
                 score = float(sums[best]) + base
@@ -567,11 +570,12 @@ def _assign_strategy(
     base_steps = plan_assembly(Shape(frozenset(cells))).docking_steps
     if large:
         extra_steps = min(extra_steps, EXTRA_STEPS_LARGE)
-    splits = SPLITS_LARGE if large else SPLITS_SMALL
-    cache = _SplitCache(width, splits)
+    variants = _split_variants(n)
+    cache = _SplitCache(width, max(variants))
     built: dict[int, list[_Built]] = {}
-    tries = [(b, r) for b in range(base_steps, base_steps + extra_steps + 1) for r in roots]
-    for done, (budget, (module, cell)) in enumerate(tries):
+    budgets = range(base_steps, base_steps + extra_steps + 1)
+    tries = [(b, r, splits) for b in budgets for r in roots for splits in variants]
+    for done, (budget, (module, cell), splits) in enumerate(tries):
         if progress:
             progress("distance search", done / (len(tries) + 1))
         found = _build_for_root(cells, points, offsets, width, module, cell, budget, splits, cache)
@@ -589,6 +593,15 @@ def _assign_strategy(
         polished = [_polish(cells, width, b, partners) for b in candidates[:POLISH]]
         best_by_budget[steps] = min(polished, key=lambda p: p[0])
     return _choose(best_by_budget)
+
+
+def _split_variants(n: int) -> tuple[int, ...]:
+    """Candidate splits per node, one tree per entry: the estimate is greedy, and on small
+    instances trees from two different numbers of candidates differ by a few per cent either
+    way (measured on the benchmark), so both are built and the cheaper kept."""
+    if n > LARGE_MODULES:
+        return (SPLITS_LARGE,)
+    return SPLITS_SMALL if n <= VARIANTS_MAX_MODULES else SPLITS_SMALL[-1:]
 
 
 def _choose(best_by_budget: dict[int, tuple[float, Plan]]) -> Plan:

@@ -137,6 +137,17 @@ def test_attainable_placement_bound_is_the_minimum_over_every_module_and_cell(se
     assert best.placement.cell_of_module[best.module] == best.cell
 
 
+def test_an_instance_beyond_the_exact_placement_search_is_valid_and_near_the_reference() -> None:
+    # 130 modules: the attainable-placement bound is estimated (above 128), hub candidates
+    # are a subset of the members and the swap search uses neighbours only.
+    shape = random_polyomino(130, 4, "blob")
+    starts = random_starts(130, 4)
+    plan = make_plan(shape, "distance", starts)
+    assert_valid(plan, shape)
+    assert 1.0 - 1e-9 <= plan.metrics["distance_ratio"] <= 1.2
+    assert plan.metrics["placement_reference_m"] >= plan.metrics["reference_distance_m"] - 1e-6
+
+
 @pytest.mark.parametrize("n", [4, 7, 8])
 def test_modules_strung_along_one_line_fly_straight(n: int) -> None:
     # Starts on a line through the target row: a planner that gathers parts at hubs lying
