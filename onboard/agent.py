@@ -262,8 +262,10 @@ class Agent:
                 return
 
     def _fail(self, reason: str) -> None:
-        self.gcs.statustext(reason, mavlink.MAV_SEVERITY_ERROR)
+        # The reason goes out last: it is the text a ground station shows with the FAILED state.
         self._set_status(AgentStatus.FAILED)
+        self.gcs.statustext(reason, mavlink.MAV_SEVERITY_ERROR)
+        log.error("agent %d: %s", self.id, reason)
         if not self.passive:
             self._hover()
 

@@ -405,7 +405,7 @@ def test_an_agent_killed_and_restarted_rejoins_with_its_remaining_phases(tmp_pat
     # It flew what it was given, renumbered: phase 0 STAGE, phase 1 the DOCK, which fails
     # without a camera.
     (failure,) = state.failures
-    assert failure.vehicle == vid and "FAILED phase 1 DOCK" in failure.reason
+    assert failure.vehicle == vid and "phase 1 DOCK failed: no camera" in failure.reason
 
 
 @pytest.mark.flight
