@@ -32,6 +32,8 @@ from planner.shapes import Shape, Structure, StructureModule
 
 PLACE_TOLERANCE_SIGMAS = 4.0  # a module further than this from its place is not that structure
 MIN_PLACE_TOLERANCE_M = 2.0
+# A docked member whose own takeoff has not "arrived" (its GPS altitude bias) still says TAKEOFF.
+FLYING = (mavlink.MAV_LANDED_STATE_IN_AIR, mavlink.MAV_LANDED_STATE_TAKEOFF)
 
 
 class Reconfiguration(Assembly):
@@ -76,9 +78,7 @@ class Reconfiguration(Assembly):
                 )
             self._sleep(POLL_S)
         vehicles = [ready[i] for i in ids]
-        grounded = [
-            v.system_id for v in vehicles if v.landed_state != mavlink.MAV_LANDED_STATE_IN_AIR
-        ]
+        grounded = [v.system_id for v in vehicles if v.landed_state not in FLYING]
         if grounded:
             raise AssemblyFailed(f"modules {grounded} are not flying: take off first")
         return vehicles

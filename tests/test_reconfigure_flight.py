@@ -341,6 +341,9 @@ def take_off_together(gcs_port: int, ids: list[int], watch: WorldWatch) -> None:
         while not (watch.snapshot and min(m.z for m in watch.snapshot.modules) > 2.3):
             assert time.monotonic() < deadline, "the structure did not climb to 2.3 m"
             time.sleep(0.2)
+        hold = (mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, 4, 3)  # PX4 AUTO.LOITER
+        for v in ids:  # a member's own takeoff may never "arrive" (its GPS altitude bias)
+            assert station.command(v, mavlink.MAV_CMD_DO_SET_MODE, *hold).result == accepted
 
 
 @pytest.mark.flight
