@@ -340,14 +340,44 @@ UPLOAD_TITLE = "## Mission upload through the fault proxy"
 DEMO_TITLE = "## End-to-end demo through the fault proxy"
 
 
+def _row_key(line: str) -> tuple[Any, ...]:
+    """A table row's first two cells, numbers compared as numbers ("30% + ..." as 30)."""
+    cells = [c.strip() for c in line.strip("|").split("|")[:2]]
+    key: list[Any] = []
+    for cell in cells:
+        number = cell.split("%")[0].split()[0] if cell else ""
+        key.append((0, float(number), cell) if number.replace(".", "").isdigit() else (1, 0, cell))
+    return tuple(key)
+
+
+def _merge_rows(old_section: str, body: list[str]) -> list[str]:
+    """The new table rows, plus the old section's rows for keys this run did not measure."""
+
+    def is_row(line: str) -> bool:
+        header = line.startswith(("| loss", "| shape"))
+        return line.startswith("| ") and not header and "---" not in line
+
+    new_rows = [line for line in body if is_row(line)]
+    keys = {_row_key(line) for line in new_rows}
+    old_rows = [
+        line
+        for line in old_section.partition("<!-- notes -->")[0].splitlines()
+        if is_row(line) and _row_key(line) not in keys
+    ]
+    rows = sorted(new_rows + old_rows, key=_row_key)
+    first = next(i for i, line in enumerate(body) if is_row(line))
+    return body[:first] + rows + [line for line in body[first:] if not is_row(line)]
+
+
 def write_sections(sections: dict[str, list[str]]) -> None:
     """Replace these sections of the results file, keep the others (and any notes in them
-    that follow a line `<!-- notes -->`)."""
+    that follow a line `<!-- notes -->`); table rows of settings not run again are kept."""
     old = RESULTS.read_text() if RESULTS.exists() else "# Reliability over lossy links\n"
     head, *parts = old.split("\n## ")
     kept = {"## " + part.split("\n", 1)[0]: "## " + part for part in parts}
     for title, body in sections.items():
         notes = kept.get(title, "").partition("<!-- notes -->")[2]
+        body = _merge_rows(kept.get(title, ""), body)
         text = "\n".join([title, "", *body]) + "\n"
         kept[title] = text + ("\n<!-- notes -->" + notes if notes else "")
     order = [UPLOAD_TITLE, DEMO_TITLE] + [t for t in kept if t not in (UPLOAD_TITLE, DEMO_TITLE)]
