@@ -114,6 +114,8 @@ class FleetStatePublisher:
     def open(cls, endpoint: str, rate_hz: float = DEFAULT_RATE_HZ) -> FleetStatePublisher:
         """A publisher on its own client session connected to ``endpoint`` (a router);
         InputError (one line) if the endpoint is malformed or nothing answers there."""
+        if not endpoint.strip():
+            raise InputError("--zenoh: empty endpoint (e.g. tcp/127.0.0.1:7447)")
         try:
             session = open_session(connect=[endpoint], mode="client")
         except Exception as exc:  # zenoh.ZError: bad endpoint or no router there

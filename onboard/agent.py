@@ -603,6 +603,12 @@ class _Parser(argparse.ArgumentParser):
     def error(self, message: str) -> None:
         self.exit(EXIT_BAD_INPUT, f"{self.prog}: error: {message}\n")
 
+    def _get_values(self, action: argparse.Action, arg_strings: list[str]) -> Any:
+        # `--opt=--`: argparse drops the "--" and hands the option an empty list instead
+        if action.nargs is None and action.option_strings and arg_strings == ["--"]:
+            self.error(f"argument {'/'.join(action.option_strings)}: expected one argument")
+        return super()._get_values(action, arg_strings)
+
 
 def _module_id(text: str) -> int:
     if not text.isdigit() or not 1 <= int(text) <= 255:

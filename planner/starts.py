@@ -18,6 +18,7 @@ from planner.errors import InputError
 from planner.jsonio import decode_json, read_text
 from planner.plan import Point
 
+MAX_START_M = 1e7  # 10,000 km from the origin: farther is a unit mistake, not a start
 FORM = '{"starts": {"1": [x, y, z], ...}} (metres)'
 
 
@@ -92,8 +93,11 @@ def _point(value: Any, where: str) -> Point:
         raise StartsError(f"{where}: expected [x, y, z] in metres, got {_show(value)}")
     coords = []
     for index, v in enumerate(value):
-        if not isinstance(v, int | float) or isinstance(v, bool) or not math.isfinite(v):
+        bad_float = isinstance(v, float) and not math.isfinite(v)
+        if not isinstance(v, int | float) or isinstance(v, bool) or bad_float:
             raise StartsError(f"{where}[{index}]: expected a finite number, got {_show(v)}")
+        if abs(v) > MAX_START_M:  # sums of such distances overflow (and huge ints float())
+            raise StartsError(f"{where}[{index}]: {_show(v)} m is beyond {MAX_START_M:g} m")
         coords.append(float(v))
     return (coords[0], coords[1], coords[2])
 

@@ -56,6 +56,12 @@ class _Parser(argparse.ArgumentParser):
     def error(self, message: str) -> Any:  # one clear line instead of usage + error
         raise CliError(message)
 
+    def _get_values(self, action: argparse.Action, arg_strings: list[str]) -> Any:
+        # `--opt=--`: argparse drops the "--" and hands the option an empty list instead
+        if action.nargs is None and action.option_strings and arg_strings == ["--"]:
+            self.error(f"argument {'/'.join(action.option_strings)}: expected one argument")
+        return super()._get_values(action, arg_strings)
+
 
 def build_parser() -> argparse.ArgumentParser:
     p = _Parser(prog="modquad-sitl", description=__doc__.split("\n\n")[0])
@@ -123,10 +129,16 @@ def validate(o: Options) -> None:
         raise CliError(f"--vehicles must be 1..5000, got {o.vehicles}")
     if not (o.speed > 0 and math.isfinite(o.speed)):
         raise CliError(f"--speed must be > 0, got {o.speed}")
-    if o.spacing <= 0.5:
+    # NaN passes every comparison test for "too small": finiteness first.
+    if not (math.isfinite(o.spacing) and o.spacing > 0.5):
         raise CliError(f"--spacing must exceed the module width 0.5 m, got {o.spacing}")
-    if o.gps_noise < 0:
-        raise CliError(f"--gps-noise must be >= 0, got {o.gps_noise}")
+    if not (math.isfinite(o.gps_noise) and o.gps_noise >= 0):
+        raise CliError(f"--gps-noise must be a finite number >= 0, got {o.gps_noise}")
+    if o.seed < 0:
+        raise CliError(f"--seed must be >= 0, got {o.seed}")
+    for flag, endpoint in (("--zenoh", o.zenoh), ("--zenoh-connect", o.zenoh_connect)):
+        if endpoint is not None and not endpoint.strip():
+            raise CliError(f"{flag}: empty endpoint (e.g. tcp/127.0.0.1:7447)")
     gcs_ports: set[int] = set()
     if o.gcs_port:
         last_gcs = gcs_port_of(o, o.vehicles)

@@ -58,7 +58,7 @@ def run(args: argparse.Namespace) -> int:
     duration = args.duration
     if duration is not None and not (math.isfinite(duration) and duration > 0):
         raise InputError(f"--duration must be a positive number of seconds, got {duration:g}")
-    publisher = FleetStatePublisher.open(args.zenoh) if args.zenoh else None  # before binding
+    publisher = None if args.zenoh is None else FleetStatePublisher.open(args.zenoh)  # first
     try:
         session = open_session(args)
     except InputError:
