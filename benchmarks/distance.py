@@ -62,7 +62,7 @@ def timed_plan(shape: Shape, starts: dict) -> tuple[Plan, float, float]:
     return plan, time.perf_counter() - wall, time.process_time() - cpu
 
 
-def row(shape: Shape, seed: int, with_path: bool) -> tuple[str, float, float]:
+def row(shape: Shape, seed: int, with_path: bool) -> tuple[str, float, float, int]:
     n = len(shape)
     starts = starts_for(n, seed)
     plan, wall, cpu = timed_plan(shape, starts)
@@ -81,7 +81,7 @@ def row(shape: Shape, seed: int, with_path: bool) -> tuple[str, float, float]:
         f"{m['docking_steps']} | {path} | {steps_ratio:.3f} / {steps_plan.docking_steps} | "
         f"{m['lower_bound_steps']} | {wall:.2f} / {cpu:.2f} |"
     )
-    return line, ratio, m["placement_ratio"]
+    return line, ratio, m["placement_ratio"], m["docking_steps"] - steps_plan.docking_steps
 
 
 def timing(n: int) -> str:
@@ -109,12 +109,14 @@ def main() -> None:
     ]
     ratios = []
     attainable = []
+    extra_steps = []
     for shape in shapes(args.quick):
         for seed in SEEDS:
-            line, ratio, placement_ratio = row(shape, seed, with_path=len(shape) <= 64)
+            line, ratio, placement_ratio, extra = row(shape, seed, with_path=len(shape) <= 64)
             lines.append(line)
             ratios.append(ratio)
             attainable.append(placement_ratio)
+            extra_steps.append(extra)
             print(line, flush=True)
     if not args.quick:
         line = timing(args.large)
@@ -153,7 +155,10 @@ def main() -> None:
             f"Goal ratio <= {GOAL}: met in {within}/{len(ratios)} instances "
             f"(median {statistics.median(ratios):.3f}, worst {max(ratios):.3f}); against the "
             f"attainable bound in {within_attainable}/{len(attainable)} (median "
-            f"{statistics.median(attainable):.3f}, worst {max(attainable):.3f}).",
+            f"{statistics.median(attainable):.3f}, worst {max(attainable):.3f}). Docking "
+            f"steps minus the steps planner's: {', '.join(f'{e:+d}' for e in extra_steps)} "
+            "(the planner tries up to +2 and takes a step more only when it saves at least 1 % "
+            "of the distance).",
             "",
         ]
     )

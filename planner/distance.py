@@ -32,9 +32,11 @@ Strategies:
     (`_GroupBuilder`): for every candidate split, docking-master cell and hub module h (the
     module that will sit on that cell), the part's modules are h and the members for which
     flying via h is cheapest compared with flying straight to the node's master; the
-    cheapest option whose parts fit the step budget is taken. Trees are built for
-    ROOT_CANDIDATES final masters and the budgets from the steps planner's count up to
-    +EXTRA_STEPS; the POLISH cheapest per step count get a pairwise-swap local search over
+    cheapest option whose parts fit the step budget is taken (completing the 3 best and
+    keeping the cheapest, or randomised rebuilds, were measured: no better). Trees are built
+    for ROOT_CANDIDATES final masters, the budgets from the steps planner's count up to
+    +EXTRA_STEPS and (small instances) two numbers of candidate splits per node, sharing one
+    `_SplitCache`; the POLISH cheapest per step count get a pairwise-swap local search over
     which module sits on which cell (exact total; only the docks touching the two cells
     change) with a few seeded random kicks. The plan with the least distance wins, except
     that a plan with fewer steps is preferred while it is within STEP_TRADE of the best.
