@@ -277,8 +277,11 @@ def run_demo(
                 shape=shape,
                 algorithm=options.algorithm,
                 spares=options.spares,
-                config=StagingConfig(gps_sigma_m=max(options.gps_noise_m, 0.3)),
-                step_timeout_s=options.step_timeout_s,
+                config=StagingConfig(
+                    gps_sigma_m=max(options.gps_noise_m, 0.3),
+                    time_scale=max(1.0, 1.0 / options.speed),
+                ),
+                step_timeout_s=options.step_timeout_s * max(1.0, 1.0 / options.speed),
                 # 41 agents importing OpenCV, MAVSDK and Zenoh on two busy cores take a while.
                 wait_timeout_s=60.0 + 4.0 * n,
             ),

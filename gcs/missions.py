@@ -88,6 +88,17 @@ class StagingConfig:
     acceptance_radius_m: float = 0.3
     land_at_end: bool = False
     takeoff: bool = True
+    # Wall seconds per simulated second (1 / the simulator's --speed): the agents time their
+    # phases on the wall clock, so a slowed simulation needs proportionally longer timeouts.
+    time_scale: float = 1.0
+
+    @property
+    def stage_timeout_s(self) -> float:
+        return STAGE_TIMEOUT_S * self.time_scale
+
+    @property
+    def dock_timeout_s(self) -> float:
+        return DOCK_TIMEOUT_S * self.time_scale
 
     @property
     def standoff_m(self) -> float:
@@ -296,14 +307,14 @@ def add_dock_steps(
                 altitude_m=config.altitude_m,
                 heading_deg=heading_deg(heading[a]),
                 acceptance_radius_m=config.acceptance_radius_m,
-                timeout_s=STAGE_TIMEOUT_S,
+                timeout_s=config.stage_timeout_s,
                 barrier=not lead,
             )
             dock = Dock(
                 tag_module=assignment[b],
                 tag_face=face_towards(heading[b], d.opposite),
                 max_attempts=DOCK_ATTEMPTS,
-                timeout_s=DOCK_TIMEOUT_S,
+                timeout_s=config.dock_timeout_s,
                 barrier=False,
             )
             missions[a].add(key, "dock", *lead, stage, dock)
@@ -313,7 +324,7 @@ def add_dock_steps(
                 DockedInto(
                     docking_master=assignment[a],
                     face=face_towards(heading[b], d.opposite),
-                    timeout_s=DOCK_TIMEOUT_S + STAGE_TIMEOUT_S,
+                    timeout_s=config.dock_timeout_s + config.stage_timeout_s,
                 ),
             )
             busy.update((a, b))
@@ -383,7 +394,7 @@ def _stage_phases(
                 altitude_m=altitude,
                 heading_deg=heading_deg(heading),
                 acceptance_radius_m=config.acceptance_radius_m if n else TRANSIT_RADIUS_M,
-                timeout_s=STAGE_TIMEOUT_S,
+                timeout_s=config.stage_timeout_s,
                 barrier=not takeoff and n == 0,
             )
         )

@@ -549,7 +549,6 @@ class SimCamera:
         self._fps = self.calibration.fps
         self._first_frame_timeout_s = first_frame_timeout_s
         self._convert_rgb = False
-        self._next_frame_at = 0.0
         self._frames = 0
         self._last_snapshot: WorldSnapshot | None = None
 
@@ -575,9 +574,11 @@ class SimCamera:
             wait = getattr(self._source, "wait_for_snapshot", None)
             if wait is not None and wait(self._first_frame_timeout_s):
                 snapshot = self._source()
+        if snapshot is not None:
+            self._pace()
+            snapshot = self._source()  # the newest after the wait, not the one before it
         if snapshot is None or not any(m.id == self.module_id for m in snapshot.modules):
             return False
-        self._pace()
         self._last_snapshot = snapshot
         self._frames += 1
         return True
@@ -637,13 +638,19 @@ class SimCamera:
         self.release()
 
     def _pace(self) -> None:
-        if not self._paced:
+        """Frames 1/fps apart in SIMULATED time (the snapshot clock): a simulator running below
+        real time gets fewer frames per wall second, so the docking loop sees the same camera
+        at any speed and the agents' CPU falls with the simulator's. A simulator that stops
+        advancing does not block reads: after 5 frame periods of wall time the frame comes."""
+        if not self._paced or self._last_snapshot is None or self._source is None:
             return
-        now = time.monotonic()
-        if self._next_frame_at > now:
-            time.sleep(self._next_frame_at - now)
-            now = self._next_frame_at
-        self._next_frame_at = max(now, self._next_frame_at) + 1.0 / self._fps
+        due = self._last_snapshot.t + 1.0 / self._fps - 1e-6
+        deadline = time.monotonic() + 5.0 / self._fps
+        while time.monotonic() < deadline:
+            latest = self._source()
+            if latest is not None and latest.t >= due:
+                return
+            time.sleep(min(0.004, 0.5 / self._fps))
 
 
 def open_camera(
