@@ -151,19 +151,38 @@ class GcsLink:
 
     # ------------------------------------------------------------------ receive
 
-    def poll(self, max_messages: int = 200) -> None:
+    def poll(self, max_datagrams: int = 200) -> None:
         """Handle every message waiting on the socket, then any due retry."""
-        for _ in range(max_messages):
-            try:
-                msg = self.conn.recv_match(blocking=False)
-                if msg is None:
-                    break
-                self._handle(msg)
-            except Exception as error:  # one hostile message must never make the agent deaf
-                self.errors += 1
-                print(f"modquad-agent: message ignored: {error!r}", file=sys.stderr, flush=True)
+        for _ in range(max_datagrams):
+            data = self.conn.recv()  # one datagram ("" when none); udpin: remembers the sender
+            if not data:
+                break
+            for msg in self._parse_datagram(data):
+                try:
+                    self._handle(msg)
+                except Exception as error:  # one hostile message must never make us deaf
+                    self.errors += 1
+                    print(f"modquad-agent: message ignored: {error!r}", file=sys.stderr, flush=True)
         self._retry_upload()
         self._report_refusals()
+
+    def _parse_datagram(self, data: bytes) -> list[Any]:
+        """The frames of one datagram. Each datagram is parsed on its own (as the ground
+        station and the simulator do): a truncated or garbage frame at its end is dropped, not
+        left in the parser to swallow the next datagram's valid frames (mavutil's stream
+        parsing lost ~49 of 50 commands that each followed a 5-byte garbage datagram)."""
+        mav = self.mav
+        try:
+            return mav.parse_buffer(data) or []
+        except Exception as error:  # robust parsing should not raise; never stop the agent
+            self.errors += 1
+            print(f"modquad-agent: datagram ignored: {error!r}", file=sys.stderr, flush=True)
+            return []
+        finally:
+            mav.buf = bytearray()
+            mav.buf_index = 0
+            mav.expected_length = mavlink.HEADER_LEN_V1 + 2
+            mav.have_prefix_error = False
 
     def _report_refusals(self) -> None:
         """Tell the ground station what signing refused (first time at once, then rate-limited)."""

@@ -198,6 +198,31 @@ def test_agent_survives_fuzz_and_keeps_its_mission(
     assert harness.download() == MISSION[:1]
 
 
+@pytest.mark.parametrize("garbage", [b"\xfd\xff\x00\x00\x00", b"\xfe\xff\x00"])
+def test_agent_garbage_datagram_does_not_swallow_the_next_command(
+    agent: tuple[AgentHarness, subprocess.Popen[str]], garbage: bytes
+) -> None:
+    """Found by the fuzz: a frame start with a large length at the end of one datagram made the
+    agent's stream parser wait for bytes that never belonged to it, eating the valid frames of
+    the datagrams after it (49 of 50 commands lost). Each datagram now parses on its own."""
+    harness, _ = agent
+    drain(harness)
+    (address,) = harness.conn.clients
+    sock, send = udp_sender(address)
+    mav = mavlink.MAVLink(None, srcSystem=255, srcComponent=190)
+    try:
+        for _ in range(20):
+            send(garbage)
+            send(mavlink.MAVLink_mission_request_list_message(*AGENT, MISSION_TYPE).pack(mav))
+            time.sleep(0.02)
+    finally:
+        sock.close()
+    answers = 0
+    while harness.recv(["MISSION_COUNT"], 1.0) is not None:
+        answers += 1
+    assert answers == 20
+
+
 def test_agent_logged_no_handler_error(agent: tuple[AgentHarness, subprocess.Popen[str]]) -> None:
     """Runs after the fuzz: stop the agent and read everything it wrote to stderr."""
     _, process = agent
