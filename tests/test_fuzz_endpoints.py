@@ -178,6 +178,8 @@ def test_agent_survives_fuzz_and_keeps_its_mission(
     assert harness.upload(MISSION) == mavlink.MAV_MISSION_ACCEPTED
     assert harness.wait_status(AgentStatus.WAITING, 0, 3) is not None
     (address,) = harness.conn.clients  # the agent is the only one sending to the harness
+    # Room for every answer while we are busy sending (the default buffer holds ~250).
+    harness.conn.port.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4 << 20)
     sock, send = udp_sender(address)
     fuzzer = Fuzzer(SEED, protect=[AGENT])
     try:
@@ -188,6 +190,7 @@ def test_agent_survives_fuzz_and_keeps_its_mission(
     replies = drain(harness)
     print(f"  the agent answered with {replies} messages (MISSION_ACK, COMMAND_ACK, STATUSTEXT)")
     assert_substantial(report, 3000)
+    assert replies >= 600  # it parsed and refused the invalid messages, not just dropped them
     assert process.poll() is None, "the agent died"
     # Still answering: a valid command gets its ACK, the mission downloads unchanged.
     assert harness.command(31999) == mavlink.MAV_RESULT_UNSUPPORTED
