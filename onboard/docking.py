@@ -159,6 +159,9 @@ class DockingConfig:
     near_backoff_m: float = 0.25
     max_near_losses: int = 4  # per attempt; then a near loss counts as a failed attempt
     search_timeout_s: float = 7.0  # no tag after a full sweep: back off to find it
+    # Search height per attempt, relative to the staging height (m, + up).
+    search_heights_m: tuple[float, ...] = (0.0, 0.6, -0.6, 1.2, -1.0, 0.0)
+    search_climb_speed: float = 0.3
     sweep_pause_s: float = 0.5
     sweep_turn_s: float = 1.5  # each leg of the sweep (about 40 deg at the autopilot's yaw gain)
     sweep_offset: float = 0.25  # rad of yaw offset commanded while sweeping
@@ -285,6 +288,9 @@ class DockingSession:
     _target: BodyVelocity = HOVER  # the face's velocity in our body frame (feed-forward)
     _own: BodyVelocity = HOVER  # our velocity, modelled from our commands
     _final_lateral: tuple[float, float] = (0.0, 0.0)  # (right, up) held on the blind leg
+    _search_height: float = 0.0  # where our searches have taken us, from the staging height
+    _search_step: float = 0.0
+    _search_planned_at: float | None = None
 
     def __post_init__(self) -> None:
         self._controller = DockingController(self.config)
@@ -364,11 +370,28 @@ class DockingSession:
         if fresh and err is not None:
             self._enter(DockState.ALIGN, now)
             return self._track(now, err, fresh)
+        c = self.config
+        climb = self._search_climb()
+        climb_s = abs(climb) / c.search_climb_speed
         elapsed = now - self._state_since
-        if elapsed > self.config.search_timeout_s:
+        if elapsed < climb_s:
+            return BodyVelocity(up=math.copysign(c.search_climb_speed, climb))
+        if elapsed - climb_s > c.search_timeout_s:
             self._start_backoff(now, "tag not in view")
             return HOVER
-        return BodyVelocity(yaw_offset=self._sweep(elapsed))
+        return BodyVelocity(yaw_offset=self._sweep(elapsed - climb_s))
+
+    def _search_climb(self) -> float:
+        """How far to climb (m, + up) before this search's sweep. Each attempt searches at
+        another height around the staging altitude: GPS altitude is metre-level too, and a
+        tag 1.4 m below us at 1.6 m range is outside the 74 deg vertical field of view."""
+        if self._search_planned_at != self._state_since:
+            self._search_planned_at = self._state_since
+            heights = self.config.search_heights_m
+            target = heights[min(self.attempts - 1, len(heights) - 1)]
+            self._search_step = target - self._search_height
+            self._search_height = target
+        return self._search_step
 
     def _sweep(self, elapsed: float) -> float:
         """Look around for the tag (GPS staging can leave it off-axis): left, right, back."""
