@@ -130,3 +130,18 @@ def test_one_seeded_docking_in_process_snaps_within_the_capture_window() -> None
     trial = bench.run_trial(4, "pair")  # GPS noise 1 m and wind on; seeded, so repeatable
     assert trial.success, trial.reason
     assert trial.lateral_mm <= 10 and trial.vertical_mm <= 10 and trial.yaw_deg <= 2
+
+
+def test_each_search_after_a_failed_one_looks_at_another_height() -> None:
+    """GPS altitude is metre-level: a tag not found by the yaw sweep may be above or below."""
+    config = DockingConfig()
+    session = DockingSession(max_attempts=4, config=config)
+    t, climbs = 0.0, []
+    while not session.done and t < 200:
+        status = session.step(t, None, latched=False, fresh=False)
+        if status.state is DockState.SEARCH and status.command.up != 0:
+            climbs.append((status.attempts, status.command.up))
+        t += 0.1
+    assert session.state is DockState.FAILED and session.reason.startswith("tag not in view")
+    ups = {attempt: up > 0 for attempt, up in climbs}
+    assert ups == {2: True, 3: False, 4: True}  # +0.6 m, then down to -0.6 m, then up to +1.2 m
