@@ -3,8 +3,9 @@
 A Zenoh session in router mode listens on a free loopback TCP port (no `zenohd` needed; no
 multicast scouting anywhere). Two `modquad-sitl` processes publish their world truth through it
 (`--zenoh-connect`), a `modquad-gcs fleet` process publishes the fleet state and events through it
-(`--zenoh`), and a subscriber, another client of the router, receives all of them. No two of
-these sessions know each other's address: only the router's.
+(`--zenoh`), an agent publishes its state through it, and a subscriber, another client of the
+router, receives all of them. No two of these sessions know each other's address: only the
+router's. (`zenohd` is not installed here; a router-mode session is the same router.)
 """
 
 from __future__ import annotations
@@ -19,10 +20,11 @@ from typing import Any
 
 import pytest
 from cli_helpers import run_main
-from sitl_helpers import ROOT, running_sitl
+from sitl_helpers import ROOT, free_udp_port, running_sitl
 
 from gcs.demo import free_tcp_port
 from gcs.state_publisher import EVENTS_KEY, FLEET_KEY
+from onboard.state_publisher import state_key
 from sitl_mock.bodies import WORLD_KEY, WorldSnapshot
 from sitl_mock.zenoh_session import open_session
 
@@ -72,6 +74,8 @@ def test_two_simulators_and_the_ground_station_meet_only_through_the_router(rout
     world = Inbox(viewer, WORLD_KEY)
     fleet = Inbox(viewer, FLEET_KEY)
     events = Inbox(viewer, EVENTS_KEY)
+    agent_state = Inbox(viewer, state_key(AGENT_ID))
+    agent = start_agent(router)
     try:
         # One simulator with 1 vehicle, one with 2: their snapshots tell them apart.
         with (
@@ -102,10 +106,25 @@ def test_two_simulators_and_the_ground_station_meet_only_through_the_router(rout
         assert last["mode"] and last["lat"] is not None and last["armed"] is False
         discovered = [e for e in events.samples if e["kind"] == "discovered"]
         assert sorted((e["link"], e["sysid"]) for e in discovered) == [(0, 1), (1, 1), (1, 2)]
+        # An agent (a Zenoh client of the router too) publishes its state through it.
+        assert agent_state.wait(lambda s: any(x["id"] == AGENT_ID for x in s), 10)
     finally:
-        for inbox in (world, fleet, events):
+        agent.terminate()
+        agent.wait(10)
+        for inbox in (world, fleet, events, agent_state):
             inbox.close()
         viewer.close()
+
+
+AGENT_ID = 7
+
+
+def start_agent(router: str) -> subprocess.Popen[bytes]:
+    """`modquad-agent` with no vehicle (it waits for one) and its Zenoh through the router."""
+    command = [sys.executable, "-m", "onboard.agent", "--id", str(AGENT_ID), "--zenoh", router]
+    command += ["--autopilot", f"udpin://127.0.0.1:{free_udp_port()}"]
+    command += ["--gcs", f"udpout:127.0.0.1:{free_udp_port()}"]
+    return subprocess.Popen(command, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
 
 
 def test_fleet_zenoh_without_a_router_is_one_line_and_exit_2() -> None:
