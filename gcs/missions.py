@@ -428,12 +428,13 @@ def build_reconfiguration_missions(
     positions: Mapping[int, EN],
     centre: EN,
     config: StagingConfig = StagingConfig(),
-    altitude_m: float | None = None,
+    altitudes: Mapping[int, float] | None = None,
 ) -> MissionSet:
     """Missions that fly a reconfiguration plan (see the module doc) from the structure flying
-    now: `positions` are the modules' measured east/north (m, around `origin`), `altitude_m`
-    its height above home (default: the staging altitude); the target's expanded
-    configuration is centred on `centre`."""
+    now: `positions` are the modules' measured east/north (m, around `origin`), `altitudes`
+    their measured heights above home (default: the staging altitude), each in its own GPS's
+    frame, in which its transit layer is given; the target's expanded configuration is
+    centred on `centre`."""
     if plan.initial is None:
         raise InputError("a reconfiguration needs a plan with `initial` (the structure now)")
     _check_assignment(plan, assignment)
@@ -450,7 +451,9 @@ def build_reconfiguration_missions(
     width = plan.module_width_m
     comps = _initial_components(cell0, positions, width, leaders)
     missions = {m.id: AgentMission(vehicle=assignment[m.id], module=m.id) for m in plan.modules}
-    height = dict.fromkeys(cell0, config.altitude_m if altitude_m is None else altitude_m)
+    # Heights are kept as each module's own reading (its GPS altitude above its home: the
+    # vehicles' biases differ by up to a metre): the structure's altitude now + the rises since.
+    rises = dict.fromkeys(cell0, 0.0)
     key = 0
     _add_roles(missions, comps, assignment, key, "lead", {k: [_lead()] for k in comps.members})
     for step in undocks:
@@ -461,22 +464,23 @@ def build_reconfiguration_missions(
             assert isinstance(action, UndockAction)
             parts.update(_undock_action(action, comps, cell0, width, leaders))
             for m in action.moving:
-                height[m] += RISE_M
+                rises[m] += RISE_M
         _add_roles(missions, comps, assignment, key + 2, "lead", parts)
         key += 2
     staging = staging_layout(plan, centre, config.pitch_m(width))
     final_heading = {m.id: m.heading for m in plan.modules}
     climb, regroup, settle = {}, {}, {}
-    top = max(height.values())
+    top = max(rises.values())
     for rank, leader in enumerate(sorted(comps.members)):
         # Own layer (as in staging, 5 of them): paths that cross pass two module heights apart.
-        layer = top + TRANSIT_LAYER_M * (1 + rank % TRANSIT_LAYERS)
+        layer = top + TRANSIT_LAYER_M * (1 + rank % TRANSIT_LAYERS)  # above the structure's
+        own = config.altitude_m if altitudes is None else altitudes.get(leader, config.altitude_m)
         lat, lon = _to_global(origin, *staging[leader])
         heading = heading_deg(final_heading[leader])
         # Everyone is on its layer before anyone flies: no part climbs through a crossing one.
-        climb[leader] = [_lead(rise_m=min(layer - height[leader], MAX_RISE_M))]
+        climb[leader] = [_lead(rise_m=min(layer - rises[leader], MAX_RISE_M))]
         regroup[leader] = [
-            Stage(latitude_deg=lat, longitude_deg=lon, altitude_m=layer, heading_deg=heading,
+            Stage(latitude_deg=lat, longitude_deg=lon, altitude_m=own + layer, heading_deg=heading,
                   acceptance_radius_m=TRANSIT_RADIUS_M, timeout_s=STAGE_TIMEOUT_S,
                   barrier=True),
         ]  # fmt: skip

@@ -97,11 +97,10 @@ class Reconfiguration(Assembly):
         s.assignment = {m.id: m.id for m in plan.modules}
         s.spares = []
         centre = tuple(np.mean(list(positions.values()), axis=0))
-        heights = [v.relative_alt for v in vehicles if v.relative_alt is not None]
+        altitudes = {v.system_id: v.relative_alt for v in vehicles if v.relative_alt is not None}
         missions = build_reconfiguration_missions(
-            plan, s.assignment, self._origin, positions, centre, self.options.config,
-            altitude_m=float(np.mean(heights)) if heights else None,
-        )  # fmt: skip
+            plan, s.assignment, self._origin, positions, centre, self.options.config, altitudes
+        )
         undocks = sum(1 for step in plan.steps if step.kind == "undock")
         self.log(
             "decision",

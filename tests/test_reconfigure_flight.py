@@ -143,6 +143,23 @@ def test_an_undock_only_plan_gives_take_command_release_slide_and_regroup() -> N
     assert isinstance(settle, Stage) and settle.altitude_m == 2.5 and settle.barrier
 
 
+def test_transit_layers_are_climbed_relative_and_flown_in_each_vehicles_own_altitude_frame() -> (
+    None
+):
+    """GPS altitudes differ by vehicle (bias): a layer is a climb from where the structure is,
+    and the STAGE that follows keeps the altitude the vehicle then reads, not a common number."""
+    plan = undock_only_plan()
+    biased = {1: 3.0, 2: 2.0}  # both fly at the same true height; 1 reads a metre more
+    missions = build_reconfiguration_missions(
+        plan, {1: 1, 2: 2}, ORIGIN[:2], {1: (1.5, 0.0), 2: (2.0, 0.0)}, (1.75, 0.0),
+        altitudes=biased,
+    )  # fmt: skip
+    for module, risen, climb in ((1, RISE_M, 0.5), (2, 0.0, 1.4)):  # 1 rose when it left
+        phases = missions.missions[module].phases
+        assert phases[3] == Lead(rise_m=pytest.approx(climb), timeout_s=phases[3].timeout_s)
+        assert phases[4].altitude_m == pytest.approx(biased[module] + risen + climb)
+
+
 # ---------------------------------------------------------------- command line
 
 
