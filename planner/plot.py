@@ -1,4 +1,4 @@
-"""A picture of an assembly plan (headless, matplotlib's Agg canvas; no display needed).
+"""A picture of a plan (headless, matplotlib's Agg canvas; no display needed).
 
 Panel (a), like the paper's Fig. 4: the target cells coloured by the meta-module they are
 assembled in (the parts of the top-level splits, down to DEPTH levels: up to 8 colours), an
@@ -10,10 +10,18 @@ the final places the distance model computes). Panel (b): magnetic connections m
 (4-adjacent module pairs in one component) after each docking step, the target's total dashed.
 Arrows and cameras are left out above DETAIL_MAX_MODULES modules and step labels above
 STEP_LABEL_MAX_MODULES, where they would be noise.
+
+A reconfiguration plan (one with `initial`) gets three panels: (a) the initial structure at
+its initial cells with its headings, coloured by the piece each module belongs to once every
+undock is done, an arrow per undock action along the direction the moving part leaves
+(labelled with the step); (b) the final structure as above (meta-modules, docks, cameras);
+(c) magnetic connections after each step, undocks and docks alike, starting from the initial
+structure's.
 """
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from pathlib import Path
 
 from matplotlib.axes import Axes
@@ -24,7 +32,7 @@ from matplotlib.patches import Rectangle
 
 from planner.distance_model import module_positions_after
 from planner.geometry import Cell
-from planner.plan import DockAction, Plan
+from planner.plan import DockAction, InitialModule, Plan, PlanModule, UndockAction
 
 DEPTH = 3
 DETAIL_MAX_MODULES = 300
@@ -61,13 +69,73 @@ def meta_module_groups(plan: Plan, depth: int = DEPTH) -> list[frozenset[int]]:
     return groups
 
 
+def undock_pieces(plan: Plan) -> list[frozenset[int]]:
+    """The module sets left once every undock of the plan is done (the initial components
+    split by each undock action into its moving and staying parts)."""
+    if plan.initial is None:
+        return [frozenset(m.id for m in plan.modules)]
+    groups = [frozenset(g) for g in _components_of({m.id: m.cell for m in plan.initial})]
+    for step in plan.steps:
+        for action in step.actions:
+            if not isinstance(action, UndockAction):
+                continue
+            whole = frozenset(action.moving) | frozenset(action.staying)
+            if whole in groups:
+                groups.remove(whole)
+                groups += [frozenset(action.staying), frozenset(action.moving)]
+    return groups
+
+
+def _components_of(cell_of: dict[int, Cell]) -> list[set[int]]:
+    by_cell = {c: i for i, c in cell_of.items()}
+    left = set(cell_of)
+    found = []
+    while left:
+        seed = left.pop()
+        group, frontier = {seed}, [seed]
+        while frontier:
+            x, y = cell_of[frontier.pop()]
+            for n in ((x + 1, y), (x - 1, y), (x, y + 1), (x, y - 1)):
+                other = by_cell.get(n)
+                if other in left:
+                    left.discard(other)
+                    group.add(other)
+                    frontier.append(other)
+        found.append(group)
+    return found
+
+
+def connections_over_steps(plan: Plan) -> tuple[list[int], int]:
+    """Reconfiguration: connections held after steps 0..k (an undock breaks the contacts
+    between its parts at their initial cells, a dock makes them at the final cells), and
+    the target's number of adjacent pairs."""
+    counts, total = connections_by_step(plan)
+    if plan.initial is None:
+        return counts, total
+    initial = {m.id: m.cell for m in plan.initial}
+    final = {m.id: m.cell for m in plan.modules}
+    held = [_adjacent_pairs(set(initial.values()))]
+    for step in plan.steps:
+        change = 0
+        for action in step.actions:
+            if isinstance(action, UndockAction):
+                change -= _contacts({initial[i] for i in action.moving}, action.staying, initial)
+            else:
+                change += _contacts({final[i] for i in action.docking}, action.waiting, final)
+        held.append(held[-1] + change)
+    return held, total
+
+
+def _adjacent_pairs(occupied: set[Cell]) -> int:
+    return sum(1 for x, y in occupied if (x + 1, y) in occupied) + sum(
+        1 for x, y in occupied if (x, y + 1) in occupied
+    )
+
+
 def connections_by_step(plan: Plan) -> tuple[list[int], int]:
     """Cumulative connections after steps 0..k, and the target's number of adjacent pairs."""
     cell_of = {m.id: m.cell for m in plan.modules}
-    occupied = set(cell_of.values())
-    total = sum(1 for x, y in occupied if (x + 1, y) in occupied) + sum(
-        1 for x, y in occupied if (x, y + 1) in occupied
-    )
+    total = _adjacent_pairs(set(cell_of.values()))
     counts = [0]
     for step in plan.steps:
         made = 0
@@ -87,6 +155,13 @@ def _contacts(docking: set[Cell], waiting: list[int], cell_of: dict[int, Cell]) 
 
 
 def plot_plan(plan: Plan, path: str | Path, title: str | None = None) -> None:
+    plan_figure(plan, title).savefig(str(path), dpi=110)
+
+
+def plan_figure(plan: Plan, title: str | None = None) -> Figure:
+    """The plan's picture: two panels, three for a reconfiguration plan (initial first)."""
+    if plan.initial is not None:
+        return _reconfiguration_figure(plan, title)
     figure = Figure(figsize=(12, 5.5), layout="constrained")
     FigureCanvasAgg(figure)
     structure, progress = figure.subplots(1, 2, width_ratios=(1.5, 1))
@@ -98,7 +173,126 @@ def plot_plan(plan: Plan, path: str | Path, title: str | None = None) -> None:
     if lower is not None:
         summary += f" (lower bound {lower})"
     figure.suptitle(f"{title}: {summary}" if title else summary)
-    figure.savefig(str(path), dpi=110)
+    return figure
+
+
+def _reconfiguration_figure(plan: Plan, title: str | None) -> Figure:
+    figure = Figure(figsize=(17, 5.5), layout="constrained")
+    FigureCanvasAgg(figure)
+    before, after, progress = figure.subplots(1, 3, width_ratios=(1.3, 1.3, 1))
+    _draw_initial(before, plan)
+    _draw_structure(after, plan)
+    after.set_title("(b) after: meta-modules (colour), docks (arrow: step), cameras")
+    _draw_step_connections(progress, plan)
+    undocks = sum(1 for s in plan.steps if s.kind == "undock")
+    summary = (
+        f"{len(plan.modules)} modules, {len(plan.steps)} steps "
+        f"({undocks} undock + {plan.docking_steps} dock)"
+    )
+    full = plan.metrics.get("full_disassembly_steps")
+    if full is not None:
+        summary += f", {full} for full disassembly"
+    figure.suptitle(f"{title}: {summary}" if title else summary)
+    return figure
+
+
+def _draw_initial(ax: Axes, plan: Plan) -> None:
+    """The initial structure: pieces after the undocks (colour), undocks, cameras."""
+    assert plan.initial is not None
+    width = plan.module_width_m
+    half = width / 2
+    place = {m.id: (m.cell[0] * width, m.cell[1] * width) for m in plan.initial}
+    colour: dict[int, str] = {}
+    pieces = sorted(undock_pieces(plan), key=lambda g: (-len(g), min(g)))
+    for index, group in enumerate(pieces):
+        for module_id in group:
+            # Modules broken off alone are grey: only pieces of 2 or more are kept.
+            colour[module_id] = PALETTE[index % len(PALETTE)] if len(group) > 1 else "#bab0ac"
+    detailed = len(plan.initial) <= DETAIL_MAX_MODULES
+    ax.add_collection(
+        PolyCollection(
+            [_square(place[m.id], half) for m in plan.initial],
+            facecolors=[colour[m.id] for m in plan.initial],
+            edgecolors="white",
+            linewidths=0.8 if detailed else 0.1,
+        )
+    )
+    if detailed:
+        _draw_cameras(ax, plan.initial, place, width)
+        _draw_undocks(ax, plan, place)
+    ax.set_aspect("equal")
+    # Room around the structure: undock arrows point out of it.
+    xs = [p[0] for p in place.values()]
+    ys = [p[1] for p in place.values()]
+    ax.set_xlim(min(xs) - 2 * half, max(xs) + 2 * half)
+    ax.set_ylim(min(ys) - 2 * half, max(ys) + 2 * half)
+    ax.set_xlabel("x (m)")
+    ax.set_ylabel("y (m)")
+    kept = sum(len(g) for g in pieces if len(g) > 1)
+    ax.set_title(f"(a) initial: kept pieces (colour, {kept} modules), undocks (arrow: step)")
+
+
+def _square(centre: tuple[float, float], half: float) -> list[tuple[float, float]]:
+    x, y = centre
+    return [(x - half, y - half), (x + half, y - half), (x + half, y + half), (x - half, y + half)]
+
+
+def _draw_undocks(ax: Axes, plan: Plan, place: dict[int, tuple[float, float]]) -> None:
+    """An arrow per undock action, from the joint (a moving module touching the staying
+    part, the one nearest the middle of the joint) along the way the moving part leaves."""
+    assert plan.initial is not None
+    width = plan.module_width_m
+    cell_of = {m.id: m.cell for m in plan.initial}
+    for step in plan.steps:
+        for action in step.actions:
+            if not isinstance(action, UndockAction):
+                continue
+            dx, dy = action.direction.vector
+            x, y = place[_joint_module(action, cell_of)]
+            ax.annotate(
+                "",
+                xy=(x + dx * 0.4 * width, y + dy * 0.4 * width),
+                xytext=(x - dx * 0.5 * width, y - dy * 0.5 * width),
+                arrowprops={"arrowstyle": "-|>", "color": "#b0182c", "lw": 1.6},
+                annotation_clip=False,
+                zorder=5,
+            )
+            if len(plan.initial) <= STEP_LABEL_MAX_MODULES:
+                _step_label(ax, step.index, (x, y), (dx, dy), width, len(plan.initial))
+
+
+def _joint_module(action: UndockAction, cell_of: dict[int, Cell]) -> int:
+    dx, dy = action.direction.vector
+    staying = {cell_of[i] for i in action.staying}
+    at_joint = [i for i in action.moving if (cell_of[i][0] - dx, cell_of[i][1] - dy) in staying]
+    if not at_joint:  # the parts touch only where they had moved apart before
+        return min(action.moving)
+    across = {i: cell_of[i][0] * -dy + cell_of[i][1] * dx for i in at_joint}
+    middle = (min(across.values()) + max(across.values())) / 2
+    return min(at_joint, key=lambda i: (abs(across[i] - middle), i))
+
+
+def _step_label(
+    ax: Axes,
+    index: int,
+    at: tuple[float, float],
+    direction: tuple[int, int],
+    width: float,
+    modules: int,
+) -> None:
+    x, y = at
+    dx, dy = direction
+    px, py = -dy, dx
+    ax.text(
+        x + dx * 0.5 * width + px * 0.22 * width,
+        y + dy * 0.5 * width + py * 0.22 * width,
+        str(index),
+        fontsize=7 if modules <= 60 else 5,
+        ha="center",
+        va="center",
+        zorder=6,
+        bbox={"boxstyle": "round,pad=0.15", "fc": "white", "ec": "none", "alpha": 0.8},
+    )
 
 
 def _places(plan: Plan) -> dict[int, tuple[float, float]]:
@@ -117,12 +311,7 @@ def _draw_structure(ax: Axes, plan: Plan) -> None:
     for index, group in enumerate(meta_module_groups(plan)):
         for module_id in group:
             colour[module_id] = PALETTE[index % len(PALETTE)]
-    squares = []
-    for m in plan.modules:
-        x, y = place[m.id]
-        squares.append(
-            [(x - half, y - half), (x + half, y - half), (x + half, y + half), (x - half, y + half)]
-        )
+    squares = [_square(place[m.id], half) for m in plan.modules]
     ax.add_collection(
         PolyCollection(
             squares,
@@ -133,7 +322,7 @@ def _draw_structure(ax: Axes, plan: Plan) -> None:
     )
     detailed = len(plan.modules) <= DETAIL_MAX_MODULES
     if detailed:
-        _draw_cameras(ax, plan, place)
+        _draw_cameras(ax, plan.modules, place, plan.module_width_m)
         _draw_docks(ax, plan, place)
     if any(m.start is not None for m in plan.modules):
         _draw_starts(ax, plan, place)
@@ -171,10 +360,14 @@ def _square_outline(centre: tuple[float, float], half: float) -> Rectangle:
     )
 
 
-def _draw_cameras(ax: Axes, plan: Plan, place: dict[int, tuple[float, float]]) -> None:
-    width = plan.module_width_m
+def _draw_cameras(
+    ax: Axes,
+    modules: Sequence[PlanModule | InitialModule],
+    place: dict[int, tuple[float, float]],
+    width: float,
+) -> None:
     triangles = []
-    for m in plan.modules:
+    for m in modules:
         x, y = place[m.id]
         dx, dy = m.heading.vector
         px, py = -dy, dx
@@ -193,7 +386,6 @@ def _draw_cameras(ax: Axes, plan: Plan, place: dict[int, tuple[float, float]]) -
 
 def _draw_docks(ax: Axes, plan: Plan, place: dict[int, tuple[float, float]]) -> None:
     width = plan.module_width_m
-    fontsize = 7 if len(plan.modules) <= 60 else 5
     for step in plan.steps:
         for action in step.actions:
             if not isinstance(action, DockAction):
@@ -207,19 +399,8 @@ def _draw_docks(ax: Axes, plan: Plan, place: dict[int, tuple[float, float]]) -> 
                 arrowprops={"arrowstyle": "-|>", "color": "#222222", "lw": 1.2},
                 zorder=5,
             )
-            if len(plan.modules) > STEP_LABEL_MAX_MODULES:
-                continue
-            px, py = -dy, dx
-            ax.text(
-                x + dx * 0.5 * width + px * 0.22 * width,
-                y + dy * 0.5 * width + py * 0.22 * width,
-                str(step.index),
-                fontsize=fontsize,
-                ha="center",
-                va="center",
-                zorder=6,
-                bbox={"boxstyle": "round,pad=0.15", "fc": "white", "ec": "none", "alpha": 0.8},
-            )
+            if len(plan.modules) <= STEP_LABEL_MAX_MODULES:
+                _step_label(ax, step.index, (x, y), (dx, dy), width, len(plan.modules))
 
 
 def _draw_starts(ax: Axes, plan: Plan, place: dict[int, tuple[float, float]]) -> None:
@@ -247,3 +428,20 @@ def _draw_connections(ax: Axes, plan: Plan) -> None:
     ax.grid(alpha=0.3)
     ax.legend(loc="lower right")
     ax.set_title("(b) connections over the docking steps")
+
+
+def _draw_step_connections(ax: Axes, plan: Plan) -> None:
+    counts, total = connections_over_steps(plan)
+    steps = list(range(len(counts)))
+    undocks = sum(1 for s in plan.steps if s.kind == "undock")
+    ax.plot(steps, counts, marker="o", color=PALETTE[0], label="connections held")
+    ax.axhline(total, color="black", ls="--", lw=1, label=f"target: {total}")
+    if undocks:
+        ax.axvspan(0, undocks, color=PALETTE[3], alpha=0.08, label="undock steps")
+    ax.set_xlabel("step")
+    ax.set_ylabel("magnetic connections")
+    ax.set_xticks(steps if len(steps) <= 25 else steps[:: max(1, len(steps) // 20)])
+    ax.set_ylim(0, max([total, *counts]) * 1.08 + 1)
+    ax.grid(alpha=0.3)
+    ax.legend(loc="lower right")
+    ax.set_title("(c) connections over the undock and dock steps")
