@@ -71,6 +71,8 @@ MAX_FREE_EXPANSIONS = 1500  # the budget-free try: beyond this the pieces count 
 MAX_MASTER_CHOICES = 3
 RETRY_TIME_S = 20.0  # no new piece set is tried after this long (full disassembly stands)
 MAX_RETRIES = 12  # piece sets tried (each splitting one more kept piece) before giving up
+CONTACT_PAIRS = 2  # docking masters tried per docking part and direction
+MAX_DEAD_ROUNDS = 4  # per retry: split the pieces that could not dock, and try again
 PLACEMENT_SPLITS = 40  # candidate splits of an unplaceable piece that are looked at
 
 
@@ -206,11 +208,14 @@ class PieceSolver:
                 if not self.docking:
                     ranked.append((abs(2 * size - total), len(ranked), docking, waiting, d, None))
                     continue
-                for vm, tag in _contact_pairs(d_cells, w_cells, d):
-                    if constraints is not None and not constraints.allows_pair(vm, tag, d):
-                        continue
+                allowed = (
+                    vm
+                    for vm, tag in _contact_pairs(d_cells, w_cells, d)
+                    if constraints is None or constraints.allows_pair(vm, tag, d)
+                )
+                # Which pair docks fixes headings below: a second one is an alternative.
+                for vm in islice(allowed, CONTACT_PAIRS):
                     ranked.append((abs(2 * size - total), len(ranked), docking, waiting, d, vm))
-                    break
         ranked.sort(key=lambda r: (r[0], r[1]))
         for _, _, docking, waiting, d, vm in ranked:
             tag = None if vm is None else step(vm, d)
@@ -306,12 +311,15 @@ def choose_pieces(
     target: frozenset[Cell],
     forced_splits: int = 0,
     max_piece: int | None = None,
+    dead: set[frozenset[int]] | None = None,
 ) -> list[tuple[frozenset[int], Cell]]:
     """Pieces of the existing structure (module id sets) and their translations into target.
 
     Retries when the pieces admit no dock tree: `forced_splits` splits that many of the
-    largest placeable pieces further, `max_piece` splits every piece above that size.
+    largest placeable pieces further, `max_piece` splits every piece above that size, and
+    a piece in `dead` (one that could not dock where it was placed last time) is split.
     """
+    dead = dead or set()
     free = set(target)
     queue: list[frozenset[int]] = [frozenset(current)]
     placed: list[tuple[frozenset[int], Cell]] = []
@@ -321,7 +329,7 @@ def choose_pieces(
         piece = queue.pop()
         cells = sorted(current[i] for i in piece)
         offsets = _placements(piece, current, headings, free, target)
-        too_big = max_piece is not None and len(piece) > max_piece
+        too_big = (max_piece is not None and len(piece) > max_piece) or piece in dead
         must_split = len(piece) > 1 and bool(offsets) and (splits_left > 0 or too_big)
         if offsets and not must_split:
             off = _best_offset(cells, free, offsets)
@@ -413,17 +421,9 @@ def plan_reconfiguration(structure: Structure, target: Shape) -> Plan:
     full = _full_disassembly(current, headings, target_cells)
     best = full
     deadline = time.perf_counter() + RETRY_TIME_S
-    for cap, forced in _retries(n):
-        if time.perf_counter() > deadline:
-            break
-        pieces = choose_pieces(current, headings, target_cells, forced, cap)
-        if all(len(p) == 1 for p, _ in pieces):
-            break
-        attempt = _plan_with_pieces(current, headings, target_cells, pieces)
-        if attempt is not None:
-            if _total_steps(attempt.plan) <= _total_steps(best.plan):
-                best = attempt
-            break
+    attempt = _least_breaking(current, headings, target_cells, deadline)
+    if attempt is not None and _total_steps(attempt.plan) <= _total_steps(best.plan):
+        best = attempt
     plan = best.plan
     kept = sum(len(p) for p in best.pieces if len(p) > 1)
     undock_steps = sum(1 for s in plan.steps if s.kind == "undock")
@@ -438,6 +438,74 @@ def plan_reconfiguration(structure: Structure, target: Shape) -> Plan:
         "planning_time_s": round(time.perf_counter() - started, 4),
     }
     return plan
+
+
+def _least_breaking(
+    current: dict[int, Cell],
+    headings: dict[int, Direction],
+    target: frozenset[Cell],
+    deadline: float,
+) -> ReconfigurationResult | None:
+    """The first piece set admitting a dock tree, or None (full disassembly stands).
+
+    Per retry of `_retries`, a failed piece set is looked at for dead pieces (kept pieces
+    that can never dock: see `_dead_pieces`); those are split and the same retry is run
+    again, up to MAX_DEAD_ROUNDS times, before the next retry breaks more.
+    """
+    for cap, forced in _retries(len(current)):
+        dead: set[frozenset[int]] = set()
+        for _ in range(MAX_DEAD_ROUNDS + 1):
+            if time.perf_counter() > deadline:
+                return None
+            pieces = choose_pieces(current, headings, target, forced, cap, dead)
+            if all(len(p) == 1 for p, _ in pieces):
+                return None
+            attempt = _plan_with_pieces(current, headings, target, pieces)
+            if attempt is not None:
+                return attempt
+            newly = _dead_pieces(current, headings, target, pieces) - dead
+            if not newly:
+                break
+            dead |= newly
+    return None
+
+
+def _dead_pieces(
+    current: dict[int, Cell],
+    headings: dict[int, Direction],
+    target: frozenset[Cell],
+    pieces: list[tuple[frozenset[int], Cell]],
+) -> set[frozenset[int]]:
+    """Kept pieces with no way to dock in their place: no kept camera facing a target cell
+    outside the piece whose module (if kept) does not face straight back, with the piece
+    sliding clear of that cell. Such a piece can only hold the final master; all but the
+    largest of them are dead for sure, and the largest is too if a final master elsewhere
+    is wanted, so all are split (it is a retry heuristic: the result is validated anyway)."""
+    final = {i: (current[i][0] + o[0], current[i][1] + o[1]) for p, o in pieces for i in p}
+    kept_heading = {final[i]: headings[i] for p, _ in pieces if len(p) > 1 for i in p}
+    dead = set()
+    for piece, _ in pieces:
+        if len(piece) == 1:
+            continue
+        cells = frozenset(final[i] for i in piece)
+        if not any(
+            _can_dock_from(final[i], headings[i], cells, target, kept_heading) for i in piece
+        ):
+            dead.add(piece)
+    return dead
+
+
+def _can_dock_from(
+    cell: Cell,
+    heading: Direction,
+    piece: frozenset[Cell],
+    target: frozenset[Cell],
+    kept_heading: dict[Cell, Direction],
+) -> bool:
+    tag = step(cell, heading)
+    if tag not in target or tag in piece or kept_heading.get(tag) == heading.opposite:
+        return False
+    return slides_clear(piece, {tag}, heading)
 
 
 def _retries(n: int) -> list[tuple[int, int]]:
@@ -561,6 +629,10 @@ def _plan_with_pieces(
     by_cell = {c: i for i, c in final.items()}
     kept = {i for piece, _ in pieces if len(piece) > 1 for i in piece}
     fixed = {final[i]: headings[i] for i in kept}
+    # A piece that can host no docking master must hold the final master: two cannot.
+    dead = _dead_pieces(current, headings, target, pieces)
+    if len(dead) > 1:
+        return None
     # Undock: pieces at their current cells.
     current_pieces = [frozenset(current[i] for i in piece) for piece, _ in pieces]
     undocker = PieceSolver(current_pieces, docking=False)
@@ -571,7 +643,8 @@ def _plan_with_pieces(
     # Dock: pieces at their final cells, kept headings fixed.
     final_pieces = [frozenset(final[i] for i in piece) for piece, _ in pieces]
     docker = PieceSolver(final_pieces, docking=True, fixed_headings=fixed)
-    for master_cell in _master_choices(target, fixed):
+    within = frozenset(final[i] for piece in dead for i in piece)
+    for master_cell in _master_choices(target, fixed, within):
         master_heading = fixed.get(master_cell) or orient_master(target, master_cell)
         docker.fixed_headings = {**fixed, master_cell: master_heading}
         docker.failures = set()
@@ -587,11 +660,14 @@ def _plan_with_pieces(
     return None
 
 
-def _master_choices(target: frozenset[Cell], fixed: dict[Cell, Direction]) -> list[Cell]:
-    """Final master cells whose camera can face out: the step planner's choice first."""
+def _master_choices(
+    target: frozenset[Cell], fixed: dict[Cell, Direction], within: frozenset[Cell]
+) -> list[Cell]:
+    """Final master cells whose camera can face out (among `within` unless empty): the step
+    planner's choice first."""
     preferred = select_master(target)
     boundary = sorted(
-        (c for c in target if any(nb not in target for nb in neighbours(c))),
+        (c for c in (within or target) if any(nb not in target for nb in neighbours(c))),
         key=lambda c: (c != preferred, -c[1], c[0]),
     )
     usable = [c for c in boundary if c not in fixed or step(c, fixed[c]) not in target]
