@@ -327,6 +327,26 @@ def summarise(name: str, trials: list[Trial]) -> list[str]:
     ]
 
 
+def goal_lines(rows: dict[str, list[Trial]]) -> list[str]:
+    """Per case: which of the issue's goals (>= 99 % snapped, lateral < 5 mm, yaw < 1 deg, at
+    the 95th percentile) the trials meet."""
+    out = []
+    for name, trials in rows.items():
+        if not trials:
+            continue
+        ok = [t for t in trials if t.success]
+        rate = len(ok) / len(trials)
+        lateral = _p([t.lateral_mm for t in ok], 95)
+        yaw = _p([t.yaw_deg for t in ok], 95)
+        verdict = [
+            f"snapped {100 * rate:.0f} % ({'met' if rate >= 0.99 else 'NOT met'})",
+            f"lateral p95 {lateral:.1f} mm ({'met' if lateral < 5 else 'NOT met'})",
+            f"yaw p95 {yaw:.2f} deg ({'met' if yaw < 1 else 'NOT met'})",
+        ]
+        out.append(f"- {name}: " + ", ".join(verdict))
+    return out
+
+
 def load_log(path: Path) -> list[Trial]:
     """Trials from the progress lines ("trial Trial(...)") of an earlier run's stderr."""
     trials = []
@@ -407,11 +427,12 @@ def main(argv: list[str] | None = None) -> int:
         "< 1 deg. A retry is a back-off and new approach after a lost tag or a contact without "
         "latch (up to 8 per DOCK phase).",
         "",
-        "Not met yet: the success rate (93 % 1-onto-1 against the >= 99 % goal) and the lateral "
-        "error at the snap (p50 6-7 mm against < 5 mm): the wind moves both modules by about a "
-        "centimetre during the last ~15 cm, which the camera cannot see (the tag overfills the "
-        "image), so many contacts arrive at the edge of the 10 mm window or outside it (then a "
-        "retry). Yaw is well inside its goal.",
+        *goal_lines(rows),
+        "",
+        "Each tag face carries a far marker (0.20 m, beside the face centre) and a near one (0.02 m, "
+        "at the centre): the loop steers on the near marker in the last ~0.3 m, down to a ~2 cm "
+        "blind leg (docs/CAMERA.md). It follows the target's drift (relative rates plus its own "
+        "modelled velocity) and searches other heights when the yaw sweep finds nothing.",
         "",
     ]
     failures = [(name, t) for name, trials in rows.items() for t in trials if not t.success]
