@@ -112,6 +112,7 @@ class PieceSolver:
     fixed_headings: dict[Cell, Direction] = field(default_factory=dict)
     failures: set[tuple] = field(default_factory=set)
     expansions: int = 0
+    exhausted: bool = False  # the last solve_min gave up on its budget-free try
     adjacent: list[set[int]] = field(default_factory=list)
 
     def __post_init__(self) -> None:
@@ -141,11 +142,13 @@ class PieceSolver:
         everything = frozenset(range(len(self.piece_cells)))
         start = HeadingConstraints(dict(self.fixed_headings)) if self.docking else None
         bound = lower_bound_steps(len(self.piece_cells))
+        self.exhausted = False
         for budget in [bound + e for e in range(EXTRA_BUDGETS + 1)] + [None]:
             self.expansions = 0
             try:
                 node = self.solve(everything, master, budget, start)
             except _Exhausted:
+                self.exhausted = budget is None
                 continue
             if node is not None:
                 return node
@@ -421,7 +424,8 @@ def plan_reconfiguration(structure: Structure, target: Shape) -> Plan:
     full = _full_disassembly(current, headings, target_cells)
     best = full
     deadline = time.perf_counter() + RETRY_TIME_S
-    attempt = _least_breaking(current, headings, target_cells, deadline)
+    log = SearchLog()
+    attempt = _least_breaking(current, headings, target_cells, deadline, log)
     if attempt is not None and _total_steps(attempt.plan) <= _total_steps(best.plan):
         best = attempt
     plan = best.plan
@@ -436,6 +440,8 @@ def plan_reconfiguration(structure: Structure, target: Shape) -> Plan:
         "largest_piece": max(len(p) for p in best.pieces),
         "full_disassembly_steps": len(full.plan.steps),
         "planning_time_s": round(time.perf_counter() - started, 4),
+        "piece_sets_tried": log.tried,
+        "piece_sets_rejected": dict(log.rejected),
     }
     return plan
 
@@ -445,6 +451,7 @@ def _least_breaking(
     headings: dict[int, Direction],
     target: frozenset[Cell],
     deadline: float,
+    log: SearchLog,
 ) -> ReconfigurationResult | None:
     """The first piece set admitting a dock tree, or None (full disassembly stands).
 
@@ -456,18 +463,41 @@ def _least_breaking(
         dead: set[frozenset[int]] = set()
         for _ in range(MAX_DEAD_ROUNDS + 1):
             if time.perf_counter() > deadline:
+                log.reject("time")
                 return None
             pieces = choose_pieces(current, headings, target, forced, cap, dead)
             if all(len(p) == 1 for p, _ in pieces):
+                log.reject("all-singletons")
                 return None
-            attempt = _plan_with_pieces(current, headings, target, pieces)
+            log.tried += 1
+            attempt = _plan_with_pieces(current, headings, target, pieces, log)
             if attempt is not None:
                 return attempt
             newly = _dead_pieces(current, headings, target, pieces) - dead
             if not newly:
                 break
             dead |= newly
+    log.reject("retries-used-up")
     return None
+
+
+@dataclass
+class SearchLog:
+    """Why piece sets were rejected (plan metrics: what stops the least-breaking search).
+
+    Reasons: `dead-pieces` (two or more kept pieces can host no docking master: each would
+    need the final master), `undock` (no undock tree found), `dock` (no dock tree for any
+    final master choice among the splits looked at: pieces interlock or kept headings point
+    the wrong way), `dock-search-limit` (as `dock`, but some master's search stopped at
+    MAX_FREE_EXPANSIONS rather than running out of splits), and how the
+    search ended: `time` (RETRY_TIME_S), `all-singletons`, `retries-used-up`.
+    """
+
+    tried: int = 0
+    rejected: dict[str, int] = field(default_factory=dict)
+
+    def reject(self, reason: str) -> None:
+        self.rejected[reason] = self.rejected.get(reason, 0) + 1
 
 
 def _dead_pieces(
@@ -622,6 +652,7 @@ def _plan_with_pieces(
     headings: dict[int, Direction],
     target: frozenset[Cell],
     pieces: list[tuple[frozenset[int], Cell]],
+    log: SearchLog,
 ) -> ReconfigurationResult | None:
     final = {
         i: (current[i][0] + off[0], current[i][1] + off[1]) for piece, off in pieces for i in piece
@@ -632,24 +663,28 @@ def _plan_with_pieces(
     # A piece that can host no docking master must hold the final master: two cannot.
     dead = _dead_pieces(current, headings, target, pieces)
     if len(dead) > 1:
+        log.reject("dead-pieces")
         return None
     # Undock: pieces at their current cells.
     current_pieces = [frozenset(current[i] for i in piece) for piece, _ in pieces]
     undocker = PieceSolver(current_pieces, docking=False)
     undock_tree = undocker.solve_min(None)
     if undock_tree is None:
+        log.reject("undock")
         return None
     undock_steps = _undock_steps(undock_tree, undocker, {c: i for i, c in current.items()})
     # Dock: pieces at their final cells, kept headings fixed.
     final_pieces = [frozenset(final[i] for i in piece) for piece, _ in pieces]
     docker = PieceSolver(final_pieces, docking=True, fixed_headings=fixed)
     within = frozenset(final[i] for piece in dead for i in piece)
+    gave_up = False
     for master_cell in _master_choices(target, fixed, within):
         master_heading = fixed.get(master_cell) or orient_master(target, master_cell)
         docker.fixed_headings = {**fixed, master_cell: master_heading}
         docker.failures = set()
         dock_tree = docker.solve_min(master_cell)
         if dock_tree is None:
+            gave_up = gave_up or docker.exhausted
             continue
         final_headings = {i: headings[i] for i in kept}
         final_headings[by_cell[master_cell]] = master_heading
@@ -657,6 +692,7 @@ def _plan_with_pieces(
         plan = _assemble_plan(current, headings, final, final_headings, by_cell[master_cell])
         plan.steps = undock_steps + dock_steps
         return ReconfigurationResult(plan, [p for p, _ in pieces])
+    log.reject("dock-search-limit" if gave_up else "dock")
     return None
 
 
