@@ -563,7 +563,7 @@ def _full_disassembly(
     undock_tree = assemble(cells, master, orient_master(cells, master))
     if undock_tree is None:
         raise PlanningError("no disassembly of the existing structure (planner bug)")
-    undock_steps = _undock_steps_from_meta(undock_tree, owner)
+    undock_steps = _undock_steps(_meta_splits(undock_tree), owner)
     # Assign modules to target cells in reading order of both (any assignment works).
     order = sorted(current, key=lambda i: (-current[i][1], current[i][0]))
     target_order = sorted(target, key=lambda c: (-c[1], c[0]))
@@ -575,61 +575,10 @@ def _full_disassembly(
         raise PlanningError("no assembly of the target (planner bug)")
     by_cell = {c: i for i, c in final.items()}
     final_headings: dict[int, Direction] = {by_cell[t_master]: heading}
-    dock_steps = _dock_steps_from_meta(dock_tree, by_cell, final_headings, len(undock_steps))
+    dock_steps = _dock_steps(_meta_splits(dock_tree), by_cell, final_headings, len(undock_steps))
     plan = _assemble_plan(current, headings, final, final_headings, by_cell[t_master])
     plan.steps = undock_steps + dock_steps
     return ReconfigurationResult(plan, [frozenset((i,)) for i in current])
-
-
-def _undock_steps_from_meta(tree: MetaModule, owner: dict[Cell, int]) -> list[Step]:
-    by_depth: dict[int, list[UndockAction]] = {}
-    stack = [(tree, 1)]
-    while stack:
-        node, depth = stack.pop()
-        if node.split is None or node.docking is None or node.waiting is None:
-            continue
-        by_depth.setdefault(depth, []).append(
-            UndockAction(
-                moving=sorted(owner[c] for c in node.split.docking),
-                staying=sorted(owner[c] for c in node.split.waiting),
-                direction=node.split.direction.opposite,
-            )
-        )
-        stack += [(node.docking, depth + 1), (node.waiting, depth + 1)]
-    return [
-        Step(k, "undock", sorted(by_depth[k], key=lambda a: min(a.moving)))
-        for k in sorted(by_depth)
-    ]
-
-
-def _dock_steps_from_meta(
-    tree: MetaModule,
-    by_cell: dict[Cell, int],
-    final_headings: dict[int, Direction],
-    offset: int,
-) -> list[Step]:
-    by_height: dict[int, list[DockAction]] = {}
-    stack = [tree]
-    while stack:
-        node = stack.pop()
-        if node.split is None or node.docking is None or node.waiting is None:
-            continue
-        s = node.split
-        final_headings[by_cell[s.docking_master]] = s.direction
-        by_height.setdefault(node.steps, []).append(
-            DockAction(
-                docking=sorted(by_cell[c] for c in s.docking),
-                waiting=sorted(by_cell[c] for c in s.waiting),
-                docking_master=by_cell[s.docking_master],
-                tag_module=by_cell[s.tag],
-                direction=s.direction,
-            )
-        )
-        stack += [node.docking, node.waiting]
-    return [
-        Step(offset + k, "dock", sorted(by_height[k], key=lambda a: a.docking_master))
-        for k in sorted(by_height)
-    ]
 
 
 def _assemble_plan(
@@ -672,7 +621,8 @@ def _plan_with_pieces(
     if undock_tree is None:
         log.reject("undock")
         return None
-    undock_steps = _undock_steps(undock_tree, undocker, {c: i for i, c in current.items()})
+    owner = {c: i for i, c in current.items()}
+    undock_steps = _undock_steps(_piece_splits(undock_tree, undocker), owner)
     # Dock: pieces at their final cells, kept headings fixed.
     final_pieces = [frozenset(final[i] for i in piece) for piece, _ in pieces]
     docker = PieceSolver(final_pieces, docking=True, fixed_headings=fixed)
@@ -688,7 +638,8 @@ def _plan_with_pieces(
             continue
         final_headings = {i: headings[i] for i in kept}
         final_headings[by_cell[master_cell]] = master_heading
-        dock_steps = _dock_steps(dock_tree, docker, by_cell, final_headings, len(undock_steps))
+        splits = _piece_splits(dock_tree, docker)
+        dock_steps = _dock_steps(splits, by_cell, final_headings, len(undock_steps))
         plan = _assemble_plan(current, headings, final, final_headings, by_cell[master_cell])
         plan.steps = undock_steps + dock_steps
         return ReconfigurationResult(plan, [p for p, _ in pieces])
@@ -710,22 +661,63 @@ def _master_choices(
     return usable[:MAX_MASTER_CHOICES]
 
 
-def _undock_steps(tree: PieceNode, solver: PieceSolver, owner: dict[Cell, int]) -> list[Step]:
-    by_depth: dict[int, list[UndockAction]] = {}
+@dataclass(frozen=True)
+class TreeSplit:
+    """One split of a disassembly or assembly tree in cells, whatever tree it came from."""
+
+    docking: frozenset[Cell]
+    waiting: frozenset[Cell]
+    direction: Direction  # docking direction (undock: the moving part leaves opposite)
+    docking_master: Cell | None
+    tag: Cell | None
+    depth: int  # 1 at the root
+    height: int  # 1 for a split of two leaves
+
+
+def _meta_splits(tree: MetaModule) -> list[TreeSplit]:
+    """The splits of a step planner's tree (leaves: single modules)."""
+    found = []
+    stack = [(tree, 1)]
+    while stack:
+        node, depth = stack.pop()
+        if node.split is None or node.docking is None or node.waiting is None:
+            continue
+        s = node.split
+        found.append(
+            TreeSplit(s.docking, s.waiting, s.direction, s.docking_master, s.tag, depth, node.steps)
+        )
+        stack += [(node.docking, depth + 1), (node.waiting, depth + 1)]
+    return found
+
+
+def _piece_splits(tree: PieceNode, solver: PieceSolver) -> list[TreeSplit]:
+    """The splits of a tree over pieces, in cells."""
+    found = []
     stack = [(tree, 1)]
     while stack:
         node, depth = stack.pop()
         if node.split is None or node.children is None:
             continue
         s = node.split
-        by_depth.setdefault(depth, []).append(
+        docking, waiting = solver.cells(s.docking), solver.cells(s.waiting)
+        found.append(
+            TreeSplit(docking, waiting, s.direction, s.docking_master, s.tag, depth, node.height)
+        )
+        stack += [(child, depth + 1) for child in node.children]
+    return found
+
+
+def _undock_steps(splits: list[TreeSplit], owner: dict[Cell, int]) -> list[Step]:
+    """The tree taken apart root first: a split at depth k undocks in step k."""
+    by_depth: dict[int, list[UndockAction]] = {}
+    for s in splits:
+        by_depth.setdefault(s.depth, []).append(
             UndockAction(
-                moving=sorted(owner[c] for c in solver.cells(s.docking)),
-                staying=sorted(owner[c] for c in solver.cells(s.waiting)),
+                moving=sorted(owner[c] for c in s.docking),
+                staying=sorted(owner[c] for c in s.waiting),
                 direction=s.direction.opposite,
             )
         )
-        stack += [(node.children[0], depth + 1), (node.children[1], depth + 1)]
     return [
         Step(k, "undock", sorted(by_depth[k], key=lambda a: min(a.moving)))
         for k in sorted(by_depth)
@@ -733,31 +725,28 @@ def _undock_steps(tree: PieceNode, solver: PieceSolver, owner: dict[Cell, int]) 
 
 
 def _dock_steps(
-    tree: PieceNode,
-    solver: PieceSolver,
+    splits: list[TreeSplit],
     by_cell: dict[Cell, int],
     final_headings: dict[int, Direction],
     offset: int,
 ) -> list[Step]:
+    """The tree put together leaves first: a split of height h docks in step offset + h.
+    A docking master without a heading yet (a module alone) faces its docking direction;
+    kept ones already do (the dock search's heading constraints)."""
     by_height: dict[int, list[DockAction]] = {}
-    stack = [tree]
-    while stack:
-        node = stack.pop()
-        if node.split is None or node.children is None:
-            continue
-        s = node.split
-        assert s.docking_master is not None and s.tag is not None
+    for s in splits:
+        if s.docking_master is None or s.tag is None:
+            raise PlanningError("a dock split without a docking master (planner bug)")
         final_headings.setdefault(by_cell[s.docking_master], s.direction)
-        by_height.setdefault(node.height, []).append(
+        by_height.setdefault(s.height, []).append(
             DockAction(
-                docking=sorted(by_cell[c] for c in solver.cells(s.docking)),
-                waiting=sorted(by_cell[c] for c in solver.cells(s.waiting)),
+                docking=sorted(by_cell[c] for c in s.docking),
+                waiting=sorted(by_cell[c] for c in s.waiting),
                 docking_master=by_cell[s.docking_master],
                 tag_module=by_cell[s.tag],
                 direction=s.direction,
             )
         )
-        stack += list(node.children)
     return [
         Step(offset + k, "dock", sorted(by_height[k], key=lambda a: a.docking_master))
         for k in sorted(by_height)
