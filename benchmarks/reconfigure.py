@@ -56,9 +56,18 @@ def row(current: Shape, target: Shape) -> tuple[str, int, int]:
     line = (
         f"| {current.name} | {target.name} | {len(target)} | **{m['total_steps']}** "
         f"({m['undocking_steps']} + {m['docking_steps']}) | {m['full_disassembly_steps']} | "
-        f"{saved} | {m['kept_modules']} | {m['pieces']} | {m['largest_piece']} | {elapsed:.2f} |"
+        f"{saved} | {m['kept_modules']} | {m['pieces']} | {m['largest_piece']} | "
+        f"{m['piece_sets_tried']} | {rejections(m['piece_sets_rejected'])} | {elapsed:.2f} |"
     )
     return line, m["total_steps"], m["full_disassembly_steps"]
+
+
+def rejections(rejected: dict[str, int]) -> str:
+    """'dock 10, dead-pieces 2; stop: time' (why piece sets failed, then why the search ended)."""
+    ends = ("time", "all-singletons", "retries-used-up")
+    why = ", ".join(f"{k} {v}" for k, v in sorted(rejected.items()) if k not in ends)
+    stop = [k for k in ends if k in rejected]
+    return "; ".join(part for part in (why, "stop: " + stop[0] if stop else "") if part) or "-"
 
 
 def main() -> None:
@@ -68,8 +77,8 @@ def main() -> None:
     args = parser.parse_args()
     lines = [
         "| from | to | n | steps (undock + dock) | full disassembly | saved | kept attached "
-        "| pieces | largest piece | time (s) |",
-        "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|",
+        "| pieces | largest piece | piece sets tried | rejected (why) | time (s) |",
+        "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---|---:|",
     ]
     pairs = [(load_shape(a), load_shape(b)) for a, b in BUNDLED_PAIRS]
     if not args.quick:
@@ -109,6 +118,19 @@ def main() -> None:
             "",
             f"Fewer steps than full disassembly in {better}/{len(totals)} pairs; never more "
             "(by construction: the better of the two plans is returned).",
+            "",
+            "'piece sets tried': sets of kept pieces the search built (placed by translation) "
+            "and tried to plan; 'rejected (why)': why they failed (`planner/reconfigure.py` "
+            "SearchLog). `dead-pieces`: two or more kept pieces could host no docking master "
+            "(no kept camera facing a target cell outside the piece whose module does not face "
+            "straight back, with the piece sliding clear): each would have to hold the final "
+            "master. `dock`: no dock tree among the splits searched for any final master "
+            "choice (kept headings fix which module can dock which way; the pieces interlock). "
+            "`dock-search-limit`: as `dock`, but a search stopped at its expansion limit. "
+            "`undock`: no undock tree. How the search ended: `time` (RETRY_TIME_S), "
+            "`retries-used-up`, `all-singletons` (nothing left to keep); none when a set "
+            "succeeded. Placement itself never rejects: single modules always fit, so a piece "
+            "that fits nowhere is split before any tree search.",
             "",
         ]
     )

@@ -20,13 +20,20 @@ the structure that fit the target as they are stay attached; the rest is broken 
    the final master is the step planner's choice when its camera can face out, else another
    boundary cell. Modules alone get their headings from the tree (docking masters face their
    docking direction).
-If the pieces admit no dock tree (a kept heading in the way, interlocking pieces), pieces
-are split further (the largest placeable one, then every piece above a size cap halved per
-retry) and everything is retried, for at most MAX_RETRIES piece sets and RETRY_TIME_S
+   A kept piece that can host no docking master (no kept camera facing a target cell
+   outside it whose module does not face straight back, sliding clear: a "dead" piece) must
+   hold the final master, so two dead pieces reject the set at once and one confines the
+   final master choices to it. Per docking part and direction up to CONTACT_PAIRS docking
+   masters are tried (the choice fixes headings further down).
+If the pieces admit no dock tree (a kept heading in the way, interlocking pieces), the dead
+pieces are split and the set retried (up to MAX_DEAD_ROUNDS times), then pieces are split
+further (the largest placeable one, then every piece above a size cap halved per retry)
+and everything is retried, for at most MAX_RETRIES such rounds and RETRY_TIME_S
 seconds (so the result can depend on machine speed for large, hard pairs); full disassembly (every
 module alone, the step planner's trees) always works and is the fallback. The plan with
 fewer total steps of (least breaking, full disassembly) is returned, so a reconfiguration
-never takes more steps than breaking everything.
+never takes more steps than breaking everything. Why piece sets were rejected is kept in
+the plan's metrics (`piece_sets_tried`, `piece_sets_rejected`; see SearchLog).
 """
 
 from __future__ import annotations
