@@ -159,6 +159,10 @@ class GcsLink:
                 break
             for msg in self._parse_datagram(data):
                 try:
+                    # Parsing bypasses mavutil's recv_msg: run its hooks as it would (the
+                    # lost-ground-station failsafe listens there).
+                    for hook in self.conn.message_hooks:
+                        hook(self.conn, msg)
                     self._handle(msg)
                 except Exception as error:  # one hostile message must never make us deaf
                     self.errors += 1
