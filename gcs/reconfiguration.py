@@ -66,7 +66,12 @@ class Reconfiguration(Assembly):
         self.log("decision", what="wait_for_structure", modules=ids)
         deadline = time.monotonic() + self.options.wait_timeout_s
         while True:
-            ready = {v.system_id: v for v in self.session.fleet if self._ready(v)}
+            # Ready, and its landed state heard (EXTENDED_SYS_STATE comes at 1 Hz).
+            ready = {
+                v.system_id: v
+                for v in self.session.fleet
+                if self._ready(v) and v.landed_state != mavlink.MAV_LANDED_STATE_UNDEFINED
+            }
             missing = [i for i in ids if i not in ready]
             if not missing:
                 break
