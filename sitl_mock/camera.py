@@ -494,24 +494,33 @@ class ZenohWorldSource:
         self._session = session
         self._owns_session = owns_session
         self._latest: WorldSnapshot | None = None
+        self._raw: bytes | None = None  # the newest sample, not yet decoded
         self._arrived = threading.Event()
         self._lock = threading.Lock()
         self._warned = False
         self._subscriber = session.declare_subscriber(WORLD_KEY, self._on_sample)  # type: ignore[attr-defined]
 
     def _on_sample(self, sample: object) -> None:
-        try:
-            snapshot = WorldSnapshot.from_bytes(sample.payload.to_bytes())  # type: ignore[attr-defined]
-        except (ValueError, TypeError, KeyError) as exc:
-            if not self._warned:
-                self._warned = True
-                log.warning("dropping an undecodable world snapshot on %s: %s", WORLD_KEY, exc)
-            return
+        # Only keep the bytes: decoding ~56 snapshots a second that nobody looks at cost each
+        # idle agent ~5 % of a core (41 agents: two cores). __call__ decodes the newest once.
+        raw = sample.payload.to_bytes()  # type: ignore[attr-defined]
         with self._lock:
-            self._latest = snapshot
+            self._raw = raw
         self._arrived.set()
 
     def __call__(self) -> WorldSnapshot | None:
+        with self._lock:
+            raw, self._raw = self._raw, None
+        if raw is not None:
+            try:
+                snapshot = WorldSnapshot.from_bytes(raw)
+            except (ValueError, TypeError, KeyError) as exc:
+                if not self._warned:
+                    self._warned = True
+                    log.warning("dropping an undecodable world snapshot on %s: %s", WORLD_KEY, exc)
+            else:
+                with self._lock:
+                    self._latest = snapshot
         with self._lock:
             return self._latest
 
