@@ -28,7 +28,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from gcs.assembly import Assembly, AssemblyOptions
+from gcs.assembly import SILENT_AFTER_S, Assembly, AssemblyOptions
 from gcs.fleet import FleetSession
 from gcs.mission_upload import AgentLink
 from gcs.missions import StagingConfig
@@ -115,6 +115,7 @@ class Child:
     name: str
     process: subprocess.Popen[bytes]
     log_path: Path
+    command: list[str] = field(default_factory=list)
 
 
 @dataclass
@@ -136,7 +137,7 @@ class Processes:
                 stderr=log,
                 start_new_session=True,  # its own process group: signals reach its children
             )
-        child = Child(name, process, log_path)
+        child = Child(name, process, log_path, list(command))
         self.children.append(child)
         with open(self.log_dir / "pids", "a", encoding="utf-8") as pids:  # for whoever checks
             pids.write(f"{process.pid} {name}\n")
@@ -147,6 +148,12 @@ class Processes:
         with contextlib.suppress(ProcessLookupError):
             os.killpg(child.process.pid, signal.SIGKILL)
         child.process.wait(STOP_TIMEOUT_S)
+
+    def restart(self, child: Child) -> Child:
+        """Start a dead child again with the same command line (a crash then its watchdog's
+        restart, as a test injects it); its log goes to `<name>-restart<k>.log`."""
+        k = sum(c.name.startswith(f"{child.name}-restart") for c in self.children) + 1
+        return self.start(f"{child.name}-restart{k}", child.command)
 
     def stop(self) -> None:
         alive = [c for c in self.children if c.process.poll() is None]
@@ -207,6 +214,9 @@ class DemoOptions:
     events: str | None = None
     tlog: str | None = None
     step_timeout_s: float = 240.0
+    # Silence that fails an agent's module; above an agent's restart time (~5-10 s on two busy
+    # cores), a killed agent that is started again rejoins instead (gcs/assembly.py).
+    silent_after_s: float = SILENT_AFTER_S
     log_dir: str | None = None
     reconfigure_to: str | None = None  # then reconfigure the assembled structure into this
     key: str | None = None  # fleet key file; None: a temporary key for this run
@@ -284,6 +294,7 @@ def run_demo(
                 step_timeout_s=options.step_timeout_s * max(1.0, 1.0 / options.speed),
                 # 41 agents importing OpenCV, MAVSDK and Zenoh on two busy cores take a while.
                 wait_timeout_s=60.0 + 4.0 * n,
+                silent_after_s=options.silent_after_s,
             ),
             events,
         )
