@@ -385,7 +385,13 @@ def _stage_phases(
     lat, lon = _to_global(origin, *where)
     phases: list[Phase] = []
     if takeoff:
-        phases.append(Takeoff(altitude_m=transit, barrier=True))
+        phases.append(
+            Takeoff(
+                altitude_m=transit,
+                timeout_s=Takeoff.default_timeout_s * config.time_scale,
+                barrier=True,
+            )
+        )
     for n, altitude in enumerate((transit, config.altitude_m)):
         phases.append(
             Stage(
