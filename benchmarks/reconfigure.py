@@ -132,6 +132,22 @@ def main() -> None:
             "succeeded. Placement itself never rejects: single modules always fit, so a piece "
             "that fits nowhere is split before any tree search.",
             "",
+            "Tried on the pairs still at full disassembly, none of which helped (2026-12-13): "
+            "exhaustive split candidates up to 13 pieces with 20,000 expansions, 12 final "
+            "master choices or 4 docking masters per docking part (bridge24 -> "
+            "random24_branchy_s0 stays at no dock tree for every piece set); preferring "
+            "translations where more kept cameras could dock (worse: bridge24 -> "
+            "random24_branchy_s1 lost its 8-step plan); peeling single pieces as extra split "
+            "candidates above 10 pieces; halving the size cap down to pairs (bridge24 -> "
+            "random24_branchy_s0 then keeps 12 modules but still needs 10 steps). The 64-module "
+            "pairs stop at RETRY_TIME_S = 20 s with most dock searches at their expansion "
+            "limit: the search is the limit there, not a proof that no piece set works; the "
+            "1000-module pair gets through 4 piece sets in those 20 s, each with several dead "
+            "pieces. Before these rules (dead pieces, a second docking master per part; table "
+            "of 2026-12-13 at load 19): 14/21 pairs, bridge24 -> random24_branchy_s1 in 10 "
+            "steps, random25_blob_s100 -> random25_blob_s200 keeping 0 modules, the "
+            "1000-module pair in 216 s.",
+            "",
         ]
     )
     RESULTS.parent.mkdir(parents=True, exist_ok=True)

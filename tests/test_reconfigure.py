@@ -11,10 +11,11 @@ from hypothesis import strategies as st
 
 from planner.api import make_plan
 from planner.errors import InputError
+from planner.geometry import Direction
 from planner.plan import Plan, load_plan
 from planner.random_shapes import random_polyomino
 from planner.reconfigure import plan_reconfiguration
-from planner.shapes import Shape, Structure, StructureModule, load_shape
+from planner.shapes import Shape, Structure, StructureModule, load_shape, parse_shape
 from planner.validate import validate_plan
 from tests.cli_helpers import run_gcs
 
@@ -152,3 +153,21 @@ def test_cli_bad_current_is_one_line_exit_2(tmp_path: Path, content: str, expect
     lines = result.stderr.strip().splitlines()
     assert len(lines) == 1 and expected in lines[0], result.stderr
     assert not (tmp_path / "plan.json").exists()
+
+
+def test_pieces_whose_cameras_face_each_other_are_broken_and_the_reason_recorded() -> None:
+    # A 2x2 square whose rows' cameras face each other, into a Z: the rows fit the Z as they
+    # are, but each row's only camera facing the other row looks at a module facing straight
+    # back (it cannot track a tag there), so neither row could dock onto the other (each
+    # would have to hold the final master). The rows are broken, and the plan says why.
+    headings = {1: Direction.PY, 2: Direction.PY, 3: Direction.NY, 4: Direction.NY}
+    cells = {1: (0, 0), 2: (1, 0), 3: (0, 1), 4: (1, 1)}
+    structure = Structure(
+        tuple(StructureModule(i, c, headings[i]) for i, c in cells.items()), "square2"
+    )
+    target = parse_shape("##.\n.##", "z4")
+    plan = plan_reconfiguration(structure, target)
+    assert_valid(plan, target)
+    m = plan.metrics
+    assert m["piece_sets_rejected"].get("dead-pieces", 0) >= 1
+    assert m["piece_sets_tried"] >= 1
