@@ -14,7 +14,10 @@ heartbeat's mode word. The run:
    step k (each docking master reported DOCKED, each tag module felt the latch). Timeout per
    step.
 5. Faults: an agent silent for 3 s (nothing at all heard from it), or FAILED (a failed dock, a
-   phase timeout), fails its module.
+   phase timeout), fails its module. If no spare could take a silent module's place, it gets
+   `restart_grace_s` (15 s) more first: failing would only make everyone hold, and a crashed
+   agent started again (its watchdog) takes seconds to be heard (1.7-12.6 s measured on two
+   busy cores); meanwhile its vehicle holds (the autopilot's offboard-loss failsafe).
    With a spare, and the failed module still alone (not docked yet), the failed vehicle is sent
    to land, everyone holds, the spare takes the module's place and the remaining steps are
    issued again (new missions from the current step, the actions already docked left out).
@@ -70,6 +73,7 @@ if TYPE_CHECKING:
     from gcs.commands.resume import SavedRun
 
 SILENT_AFTER_S = 3.0
+RESTART_GRACE_S = 15.0
 START_TRIES = 3
 START_RETRY_S = 1.0
 POLL_S = 0.1
@@ -93,6 +97,7 @@ class AssemblyOptions:
     stage_timeout_s: float = 240.0
     step_timeout_s: float = 240.0
     silent_after_s: float = SILENT_AFTER_S
+    restart_grace_s: float = RESTART_GRACE_S  # more silence allowed when no spare can replace
 
 
 @dataclass
@@ -159,6 +164,7 @@ class Assembly:
         self._uploaded_at: dict[int, float] = {}  # vehicle -> when its mission was confirmed
         self._step_done: set[int] = set()  # vehicles done with the current step
         self._start_sent: dict[int, float] = {}  # vehicle -> when its last start was sent
+        self._awaited: set[int] = set()  # silent vehicles given time to restart (logged once)
 
     # -- helpers ---------------------------------------------------------------------------
 
@@ -546,7 +552,7 @@ class Assembly:
         # in a row are lost every ~40 s, which is a lossy link, not a silent agent.
         heard = self.agents.last_heard(self.state.keys[mission.vehicle]) or 0.0
         age = now - max(v.agent.last_heartbeat, heard)
-        if age > self.options.silent_after_s:
+        if age > self.options.silent_after_s and not self._may_come_back(mission, k, age):
             return Failure(mission.module, mission.vehicle, k, f"agent silent for {age:.1f} s")
         word = v.agent.mode_word
         if self._restarted(mission.vehicle, v):
@@ -588,6 +594,22 @@ class Assembly:
             del self._retry_at[mission.vehicle]
             self._send_start(mission.vehicle, mission.steps[k][0], pending)
         return None
+
+    def _may_come_back(self, mission: AgentMission, k: int, age: float) -> bool:
+        """A silent agent no spare could replace is waited for, up to restart_grace_s more: it
+        may be restarting, and failing it now would only make everyone hold."""
+        s = self.state
+        assert s.missions is not None
+        if age > self.options.silent_after_s + self.options.restart_grace_s:
+            return False
+        plan_step = s.missions.first_step + k - 1 if k > 0 else 0
+        if s.spares and self._alone(mission.module, plan_step):
+            return False  # a spare takes its place at once
+        if mission.vehicle not in self._awaited:
+            self._awaited.add(mission.vehicle)
+            self.log("decision", what="await_restart", vehicle=mission.vehicle,
+                     module=mission.module, step=k, silent_s=round(age, 1))  # fmt: skip
+        return True
 
     def _send_start(self, vehicle: int, seq: int, pending: dict[int, Any]) -> None:
         self._start_sent[vehicle] = self.session.clock()
@@ -632,6 +654,7 @@ class Assembly:
         self._record_missions(rejoin=True)
         for table in (self._acked, self._start_tries, self._retry_at):
             table.pop(vid, None)
+        self._awaited.discard(vid)
         if first == k:
             self._send_start(vid, remaining.steps[k][0], pending)
         return None
