@@ -27,7 +27,8 @@ from gcs.demo import DemoRun
 from gcs.events import read_events
 from onboard.phases import DockState, PhaseKind
 
-pytestmark = pytest.mark.flight  # ~2 minutes on two busy cores (one camera dock, flown twice)
+# ~45 s on a quiet machine, ~90 s at load 40 (one camera dock, its approach flown twice).
+pytestmark = pytest.mark.slow
 
 MID_DOCK = (DockState.ALIGN, DockState.APPROACH)
 DOCK_START_TIMEOUT_S = 240.0
