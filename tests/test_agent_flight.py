@@ -134,7 +134,8 @@ def test_two_modules_dock_by_camera_undock_and_land() -> None:
     with fleet(2, seed=4) as f:
         h1, h2 = f.harness[1], f.harness[2]
         # Module 1 (0, 0) heading east waits; module 2 (2, 0) stages 3.5 m north of it, but
-        # turned 50 deg off the face: the tag starts out of view, the agent must look for it.
+        # turned 60 deg off the face: the tag starts out of view (the horizontal half field of
+        # view is 45 deg, GPS errors add a few), the agent must look for it.
         m1 = [
             Takeoff(altitude_m=ALTITUDE),
             DockedInto(docking_master=2, face=Face.LEFT),
@@ -143,7 +144,7 @@ def test_two_modules_dock_by_camera_undock_and_land() -> None:
         ]
         m2 = [
             Takeoff(altitude_m=ALTITUDE),
-            _stage(0.0, 3.5, 230.0),
+            _stage(0.0, 3.5, 240.0),
             Dock(tag_module=1, tag_face=Face.LEFT, max_attempts=8, timeout_s=240.0),
             Undock(face=Face.FRONT, retreat_m=1.0),
             Land(barrier=False),
