@@ -33,6 +33,7 @@ _log = logging.getLogger(__name__)
 
 AGENT_COMPONENT_ID = AGENT_COMPONENT  # 191
 LOST_AFTER_S = 3.0
+STATUSTEXT_CHUNK_CHARS = 50  # MAVLink STATUSTEXT.text; longer texts come in chunks (id != 0)
 SYSTEM_IDS = 256
 
 _ARMED = mavlink.MAV_MODE_FLAG_SAFETY_ARMED
@@ -215,6 +216,8 @@ class Vehicle:
     landed_state: int = 0
     home: tuple[float, float, float] | None = None  # lat, lon (deg), alt (m)
     last_text: tuple[int, str] | None = None  # (MAV_SEVERITY, STATUSTEXT text)
+    # MAVLink 2 STATUSTEXT chunks being put back together: (component, id) -> seq -> text.
+    text_chunks: dict[tuple[int, int], dict[int, str]] = field(default_factory=dict)
     autopilot_link: ComponentLink = field(default_factory=ComponentLink)
     # Other components of the system (camera, gimbal...): each numbers its packets itself.
     component_links: dict[int, ComponentLink] = field(default_factory=dict)
@@ -471,6 +474,17 @@ class Fleet:
 
     def _statustext(self, v: Vehicle, compid: int, msg: mavlink.MAVLink_message) -> None:
         text = msg.text.decode("utf-8", "replace") if isinstance(msg.text, bytes) else msg.text
+        text_id = getattr(msg, "id", 0) or 0
+        if text_id:
+            # A chunked text (longer than 50 characters): it ends with a chunk shorter than 50.
+            parts = v.text_chunks.setdefault((compid, text_id), {})
+            parts[int(getattr(msg, "chunk_seq", 0))] = text
+            if len(text) >= STATUSTEXT_CHUNK_CHARS:
+                return
+            del v.text_chunks[(compid, text_id)]
+            if len(v.text_chunks) > 16:  # chunks whose ending was lost
+                v.text_chunks.clear()
+            text = "".join(parts[k] for k in sorted(parts))
         v.last_text = (msg.severity, text)
         who = "agent" if compid == AGENT_COMPONENT_ID else f"component {compid}"
         self._emit("statustext", v, f"{who} [{_severity_name(msg.severity)}] {text}")

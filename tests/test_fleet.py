@@ -240,6 +240,20 @@ def test_statustext_from_autopilot_and_agent_becomes_an_event(fleet: Fleet, even
     assert fleet.get(0, 11).last_text == (3, "DOCK failed after 3 attempts")
 
 
+def test_a_long_statustext_in_chunks_is_put_back_together(fleet: Fleet, events) -> None:
+    """MAVLink 2 splits a text over 50 characters into chunks (same id, chunk_seq 0, 1, ...);
+    the failure reason an operator reads is the whole text, not its last chunk."""
+    autopilot, agent = Vehicle(fleet, 12), Vehicle(fleet, 12, compid=191)
+    autopilot.heartbeat()
+    text = b"phase 7 DOCK failed: docking onto 4: tag lost; gave up after 8 tries"
+    for seq, start in enumerate(range(0, len(text), 50)):
+        agent.send(mavlink.MAVLink_statustext_message(3, text[start : start + 50], 9, seq))
+    assert fleet.get(0, 12).last_text == (3, text.decode())
+    assert [e.detail for e in events if e.kind == "statustext"] == [
+        f"agent [ERROR] {text.decode()}"
+    ]
+
+
 # -------------------------------------------------------------------------- real time
 
 
