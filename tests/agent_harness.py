@@ -8,10 +8,13 @@ what it sends and accepts only what is signed with that key, like the ground sta
 
 from __future__ import annotations
 
+import contextlib
 import os
 import socket
+import subprocess
+import sys
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -219,3 +222,29 @@ class AgentHarness:
     def start(self, seq: int, timeout: float = 3.0) -> int | None:
         """The barrier: "start phase seq" (MAV_CMD_DO_SET_MISSION_CURRENT)."""
         return self.command(mavlink.MAV_CMD_DO_SET_MISSION_CURRENT, [seq], timeout)
+
+
+@contextlib.contextmanager
+def agent_without_vehicle(
+    harness: AgentHarness, *extra_args: str, up_within_s: float = 15.0
+) -> Iterator[subprocess.Popen[str]]:
+    """`modquad-agent` talking to `harness` as its ground station, its autopilot link pointed at
+    a port nobody sends to (it keeps waiting for a vehicle, so only its ground-station side
+    runs). Up when it reports IDLE; stopped (then the harness closed) on exit."""
+    command = [sys.executable, "-m", "onboard.agent", "--id", str(harness.agent_id)]
+    command += ["--autopilot", f"udpin://127.0.0.1:{free_udp_port()}", "--gcs", harness.url]
+    process = subprocess.Popen(
+        [*command, *extra_args], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True
+    )
+    try:
+        up = harness.wait_status(AgentStatus.IDLE, None, up_within_s)
+        assert up is not None, "no agent heartbeat"
+        yield process
+    finally:
+        process.terminate()
+        try:
+            process.wait(10)
+        except subprocess.TimeoutExpired:
+            process.kill()
+            process.wait(5)
+        harness.close()

@@ -14,7 +14,7 @@ import sys
 from collections.abc import Iterator
 
 import pytest
-from agent_harness import AgentHarness, free_udp_port
+from agent_harness import AgentHarness, agent_without_vehicle, free_udp_port
 from pymavlink.dialects.v20 import common as mavlink
 
 from onboard.phases import (
@@ -34,34 +34,8 @@ AGENT_ID = 7
 @pytest.fixture(scope="module")
 def agent() -> Iterator[AgentHarness]:
     harness = AgentHarness(AGENT_ID)
-    dead_autopilot = free_udp_port()  # nobody sends there: the agent keeps waiting
-    process = subprocess.Popen(
-        [
-            sys.executable,
-            "-m",
-            "onboard.agent",
-            "--id",
-            str(AGENT_ID),
-            "--autopilot",
-            f"udpin://127.0.0.1:{dead_autopilot}",
-            "--gcs",
-            harness.url,
-        ],
-        stdout=subprocess.DEVNULL,
-        stderr=subprocess.PIPE,
-        text=True,
-    )
-    try:
-        assert harness.wait_status(AgentStatus.IDLE, None, 15) is not None, "no agent heartbeat"
+    with agent_without_vehicle(harness):
         yield harness
-    finally:
-        process.terminate()
-        try:
-            process.wait(10)
-        except subprocess.TimeoutExpired:
-            process.kill()
-            process.wait(5)
-        harness.close()
 
 
 MISSION = [

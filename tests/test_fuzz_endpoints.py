@@ -25,7 +25,7 @@ import time
 from collections.abc import Callable, Iterator
 
 import pytest
-from agent_harness import AgentHarness, free_udp_port
+from agent_harness import AgentHarness, agent_without_vehicle
 from mavlink_fuzz import Fuzzer, FuzzReport, Message
 from pymavlink.dialects.v20 import common as mavlink
 from sitl_helpers import GroundStation, running_sitl
@@ -141,23 +141,8 @@ def agent_invalid(f: Fuzzer) -> Message:
 @pytest.fixture(scope="module")
 def agent() -> Iterator[tuple[AgentHarness, subprocess.Popen[str]]]:
     harness = AgentHarness(AGENT_ID)
-    dead_autopilot = free_udp_port()  # no vehicle: the agent keeps waiting for it
-    command = [sys.executable, "-m", "onboard.agent", "--id", str(AGENT_ID)]
-    command += ["--autopilot", f"udpin://127.0.0.1:{dead_autopilot}", "--gcs", harness.url]
-    process = subprocess.Popen(
-        command, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True
-    )
-    try:
-        assert harness.wait_status(AgentStatus.IDLE, None, 15) is not None, "no agent heartbeat"
+    with agent_without_vehicle(harness) as process:
         yield harness, process
-    finally:
-        process.terminate()
-        try:
-            process.wait(10)
-        except subprocess.TimeoutExpired:
-            process.kill()
-            process.wait(5)
-        harness.close()
 
 
 def drain(harness: AgentHarness, quiet_s: float = 0.3, limit_s: float = 10.0) -> int:

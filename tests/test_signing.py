@@ -23,7 +23,7 @@ from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
-from agent_harness import AgentHarness, free_udp_port
+from agent_harness import AgentHarness, agent_without_vehicle, free_udp_port
 from cli_helpers import run_gcs, run_main
 from pymavlink.dialects.v20 import common as mavlink
 from sitl_helpers import GroundStation, Sitl, px4_mode, running_sitl
@@ -31,7 +31,7 @@ from sitl_helpers import GroundStation, Sitl, px4_mode, running_sitl
 from gcs.fleet import FleetSession
 from gcs.link import LinkHub
 from onboard.gcs_link import GcsLink, parse_gcs_url
-from onboard.phases import AgentStatus, Land, Takeoff
+from onboard.phases import Land, Takeoff
 from onboard.signing import (
     FleetKey,
     enable_signing,
@@ -434,25 +434,8 @@ def test_fleet_command_with_a_key_sees_the_signed_vehicle_and_counts_refusals(
 @pytest.fixture(scope="module")
 def agent_and_harness(key: FleetKey) -> Iterator[tuple[subprocess.Popen[str], AgentHarness]]:
     harness = AgentHarness(9)  # no key yet: the test adds it after the unsigned attempts
-    command = [
-        sys.executable, "-m", "onboard.agent", "--id", "9",
-        "--autopilot", f"udpin://127.0.0.1:{free_udp_port()}",  # nobody there: agent waits
-        "--gcs", harness.url, "--key", str(key.path),
-    ]  # fmt: skip
-    process = subprocess.Popen(
-        command, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True
-    )
-    try:
-        assert harness.wait_status(AgentStatus.IDLE, None, 20) is not None, "no agent heartbeat"
+    with agent_without_vehicle(harness, "--key", str(key.path), up_within_s=20) as process:
         yield process, harness
-    finally:
-        process.terminate()
-        try:
-            process.wait(10)
-        except subprocess.TimeoutExpired:
-            process.kill()
-            process.wait(5)
-        harness.close()
 
 
 def test_agent_rejects_an_unsigned_mission_and_accepts_the_signed_one(
