@@ -226,13 +226,18 @@ class AgentHarness:
 
 @contextlib.contextmanager
 def agent_without_vehicle(
-    harness: AgentHarness, *extra_args: str, up_within_s: float = 15.0
+    harness: AgentHarness,
+    *extra_args: str,
+    up_within_s: float = 15.0,
+    autopilot: str | None = None,
 ) -> Iterator[subprocess.Popen[str]]:
-    """`modquad-agent` talking to `harness` as its ground station, its autopilot link pointed at
-    a port nobody sends to (it keeps waiting for a vehicle, so only its ground-station side
-    runs). Up when it reports IDLE; stopped (then the harness closed) on exit."""
+    """`modquad-agent` talking to `harness` as its ground station. Without `autopilot` its
+    autopilot link points at a port nobody sends to (it keeps waiting for a vehicle, so only
+    its ground-station side runs). Up when it reports IDLE; stopped (then the harness closed)
+    on exit."""
+    autopilot = autopilot or f"udpin://127.0.0.1:{free_udp_port()}"
     command = [sys.executable, "-m", "onboard.agent", "--id", str(harness.agent_id)]
-    command += ["--autopilot", f"udpin://127.0.0.1:{free_udp_port()}", "--gcs", harness.url]
+    command += ["--autopilot", autopilot, "--gcs", harness.url]
     process = subprocess.Popen(
         [*command, *extra_args], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True
     )
@@ -247,4 +252,6 @@ def agent_without_vehicle(
         except subprocess.TimeoutExpired:
             process.kill()
             process.wait(5)
+        if process.stderr is not None:
+            process.stderr.close()
         harness.close()

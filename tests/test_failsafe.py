@@ -14,7 +14,7 @@ from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
-from agent_harness import AgentHarness
+from agent_harness import AgentHarness, agent_without_vehicle
 from pymavlink.dialects.v20 import common as mavlink
 from sitl_helpers import GroundStation, running_sitl
 
@@ -217,37 +217,11 @@ def flying_agent() -> Iterator[tuple[AgentHarness, GroundStation, int]]:
     with running_sitl(1) as sitl:
         harness = AgentHarness(1)
         watcher = GroundStation(sitl.gcs_port)
-        agent = subprocess.Popen(
-            [
-                sys.executable,
-                "-m",
-                "onboard.agent",
-                "--id",
-                "1",
-                "--autopilot",
-                f"udpin://127.0.0.1:{sitl.offboard_port(1)}",
-                "--gcs",
-                harness.url,
-                "--gcs-loss-timeout",
-                "2",
-                "--gcs-loss-land-after",
-                "3",
-            ],
-            stdout=subprocess.DEVNULL,
-            stderr=subprocess.PIPE,
-            text=True,
-        )
-        try:
+        extra = ("--gcs-loss-timeout", "2", "--gcs-loss-land-after", "3")
+        with agent_without_vehicle(
+            harness, *extra, autopilot=f"udpin://127.0.0.1:{sitl.offboard_port(1)}"
+        ) as agent:
             yield harness, watcher, agent.pid
-        finally:
-            agent.terminate()
-            try:
-                agent.wait(10)
-            except subprocess.TimeoutExpired:
-                agent.kill()
-                agent.wait(5)
-            if agent.stderr is not None:
-                agent.stderr.close()
             watcher.close()
             harness.close()
 
@@ -327,32 +301,10 @@ def test_with_a_fleet_key_an_unsigned_gcs_heartbeat_does_not_count(tmp_path: Pat
     key.parent.mkdir(mode=0o700)
     assert run_main("keys", "new", "--key", str(key)).returncode == 0
     harness = AgentHarness(1)  # unsigned
-    agent = subprocess.Popen(
-        [
-            sys.executable,
-            "-m",
-            "onboard.agent",
-            "--id",
-            "1",
-            "--autopilot",
-            "udpin://127.0.0.1:1",
-            "--gcs",
-            harness.url,
-            "--key",
-            str(key),
-        ],
-        stdout=subprocess.DEVNULL,
-        stderr=subprocess.DEVNULL,
-    )
-    try:
-        assert harness.wait_mode(lambda w: True, 30.0) is not None
+    with agent_without_vehicle(harness, "--key", str(key), up_within_s=30.0):
         for _ in range(3):
             harness.mav.heartbeat_send(
                 mavlink.MAV_TYPE_GCS, mavlink.MAV_AUTOPILOT_INVALID, 0, 0, mavlink.MAV_STATE_ACTIVE
             )
         assert harness.wait_text("unsigned", 5.0) is not None  # the agent saw and refused them
         assert harness.wait_text("failsafe: ground station connected", 0.5) is None
-    finally:
-        agent.terminate()
-        agent.wait(10)
-        harness.close()
