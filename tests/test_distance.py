@@ -200,6 +200,9 @@ def test_cli_distance_plan_with_plot(tmp_path: Path) -> None:
     assert_valid(plan, load_shape("square3"))
     assert f"total distance {plan.metrics['total_distance_m']:.2f} m" in result.stdout
     assert f"distance ratio {plan.metrics['distance_ratio']:.3f} x reference" in result.stdout
+    placement = plan.metrics["placement_ratio"]
+    assert f"placement ratio {placement:.3f} x attainable" in result.stdout
+    assert plan.metrics["placement_reference_m"] >= plan.metrics["reference_distance_m"] - 1e-6
     assert f"docking steps {plan.docking_steps}" in result.stdout
     png = (tmp_path / "plan.png").read_bytes()
     assert png.startswith(PNG_MAGIC) and len(png) > 10_000

@@ -100,6 +100,12 @@ def test_unwritable_outputs_fail_before_planning_in_one_line(tmp_path: Path) -> 
     assert "nodir/plan.json: cannot write the plan: no such directory" in line
     line = one_error_line(run_gcs("plan", "square3", "--plot", "nodir/p.png", cwd=tmp_path))
     assert "nodir/p.png: cannot write the plot" in line
+    line = one_error_line(
+        run_gcs("plan", "square3", "--plot", "/nonexistent/dir/x.png", cwd=tmp_path)
+    )
+    assert "/nonexistent/dir/x.png: cannot write the plot: no such directory" in line
+    line = one_error_line(run_gcs("plan", "square3", "--plot", ".", cwd=tmp_path))
+    assert "cannot write the plot: it is a directory" in line
     assert not (tmp_path / "plan.json").exists()
 
 

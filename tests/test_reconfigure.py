@@ -155,6 +155,29 @@ def test_cli_bad_current_is_one_line_exit_2(tmp_path: Path, content: str, expect
     assert not (tmp_path / "plan.json").exists()
 
 
+@pytest.mark.parametrize(
+    ("option", "path", "expected"),
+    [
+        ("--plot", "/nonexistent/dir/x.png", "cannot write the plot: no such directory"),
+        ("--plot", ".", "cannot write the plot: it is a directory"),
+        ("--out", "/nonexistent/dir/p.json", "cannot write the plan: no such directory"),
+    ],
+)
+def test_cli_unwritable_outputs_are_one_line_exit_2(
+    tmp_path: Path, option: str, path: str, expected: str
+) -> None:
+    modules = [{"id": i + 1, "cell": [i, 0], "heading": "+x"} for i in range(5)]
+    (tmp_path / "line.json").write_text(json.dumps({"modules": modules}))
+    result = run_gcs(
+        "reconfigure-plan", "--from", "line.json", "--to", "t5", option, path, cwd=tmp_path
+    )
+    assert result.returncode == 2
+    lines = result.stderr.strip().splitlines()
+    assert len(lines) == 1 and expected in lines[0], result.stderr
+    assert "Traceback" not in result.stderr
+    assert not (tmp_path / "plan.json").exists()
+
+
 def test_pieces_whose_cameras_face_each_other_are_broken_and_the_reason_recorded() -> None:
     # A 2x2 square whose rows' cameras face each other, into a Z: the rows fit the Z as they
     # are, but each row's only camera facing the other row looks at a module facing straight

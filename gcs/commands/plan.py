@@ -55,9 +55,7 @@ def run(args: argparse.Namespace) -> int:
     if not args.shape:
         print("modquad-gcs plan: error: a SHAPE is required (or --list)", file=sys.stderr)
         return 2
-    _check_writable(args.out, "plan")
-    if args.plot:
-        _check_writable(args.plot, "plot")
+    check_outputs(args.out, args.plot)
     shape = load_shape(args.shape)
     starts = load_starts(args.starts, len(shape)) if args.starts else None
     try:
@@ -76,10 +74,7 @@ def run(args: argparse.Namespace) -> int:
             file=sys.stderr,
         )
         return EXIT_PLANNER_BUG
-    try:
-        plan.write(args.out)
-    except OSError as exc:
-        raise InputError(f"{args.out}: cannot write the plan ({exc.strerror})") from None
+    write_plan(plan, args.out)
     metrics = plan.metrics
     print(f"{shape.name}: {len(shape)} modules, master {plan.master} -> {args.out}")
     print(
@@ -93,14 +88,13 @@ def run(args: argparse.Namespace) -> int:
             f"  distance ratio {metrics['distance_ratio']:.3f} x reference "
             f"{metrics['reference_distance_m']:.2f} m (best placement, straight flights)"
         )
+    if "placement_ratio" in metrics:  # vs the placements a plan can end in (master unmoved)
+        print(
+            f"  placement ratio {metrics['placement_ratio']:.3f} x attainable "
+            f"{metrics['placement_reference_m']:.2f} m (final master unmoved, straight flights)"
+        )
     if args.plot:
-        from planner.plot import plot_plan  # matplotlib only when a plot is asked for
-
-        try:
-            plot_plan(plan, args.plot, shape.name)
-        except OSError as exc:
-            raise InputError(f"{args.plot}: cannot write the plot ({exc.strerror})") from None
-        print(f"  plot -> {args.plot}")
+        write_plot(plan, args.plot, shape.name)
     return 0
 
 
@@ -108,8 +102,31 @@ def _validate(plan: Plan, shape: Shape) -> list[str]:
     return [v.message for v in validate_plan(plan, shape)]
 
 
+def check_outputs(out: str, plot: str | None) -> None:
+    """Fail before planning (which can take seconds) if an output cannot be written."""
+    _check_writable(out, "plan")
+    if plot:
+        _check_writable(plot, "plot")
+
+
+def write_plan(plan: Plan, out: str) -> None:
+    try:
+        plan.write(out)
+    except OSError as exc:
+        raise InputError(f"{out}: cannot write the plan ({exc.strerror})") from None
+
+
+def write_plot(plan: Plan, path: str, title: str) -> None:
+    from planner.plot import plot_plan  # matplotlib only when a plot is asked for
+
+    try:
+        plot_plan(plan, path, title)
+    except OSError as exc:
+        raise InputError(f"{path}: cannot write the plot ({exc.strerror})") from None
+    print(f"  plot -> {path}")
+
+
 def _check_writable(path: str, what: str) -> None:
-    """Fail before planning (which can take seconds) if the output cannot be written."""
     folder = Path(path).resolve().parent
     if not folder.is_dir():
         raise InputError(f"{path}: cannot write the {what}: no such directory {folder}")

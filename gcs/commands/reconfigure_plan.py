@@ -11,6 +11,7 @@ from __future__ import annotations
 import argparse
 import sys
 
+from gcs.commands.plan import check_outputs, write_plan, write_plot
 from planner.errors import PlanningError
 from planner.reconfigure import plan_reconfiguration
 from planner.shapes import load_shape, load_structure
@@ -40,6 +41,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    check_outputs(args.out, args.plot)
     structure = load_structure(args.current)
     target = load_shape(args.target)
     try:
@@ -55,7 +57,7 @@ def run(args: argparse.Namespace) -> int:
             file=sys.stderr,
         )
         return EXIT_PLANNER_BUG
-    plan.write(args.out)
+    write_plan(plan, args.out)
     m = plan.metrics
     print(f"{structure.name} -> {target.name}: {len(plan.modules)} modules -> {args.out}")
     print(
@@ -67,8 +69,5 @@ def run(args: argparse.Namespace) -> int:
         f"(largest piece {m['largest_piece']}), planned in {m['planning_time_s']:.3f} s"
     )
     if args.plot:
-        from planner.plot import plot_plan  # matplotlib only when a plot is asked for
-
-        plot_plan(plan, args.plot, f"{structure.name} -> {target.name}")
-        print(f"  plot -> {args.plot}")
+        write_plot(plan, args.plot, f"{structure.name} -> {target.name}")
     return 0
