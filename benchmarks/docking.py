@@ -62,6 +62,12 @@ def body_to_enu(cmd: BodyVelocity, yaw: float) -> tuple[float, float, float]:
     return (cmd.forward * c + cmd.right * s, cmd.forward * s - cmd.right * c, cmd.up)
 
 
+def enu_to_body(vx: float, vy: float, vz: float, yaw: float) -> BodyVelocity:
+    """The inverse of body_to_enu: what the autopilot's velocity estimate says in our frame."""
+    c, s = math.cos(yaw), math.sin(yaw)
+    return BodyVelocity(forward=vx * c + vy * s, right=vx * s - vy * c, up=vz)
+
+
 def hover_target(
     world: World, vid: int, hold: tuple[float, float, float], yaw: float
 ) -> MotionTarget:
@@ -85,6 +91,19 @@ def _layouts(kind: str, rng: np.random.Generator) -> tuple[list[tuple[float, flo
         waiting = [(0.0, 0.0, yaw_w)]
         docking_rel = [(0.0, 0.0)]
         roles = {"waiting_master": 1, "tag_module": 1, "face": face, "docking_master": 2}
+    elif kind == "notch":
+        # The last dock of the 3x3 square: one module flies into the corner of an L, onto the
+        # tag module's left face, beside a module it slides past with no clearance.
+        face = Face.LEFT
+        fwd = (math.cos(yaw_w) * 0.5, math.sin(yaw_w) * 0.5)
+        left = (-math.sin(yaw_w) * 0.5, math.cos(yaw_w) * 0.5)
+        waiting = [
+            (0.0, 0.0, yaw_w),
+            (fwd[0], fwd[1], yaw_w),
+            (fwd[0] + left[0], fwd[1] + left[1], yaw_w),
+        ]
+        docking_rel = [(0.0, 0.0)]
+        roles = {"waiting_master": 1, "tag_module": 1, "face": face, "docking_master": 4}
     else:
         face = Face.BACK  # the pair's back faces form a flat wall; the trio docks onto it
         left = (-math.sin(yaw_w) * 0.5, math.cos(yaw_w) * 0.5)
@@ -254,10 +273,11 @@ def run_trial(
             acquired_at = acquired_at if acquired_at is not None else world.t
         pose = to_rel_pose(tag_filter.estimate(world.t), detection)
         latched = "front" in world.latched(docker)  # our camera face, not the pre-built latches
-        status = session.step(world.t, pose, latched, fresh=detection is not None)
+        est = world.estimate(docker)
+        measured = enu_to_body(est.vx, est.vy, est.vz, est.yaw)
+        status = session.step(world.t, pose, latched, detection is not None, measured)
         if session.done:
             break
-        est = world.estimate(docker)
         velocity = body_to_enu(status.command, est.yaw)
         world.command(
             docker, MotionTarget(velocity=velocity, yaw=est.yaw + status.command.yaw_offset)
@@ -362,6 +382,10 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--big-trials", type=int, default=30, help="3-onto-2, camera model")
     parser.add_argument("--render-trials", type=int, default=20, help="1-onto-1, rendered")
     parser.add_argument("--render-big-trials", type=int, default=5, help="3-onto-2, rendered")
+    parser.add_argument(
+        "--notch-trials", type=int, default=30, help="1 into the corner of an L, camera model"
+    )
+    parser.add_argument("--render-notch-trials", type=int, default=5, help="corner, rendered")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument(
         "--log",
@@ -383,13 +407,20 @@ def main(argv: list[str] | None = None) -> int:
         "3 onto 2, camera model": [
             _logged(run_trial(s0 + 1000 + i, "big", camera="model")) for i in range(args.big_trials)
         ],
+        "1 into a corner, camera model": [
+            _logged(run_trial(s0 + 2000 + i, "notch", camera="model"))
+            for i in range(args.notch_trials)
+        ],
     }
     if args.log:
         logged = [t for log in args.log for t in load_log(log)]
         for camera, label in (("model", "camera model"), ("render", "rendered camera")):
             rows[f"1 onto 1, {label}"] = [t for t in logged if t.camera == camera and t.seed < 1000]
             rows[f"3 onto 2, {label}"] = [
-                t for t in logged if t.camera == camera and t.seed >= 1000
+                t for t in logged if t.camera == camera and 1000 <= t.seed < 2000
+            ]
+            rows[f"1 into a corner, {label}"] = [
+                t for t in logged if t.camera == camera and t.seed >= 2000
             ]
     else:
         rows["1 onto 1, rendered camera"] = [
@@ -397,6 +428,9 @@ def main(argv: list[str] | None = None) -> int:
         ]
         rows["3 onto 2, rendered camera"] = [
             _logged(run_trial(s0 + 1000 + i, "big")) for i in range(args.render_big_trials)
+        ]
+        rows["1 into a corner, rendered camera"] = [
+            _logged(run_trial(s0 + 2000 + i, "notch")) for i in range(args.render_notch_trials)
         ]
     wall = time.perf_counter() - start
     lines = [

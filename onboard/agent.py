@@ -442,7 +442,11 @@ class Agent:
                     tag_filter.update(now, detection.relative)
                 pose = to_rel_pose(tag_filter.estimate(now), detection)
                 status = session.step(
-                    now, pose, self.latch.latched(Face.FRONT), fresh=detection is not None
+                    now,
+                    pose,
+                    self.latch.latched(Face.FRONT),
+                    detection is not None,
+                    self._body_velocity(),
                 )
                 self.dock_status = status
                 if session.state is DockState.DOCKED:
@@ -468,6 +472,19 @@ class Agent:
         stamp_s = self._camera.get(0) / 1000.0  # 0 = cv2.CAP_PROP_POS_MSEC
         self._last_frame_time = max(self._last_frame_time, stamp_s)
         return self._last_frame_time
+
+    def _body_velocity(self) -> BodyVelocity | None:
+        """The autopilot's velocity estimate in our body frame (forward, right, up)."""
+        t = self.autopilot.telemetry
+        north, east, down = (getattr(t, k, math.nan) for k in ("north_m_s", "east_m_s", "down_m_s"))
+        if math.isnan(north) or math.isnan(east) or math.isnan(down):
+            return None
+        h = math.radians(self._heading())
+        return BodyVelocity(
+            forward=north * math.cos(h) + east * math.sin(h),
+            right=-north * math.sin(h) + east * math.cos(h),
+            up=-down,
+        )
 
     def _command_body(self, cmd: BodyVelocity) -> None:
         h = math.radians(self._heading())

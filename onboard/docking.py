@@ -132,6 +132,10 @@ class DockingConfig:
     # Along the axis less: the blind leg's speed plus this stays below the capture speed.
     max_along_feedforward: float = 0.08
     autopilot_lag_s: float = 0.25  # time constant of the autopilot's velocity loop
+    # The modelled velocity stays within this of the autopilot's own estimate (GPS-aided, a
+    # few cm/s of bias): pressed against a neighbour we do not move as commanded, and the
+    # model alone would read that as the target drifting with us, a push that grows.
+    own_velocity_band: float = 0.06
     max_cross_speed: float = 0.3
     approach_min_speed: float = 0.1  # m/s: the slowest useful approach outside the blind zone
     final_speed: float = 0.2  # m/s: blind final approach; + feed-forward < 0.3 m/s capture
@@ -306,8 +310,15 @@ class DockingSession:
             self.reason = reason
 
     def step(
-        self, now: float, pose: RelPose | None, latched: bool, fresh: bool = True
+        self,
+        now: float,
+        pose: RelPose | None,
+        latched: bool,
+        fresh: bool = True,
+        measured: BodyVelocity | None = None,
     ) -> DockStatus:
+        """One camera frame. `measured`: the autopilot's velocity estimate in our body frame
+        (bounds the modelled own velocity), None if unknown."""
         if self._started is None:
             self._started = self._state_since = now
         if latched and self.state is not DockState.FAILED:
@@ -339,20 +350,28 @@ class DockingSession:
             DockState.BACKOFF: self._backoff,
         }[self.state]
         command = handler(now, err, fresh and err is not None)
-        self._follow_own_velocity(command, dt)
+        self._follow_own_velocity(command, dt, measured)
         return self._status(command)
 
-    def _follow_own_velocity(self, command: BodyVelocity, dt: float) -> None:
+    def _follow_own_velocity(
+        self, command: BodyVelocity, dt: float, measured: BodyVelocity | None
+    ) -> None:
         """Our velocity as the autopilot's velocity loop makes it follow our commands (a
-        first-order lag). Why not the autopilot's own estimate: GPS-aided, its slow bias of a
-        few cm/s would become a steady push into (or away from) the face."""
+        first-order lag), kept near the autopilot's estimate. Why not that estimate alone:
+        GPS-aided, its slow bias of a few cm/s would become a steady push into (or away from)
+        the face."""
         a = 1.0 - math.exp(-dt / self.config.autopilot_lag_s) if dt > 0 else 0.0
         own = self._own
-        self._own = BodyVelocity(
-            forward=own.forward + a * (command.forward - own.forward),
-            right=own.right + a * (command.right - own.right),
-            up=own.up + a * (command.up - own.up),
+        model = (
+            own.forward + a * (command.forward - own.forward),
+            own.right + a * (command.right - own.right),
+            own.up + a * (command.up - own.up),
         )
+        if measured is not None:
+            band = self.config.own_velocity_band
+            seen = (measured.forward, measured.right, measured.up)
+            model = tuple(min(max(m, s - band), s + band) for m, s in zip(model, seen, strict=True))
+        self._own = BodyVelocity(forward=model[0], right=model[1], up=model[2])
 
     def _integrate(self, err: LineError, dt: float) -> None:
         limit = self.config.max_integral_m_s

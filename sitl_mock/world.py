@@ -26,8 +26,9 @@ Dynamics (per structure, numpy-vectorised over the fleet; internal step <= ``MAX
                compass estimate) + yaw_rate feed-forward, or yaw_rate alone, or hold.
     position   ``KP_XY`` = ``KP_Z`` = 1.0 /s -> velocity setpoint, clipped to ``MAX_SPEED_XY``
                2.0 m/s horizontal (norm) and ``MAX_SPEED_Z`` 1.0 m/s vertical.
-    velocity   PI on true velocity: ``KV`` 4.0 /s, ``KI`` 2.0 /s^2 (integrating only velocity
-               errors < 0.1 m/s, clipped to 1 m/s^2) -> acceleration clipped to
+    velocity   PI on true velocity: ``KV`` 4.0 /s, ``KI`` 2.0 /s^2 (integrating velocity
+               errors < 0.1 m/s, or < 0.5 m/s once the setpoint has stayed within 2 cm/s for
+               1 s: wind, not a speed change; clipped to 1 m/s^2) -> acceleration clipped to
                ``MAX_ACCEL_XY`` 3.0 m/s^2 (norm) and ``MAX_ACCEL_Z`` 3.0 m/s^2. The same limits
                for any structure size (every module brings its own thrust).
     yaw        ``KYAW`` 2.0 /s -> yaw rate clipped to ``MAX_YAW_RATE`` 60 deg/s and to
@@ -57,6 +58,8 @@ Docking (magnets; checked each internal step for nearby module pairs of differen
       yaw error (normals not exactly opposite) <= ``YAW_TOL_DEG`` 2 deg;
       closing speed <= ``CLOSING_SPEED_TOL`` 0.3 m/s;
       both faces free and the docking side's cells free on the grid.
+    Of the pairs that qualify in one step, the best aligned snaps: sliding into a corner, the
+    side face meets its neighbour within the window too, but the dock is the face closed on.
     The agent aims for < 5 mm and < 1 deg; the camera gives ~1 mm at 0.3 m (shared notes), so the
     10 mm / 2 deg window leaves room for wind jitter while still demanding millimetre work.
     At a snap the docking structure is placed exactly on the waiting structure's grid (residual
@@ -128,6 +131,11 @@ KV = 4.0
 KI = 2.0
 MAX_INTEGRATOR = 1.0
 INTEGRATE_BELOW = 0.1  # m/s velocity error
+# Under a setpoint that has not moved (by more than STEADY_SETPOINT_TOL) for STEADY_SETPOINT_S,
+# errors up to STEADY_INTEGRATE_BELOW are integrated too: that is wind, not a transient.
+STEADY_SETPOINT_S = 1.0
+STEADY_SETPOINT_TOL = 0.02
+STEADY_INTEGRATE_BELOW = 0.5
 MAX_ACCEL_XY = 3.0
 MAX_ACCEL_Z = 3.0
 KYAW = 2.0
@@ -278,6 +286,8 @@ class World:
         self._yaw_rate = np.zeros(n)
         self._integ = np.zeros((n, 3))
         self._vsp = np.zeros((n, 3))
+        self._vsp_ref = np.zeros((n, 3))  # the setpoint the steadiness timer measures from
+        self._vsp_steady_s = np.zeros((n, 3))
         self._landed = np.ones(n, dtype=bool)
         self._max_yaw_rate = np.full(n, MAX_YAW_RATE)
         # Membership: row -> master row, grid cell and quarter-turns relative to the master.
@@ -588,9 +598,13 @@ class World:
         self._vsp = vsp
         err = vsp - self._vel
         acc = KV * err + self._integ
-        # Conditional integration (anti-windup): the integrator only learns the small steady
-        # errors that wind leaves, not the transients of a speed change (that would overshoot).
-        free = np.abs(err) < INTEGRATE_BELOW
+        # Conditional integration (anti-windup): the integrator only learns the steady errors
+        # that wind leaves, not the transients of a speed change (that would overshoot).
+        moved = np.abs(vsp - self._vsp_ref) > STEADY_SETPOINT_TOL
+        self._vsp_ref = np.where(moved, vsp, self._vsp_ref)
+        self._vsp_steady_s = np.where(moved, 0.0, self._vsp_steady_s + h)
+        steady = self._vsp_steady_s >= STEADY_SETPOINT_S
+        free = (np.abs(err) < INTEGRATE_BELOW) | (steady & (np.abs(err) < STEADY_INTEGRATE_BELOW))
         integ = self._integ + free * (KI * h) * err
         self._integ = np.minimum(np.maximum(integ, -MAX_INTEGRATOR), MAX_INTEGRATOR)
         acc[:, :2] = _clip_norm(acc[:, :2], MAX_ACCEL_XY)
@@ -654,7 +668,7 @@ class World:
         events: list[dict] = []
         touching: set[tuple[int, int]] = set()
         still_parting: set[tuple[int, int]] = set()
-        for a, b in self._candidate_pairs().tolist():
+        for a, b in self._best_aligned_first(self._candidate_pairs().tolist()):
             if self._master[a] == self._master[b]:
                 continue  # merged earlier in this step
             key = (min(a, b), max(a, b))
@@ -682,6 +696,17 @@ class World:
         self._contacts = touching
         self._no_resnap = still_parting
         return events
+
+    def _best_aligned_first(self, pairs: list[list[int]]) -> list[list[int]]:
+        """Pairs that could snap first, the best aligned of them first: sliding into a corner,
+        the side face beside us meets its neighbour within the capture window too, and the
+        snap (and its reported errors) should be the face we are closing on."""
+
+        def rank(pair: list[int]) -> tuple[bool, float]:
+            g = self._facing(*pair)
+            return (bool(g["reasons"]), abs(g["lateral"]))
+
+        return sorted(pairs, key=rank) if len(pairs) > 1 else pairs
 
     def _facing(self, a: int, b: int) -> dict:
         """How module a's face toward b and b's face toward a meet (the dock/collision geometry)."""

@@ -11,6 +11,7 @@ from pathlib import Path
 import pytest
 
 from onboard.docking import (
+    BodyVelocity,
     DockingConfig,
     DockingController,
     DockingSession,
@@ -59,6 +60,25 @@ def test_aligned_pose_closes_in_then_flies_the_blind_leg_and_docks_on_latch() ->
     assert status.state is DockState.FINAL and 0 < status.command.forward < 0.3
     status = session.step(t + 0.1, None, latched=True, fresh=False)
     assert status.state is DockState.DOCKED and session.done
+
+
+def _pressed_sideways(measured: BodyVelocity | None) -> float:
+    """A docker pressed against a neighbour beside its approach (the corner of an L): the tag
+    stays 1 mm to its right whatever it commands. Returns the last sideways command."""
+    session = DockingSession()
+    status = None
+    for k in range(150):  # 5 s of frames
+        status = session.step(k / 30, pose(lateral=0.001, distance=0.3), False, True, measured)
+    assert status is not None and status.state in (DockState.ALIGN, DockState.APPROACH)
+    return status.command.right
+
+
+def test_blocked_sideways_the_docker_does_not_push_ever_harder() -> None:
+    # The modelled own velocity alone reads "we move as commanded, the tag does not drift
+    # away, so the face moves with us": a push that grows to the feed-forward limit.
+    assert _pressed_sideways(None) > 0.25
+    # Bounded by the autopilot's estimate (not moving), the push stays small.
+    assert 0 < _pressed_sideways(BodyVelocity()) < 0.15
 
 
 def test_tag_lost_at_the_face_backs_off_a_little_without_using_an_attempt() -> None:

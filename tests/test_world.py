@@ -336,6 +336,22 @@ def test_three_module_structure_docks_to_a_two_module_structure() -> None:
     assert (one.x - five.x, one.y - five.y) == pytest.approx((-1.0, -0.5), abs=1e-9)
 
 
+def test_sliding_into_a_corner_snaps_on_the_face_it_closes_on() -> None:
+    # An L of 1, 2, 3 (laid adjacent, they latch at once); 4 flies +x into the corner onto 1's
+    # back face, passing 2 mm from 3's face: 3's face meets 4's left face within the capture
+    # window too (2 mm gap, the last few mm of the approach as its offset), but the snap is the
+    # front face's, with its 2 mm. (Any closer to 3 and 4 hits 3's corner head-on.)
+    world = quiet_world([(0.0, 0.0, 0.0), (0.0, 0.5, 0.0), (-0.5, 0.5, 0.0), (-2.0, 0.0, 0.0)])
+    world.step(DT)
+    assert world.structure_of(1) == [1, 2, 3]
+    take_off(world, [world.structure_master(1), 4])
+    events = approach(world, 4, Face.FRONT, 1, Face.BACK, lateral_m=0.002)  # side: (0, -1)
+    (dock,) = events
+    assert (dock["docking"], dock["docking_face"], dock["waiting"]) == (4, "front", 1)
+    assert dock["lateral_mm"] < 5.0
+    assert sorted(dock["latched"]) == [[4, "front", 1, "back"], [4, "left", 3, "right"]]
+
+
 def test_rotating_structure_carries_members_around_the_master() -> None:
     world = quiet_world([(0.0, 0.0, 0.0), (2.0, 0.0, 0.0)])
     take_off(world, [1, 2])
