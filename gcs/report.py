@@ -150,22 +150,27 @@ def _dockings(state: AssemblyState, observer: WorldObserver | None) -> list[dict
     """One entry per dock event the simulator reported, matched to the plan's step."""
     if observer is None or state.plan is None:
         return []
-    step_of: dict[frozenset[int], int] = {}
+    # A planned dock is known by the structure it makes (which face pair snapped first, and
+    # which side the simulator saw move, can differ from the plan's master and tag module).
+    planned: dict[frozenset[int], tuple[int, list[int], list[int]]] = {}
     vehicle = state.assignment
     for number, step in enumerate(state.plan.steps, start=1):
         for action in step.actions:
             if isinstance(action, DockAction):
-                key = frozenset((vehicle[action.docking_master], vehicle[action.tag_module]))
-                step_of[key] = number
+                docking = sorted(vehicle[m] for m in action.docking if m in vehicle)
+                waiting = sorted(vehicle[m] for m in action.waiting if m in vehicle)
+                planned[frozenset(docking + waiting)] = (number, docking, waiting)
     t0 = observer.first_t or 0.0
     out = []
     for e in observer.docks():
-        ids = e.get("ids", [])
+        step, docking, waiting = planned.get(
+            frozenset(e.get("structure", [])), (None, [e.get("docking")], [e.get("waiting")])
+        )
         out.append(
             {
-                "step": step_of.get(frozenset(ids)),
-                "docking": [e.get("docking")],
-                "waiting": [e.get("waiting")],
+                "step": step,
+                "docking": docking,
+                "waiting": waiting,
                 "structure": e.get("structure", []),
                 "lateral_error_mm": round(float(e.get("lateral_mm", math.nan)), 3),
                 "vertical_error_mm": round(float(e.get("vertical_mm", math.nan)), 3),

@@ -158,6 +158,7 @@ def test_report_reads_the_final_structure_from_true_poses() -> None:
                     "yaw_error_deg": 0.4,
                     "t": 20.0,
                     "latched": [[11, "front", 12, "left"]],
+                    "structure": [11, 12],
                 }
             ]
 
@@ -170,6 +171,7 @@ def test_report_reads_the_final_structure_from_true_poses() -> None:
     assert report["sim_time_s"] == 32.0 and report["n"] == 5 and report["docking_steps"] == 3
     (dock,) = report["dockings"]
     assert dock["step"] == 1 and dock["lateral_error_mm"] == 3.2 and dock["time_s"] == 10.0
+    assert sorted(dock["docking"] + dock["waiting"]) == [11, 12]
 
 
 def test_progress_view_shows_steps_and_vehicles() -> None:
