@@ -222,7 +222,9 @@ def run_trial(
     world = World(len(layout), layout=layout, seed=seed, gps_noise_m=gps_noise_m, wind=wind)
     world.step(FRAME_S)  # adjacent start positions latch into the pre-built structures
     _CLIMBED.clear()
-    waiting, docker = roles["waiting_master"], roles["docking_master"]
+    # Who commands each pre-built structure is the simulator's choice when it latches them.
+    waiting = world.structure_master(roles["waiting_master"])
+    docker = roles["docking_master"]
     for vid in world.module_ids():
         world.set_armed(vid, True)
     # Take off and stage (GPS only).

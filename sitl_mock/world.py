@@ -60,6 +60,8 @@ Docking (magnets; checked each internal step for nearby module pairs of differen
       both faces free and the docking side's cells free on the grid.
     Of the pairs that qualify in one step, the best aligned snaps: sliding into a corner, the
     side face meets its neighbour within the window too, but the dock is the face closed on.
+    The errors a dock reports are those of the best aligned face pair about to touch (gap
+    <= 20 mm), so a side face catching first reports the front face's alignment.
     The agent aims for < 5 mm and < 1 deg; the camera gives ~1 mm at 0.3 m (shared notes), so the
     10 mm / 2 deg window leaves room for wind jitter while still demanding millimetre work.
     At a snap the docking structure is placed exactly on the waiting structure's grid (residual
@@ -335,6 +337,7 @@ class World:
             self._wind = PerVehicleNormals(n, 3, seed, stream=202, block=1).next() * self._wind_std
         self._contacts: set[tuple[int, int]] = set()
         self._no_resnap: set[tuple[int, int]] = set()
+        self._pair_geoms: list[dict] = []  # this step's candidate face pairs, before any snap
         # Latches opened by partial undocks while their structure held together: (row, other
         # row, face, other face); they re-snap only after the split and the RESNAP gap.
         self._opened: set[tuple[int, int, Face, Face]] = set()
@@ -702,11 +705,29 @@ class World:
         the side face beside us meets its neighbour within the capture window too, and the
         snap (and its reported errors) should be the face we are closing on."""
 
-        def rank(pair: list[int]) -> tuple[bool, float]:
-            g = self._facing(*pair)
-            return (bool(g["reasons"]), abs(g["lateral"]))
+        self._pair_geoms = [self._facing(a, b) for a, b in pairs]
+        order = sorted(
+            range(len(pairs)),
+            key=lambda k: (
+                bool(self._pair_geoms[k]["reasons"]),
+                abs(self._pair_geoms[k]["lateral"]),
+            ),
+        )
+        return [pairs[k] for k in order]
 
-        return sorted(pairs, key=rank) if len(pairs) > 1 else pairs
+    def _alignment_of(self, g: dict) -> dict:
+        """The geometry a dock reports: of the face pairs between the two structures that are
+        about to touch, the best aligned. A side face that catches its neighbour while sliding
+        in would report its sliding offset (the front face's gap) as "lateral"."""
+        masters = {int(self._master[g["a"]]), int(self._master[g["b"]])}
+        near = [
+            h
+            for h in self._pair_geoms
+            if {int(self._master[h["a"]]), int(self._master[h["b"]])} == masters
+            and -MAX_SNAP_PENETRATION_M <= h["gap"] <= 2 * CAPTURE_GAP_M
+            and abs(math.degrees(h["yaw_error"])) <= YAW_TOL_DEG
+        ]
+        return min(near, key=lambda h: abs(h["lateral"]), default=g)
 
     def _facing(self, a: int, b: int) -> dict:
         """How module a's face toward b and b's face toward a meet (the dock/collision geometry)."""
@@ -804,6 +825,7 @@ class World:
         return (a, b) if ma > mb else (b, a)
 
     def _dock(self, g: dict) -> dict | None:
+        shown = self._alignment_of(g)  # before the snap moves anything
         a, b = self._docking_side(g["a"], g["b"], g["normal"])
         fa, fb = (g["face_a"], g["face_b"]) if a == g["a"] else (g["face_b"], g["face_a"])
         mw, md = int(self._master[b]), int(self._master[a])
@@ -845,11 +867,11 @@ class World:
             "waiting": b + 1,
             "docking_face": fa.value,
             "waiting_face": fb.value,
-            "lateral_mm": abs(g["lateral"]) * 1000,
-            "vertical_mm": abs(g["vertical"]) * 1000,
-            "yaw_error_deg": abs(math.degrees(g["yaw_error"])),
+            "lateral_mm": abs(shown["lateral"]) * 1000,
+            "vertical_mm": abs(shown["vertical"]) * 1000,
+            "yaw_error_deg": abs(math.degrees(shown["yaw_error"])),
             "closing_speed_ms": g["closing_speed"],
-            "gap_mm": g["gap"] * 1000,
+            "gap_mm": shown["gap"] * 1000,
             "master": mw + 1,
             "structure": sorted(r + 1 for r in waiting_rows),
             "latched": latched,
