@@ -91,15 +91,39 @@ def sitl_command(
 
 
 def agent_command(
-    module_id: int, offboard_base: int, gcs_port: int, zenoh: str, key: str | None = None
+    module_id: int,
+    offboard_base: int,
+    gcs_port: int,
+    zenoh: str,
+    key: str | None = None,
+    last_id: int | None = None,
 ) -> list[str]:
-    """The agent of vehicle `module_id`, on its simulated camera (`key`: its fleet key file)."""
+    """The agent of vehicle `module_id`, on its simulated camera (`key`: its fleet key file);
+    with `last_id`, one process hosting the agents module_id..last_id (`--id A-B`)."""
+    ids = str(module_id) if last_id in (None, module_id) else f"{module_id}-{last_id}"
     return [
-        *(sys.executable, "-m", "onboard.agent", "--id", str(module_id)),
+        *(sys.executable, "-m", "onboard.agent", "--id", ids),
         *("--autopilot", f"udpin://127.0.0.1:{offboard_base + module_id}"),
         *("--gcs", f"udpout:127.0.0.1:{gcs_port}", "--camera", "sim", "--zenoh", zenoh),
         *(("--key", key) if key else ()),
     ]
+
+
+GROUP_AGENTS_ABOVE = 16  # vehicles; one process per agent up to here
+DEFAULT_AGENTS_PER_PROCESS = 8
+
+
+def default_agents_per_process(n: int) -> int:
+    """One process per agent for small fleets (as on real vehicles); grouped above
+    GROUP_AGENTS_ABOVE, where one process each costs more than two cores have
+    (benchmarks/results/agent_cpu.md)."""
+    return 1 if n <= GROUP_AGENTS_ABOVE else DEFAULT_AGENTS_PER_PROCESS
+
+
+def agent_groups(n: int, per_process: int) -> list[tuple[int, int]]:
+    """Vehicles 1..n cut into (first, last) id ranges of at most `per_process` agents."""
+    per_process = max(1, per_process)
+    return [(first, min(n, first + per_process - 1)) for first in range(1, n + 1, per_process)]
 
 
 def demo_key(path: str | None, log_dir: Path) -> FleetKey:
@@ -220,6 +244,9 @@ class DemoOptions:
     log_dir: str | None = None
     reconfigure_to: str | None = None  # then reconfigure the assembled structure into this
     key: str | None = None  # fleet key file; None: a temporary key for this run
+    # Agents hosted per process (`modquad-agent --id A-B`): 1 = one process per agent, as on
+    # real vehicles; more fits a big simulated fleet on a small machine (docs/ARCHITECTURE.md).
+    agents_per_process: int = 1
     # Where the simulator and agents send, given the ground station's port (default: there).
     # Tests and benchmarks put a fault proxy in between (tests/fault_proxy.py).
     fleet_port: Callable[[int], int] | None = None
@@ -230,9 +257,26 @@ class DemoRun:
     """What a running demo exposes (to hooks and tests)."""
 
     processes: Processes
-    agents: dict[int, Child]
+    agents: dict[int, Child]  # vehicle id -> the process hosting its agent (shared when grouped)
     sitl: Child
     assembly: Assembly | None = None
+
+
+def _start_agents(
+    processes: Processes,
+    n: int,
+    per_process: int,
+    base: int,
+    gcs_port: int,
+    zenoh: str,
+    key_file: str,
+) -> dict[int, Child]:
+    agents: dict[int, Child] = {}
+    for first, last in agent_groups(n, per_process):
+        name = f"agent{first}" if first == last else f"agents{first}-{last}"
+        child = processes.start(name, agent_command(first, base, gcs_port, zenoh, key_file, last))
+        agents.update(dict.fromkeys(range(first, last + 1), child))
+    return agents
 
 
 def run_demo(
@@ -275,10 +319,9 @@ def run_demo(
         _wait_ready(sitl, SITL_READY_TIMEOUT_S)
         log(f"modquad-gcs demo: simulator up ({n} vehicles, zenoh {zenoh}, logs in {log_dir})")
         observer = WorldObserver(zenoh)
-        agents = {
-            i: processes.start(f"agent{i}", agent_command(i, base, gcs_port, zenoh, key_file))
-            for i in range(1, n + 1)
-        }
+        agents = _start_agents(
+            processes, n, options.agents_per_process, base, gcs_port, zenoh, key_file
+        )
         run = DemoRun(processes, agents, sitl)
         assembly = Assembly(
             session,

@@ -7,6 +7,12 @@ publishes its state on Zenoh (onboard/state_publisher.py). Exchange: docs/PROTOC
 
     modquad-agent --id I --autopilot udpin://127.0.0.1:14541 --gcs udpout:127.0.0.1:14550
                   [--camera sim|DEVICE] [--config CALIBRATION.json] [--zenoh tcp/127.0.0.1:7447]
+
+Simulation only: `--id A-B` hosts agents A..B in this one process (one Python interpreter, one
+asyncio loop, one Zenoh session), so a big simulated fleet fits on a small machine. Each is still
+its own agent on the wire: MAVLink component 191 of system i with its own ground-station socket,
+its own MAVSDK instance on its own autopilot link (agent i listens on the --autopilot port +
+i - A) and its own Zenoh keys. --gcs is one URL for all or a comma-separated list, one per id.
 """
 
 from __future__ import annotations
@@ -79,6 +85,7 @@ STAGE_MAX_SPEED = 1.5  # m/s
 ALT_GAIN = 1.0  # 1/s
 ABORT_HOLD_S = 2.0
 CONNECT_WAIT_S = 30.0
+GCS_TICK_S = 0.05  # the link's timers; messages are read as they arrive
 
 
 class PhaseFailed(RuntimeError):
@@ -120,7 +127,9 @@ class LatchSource:
 class Agent:
     """Mission state + phase execution; answers the ground station through GcsLink."""
 
-    def __init__(self, args: argparse.Namespace) -> None:
+    def __init__(self, args: argparse.Namespace, zenoh: Any = None) -> None:
+        """`zenoh`: a session shared with other agents hosted in this process (else --zenoh
+        opens one of our own)."""
         self.id: int = args.id
         self.args = args
         self.autopilot = Autopilot(args.autopilot)
@@ -137,7 +146,8 @@ class Agent:
         self.autopilot_connected = False
         self._loop: asyncio.AbstractEventLoop | None = None
         self._hold_heading: float | None = None
-        self.zenoh: Any = None
+        self.zenoh: Any = zenoh
+        self._owns_zenoh = zenoh is None
         self.latch: LatchSource | None = None
         self.publisher: StatePublisher | None = None
         self._camera: Any = None
@@ -418,7 +428,7 @@ class Agent:
             await asyncio.sleep(0.1)
 
     async def _do_dock(self, phase: Dock) -> None:
-        if self._camera is None or self._detector is None:
+        if self._detector is None:
             raise PhaseFailed("no camera (--camera)")
         if self.latch is None:
             raise PhaseFailed("no latch signal (needs --zenoh in simulation)")
@@ -428,10 +438,11 @@ class Agent:
         session = DockingSession(max_attempts=phase.max_attempts)
         tag_filter = TagFilter(DOCKING_FILTER)
         self.dock_status = None
+        camera = self._open_dock_camera()
         try:
             while True:
-                ok, frame = await asyncio.to_thread(self._camera.read)
-                now = self._frame_time()
+                ok, frame = await asyncio.to_thread(camera.read)
+                now = self._frame_time(camera)
                 detection = None
                 if ok and frame is not None:
                     with contextlib.suppress(ValueError):  # degenerate corners: no detection
@@ -448,6 +459,10 @@ class Agent:
                     detection is not None,
                     self._body_velocity(),
                 )
+                if self.dock_status is None or self.dock_status.state is not status.state:
+                    retry = status.state in (DockState.BACKOFF, DockState.FAILED)
+                    level = logging.WARNING if retry else logging.INFO
+                    log.log(level, "agent %d dock: %s", self.id, status.describe())
                 self.dock_status = status
                 if session.state is DockState.DOCKED:
                     break
@@ -455,21 +470,33 @@ class Agent:
                     raise PhaseFailed(f"docking onto {phase.tag_module}: {status.reason}")
                 self._command_body(status.command)
         finally:
+            if camera is not self._camera:
+                camera.release()
             if self.dock_status is not None and self.dock_status.state is not DockState.DOCKED:
                 self._hover()
         # Snapped: the waiting structure's master commands us now.
         self.passive = True
         self.autopilot.stop_streaming()
 
-    def _frame_time(self) -> float:
+    def _open_dock_camera(self) -> Any:
+        """The camera for one DOCK phase. The simulated camera subscribes to the world truth
+        (41 modules at 60 Hz) only while docking, on the agent's own Zenoh session: held open
+        all the time it was an idle agent's largest cost. A real camera stays open."""
+        if self._camera is not None:
+            return self._camera
+        from sitl_mock.camera import SimCamera, ZenohWorldSource
+
+        return SimCamera(self.id, ZenohWorldSource(self.zenoh), self._calibration)
+
+    def _frame_time(self, camera: Any) -> float:
         """The docking loop's clock. In simulation the frame's simulated time stamp, so rates
         and timeouts match the simulator's physics even when it runs slower than real time
         (the last stamp while no frame arrives); on hardware the monotonic clock."""
         from sitl_mock.camera import SimCamera
 
-        if not isinstance(self._camera, SimCamera):
+        if not isinstance(camera, SimCamera):
             return time.monotonic()
-        stamp_s = self._camera.get(0) / 1000.0  # 0 = cv2.CAP_PROP_POS_MSEC
+        stamp_s = camera.get(0) / 1000.0  # 0 = cv2.CAP_PROP_POS_MSEC
         self._last_frame_time = max(self._last_frame_time, stamp_s)
         return self._last_frame_time
 
@@ -513,9 +540,18 @@ class Agent:
         }[self.status]
 
     async def gcs_loop(self) -> None:
-        while True:
-            self.gcs.poll()
-            await asyncio.sleep(0.02)
+        """Read the ground-station socket when it is readable; tick for the link's timers
+        (upload re-requests every 0.25 s, refusal reports). Polling every 20 ms instead cost an
+        idle agent more than all its other loops together."""
+        assert self._loop is not None
+        fd = self.gcs.fileno()
+        self._loop.add_reader(fd, self.gcs.poll)
+        try:
+            while True:
+                self.gcs.poll()
+                await asyncio.sleep(GCS_TICK_S)
+        finally:
+            self._loop.remove_reader(fd)
 
     async def report_loop(self) -> None:
         n = 0
@@ -550,7 +586,8 @@ class Agent:
         if self.args.zenoh:
             from sitl_mock.zenoh_session import open_session
 
-            self.zenoh = open_session(connect=[self.args.zenoh], mode="client")
+            if self.zenoh is None:
+                self.zenoh = open_session(connect=[self.args.zenoh], mode="client")
             self.latch = LatchSource(self.zenoh, self.id)
             self.publisher = StatePublisher(self.zenoh, self.id)
         if self.args.camera:
@@ -561,10 +598,8 @@ class Agent:
             self._calibration = (
                 load_calibration(self.args.config) if self.args.config else default_calibration()
             )
-            connect = [self.args.zenoh] if self.args.zenoh else None
-            self._camera = open_camera(
-                self.args.camera, module_id=self.id, connect=connect, calibration=self._calibration
-            )
+            if self.args.camera != "sim":  # the simulated one opens per DOCK phase
+                self._camera = open_camera(self.args.camera, calibration=self._calibration)
             self._detector = TagDetector(self._calibration)
 
     async def run(self, stop: asyncio.Event) -> None:
@@ -607,7 +642,7 @@ class Agent:
             self.latch.close()
         if self.publisher is not None:
             self.publisher.close()
-        if self.zenoh is not None:
+        if self.zenoh is not None and self._owns_zenoh:
             with contextlib.suppress(Exception):
                 self.zenoh.close()
         self.gcs.close()
@@ -633,11 +668,34 @@ def _module_id(text: str) -> int:
     return int(text)
 
 
+def _module_ids(text: str) -> list[int]:
+    """`I` or `A-B` (A <= B): the agents this process hosts."""
+    first, sep, last = text.partition("-")
+    ids = [_module_id(first)] if not sep else list(range(_module_id(first), _module_id(last) + 1))
+    if not ids:
+        raise argparse.ArgumentTypeError(f"empty id range {text!r} (expected A-B with A <= B)")
+    return ids
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = _Parser(prog="modquad-agent", description="ModQuad-Vi onboard agent (one per module).")
-    p.add_argument("--id", type=_module_id, required=True, help="module id = MAVLink system id")
-    p.add_argument("--autopilot", required=True, help="MAVSDK URL, e.g. udpin://127.0.0.1:14541")
-    p.add_argument("--gcs", required=True, help="ground station, e.g. udpout:127.0.0.1:14550")
+    p.add_argument(
+        "--id",
+        type=_module_ids,
+        required=True,
+        help="module id = MAVLink system id; A-B hosts agents A..B in this process (simulation)",
+    )
+    p.add_argument(
+        "--autopilot",
+        required=True,
+        help="MAVSDK URL, e.g. udpin://127.0.0.1:14541 (with --id A-B: agent A's, then +1 each)",
+    )
+    p.add_argument(
+        "--gcs",
+        required=True,
+        help="ground station, e.g. udpout:127.0.0.1:14550 (with --id A-B: one, or one per id "
+        "separated by commas)",
+    )
     p.add_argument("--camera", help='"sim" (simulated, needs --zenoh) or a device (0, /dev/video0)')
     p.add_argument("--config", help="camera/tag calibration JSON (default: the bundled one)")
     p.add_argument("--zenoh", help="Zenoh endpoint to connect to, e.g. tcp/127.0.0.1:7447")
@@ -647,11 +705,42 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+def _autopilot_url(url: str, offset: int) -> str:
+    """The autopilot URL of the agent `offset` places after the first: the port + offset."""
+    if offset == 0:
+        return check_autopilot_url(url)
+    scheme, _, rest = check_autopilot_url(url).partition("://")
+    host, sep, port = rest.rpartition(":")
+    if scheme not in ("udpin", "udpout", "tcpin", "tcpout") or not sep:
+        raise AutopilotUrlError(f"--autopilot {url!r}: several agents need a UDP or TCP URL")
+    return check_autopilot_url(f"{scheme}://{host}:{int(port) + offset}")
+
+
+def hosted_args(args: argparse.Namespace) -> list[argparse.Namespace]:
+    """One namespace per hosted agent (its id, autopilot URL and ground-station URL), checked:
+    AutopilotUrlError, LinkUrlError or ValueError for the first bad one."""
+    ids: list[int] = args.id
+    gcs_urls = args.gcs.split(",")
+    if len(gcs_urls) not in (1, len(ids)):
+        raise ValueError(
+            f"--gcs: {len(gcs_urls)} URLs for {len(ids)} agents (give 1 or {len(ids)})"
+        )
+    if len(ids) > 1 and args.camera not in (None, "sim"):
+        raise ValueError("--id A-B (several agents in one process) is for simulation: --camera sim")
+    hosted = []
+    for k, module_id in enumerate(ids):
+        gcs = gcs_urls[k if len(gcs_urls) > 1 else 0]
+        parse_gcs_url(gcs)
+        one = argparse.Namespace(**vars(args))
+        one.id, one.autopilot, one.gcs = module_id, _autopilot_url(args.autopilot, k), gcs
+        hosted.append(one)
+    return hosted
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
-        check_autopilot_url(args.autopilot)
-        parse_gcs_url(args.gcs)
+        hosted = hosted_args(args)
         if args.key:
             load_key(args.key)  # missing, open to others or malformed: one line, exit 2
         if args.camera == "sim" and not args.zenoh:
@@ -663,31 +752,49 @@ def main(argv: Sequence[str] | None = None) -> int:
         level=logging.INFO if args.verbose else logging.WARNING,
         format="%(asctime)s modquad-agent %(levelname)s %(message)s",
     )
-    agent = Agent(args)
+    agents: list[Agent] = []
+    shared_zenoh: Any = None
     try:
-        agent.open_side_channels()
-    except Exception as exc:  # calibration file, camera, zenoh: one line
+        if len(hosted) > 1 and args.zenoh:
+            from sitl_mock.zenoh_session import open_session
+
+            shared_zenoh = open_session(connect=[args.zenoh], mode="client")
+        for one in hosted:
+            agents.append(Agent(one, zenoh=shared_zenoh))
+            agents[-1].open_side_channels()
+    except Exception as exc:  # calibration file, camera, zenoh, sockets: one line
         print(f"modquad-agent: error: {exc}", file=sys.stderr)
-        agent.close()
+        _close_all(agents, shared_zenoh)
         return EXIT_BAD_INPUT
-    print(
-        f"modquad-agent {args.id}: ready (autopilot {args.autopilot}, gcs {args.gcs})", flush=True
-    )
+    for agent in agents:
+        print(
+            f"modquad-agent {agent.id}: ready (autopilot {agent.args.autopilot}, "
+            f"gcs {agent.args.gcs})",
+            flush=True,
+        )
     try:
-        return asyncio.run(_serve(agent))
+        return asyncio.run(_serve(agents))
     except AutopilotError as exc:
         print(f"modquad-agent: error: {exc}", file=sys.stderr)
         return 1
     finally:
+        _close_all(agents, shared_zenoh)
+
+
+def _close_all(agents: list[Agent], shared_zenoh: Any) -> None:
+    for agent in agents:
         agent.close()
+    if shared_zenoh is not None:
+        with contextlib.suppress(Exception):
+            shared_zenoh.close()
 
 
-async def _serve(agent: Agent) -> int:
+async def _serve(agents: list[Agent]) -> int:
     stop = asyncio.Event()
     loop = asyncio.get_running_loop()
     for sig in (signal.SIGINT, signal.SIGTERM):
         loop.add_signal_handler(sig, stop.set)
-    await agent.run(stop)
+    await asyncio.gather(*(agent.run(stop) for agent in agents))
     return 0
 
 

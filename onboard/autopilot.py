@@ -1,9 +1,18 @@
 """The agent's hold on its autopilot, through MAVSDK 4.x (asyncio layer): connect, health, arm,
 take off, offboard velocity + yaw that never stalls, land, and raw commands.
 
-Every await on MAVSDK is bounded (MAVSDK calls can hang; see docs/notes on MAVSDK 4.1). The
-offboard stream is ours: a 20 Hz task re-sends the latest setpoint whatever the rest of the agent
-is doing, and restarts offboard mode if the vehicle leaves it without being asked to.
+Every await on MAVSDK is bounded (MAVSDK calls can hang; see docs/notes on MAVSDK 4.1).
+
+The offboard stream: MAVSDK itself re-sends the latest setpoint at 20 Hz from its own C++ thread
+(measured: one `set_velocity_ned` call gives 20 SET_POSITION_TARGET_LOCAL_NED a second), whatever
+the Python side is doing. Our stream task hands MAVSDK each new setpoint at once and re-asserts
+the current one every KEEPALIVE_S (MAVSDK stops its stream when the vehicle leaves offboard; the
+next re-assertion starts it again), and restarts offboard mode if the vehicle left it without
+being asked to. Re-sending every setpoint ourselves at 20 Hz as well doubled the traffic.
+
+Telemetry: only what the agent reads (position, heading, in-air, flight mode) is subscribed, and
+after connecting the agent asks the vehicle (MAV_CMD_SET_MESSAGE_INTERVAL, as any MAVLink client
+may) to send the 30 Hz streams nobody here reads (ATTITUDE, LOCAL_POSITION_NED) at TRIMMED_HZ.
 """
 
 from __future__ import annotations
@@ -22,10 +31,18 @@ from mavsdk.asyncio.plugins.action import ActionAsync
 from mavsdk.asyncio.plugins.mavlink_direct import MavlinkDirectAsync, MavlinkMessage
 from mavsdk.asyncio.plugins.offboard import OffboardAsync, VelocityNedYaw
 from mavsdk.asyncio.plugins.telemetry import FlightMode, TelemetryAsync
+from pymavlink.dialects.v20 import common as mavlink
 
 log = logging.getLogger(__name__)
 
-SETPOINT_HZ = 20.0
+KEEPALIVE_S = 0.25  # re-assert the current setpoint this often (PX4's COM_OF_LOSS_T: 1 s)
+TRIMMED_HZ = 1.0
+# MAVSDK telemetry reads position and heading from GLOBAL_POSITION_INT; these two (30 Hz on
+# PX4's onboard link) feed only attitude and local-position subscriptions the agent never makes.
+UNREAD_STREAMS = (
+    mavlink.MAVLINK_MSG_ID_ATTITUDE,
+    mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED,
+)
 CALL_TIMEOUT_S = 3.0  # any single MAVSDK call (its own retries take up to 2 s)
 PRE_STREAM_S = 0.6  # setpoints before offboard start (the vehicle needs some first)
 
@@ -87,10 +104,6 @@ class Telemetry:
     absolute_altitude_m: float = math.nan
     relative_altitude_m: float = math.nan
     heading_deg: float = math.nan
-    north_m_s: float = 0.0
-    east_m_s: float = 0.0
-    down_m_s: float = 0.0
-    armed: bool = False
     in_air: bool = False
     flight_mode: FlightMode = FlightMode.UNKNOWN
     position_at: float = 0.0  # monotonic time of the last position
@@ -132,6 +145,7 @@ class Autopilot:
         self._direct: MavlinkDirectAsync | None = None
         self._tasks: list[asyncio.Task[None]] = []
         self._setpoint: VelocitySetpoint | None = None  # None: not streaming (passive/landing)
+        self._setpoint_changed = asyncio.Event()
         self._offboard_wanted = False
         self.setpoints_sent = 0
         self.max_setpoint_gap_s = 0.0
@@ -154,15 +168,26 @@ class Autopilot:
         self._tasks = [
             asyncio.create_task(self._follow(telemetry.subscribe_position(), self._on_position)),
             asyncio.create_task(self._follow(telemetry.subscribe_heading(), self._on_heading)),
-            asyncio.create_task(
-                self._follow(telemetry.subscribe_velocity_ned(), self._on_velocity)
-            ),
-            asyncio.create_task(self._follow(telemetry.subscribe_armed(), self._on_armed)),
             asyncio.create_task(self._follow(telemetry.subscribe_in_air(), self._on_in_air)),
             asyncio.create_task(self._follow(telemetry.subscribe_flight_mode(), self._on_mode)),
             asyncio.create_task(self._stream()),
+            asyncio.create_task(self._trim_streams()),
         ]
         self._telemetry_plugin = telemetry
+
+    async def _trim_streams(self) -> None:
+        """Ask for the unread 30 Hz streams at TRIMMED_HZ (best effort: a vehicle that refuses
+        just keeps sending them)."""
+        for msg_id in UNREAD_STREAMS:
+            try:
+                result = await self.command_long(
+                    mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, [msg_id, 1e6 / TRIMMED_HZ]
+                )
+            except AutopilotError as exc:
+                log.info("message %d interval not set: %s", msg_id, exc)
+                continue
+            if result != mavlink.MAV_RESULT_ACCEPTED:
+                log.info("message %d interval refused (result %d)", msg_id, result)
 
     async def _follow(self, stream: Any, apply: Any) -> None:
         with contextlib.suppress(asyncio.CancelledError):
@@ -177,13 +202,6 @@ class Autopilot:
 
     def _on_heading(self, h: Any) -> None:
         self.telemetry.heading_deg = h.heading_deg
-
-    def _on_velocity(self, v: Any) -> None:
-        t = self.telemetry
-        t.north_m_s, t.east_m_s, t.down_m_s = v.north_m_s, v.east_m_s, v.down_m_s
-
-    def _on_armed(self, armed: bool) -> None:
-        self.telemetry.armed = armed
 
     def _on_in_air(self, in_air: bool) -> None:
         self.telemetry.in_air = in_air
@@ -227,8 +245,10 @@ class Autopilot:
         await _bounded(self.action.hold(), "hold")
 
     def set_velocity(self, setpoint: VelocitySetpoint) -> None:
-        """The setpoint the 20 Hz stream sends from now on."""
-        self._setpoint = setpoint
+        """The setpoint streamed from now on (handed to MAVSDK at once if it changed)."""
+        if setpoint != self._setpoint:
+            self._setpoint = setpoint
+            self._setpoint_changed.set()
 
     def stop_streaming(self) -> None:
         """Passive: send no setpoints (our structure's master commands the vehicle)."""
@@ -257,38 +277,37 @@ class Autopilot:
         return 0.0 if math.isnan(h) else h
 
     async def _stream(self) -> None:
-        """Re-send the latest setpoint at 20 Hz; re-enter offboard if the vehicle left it."""
-        period = 1.0 / SETPOINT_HZ
-        next_at = time.monotonic()
+        """Hand MAVSDK each new setpoint at once and re-assert it every KEEPALIVE_S (MAVSDK
+        streams it at 20 Hz in between); re-enter offboard if the vehicle left it."""
         left_offboard_since: float | None = None
         while True:
-            next_at += period
+            with contextlib.suppress(TimeoutError):
+                await asyncio.wait_for(self._setpoint_changed.wait(), KEEPALIVE_S)
+            self._setpoint_changed.clear()
             setpoint = self._setpoint
-            if setpoint is not None and self.offboard is not None:
-                try:
-                    await asyncio.wait_for(
-                        self.offboard.set_velocity_ned(
-                            VelocityNedYaw(
-                                setpoint.north, setpoint.east, setpoint.down, setpoint.yaw_deg
-                            )
-                        ),
-                        0.5,
-                    )
-                    now = time.monotonic()
-                    if self._last_sent:
-                        self.max_setpoint_gap_s = max(
-                            self.max_setpoint_gap_s, now - self._last_sent
-                        )
-                    self._last_sent = now
-                    self.setpoints_sent += 1
-                except (TimeoutError, Exception) as exc:  # keep streaming whatever happens
-                    log.warning("setpoint not sent: %s", exc)
-                left_offboard_since = await self._keep_offboard(left_offboard_since)
-            else:
+            if setpoint is None or self.offboard is None:
                 self._last_sent = 0.0
-            await asyncio.sleep(max(0.0, next_at - time.monotonic()))
-            if time.monotonic() - next_at > 1.0:  # fell far behind (suspended): resync
-                next_at = time.monotonic()
+                continue
+            await self._send_setpoint(setpoint)
+            left_offboard_since = await self._keep_offboard(left_offboard_since)
+
+    async def _send_setpoint(self, setpoint: VelocitySetpoint) -> None:
+        assert self.offboard is not None
+        try:
+            await asyncio.wait_for(
+                self.offboard.set_velocity_ned(
+                    VelocityNedYaw(setpoint.north, setpoint.east, setpoint.down, setpoint.yaw_deg)
+                ),
+                0.5,
+            )
+        except (TimeoutError, Exception) as exc:  # keep streaming whatever happens
+            log.warning("setpoint not sent: %s", exc)
+            return
+        now = time.monotonic()
+        if self._last_sent:
+            self.max_setpoint_gap_s = max(self.max_setpoint_gap_s, now - self._last_sent)
+        self._last_sent = now
+        self.setpoints_sent += 1
 
     async def _keep_offboard(self, since: float | None) -> float | None:
         if not self._offboard_wanted or self.telemetry.flight_mode == FlightMode.OFFBOARD:

@@ -11,7 +11,8 @@ that key (unsigned, badly signed, replayed) is dropped before it is looked at; t
 counted (`signing_counts`), logged and reported to the ground station as a STATUSTEXT at most
 every REPORT_EVERY_S.
 
-Single-threaded: the owner calls `poll()` often (every ~20 ms); the sockets never block.
+Single-threaded: the owner calls `poll()` when the socket (`fileno()`) is readable and every
+~50 ms for the timers (upload re-requests, refusal reports); the sockets never block.
 """
 
 from __future__ import annotations
@@ -148,6 +149,10 @@ class GcsLink:
         self._text_id = 0
         self._last_command: tuple[Any, int, float] | None = None  # (sender+command, result, t)
         self.errors = 0  # messages whose handling raised (a bug: logged, then ignored)
+
+    def fileno(self) -> int:
+        """The socket to watch for readability (then call `poll`)."""
+        return self.conn.port.fileno()
 
     # ------------------------------------------------------------------ receive
 

@@ -72,7 +72,7 @@ class WorldPublisher:
         self._period = 1.0 / max_rate_hz
         self._next_publish = -float("inf")
         self._next_latch_refresh = -float("inf")
-        self._last_latch: dict[int, bytes] = {}
+        self._last_latch: dict[int, tuple[Any, ...]] = {}
         self._snapshots = self._session.declare_publisher(
             WORLD_KEY, congestion_control=zenoh.CongestionControl.DROP
         )
@@ -147,18 +147,22 @@ class WorldPublisher:
                 members[vid] = structure
         for module in snapshot.modules:
             faces = latches.get(str(module.id), {})
-            state = {f.value: faces.get(f.value) for f in Face}
+            master = masters.get(str(module.id))
+            structure = members.get(module.id, [module.id])
+            # Compare a cheap key first: encoding every module's state at every publish (60 Hz
+            # x 41 modules) was most of the publisher's cost, and latches rarely change.
+            key = (tuple(faces.get(f.value) for f in Face), master, tuple(structure))
+            if not refresh and self._last_latch.get(module.id) == key:
+                continue
+            self._last_latch[module.id] = key
             body = json.dumps(
                 {
-                    "faces": state,
-                    "master": masters.get(str(module.id)),
-                    "structure": members.get(module.id, [module.id]),
+                    "faces": {f.value: faces.get(f.value) for f in Face},
+                    "master": master,
+                    "structure": structure,
                 },
                 separators=(",", ":"),
             ).encode()
-            if not refresh and self._last_latch.get(module.id) == body:
-                continue
-            self._last_latch[module.id] = body
             payload = b'{"id":%d,"t":%s,' % (module.id, json.dumps(snapshot.t).encode()) + body[1:]
             self._session.put(latch_key(module.id), payload)
 

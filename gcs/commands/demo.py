@@ -2,7 +2,7 @@
 
     modquad-gcs demo [SHAPE] [--algorithm steps|distance] [--speed K] [--seed S] [--spares K]
                      [--report report.json] [--plot plan.png] [--connections conn.png]
-                     [--events events.jsonl] [--tlog run.tlog]
+                     [--events events.jsonl] [--tlog run.tlog] [--agents-per-process K]
 
 Everything it starts is stopped at the end, also on Ctrl-C or failure (gcs/demo.py).
 Exit 0 on success, 1 if the assembly failed, 2 for bad input.
@@ -16,7 +16,7 @@ import signal
 from types import FrameType
 from typing import Any
 
-from gcs.demo import DemoOptions, run_demo
+from gcs.demo import DemoOptions, default_agents_per_process, run_demo
 from onboard.signing import load_key
 from planner.errors import InputError
 from planner.shapes import load_shape
@@ -49,6 +49,14 @@ def register(subparsers: Any) -> None:
     parser.add_argument(
         "--key", metavar="FILE", help="fleet signing key (default: a new key for this run)"
     )
+    parser.add_argument(
+        "--agents-per-process",
+        type=int,
+        default=None,
+        metavar="K",
+        help="host K agents per modquad-agent process (default: 1, or 8 above 16 vehicles: "
+        "41 agent processes do not fit two cores)",
+    )
     parser.set_defaults(func=run)
 
 
@@ -63,7 +71,9 @@ def run(args: argparse.Namespace) -> int:
             raise InputError(f"--{name.replace('_', '-')} must be a positive number, got {value:g}")
     if args.spares < 0 or not (math.isfinite(args.gps_noise) and args.gps_noise >= 0):
         raise InputError("--spares and --gps-noise must be >= 0")
-    load_shape(args.shape)  # a bad shape is one line before anything starts
+    if args.agents_per_process is not None and args.agents_per_process < 1:
+        raise InputError(f"--agents-per-process must be >= 1, got {args.agents_per_process}")
+    shape = load_shape(args.shape)  # a bad shape is one line before anything starts
     if args.reconfigure_to:
         _check_reconfiguration(args.shape, args.reconfigure_to)
     if args.key:
@@ -88,6 +98,8 @@ def run(args: argparse.Namespace) -> int:
             log_dir=args.logs,
             reconfigure_to=args.reconfigure_to,
             key=args.key,
+            agents_per_process=args.agents_per_process
+            or default_agents_per_process(len(shape) + args.spares),
         )
     )
     print(
