@@ -46,7 +46,7 @@ from __future__ import annotations
 
 import math
 import time
-from collections.abc import Iterable, Mapping
+from collections.abc import Iterable, Iterator, Mapping
 from dataclasses import dataclass
 from itertools import islice, pairwise
 
@@ -100,6 +100,10 @@ KICKS_SMALL_MAX_MODULES = 64
 KICKS_LARGE = 0
 POLISH = 4  # trees per step count that get the swap search (the cheapest as built)
 KICK_SWAPS = 3
+PILOT_MAX_MODULES = 64  # beyond, greedy trees only
+PILOT_TREES = 2  # greedy trees per step count rebuilt with the pilot builder
+PILOT_OPTIONS = 8  # options completed per node by the pilot builder
+PILOT_MIN_CELLS = 3  # smaller nodes: greedy (a 2-cell node has one option anyway)
 
 
 def plan_distance(
@@ -390,32 +394,84 @@ class _GroupBuilder:
         self, cells: frozenset[Cell], master: Cell, members: np.ndarray, m: int, budget: int
     ) -> tuple[float, MetaModule] | None:
         """(exact cost of the node's docks, the node's tree) from the best-scored option whose
-        parts fit the budget; records each module's cell in `cell_of_module`. (Completing
-        the 3 best options and keeping the cheapest was measured: no better on the
-        benchmark, 3x slower.)"""
+        parts fit the budget; records each module's cell in `cell_of_module`."""
         if len(cells) == 1:
             self.cell_of_module[m] = self.index[master]
             return 0.0, MetaModule(cells, master)
+        for option in self.feasible_options(cells, master, members, m, budget):
+            built = self.complete(cells, master, members, m, budget, option)
+            if built is not None:
+                return built
+        return None
+
+    def feasible_options(
+        self, cells: frozenset[Cell], master: Cell, members: np.ndarray, m: int, budget: int
+    ) -> Iterator[_Option]:
+        """The options best-scored first whose two parts fit budget - 1 steps."""
         for option in self.options(cells, master, members, m, budget):
             split = option.split
-            if not (
-                self.cache.feasible(split.docking, split.docking_master, budget - 1)
-                and self.cache.feasible(split.waiting, master, budget - 1)
-            ):
-                continue
-            rest = np.setdiff1d(members, option.group, assume_unique=True)
-            docking = self.build(
-                split.docking, split.docking_master, option.group, option.hub, budget - 1
-            )
-            waiting = self.build(split.waiting, master, rest, m, budget - 1)
-            if docking is None or waiting is None:
-                continue  # only if a feasibility check was optimistic
-            hop = self._shifted(np.array([option.hub]), split.docking_master)[0]
-            hop -= self._shifted(np.array([m]), master)[0]
-            cost = len(split.docking) * float(np.linalg.norm(hop)) + docking[0] + waiting[0]
-            steps = 1 + max(docking[1].steps, waiting[1].steps)
-            return cost, MetaModule(cells, master, split, docking[1], waiting[1], steps)
-        return None
+            if self.cache.feasible(
+                split.docking, split.docking_master, budget - 1
+            ) and self.cache.feasible(split.waiting, master, budget - 1):
+                yield option
+
+    def complete(
+        self,
+        cells: frozenset[Cell],
+        master: Cell,
+        members: np.ndarray,
+        m: int,
+        budget: int,
+        option: _Option,
+    ) -> tuple[float, MetaModule] | None:
+        """The node split by `option`, both parts built by `build`."""
+        split = option.split
+        rest = np.setdiff1d(members, option.group, assume_unique=True)
+        docking = self.build(
+            split.docking, split.docking_master, option.group, option.hub, budget - 1
+        )
+        waiting = self.build(split.waiting, master, rest, m, budget - 1)
+        if docking is None or waiting is None:
+            return None  # only if a feasibility check was optimistic
+        hop = self._shifted(np.array([option.hub]), split.docking_master)[0]
+        hop -= self._shifted(np.array([m]), master)[0]
+        cost = len(split.docking) * float(np.linalg.norm(hop)) + docking[0] + waiting[0]
+        steps = 1 + max(docking[1].steps, waiting[1].steps)
+        return cost, MetaModule(cells, master, split, docking[1], waiting[1], steps)
+
+
+class _PilotBuilder(_GroupBuilder):
+    """The pilot method over `_GroupBuilder`: at every node of PILOT_MIN_CELLS or more, the
+    PILOT_OPTIONS best-scored feasible options are each completed greedily and the one whose
+    completed tree costs least (exact) is taken; its parts are then built the same way.
+
+    Never costlier than the greedy tree (before the swap search): the greedy choice is among
+    those completed, and by induction each part's pilot tree costs at most its greedy one.
+    The greedy score sees only the node's own dock and straight flights below; completing
+    the options sees the detours of every dock below too (measured: 1.145 -> 1.077 on
+    random25_branchy_s1 seed 1 at 7 steps)."""
+
+    completing = False  # inside a greedy completion: plain greedy below
+
+    def build(
+        self, cells: frozenset[Cell], master: Cell, members: np.ndarray, m: int, budget: int
+    ) -> tuple[float, MetaModule] | None:
+        if self.completing or len(cells) < PILOT_MIN_CELLS:
+            return super().build(cells, master, members, m, budget)
+        best: tuple[float, _Option] | None = None
+        options = self.feasible_options(cells, master, members, m, budget)
+        for option in islice(options, PILOT_OPTIONS):
+            self.completing = True
+            try:
+                built = self.complete(cells, master, members, m, budget, option)
+            finally:
+                self.completing = False
+            if built is not None and (best is None or built[0] < best[0]):
+                best = (built[0], option)
+        if best is None:
+            return None
+        # The members' cells are written again by this last build (pilot below).
+        return self.complete(cells, master, members, m, budget, best[1])
 
 
 def _centroid(cells: frozenset[Cell]) -> tuple[float, float]:
@@ -580,13 +636,17 @@ def _assign_strategy(
     for done, (budget, (module, cell), splits) in enumerate(tries):
         if progress:
             progress("distance search", done / (len(tries) + 1))
-        found = _build_for_root(cells, points, offsets, width, module, cell, budget, splits, cache)
+        found = _build_for_root(
+            _GroupBuilder(cells, points, width, splits, cache), offsets, module, cell, budget
+        )
         if found is not None:
             built.setdefault(found.root.steps, []).append(found)
     if not built:
         raise PlanningError("no distance plan found within the step budgets (planner bug)")
     if progress:
         progress("swapping modules", len(tries) / (len(tries) + 1))
+    if n <= PILOT_MAX_MODULES:
+        _add_pilot_trees(built, cells, points, offsets, width, cache)
     # The swap search is the slow part: only the POLISH best trees per step count get it.
     partners = _swap_partners(points)
     best_by_budget: dict[int, tuple[float, Plan]] = {}
@@ -624,30 +684,47 @@ class _Built:
     root: MetaModule
     tree: _Tree
     assignment: _Assignment
+    root_module: int
     root_cell: int
+    budget: int
+    splits: int
     cost: float
 
 
 def _build_for_root(
-    cells: list[Cell],
-    points: np.ndarray,
-    offsets: np.ndarray,
-    width: float,
-    root_module: int,
-    root_cell: int,
-    budget: int,
-    splits: int,
-    cache: _SplitCache,
+    builder: _GroupBuilder, offsets: np.ndarray, root_module: int, root_cell: int, budget: int
 ) -> _Built | None:
-    builder = _GroupBuilder(cells, points, width, splits, cache)
+    cells = list(builder.index)
     everyone = np.arange(len(cells))
     built = builder.build(frozenset(cells), cells[root_cell], everyone, root_module, budget)
     if built is None:
         return None
     root = built[1]
-    assignment = _Assignment(points, offsets, builder.cell_of_module)
+    assignment = _Assignment(builder.points, offsets, builder.cell_of_module)
     tree = _Tree(root, builder.index)
-    return _Built(root, tree, assignment, root_cell, tree.cost(assignment.x))
+    cost = tree.cost(assignment.x)
+    return _Built(
+        root, tree, assignment, root_module, root_cell, budget, builder.splits_per_node, cost
+    )
+
+
+def _add_pilot_trees(
+    built: dict[int, list[_Built]],
+    cells: list[Cell],
+    points: np.ndarray,
+    offsets: np.ndarray,
+    width: float,
+    cache: _SplitCache,
+) -> None:
+    """Rebuild the PILOT_TREES cheapest greedy trees per step count with the pilot builder
+    (it costs about PILOT_OPTIONS times the tree's depth greedy trees, so not all of them)."""
+    for steps in list(built):
+        greedy = sorted(built[steps], key=lambda b: b.cost)[:PILOT_TREES]
+        for b in greedy:
+            builder = _PilotBuilder(cells, points, width, b.splits, cache)
+            found = _build_for_root(builder, offsets, b.root_module, b.root_cell, b.budget)
+            if found is not None:
+                built.setdefault(found.root.steps, []).append(found)
 
 
 def _polish(
