@@ -27,6 +27,7 @@ sys.path[:] = [p for p in sys.path if Path(p or ".").resolve() != Path(__file__)
 
 import numpy as np  # noqa: E402
 
+from gcs.missions import StagingConfig  # noqa: E402
 from onboard.docking import DOCKING_FILTER, BodyVelocity, DockingSession, to_rel_pose  # noqa: E402
 from onboard.phases import Dock  # noqa: E402
 from onboard.tag_filter import TagFilter  # noqa: E402
@@ -38,7 +39,9 @@ from sitl_mock.world import MotionTarget, World  # noqa: E402
 
 FRAME_S = 1.0 / 30.0
 ALTITUDE_M = 1.5
-STANDOFF_M = 3.0  # staging: this far in front of the tag face (GPS), square to it
+# Staging: as far in front of the tag face (by GPS, square to it) as the ground station stages
+# a docker for 1 m GPS noise (gcs/missions.py StagingConfig.standoff_m).
+STANDOFF_M = StagingConfig(gps_sigma_m=1.0).standoff_m
 DOCK_TIMEOUT_S = Dock.default_timeout_s
 RESULTS = Path(__file__).resolve().parent / "results" / "docking.md"
 
@@ -150,7 +153,11 @@ class ModelCamera:
     YAW_SIGMA_RAD = math.radians(1.2)  # at YAW_SIGMA_SIDE_PX (the far marker at 1 m)
     YAW_SIGMA_SIDE_PX = 64.0
     MIN_RANGE_M = 0.025  # the near marker is detected down to this range (rendered)
-    MIN_SIDE_PX = 12.0  # smaller markers are not decoded
+    MIN_SIDE_PX = 10.0  # smaller markers are not decoded
+    # Rendered, the 0.20 m tag decodes in every frame down to ~16 px (4 m) and in about half
+    # of them at 10-13 px (5-6 m) (measured: 17/30 frames at 5 m and at 6 m, head-on).
+    RELIABLE_SIDE_PX = 16.0
+    FLAKY_DETECTION_RATE = 0.55
 
     def __init__(self, seed: int, tag_module: int, face: Face) -> None:
         self.calibration = default_calibration()
@@ -180,6 +187,8 @@ class ModelCamera:
             else max(seen, key=lambda m: m.size_m)
         )
         side_px = marker.size_m * cal.fx / z
+        if side_px < self.RELIABLE_SIDE_PX and self.rng.random() > self.FLAKY_DETECTION_RATE:
+            return None
         n = self.rng.normal(size=4)
         return RelativePose(
             lateral_m=float(x) + n[0] * self.LATERAL_SIGMA_PER_M * z,
@@ -201,7 +210,7 @@ class ModelCamera:
             z > self.MIN_RANGE_M
             and abs(x) + half <= z * cal.cx / cal.fx
             and abs(y) + half <= z * cal.cy / cal.fy
-            and 2 * half * cal.fx / z >= self.MIN_SIDE_PX
+            and marker.size_m * cal.fx / z >= self.MIN_SIDE_PX
         )
 
 
@@ -440,7 +449,7 @@ def main(argv: list[str] | None = None) -> int:
         "",
         "In-process: sitl_mock.World (GPS noise 1 m per axis per vehicle, wind on), the docking "
         "structure staged by GPS "
-        f"{STANDOFF_M:g} m in front of the tag face, then TagFilter + onboard.docking."
+        f"{STANDOFF_M:.2f} m in front of the tag face, then TagFilter + onboard.docking."
         "DockingSession fly it in (simulated time, camera at 30 Hz). *Rendered camera*: SimCamera's "
         "renderer + TagDetector on every frame (the real pipeline). *Camera model*: the target "
         "tag's true relative pose with the detector's measured noise and field-of-view limits "

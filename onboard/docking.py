@@ -154,8 +154,17 @@ class DockingConfig:
     vertical_tol_per_m: float = 0.03
     yaw_tol_rad: float = math.radians(0.8)
     yaw_tol_per_m: float = math.radians(2.0)
+    # Far from the face (GPS staging leaves 2-6 m and metres off the line) the funnel opens
+    # wide: closing in is what makes the small, flaky far tag big and steady. Near (below
+    # far_m) it is the tight funnel above.
+    far_m: float = 1.5
+    far_cross_per_m: float = 0.3  # extra cross tolerance per metre beyond far_m
+    far_yaw_per_m: float = math.radians(4.0)
     # Lost tag / retries.
     lost_after_s: float = 0.4  # no fresh measurement for this long = lost (outside blind zone)
+    # ... plus this per metre beyond far_m: a far tag (10-16 px) decodes in about half the frames
+    lost_after_per_m: float = 0.5
+    max_far_losses: int = 6  # per attempt: a loss beyond far_m re-searches here, no back-off
     backoff_speed: float = 0.25
     backoff_m: float = 0.6
     backoff_max_s: float = 6.0
@@ -174,11 +183,16 @@ class DockingConfig:
 
     def funnel(self, along: float) -> tuple[float, float, float]:
         gap = max(along, 0.0)
+        far = max(along - self.far_m, 0.0)
         return (
-            self.cross_tol_m + self.cross_tol_per_m * gap,
-            self.vertical_tol_m + self.vertical_tol_per_m * gap,
-            self.yaw_tol_rad + self.yaw_tol_per_m * gap,
+            self.cross_tol_m + self.cross_tol_per_m * gap + self.far_cross_per_m * far,
+            self.vertical_tol_m + self.vertical_tol_per_m * gap + self.far_cross_per_m * far,
+            self.yaw_tol_rad + self.yaw_tol_per_m * gap + self.far_yaw_per_m * far,
         )
+
+    def lost_after(self, along: float) -> float:
+        """How long without a fresh measurement counts as lost, at this gap."""
+        return self.lost_after_s + self.lost_after_per_m * max(along - self.far_m, 0.0)
 
 
 def _clamp(value: float, limit: float) -> float:
@@ -262,6 +276,18 @@ class DockStatus:
     command: BodyVelocity
     reason: str = ""
 
+    def describe(self) -> str:
+        """One log line: state, attempt, the last measured offsets, why (if a back-off)."""
+        e = self.error
+        seen = (
+            "no tag yet"
+            if e is None
+            else f"gap {e.along:.3f} m, cross {e.cross * 1000:+.1f} mm, "
+            f"vertical {e.vertical * 1000:+.1f} mm, yaw {math.degrees(e.yaw):+.2f} deg"
+        )
+        why = f" ({self.reason})" if self.reason else ""
+        return f"{self.state.name} attempt {self.attempts}: {seen}{why}"
+
 
 @dataclass
 class DockingSession:
@@ -289,6 +315,7 @@ class DockingSession:
     _integral: tuple[float, float] = (0.0, 0.0)
     _last_step: float | None = None
     _near_losses: int = 0
+    _far_losses: int = 0
     _target: BodyVelocity = HOVER  # the face's velocity in our body frame (feed-forward)
     _own: BodyVelocity = HOVER  # our velocity, modelled from our commands
     _final_lateral: tuple[float, float] = (0.0, 0.0)  # (right, up) held on the blind leg
@@ -429,14 +456,22 @@ class DockingSession:
 
     def _track(self, now: float, err: LineError | None, fresh: bool) -> BodyVelocity:
         c = self.config
-        if self._last_fresh is None or now - self._last_fresh > c.lost_after_s or err is None:
-            last = self._last_error
+        last = self._last_error
+        lost_after = c.lost_after(last.along) if last is not None else c.lost_after_s
+        if self._last_fresh is None or now - self._last_fresh > lost_after or err is None:
             near = last is not None and last.along - c.contact_m < c.near_m
+            far = last is not None and last.along > c.far_m
             if near and self._near_losses < c.max_near_losses:
                 # Lost at the face (the tag overfills the image when we drift): a short
                 # back-off to see it whole again; not a failed attempt.
                 self._near_losses += 1
                 self._start_backoff(now, "tag lost near the face", counts=False)
+            elif far and self._far_losses < c.max_far_losses:
+                # Lost far away (a small tag flickers, or a turn took it out of view): backing
+                # off would make it smaller still; look for it again from here.
+                self._far_losses += 1
+                self._enter(DockState.SEARCH, now, "tag lost far away")
+                return HOVER
             else:
                 self._start_backoff(now, "tag lost")
             return self._backoff(now, None, False)
@@ -491,7 +526,7 @@ class DockingSession:
         c = self.config
         if counts:
             self.attempts += 1
-            self._near_losses = 0
+            self._near_losses = self._far_losses = 0
         if self.attempts > self.max_attempts:
             self._enter(DockState.FAILED, now, f"{reason}; gave up after {self.max_attempts} tries")
             return

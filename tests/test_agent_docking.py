@@ -89,6 +89,28 @@ def test_tag_lost_at_the_face_backs_off_a_little_without_using_an_attempt() -> N
     assert status.reason == "tag lost near the face"
 
 
+def test_a_far_tag_may_flicker_and_lost_far_away_is_searched_for_from_there() -> None:
+    session = DockingSession()
+    session.step(0.0, pose(distance=4.0), latched=False)
+    # 1 s without a fresh frame at 4 m (a 16 px tag decodes in about half the frames): still
+    # tracked, on the filter's prediction.
+    status = session.step(1.0, pose(distance=4.0), latched=False, fresh=False)
+    assert status.state in (DockState.ALIGN, DockState.APPROACH)
+    # Gone for 3 s: search from here (backing off would make the tag smaller still), and it
+    # costs no attempt.
+    status = session.step(3.0, None, latched=False, fresh=False)
+    assert status.state is DockState.SEARCH and status.attempts == 1
+    assert status.command.forward == 0.0 and status.reason == "tag lost far away"
+
+
+def test_far_away_the_funnel_lets_us_close_in_while_still_off_the_line() -> None:
+    ctl = DockingController()
+    off_line = LineError.from_pose(pose(lateral=0.5, distance=4.0, yaw_deg=5.0))
+    assert ctl.aligned(off_line)  # closes in: the tag grows and steadies
+    near = LineError.from_pose(pose(lateral=0.05, distance=1.0, yaw_deg=3.0))
+    assert not ctl.aligned(near)  # near the face the funnel is tight
+
+
 def test_lost_tag_backs_off_then_reacquires() -> None:
     session = DockingSession()
     session.step(0.0, pose(distance=0.8), latched=False)
