@@ -439,6 +439,7 @@ class Agent:
         tag_filter = TagFilter(DOCKING_FILTER)
         self.dock_status = None
         camera = self._open_dock_camera()
+        self.autopilot.follow_velocity(True)
         try:
             while True:
                 ok, frame = await asyncio.to_thread(camera.read)
@@ -470,6 +471,7 @@ class Agent:
                     raise PhaseFailed(f"docking onto {phase.tag_module}: {status.reason}")
                 self._command_body(status.command)
         finally:
+            self.autopilot.follow_velocity(False)
             if camera is not self._camera:
                 camera.release()
             if self.dock_status is not None and self.dock_status.state is not DockState.DOCKED:
@@ -503,7 +505,7 @@ class Agent:
     def _body_velocity(self) -> BodyVelocity | None:
         """The autopilot's velocity estimate in our body frame (forward, right, up)."""
         t = self.autopilot.telemetry
-        north, east, down = (getattr(t, k, math.nan) for k in ("north_m_s", "east_m_s", "down_m_s"))
+        north, east, down = t.north_m_s, t.east_m_s, t.down_m_s
         if math.isnan(north) or math.isnan(east) or math.isnan(down):
             return None
         h = math.radians(self._heading())

@@ -104,6 +104,10 @@ class Telemetry:
     absolute_altitude_m: float = math.nan
     relative_altitude_m: float = math.nan
     heading_deg: float = math.nan
+    # Velocity estimate (m/s); NaN unless follow_velocity(True) (only the docking loop reads it).
+    north_m_s: float = math.nan
+    east_m_s: float = math.nan
+    down_m_s: float = math.nan
     in_air: bool = False
     flight_mode: FlightMode = FlightMode.UNKNOWN
     position_at: float = 0.0  # monotonic time of the last position
@@ -144,6 +148,8 @@ class Autopilot:
         self.offboard: OffboardAsync | None = None
         self._direct: MavlinkDirectAsync | None = None
         self._tasks: list[asyncio.Task[None]] = []
+        self._velocity_task: asyncio.Task[None] | None = None
+        self._telemetry_plugin: Any = None
         self._setpoint: VelocitySetpoint | None = None  # None: not streaming (passive/landing)
         self._setpoint_changed = asyncio.Event()
         self._offboard_wanted = False
@@ -193,6 +199,25 @@ class Autopilot:
         with contextlib.suppress(asyncio.CancelledError):
             async for value in stream:
                 apply(value)
+
+    def follow_velocity(self, on: bool) -> None:
+        """Keep the telemetry's velocity current (on) or stop and forget it (off). Subscribed
+        only while a dock needs it: an idle agent pays nothing for it."""
+        task = self._velocity_task
+        if on and task is None and self._telemetry_plugin is not None:
+            stream = self._telemetry_plugin.subscribe_velocity_ned()
+            self._velocity_task = asyncio.create_task(self._follow(stream, self._on_velocity))
+            self._tasks.append(self._velocity_task)
+        elif not on and task is not None:
+            task.cancel()
+            self._tasks.remove(task)
+            self._velocity_task = None
+            t = self.telemetry
+            t.north_m_s = t.east_m_s = t.down_m_s = math.nan
+
+    def _on_velocity(self, v: Any) -> None:
+        t = self.telemetry
+        t.north_m_s, t.east_m_s, t.down_m_s = v.north_m_s, v.east_m_s, v.down_m_s
 
     def _on_position(self, p: Any) -> None:
         t = self.telemetry
