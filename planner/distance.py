@@ -32,14 +32,18 @@ Strategies:
     (`_GroupBuilder`): for every candidate split, docking-master cell and hub module h (the
     module that will sit on that cell), the part's modules are h and the members for which
     flying via h is cheapest compared with flying straight to the node's master; the
-    cheapest option whose parts fit the step budget is taken (completing the 3 best and
-    keeping the cheapest, or randomised rebuilds, were measured: no better). Trees are built
-    for ROOT_CANDIDATES final masters, the budgets from the steps planner's count up to
-    +EXTRA_STEPS and (small instances) two numbers of candidate splits per node, sharing one
-    `_SplitCache`; the POLISH cheapest per step count get a pairwise-swap local search over
-    which module sits on which cell (exact total; only the docks touching the two cells
-    change) with a few seeded random kicks. The plan with the least distance wins, except
-    that a plan with fewer steps is preferred while it is within STEP_TRADE of the best.
+    cheapest option whose parts fit the step budget is taken (randomised rebuilds were
+    measured: no better). Trees are built for ROOT_CANDIDATES final masters, the budgets
+    from the steps planner's count up to +EXTRA_STEPS and (small instances) two numbers of
+    candidate splits per node, sharing one `_SplitCache`. Up to PILOT_MAX_MODULES modules
+    the PILOT_TREES cheapest per step count are rebuilt by the pilot method
+    (`_PilotBuilder`: at every node the PILOT_OPTIONS best-scored options are completed
+    greedily and the cheapest completed one is taken, which sees the detours below the
+    node that the score does not). The POLISH cheapest greedy trees and every pilot tree per
+    step count get a pairwise-swap local search over which module sits on which cell (exact
+    total; only the docks touching the two cells change) with a few seeded random kicks.
+    The plan with the least distance wins, except that a plan with fewer steps is preferred
+    while it is within STEP_TRADE of the best.
 """
 
 from __future__ import annotations
@@ -645,14 +649,16 @@ def _assign_strategy(
         raise PlanningError("no distance plan found within the step budgets (planner bug)")
     if progress:
         progress("swapping modules", len(tries) / (len(tries) + 1))
+    # The swap search is the slow part: only the POLISH best greedy trees per step count get
+    # it, and every pilot tree (cheaper as built, but the swaps do not keep that order).
+    chosen = {steps: sorted(found, key=lambda b: b.cost)[:POLISH] for steps, found in built.items()}
     if n <= PILOT_MAX_MODULES:
-        _add_pilot_trees(built, cells, points, offsets, width, cache)
-    # The swap search is the slow part: only the POLISH best trees per step count get it.
+        for pilot in _pilot_trees(built, cells, points, offsets, width, cache):
+            chosen.setdefault(pilot.root.steps, []).append(pilot)
     partners = _swap_partners(points)
     best_by_budget: dict[int, tuple[float, Plan]] = {}
-    for steps, candidates in built.items():
-        candidates.sort(key=lambda b: b.cost)
-        polished = [_polish(cells, width, b, partners) for b in candidates[:POLISH]]
+    for steps, candidates in chosen.items():
+        polished = [_polish(cells, width, b, partners) for b in candidates]
         best_by_budget[steps] = min(polished, key=lambda p: p[0])
     return _choose(best_by_budget)
 
@@ -708,23 +714,24 @@ def _build_for_root(
     )
 
 
-def _add_pilot_trees(
+def _pilot_trees(
     built: dict[int, list[_Built]],
     cells: list[Cell],
     points: np.ndarray,
     offsets: np.ndarray,
     width: float,
     cache: _SplitCache,
-) -> None:
-    """Rebuild the PILOT_TREES cheapest greedy trees per step count with the pilot builder
-    (it costs about PILOT_OPTIONS times the tree's depth greedy trees, so not all of them)."""
-    for steps in list(built):
-        greedy = sorted(built[steps], key=lambda b: b.cost)[:PILOT_TREES]
-        for b in greedy:
+) -> list[_Built]:
+    """The PILOT_TREES cheapest greedy trees per step count rebuilt by the pilot builder
+    (each costs about PILOT_OPTIONS times its depth greedy trees, so not all of them)."""
+    pilots = []
+    for steps in sorted(built):
+        for b in sorted(built[steps], key=lambda b: b.cost)[:PILOT_TREES]:
             builder = _PilotBuilder(cells, points, width, b.splits, cache)
             found = _build_for_root(builder, offsets, b.root_module, b.root_cell, b.budget)
             if found is not None:
-                built.setdefault(found.root.steps, []).append(found)
+                pilots.append(found)
+    return pilots
 
 
 def _polish(
