@@ -263,8 +263,13 @@ def py_spy_parts(
     return {name: counts[name] / total for name in counts} if total else {}
 
 
+WAITING = re.compile(r"\.select \(selectors\.py|\.poll \(selectors\.py|Event\.wait|Condition\.wait")
+
+
 def _part_of(stack: str, parts: list[tuple[str, str]], generic: list[tuple[str, str]]) -> str:
     frames = stack.split(";")  # py-spy writes the root first
+    if frames and WAITING.search(frames[-1]):
+        return "waiting (select, events)"  # py-spy without --native can count a wait as busy
     for frame in frames:
         for name, pattern in parts:
             if re.search(pattern, frame):
@@ -287,7 +292,8 @@ class Row:
     load: float
 
     def cells(self) -> str:
-        per_agent = [c / self.per_process for c in self.agent_cpu]
+        sizes = [min(self.per_process, self.n - k) for k in range(0, self.n, self.per_process)]
+        per_agent = [c / size for c, size in zip(self.agent_cpu, sizes, strict=True)]
         total = self.sim_cpu + sum(self.agent_cpu)
         return (
             f"| {self.n} | {self.per_process} | {self.state} | {self.sim_cpu:.3f} | "
@@ -302,10 +308,12 @@ HEADER = (
 )
 
 
-def run_n(n: int, args: argparse.Namespace, log_dir: Path) -> tuple[list[Row], list[str]]:
+def run_n(
+    n: int, per_process: int, args: argparse.Namespace, log_dir: Path
+) -> tuple[list[Row], list[str]]:
     rows: list[Row] = []
     profiles: list[str] = []
-    with fleet(n, args.agents_per_process, log_dir / f"n{n}") as f:
+    with fleet(n, per_process, log_dir / f"n{n}-k{per_process}") as f:
         wait_all(f.harnesses, "connected to their autopilot", _connected)
         for state in args.states:
             if state == "hover":
@@ -313,7 +321,7 @@ def run_n(n: int, args: argparse.Namespace, log_dir: Path) -> tuple[list[Row], l
             time.sleep(2.0)  # let start-up transients (imports, first frames) pass
             cpu = measure([f.sitl_pid, *f.agent_pids], args.window)
             rows.append(
-                Row(n, args.agents_per_process, state, cpu[f.sitl_pid],
+                Row(n, per_process, state, cpu[f.sitl_pid],
                     [cpu[p] for p in f.agent_pids], latest_rtf(f.sitl_log), os.getloadavg()[0])
             )  # fmt: skip
             print(rows[-1].cells(), flush=True)
@@ -324,7 +332,7 @@ def run_n(n: int, args: argparse.Namespace, log_dir: Path) -> tuple[list[Row], l
                     for name, cpu in sorted(threads.items(), key=lambda kv: -kv[1])
                     if cpu >= 0.001
                 )
-                profiles.append(f"- N={n}, {state}, {who}, CPU by thread: {text}")
+                profiles.append(f"- N={n}, K={per_process}, {state}, {who}, CPU by thread: {text}")
                 print(profiles[-1], flush=True)
             if args.profile:
                 for who, pid, parts, generic in (
@@ -336,7 +344,10 @@ def run_n(n: int, args: argparse.Namespace, log_dir: Path) -> tuple[list[Row], l
                         f"{name} {share:.0%}"
                         for name, share in sorted(shares.items(), key=lambda kv: -kv[1])
                     )
-                    profiles.append(f"- N={n}, {state}, {who}: {text or 'py-spy not available'}")
+                    profiles.append(
+                        f"- N={n}, K={per_process}, {state}, {who}, py-spy: "
+                        + (text or "py-spy not available")
+                    )
                     print(profiles[-1], flush=True)
     return rows, profiles
 
@@ -349,11 +360,7 @@ def write_results(args: argparse.Namespace, rows: list[Row], profiles: list[str]
         f"python3 benchmarks/agent_cpu.py --vehicles {' '.join(map(str, args.vehicles))} "
         f"--window {args.window:g} --states {' '.join(args.states)}"
         + (" --profile" if args.profile else "")
-        + (
-            f" --agents-per-process {args.agents_per_process}"
-            if args.agents_per_process > 1
-            else ""
-        )
+        + f" --agents-per-process {' '.join(map(str, args.agents_per_process))}"
     )
     text = "\n".join(
         [
@@ -392,16 +399,25 @@ def main() -> int:
     p.add_argument("--window", type=float, default=10.0)
     p.add_argument("--states", nargs="+", choices=("idle", "hover"), default=["idle", "hover"])
     p.add_argument("--profile", action="store_true", help="py-spy one agent and the simulator")
-    p.add_argument("--agents-per-process", type=int, default=1)
+    p.add_argument(
+        "--agents-per-process",
+        type=int,
+        nargs="+",
+        default=[1],
+        help="agents hosted per modquad-agent process (`--id A-B`); several values: each",
+    )
     p.add_argument("--no-write", action="store_true", help="print only")
     args = p.parse_args()
     rows: list[Row] = []
     profiles: list[str] = []
     with tempfile.TemporaryDirectory(prefix="agent-cpu-") as tmp:
-        for n in args.vehicles:
-            r, pr = run_n(n, args, Path(tmp))
-            rows += r
-            profiles += pr
+        for per_process in args.agents_per_process:
+            for n in args.vehicles:
+                if per_process > 1 and n <= per_process:
+                    continue  # one process for all: shown by the larger fleet
+                r, pr = run_n(n, per_process, args, Path(tmp))
+                rows += r
+                profiles += pr
     if not args.no_write:
         print(write_results(args, rows, profiles))
     return 0

@@ -1,0 +1,168 @@
+"""Several simulated agents in one `modquad-agent` process (`--id A-B`, the demo's
+--agents-per-process): each must still be its own agent on the wire.
+
+- no vehicle: one shared ground-station port hears each hosted agent as system i, component
+  191, from its own UDP socket; bad ranges and URL lists are one line, exit 2;
+- with vehicles: three agents in one process each take off through their own MAVSDK link and
+  hover at their barrier in offboard, answering their own ground station.
+"""
+
+from __future__ import annotations
+
+import os
+import socket
+import subprocess
+import sys
+import time
+
+import pytest
+from agent_harness import AgentHarness, free_udp_port
+from sitl_helpers import GroundStation, px4_mode, running_sitl
+
+os.environ.setdefault("MAVLINK20", "1")
+from pymavlink.dialects.v20 import common as mavlink
+
+from gcs.demo import agent_groups
+from onboard.phases import AGENT_COMPONENT, AgentStatus, Hold, Takeoff
+
+PX4_OFFBOARD = 6
+
+
+def _agent(*args: str) -> subprocess.Popen[str]:
+    return subprocess.Popen(
+        [sys.executable, "-m", "onboard.agent", *args],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+
+
+def _stop(process: subprocess.Popen[str]) -> str:
+    process.terminate()
+    try:
+        _, err = process.communicate(timeout=10)
+    except subprocess.TimeoutExpired:
+        process.kill()
+        _, err = process.communicate(timeout=5)
+    return err
+
+
+def _agent_senders(sock: socket.socket, want: int, timeout: float) -> dict[int, set[tuple]]:
+    """System id -> the UDP addresses its component-191 HEARTBEATs came from."""
+    parser = mavlink.MAVLink(None)
+    parser.robust_parsing = True
+    senders: dict[int, set[tuple]] = {}
+    deadline = time.monotonic() + timeout
+    sock.settimeout(0.2)
+    while len(senders) < want and time.monotonic() < deadline:
+        try:
+            data, address = sock.recvfrom(65535)
+        except TimeoutError:
+            continue
+        for msg in parser.parse_buffer(data) or []:
+            if msg.get_type() == "HEARTBEAT" and msg.get_srcComponent() == AGENT_COMPONENT:
+                senders.setdefault(msg.get_srcSystem(), set()).add(address)
+    return senders
+
+
+def test_hosted_agents_are_separate_components_with_their_own_sockets() -> None:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as gcs:
+        gcs.bind(("127.0.0.1", 0))
+        port = gcs.getsockname()[1]
+        process = _agent(
+            *("--id", "4-6", "--autopilot", f"udpin://127.0.0.1:{free_udp_port()}"),
+            *("--gcs", f"udpout:127.0.0.1:{port}"),
+        )
+        try:
+            senders = _agent_senders(gcs, 3, 30.0)
+        finally:
+            err = _stop(process)
+    assert sorted(senders) == [4, 5, 6], err
+    addresses = [next(iter(a)) for a in senders.values()]
+    assert all(len(a) == 1 for a in senders.values())
+    assert len(set(addresses)) == 3  # three sockets: the ground station answers each apart
+    assert process.returncode == 0 and "Traceback" not in err
+
+
+@pytest.mark.parametrize(
+    ("ids", "gcs", "expected"),
+    [
+        ("6-4", "udpout:127.0.0.1:14550", "empty id range"),
+        ("4-300", "udpout:127.0.0.1:14550", "module id must be 1..255"),
+        ("4-6", "udpout:127.0.0.1:14550,udpout:127.0.0.1:14551", "2 URLs for 3 agents"),
+        ("4-5", "udpout:127.0.0.1:14550,udpout:nowhere:1", "not an IPv4 address"),
+    ],
+)
+def test_bad_hosting_arguments_are_one_line_and_exit_2(ids: str, gcs: str, expected: str) -> None:
+    result = subprocess.run(
+        [
+            *(sys.executable, "-m", "onboard.agent", "--id", ids),
+            *("--autopilot", "udpin://127.0.0.1:14541", "--gcs", gcs),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert result.returncode == 2
+    lines = result.stderr.strip().splitlines()
+    assert len(lines) == 1 and expected in lines[0], result.stderr
+
+
+def test_autopilot_port_past_the_range_end_is_refused() -> None:
+    result = subprocess.run(
+        [
+            *(sys.executable, "-m", "onboard.agent", "--id", "1-3"),
+            *("--autopilot", "udpin://127.0.0.1:65534", "--gcs", "udpout:127.0.0.1:14550"),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert result.returncode == 2 and "port must be 1..65535" in result.stderr
+
+
+def test_agent_groups_cut_the_fleet_in_ranges() -> None:
+    assert agent_groups(41, 8) == [(1, 8), (9, 16), (17, 24), (25, 32), (33, 40), (41, 41)]
+    assert agent_groups(3, 1) == [(1, 1), (2, 2), (3, 3)]
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(300)
+def test_three_hosted_agents_fly_their_own_vehicles() -> None:
+    with running_sitl(3) as sitl:
+        harness = {i: AgentHarness(i) for i in (1, 2, 3)}
+        process = _agent(
+            *("--id", "1-3", "--autopilot", f"udpin://127.0.0.1:{sitl.offboard_port(1)}"),
+            *("--gcs", ",".join(h.url for h in harness.values())),
+        )
+        try:
+            for h in harness.values():
+                assert h.wait_status(AgentStatus.IDLE, None, 30) is not None, "agent not up"
+                assert h.upload([Takeoff(altitude_m=2.0), Hold()]) == 0
+            for h in harness.values():
+                deadline = time.monotonic() + 30
+                while h.start(0) != mavlink.MAV_RESULT_ACCEPTED:  # until MAVSDK has connected
+                    assert time.monotonic() < deadline, "start of phase 0 never accepted"
+                    time.sleep(0.5)
+            for i, h in harness.items():
+                word = h.wait_status(AgentStatus.WAITING, 1, 90)
+                assert word is not None, (i, h.got.statustexts[-4:])
+            modes = _vehicle_modes(sitl.gcs_port, 3.0)
+            assert modes == {1: {PX4_OFFBOARD}, 2: {PX4_OFFBOARD}, 3: {PX4_OFFBOARD}}
+        finally:
+            err = _stop(process)
+            for h in harness.values():
+                h.close()
+        assert "Traceback" not in err, err
+
+
+def _vehicle_modes(gcs_port: int, seconds: float) -> dict[int, set[int]]:
+    """PX4 main modes of each vehicle's HEARTBEATs on the simulator's GCS link."""
+    modes: dict[int, set[int]] = {}
+    with GroundStation(gcs_port) as gcs:
+        deadline = time.monotonic() + seconds
+        while (left := deadline - time.monotonic()) > 0:
+            for m in gcs._receive(left):
+                if m.get_type() == "HEARTBEAT" and m.get_srcComponent() == 1:
+                    modes.setdefault(m.get_srcSystem(), set()).add(px4_mode(m)[0])
+    return modes
