@@ -10,6 +10,7 @@
 from __future__ import annotations
 
 import os
+import re
 import socket
 import subprocess
 import sys
@@ -23,6 +24,7 @@ os.environ.setdefault("MAVLINK20", "1")
 from pymavlink.dialects.v20 import common as mavlink
 
 from gcs.demo import agent_groups
+from onboard.agent import build_parser, hosted_args
 from onboard.phases import AGENT_COMPONENT, AgentStatus, Hold, Takeoff
 
 PX4_OFFBOARD = 6
@@ -85,19 +87,40 @@ def test_hosted_agents_are_separate_components_with_their_own_sockets() -> None:
 
 
 @pytest.mark.parametrize(
-    ("ids", "gcs", "expected"),
+    ("ids", "autopilot", "gcs", "expected"),
     [
-        ("6-4", "udpout:127.0.0.1:14550", "empty id range"),
-        ("4-300", "udpout:127.0.0.1:14550", "module id must be 1..255"),
-        ("4-6", "udpout:127.0.0.1:14550,udpout:127.0.0.1:14551", "2 URLs for 3 agents"),
-        ("4-5", "udpout:127.0.0.1:14550,udpout:nowhere:1", "not an IPv4 address"),
+        ("4-6", "udpin://127.0.0.1:14541", "udpout:127.0.0.1:1,udpout:127.0.0.1:2", "2 URLs for 3"),
+        ("4-5", "udpin://127.0.0.1:14541", "udpout:127.0.0.1:1,udpout:nowhere:1", "not an IPv4"),
+        ("1-3", "udpin://127.0.0.1:65534", "udpout:127.0.0.1:14550", "port must be 1..65535"),
+        ("1-2", "serial:///dev/ttyUSB0:57600", "udpout:127.0.0.1:14550", "UDP or TCP URL"),
     ],
 )
-def test_bad_hosting_arguments_are_one_line_and_exit_2(ids: str, gcs: str, expected: str) -> None:
+def test_hosting_arguments_that_cannot_work_are_refused(
+    ids: str, autopilot: str, gcs: str, expected: str
+) -> None:
+    args = build_parser().parse_args(["--id", ids, "--autopilot", autopilot, "--gcs", gcs])
+    with pytest.raises(ValueError, match=re.escape(expected)):
+        hosted_args(args)
+
+
+def test_hosted_agents_get_consecutive_autopilot_ports() -> None:
+    args = build_parser().parse_args(
+        ["--id", "7-9", "--autopilot", "udpin://127.0.0.1:20007", "--gcs", "udpout:127.0.0.1:9"]
+    )
+    hosted = hosted_args(args)
+    assert [(a.id, a.autopilot, a.gcs) for a in hosted] == [
+        (7, "udpin://127.0.0.1:20007", "udpout:127.0.0.1:9"),
+        (8, "udpin://127.0.0.1:20008", "udpout:127.0.0.1:9"),
+        (9, "udpin://127.0.0.1:20009", "udpout:127.0.0.1:9"),
+    ]
+
+
+@pytest.mark.parametrize(("ids", "expected"), [("6-4", "empty id range"), ("4-300", "1..255")])
+def test_a_bad_id_range_is_one_line_and_exit_2(ids: str, expected: str) -> None:
     result = subprocess.run(
         [
             *(sys.executable, "-m", "onboard.agent", "--id", ids),
-            *("--autopilot", "udpin://127.0.0.1:14541", "--gcs", gcs),
+            *("--autopilot", "udpin://127.0.0.1:14541", "--gcs", "udpout:127.0.0.1:14550"),
         ],
         capture_output=True,
         text=True,
@@ -106,19 +129,6 @@ def test_bad_hosting_arguments_are_one_line_and_exit_2(ids: str, gcs: str, expec
     assert result.returncode == 2
     lines = result.stderr.strip().splitlines()
     assert len(lines) == 1 and expected in lines[0], result.stderr
-
-
-def test_autopilot_port_past_the_range_end_is_refused() -> None:
-    result = subprocess.run(
-        [
-            *(sys.executable, "-m", "onboard.agent", "--id", "1-3"),
-            *("--autopilot", "udpin://127.0.0.1:65534", "--gcs", "udpout:127.0.0.1:14550"),
-        ],
-        capture_output=True,
-        text=True,
-        timeout=60,
-    )
-    assert result.returncode == 2 and "port must be 1..65535" in result.stderr
 
 
 def test_agent_groups_cut_the_fleet_in_ranges() -> None:
