@@ -2,7 +2,7 @@
 
 Per shape and seed: random starts in a 50 m x 50 m box (heights 1..3 m), then
   - the default strategy ("assign": cheapest attainable placements, split tree whose parts
-    gather at hubs between their modules and the master, swaps),
+    gather at hubs between their modules and the master, pilot rebuilds, swaps),
   - the paper's strategy ("path": Christofides path split by distance),
   - the steps planner with the same starts (ids in reading order),
 each as total distance / reference (best placement found, straight flights: a lower bound,
@@ -41,6 +41,29 @@ RESULTS = _HERE / "results" / "distance.md"
 SEEDS = (0, 1, 2)
 BOX_M = 50.0
 GOAL = 1.10
+# Measured by hand (2026-12-13), kept with the table: the pilot builder's effect, and why
+# bridge24 seed 1 stays above the goal.
+NOTES = [
+    "Before the pilot builder (planner/distance.py `_PilotBuilder`; same day, same seeds): "
+    "13/15 within the goal, median 1.072, worst 1.120 (random25_branchy_s1 seed 1, now "
+    "1.077); bridge24 seed 1 was 1.113.",
+    "",
+    "bridge24 seed 1 misses the goal. Its attainable bound alone is 1.064 x the reference "
+    "(444.4 m against 417.7 m: no module starts where the best translation wants the final "
+    "master), so 1.10 leaves 3.4 % of the attainable bound for detours; the plan flies 4.2 % "
+    "more than straight flights from its own placement (17.2 m of detours at hubs, and 1.6 m "
+    "because its assignment is not the straight-optimal one). What was measured on it: a "
+    "relaxation without the shape (any tree over the modules that fits 7 docking steps, each "
+    "module on its straight-optimal cell, simulated annealing) reaches 1.092, 9 steps 1.088; "
+    "that same tree put on the planner's cells costs 1.126, because a hub must sit on its "
+    "split's docking-master cell (the middle of a contact line), which moves its x by up to "
+    "4.5 m from where the relaxation puts it. Within the shape, at 7 steps: 12 final masters, "
+    "8 docking-master cells per split, 16 options per pilot node, a subtree-rebuild local "
+    "search and hub swaps with an optimal re-assignment of the leaves all stay at 1.106 or "
+    "above; 8 steps (+3 over the steps planner) give 1.101, and 1.096 only with a nested "
+    "16-option pilot over 6 final masters (223 s, not used).",
+    "",
+]
 
 
 def starts_for(n: int, seed: int) -> dict[int, tuple[float, float, float]]:
@@ -160,6 +183,7 @@ def main() -> None:
             "(the planner tries up to +2 and takes a step more only when it saves at least 1 % "
             "of the distance).",
             "",
+            *NOTES,
         ]
     )
     RESULTS.parent.mkdir(parents=True, exist_ok=True)

@@ -106,6 +106,7 @@ POLISH = 4  # trees per step count that get the swap search (the cheapest as bui
 KICK_SWAPS = 3
 PILOT_MAX_MODULES = 64  # beyond, greedy trees only
 PILOT_TREES = 2  # greedy trees per step count rebuilt with the pilot builder
+PILOT_TREES_MEDIUM = 1  # above VARIANTS_MAX_MODULES (measured: the same plans, 2/3 the CPU)
 PILOT_OPTIONS = 8  # options completed per node by the pilot builder
 PILOT_MIN_CELLS = 3  # smaller nodes: greedy (a 2-cell node has one option anyway)
 
@@ -653,7 +654,8 @@ def _assign_strategy(
     # it, and every pilot tree (cheaper as built, but the swaps do not keep that order).
     chosen = {steps: sorted(found, key=lambda b: b.cost)[:POLISH] for steps, found in built.items()}
     if n <= PILOT_MAX_MODULES:
-        for pilot in _pilot_trees(built, cells, points, offsets, width, cache):
+        per_steps = PILOT_TREES if n <= VARIANTS_MAX_MODULES else PILOT_TREES_MEDIUM
+        for pilot in _pilot_trees(built, cells, points, offsets, width, cache, per_steps):
             chosen.setdefault(pilot.root.steps, []).append(pilot)
     partners = _swap_partners(points)
     best_by_budget: dict[int, tuple[float, Plan]] = {}
@@ -721,12 +723,13 @@ def _pilot_trees(
     offsets: np.ndarray,
     width: float,
     cache: _SplitCache,
+    per_steps: int,
 ) -> list[_Built]:
-    """The PILOT_TREES cheapest greedy trees per step count rebuilt by the pilot builder
+    """The `per_steps` cheapest greedy trees per step count rebuilt by the pilot builder
     (each costs about PILOT_OPTIONS times its depth greedy trees, so not all of them)."""
     pilots = []
     for steps in sorted(built):
-        for b in sorted(built[steps], key=lambda b: b.cost)[:PILOT_TREES]:
+        for b in sorted(built[steps], key=lambda b: b.cost)[:per_steps]:
             builder = _PilotBuilder(cells, points, width, b.splits, cache)
             found = _build_for_root(builder, offsets, b.root_module, b.root_cell, b.budget)
             if found is not None:

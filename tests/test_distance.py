@@ -10,7 +10,9 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
+from planner import distance
 from planner.api import make_plan
+from planner.assembly import plan_assembly
 from planner.assignment import (
     assign,
     assign_fixing,
@@ -21,6 +23,7 @@ from planner.assignment import (
 from planner.distance import hamiltonian_path, path_length, plan_distance
 from planner.distance_model import module_positions_after, total_distance_m
 from planner.errors import InputError
+from planner.master import select_master
 from planner.plan import Plan, load_plan
 from planner.random_shapes import random_polyomino
 from planner.shapes import Shape, load_shape
@@ -97,6 +100,32 @@ def test_distance_plan_beats_the_step_plan_on_spread_starts() -> None:
     distance_plan = make_plan(shape, "distance", starts)
     assert distance_plan.metrics["total_distance_m"] < 0.8 * steps_plan.metrics["total_distance_m"]
     assert distance_plan.docking_steps <= steps_plan.docking_steps + 2
+
+
+@settings(max_examples=10, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(n=st.integers(4, 16), shape_seed=st.integers(0, 10_000), start_seed=st.integers(0, 10_000))
+def test_pilot_trees_never_fly_more_than_greedy_trees(
+    n: int, shape_seed: int, start_seed: int
+) -> None:
+    shape = random_polyomino(n, shape_seed)
+    cells = shape.sorted_cells()
+    points = np.array(list(random_starts(n, start_seed).values()))
+    offsets = cell_positions(cells, 0.5)
+    root_cell = cells.index(select_master(cells))
+    budget = plan_assembly(shape).docking_steps + 1
+    cache = distance._SplitCache(0.5, 24)
+    greedy = distance._build_for_root(
+        distance._GroupBuilder(cells, points, 0.5, 24, cache), offsets, 0, root_cell, budget
+    )
+    pilot = distance._build_for_root(
+        distance._PilotBuilder(cells, points, 0.5, 24, cache), offsets, 0, root_cell, budget
+    )
+    assert greedy is not None and pilot is not None
+    assert pilot.cost <= greedy.cost + 1e-6
+    assert pilot.root.steps <= budget
+    # Each module on exactly one cell, the root module where it was put.
+    assert sorted(pilot.assignment.module_at.tolist()) == list(range(n))
+    assert pilot.assignment.module_at[root_cell] == 0
 
 
 def test_reference_search_finds_the_exact_optimum_of_a_translated_copy() -> None:
