@@ -26,6 +26,7 @@ from pymavlink.dialects.v20 import common as mavlink
 from gcs.demo import agent_groups
 from onboard.agent import build_parser, hosted_args
 from onboard.phases import AGENT_COMPONENT, AgentStatus, Hold, Takeoff
+from tests.cli_helpers import run_gcs
 
 PX4_OFFBOARD = 6
 
@@ -176,3 +177,10 @@ def _vehicle_modes(gcs_port: int, seconds: float) -> dict[int, set[int]]:
                 if m.get_type() == "HEARTBEAT" and m.get_srcComponent() == 1:
                     modes.setdefault(m.get_srcSystem(), set()).add(px4_mode(m)[0])
     return modes
+
+
+def test_demo_refuses_a_group_size_below_one() -> None:
+    result = run_gcs("demo", "t5", "--agents-per-process", "0", timeout=30.0)
+    assert result.returncode == 2, result.stderr
+    lines = result.stderr.strip().splitlines()
+    assert len(lines) == 1 and "--agents-per-process" in lines[0], result.stderr
