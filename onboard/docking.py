@@ -158,6 +158,10 @@ class DockingConfig:
     # wide: closing in is what makes the small, flaky far tag big and steady. Near (below
     # far_m) it is the tight funnel above.
     far_m: float = 1.5
+    # Further still (a tag of <= 40 px: its face yaw is noise of tens of degrees) we pursue the
+    # tag: turn to centre its bearing and close in while it is within pursuit_bearing.
+    pursuit_m: float = 2.5
+    pursuit_bearing: float = math.radians(10.0)
     far_cross_per_m: float = 0.3  # extra cross tolerance per metre beyond far_m
     far_yaw_per_m: float = math.radians(4.0)
     # Lost tag / retries.
@@ -206,6 +210,8 @@ class DockingController:
         self.config = config or DockingConfig()
 
     def aligned(self, err: LineError) -> bool:
+        if err.along > self.config.pursuit_m:
+            return abs(math.atan2(err.cross, err.along)) <= self.config.pursuit_bearing
         cross_tol, vertical_tol, yaw_tol = self.config.funnel(err.along)
         return (
             abs(err.cross) <= cross_tol
@@ -243,11 +249,17 @@ class DockingController:
         closing: bool,
         integral: tuple[float, float] = (0.0, 0.0),
         target: BodyVelocity = HOVER,
+        fresh: bool = True,
     ) -> BodyVelocity:
         """Steer onto the line and keep pace with the target; close the gap only when
-        `closing` (aligned enough)."""
+        `closing` (aligned enough). Far away, pursue the tag instead (see pursuit_m): turn
+        toward it on fresh measurements only, and hold the heading between them (the filter's
+        prediction does not know our turn: steering on it overshoots into a swing)."""
         right, up = self.lateral(err, integral, target)
         along = target.forward + (self.approach_speed(err.along) if closing else 0.0)
+        if err.along > self.config.pursuit_m:
+            turn = -math.atan2(err.cross, err.along) if fresh else 0.0
+            return err.body(along, 0.0, up, turn)
         return err.body(along, right, up, self.yaw_gain(err.along) * err.yaw)
 
     def yaw_gain(self, along: float) -> float:
@@ -480,7 +492,7 @@ class DockingSession:
             return self._enter_final(now, err)
         closing = ctl.aligned(err)
         self._enter(DockState.APPROACH if closing else DockState.ALIGN, now)
-        command = ctl.command(err, closing, self._integral, self._target)
+        command = ctl.command(err, closing, self._integral, self._target, fresh)
         gap = err.along - c.contact_m
         if gap <= c.blind_m + 0.03:
             # At the blind-entry gap: hold the gap (the wind pushes both modules) and settle

@@ -111,6 +111,16 @@ def test_far_away_the_funnel_lets_us_close_in_while_still_off_the_line() -> None
     assert not ctl.aligned(near)  # near the face the funnel is tight
 
 
+def test_far_away_we_turn_toward_the_tag_on_fresh_frames_and_hold_the_heading_between() -> None:
+    ctl = DockingController()
+    far = LineError.from_pose(pose(lateral=0.5, distance=4.0, yaw_deg=30.0))  # yaw: noise
+    seen = ctl.command(far, closing=ctl.aligned(far), fresh=True)
+    assert seen.yaw_offset == pytest.approx(-math.atan2(0.5, 4.0))  # right, toward the tag
+    assert seen.right == 0.0
+    predicted = ctl.command(far, closing=ctl.aligned(far), fresh=False)
+    assert predicted.yaw_offset == 0.0
+
+
 def test_lost_tag_backs_off_then_reacquires() -> None:
     session = DockingSession()
     session.step(0.0, pose(distance=0.8), latched=False)
