@@ -106,6 +106,14 @@ def test_unwritable_outputs_fail_before_planning_in_one_line(tmp_path: Path) -> 
     assert "/nonexistent/dir/x.png: cannot write the plot: no such directory" in line
     line = one_error_line(run_gcs("plan", "square3", "--plot", ".", cwd=tmp_path))
     assert "cannot write the plot: it is a directory" in line
+    line = one_error_line(run_gcs("plan", "square3", "--plot", "p.json", cwd=tmp_path))
+    assert "p.json: cannot write the plot: '.json' is not an image type" in line
+    line = one_error_line(run_gcs("plan", "square3", "--plot", "picture", cwd=tmp_path))
+    assert "picture: cannot write the plot: no suffix is not an image type" in line
+    line = one_error_line(
+        run_gcs("plan", "square3", "--out", "p.png", "--plot", "p.png", cwd=tmp_path)
+    )
+    assert "p.png: cannot write the plot: it is the plan file" in line
     assert not (tmp_path / "plan.json").exists()
 
 

@@ -161,6 +161,7 @@ def test_cli_bad_current_is_one_line_exit_2(tmp_path: Path, content: str, expect
         ("--plot", "/nonexistent/dir/x.png", "cannot write the plot: no such directory"),
         ("--plot", ".", "cannot write the plot: it is a directory"),
         ("--out", "/nonexistent/dir/p.json", "cannot write the plan: no such directory"),
+        ("--plot", "re.txt", "cannot write the plot: '.txt' is not an image type"),
     ],
 )
 def test_cli_unwritable_outputs_are_one_line_exit_2(

@@ -107,6 +107,9 @@ def check_outputs(out: str, plot: str | None) -> None:
     _check_writable(out, "plan")
     if plot:
         _check_writable(plot, "plot")
+        _check_image_type(plot)
+        if Path(plot).resolve() == Path(out).resolve():
+            raise InputError(f"{plot}: cannot write the plot: it is the plan file (--out)")
 
 
 def write_plan(plan: Plan, out: str) -> None:
@@ -124,6 +127,19 @@ def write_plot(plan: Plan, path: str, title: str) -> None:
     except OSError as exc:
         raise InputError(f"{path}: cannot write the plot ({exc.strerror})") from None
     print(f"  plot -> {path}")
+
+
+def _check_image_type(path: str) -> None:
+    """The plot's type comes from its suffix (matplotlib's savefig); without a known one it
+    would fail after planning, or (no suffix) write PATH.png instead of PATH."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+
+    suffix = Path(path).suffix.lower().lstrip(".")
+    if suffix not in FigureCanvasAgg.get_supported_filetypes():
+        found = f"'.{suffix}'" if suffix else "no suffix"
+        raise InputError(
+            f"{path}: cannot write the plot: {found} is not an image type (use .png, .svg, .pdf)"
+        )
 
 
 def _check_writable(path: str, what: str) -> None:
