@@ -27,7 +27,8 @@ import signal
 import sys
 import threading
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
+from concurrent.futures import ThreadPoolExecutor
 from typing import Any
 
 from pymavlink.dialects.v20 import common as mavlink
@@ -86,6 +87,8 @@ ALT_GAIN = 1.0  # 1/s
 ABORT_HOLD_S = 2.0
 CONNECT_WAIT_S = 30.0
 GCS_TICK_S = 0.05  # the link's timers; messages are read as they arrive
+WALL_TIMEOUT_FACTOR = 5.0  # a phase timed on the simulator's clock still ends this much later
+EXECUTOR_THREADS = 3  # per agent: a camera read, a tag detection and a MAVSDK call at once
 
 
 class PhaseFailed(RuntimeError):
@@ -101,6 +104,7 @@ class LatchSource:
         self.module_id = module_id
         self.latches: dict[str, int] = {}
         self.master: int | None = None
+        self.sim_time_s: float | None = None  # the simulator's clock, as of the latest sample
         self._lock = threading.Lock()
         self._sub = session.declare_subscriber(latch_key(module_id), self._on_sample)
 
@@ -109,11 +113,14 @@ class LatchSource:
             data = json.loads(sample.payload.to_bytes())
             faces = {f: o for f, o in data.get("faces", {}).items() if o is not None}
             master = data.get("master")
+            stamp = data.get("t")
         except (ValueError, AttributeError):
             return
         with self._lock:
             self.latches = faces
             self.master = master
+            if isinstance(stamp, int | float) and math.isfinite(stamp):
+                self.sim_time_s = max(self.sim_time_s or 0.0, float(stamp))
 
     def latched(self, face: Face | None = None) -> bool:
         with self._lock:
@@ -252,7 +259,7 @@ class Agent:
             phase = self.phases[self.seq]
             self.gcs.statustext(f"phase {self.seq} start: {describe(phase)}")
             try:
-                await asyncio.wait_for(self._run(phase), phase.effective_timeout_s)
+                await self._within(self._run(phase), phase.effective_timeout_s)
             except TimeoutError:
                 self._fail(
                     f"phase {self.seq} {phase.kind.name} timed out after {phase.effective_timeout_s:g} s"
@@ -270,6 +277,37 @@ class Agent:
             if self.phases[self.seq].barrier:
                 self._set_status(AgentStatus.PASSIVE if self.passive else AgentStatus.WAITING)
                 return
+
+    def _phase_clock(self) -> Callable[[], float]:
+        """Phase timeouts run on the simulator's clock when it is known (its latch sensor
+        stamps every sample, at least once a second): a simulator slowed down by a busy
+        machine then gets its phases as much simulated time as at full speed (a STAGE of
+        hourglass41 timed out after 120 wall seconds at 0.4x real time). Else monotonic."""
+        latch = self.latch
+        if latch is None or latch.sim_time_s is None:
+            return time.monotonic
+        return lambda: latch.sim_time_s or 0.0
+
+    async def _within(self, work: Any, timeout_s: float) -> None:
+        """Await `work`; TimeoutError after `timeout_s` on the phase clock, or after
+        WALL_TIMEOUT_FACTOR times that in wall time (a simulator that stopped)."""
+        task = asyncio.ensure_future(work)
+        clock = self._phase_clock()
+        start, wall_start = clock(), time.monotonic()
+        try:
+            while True:
+                done, _ = await asyncio.wait({task}, timeout=min(0.5, timeout_s))
+                if done:
+                    return task.result()
+                if clock() - start > timeout_s or (
+                    time.monotonic() - wall_start > WALL_TIMEOUT_FACTOR * timeout_s
+                ):
+                    raise TimeoutError
+        finally:
+            if not task.done():
+                task.cancel()
+                with contextlib.suppress(asyncio.CancelledError, Exception):
+                    await task
 
     def _fail(self, reason: str) -> None:
         # The reason goes out last: it is the text a ground station shows with the FAILED state.
@@ -794,6 +832,10 @@ def _close_all(agents: list[Agent], shared_zenoh: Any) -> None:
 async def _serve(agents: list[Agent]) -> int:
     stop = asyncio.Event()
     loop = asyncio.get_running_loop()
+    # Each agent keeps blocking calls in the default executor (camera reads that wait for the
+    # next frame, tag detection, MAVSDK calls); its default size (CPUs + 4) made agents hosted
+    # together wait for each other's frames.
+    loop.set_default_executor(ThreadPoolExecutor(max_workers=4 + EXECUTOR_THREADS * len(agents)))
     for sig in (signal.SIGINT, signal.SIGTERM):
         loop.add_signal_handler(sig, stop.set)
     await asyncio.gather(*(agent.run(stop) for agent in agents))

@@ -1,0 +1,85 @@
+"""Phase timeouts on the simulator's clock: a demo on a busy machine runs the simulator below
+real time, and a phase must get as much simulated time as at full speed (hourglass41 failed
+a STAGE after 120 wall seconds and a DOCK after 360 at 0.1-0.4x real time). The clock is the
+latch sensor's sim-time stamp; without one (hardware without it, or no sample yet) it is the
+monotonic clock; a simulator that stopped still times out, after 5x the timeout in wall time.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import time
+from collections.abc import Iterator
+from types import SimpleNamespace
+
+import pytest
+
+from onboard.agent import WALL_TIMEOUT_FACTOR, Agent, build_parser, hosted_args
+
+
+@pytest.fixture
+def agent() -> Iterator[Agent]:
+    args = build_parser().parse_args(
+        ["--id", "9", "--autopilot", "udpin://127.0.0.1:9", "--gcs", "udpout:127.0.0.1:9"]
+    )
+    one = Agent(hosted_args(args)[0])
+    yield one
+    one.latch = None  # the tests' stand-in has nothing to close
+    one.close()
+
+
+def _timed(agent: Agent, seconds: float, timeout_s: float, tick: float = 0.0) -> tuple[bool, float]:
+    """Run a phase of `seconds` (wall) under `timeout_s`, the sim clock advancing `tick` s every
+    50 ms; (timed out, wall seconds taken)."""
+    latch = SimpleNamespace(sim_time_s=100.0)
+    agent.latch = latch  # type: ignore[assignment]
+
+    async def advance() -> None:
+        while True:
+            await asyncio.sleep(0.05)
+            latch.sim_time_s += tick
+
+    async def run() -> bool:
+        clock = asyncio.create_task(advance())
+        try:
+            await agent._within(asyncio.sleep(seconds), timeout_s)
+            return False
+        except TimeoutError:
+            return True
+        finally:
+            clock.cancel()
+
+    t0 = time.monotonic()
+    timed_out = asyncio.run(run())
+    return timed_out, time.monotonic() - t0
+
+
+def test_a_slow_simulator_gives_the_phase_its_simulated_time(agent: Agent) -> None:
+    # sim at 0.1x real time: 1 wall second is 0.1 simulated seconds, well inside 0.5 s
+    timed_out, took = _timed(agent, seconds=1.0, timeout_s=0.5, tick=0.005)
+    assert not timed_out and took >= 1.0
+
+
+def test_a_fast_simulator_ends_the_phase_on_its_own_clock(agent: Agent) -> None:
+    # sim at 10x: a 3 s timeout is reached after ~0.3 wall seconds
+    timed_out, took = _timed(agent, seconds=10.0, timeout_s=3.0, tick=0.5)
+    assert timed_out and took < 2.0
+
+
+def test_a_stopped_simulator_still_times_out_on_the_wall_clock(agent: Agent) -> None:
+    timed_out, took = _timed(agent, seconds=10.0, timeout_s=0.2, tick=0.0)
+    assert timed_out and WALL_TIMEOUT_FACTOR * 0.2 <= took < 5.0
+
+
+def test_without_a_sim_stamp_the_phase_runs_on_the_monotonic_clock(agent: Agent) -> None:
+    agent.latch = SimpleNamespace(sim_time_s=None)  # type: ignore[assignment]
+
+    async def run() -> bool:
+        try:
+            await agent._within(asyncio.sleep(10.0), 0.3)
+        except TimeoutError:
+            return True
+        return False
+
+    t0 = time.monotonic()
+    assert asyncio.run(run()) and time.monotonic() - t0 < 1.2
