@@ -13,7 +13,7 @@ from planner.plan import load_plan
 from planner.shapes import load_shape
 from planner.starts import parse_starts
 from planner.validate import validate_plan
-from tests.cli_helpers import run_gcs
+from tests.cli_helpers import run_gcs, run_main
 
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 
@@ -100,20 +100,26 @@ def test_unwritable_outputs_fail_before_planning_in_one_line(tmp_path: Path) -> 
     assert "nodir/plan.json: cannot write the plan: no such directory" in line
     line = one_error_line(run_gcs("plan", "square3", "--plot", "nodir/p.png", cwd=tmp_path))
     assert "nodir/p.png: cannot write the plot" in line
-    line = one_error_line(
-        run_gcs("plan", "square3", "--plot", "/nonexistent/dir/x.png", cwd=tmp_path)
-    )
-    assert "/nonexistent/dir/x.png: cannot write the plot: no such directory" in line
-    line = one_error_line(run_gcs("plan", "square3", "--plot", ".", cwd=tmp_path))
-    assert "cannot write the plot: it is a directory" in line
-    line = one_error_line(run_gcs("plan", "square3", "--plot", "p.json", cwd=tmp_path))
-    assert "p.json: cannot write the plot: '.json' is not an image type" in line
-    line = one_error_line(run_gcs("plan", "square3", "--plot", "picture", cwd=tmp_path))
-    assert "picture: cannot write the plot: no suffix is not an image type" in line
-    line = one_error_line(
-        run_gcs("plan", "square3", "--out", "p.png", "--plot", "p.png", cwd=tmp_path)
-    )
-    assert "p.png: cannot write the plot: it is the plan file" in line
+
+
+@pytest.mark.parametrize(
+    ("args", "expected"),
+    [
+        (["--plot", "/nonexistent/dir/x.png"], "x.png: cannot write the plot: no such directory"),
+        (["--plot", "{tmp}"], "cannot write the plot: it is a directory"),
+        (["--plot", "{tmp}/p.json"], "p.json: cannot write the plot: '.json' is not an image"),
+        (["--plot", "{tmp}/picture"], "picture: cannot write the plot: no suffix is not an image"),
+        (["--out", "{tmp}/p.png", "--plot", "{tmp}/p.png"], "p.png: cannot write the plot: it is the plan"),
+    ],
+)  # fmt: skip
+def test_bad_plot_paths_fail_before_planning_in_one_line(
+    tmp_path: Path, args: list[str], expected: str
+) -> None:
+    # In this process (run_main): each case is one line, and nothing is written.
+    out = ["--out", str(tmp_path / "plan.json")]
+    args = out + [a.replace("{tmp}", str(tmp_path)) for a in args]
+    assert expected in one_error_line(run_main("plan", "square3", *args))
+    assert list(tmp_path.iterdir()) == []
     assert not (tmp_path / "plan.json").exists()
 
 

@@ -17,7 +17,7 @@ from planner.random_shapes import random_polyomino
 from planner.reconfigure import plan_reconfiguration
 from planner.shapes import Shape, Structure, StructureModule, load_shape, parse_shape
 from planner.validate import validate_plan
-from tests.cli_helpers import run_gcs
+from tests.cli_helpers import run_gcs, run_main
 
 
 def structure_of(shape: Shape) -> Structure:
@@ -159,24 +159,25 @@ def test_cli_bad_current_is_one_line_exit_2(tmp_path: Path, content: str, expect
     ("option", "path", "expected"),
     [
         ("--plot", "/nonexistent/dir/x.png", "cannot write the plot: no such directory"),
-        ("--plot", ".", "cannot write the plot: it is a directory"),
+        ("--plot", "{tmp}", "cannot write the plot: it is a directory"),
         ("--out", "/nonexistent/dir/p.json", "cannot write the plan: no such directory"),
-        ("--plot", "re.txt", "cannot write the plot: '.txt' is not an image type"),
+        ("--plot", "{tmp}/re.txt", "cannot write the plot: '.txt' is not an image type"),
     ],
 )
 def test_cli_unwritable_outputs_are_one_line_exit_2(
     tmp_path: Path, option: str, path: str, expected: str
 ) -> None:
     modules = [{"id": i + 1, "cell": [i, 0], "heading": "+x"} for i in range(5)]
-    (tmp_path / "line.json").write_text(json.dumps({"modules": modules}))
-    result = run_gcs(
-        "reconfigure-plan", "--from", "line.json", "--to", "t5", option, path, cwd=tmp_path
-    )
+    current = tmp_path / "line.json"
+    current.write_text(json.dumps({"modules": modules}))
+    out = ["--out", str(tmp_path / "plan.json")] if option != "--out" else []
+    path = path.replace("{tmp}", str(tmp_path))
+    # In this process (run_main): an escaping exception would fail the test by itself.
+    result = run_main("reconfigure-plan", "--from", str(current), "--to", "t5", *out, option, path)
     assert result.returncode == 2
     lines = result.stderr.strip().splitlines()
     assert len(lines) == 1 and expected in lines[0], result.stderr
-    assert "Traceback" not in result.stderr
-    assert not (tmp_path / "plan.json").exists()
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["line.json"]
 
 
 def test_pieces_whose_cameras_face_each_other_are_broken_and_the_reason_recorded() -> None:
