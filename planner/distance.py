@@ -451,7 +451,9 @@ class _PilotBuilder(_GroupBuilder):
     completed tree costs least (exact) is taken; its parts are then built the same way.
 
     Never costlier than the greedy tree (before the swap search): the greedy choice is among
-    those completed, and by induction each part's pilot tree costs at most its greedy one.
+    those completed (unless PILOT_OPTIONS completions fail first, never seen), and by
+    induction each part's pilot tree costs at most its greedy one. Should a pilot tree not
+    come out at all, the greedy trees still stand (`_pilot_trees` skips it).
     The greedy score sees only the node's own dock and straight flights below; completing
     the options sees the detours of every dock below too (measured: 1.145 -> 1.077 on
     random25_branchy_s1 seed 1 at 7 steps)."""
