@@ -25,6 +25,7 @@ from pathlib import Path
 # shadow the planner package: take it off.
 sys.path[:] = [p for p in sys.path if Path(p or ".").resolve() != Path(__file__).resolve().parent]
 
+import cv2  # noqa: E402
 import numpy as np  # noqa: E402
 
 from gcs.missions import StagingConfig  # noqa: E402
@@ -326,10 +327,16 @@ def detection_fps(frames: int = 200) -> float:
     world = World(2, layout=[(0.0, 0.0, 0.0), (-1.5, 0.1, 0.05)], seed=1)
     frame = Renderer(calibration).render(world.snapshot(), 2)
     detector = TagDetector(calibration)
-    start = time.perf_counter()
-    for _ in range(frames):
-        detector.find(frame, 2)
-    return frames / (time.perf_counter() - start)
+    # One core, CPU time: on a shared machine the wall clock measures the neighbours.
+    threads = cv2.getNumThreads()
+    cv2.setNumThreads(1)
+    try:
+        start = time.process_time()
+        for _ in range(frames):
+            detector.find(frame, 2)
+        return frames / (time.process_time() - start)
+    finally:
+        cv2.setNumThreads(threads)
 
 
 def _logged(trial: Trial) -> Trial:  # progress on stderr; --log reads these lines back
@@ -460,7 +467,8 @@ def main(argv: list[str] | None = None) -> int:
             else f"{wall:.0f} s wall on this machine (2 shared cores)."
         ),
         "",
-        f"Detection + pose on a rendered 640x480 frame (one tag, one core): **{fps:.0f} fps**.",
+        f"Detection + pose on a rendered 640x480 frame (one tag, one core, CPU time): "
+        f"**{fps:.0f} fps**.",
         "",
         "| case | snapped | lateral mm p50 / p95 / max | vertical mm p50 / max "
         "| yaw deg p50 / p95 / max | tag acquired -> snap s p50 / p95 | trials needing a retry |",
