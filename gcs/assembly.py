@@ -580,9 +580,11 @@ class Assembly:
             away = result is None and v.agent.last_heartbeat <= self._start_sent.get(
                 mission.vehicle, 0.0
             )
-            if not (
-                busy or away
-            ):  # "not yet" (autopilot still connecting) is retried until timeout
+            # Retried until the step's timeout: "not yet" (autopilot still connecting), and no
+            # answer from an agent we still hear (a lossy link: its silence rule catches a dead
+            # one). Only an explicit refusal counts toward START_TRIES.
+            unanswered = result is None
+            if not (busy or away or unanswered):
                 tries = self._start_tries.get(mission.vehicle, 0) + 1
                 self._start_tries[mission.vehicle] = tries
                 if tries >= START_TRIES:
