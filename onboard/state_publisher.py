@@ -3,9 +3,9 @@
 Key `modquad/agent/<id>/state`, one JSON object per sample at the agent's report rate (4 Hz):
 {"id", "t" (unix s), "seq", "phase" (kind name or null), "status" (AgentStatus name),
  "passive", "dock": null or {"state", "attempts", "lateral_m", "vertical_m", "distance_m",
- "yaw_deg", "reason"}, "setpoints": {"sent", "max_gap_s"}} (the offboard setpoint stream toward
-the autopilot: how many were sent and the longest gap between two, which PX4's offboard
-failsafe would punish above 0.5 s).
+ "yaw_deg", "reason"}, "setpoints": {"sent", "max_gap_s"}} (the setpoints the agent handed to MAVSDK, which streams
+the latest at 20 Hz itself: how many, and the longest gap between two hand-overs; the agent
+re-asserts every 0.25 s, so a gap near PX4's 1 s offboard-loss timeout means a stalled agent).
 """
 
 from __future__ import annotations
