@@ -56,7 +56,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         return int(args.func(args) or 0)
     except InputError as exc:
-        print(f"modquad-gcs: error: {exc}", file=sys.stderr)
+        print(f"modquad-gcs: error: {' '.join(str(exc).split())}", file=sys.stderr)  # one line
         return EXIT_BAD_INPUT
     except KeyboardInterrupt:
         print("modquad-gcs: interrupted", file=sys.stderr)

@@ -30,7 +30,7 @@ import zenoh
 
 from gcs.fleet import Fleet, FleetEvent, Vehicle
 from planner.errors import InputError
-from sitl_mock.zenoh_session import open_session
+from sitl_mock.zenoh_session import error_reason, open_session
 
 FLEET_KEY = "modquad/gcs/fleet"
 EVENTS_KEY = "modquad/gcs/events"
@@ -119,8 +119,7 @@ class FleetStatePublisher:
         try:
             session = open_session(connect=[endpoint], mode="client")
         except Exception as exc:  # zenoh.ZError: bad endpoint or no router there
-            reason = str(exc).split(" at /", 1)[0].strip()  # drop the Rust source location
-            raise InputError(f"--zenoh {endpoint}: {reason}") from None
+            raise InputError(f"--zenoh {endpoint}: {error_reason(exc)}") from None
         return cls(session, rate_hz=rate_hz, owns_session=True)
 
     def publish_fleet(self, fleet: Fleet, now: float | None = None) -> bool:

@@ -36,6 +36,7 @@ from onboard.signing import FleetKey, load_key
 from sitl_mock.autopilot import Autopilot
 from sitl_mock.links import UdpLink
 from sitl_mock.world import World
+from sitl_mock.zenoh_session import error_reason
 
 READY_PREFIX = "modquad-sitl: ready"
 SYSIDS_PER_GCS_PORT = 240  # keeps clear of 245 (MAVSDK), 250-255 (QGC, MAVProxy, pymavlink)
@@ -389,8 +390,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     except Exception as error:  # zenoh raises its own types for bad or busy endpoints
         simulator.close()
         flag = f"--zenoh {options.zenoh}" if options.zenoh else f"--zenoh-connect {options.zenoh_connect}"  # fmt: skip
-        reason = str(error).split(" at /", 1)[0]  # zenoh appends its Rust source location
-        print(f"modquad-sitl: error: {flag}: {reason}", file=sys.stderr)
+        message = " ".join(f"{flag}: {error_reason(error)}".split())  # one line, whatever the input
+        print(f"modquad-sitl: error: {message}", file=sys.stderr)
         return 2
 
     def stop(signum: int, frame: FrameType | None) -> None:

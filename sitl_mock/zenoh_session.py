@@ -23,3 +23,9 @@ def open_session(
     config.insert_json5("listen/endpoints", json.dumps(listen or []))
     config.insert_json5("connect/endpoints", json.dumps(connect or []))
     return zenoh.open(config)
+
+
+def error_reason(error: BaseException) -> str:
+    """A Zenoh error as one line: its text without the Rust source location zenoh appends,
+    whitespace (newlines from a bad endpoint included) collapsed."""
+    return " ".join(str(error).split(" at /", 1)[0].split())

@@ -26,7 +26,7 @@ from unittest import mock
 
 import pytest
 from cli_helpers import run_gcs, run_main
-from hypothesis import HealthCheck, given, settings
+from hypothesis import HealthCheck, example, given, settings
 from hypothesis import strategies as st
 
 from gcs import cli as gcs_cli
@@ -386,6 +386,7 @@ def _gcs_commands() -> set[str]:
 
 @SETTINGS
 @given(argv=GCS_BAD_COMMANDS)
+@example(argv=["fleet", "--zenoh=0\n", "--duration=1"])  # zenoh's error quoted the newline
 def test_gcs_bad_command_line_is_one_line_and_exit_2(argv: list[str]) -> None:
     result = run_main(*argv)
     assert_one_line_exit_2(result.returncode, result.stderr, argv)
