@@ -671,11 +671,12 @@ class World:
         events: list[dict] = []
         touching: set[tuple[int, int]] = set()
         still_parting: set[tuple[int, int]] = set()
-        for a, b in self._best_aligned_first(self._candidate_pairs().tolist()):
+        moved = False  # a snap or a bounce earlier in this step: the ranked geometry is stale
+        for (a, b), ranked in self._best_aligned_first(self._candidate_pairs().tolist()):
             if self._master[a] == self._master[b]:
                 continue  # merged earlier in this step
             key = (min(a, b), max(a, b))
-            geom = self._facing(a, b)
+            geom = self._facing(a, b) if moved else ranked
             if key in self._no_resnap and geom["gap"] <= RESNAP_GAP_M:
                 still_parting.add(key)
                 geom["reasons"].append("just undocked")
@@ -683,6 +684,7 @@ class World:
                 event = self._dock(geom)
                 if event is not None:
                     events.append(event)
+                    moved = True
                     continue
                 geom["reasons"].append("no room on the grid")
             depth, normal = _square_overlap(
@@ -694,26 +696,24 @@ class World:
                 continue
             touching.add(key)
             self._bounce(a, b, depth, normal)
+            moved = True
             if key not in self._contacts:
                 events.append(self._collision_event(geom))
         self._contacts = touching
         self._no_resnap = still_parting
         return events
 
-    def _best_aligned_first(self, pairs: list[list[int]]) -> list[list[int]]:
-        """Pairs that could snap first, the best aligned of them first: sliding into a corner,
-        the side face beside us meets its neighbour within the capture window too, and the
-        snap (and its reported errors) should be the face we are closing on."""
-
+    def _best_aligned_first(self, pairs: list[list[int]]) -> list[tuple[list[int], dict]]:
+        """(pair, its geometry now), pairs that could snap first, the best aligned of them
+        first: sliding into a corner, the side face beside us meets its neighbour within the
+        capture window too, and the snap (and its reported errors) should be the face we are
+        closing on."""
         self._pair_geoms = [self._facing(a, b) for a, b in pairs]
-        order = sorted(
-            range(len(pairs)),
-            key=lambda k: (
-                bool(self._pair_geoms[k]["reasons"]),
-                abs(self._pair_geoms[k]["lateral"]),
-            ),
+        ranked = sorted(
+            zip(pairs, self._pair_geoms, strict=True),
+            key=lambda pg: (bool(pg[1]["reasons"]), abs(pg[1]["lateral"])),
         )
-        return [pairs[k] for k in order]
+        return ranked
 
     def _alignment_of(self, g: dict) -> dict:
         """The geometry a dock reports: of the face pairs between the two structures that are
