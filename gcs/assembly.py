@@ -75,6 +75,7 @@ if TYPE_CHECKING:
 SILENT_AFTER_S = 3.0
 RESTART_GRACE_S = 15.0
 START_TRIES = 3
+HOLD_CONFIRM_S = 3.0  # for the agents' HELD after a hold-all (their heartbeat is 1 Hz)
 START_RETRY_S = 1.0
 POLL_S = 0.1
 # 4 Hz, not QGC's 1 Hz: the agents' failsafe holds after 5 s without one, and at 30% loss five
@@ -766,6 +767,22 @@ class Assembly:
             # A vehicle we cannot reach is reported by its silence.
             with contextlib.suppress(Exception):
                 f.result(timeout=COMMAND_WAIT_S)
+        self._await_held(flying)
+
+    def _await_held(self, vehicles: set[int]) -> None:
+        """Until every agent we hear reports HELD (its heartbeat, 1 Hz), at most HOLD_CONFIRM_S:
+        the operator is told "every vehicle holds" only once they say so (or could not)."""
+        deadline = time.monotonic() + HOLD_CONFIRM_S
+        while time.monotonic() < deadline:
+            words = [self._vehicle(vid) for vid in vehicles]
+            if all(
+                v is None
+                or v.agent is None
+                or (v.agent.mode_word is not None and v.agent.mode_word.status is AgentStatus.HELD)
+                for v in words
+            ):
+                return
+            time.sleep(POLL_S)
 
     def abort_all(self) -> None:
         self.log("abort", vehicles=len(self.state.keys))
