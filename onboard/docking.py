@@ -158,12 +158,12 @@ class DockingConfig:
     # wide: closing in is what makes the small, flaky far tag big and steady. Near (below
     # far_m) it is the tight funnel above.
     far_m: float = 1.5
+    far_cross_per_m: float = 0.3  # extra cross tolerance per metre beyond far_m
+    far_yaw_per_m: float = math.radians(4.0)
     # Further still (a tag of <= 40 px: its face yaw is noise of tens of degrees) we pursue the
     # tag: turn to centre its bearing and close in while it is within pursuit_bearing.
     pursuit_m: float = 2.5
     pursuit_bearing: float = math.radians(10.0)
-    far_cross_per_m: float = 0.3  # extra cross tolerance per metre beyond far_m
-    far_yaw_per_m: float = math.radians(4.0)
     # Lost tag / retries.
     lost_after_s: float = 0.4  # no fresh measurement for this long = lost (outside blind zone)
     # ... plus this per metre beyond far_m: a far tag (10-16 px) decodes in about half the frames

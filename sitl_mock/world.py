@@ -709,11 +709,10 @@ class World:
         capture window too, and the snap (and its reported errors) should be the face we are
         closing on."""
         self._pair_geoms = [self._facing(a, b) for a, b in pairs]
-        ranked = sorted(
+        return sorted(
             zip(pairs, self._pair_geoms, strict=True),
             key=lambda pg: (bool(pg[1]["reasons"]), abs(pg[1]["lateral"])),
         )
-        return ranked
 
     def _alignment_of(self, g: dict) -> dict:
         """The geometry a dock reports: of the face pairs between the two structures that are
