@@ -498,8 +498,14 @@ class Agent:
                     detection is not None,
                     self._body_velocity(),
                 )
-                if self.dock_status is None or self.dock_status.state is not status.state:
-                    retry = status.state in (DockState.BACKOFF, DockState.FAILED)
+                before = self.dock_status
+                if before is None or (before.state, before.attempts) != (
+                    status.state,
+                    status.attempts,
+                ):
+                    retry = status.state in (DockState.BACKOFF, DockState.FAILED) or (
+                        before is not None and status.attempts > before.attempts
+                    )
                     level = logging.WARNING if retry else logging.INFO
                     log.log(level, "agent %d dock: %s", self.id, status.describe())
                 self.dock_status = status

@@ -175,10 +175,19 @@ class DockingConfig:
     near_m: float = 0.35  # a tag lost closer than this is "near the face"
     near_backoff_m: float = 0.25
     max_near_losses: int = 4  # per attempt; then a near loss counts as a failed attempt
-    search_timeout_s: float = 7.0  # no tag after a full sweep: back off to find it
-    # Search height per attempt, relative to the staging height (m, + up).
-    search_heights_m: tuple[float, ...] = (0.0, 0.6, -0.6, 1.2, -1.0, 0.0)
+    search_timeout_s: float = 7.0  # no tag after a full sweep: search from the next point
+    # Where each attempt searches from, relative to the staging pose: (forward along the
+    # staged heading, up), m. The height changes always (GPS altitude is metre-level too); the
+    # forward move only while the tag has not been seen in this phase. Why forward: staging
+    # leaves the face 3.3 m +- 2.8 m ahead (two vehicles' GPS errors, 2 sigma) and a tag
+    # beyond ~5 m (under 13 px) rarely decodes, so "not in view" mostly means "too far".
+    # Up to 2.2 m keeps >= 1.1 m from where GPS puts the face.
+    search_points_m: tuple[tuple[float, float], ...] = (
+        (0.0, 0.0), (1.2, 0.6), (2.2, -0.6), (2.2, 1.2), (0.0, -1.0), (-0.8, 0.0),
+        (0.0, 0.6), (0.0, -0.6),
+    )  # fmt: skip
     search_climb_speed: float = 0.3
+    search_move_speed: float = 0.25
     sweep_pause_s: float = 0.5
     sweep_turn_s: float = 1.5  # each leg of the sweep (about 40 deg at the autopilot's yaw gain)
     sweep_offset: float = 0.25  # rad of yaw offset commanded while sweeping
@@ -197,6 +206,11 @@ class DockingConfig:
     def lost_after(self, along: float) -> float:
         """How long without a fresh measurement counts as lost, at this gap."""
         return self.lost_after_s + self.lost_after_per_m * max(along - self.far_m, 0.0)
+
+
+def _toward(distance: float, speed: float, elapsed: float) -> float:
+    """Velocity that covers `distance` at `speed`, then stops (zero after distance / speed)."""
+    return math.copysign(speed, distance) if elapsed < abs(distance) / speed else 0.0
 
 
 def _clamp(value: float, limit: float) -> float:
@@ -331,9 +345,12 @@ class DockingSession:
     _target: BodyVelocity = HOVER  # the face's velocity in our body frame (feed-forward)
     _own: BodyVelocity = HOVER  # our velocity, modelled from our commands
     _final_lateral: tuple[float, float] = (0.0, 0.0)  # (right, up) held on the blind leg
-    _search_height: float = 0.0  # where our searches have taken us, from the staging height
-    _search_step: float = 0.0
+    # Where our searches have taken us from the staging pose (forward, up), and this search's
+    # move (forward, up) planned when it started.
+    _search_at: tuple[float, float] = (0.0, 0.0)
+    _search_move: tuple[float, float] = (0.0, 0.0)
     _search_planned_at: float | None = None
+    _ready_since: float | None = None
 
     def __post_init__(self) -> None:
         self._controller = DockingController(self.config)
@@ -429,27 +446,36 @@ class DockingSession:
             self._enter(DockState.ALIGN, now)
             return self._track(now, err, fresh)
         c = self.config
-        climb = self._search_climb()
-        climb_s = abs(climb) / c.search_climb_speed
+        forward, up = self._search_plan()
+        move_s = max(abs(forward) / c.search_move_speed, abs(up) / c.search_climb_speed)
         elapsed = now - self._state_since
-        if elapsed < climb_s:
-            return BodyVelocity(up=math.copysign(c.search_climb_speed, climb))
-        if elapsed - climb_s > c.search_timeout_s:
-            self._start_backoff(now, "tag not in view")
+        if elapsed < move_s:
+            return BodyVelocity(
+                forward=_toward(forward, c.search_move_speed, elapsed),
+                up=_toward(up, c.search_climb_speed, elapsed),
+            )
+        if elapsed - move_s > c.search_timeout_s:
+            if self._last_error is None:  # never seen: the next point, no back-off
+                self._count_attempt(now, "tag not in view")
+                if self.state is not DockState.FAILED:
+                    self._enter(DockState.SEARCH, now)
+            else:
+                self._start_backoff(now, "tag not in view")
             return HOVER
-        return BodyVelocity(yaw_offset=self._sweep(elapsed - climb_s))
+        return BodyVelocity(yaw_offset=self._sweep(elapsed - move_s))
 
-    def _search_climb(self) -> float:
-        """How far to climb (m, + up) before this search's sweep. Each attempt searches at
-        another height around the staging altitude: GPS altitude is metre-level too, and a
-        tag 1.4 m below us at 1.6 m range is outside the 74 deg vertical field of view."""
+    def _search_plan(self) -> tuple[float, float]:
+        """This search's move (forward, up), m, planned when it starts (see search_points_m)."""
         if self._search_planned_at != self._state_since:
             self._search_planned_at = self._state_since
-            heights = self.config.search_heights_m
-            target = heights[min(self.attempts - 1, len(heights) - 1)]
-            self._search_step = target - self._search_height
-            self._search_height = target
-        return self._search_step
+            points = self.config.search_points_m
+            forward, up = points[min(self.attempts - 1, len(points) - 1)]
+            if self._last_error is not None:
+                forward = self._search_at[0]  # seen before: stay on this line
+            at = self._search_at
+            self._search_move = (forward - at[0], up - at[1])
+            self._search_at = (forward, up)
+        return self._search_move
 
     def _sweep(self, elapsed: float) -> float:
         """Look around for the tag (GPS staging can leave it off-axis): left, right, back."""
@@ -534,14 +560,21 @@ class DockingSession:
             return self._backoff(now, None, False)
         return BodyVelocity(forward=c.final_speed * 0.3)  # lean on the face, gently
 
+    def _count_attempt(self, now: float, reason: str) -> None:
+        """One more attempt used; FAILED once they are all used."""
+        self.attempts += 1
+        self._near_losses = self._far_losses = 0
+        if self.attempts > self.max_attempts:
+            self._enter(DockState.FAILED, now, f"{reason}; gave up after {self.max_attempts} tries")
+        else:
+            self.reason = reason
+
     def _start_backoff(self, now: float, reason: str, counts: bool = True) -> None:
         c = self.config
         if counts:
-            self.attempts += 1
-            self._near_losses = self._far_losses = 0
-        if self.attempts > self.max_attempts:
-            self._enter(DockState.FAILED, now, f"{reason}; gave up after {self.max_attempts} tries")
-            return
+            self._count_attempt(now, reason)
+            if self.state is DockState.FAILED:
+                return
         distance = c.backoff_m if counts else c.near_backoff_m
         self._backoff_until = now + min(c.backoff_max_s, distance / c.backoff_speed)
         self._enter(DockState.BACKOFF, now, reason)

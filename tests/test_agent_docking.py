@@ -132,7 +132,7 @@ def test_lost_tag_backs_off_then_reacquires() -> None:
     assert status.state in (DockState.ALIGN, DockState.APPROACH)
 
 
-def test_no_tag_at_all_sweeps_then_backs_off_and_finally_fails() -> None:
+def test_no_tag_at_all_sweeps_searches_again_and_finally_fails() -> None:
     config = DockingConfig()
     session = DockingSession(max_attempts=2, config=config)
     yaw_offsets = []
@@ -142,7 +142,7 @@ def test_no_tag_at_all_sweeps_then_backs_off_and_finally_fails() -> None:
         t += 0.1
     assert max(yaw_offsets) > 0 > min(yaw_offsets)  # looked both ways
     status = session.step(t + 0.2, None, latched=False, fresh=False)
-    assert status.state is DockState.BACKOFF
+    assert status.state is DockState.SEARCH and status.attempts == 2  # from the next point
     t += 0.2
     while not session.done and t < 60:
         t += 0.1
@@ -197,3 +197,33 @@ def test_each_search_after_a_failed_one_looks_at_another_height() -> None:
     assert session.state is DockState.FAILED and session.reason.startswith("tag not in view")
     ups = {attempt: up > 0 for attempt, up in climbs}
     assert ups == {2: True, 3: False, 4: True}  # +0.6 m, then down to -0.6 m, then up to +1.2 m
+
+
+def test_a_tag_never_seen_is_searched_for_closer_in_without_backing_off() -> None:
+    """Staged too far out (GPS), the tag is too small to decode: the next searches move in
+    toward where it should be, not away from it."""
+    session = DockingSession(max_attempts=8)
+    t, forward, states = 0.0, {}, set()
+    while not session.done and t < 400:
+        status = session.step(t, None, latched=False, fresh=False)
+        states.add(status.state)
+        forward[status.attempts] = forward.get(status.attempts, 0.0) + status.command.forward * 0.1
+        t += 0.1
+    assert session.reason == "tag not in view; gave up after 8 tries"
+    assert DockState.BACKOFF not in states
+    assert forward[2] == pytest.approx(1.2, abs=0.05)  # then 1 m more
+    assert forward[3] == pytest.approx(1.0, abs=0.05)
+    assert sum(forward.values()) == pytest.approx(0.0, abs=0.05)  # back at the staging point
+
+
+def test_after_a_sighting_searches_stay_on_the_line() -> None:
+    """Once the tag was seen, a search never drives blind toward the face."""
+    session = DockingSession(max_attempts=3)
+    session.step(0.0, pose(lateral=0.05, distance=2.0), latched=False, fresh=True)
+    t = 0.1
+    while not session.done and t < 200:
+        status = session.step(t, None, latched=False, fresh=False)
+        if status.state is DockState.SEARCH:
+            assert status.command.forward == 0.0
+        t += 0.1
+    assert session.state is DockState.FAILED
