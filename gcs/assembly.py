@@ -43,7 +43,7 @@ import dataclasses
 import math
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any
@@ -63,7 +63,7 @@ from gcs.missions import (
     resume_missions,
     staging_layout,
 )
-from onboard.phases import NO_SEQ, AgentStatus, ModeWord, global_to_offset
+from onboard.phases import NO_SEQ, WALL_TIMEOUT_FACTOR, AgentStatus, ModeWord, global_to_offset
 from planner.api import make_plan
 from planner.errors import InputError, PlanningError
 from planner.plan import DockAction, Plan
@@ -99,6 +99,34 @@ class AssemblyOptions:
     step_timeout_s: float = 240.0
     silent_after_s: float = SILENT_AFTER_S
     restart_grace_s: float = RESTART_GRACE_S  # more silence allowed when no spare can replace
+
+
+class VehicleClock:
+    """Time since it started, on the vehicles' own clocks (GLOBAL_POSITION_INT time_boot_ms):
+    an autopilot's clock runs at real time on hardware and at the simulator's pace in SITL, so
+    a step timeout means as much flying on a slowed-down simulator as on a real fleet. The
+    median over the vehicles that report it (one rebooted or silent vehicle does not stop
+    it); the wall clock when none does, or when WALL_TIMEOUT_FACTOR times more wall time has
+    passed (a simulator that stopped)."""
+
+    def __init__(
+        self, vehicles: Sequence[Vehicle | None], wall: Callable[[], float] = time.monotonic
+    ) -> None:
+        self._vehicles = [v for v in vehicles if v is not None]
+        self._start = {id(v): v.boot_s for v in self._vehicles if v.boot_s is not None}
+        self._wall = wall
+        self._wall_start = wall()
+
+    def elapsed(self) -> float:
+        wall = self._wall() - self._wall_start
+        ran = sorted(
+            v.boot_s - self._start[id(v)]
+            for v in self._vehicles
+            if v.boot_s is not None and id(v) in self._start and v.boot_s >= self._start[id(v)]
+        )
+        if not ran:
+            return wall
+        return max(ran[len(ran) // 2], wall / WALL_TIMEOUT_FACTOR)
 
 
 @dataclass
@@ -495,7 +523,7 @@ class Assembly:
             self._send_start(mission.vehicle, mission.steps[k][0], pending)
         if self.on_step is not None:
             self.on_step(k)
-        deadline = time.monotonic() + self._step_timeout(k)
+        clock = VehicleClock([self._vehicle(m.vehicle) for m in missions])
         done = self._step_done = set()
         while len(done) < len(modules):
             if self._abort.is_set():
@@ -517,7 +545,7 @@ class Assembly:
                         role=mission.roles.get(k, ""),
                     )
             record.done = len(done)
-            if time.monotonic() > deadline:
+            if clock.elapsed() > self._step_timeout(k):
                 late = sorted(m.vehicle for m in missions if m.vehicle not in done)
                 record.ended = time.monotonic()
                 mission = next(m for m in missions if m.vehicle == late[0])
@@ -525,7 +553,8 @@ class Assembly:
                     mission.module,
                     mission.vehicle,
                     k,
-                    f"step {k} not done after {self._step_timeout(k):g} s (vehicles {late})",
+                    f"step {k} not done after {self._step_timeout(k):g} s of vehicle time "
+                    f"(vehicles {late})",
                 )
             self._sleep(POLL_S)
         record.ended = time.monotonic()

@@ -211,6 +211,7 @@ class Vehicle:
     lon: float | None = None
     alt_msl: float | None = None  # m
     relative_alt: float | None = None  # m
+    boot_s: float | None = None  # the autopilot's clock (GLOBAL_POSITION_INT time_boot_ms), s
     local_ned: tuple[float, float, float] | None = None
     attitude: tuple[float, float, float] | None = None  # roll, pitch, yaw (rad)
     landed_state: int = 0
@@ -445,6 +446,7 @@ class Fleet:
         v.lon = msg.lon * 1e-7
         v.alt_msl = msg.alt * 1e-3
         v.relative_alt = msg.relative_alt * 1e-3
+        v.boot_s = msg.time_boot_ms * 1e-3
 
     def _local_position(self, v: Vehicle, compid: int, msg: mavlink.MAVLink_message) -> None:
         v.local_ned = (msg.x, msg.y, msg.z)

@@ -77,6 +77,10 @@ SLIDE_M = 1.5  # an undocked part slides this far clear before it regroups
 RISE_M = 0.4  # ...after climbing above the part it left (module height 0.25 m + margin)
 SLIDE_SPEED_MS = 0.3  # the agent's (onboard/agent.py SLIDE_SPEED)
 LEAD_TIMEOUT_S = 30.0
+# Docking into a corner, the neighbour beside the face hides the tag's far marker from that
+# side of the line: stage this far off the line toward the open side (GPS puts the docker
+# +-1.4 m (1 sigma) off the line anyway; the camera loop brings it onto it).
+OPEN_SIDE_SHIFT_M = 1.5
 
 
 @dataclass(frozen=True)
@@ -300,7 +304,8 @@ def add_dock_steps(
             bx, by = components.where(b, cell, width)
             dx, dy = d.vector
             back = width + config.standoff_m
-            lat, lon = _to_global(origin, bx - dx * back, by - dy * back)
+            sx, sy = _open_side_shift(cell, components.members[components.master(b)], a, d)
+            lat, lon = _to_global(origin, bx - dx * back + sx, by - dy * back + sy)
             stage = Stage(
                 latitude_deg=lat,
                 longitude_deg=lon,
@@ -338,6 +343,22 @@ def add_dock_steps(
                 mission.add(key, "ride", Ride(master=assignment[master]))
         for action in todo:
             components.dock(action.docking_master, action.tag_module)
+
+
+def _open_side_shift(
+    cell: Mapping[int, Cell], waiting: set[int], docker: int, direction: Direction
+) -> EN:
+    """Where to stage off the docking line (m): toward the open side when exactly one of the
+    cells beside the docker's final cell is the waiting structure's (a corner); else none."""
+    dx, dy = direction.vector
+    side = (-dy, dx)
+    x, y = cell[docker]
+    taken = {cell[m] for m in waiting}
+    walls = [s for s in (1, -1) if (x + s * side[0], y + s * side[1]) in taken]
+    if len(walls) != 1:
+        return (0.0, 0.0)
+    away = -walls[0] * OPEN_SIDE_SHIFT_M
+    return (away * side[0], away * side[1])
 
 
 def resume_missions(

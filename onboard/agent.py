@@ -52,6 +52,7 @@ from onboard.gcs_link import GcsLink, LinkUrlError, parse_gcs_url
 from onboard.phases import (
     ABORT_COMMAND,
     NO_SEQ,
+    WALL_TIMEOUT_FACTOR,
     AgentStatus,
     Dock,
     DockedInto,
@@ -87,7 +88,6 @@ ALT_GAIN = 1.0  # 1/s
 ABORT_HOLD_S = 2.0
 CONNECT_WAIT_S = 30.0
 GCS_TICK_S = 0.05  # the link's timers; messages are read as they arrive
-WALL_TIMEOUT_FACTOR = 5.0  # a phase timed on the simulator's clock still ends this much later
 EXECUTOR_THREADS = 3  # per agent: a camera read, a tag detection and a MAVSDK call at once
 
 
@@ -153,6 +153,7 @@ class Agent:
         self.autopilot_connected = False
         self._loop: asyncio.AbstractEventLoop | None = None
         self._hold_heading: float | None = None
+        self._progress = ""  # where the running phase stands (told with a timeout)
         self.zenoh: Any = zenoh
         self._owns_zenoh = zenoh is None
         self.latch: LatchSource | None = None
@@ -261,8 +262,10 @@ class Agent:
             try:
                 await self._within(self._run(phase), phase.effective_timeout_s)
             except TimeoutError:
+                where = f" ({self._progress})" if self._progress else ""
                 self._fail(
-                    f"phase {self.seq} {phase.kind.name} timed out after {phase.effective_timeout_s:g} s"
+                    f"phase {self.seq} {phase.kind.name} timed out after "
+                    f"{phase.effective_timeout_s:g} s{where}"
                 )
                 return
             except (PhaseFailed, AutopilotError) as exc:
@@ -318,6 +321,7 @@ class Agent:
             self._hover()
 
     async def _run(self, phase: Phase) -> None:
+        self._progress = ""
         runner = {
             Takeoff: self._do_takeoff,
             Stage: self._do_stage,
@@ -385,6 +389,11 @@ class Agent:
                 )
             )
             heading_err = abs((t.heading_deg - phase.heading_deg + 180) % 360 - 180)
+            mode = getattr(t.flight_mode, "name", t.flight_mode)
+            self._progress = (
+                f"{dist:.2f} m from the place, heading off {heading_err:.1f} deg, altitude off "
+                f"{phase.altitude_m - t.relative_altitude_m:+.2f} m, mode {mode}"
+            )
             if dist < phase.acceptance_radius_m and heading_err < 3.0 and abs(up) < 0.3:
                 settled_since = settled_since or time.monotonic()
                 if time.monotonic() - settled_since > 1.0:

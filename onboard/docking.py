@@ -176,15 +176,17 @@ class DockingConfig:
     near_backoff_m: float = 0.25
     max_near_losses: int = 4  # per attempt; then a near loss counts as a failed attempt
     search_timeout_s: float = 7.0  # no tag after a full sweep: search from the next point
-    # Where each attempt searches from, relative to the staging pose: (forward along the
-    # staged heading, up), m. The height changes always (GPS altitude is metre-level too); the
-    # forward move only while the tag has not been seen in this phase. Why forward: staging
-    # leaves the face 3.3 m +- 2.8 m ahead (two vehicles' GPS errors, 2 sigma) and a tag
-    # beyond ~5 m (under 13 px) rarely decodes, so "not in view" mostly means "too far".
-    # Up to 2.2 m keeps >= 1.1 m from where GPS puts the face.
-    search_points_m: tuple[tuple[float, float], ...] = (
-        (0.0, 0.0), (1.2, 0.6), (2.2, -0.6), (2.2, 1.2), (0.0, -1.0), (-0.8, 0.0),
-        (0.0, 0.6), (0.0, -0.6),
+    # Where each attempt searches from while the tag has not been seen in this phase,
+    # relative to the staging pose: (forward along the staged heading, right, up), m. Staging
+    # leaves the face 3.3 m +- 2.8 m ahead and up to 2.8 m off the line (two vehicles' GPS
+    # errors, 2 sigma; altitude is metre-level too): a tag beyond ~5 m (under 13 px) rarely
+    # decodes, and off the line a neighbour beside the face (docking into a corner) hides
+    # it. So: closer in first, then to either side, then closer still (>= 1.1 m from where
+    # GPS puts the face), each at another height. Once seen, a search looks again from where
+    # the loop lost it.
+    search_points_m: tuple[tuple[float, float, float], ...] = (
+        (0.0, 0.0, 0.0), (1.2, 0.0, 0.6), (1.2, 2.0, -0.6), (1.2, -2.0, 1.2),
+        (2.2, 0.0, -1.0), (0.0, 0.0, 0.0), (-0.8, 0.0, 0.6), (2.2, 0.0, -0.6),
     )  # fmt: skip
     search_climb_speed: float = 0.3
     search_move_speed: float = 0.25
@@ -345,10 +347,10 @@ class DockingSession:
     _target: BodyVelocity = HOVER  # the face's velocity in our body frame (feed-forward)
     _own: BodyVelocity = HOVER  # our velocity, modelled from our commands
     _final_lateral: tuple[float, float] = (0.0, 0.0)  # (right, up) held on the blind leg
-    # Where our searches have taken us from the staging pose (forward, up), and this search's
-    # move (forward, up) planned when it started.
-    _search_at: tuple[float, float] = (0.0, 0.0)
-    _search_move: tuple[float, float] = (0.0, 0.0)
+    # Where our searches have taken us from the staging pose (forward, right, up), and this
+    # search's move planned when it started.
+    _search_at: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    _search_move: tuple[float, float, float] = (0.0, 0.0, 0.0)
     _search_planned_at: float | None = None
     _ready_since: float | None = None
 
@@ -446,12 +448,17 @@ class DockingSession:
             self._enter(DockState.ALIGN, now)
             return self._track(now, err, fresh)
         c = self.config
-        forward, up = self._search_plan()
-        move_s = max(abs(forward) / c.search_move_speed, abs(up) / c.search_climb_speed)
+        forward, right, up = self._search_plan()
+        move_s = max(
+            math.hypot(forward, right) / c.search_move_speed, abs(up) / c.search_climb_speed
+        )
         elapsed = now - self._state_since
         if elapsed < move_s:
+            level = _toward(math.hypot(forward, right), c.search_move_speed, elapsed)
+            scale = level / max(math.hypot(forward, right), 1e-9)
             return BodyVelocity(
-                forward=_toward(forward, c.search_move_speed, elapsed),
+                forward=forward * scale,
+                right=right * scale,
                 up=_toward(up, c.search_climb_speed, elapsed),
             )
         if elapsed - move_s > c.search_timeout_s:
@@ -464,17 +471,20 @@ class DockingSession:
             return HOVER
         return BodyVelocity(yaw_offset=self._sweep(elapsed - move_s))
 
-    def _search_plan(self) -> tuple[float, float]:
-        """This search's move (forward, up), m, planned when it starts (see search_points_m)."""
+    def _search_plan(self) -> tuple[float, float, float]:
+        """This search's move (forward, right, up), m, planned when it starts (see
+        search_points_m)."""
         if self._search_planned_at != self._state_since:
             self._search_planned_at = self._state_since
             points = self.config.search_points_m
-            forward, up = points[min(self.attempts - 1, len(points) - 1)]
+            point = points[min(self.attempts - 1, len(points) - 1)]
             if self._last_error is not None:
-                forward = self._search_at[0]  # seen before: stay on this line
+                # Seen before: the loop had brought us toward its line and height; look
+                # again from here (after the back-off), not from another search point.
+                point = self._search_at
             at = self._search_at
-            self._search_move = (forward - at[0], up - at[1])
-            self._search_at = (forward, up)
+            self._search_move = (point[0] - at[0], point[1] - at[1], point[2] - at[2])
+            self._search_at = point
         return self._search_move
 
     def _sweep(self, elapsed: float) -> float:

@@ -52,6 +52,9 @@ FACE_BY_CODE: dict[int, Face] = {code: face for face, code in FACE_CODES.items()
 
 MAX_MODULE_ID = 255  # MAVLink system ids, and so module ids, stop here
 MAX_TIMEOUT_S = 3600.0
+# A timeout measured on the simulator's (or vehicles') clock still ends after this many times
+# as much wall time: a simulator that stopped.
+WALL_TIMEOUT_FACTOR = 5.0
 MAX_ALTITUDE_M = 120.0
 MAX_SLIDE_M = 20.0
 MAX_RISE_M = 5.0

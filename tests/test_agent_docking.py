@@ -10,6 +10,7 @@ from pathlib import Path
 
 import pytest
 
+from gcs.missions import DOCK_TIMEOUT_S
 from onboard.docking import (
     BodyVelocity,
     DockingConfig,
@@ -199,31 +200,42 @@ def test_each_search_after_a_failed_one_looks_at_another_height() -> None:
     assert ups == {2: True, 3: False, 4: True}  # +0.6 m, then down to -0.6 m, then up to +1.2 m
 
 
-def test_a_tag_never_seen_is_searched_for_closer_in_without_backing_off() -> None:
-    """Staged too far out (GPS), the tag is too small to decode: the next searches move in
-    toward where it should be, not away from it."""
+def test_a_tag_never_seen_is_searched_for_closer_in_and_to_both_sides() -> None:
+    """Staged too far out or off the line (GPS), the tag is too small to decode or hidden by a
+    neighbour: the next searches move in toward where it should be, then to either side,
+    never backing away from it."""
     session = DockingSession(max_attempts=8)
-    t, forward, states = 0.0, {}, set()
+    t, moved, states = 0.0, {}, set()
     while not session.done and t < 400:
         status = session.step(t, None, latched=False, fresh=False)
         states.add(status.state)
-        forward[status.attempts] = forward.get(status.attempts, 0.0) + status.command.forward * 0.1
+        forward, right = moved.get(status.attempts, (0.0, 0.0))
+        moved[status.attempts] = (
+            forward + status.command.forward * 0.1,
+            right + status.command.right * 0.1,
+        )
         t += 0.1
     assert session.reason == "tag not in view; gave up after 8 tries"
     assert DockState.BACKOFF not in states
-    assert forward[2] == pytest.approx(1.2, abs=0.05)  # then 1 m more
-    assert forward[3] == pytest.approx(1.0, abs=0.05)
-    assert sum(forward.values()) == pytest.approx(0.0, abs=0.05)  # back at the staging point
+    assert moved[2] == pytest.approx((1.2, 0.0), abs=0.05)  # closer in first
+    assert moved[3][1] > 1.5 and moved[4][1] < -3.0  # then to one side, then the other
+    reach, at = 0.0, 0.0
+    for attempt in sorted(moved):
+        at += moved[attempt][0]
+        reach = max(reach, at)
+    assert reach == pytest.approx(2.2, abs=0.05)  # >= 1.1 m short of where GPS puts the face
+    assert t < DOCK_TIMEOUT_S  # all 8 searches fit in the ground station's DOCK phase
 
 
 def test_after_a_sighting_searches_stay_on_the_line() -> None:
-    """Once the tag was seen, a search never drives blind toward the face."""
+    """Once the tag was seen, a search looks again from where the loop lost it: it never
+    drives blind toward the face, nor off to another search point."""
     session = DockingSession(max_attempts=3)
     session.step(0.0, pose(lateral=0.05, distance=2.0), latched=False, fresh=True)
     t = 0.1
     while not session.done and t < 200:
         status = session.step(t, None, latched=False, fresh=False)
         if status.state is DockState.SEARCH:
-            assert status.command.forward == 0.0
+            assert status.command.speed == 0.0
         t += 0.1
     assert session.state is DockState.FAILED

@@ -14,7 +14,8 @@ from types import SimpleNamespace
 
 import pytest
 
-from onboard.agent import WALL_TIMEOUT_FACTOR, Agent, build_parser, hosted_args
+from onboard.agent import Agent, build_parser, hosted_args
+from onboard.phases import WALL_TIMEOUT_FACTOR
 
 
 @pytest.fixture
@@ -83,3 +84,28 @@ def test_without_a_sim_stamp_the_phase_runs_on_the_monotonic_clock(agent: Agent)
 
     t0 = time.monotonic()
     assert asyncio.run(run()) and time.monotonic() - t0 < 1.2
+
+
+def test_a_stage_that_times_out_says_how_far_it_still_is(agent: Agent) -> None:
+    """The operator sees why a STAGE did not settle: distance, heading, altitude, mode."""
+    from mavsdk.asyncio.plugins.telemetry import FlightMode
+
+    from onboard.phases import Stage, offset_to_global
+
+    telemetry = SimpleNamespace(
+        latitude_deg=47.0, longitude_deg=8.0, relative_altitude_m=2.4, heading_deg=92.0,
+        flight_mode=FlightMode.OFFBOARD,
+    )  # fmt: skip
+    agent.autopilot = SimpleNamespace(  # type: ignore[assignment]
+        telemetry=telemetry, set_velocity=lambda setpoint: None, heading_or_zero=lambda: 92.0
+    )
+    agent.latch = SimpleNamespace(sim_time_s=None)  # type: ignore[assignment]
+    lat, lon = offset_to_global(47.0, 8.0, 3.0, 4.0)  # 5 m away; the vehicle does not move
+    agent.phases = [Stage(latitude_deg=lat, longitude_deg=lon, altitude_m=2.5, heading_deg=90.0,
+                          timeout_s=0.3)]  # fmt: skip
+    agent.seq = 0
+    texts: list[str] = []
+    agent.gcs.statustext = lambda text, *severity: texts.append(text)  # type: ignore[method-assign]
+    asyncio.run(agent._execute())
+    assert texts[-1].startswith("phase 0 STAGE timed out after 0.3 s (5.00 m from the place")
+    assert "heading off 2.0 deg, altitude off +0.10 m, mode OFFBOARD" in texts[-1]

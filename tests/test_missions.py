@@ -13,6 +13,7 @@ from collections.abc import Callable, Iterator
 import pytest
 from pymavlink.dialects.v20 import common as mavlink
 
+from gcs import missions
 from gcs.fleet import FleetSession
 from gcs.link import LinkHub
 from gcs.mission_upload import AgentLink, same_item
@@ -130,6 +131,37 @@ def test_staging_keeps_docking_partners_apart_beyond_gps_error() -> None:
     cell = {m.id: m.cell for m in plan.modules}
     a, b = 1, next(i for i in ids if cell[i] == step(cell[1], Direction.PX))
     assert layout[b][0] - layout[a][0] == pytest.approx(4.0)
+
+
+def test_a_dock_into_a_corner_stages_off_the_line_on_the_open_side(monkeypatch) -> None:
+    """The neighbour beside a corner's face hides the tag from its side of the line."""
+
+    def last_stage() -> tuple[float, float]:
+        plan, ms = _missions("square3")
+        (action,) = plan.steps[-1].actions
+        first, _ = ms.missions[action.docking_master].steps[len(plan.steps)]
+        stage = ms.missions[action.docking_master].phases[first]
+        assert isinstance(stage, Stage)
+        return global_to_offset(*ORIGIN, stage.latitude_deg, stage.longitude_deg)
+
+    plan, _ = _missions("square3")
+    cell = {m.id: m.cell for m in plan.modules}
+    (action,) = plan.steps[-1].actions  # the square's last module, into the corner of an L
+    assert isinstance(action, DockAction)
+    a, d = action.docking_master, action.direction
+    side = (-d.vector[1], d.vector[0])
+    walled = [
+        s for s in (1, -1) if (cell[a][0] + s * side[0], cell[a][1] + s * side[1]) in cell.values()
+    ]
+    assert len(walled) == 1  # a corner: a neighbour on one side only
+    shifted, shift_m = last_stage(), missions.OPEN_SIDE_SHIFT_M
+    monkeypatch.setattr(missions, "OPEN_SIDE_SHIFT_M", 0.0)
+    on_line = last_stage()
+    shift = (shifted[0] - on_line[0], shifted[1] - on_line[1])
+    across = shift[0] * side[0] + shift[1] * side[1]
+    assert across == pytest.approx(-walled[0] * shift_m, abs=0.01)
+    assert math.hypot(*shift) == pytest.approx(abs(across), abs=0.01)  # only sideways
+    # A flat face (step 1) stays on the line: covered by the staging test above.
 
 
 def test_unknown_assignment_is_one_clear_error() -> None:
@@ -404,3 +436,28 @@ def test_a_start_counts_as_taken_only_when_the_agent_runs_or_passed_the_phase() 
     assert _started(word(0, AgentStatus.RUNNING), 0)
     assert _started(word(1, AgentStatus.RUNNING), 0)  # autocontinued to the next phase
     assert _started(word(3, AgentStatus.WAITING), 2)  # done with it already
+
+
+def test_step_timeouts_run_on_the_vehicles_clocks() -> None:
+    """A simulator at half speed gets twice the wall time; a stopped one still times out."""
+    from types import SimpleNamespace
+
+    from gcs.assembly import VehicleClock
+    from onboard.phases import WALL_TIMEOUT_FACTOR
+
+    wall = [100.0]
+    fleet = [
+        SimpleNamespace(boot_s=50.0),
+        SimpleNamespace(boot_s=80.0),
+        SimpleNamespace(boot_s=7.0),
+    ]
+    clock = VehicleClock(fleet, wall=lambda: wall[0])  # type: ignore[arg-type]
+    wall[0] += 10.0
+    fleet[0].boot_s, fleet[1].boot_s = 55.0, 85.0  # half speed
+    fleet[2].boot_s = 1.0  # this one rebooted: not counted
+    assert clock.elapsed() == pytest.approx(5.0)
+    wall[0] += 90.0  # then the simulator stops
+    assert clock.elapsed() == pytest.approx(100.0 / WALL_TIMEOUT_FACTOR)
+    unknown = VehicleClock([SimpleNamespace(boot_s=None), None], wall=lambda: wall[0])  # type: ignore[list-item]
+    wall[0] += 3.0
+    assert unknown.elapsed() == pytest.approx(3.0)  # nobody reports a clock: wall time
