@@ -188,6 +188,7 @@ class DockingConfig:
         (0.0, 0.0, 0.0), (1.2, 0.0, 0.6), (1.2, 2.0, -0.6), (1.2, -2.0, 1.2),
         (2.2, 0.0, -1.0), (0.0, 0.0, 0.0), (-0.8, 0.0, 0.6), (2.2, 0.0, -0.6),
     )  # fmt: skip
+    far_creep_m: float = 1.0  # a tag lost beyond far_m: each search moves this much closer
     search_climb_speed: float = 0.3
     search_move_speed: float = 0.25
     sweep_pause_s: float = 0.5
@@ -352,6 +353,7 @@ class DockingSession:
     _search_at: tuple[float, float, float] = (0.0, 0.0, 0.0)
     _search_move: tuple[float, float, float] = (0.0, 0.0, 0.0)
     _search_planned_at: float | None = None
+    _crept: float = 0.0  # how far searches moved us in since the tag was last seen
     _ready_since: float | None = None
 
     def __post_init__(self) -> None:
@@ -395,6 +397,7 @@ class DockingSession:
                 )
             if fresh:
                 self._last_fresh = now
+                self._crept = 0.0
                 if self.state is not DockState.FINAL:
                     self._integrate(err, dt)
         if self.state in (DockState.SEARCH, DockState.BACKOFF):
@@ -462,7 +465,10 @@ class DockingSession:
                 up=_toward(up, c.search_climb_speed, elapsed),
             )
         if elapsed - move_s > c.search_timeout_s:
-            if self._last_error is None:  # never seen: the next point, no back-off
+            last = self._last_error
+            if last is None or last.along > c.far_m:
+                # Never seen, or lost far away: backing off would only make it smaller;
+                # the next search looks from closer in (see _search_plan).
                 self._count_attempt(now, "tag not in view")
                 if self.state is not DockState.FAILED:
                     self._enter(DockState.SEARCH, now)
@@ -478,11 +484,16 @@ class DockingSession:
             self._search_planned_at = self._state_since
             points = self.config.search_points_m
             point = points[min(self.attempts - 1, len(points) - 1)]
-            if self._last_error is not None:
-                # Seen before: the loop had brought us toward its line and height; look
-                # again from here (after the back-off), not from another search point.
-                point = self._search_at
             at = self._search_at
+            last = self._last_error
+            if last is not None:
+                # Seen before: the loop had brought us toward its line and height; look
+                # again from here, or, lost far away, from up to 1 m closer (toward where
+                # the far funnel would have taken us), never past the near funnel.
+                room = last.along - self.config.far_m - self._crept
+                creep = min(self.config.far_creep_m, max(room, 0.0))
+                self._crept += creep
+                point = (at[0] + creep, at[1], at[2])
             self._search_move = (point[0] - at[0], point[1] - at[1], point[2] - at[2])
             self._search_at = point
         return self._search_move

@@ -228,14 +228,30 @@ def test_a_tag_never_seen_is_searched_for_closer_in_and_to_both_sides() -> None:
 
 
 def test_after_a_sighting_searches_stay_on_the_line() -> None:
-    """Once the tag was seen, a search looks again from where the loop lost it: it never
-    drives blind toward the face, nor off to another search point."""
+    """Once the tag was seen (here 1 m out), a search looks again from where the loop lost it:
+    it never drives blind toward the face, nor off to another search point."""
     session = DockingSession(max_attempts=3)
-    session.step(0.0, pose(lateral=0.05, distance=2.0), latched=False, fresh=True)
-    t = 0.1
+    session.step(0.0, pose(lateral=0.05, distance=1.0), latched=False, fresh=True)
+    t, states = 0.1, set()
     while not session.done and t < 200:
         status = session.step(t, None, latched=False, fresh=False)
+        states.add(status.state)
         if status.state is DockState.SEARCH:
             assert status.command.speed == 0.0
         t += 0.1
-    assert session.state is DockState.FAILED
+    assert session.state is DockState.FAILED and DockState.BACKOFF in states
+
+
+def test_a_tag_lost_far_away_is_looked_for_closer_in() -> None:
+    """Lost at 4 m (a small tag flickers), backing off would make it smaller still: the
+    searches creep in, 1 m at a time, no closer than the near funnel (1.5 m)."""
+    session = DockingSession(max_attempts=8)
+    session.step(0.0, pose(lateral=0.05, distance=4.0), latched=False, fresh=True)
+    t, forward, states = 0.1, 0.0, set()
+    while not session.done and t < 400:
+        status = session.step(t, None, latched=False, fresh=False)
+        states.add(status.state)
+        forward += status.command.forward * 0.1
+        t += 0.1
+    assert session.state is DockState.FAILED and DockState.BACKOFF not in states
+    assert forward == pytest.approx(4.0 - 1.5, abs=0.1)  # down to the near funnel
