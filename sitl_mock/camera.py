@@ -200,19 +200,33 @@ def _square_radius(angle: float, width: float) -> float:
 def draw_order(
     modules: list[ModulePose], cam: np.ndarray, width: float, height: float
 ) -> list[ModulePose]:
-    """Painter's order, farthest first. Two disjoint convex cuboids always have a separating
-    plane; the one on the camera's side is drawn later. Distance decides for overlapping ones."""
-
-    def distance(m: ModulePose) -> float:
-        return math.dist((m.x, m.y, m.z), cam)
-
-    def compare(a: ModulePose, b: ModulePose) -> int:
-        side = _camera_side(a, b, cam, width, height)
-        if side:
-            return side
-        return -1 if distance(a) > distance(b) else 1
-
-    return sorted(sorted(modules, key=distance, reverse=True), key=functools.cmp_to_key(compare))
+    """Painter's order: a module that may hide another is drawn after it. Two disjoint convex
+    cuboids always have a separating plane; the one on the camera's side may hide the other.
+    That relation is not a total order, so a comparison sort cannot use it (sorted() once put a
+    docked pair's far module after its near one, drawing the far tag over the near: square3,
+    distance plan, seed 1, its step-2 docker never saw the tag). A topological sort does;
+    among the modules it leaves free, and to break a cycle, the farthest goes first."""
+    n = len(modules)
+    distance = [math.dist((m.x, m.y, m.z), cam) for m in modules]
+    hides: list[list[int]] = [[] for _ in range(n)]  # hides[i]: drawn after i
+    blockers = [0] * n  # how many modules must be drawn before this one
+    for i in range(n):
+        for j in range(i + 1, n):
+            side = _camera_side(modules[i], modules[j], cam, width, height)
+            if side:
+                near, far = (i, j) if side > 0 else (j, i)
+                hides[far].append(near)
+                blockers[near] += 1
+    order: list[ModulePose] = []
+    left = set(range(n))
+    while left:
+        ready = [i for i in left if blockers[i] <= 0] or list(left)
+        k = max(ready, key=distance.__getitem__)
+        order.append(modules[k])
+        left.remove(k)
+        for near in hides[k]:
+            blockers[near] -= 1
+    return order
 
 
 # -- textures --------------------------------------------------------------------------------
@@ -323,9 +337,18 @@ class Renderer:
         if any(_contains(m, pose.centre, width, height) for m in others):
             return np.full_like(self._background, LENS_COVERED_GREY)  # e.g. docked on the front
         frame = self._background.copy()
-        for module in draw_order(others, pose.centre, width, height):
+        visible = [m for m in others if self._may_be_seen(m, pose, width, height)]
+        for module in draw_order(visible, pose.centre, width, height):
             self._draw_module(frame, module, pose, width, height)
         return frame
+
+    def _may_be_seen(
+        self, module: ModulePose, pose: CameraPose, width: float, height: float
+    ) -> bool:
+        """Not wholly behind the near plane nor outside the view (its bounding sphere)."""
+        radius = math.hypot(width, width, height) / 2
+        centre_cam = pose.to_camera(np.array([module.x, module.y, module.z]))
+        return centre_cam[2] >= NEAR_PLANE_M - radius and self._in_frustum(centre_cam, radius)
 
     def apply_sensor(self, frame: np.ndarray) -> np.ndarray:
         s = self.sensor
@@ -343,10 +366,6 @@ class Renderer:
     def _draw_module(
         self, frame: np.ndarray, module: ModulePose, pose: CameraPose, width: float, height: float
     ) -> None:
-        radius = math.hypot(width, width, height) / 2
-        centre_cam = pose.to_camera(np.array([module.x, module.y, module.z]))
-        if centre_cam[2] < NEAR_PLANE_M - radius or not self._in_frustum(centre_cam, radius):
-            return
         for face in module_faces(module, width, height):
             if np.dot(pose.centre - face.centre, face.normal) <= 0:
                 continue  # turned away from the camera

@@ -94,6 +94,28 @@ def test_the_frame_does_not_depend_on_the_order_modules_are_listed() -> None:
     assert np.array_equal(forwards, backwards)
 
 
+def test_the_near_module_of_a_docked_pair_is_drawn_over_the_far_one(
+    detector: TagDetector,
+) -> None:
+    """A demo scene (square3, distance plan, seed 1, step 2): the docker looks at the tag face
+    of module 3, docked in front of module 1, whose tag face points the same way. A comparison
+    sort of the painter's order (not a total order) drew 1 over 3 whenever the five other
+    modules were in the list, and the tag was never seen."""
+    poses = [
+        (1, -4.477, -2.432, 2.486, 1.5641), (2, -2.178, -2.291, 2.43, 3.1416),
+        (3, -3.977, -2.435, 2.486, 3.1349), (4, -1.337, 2.036, 2.438, -3.1194),
+        (5, -1.837, 2.025, 2.438, -3.1194), (6, 7.42, 2.073, 2.739, -3.1228),
+        (7, -1.848, 2.525, 2.438, -1.5486), (8, -0.417, 6.672, 2.616, -1.5926),
+        (9, 0.083, 6.661, 2.616, 3.1197),
+    ]  # fmt: skip
+    world = WorldSnapshot(
+        t=0.0,
+        modules=[ModulePose(*pose) for pose in poses],
+        structures=[[1, 3], [2], [4, 5, 7], [6], [8, 9]],
+    )
+    assert CAL.tag_id(3, Face.BACK) in seen_ids(detector, world, viewer_id=2)
+
+
 def test_a_module_of_the_viewers_structure_blocks_the_view(detector: TagDetector) -> None:
     target = ModulePose(2, 1.75, 0.9, Z, 0.0)  # back face 30 deg left of the optical axis
     assert CAL.tag_id(2, Face.BACK) in seen_ids(detector, snapshot(viewer(), target))
