@@ -14,6 +14,7 @@ Prints a table and writes benchmarks/results/docking.md.
 from __future__ import annotations
 
 import argparse
+import json
 import math
 import statistics
 import sys
@@ -226,7 +227,10 @@ def run_trial(
     gps_noise_m: float = 1.0,
     wind: bool = True,
     camera: str = "render",
+    trace: list[dict] | None = None,
 ) -> Trial:
+    """One seeded trial. `trace`, if given, gets one dict per docking frame (see _trace_row):
+    the loop's view of the tag beside the simulator's truth, for diagnosing misses."""
     rng = np.random.default_rng([seed, 77])
     layout, roles = _layouts(kind, rng)
     world = World(len(layout), layout=layout, seed=seed, gps_noise_m=gps_noise_m, wind=wind)
@@ -288,6 +292,9 @@ def run_trial(
         est = world.estimate(docker)
         measured = enu_to_body(est.vx, est.vy, est.vz, est.yaw)
         status = session.step(world.t, pose, latched, detection is not None, measured)
+        if trace is not None:
+            trace.append(_trace_row(world, docker, roles, detection, pose, status))
+            trace[-1].update(session.internals(), measured_right=measured.right)
         if session.done:
             break
         velocity = body_to_enu(status.command, est.yaw)
@@ -309,6 +316,43 @@ def run_trial(
     return Trial(
         seed, False, attempts=session.attempts, reason=session.reason or "timeout", camera=camera
     )
+
+
+def _trace_row(
+    world: World, docker: int, roles: dict, detection: object, pose: object, status: object
+) -> dict:
+    """One frame of a trial: the tag as the loop saw it (this frame's detection, the filtered
+    pose it steered on) and the truth (the tag face centre in the camera frame, noise-free;
+    the simulator's face-pair geometry of our front face and the tag face)."""
+    snapshot = world.snapshot()
+    cal = default_calibration()
+    cam = camera_pose(snapshot.pose(docker), cal)
+    centre = np.array(snapshot.pose(roles["tag_module"]).face_centre(roles["face"]))
+    x, y, z = cam.to_camera(np.array([centre]))[0]
+    geom = world._facing(docker - 1, roles["tag_module"] - 1)  # diagnostics only
+    seen = None if detection is None else detection.relative
+    side = np.array([-geom["normal"][1], geom["normal"][0]])  # the face pair's lateral axis
+    ours, theirs = world.truth(docker), world.truth(roles["tag_module"])
+    return {
+        "t": world.t,
+        "state": status.state.name,
+        "seen_lateral": math.nan if seen is None else seen.lateral_m,
+        "lateral": math.nan if pose is None else pose.lateral_m,
+        "lateral_rate": math.nan if pose is None else pose.lateral_rate,
+        "yaw": math.nan if pose is None else pose.yaw_rad,
+        "true_lateral": float(x),
+        "true_vertical": float(-y),
+        "true_distance": float(z),
+        "face_lateral": geom["lateral"],
+        "face_gap": geom["gap"],
+        "face_yaw": geom["yaw_error"],
+        "our_side_v": float(side @ (ours.vx, ours.vy)),
+        "their_side_v": float(side @ (theirs.vx, theirs.vy)),
+        "our_right_v": enu_to_body(ours.vx, ours.vy, ours.vz, ours.yaw).right,
+        "right": status.command.right,
+        "forward": status.command.forward,
+        "yaw_offset": status.command.yaw_offset,
+    }
 
 
 def _find(detector: TagDetector, frame: np.ndarray, module_id: int, face: Face) -> object:
@@ -394,6 +438,23 @@ def load_log(path: Path) -> list[Trial]:
     return trials
 
 
+def print_trace(parser: argparse.ArgumentParser, spec: str) -> int:
+    """--trace: one trial's frames as JSON lines, then the trial itself."""
+    parts = spec.split(":")
+    kinds, cameras = ("pair", "big", "notch"), ("model", "render")
+    if not 2 <= len(parts) <= 3 or parts[0] not in kinds or not parts[1].isdigit():
+        parser.error(f"--trace wants KIND:SEED[:CAMERA] with KIND one of {kinds}, got {spec!r}")
+    camera = parts[2] if len(parts) == 3 else "model"
+    if camera not in cameras:
+        parser.error(f"--trace camera must be one of {cameras}, got {camera!r}")
+    trace: list[dict] = []
+    trial = run_trial(int(parts[1]), parts[0], camera=camera, trace=trace)
+    for row in trace:
+        print(json.dumps(row))
+    print(json.dumps({"trial": repr(trial)}))
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--trials", type=int, default=100, help="1-onto-1, camera model")
@@ -412,9 +473,17 @@ def main(argv: list[str] | None = None) -> int:
         default=[],
         help="summarise the trials logged on an earlier run's stderr instead of running more",
     )
+    parser.add_argument(
+        "--trace",
+        metavar="KIND:SEED[:CAMERA]",
+        help="fly one trial (kind pair, big or notch; camera model or render, default model) "
+        "and print its per-frame trace as JSON lines instead of the table",
+    )
     parser.add_argument("--no-write", action="store_true")
     parser.add_argument("--out", type=Path, default=RESULTS, help="where to write the table")
     args = parser.parse_args(argv)
+    if args.trace:
+        return print_trace(parser, args.trace)
     fps = detection_fps()
     start = time.perf_counter()
     s0 = args.seed

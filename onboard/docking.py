@@ -132,6 +132,15 @@ class DockingConfig:
     # Along the axis less: the blind leg's speed plus this stays below the capture speed.
     max_along_feedforward: float = 0.08
     autopilot_lag_s: float = 0.25  # time constant of the autopilot's velocity loop
+    # Lateral/vertical feed-forward of the target's velocity as it will be one autopilot lag
+    # from now (its rate of change, smoothed, times the lag): our velocity reaches a setpoint
+    # only that late, and in the last 0.3 s before contact a wind-driven structure's drift
+    # changes by ~15 mm/s, ours more; trailing it cost ~2.5 mm rms at the snap. Only inside
+    # far_m, where the tag is big enough for its rate of change to be more than noise.
+    feedforward_lead_s: float = 0.25
+    target_accel_tau_s: float = 0.1  # smoothing of the target velocity's rate of change
+    max_feedforward_lead: float = 0.1  # m/s
+    lead_fresh_s: float = 0.07  # the lead only while the last measurement is this recent
     # The modelled velocity stays within this of the autopilot's own estimate (GPS-aided, a
     # few cm/s of bias): pressed against a neighbour we do not move as commanded, and the
     # model alone would read that as the target drifting with us, a push that grows.
@@ -346,6 +355,8 @@ class DockingSession:
     _near_losses: int = 0
     _far_losses: int = 0
     _target: BodyVelocity = HOVER  # the face's velocity in our body frame (feed-forward)
+    _target_accel: tuple[float, float] = (0.0, 0.0)  # its rate of change (right, up), m/s^2
+    _target_seen: tuple[float, BodyVelocity] | None = None  # (time, target) at the last frame
     _own: BodyVelocity = HOVER  # our velocity, modelled from our commands
     _final_lateral: tuple[float, float] = (0.0, 0.0)  # (right, up) held on the blind leg
     # Where our searches have taken us from the staging pose (forward, right, up), and this
@@ -354,7 +365,6 @@ class DockingSession:
     _search_move: tuple[float, float, float] = (0.0, 0.0, 0.0)
     _search_planned_at: float | None = None
     _crept: float = 0.0  # how far searches moved us in since the tag was last seen
-    _ready_since: float | None = None
 
     def __post_init__(self) -> None:
         self._controller = DockingController(self.config)
@@ -390,7 +400,10 @@ class DockingSession:
         self._last_step = now
         if err is not None:
             self._last_error = err
-            if fresh or self.state is not DockState.FINAL:
+            if fresh:
+                # Between frames the filter predicts a constant rate and our own modelled
+                # velocity follows our commands: the target recomputed from them would follow
+                # our commands too (a push that grows while the tag is out of view).
                 c = self.config
                 self._target = err.target_velocity(
                     self._own, c.max_feedforward, c.max_along_feedforward
@@ -398,10 +411,12 @@ class DockingSession:
             if fresh:
                 self._last_fresh = now
                 self._crept = 0.0
+                self._learn_target_accel(now)
                 if self.state is not DockState.FINAL:
                     self._integrate(err, dt)
         if self.state in (DockState.SEARCH, DockState.BACKOFF):
             self._integral = (0.0, 0.0)
+            self._target_accel, self._target_seen = (0.0, 0.0), None
         handler = {
             DockState.SEARCH: self._search,
             DockState.ALIGN: self._track,
@@ -413,6 +428,49 @@ class DockingSession:
         command = handler(now, err, fresh and err is not None)
         self._follow_own_velocity(command, dt, measured)
         return self._status(command)
+
+    def internals(self) -> dict[str, float]:
+        """The loop's hidden state, for traces (benchmarks/docking.py --trace): our modelled
+        velocity and the target's in our body frame (m/s), the target's lateral rate of
+        change (m/s^2) and the lateral/vertical integral (m*s)."""
+        return {
+            "own_right": self._own.right,
+            "own_forward": self._own.forward,
+            "target_right": self._target.right,
+            "target_accel_right": self._target_accel[0],
+            "integral_cross": self._integral[0],
+            "integral_vertical": self._integral[1],
+        }
+
+    def _learn_target_accel(self, now: float) -> None:
+        """The target velocity's rate of change (right, up), from fresh frames only (between
+        them the filter's constant-velocity prediction adds nothing), smoothed."""
+        seen, self._target_seen = self._target_seen, (now, self._target)
+        if seen is None or now <= seen[0]:
+            return
+        h = now - seen[0]
+        b = 1.0 - math.exp(-h / self.config.target_accel_tau_s)
+        a, before, target = self._target_accel, seen[1], self._target
+        self._target_accel = (
+            a[0] + b * ((target.right - before.right) / h - a[0]),
+            a[1] + b * ((target.up - before.up) / h - a[1]),
+        )
+
+    def _led_target(self, now: float, err: LineError) -> BodyVelocity:
+        """The target's velocity one autopilot lag ahead, laterally and vertically (see
+        DockingConfig.feedforward_lead_s); as it is now beyond far_m or when the last
+        measurement is more than a frame or two old (a lead on a stale rate of change runs
+        away: the tag lost at the face for 0.4 s took it to 0.1 m/s, a 7 mm miss)."""
+        c, t = self.config, self._target
+        stale = self._last_fresh is None or now - self._last_fresh > c.lead_fresh_s
+        if err.along > c.far_m or stale:
+            return t
+        lead = c.feedforward_lead_s
+        return BodyVelocity(
+            forward=t.forward,
+            right=t.right + _clamp(lead * self._target_accel[0], c.max_feedforward_lead),
+            up=t.up + _clamp(lead * self._target_accel[1], c.max_feedforward_lead),
+        )
 
     def _follow_own_velocity(
         self, command: BodyVelocity, dt: float, measured: BodyVelocity | None
@@ -539,7 +597,7 @@ class DockingSession:
             return self._enter_final(now, err)
         closing = ctl.aligned(err)
         self._enter(DockState.APPROACH if closing else DockState.ALIGN, now)
-        command = ctl.command(err, closing, self._integral, self._target, fresh)
+        command = ctl.command(err, closing, self._integral, self._led_target(now, err), fresh)
         gap = err.along - c.contact_m
         if gap <= c.blind_m + 0.03:
             # At the blind-entry gap: hold the gap (the wind pushes both modules) and settle
@@ -570,7 +628,9 @@ class DockingSession:
         # not know our own corrections: steering on it runs away); blind, the last lateral
         # command (feed-forward and integral included) is held.
         if fresh and err is not None:
-            self._final_lateral = self._controller.lateral(err, self._integral, self._target)
+            self._final_lateral = self._controller.lateral(
+                err, self._integral, self._led_target(now, err)
+            )
         right, up = self._final_lateral
         return BodyVelocity(forward=c.final_speed + self._target.forward, right=right, up=up)
 

@@ -255,3 +255,52 @@ def test_a_tag_lost_far_away_is_looked_for_closer_in() -> None:
         t += 0.1
     assert session.state is DockState.FAILED and DockState.BACKOFF not in states
     assert forward == pytest.approx(4.0 - 1.5, abs=0.1)  # down to the near funnel
+
+
+def _dock_onto_swinging_target(
+    config: DockingConfig, phase: float, speed: float, period_s: float
+) -> float:
+    """Fly a session against a small plant: our velocity follows the command with the
+    autopilot's 0.25 s lag, the waiting structure swings sideways as wind makes it (peak
+    `speed` m/s), the camera is perfect until the near tag overfills the image (27 mm).
+    Returns the lateral offset (m) when the faces touch."""
+    session = DockingSession(config=config)
+    lag, dt = 0.25, 1.0 / 30.0
+    ours = [0.0, 0.0]  # lateral position (right), velocity
+    forward_v, distance = 0.0, 0.30
+    target = [0.0, 0.0]
+    for i in range(30 * 30):
+        t = i * dt
+        target[1] = speed * math.sin(2 * math.pi * t / period_s + phase)
+        lateral, rate = target[0] - ours[0], target[1] - ours[1]
+        seen = distance > 0.027
+        relative = RelPose(lateral, 0.0, distance, 0.0, rate, 0.0, -forward_v) if seen else None
+        measured = BodyVelocity(forward=forward_v, right=ours[1])
+        status = session.step(t, relative, latched=distance <= 0.01, fresh=seen, measured=measured)
+        if distance <= 0.01:
+            return lateral
+        a = 1.0 - math.exp(-dt / lag)
+        ours[1] += a * (status.command.right - ours[1])
+        forward_v += a * (status.command.forward - forward_v)
+        ours[0] += ours[1] * dt
+        target[0] += target[1] * dt
+        distance -= forward_v * dt
+    raise AssertionError(f"no contact: {status.describe()}")
+
+
+def test_a_swinging_target_is_met_within_millimetres_by_leading_the_autopilots_lag() -> None:
+    """The waiting structure's wind-driven swing changes its speed in the last 0.3 s before
+    contact, and our velocity follows a setpoint 0.25 s late: feeding forward the target's
+    velocity one lag ahead meets the face where it will be, not where it was."""
+    phases = [k * math.pi / 4 for k in range(8)]
+    led = [abs(_dock_onto_swinging_target(DockingConfig(), p, 0.03, 2.0)) for p in phases]
+    trailing_config = DockingConfig(feedforward_lead_s=0.0)
+    trailing = [abs(_dock_onto_swinging_target(trailing_config, p, 0.03, 2.0)) for p in phases]
+    rms = [math.sqrt(sum(x * x for x in xs) / len(xs)) for xs in (led, trailing)]
+    assert max(led) < 0.002 < max(trailing)
+    assert rms[0] < 0.5 * rms[1]
+    # A swing of 6 cm/s: without the lead the offset never settles inside the final leg's
+    # 2.5 mm; with it every phase docks.
+    assert (
+        max(abs(_dock_onto_swinging_target(DockingConfig(), p, 0.06, 2.5)) for p in phases) < 0.0025
+    )
