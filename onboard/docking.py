@@ -135,12 +135,15 @@ class DockingConfig:
     # Lateral/vertical feed-forward of the target's velocity as it will be one autopilot lag
     # from now (its rate of change, smoothed, times the lag): our velocity reaches a setpoint
     # only that late, and in the last 0.3 s before contact a wind-driven structure's drift
-    # changes by ~15 mm/s, ours more; trailing it cost ~2.5 mm rms at the snap. Only inside
-    # far_m, where the tag is big enough for its rate of change to be more than noise.
+    # changes by ~15 mm/s, ours more; trailing it cost ~2.5 mm rms at the snap. Only within
+    # lead_within_m, where the millimetres at the snap are decided and the near marker gives
+    # a rate of change that is more than noise (out to 1.5 m it also amplified the jump at
+    # the far-to-near marker switch: a 1.6 deg snap in 100 trials).
     feedforward_lead_s: float = 0.25
     target_accel_tau_s: float = 0.1  # smoothing of the target velocity's rate of change
     max_feedforward_lead: float = 0.1  # m/s
     lead_fresh_s: float = 0.07  # the lead only while the last measurement is this recent
+    lead_within_m: float = 0.35
     # The modelled velocity stays within this of the autopilot's own estimate (GPS-aided, a
     # few cm/s of bias): pressed against a neighbour we do not move as commanded, and the
     # model alone would read that as the target drifting with us, a push that grows.
@@ -458,12 +461,12 @@ class DockingSession:
 
     def _led_target(self, now: float, err: LineError) -> BodyVelocity:
         """The target's velocity one autopilot lag ahead, laterally and vertically (see
-        DockingConfig.feedforward_lead_s); as it is now beyond far_m or when the last
+        DockingConfig.feedforward_lead_s); as it is now beyond lead_within_m or when the last
         measurement is more than a frame or two old (a lead on a stale rate of change runs
         away: the tag lost at the face for 0.4 s took it to 0.1 m/s, a 7 mm miss)."""
         c, t = self.config, self._target
         stale = self._last_fresh is None or now - self._last_fresh > c.lead_fresh_s
-        if err.along > c.far_m or stale:
+        if err.along > c.lead_within_m or stale:
             return t
         lead = c.feedforward_lead_s
         return BodyVelocity(
