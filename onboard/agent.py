@@ -410,7 +410,7 @@ class Agent:
 
     async def _do_ride(self, phase: Ride) -> None:
         self.passive = True
-        self.autopilot.stop_streaming()
+        await self.autopilot.go_passive()
 
     async def _do_docked_into(self, phase: DockedInto) -> None:
         if not self.passive:
@@ -531,7 +531,7 @@ class Agent:
                 self._hover()
         # Snapped: the waiting structure's master commands us now.
         self.passive = True
-        self.autopilot.stop_streaming()
+        await self.autopilot.go_passive()
 
     def _open_dock_camera(self) -> Any:
         """The camera for one DOCK phase. The simulated camera subscribes to the world truth

@@ -275,10 +275,16 @@ class Autopilot:
             self._setpoint = setpoint
             self._setpoint_changed.set()
 
-    def stop_streaming(self) -> None:
-        """Passive: send no setpoints (our structure's master commands the vehicle)."""
+    async def go_passive(self) -> None:
+        """Passive: send no setpoints (our structure's master commands the vehicle). MAVSDK
+        re-sends the last setpoint at 20 Hz until offboard is stopped, so stop it (the vehicle
+        holds): a docker's last approach setpoint, 0.2 m/s forward, went on flying a merged
+        structure away once the simulator made that vehicle its master."""
         self._setpoint = None
         self._offboard_wanted = False
+        if self.offboard is not None and self.telemetry.flight_mode == FlightMode.OFFBOARD:
+            with contextlib.suppress(AutopilotError):
+                await _bounded(self.offboard.stop(), "offboard stop")
 
     async def start_offboard(self) -> None:
         """Stream the current setpoint (hover if none), then switch to offboard."""

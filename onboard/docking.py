@@ -193,12 +193,13 @@ class DockingConfig:
     # leaves the face 3.3 m +- 2.8 m ahead and up to 2.8 m off the line (two vehicles' GPS
     # errors, 2 sigma; altitude is metre-level too): a tag beyond ~5 m (under 13 px) rarely
     # decodes, and off the line a neighbour beside the face (docking into a corner) hides
-    # it. So: closer in first, then to either side, then closer still (>= 1.1 m from where
-    # GPS puts the face), each at another height. Once seen, a search looks again from where
-    # the loop lost it.
+    # it. So: closer in first, then to either side (at the staging height: off the line the
+    # tag is far enough to be in the vertical view), then closer still (>= 1.1 m from where
+    # GPS puts the face), then other heights. Once seen, a search looks again from where the
+    # loop lost it.
     search_points_m: tuple[tuple[float, float, float], ...] = (
-        (0.0, 0.0, 0.0), (1.2, 0.0, 0.6), (1.2, 2.0, -0.6), (1.2, -2.0, 1.2),
-        (2.2, 0.0, -1.0), (0.0, 0.0, 0.0), (-0.8, 0.0, 0.6), (2.2, 0.0, -0.6),
+        (0.0, 0.0, 0.0), (1.2, 0.0, 0.6), (1.2, 2.0, 0.0), (1.2, -2.0, 0.0),
+        (2.2, 0.0, -0.6), (0.0, 0.0, 1.2), (-0.8, 0.0, -1.0), (2.2, 0.0, 0.0),
     )  # fmt: skip
     far_creep_m: float = 1.0  # a tag lost beyond far_m: each search moves this much closer
     search_climb_speed: float = 0.3

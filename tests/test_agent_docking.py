@@ -188,16 +188,16 @@ def test_one_seeded_docking_in_process_snaps_within_the_capture_window() -> None
 def test_each_search_after_a_failed_one_looks_at_another_height() -> None:
     """GPS altitude is metre-level: a tag not found by the yaw sweep may be above or below."""
     config = DockingConfig()
-    session = DockingSession(max_attempts=4, config=config)
-    t, climbs = 0.0, []
-    while not session.done and t < 200:
+    session = DockingSession(max_attempts=8, config=config)
+    t, height, heights = 0.0, 0.0, {}
+    while not session.done and t < 400:
         status = session.step(t, None, latched=False, fresh=False)
-        if status.state is DockState.SEARCH and status.command.up != 0:
-            climbs.append((status.attempts, status.command.up))
+        height += status.command.up * 0.1
+        heights[status.attempts] = round(height, 1)
         t += 0.1
     assert session.state is DockState.FAILED and session.reason.startswith("tag not in view")
-    ups = {attempt: up > 0 for attempt, up in climbs}
-    assert ups == {2: True, 3: False, 4: True}  # +0.6 m, then down to -0.6 m, then up to +1.2 m
+    for wanted in (0.6, -0.6, 1.2, -1.0):  # above and below, then twice as far
+        assert any(abs(h - wanted) <= 0.15 for h in heights.values()), (wanted, heights)
 
 
 def test_a_tag_never_seen_is_searched_for_closer_in_and_to_both_sides() -> None:

@@ -9,7 +9,7 @@ import time
 import pytest
 from sitl_helpers import running_sitl
 
-from onboard.autopilot import Autopilot
+from onboard.autopilot import Autopilot, VelocitySetpoint
 
 
 async def _wait_until(condition, timeout_s: float) -> bool:
@@ -36,6 +36,40 @@ def test_the_velocity_estimate_is_followed_only_while_a_dock_asks_for_it() -> No
                 assert abs(t.north_m_s) < 0.2 and abs(t.east_m_s) < 0.2  # on the ground
                 ap.follow_velocity(False)
                 assert math.isnan(t.north_m_s) and math.isnan(t.down_m_s)
+            finally:
+                await ap.close()
+
+        asyncio.run(scenario())
+
+
+@pytest.mark.timeout(90)
+def test_going_passive_stops_the_setpoint_stream_and_the_vehicle_holds() -> None:
+    """MAVSDK re-sends the last setpoint at 20 Hz until offboard stops: a passive agent's
+    vehicle must not keep flying its last command (the world would follow it the moment that
+    vehicle commands its structure)."""
+    with running_sitl(1, "--gps-noise", "0", "--no-wind") as sitl:
+
+        async def scenario() -> None:
+            from mavsdk.asyncio.plugins.telemetry import FlightMode
+
+            ap = Autopilot(f"udpin://127.0.0.1:{sitl.offboard_port(1)}")
+            try:
+                await ap.connect(20.0)
+                await ap.wait_ready(20.0)
+                await ap.arm()
+                await ap.takeoff(2.0)
+                assert await _wait_until(lambda: ap.telemetry.relative_altitude_m > 1.7, 20.0)
+                ap.set_velocity(VelocitySetpoint(north=0.5, yaw_deg=0.0))
+                await ap.start_offboard()
+                assert await _wait_until(lambda: ap.telemetry.flight_mode == FlightMode.OFFBOARD, 5)
+                await asyncio.sleep(1.0)
+                await ap.go_passive()
+                assert await _wait_until(lambda: ap.telemetry.flight_mode == FlightMode.HOLD, 5)
+                ap.follow_velocity(True)
+                assert await _wait_until(lambda: abs(ap.telemetry.north_m_s) < 0.05, 10.0)
+                await asyncio.sleep(2.0)  # no stale setpoint takes it back into offboard
+                assert ap.telemetry.flight_mode == FlightMode.HOLD
+                assert abs(ap.telemetry.north_m_s) < 0.05
             finally:
                 await ap.close()
 
