@@ -191,19 +191,20 @@ class DockingConfig:
     # Where each attempt searches from while the tag has not been seen in this phase,
     # relative to the staging pose: (forward along the staged heading, right, up), m. Staging
     # leaves the face 3.3 m +- 2.8 m ahead and up to 2.8 m off the line (two vehicles' GPS
-    # errors, 2 sigma; altitude is metre-level too): a tag beyond ~5 m (under 13 px) rarely
-    # decodes, and off the line a neighbour beside the face (docking into a corner) hides
-    # it. So: closer in first, then to either side (at the staging height: off the line the
-    # tag is far enough to be in the vertical view), then closer still (>= 1.1 m from where
-    # GPS puts the face), then other heights. Once seen, a search looks again from where the
-    # loop lost it.
+    # errors, 2 sigma; altitude is metre-level too). Too close and off the line, the tag is
+    # outside the view (or even behind us, past the tag module): back off; too far (beyond
+    # ~5 m, under 13 px) it rarely decodes: close in (>= 1.1 m short of where GPS puts the
+    # face). So: alternately back and in, farther each time, at other heights; then to either
+    # side (off the line a neighbour beside the face, docking into a corner, hides it).
     search_points_m: tuple[tuple[float, float, float], ...] = (
-        (0.0, 0.0, 0.0), (1.2, 0.0, 0.6), (1.2, 2.0, 0.0), (1.2, -2.0, 0.0),
-        (2.2, 0.0, -0.6), (0.0, 0.0, 1.2), (-0.8, 0.0, -1.0), (2.2, 0.0, 0.0),
+        (0.0, 0.0, 0.0), (-0.8, 0.0, 0.6), (1.2, 0.0, -0.6), (-1.6, 0.0, 1.2),
+        (2.2, 0.0, -1.0), (-2.6, 0.0, 0.0), (1.2, 2.0, 0.0), (1.2, -2.0, 0.0),
     )  # fmt: skip
-    far_creep_m: float = 1.0  # a tag lost beyond far_m: each search moves this much closer
+    # Once the tag has been seen, a search after a back-off looks from where the loop lost it,
+    # each attempt at another height (m, + up, from the staging height).
+    search_heights_m: tuple[float, ...] = (0.0, 0.6, -0.6, 1.2, -1.0, 0.0)
     search_climb_speed: float = 0.3
-    search_move_speed: float = 0.25
+    search_move_speed: float = 0.3
     sweep_pause_s: float = 0.5
     sweep_turn_s: float = 1.5  # each leg of the sweep (about 40 deg at the autopilot's yaw gain)
     sweep_offset: float = 0.25  # rad of yaw offset commanded while sweeping
@@ -368,7 +369,6 @@ class DockingSession:
     _search_at: tuple[float, float, float] = (0.0, 0.0, 0.0)
     _search_move: tuple[float, float, float] = (0.0, 0.0, 0.0)
     _search_planned_at: float | None = None
-    _crept: float = 0.0  # how far searches moved us in since the tag was last seen
 
     def __post_init__(self) -> None:
         self._controller = DockingController(self.config)
@@ -414,7 +414,6 @@ class DockingSession:
                 )
             if fresh:
                 self._last_fresh = now
-                self._crept = 0.0
                 self._learn_target_accel(now)
                 if self.state is not DockState.FINAL:
                     self._integrate(err, dt)
@@ -527,10 +526,7 @@ class DockingSession:
                 up=_toward(up, c.search_climb_speed, elapsed),
             )
         if elapsed - move_s > c.search_timeout_s:
-            last = self._last_error
-            if last is None or last.along > c.far_m:
-                # Never seen, or lost far away: backing off would only make it smaller;
-                # the next search looks from closer in (see _search_plan).
+            if self._last_error is None:  # never seen: the next point, no back-off
                 self._count_attempt(now, "tag not in view")
                 if self.state is not DockState.FAILED:
                     self._enter(DockState.SEARCH, now)
@@ -547,15 +543,11 @@ class DockingSession:
             points = self.config.search_points_m
             point = points[min(self.attempts - 1, len(points) - 1)]
             at = self._search_at
-            last = self._last_error
-            if last is not None:
-                # Seen before: the loop had brought us toward its line and height; look
-                # again from here, or, lost far away, from up to 1 m closer (toward where
-                # the far funnel would have taken us), never past the near funnel.
-                room = last.along - self.config.far_m - self._crept
-                creep = min(self.config.far_creep_m, max(room, 0.0))
-                self._crept += creep
-                point = (at[0] + creep, at[1], at[2])
+            if self._last_error is not None:
+                # Seen before: the loop had brought us toward its line; after the back-off,
+                # look again from there, at another height.
+                heights = self.config.search_heights_m
+                point = (at[0], at[1], heights[min(self.attempts - 1, len(heights) - 1)])
             self._search_move = (point[0] - at[0], point[1] - at[1], point[2] - at[2])
             self._search_at = point
         return self._search_move

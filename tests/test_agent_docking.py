@@ -200,10 +200,10 @@ def test_each_search_after_a_failed_one_looks_at_another_height() -> None:
         assert any(abs(h - wanted) <= 0.15 for h in heights.values()), (wanted, heights)
 
 
-def test_a_tag_never_seen_is_searched_for_closer_in_and_to_both_sides() -> None:
-    """Staged too far out or off the line (GPS), the tag is too small to decode or hidden by a
-    neighbour: the next searches move in toward where it should be, then to either side,
-    never backing away from it."""
+def test_a_tag_never_seen_is_searched_for_back_and_in_then_to_both_sides() -> None:
+    """GPS staging leaves the tag too close to be in view (even behind us) or too far to
+    decode: the next searches alternate backing off and closing in, farther each time, then
+    look from either side (a neighbour beside the face hides it from one)."""
     session = DockingSession(max_attempts=8)
     t, moved, states = 0.0, {}, set()
     while not session.done and t < 400:
@@ -216,20 +216,21 @@ def test_a_tag_never_seen_is_searched_for_closer_in_and_to_both_sides() -> None:
         )
         t += 0.1
     assert session.reason == "tag not in view; gave up after 8 tries"
-    assert DockState.BACKOFF not in states
-    assert moved[2] == pytest.approx((1.2, 0.0), abs=0.05)  # closer in first
-    assert moved[3][1] > 1.5 and moved[4][1] < -3.0  # then to one side, then the other
-    reach, at = 0.0, 0.0
+    assert DockState.BACKOFF not in states  # the search points replace the back-off
+    at, track = 0.0, []
     for attempt in sorted(moved):
         at += moved[attempt][0]
-        reach = max(reach, at)
-    assert reach == pytest.approx(2.2, abs=0.05)  # >= 1.1 m short of where GPS puts the face
+        track.append(round(at, 1))
+    assert track[1] < 0 < track[2] and track[3] < track[1] and track[4] > track[2]  # widening
+    assert max(track) == pytest.approx(2.2, abs=0.1)  # >= 1.1 m short of where GPS puts the face
+    assert min(track) == pytest.approx(-2.6, abs=0.1)
+    assert moved[7][1] > 1.5 and moved[8][1] < -3.0  # then to one side, then the other
     assert t < DOCK_TIMEOUT_S  # all 8 searches fit in the ground station's DOCK phase
 
 
 def test_after_a_sighting_searches_stay_on_the_line() -> None:
-    """Once the tag was seen (here 1 m out), a search looks again from where the loop lost it:
-    it never drives blind toward the face, nor off to another search point."""
+    """Once the tag was seen, a search looks again from where the loop lost it (after a
+    back-off), at another height: it never drives blind toward the face or sideways."""
     session = DockingSession(max_attempts=3)
     session.step(0.0, pose(lateral=0.05, distance=1.0), latched=False, fresh=True)
     t, states = 0.1, set()
@@ -237,24 +238,9 @@ def test_after_a_sighting_searches_stay_on_the_line() -> None:
         status = session.step(t, None, latched=False, fresh=False)
         states.add(status.state)
         if status.state is DockState.SEARCH:
-            assert status.command.speed == 0.0
+            assert status.command.forward == 0.0 and status.command.right == 0.0
         t += 0.1
     assert session.state is DockState.FAILED and DockState.BACKOFF in states
-
-
-def test_a_tag_lost_far_away_is_looked_for_closer_in() -> None:
-    """Lost at 4 m (a small tag flickers), backing off would make it smaller still: the
-    searches creep in, 1 m at a time, no closer than the near funnel (1.5 m)."""
-    session = DockingSession(max_attempts=8)
-    session.step(0.0, pose(lateral=0.05, distance=4.0), latched=False, fresh=True)
-    t, forward, states = 0.1, 0.0, set()
-    while not session.done and t < 400:
-        status = session.step(t, None, latched=False, fresh=False)
-        states.add(status.state)
-        forward += status.command.forward * 0.1
-        t += 0.1
-    assert session.state is DockState.FAILED and DockState.BACKOFF not in states
-    assert forward == pytest.approx(4.0 - 1.5, abs=0.1)  # down to the near funnel
 
 
 def _dock_onto_swinging_target(
