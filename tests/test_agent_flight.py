@@ -275,6 +275,8 @@ def test_a_three_module_structure_docks_onto_a_pair() -> None:
         word = h[2].wait_mode(lambda w: w.status in (AgentStatus.DONE, AgentStatus.FAILED), 300)
         assert word is not None and word.status is AgentStatus.DONE, h[2].got.statustexts[-6:]
         final = [e for e in f.events if e.get("type") == "dock"][-1]
-        assert final["docking"] == 2 and final["waiting"] == 1
+        # The trio docks, the pair waits; which touching face pair the simulator names (2 onto
+        # 1, or 5 onto 4 on the same contact) is whichever met best aligned.
+        assert final["docking"] in (2, 5) and final["waiting"] in (1, 4)
         assert final["structure"] == [1, 2, 3, 4, 5] and final["master"] == 1
         assert len(final["latched"]) >= 2  # 2 onto 1 and, on the same contact, 5 onto 4
