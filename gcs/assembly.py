@@ -112,17 +112,16 @@ class VehicleClock:
     def __init__(
         self, vehicles: Sequence[Vehicle | None], wall: Callable[[], float] = time.monotonic
     ) -> None:
-        self._vehicles = [v for v in vehicles if v is not None]
-        self._start = {id(v): v.boot_s for v in self._vehicles if v.boot_s is not None}
+        self._started = [(v, v.boot_s) for v in vehicles if v is not None and v.boot_s is not None]
         self._wall = wall
         self._wall_start = wall()
 
     def elapsed(self) -> float:
         wall = self._wall() - self._wall_start
         ran = sorted(
-            v.boot_s - self._start[id(v)]
-            for v in self._vehicles
-            if v.boot_s is not None and id(v) in self._start and v.boot_s >= self._start[id(v)]
+            v.boot_s - start
+            for v, start in self._started
+            if v.boot_s is not None and v.boot_s >= start  # a lower clock: it rebooted
         )
         if not ran:
             return wall
@@ -803,12 +802,12 @@ class Assembly:
         the operator is told "every vehicle holds" only once they say so (or could not)."""
         deadline = time.monotonic() + HOLD_CONFIRM_S
         while time.monotonic() < deadline:
-            words = [self._vehicle(vid) for vid in vehicles]
+            heard = [self._vehicle(vid) for vid in vehicles]
             if all(
                 v is None
                 or v.agent is None
                 or (v.agent.mode_word is not None and v.agent.mode_word.status is AgentStatus.HELD)
-                for v in words
+                for v in heard
             ):
                 return
             time.sleep(POLL_S)

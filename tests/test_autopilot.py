@@ -62,10 +62,10 @@ def test_going_passive_stops_the_setpoint_stream_and_the_vehicle_holds() -> None
                 ap.set_velocity(VelocitySetpoint(north=0.5, yaw_deg=0.0))
                 await ap.start_offboard()
                 assert await _wait_until(lambda: ap.telemetry.flight_mode == FlightMode.OFFBOARD, 5)
-                await asyncio.sleep(1.0)
+                ap.follow_velocity(True)
+                assert await _wait_until(lambda: ap.telemetry.north_m_s > 0.3, 10.0)  # flying
                 await ap.go_passive()
                 assert await _wait_until(lambda: ap.telemetry.flight_mode == FlightMode.HOLD, 5)
-                ap.follow_velocity(True)
                 assert await _wait_until(lambda: abs(ap.telemetry.north_m_s) < 0.05, 10.0)
                 await asyncio.sleep(2.0)  # no stale setpoint takes it back into offboard
                 assert ap.telemetry.flight_mode == FlightMode.HOLD
