@@ -233,7 +233,10 @@ def run_trial(
     the loop's view of the tag beside the simulator's truth, for diagnosing misses."""
     rng = np.random.default_rng([seed, 77])
     layout, roles = _layouts(kind, rng)
-    world = World(len(layout), layout=layout, seed=seed, gps_noise_m=gps_noise_m, wind=wind)
+    # Independent receivers (gps_common=0): the harder case, twice the shared model's spread.
+    world = World(
+        len(layout), layout=layout, seed=seed, gps_noise_m=gps_noise_m, gps_common=0.0, wind=wind
+    )
     world.step(FRAME_S)  # adjacent start positions latch into the pre-built structures
     _CLIMBED.clear()
     # Who commands each pre-built structure is the simulator's choice when it latches them.

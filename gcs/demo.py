@@ -35,6 +35,7 @@ from gcs.missions import StagingConfig
 from gcs.report import WorldObserver, build_report, plot_connections, write_report
 from onboard.signing import FleetKey, load_key, new_key, write_key
 from planner.shapes import load_shape
+from sitl_mock.gps import DEFAULT_COMMON_FRACTION
 from sitl_mock.sim import READY_PREFIX  # the simulator defines its ready line
 
 SITL_READY_TIMEOUT_S = 30.0
@@ -231,6 +232,7 @@ class DemoOptions:
     speed: float = 1.0
     seed: int = 0
     gps_noise_m: float = 1.0
+    gps_common: float = DEFAULT_COMMON_FRACTION
     wind: bool = True
     report: str | None = "report.json"
     plot: str | None = None
@@ -307,7 +309,7 @@ def run_demo(
         session.start()
         sim_options = [
             *("--speed", str(options.speed), "--seed", str(options.seed)),
-            *("--gps-noise", str(options.gps_noise_m)),
+            *("--gps-noise", str(options.gps_noise_m), "--gps-common", str(options.gps_common)),
             *([] if options.wind else ["--no-wind"]),
             *("--key", key_file),
         ]

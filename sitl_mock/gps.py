@@ -1,10 +1,18 @@
 """Low-accuracy GPS for the simulated fleet, and ENU <-> latitude/longitude/altitude conversion.
 
-Error model (per vehicle, per axis, independent between vehicles, seeded per vehicle):
+Error model (per vehicle, per axis, seeded):
 
-    reported = truth + bias + white
+    reported = truth + sqrt(common) * shared_bias + sqrt(1 - common) * own_bias + white
 
-- ``bias`` drifts slowly: a first-order Gauss-Markov process ``g`` (time constant
+- Receivers a few metres apart see the same satellites through the same atmosphere, so most of
+  their error is shared (what differential GPS relies on); multipath and receiver noise are
+  their own. ``common`` (``--gps-common``, default ``DEFAULT_COMMON_FRACTION`` = 0.75) is the
+  shared fraction of the error variance: each vehicle's error still has std ``noise_m`` per
+  axis, while two vehicles' errors differ by ``sqrt(2 * (1 - common)) * noise_m`` per axis
+  (0.71 m at the defaults; 1.41 m with ``common`` = 0, fully independent receivers).
+  ``shared_bias`` and each ``own_bias`` are independent processes of the kind below.
+
+- Each bias drifts slowly: a first-order Gauss-Markov process ``g`` (time constant
   ``BIAS_TAU_S`` = 300 s) seen through a first-order low-pass (``BIAS_SMOOTH_S`` = 5 s, standing
   in for the autopilot's estimator), so the bias wanders smoothly at a few cm/s instead of jumping.
   Its stationary standard deviation per horizontal axis is exactly ``noise_m`` (the
@@ -34,6 +42,7 @@ import math
 
 import numpy as np
 
+DEFAULT_COMMON_FRACTION = 0.75
 BIAS_TAU_S = 300.0
 BIAS_SMOOTH_S = 5.0
 WHITE_RATIO = 0.01
@@ -100,6 +109,28 @@ class PerVehicleNormals:
         return out
 
 
+class _DriftingBias:
+    """Gauss-Markov biases (std ``sigma`` per axis, time constant ``BIAS_TAU_S``) seen through the
+    estimator's low-pass (``BIAS_SMOOTH_S``): one row per receiver, from stationary start draws."""
+
+    def __init__(self, sigma: np.ndarray, init: np.ndarray) -> None:
+        # The low-pass shrinks the variance by T/(T+tau): drive g harder so the bias std is sigma.
+        self._sigma_g = sigma * math.sqrt((BIAS_TAU_S + BIAS_SMOOTH_S) / BIAS_TAU_S)
+        c = BIAS_TAU_S / (BIAS_TAU_S + BIAS_SMOOTH_S)  # stationary regression of b on g
+        self.g = init[:, 0:3] * self._sigma_g
+        self.b = c * self.g + init[:, 3:6] * self._sigma_g * math.sqrt(c * (1.0 - c))
+
+    @property
+    def rate(self) -> np.ndarray:
+        return (self.g - self.b) / BIAS_SMOOTH_S
+
+    def step(self, dt: float, z: np.ndarray) -> None:
+        """Advance by ``dt`` with standard normals ``z`` ((rows, 3))."""
+        decay = math.exp(-dt / BIAS_TAU_S)
+        self.g = self.g * decay + z * (self._sigma_g * math.sqrt(1.0 - decay * decay))
+        self.b += (self.g - self.b) * (1.0 - math.exp(-dt / BIAS_SMOOTH_S))
+
+
 class GpsModel:
     """GPS/heading error state of ``n`` vehicles; :meth:`step` advances it.
 
@@ -117,22 +148,25 @@ class GpsModel:
         *,
         noise_m: float,
         seed: int = 0,
+        common: float = DEFAULT_COMMON_FRACTION,
         alt_noise_m: float | None = None,
         compass_noise_deg: float | None = None,
     ) -> None:
         if noise_m < 0:
             raise ValueError(f"GPS noise must be >= 0 m, got {noise_m}")
+        if not 0.0 <= common <= 1.0:
+            raise ValueError(f"the GPS error's shared fraction must be in [0, 1], got {common}")
         self.n = n
         alt_noise = 0.5 * noise_m if alt_noise_m is None else alt_noise_m
         compass = (1.0 if noise_m > 0 else 0.0) if compass_noise_deg is None else compass_noise_deg
         self.sigma = np.array([noise_m, noise_m, alt_noise], dtype=float)
-        # The low-pass shrinks the variance by T/(T+tau): drive g harder so the bias std is sigma.
-        self._sigma_g = self.sigma * math.sqrt((BIAS_TAU_S + BIAS_SMOOTH_S) / BIAS_TAU_S)
+        self._own_weight, self._shared_weight = math.sqrt(1.0 - common), math.sqrt(common)
         self._noise = PerVehicleNormals(n, 6, seed, stream=101)
         init = PerVehicleNormals(n, 7, seed, stream=102, block=1).next()
-        c = BIAS_TAU_S / (BIAS_TAU_S + BIAS_SMOOTH_S)  # stationary regression of b on g
-        self._g = init[:, 0:3] * self._sigma_g
-        self._b = c * self._g + init[:, 3:6] * self._sigma_g * math.sqrt(c * (1.0 - c))
+        self._own = _DriftingBias(self.sigma, init)
+        # The shared part: one more receiver on streams of its own, whatever the fleet size.
+        self._shared_noise = PerVehicleNormals(1, 3, seed, stream=105)
+        self._shared = _DriftingBias(self.sigma, PerVehicleNormals(1, 6, seed, 104, 1).next())
         self._white = np.zeros((n, 3))
         self._since_fix = math.inf
         self.heading_bias = init[:, 6] * math.radians(compass)
@@ -145,14 +179,14 @@ class GpsModel:
 
     def _refresh(self) -> None:
         # Cached per step: estimates are read far more often than the model steps.
-        self.error = self._b + self._white
-        self.error_rate = (self._g - self._b) / BIAS_SMOOTH_S
+        own, shared = self._own_weight, self._shared_weight
+        self.error = own * self._own.b + shared * self._shared.b + self._white
+        self.error_rate = own * self._own.rate + shared * self._shared.rate
 
     def step(self, dt: float) -> None:
         z = self._noise.next()
-        decay = math.exp(-dt / BIAS_TAU_S)
-        self._g = self._g * decay + z[:, 0:3] * (self._sigma_g * math.sqrt(1.0 - decay * decay))
-        self._b += (self._g - self._b) * (1.0 - math.exp(-dt / BIAS_SMOOTH_S))
+        self._own.step(dt, z[:, 0:3])
+        self._shared.step(dt, self._shared_noise.next())
         self._since_fix += dt
         if self._since_fix >= 1.0 / FIX_RATE_HZ:
             self._white = z[:, 3:6] * (self.sigma * WHITE_RATIO)

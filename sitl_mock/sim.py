@@ -34,6 +34,7 @@ from typing import Any
 
 from onboard.signing import FleetKey, load_key
 from sitl_mock.autopilot import Autopilot
+from sitl_mock.gps import DEFAULT_COMMON_FRACTION
 from sitl_mock.links import UdpLink
 from sitl_mock.world import World
 from sitl_mock.zenoh_session import error_reason
@@ -72,6 +73,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--speed", type=float, default=1.0, help="sim time / wall time target")
     p.add_argument("--gps-noise", type=float, default=1.0, metavar="SIGMA_M")
+    p.add_argument(
+        "--gps-common",
+        type=float,
+        default=DEFAULT_COMMON_FRACTION,
+        metavar="FRACTION",
+        help="share of the GPS error variance all vehicles have in common (0: independent)",
+    )
     p.add_argument("--no-wind", action="store_true")
     p.add_argument(
         "--offboard-port-base",
@@ -100,6 +108,7 @@ class Options:
     seed: int = 0
     speed: float = 1.0
     gps_noise: float = 1.0
+    gps_common: float = DEFAULT_COMMON_FRACTION
     no_wind: bool = False
     offboard_port_base: int = 14540
     gcs_port: int = 14550
@@ -135,6 +144,8 @@ def validate(o: Options) -> None:
         raise CliError(f"--spacing must exceed the module width 0.5 m, got {o.spacing}")
     if not (math.isfinite(o.gps_noise) and o.gps_noise >= 0):
         raise CliError(f"--gps-noise must be a finite number >= 0, got {o.gps_noise}")
+    if not 0.0 <= o.gps_common <= 1.0:  # also false for NaN
+        raise CliError(f"--gps-common must be a fraction in 0..1, got {o.gps_common}")
     if o.seed < 0:
         raise CliError(f"--seed must be >= 0, got {o.seed}")
     for flag, endpoint in (("--zenoh", o.zenoh), ("--zenoh-connect", o.zenoh_connect)):
@@ -175,6 +186,7 @@ class Simulator:
             spacing=options.spacing,
             seed=options.seed,
             gps_noise_m=options.gps_noise,
+            gps_common=options.gps_common,
             wind=not (options.no_wind or options.light),
         )
         if self.world.n != options.vehicles:

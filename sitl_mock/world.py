@@ -123,7 +123,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from sitl_mock.bodies import MODULE_HEIGHT_M, Face, ModulePose, WorldSnapshot
-from sitl_mock.gps import GpsModel, PerVehicleNormals, enu_to_geodetic
+from sitl_mock.gps import DEFAULT_COMMON_FRACTION, GpsModel, PerVehicleNormals, enu_to_geodetic
 
 KP_XY = 1.0
 KP_Z = 1.0
@@ -249,7 +249,7 @@ class World:
     ``layout``: "grid" (rows of ``spacing`` metres, yaw 0), "random" (seeded positions in a box
     with at least ``spacing`` between modules, seeded yaw), or a sequence of (x, y) or
     (x, y, yaw) start positions, one per vehicle (an extension, handy for tests and demos).
-    Extensions beyond the agreed interface: ``alt_noise_m``, ``compass_noise_deg`` (see gps.py),
+    Extensions beyond the agreed interface: ``gps_common``, ``alt_noise_m``, ``compass_noise_deg`` (see gps.py),
     ``wind`` as a number (gust std, m/s^2), ``latched``, ``armed``, ``split``, ``module_ids``,
     and the attributes ``n``, ``width``, ``height``, ``origin``, ``gps`` (the ``GpsModel``).
     """
@@ -262,6 +262,7 @@ class World:
         spacing: float = 2.0,
         seed: int = 0,
         gps_noise_m: float = 1.0,
+        gps_common: float = DEFAULT_COMMON_FRACTION,
         wind: bool | float = True,
         module_width_m: float = 0.5,
         origin: tuple[float, float, float] = (47.397742, 8.545594, 488.0),
@@ -323,6 +324,7 @@ class World:
             n,
             noise_m=gps_noise_m,
             seed=seed,
+            common=gps_common,
             alt_noise_m=alt_noise_m,
             compass_noise_deg=compass_noise_deg,
         )

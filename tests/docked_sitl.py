@@ -43,6 +43,7 @@ def main(argv: Sequence[str]) -> int:
         layout=layout,
         seed=options.seed,
         gps_noise_m=options.gps_noise,
+        gps_common=options.gps_common,
         wind=not options.no_wind,
     )
     simulator = Simulator(options, world=world)

@@ -278,6 +278,7 @@ SITL_BAD_OPTIONS = st.one_of(
     st.tuples(st.just("--speed"), bad_float_for(lambda x: math.isfinite(x) and x > 0)),
     st.tuples(st.just("--spacing"), bad_float_for(lambda x: math.isfinite(x) and x > 0.5)),
     st.tuples(st.just("--gps-noise"), bad_float_for(lambda x: math.isfinite(x) and x >= 0)),
+    st.tuples(st.just("--gps-common"), bad_float_for(lambda x: 0 <= x <= 1)),
     st.tuples(st.just("--seed"), bad_int_for(0, 10**1000).filter(lambda t: not t.isdigit())),
     st.tuples(st.just("--gcs-port"), bad_int_for(0, 65535)),
     st.tuples(st.just("--offboard-port-base"), bad_int_for(0, 65533)),

@@ -14,7 +14,7 @@ ORIGIN = (47.397742, 8.545594, 488.0)
 
 
 def test_horizontal_error_spread_matches_the_noise_setting_over_time() -> None:
-    gps = GpsModel(1500, noise_m=1.5, seed=2)
+    gps = GpsModel(1500, noise_m=1.5, seed=2, common=0.0)
     for _ in range(3):
         err = gps.error
         assert err[:, 0].std() == pytest.approx(1.5, rel=0.2)
@@ -25,7 +25,7 @@ def test_horizontal_error_spread_matches_the_noise_setting_over_time() -> None:
 
 
 def test_reported_accuracy_matches_the_actual_error() -> None:
-    gps = GpsModel(2000, noise_m=0.8, seed=3)
+    gps = GpsModel(2000, noise_m=0.8, seed=3, common=0.0)
     radial_rms = float(np.sqrt((gps.error[:, :2] ** 2).sum(axis=1).mean()))
     assert gps.eph_m == pytest.approx(radial_rms, rel=0.1)
     assert gps.epv_m == pytest.approx(float(gps.error[:, 2].std()), rel=0.1)
@@ -33,7 +33,7 @@ def test_reported_accuracy_matches_the_actual_error() -> None:
 
 
 def test_bias_drifts_slowly_and_decorrelates_over_minutes() -> None:
-    gps = GpsModel(800, noise_m=1.0, seed=4)
+    gps = GpsModel(800, noise_m=1.0, seed=4, common=0.0)
     dt = 0.2
     start = gps.error[:, 0].copy()
     for _ in range(int(1.0 / dt)):
@@ -48,6 +48,30 @@ def test_bias_drifts_slowly_and_decorrelates_over_minutes() -> None:
     assert np.std(after_1s - start) < 0.1  # centimetres per second, not metres
     assert np.corrcoef(start, after_10s)[0, 1] > 0.9
     assert np.corrcoef(start, after_10min)[0, 1] < 0.5  # time constant of minutes
+
+
+def test_nearby_vehicles_share_most_of_their_error_by_default() -> None:
+    # Each vehicle's error still has the set spread (looked at over many seeds) ...
+    alone = np.array([GpsModel(2, noise_m=1.0, seed=s).error for s in range(600)])
+    assert alone[:, 0, 0].std() == pytest.approx(1.0, rel=0.12)
+    assert alone[:, 0, 1].std() == pytest.approx(1.0, rel=0.12)
+    # ... while two vehicles differ by sqrt(2 * (1 - common)) sigma per axis, not sqrt(2) sigma.
+    apart = alone[:, 0, :2] - alone[:, 1, :2]
+    assert apart.std(axis=0) == pytest.approx([math.sqrt(0.5)] * 2, rel=0.12)
+    independent = np.array([GpsModel(2, noise_m=1.0, seed=s, common=0.0).error for s in range(600)])
+    assert (independent[:, 0, :2] - independent[:, 1, :2]).std() == pytest.approx(
+        math.sqrt(2), rel=0.12
+    )
+
+
+def test_the_shared_error_drifts_too_and_the_velocity_error_follows_it() -> None:
+    gps = GpsModel(50, noise_m=1.0, seed=8, common=1.0)  # everything shared: one error for all
+    start = gps.error[0].copy()
+    for _ in range(int(120 / 0.2)):
+        gps.step(0.2)
+        assert np.allclose(gps.error[:, :2], gps.error[0, :2], atol=0.1)  # white: 1 cm std
+        assert np.allclose(gps.error_rate, gps.error_rate[0])
+    assert 0.05 < float(np.linalg.norm(gps.error[0] - start)) < 3.0
 
 
 def test_reported_velocity_error_is_the_drift_rate() -> None:
@@ -83,7 +107,7 @@ def test_each_vehicle_has_its_own_seeded_noise_whatever_the_fleet_size() -> None
 
 
 def test_world_estimate_is_truth_plus_gps_error_with_consistent_lat_lon() -> None:
-    world = World(400, gps_noise_m=0.5, wind=False, seed=1)
+    world = World(400, gps_noise_m=0.5, gps_common=0.0, wind=False, seed=1)
     errors = np.array(
         [
             (world.estimate(v).x - world.truth(v).x, world.estimate(v).y - world.truth(v).y)
@@ -115,3 +139,5 @@ def test_lat_lon_round_trip_and_scale() -> None:
 def test_negative_noise_is_rejected() -> None:
     with pytest.raises(ValueError, match="GPS noise"):
         GpsModel(2, noise_m=-1.0)
+    with pytest.raises(ValueError, match="shared fraction"):
+        GpsModel(2, noise_m=1.0, common=1.5)

@@ -20,6 +20,7 @@ from gcs.demo import DemoOptions, default_agents_per_process, run_demo
 from onboard.signing import load_key
 from planner.errors import InputError
 from planner.shapes import load_shape
+from sitl_mock.gps import DEFAULT_COMMON_FRACTION
 
 
 def register(subparsers: Any) -> None:
@@ -35,6 +36,13 @@ def register(subparsers: Any) -> None:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--spares", type=int, default=0)
     parser.add_argument("--gps-noise", type=float, default=1.0, metavar="SIGMA_M")
+    parser.add_argument(
+        "--gps-common",
+        type=float,
+        default=DEFAULT_COMMON_FRACTION,
+        metavar="FRACTION",
+        help="share of the simulated GPS error all vehicles have in common (0: independent)",
+    )
     parser.add_argument("--no-wind", action="store_true", help="simulate without wind")
     parser.add_argument("--report", default="report.json", metavar="PATH")
     parser.add_argument("--plot", default="plan.png", metavar="PNG")
@@ -71,6 +79,8 @@ def run(args: argparse.Namespace) -> int:
             raise InputError(f"--{name.replace('_', '-')} must be a positive number, got {value:g}")
     if args.spares < 0 or not (math.isfinite(args.gps_noise) and args.gps_noise >= 0):
         raise InputError("--spares and --gps-noise must be >= 0")
+    if not 0.0 <= args.gps_common <= 1.0:  # also false for NaN
+        raise InputError(f"--gps-common must be a fraction in 0..1, got {args.gps_common:g}")
     if args.agents_per_process is not None and args.agents_per_process < 1:
         raise InputError(f"--agents-per-process must be >= 1, got {args.agents_per_process}")
     shape = load_shape(args.shape)  # a bad shape is one line before anything starts
@@ -88,6 +98,7 @@ def run(args: argparse.Namespace) -> int:
             speed=args.speed,
             seed=args.seed,
             gps_noise_m=args.gps_noise,
+            gps_common=args.gps_common,
             wind=not args.no_wind,
             report=args.report,
             plot=args.plot,
