@@ -81,6 +81,11 @@ LEAD_TIMEOUT_S = 30.0
 # side of the line: stage this far off the line toward the open side (GPS puts the docker
 # +-1.4 m (1 sigma) off the line anyway; the camera loop brings it onto it).
 OPEN_SIDE_SHIFT_M = 1.5
+# A docking part whose straight flight to its stand-off pose passes closer than this (between
+# module edges) to another part flies it at a transit layer instead: distance plans pair parts
+# that hover far apart, and a part flying through another one at staging altitude bumps it
+# (it can then latch onto a face nobody planned).
+PATH_CLEARANCE_M = 1.0
 
 
 @dataclass(frozen=True)
@@ -305,16 +310,24 @@ def add_dock_steps(
             dx, dy = d.vector
             back = width + config.standoff_m
             sx, sy = _open_side_shift(cell, components.members[components.master(b)], a, d)
-            lat, lon = _to_global(origin, bx - dx * back + sx, by - dy * back + sy)
-            stage = Stage(
-                latitude_deg=lat,
-                longitude_deg=lon,
-                altitude_m=config.altitude_m,
-                heading_deg=heading_deg(heading[a]),
-                acceptance_radius_m=config.acceptance_radius_m,
-                timeout_s=config.stage_timeout_s,
-                barrier=not lead,
-            )
+            standoff = (bx - dx * back + sx, by - dy * back + sy)
+            transit = _transit_altitude(components, a, standoff, cell, width, config, len(busy))
+            legs = [(config.altitude_m, config.acceptance_radius_m)]
+            if transit is not None:
+                legs.insert(0, (transit, TRANSIT_RADIUS_M))
+            lat, lon = _to_global(origin, *standoff)
+            stages = [
+                Stage(
+                    latitude_deg=lat,
+                    longitude_deg=lon,
+                    altitude_m=altitude,
+                    heading_deg=heading_deg(heading[a]),
+                    acceptance_radius_m=radius,
+                    timeout_s=config.stage_timeout_s,
+                    barrier=not lead and n == 0,
+                )
+                for n, (altitude, radius) in enumerate(legs)
+            ]
             dock = Dock(
                 tag_module=assignment[b],
                 tag_face=face_towards(heading[b], d.opposite),
@@ -322,7 +335,7 @@ def add_dock_steps(
                 timeout_s=config.dock_timeout_s,
                 barrier=False,
             )
-            missions[a].add(key, "dock", *lead, stage, dock)
+            missions[a].add(key, "dock", *lead, *stages, dock)
             missions[b].add(
                 key,
                 "docked_into",
@@ -343,6 +356,38 @@ def add_dock_steps(
                 mission.add(key, "ride", Ride(master=assignment[master]))
         for action in todo:
             components.dock(action.docking_master, action.tag_module)
+
+
+def _transit_altitude(
+    components: _Components,
+    docker: int,
+    standoff: EN,
+    cell: Mapping[int, Cell],
+    width: float,
+    config: StagingConfig,
+    rank: int,
+) -> float | None:
+    """The altitude at which the docking part flies to its stand-off pose: None (staging
+    altitude, straight) when its path is clear of every other module by PATH_CLEARANCE_M, else
+    a transit layer of its own among this step's docks (`rank`), as in the initial staging."""
+    start = components.where(docker, cell, width)
+    move = (standoff[0] - start[0], standoff[1] - start[1])
+    mine = components.members[components.master(docker)]
+    others = [components.where(m, cell, width) for m in components.of if m not in mine]
+    reach = width + PATH_CLEARANCE_M  # centre to centre: two half-widths plus the clearance
+    for member in mine:
+        p = components.where(member, cell, width)
+        if any(_segment_distance(p, move, q) < reach for q in others):
+            return config.altitude_m + TRANSIT_LAYER_M * (1 + rank % TRANSIT_LAYERS)
+    return None
+
+
+def _segment_distance(start: EN, move: EN, point: EN) -> float:
+    """Distance from `point` to the segment from `start` along `move`."""
+    length2 = move[0] ** 2 + move[1] ** 2
+    rx, ry = point[0] - start[0], point[1] - start[1]
+    t = 0.0 if length2 == 0 else min(1.0, max(0.0, (rx * move[0] + ry * move[1]) / length2))
+    return math.hypot(rx - t * move[0], ry - t * move[1])
 
 
 def _open_side_shift(

@@ -80,8 +80,9 @@ def test_roles_follow_the_plan(shape: str) -> None:
             masters.add(a)
             tags.add(b)
             first, last = ms.missions[a].steps[k]
-            stage, dock = ms.missions[a].phases[first : last + 1]
-            assert isinstance(stage, Stage) and isinstance(dock, Dock)
+            *stages, dock = ms.missions[a].phases[first : last + 1]
+            stage = stages[-1]  # after a transit leg over other parts, if any
+            assert all(isinstance(p, Stage) for p in stages) and isinstance(dock, Dock)
             assert dock.tag_module == b + 20
             face = dock.tag_face
             assert face is not Face.FRONT
@@ -162,6 +163,48 @@ def test_a_dock_into_a_corner_stages_off_the_line_on_the_open_side(monkeypatch) 
     assert across == pytest.approx(-walled[0] * shift_m, abs=0.01)
     assert math.hypot(*shift) == pytest.approx(abs(across), abs=0.01)  # only sideways
     # A flat face (step 1) stays on the line: covered by the staging test above.
+
+
+def test_a_part_whose_way_to_its_stand_off_passes_another_part_flies_over_it() -> None:
+    cfg = StagingConfig()
+    docker_at, standoff = (-10.0, 0.0), (8.0, 0.0)
+    cells = {1: (0, 0), 2: (0, 0), 3: (0, 0)}  # singletons: a module's place is its anchor's
+
+    def transit(obstacle: tuple[float, float], rank: int = 0) -> float | None:
+        parts = missions._Components.singletons({1: docker_at, 2: obstacle, 3: (10.0, 0.0)})
+        return missions._transit_altitude(parts, 1, standoff, cells, 0.5, cfg, rank)
+
+    assert transit((0.0, 1.2)) is not None  # 1.2 m between centres: 0.7 m between edges
+    assert transit((0.0, 1.6)) is None  # 1.1 m between edges: clear
+    assert transit((-11.0, 1.2)) is None  # beside the start, not on the way
+    layers = {transit((0.0, 0.0), rank) for rank in range(missions.TRANSIT_LAYERS)}
+    assert len(layers) == missions.TRANSIT_LAYERS  # concurrent docks fly at distinct layers
+    assert min(layers) >= cfg.altitude_m + missions.TRANSIT_LAYER_M  # type: ignore[type-var]
+
+
+def test_a_transit_dock_climbs_then_stages_then_docks(monkeypatch) -> None:
+    monkeypatch.setattr(missions, "PATH_CLEARANCE_M", 100.0)  # every way is blocked
+    plan, ms = _missions("square3")
+    for k, plan_step in enumerate(plan.steps, start=1):
+        for action in plan_step.actions:
+            mission = ms.missions[action.docking_master]
+            first, last = mission.steps[k]
+            over, stage, dock = mission.phases[first : last + 1]
+            assert isinstance(over, Stage) and isinstance(stage, Stage) and isinstance(dock, Dock)
+            assert over.barrier and not stage.barrier  # one barrier phase per step
+            assert over.altitude_m > stage.altitude_m == ms.config.altitude_m
+            assert (over.latitude_deg, over.longitude_deg) == (
+                stage.latitude_deg,
+                stage.longitude_deg,
+            )
+            assert stage.acceptance_radius_m == ms.config.acceptance_radius_m
+    # The steps plan's parts are neighbours: none of its docks needs the detour.
+    monkeypatch.undo()
+    plan, ms = _missions("square3")
+    for k, plan_step in enumerate(plan.steps, start=1):
+        for action in plan_step.actions:
+            first, last = ms.missions[action.docking_master].steps[k]
+            assert last - first == 1
 
 
 def test_unknown_assignment_is_one_clear_error() -> None:
