@@ -126,6 +126,18 @@ class LatchSource:
         with self._lock:
             return bool(self.latches) if face is None else face.value in self.latches
 
+    def check_partner(self, face: Face, planned: int) -> None:
+        """PhaseFailed if `face` is latched to another module than the `planned` one: a part
+        passing by bumped us, or a docker missed its own face. The structure is then not the
+        plan's, and only the operator can decide what to undo."""
+        with self._lock:
+            partner = self.latches.get(face.value)
+        if partner is not None and partner != planned:
+            raise PhaseFailed(
+                f"unplanned dock: our {face.value} face latched to module {partner}, "
+                f"not to {planned} as planned"
+            )
+
     def close(self) -> None:
         with contextlib.suppress(Exception):
             self._sub.undeclare()
@@ -419,6 +431,7 @@ class Agent:
             raise PhaseFailed("no latch signal (needs --zenoh in simulation)")
         while not self.latch.latched(phase.face):
             await asyncio.sleep(0.05)
+        self.latch.check_partner(phase.face, phase.docking_master)
 
     async def _do_undock(self, phase: Undock) -> None:
         result = await self.autopilot.command_long(
@@ -532,6 +545,7 @@ class Agent:
         # Snapped: the waiting structure's master commands us now.
         self.passive = True
         await self.autopilot.go_passive()
+        self.latch.check_partner(Face.FRONT, phase.tag_module)
 
     def _open_dock_camera(self) -> Any:
         """The camera for one DOCK phase. The simulated camera subscribes to the world truth

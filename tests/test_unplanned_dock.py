@@ -1,0 +1,84 @@
+"""A face latched to another module than the plan's is reported as a failed phase: a part
+passing by can bump a hovering one onto a face nobody planned (square3, distance plan: a pair
+latched onto module 5 while its partner searched), and the ground station must hear of it.
+The latch sensor is the agent's real LatchSource, fed the simulator's latch samples."""
+
+from __future__ import annotations
+
+import asyncio
+import json
+from collections.abc import Callable, Iterator
+from types import SimpleNamespace
+from typing import Any
+
+import pytest
+
+from onboard.agent import Agent, LatchSource, PhaseFailed, build_parser, hosted_args
+from onboard.phases import DockedInto
+from sitl_mock.bodies import Face
+
+
+class _Session:
+    """Stands in for a Zenoh session: keeps the latch subscriber's callback."""
+
+    def __init__(self) -> None:
+        self.callback: Callable[[Any], None] | None = None
+
+    def declare_subscriber(self, key: str, callback: Callable[[Any], None]) -> Any:
+        self.callback = callback
+        return SimpleNamespace(undeclare=lambda: None)
+
+
+def _sample(faces: dict[str, int | None]) -> Any:
+    data = json.dumps({"faces": faces, "master": 9, "t": 12.5}).encode()
+    return SimpleNamespace(payload=SimpleNamespace(to_bytes=lambda: data))
+
+
+@pytest.fixture
+def agent_with_latch() -> Iterator[tuple[Agent, _Session]]:
+    args = build_parser().parse_args(
+        ["--id", "9", "--autopilot", "udpin://127.0.0.1:9", "--gcs", "udpout:127.0.0.1:9"]
+    )
+    agent = Agent(hosted_args(args)[0])
+    session = _Session()
+    agent.latch = LatchSource(session, 9)
+    agent.passive = True  # riding in a structure: DOCKED_INTO only waits for the latch
+    yield agent, session
+    agent.close()
+
+
+def _docked_into(agent: Agent, session: _Session, faces: dict[str, int | None]) -> None:
+    async def run() -> None:
+        waiting = asyncio.create_task(
+            agent._do_docked_into(DockedInto(docking_master=3, face=Face.LEFT))
+        )
+        await asyncio.sleep(0.1)
+        assert not waiting.done()  # nothing latched yet
+        assert session.callback is not None
+        session.callback(_sample(faces))
+        await asyncio.wait_for(waiting, 2.0)
+
+    asyncio.run(run())
+
+
+def test_the_planned_docker_on_the_planned_face_completes_docked_into(agent_with_latch) -> None:
+    agent, session = agent_with_latch
+    _docked_into(agent, session, {"left": 3, "right": None})
+
+
+def test_another_module_on_the_face_fails_docked_into_naming_it(agent_with_latch) -> None:
+    agent, session = agent_with_latch
+    with pytest.raises(
+        PhaseFailed, match="unplanned dock: our left face latched to module 5, not to 3"
+    ):
+        _docked_into(agent, session, {"left": 5})
+
+
+def test_a_docker_latched_to_the_wrong_module_is_told_so(agent_with_latch) -> None:
+    agent, session = agent_with_latch
+    assert agent.latch is not None and session.callback is not None
+    session.callback(_sample({"front": 4}))
+    agent.latch.check_partner(Face.FRONT, 4)  # as planned
+    with pytest.raises(PhaseFailed, match="front face latched to module 4, not to 7"):
+        agent.latch.check_partner(Face.FRONT, 7)
+    agent.latch.check_partner(Face.BACK, 7)  # nothing on that face: nothing to say
