@@ -18,7 +18,8 @@ heartbeat's mode word. The run:
    `restart_grace_s` (15 s) more first: failing would only make everyone hold, and a crashed
    agent started again (its watchdog) takes seconds to be heard (1.7-12.6 s measured on two
    busy cores); meanwhile its vehicle holds (the autopilot's offboard-loss failsafe).
-   With a spare, and the failed module still alone (not docked yet), the failed vehicle is sent
+   With a spare, the failed module still alone (not docked yet) and the failure not an unplanned
+   dock (onboard/phases.py UNPLANNED_DOCK: no spare undoes a dock), the failed vehicle is sent
    to land, everyone holds, the spare takes the module's place and the remaining steps are
    issued again (new missions from the current step, the actions already docked left out).
    Otherwise everything holds and the operator is told what failed and what to do.
@@ -63,7 +64,14 @@ from gcs.missions import (
     resume_missions,
     staging_layout,
 )
-from onboard.phases import NO_SEQ, WALL_TIMEOUT_FACTOR, AgentStatus, ModeWord, global_to_offset
+from onboard.phases import (
+    NO_SEQ,
+    UNPLANNED_DOCK,
+    WALL_TIMEOUT_FACTOR,
+    AgentStatus,
+    ModeWord,
+    global_to_offset,
+)
 from planner.api import make_plan
 from planner.errors import InputError, PlanningError
 from planner.plan import DockAction, Plan
@@ -700,8 +708,8 @@ class Assembly:
         self.log("failure", durable=True, **failure.to_dict())
         self.hold_all(exclude={failure.vehicle})
         plan_step = s.missions.first_step + failure.step - 1 if failure.step > 0 else 0
-        alone = self._alone(failure.module, plan_step)
-        if s.spares and alone:
+        refused = self._why_no_replacement(failure, plan_step)
+        if refused is None:
             spare = s.spares.pop(0)
             failure.replaced_by = spare
             self._land_vehicle(failure.vehicle)
@@ -724,17 +732,22 @@ class Assembly:
             self._record_missions()
             self._upload(s.missions, sorted(s.assignment.values()))
             return 0
-        what = (
-            "no spare left"
-            if not s.spares
-            else f"module {failure.module} is already part of a structure"
-        )
         raise AssemblyFailed(
             f"module {failure.module} (vehicle {failure.vehicle}) failed in step {plan_step}: "
-            f"{failure.reason}; {what}, so every vehicle holds. To go on: `modquad-gcs abort` "
+            f"{failure.reason}; {refused}, so every vehicle holds. To go on: `modquad-gcs abort` "
             "lands everything; or bring the vehicle's agent back and run the assembly again "
             "(with --spares K to replace failures automatically)"
         )
+
+    def _why_no_replacement(self, failure: Failure, plan_step: int) -> str | None:
+        """Why no spare can take the failed module's place (None: one can)."""
+        if UNPLANNED_DOCK in failure.reason:  # the agent's failure text, within ours
+            return "the structure is not the plan's and a spare cannot undo a dock"
+        if not self.state.spares:
+            return "no spare left"
+        if not self._alone(failure.module, plan_step):
+            return f"module {failure.module} is already part of a structure"
+        return None
 
     def _not_staged(self, step: int) -> set[int]:
         """Modules whose staging (mission step 0) was cut short: they stage again."""

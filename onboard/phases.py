@@ -56,6 +56,9 @@ MAX_TIMEOUT_S = 3600.0
 # as much wall time: a simulator that stopped.
 WALL_TIMEOUT_FACTOR = 5.0
 MAX_ALTITUDE_M = 120.0
+# How a failed DOCK / DOCKED_INTO's reason starts when its latch closed on another module than
+# the plan's: the ground station cannot fix that with a spare.
+UNPLANNED_DOCK = "unplanned dock"
 MAX_SLIDE_M = 20.0
 MAX_RISE_M = 5.0
 

@@ -14,7 +14,7 @@ from typing import Any
 import pytest
 
 from onboard.agent import Agent, LatchSource, PhaseFailed, build_parser, hosted_args
-from onboard.phases import DockedInto
+from onboard.phases import UNPLANNED_DOCK, DockedInto
 from sitl_mock.bodies import Face
 
 
@@ -82,3 +82,22 @@ def test_a_docker_latched_to_the_wrong_module_is_told_so(agent_with_latch) -> No
     with pytest.raises(PhaseFailed, match="front face latched to module 4, not to 7"):
         agent.latch.check_partner(Face.FRONT, 7)
     agent.latch.check_partner(Face.BACK, 7)  # nothing on that face: nothing to say
+
+
+def test_the_ground_station_does_not_send_a_spare_for_an_unplanned_dock() -> None:
+    from gcs.assembly import Assembly, AssemblyOptions, Failure
+    from planner.api import make_plan
+    from planner.shapes import load_shape
+
+    shape = load_shape("square3")
+    assembly = Assembly(None, None, AssemblyOptions(shape=shape, spares=1))  # type: ignore[arg-type]
+    assembly.state.plan = make_plan(shape, "steps")
+    assembly.state.spares = [10]
+    lone = assembly.state.plan.steps[0].actions[0].docking_master  # docks first: alone in step 1
+    timed_out = Failure(lone, lone, 1, "agent FAILED phase 3: phase 3 DOCK timed out after 180 s")
+    assert assembly._why_no_replacement(timed_out, 1) is None  # the spare takes its place
+    text = f"agent FAILED phase 5: {UNPLANNED_DOCK}: our left face latched to module 5, not to 3"
+    refused = assembly._why_no_replacement(Failure(lone, lone, 1, text), 1)
+    assert refused is not None and "cannot undo a dock" in refused
+    assembly.state.spares = []
+    assert assembly._why_no_replacement(timed_out, 1) == "no spare left"
