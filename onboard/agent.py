@@ -501,22 +501,16 @@ class Agent:
         self.dock_status = None
         camera = self._open_dock_camera()
         self.autopilot.follow_velocity(True)
-        import os, re as _re
-        _trace = None
-        if os.environ.get("MODQUAD_DOCK_TRACE"):
-            _trace = open(os.path.join(os.environ["MODQUAD_DOCK_TRACE"], f"dock{self.id}_{time.time():.0f}.jsonl"), "w")
         try:
             while True:
-                _w0 = time.monotonic()
-                ok, frame, now = await self._next_frame(camera)
-                _w1 = time.monotonic()
+                ok, frame = await asyncio.to_thread(camera.read)
+                now = self._frame_time(camera)
                 detection = None
                 if ok and frame is not None:
                     with contextlib.suppress(ValueError):  # degenerate corners: no detection
                         detection = await asyncio.to_thread(
                             self._detector.find_face, frame, phase.tag_module, phase.tag_face
                         )
-                _w2 = time.monotonic()
                 if detection is not None:
                     tag_filter.update(now, detection.relative)
                 pose = to_rel_pose(tag_filter.estimate(now), detection)
@@ -538,23 +532,12 @@ class Agent:
                     level = logging.WARNING if retry else logging.INFO
                     log.log(level, "agent %d dock: %s", self.id, status.describe())
                 self.dock_status = status
-                if _trace is not None:
-                    src = getattr(camera, "_source", None)
-                    na = getattr(src, "newest_arrival", None)
-                    newest_t = None
-                    if na is not None:
-                        mm = _re.match(rb'\{"t":([0-9.eE+-]+)', na[1])
-                        newest_t = float(mm.group(1)) if mm else None
-                    e = status.error
-                    _trace.write(json.dumps({"w0": _w0, "w1": _w1, "w2": _w2, "w3": time.monotonic(), "t": now, "newest_t": newest_t, "newest_w": None if na is None else na[0], "ok": ok, "det": detection is not None, "st": status.state.name, "att": status.attempts, "gap": None if e is None else e.along, "cross": None if e is None else e.cross, "why": status.reason}) + "\n")
                 if session.state is DockState.DOCKED:
                     break
                 if session.state is DockState.FAILED:
                     raise PhaseFailed(f"docking onto {phase.tag_module}: {status.reason}")
                 self._command_body(status.command)
         finally:
-            if _trace is not None:
-                _trace.close()
             self.autopilot.follow_velocity(False)
             if camera is not self._camera:
                 camera.release()
@@ -574,25 +557,6 @@ class Agent:
         from sitl_mock.camera import SimCamera, ZenohWorldSource
 
         return SimCamera(self.id, ZenohWorldSource(self.zenoh), self._calibration)
-
-    async def _next_frame(self, camera: Any) -> tuple[bool, Any, float]:
-        """The next frame and the docking loop's time for it (see _frame_time). A simulated
-        camera's frame of a world snapshot already seen is not drawn and searched again: a
-        starved simulator published one snapshot for up to a second of wall time, and 16
-        docking agents (hourglass41, step 1) each rendered and detected it up to 6 times, CPU
-        the simulator was short of. Such a read gives no frame (the loop's time stands still)."""
-        from sitl_mock.camera import SimCamera
-
-        if not isinstance(camera, SimCamera):
-            ok, frame = await asyncio.to_thread(camera.read)
-            return ok, frame, self._frame_time(camera)
-        seen = self._last_frame_time
-        ok = await asyncio.to_thread(camera.grab)
-        now = self._frame_time(camera)
-        if not ok or now <= seen:
-            return False, None, now
-        ok, frame = await asyncio.to_thread(camera.retrieve)
-        return ok, frame, now
 
     def _frame_time(self, camera: Any) -> float:
         """The docking loop's clock. In simulation the frame's simulated time stamp, so rates
