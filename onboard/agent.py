@@ -503,8 +503,7 @@ class Agent:
         self.autopilot.follow_velocity(True)
         try:
             while True:
-                ok, frame = await asyncio.to_thread(camera.read)
-                now = self._frame_time(camera)
+                ok, frame, now = await self._next_frame(camera)
                 detection = None
                 if ok and frame is not None:
                     with contextlib.suppress(ValueError):  # degenerate corners: no detection
@@ -557,6 +556,25 @@ class Agent:
         from sitl_mock.camera import SimCamera, ZenohWorldSource
 
         return SimCamera(self.id, ZenohWorldSource(self.zenoh), self._calibration)
+
+    async def _next_frame(self, camera: Any) -> tuple[bool, Any, float]:
+        """The next frame and the docking loop's time for it (see _frame_time). A simulated
+        camera's frame of a world snapshot already seen is not drawn and searched again: a
+        starved simulator published one snapshot for up to a second of wall time, and 16
+        docking agents (hourglass41, step 1) each rendered and detected it up to 6 times, CPU
+        the simulator was short of. Such a read gives no frame (the loop's time stands still)."""
+        from sitl_mock.camera import SimCamera
+
+        if not isinstance(camera, SimCamera):
+            ok, frame = await asyncio.to_thread(camera.read)
+            return ok, frame, self._frame_time(camera)
+        seen = self._last_frame_time
+        ok = await asyncio.to_thread(camera.grab)
+        now = self._frame_time(camera)
+        if not ok or now <= seen:
+            return False, None, now
+        ok, frame = await asyncio.to_thread(camera.retrieve)
+        return ok, frame, now
 
     def _frame_time(self, camera: Any) -> float:
         """The docking loop's clock. In simulation the frame's simulated time stamp, so rates

@@ -16,7 +16,7 @@ flown blind: on the line, square, slow.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any
 
 from onboard.phases import DockState
@@ -210,6 +210,25 @@ class DockingConfig:
     sweep_offset: float = 0.25  # rad of yaw offset commanded while sweeping
     contact_timeout_s: float = 3.0  # at the face without a latch this long: retry
     blind_margin: float = 1.6  # blind leg may last this much longer than gap / speed
+    # Slow or late frames. The gains above hold for frames 1/30 s apart that act at once (the
+    # benchmark). In the demo, 16 agents rendering at once on two cores got frames 0.07-0.25 s
+    # apart in simulated time, each acting up to a frame later (the simulator steps in bursts
+    # when starved): the lateral loop rang to 5-28 cm at the face and lost the tag there. So
+    # the loop's delay is taken as delay_per_frame frame intervals (measured: a running
+    # estimate that rises at once and falls slowly), and beyond full_gain_delay_s the loop's
+    # gains fall as 1/delay (the integral's as its square), keeping its phase margin.
+    delay_per_frame: float = 1.5  # half a frame of sample-and-hold plus a frame of latency
+    full_gain_delay_s: float = 0.1
+    min_gain: float = 0.12
+    frame_interval_rise: float = 0.5  # per frame, toward a longer interval
+    frame_interval_fall: float = 0.05  # per frame, toward a shorter one
+    max_frame_interval_s: float = 1.0  # longer gaps are a stalled stream, not a frame rate
+    lost_after_frames: float = 4.0  # never call the tag lost within this many frame intervals
+    # Slow frames: the blind leg starts on the offsets predicted at contact (see
+    # DockingSession._ready_for_final), with these bounds on the offsets and rates now.
+    slow_final_rate_tol: float = 0.05  # m/s
+    slow_final_cross_m: float = 0.006
+    slow_final_at_contact_m: float = 0.003
 
     def funnel(self, along: float) -> tuple[float, float, float]:
         gap = max(along, 0.0)
@@ -220,9 +239,15 @@ class DockingConfig:
             self.yaw_tol_rad + self.yaw_tol_per_m * gap + self.far_yaw_per_m * far,
         )
 
-    def lost_after(self, along: float) -> float:
-        """How long without a fresh measurement counts as lost, at this gap."""
-        return self.lost_after_s + self.lost_after_per_m * max(along - self.far_m, 0.0)
+    def lost_after(self, along: float, frame_interval_s: float = 0.0) -> float:
+        """How long without a fresh measurement counts as lost, at this gap and frame rate."""
+        at_gap = self.lost_after_s + self.lost_after_per_m * max(along - self.far_m, 0.0)
+        return max(at_gap, self.lost_after_frames * frame_interval_s)
+
+    def gain_scale(self, frame_interval_s: float) -> float:
+        """The fraction of the nominal loop gains to use at this frame interval (1 at 30 Hz)."""
+        delay = self.delay_per_frame * frame_interval_s
+        return max(self.min_gain, min(1.0, self.full_gain_delay_s / max(delay, 1e-9)))
 
 
 def _toward(distance: float, speed: float, elapsed: float) -> float:
@@ -250,25 +275,32 @@ class DockingController:
             and abs(err.yaw) <= yaw_tol
         )
 
-    def approach_speed(self, along: float) -> float:
+    def approach_speed(self, along: float, gain: float = 1.0) -> float:
+        """Closing speed at this gap; with slow frames (`gain` < 1) the floor falls with the
+        gains: 0.1 m/s acting 0.3 s late overshot the blind-entry gap into the zone where the
+        near tag overfills the image."""
         c = self.config
         gap = along - c.contact_m
         if gap <= c.blind_m:
             return c.final_speed
-        return min(c.max_speed, max(c.approach_min_speed, c.k_along * gap))
+        return min(c.max_speed, max(c.approach_min_speed * gain, c.k_along * gap))
 
     def lateral(
         self,
         err: LineError,
         integral: tuple[float, float] = (0.0, 0.0),
         target: BodyVelocity = HOVER,
+        gain: float = 1.0,
     ) -> tuple[float, float]:
         """PID on the tag's image position plus the target's own velocity: (right, up) speeds
         that centre it. `integral` is the caller's running integral of (cross, vertical)
-        errors: it cancels what the feed-forward misses (its bias, the wind's steady push)."""
+        errors: it cancels what the feed-forward misses (its bias, the wind's steady push).
+        `gain` scales the loop for slow frames (DockingConfig.gain_scale)."""
         c = self.config
-        right = c.k_cross * err.cross + c.kd_cross * err.cross_rate + c.ki_cross * integral[0]
-        up = c.k_vertical * err.vertical + c.kd_cross * err.vertical_rate + c.ki_cross * integral[1]
+        kp, kd, ki = c.k_cross * gain, c.kd_cross * gain, c.ki_cross * gain * gain
+        right = kp * err.cross + kd * err.cross_rate + ki * integral[0]
+        kv = c.k_vertical * gain
+        up = kv * err.vertical + kd * err.vertical_rate + ki * integral[1]
         return (
             _clamp(target.right + right, c.max_cross_speed),
             _clamp(target.up + up, c.max_cross_speed),
@@ -281,17 +313,18 @@ class DockingController:
         integral: tuple[float, float] = (0.0, 0.0),
         target: BodyVelocity = HOVER,
         fresh: bool = True,
+        gain: float = 1.0,
     ) -> BodyVelocity:
         """Steer onto the line and keep pace with the target; close the gap only when
         `closing` (aligned enough). Far away, pursue the tag instead (see pursuit_m): turn
         toward it on fresh measurements only, and hold the heading between them (the filter's
         prediction does not know our turn: steering on it overshoots into a swing)."""
-        right, up = self.lateral(err, integral, target)
-        along = target.forward + (self.approach_speed(err.along) if closing else 0.0)
+        right, up = self.lateral(err, integral, target, gain)
+        along = target.forward + (self.approach_speed(err.along, gain) if closing else 0.0)
         if err.along > self.config.pursuit_m:
-            turn = -math.atan2(err.cross, err.along) if fresh else 0.0
+            turn = -math.atan2(err.cross, err.along) * gain if fresh else 0.0
             return err.body(along, 0.0, up, turn)
-        return err.body(along, right, up, self.yaw_gain(err.along) * err.yaw)
+        return err.body(along, right, up, self.yaw_gain(err.along) * gain * err.yaw)
 
     def yaw_gain(self, along: float) -> float:
         c = self.config
@@ -318,6 +351,7 @@ class DockStatus:
     error: LineError | None
     command: BodyVelocity
     reason: str = ""
+    frame_interval_s: float = math.nan  # the session's running estimate
 
     def describe(self) -> str:
         """One log line: state, attempt, the last measured offsets, why (if a back-off)."""
@@ -329,7 +363,12 @@ class DockStatus:
             f"vertical {e.vertical * 1000:+.1f} mm, yaw {math.degrees(e.yaw):+.2f} deg"
         )
         why = f" ({self.reason})" if self.reason else ""
-        return f"{self.state.name} attempt {self.attempts}: {seen}{why}"
+        frames = (
+            f", frames {self.frame_interval_s:.2f} s apart"
+            if math.isfinite(self.frame_interval_s)
+            else ""
+        )
+        return f"{self.state.name} attempt {self.attempts}: {seen}{frames}{why}"
 
 
 @dataclass
@@ -369,9 +408,47 @@ class DockingSession:
     _search_at: tuple[float, float, float] = (0.0, 0.0, 0.0)
     _search_move: tuple[float, float, float] = (0.0, 0.0, 0.0)
     _search_planned_at: float | None = None
+    _frame_interval: float = 1.0 / 30.0  # running estimate (DockingConfig.delay_per_frame)
 
     def __post_init__(self) -> None:
         self._controller = DockingController(self.config)
+
+    @property
+    def frame_interval_s(self) -> float:
+        return self._frame_interval
+
+    @property
+    def late_s(self) -> float:
+        """How much later than at 30 Hz our commands act (DockingConfig.delay_per_frame)."""
+        c = self.config
+        return max(c.delay_per_frame * self._frame_interval - c.full_gain_delay_s, 0.0)
+
+    def _ahead(self, err: LineError) -> LineError:
+        """The line error where the command will act: this frame's, moved on by its rate for
+        the extra delay of slow frames (none at 30 Hz)."""
+        late = self.late_s
+        if late <= 0.0:
+            return err
+        return replace(
+            err,
+            cross=err.cross + err.cross_rate * late,
+            vertical=err.vertical + err.vertical_rate * late,
+        )
+
+    @property
+    def gain(self) -> float:
+        """The loop gains' fraction for the frame rate we get (DockingConfig.gain_scale)."""
+        return self.config.gain_scale(self._frame_interval)
+
+    def _learn_frame_interval(self, dt: float) -> None:
+        """Rises at once toward a longer interval, falls slowly: the gains must be low enough
+        for the worst of the recent frames, not their average."""
+        c = self.config
+        if dt <= 1e-6:
+            return  # the same frame again: no time passed
+        dt = min(dt, c.max_frame_interval_s)
+        rate = c.frame_interval_rise if dt > self._frame_interval else c.frame_interval_fall
+        self._frame_interval += rate * (dt - self._frame_interval)
 
     @property
     def done(self) -> bool:
@@ -400,7 +477,9 @@ class DockingSession:
         if self.done:
             return self._status(HOVER)
         err = LineError.from_pose(pose) if pose is not None else None
-        dt = 0.0 if self._last_step is None else min(max(now - self._last_step, 0.0), 0.2)
+        since = 0.0 if self._last_step is None else max(now - self._last_step, 0.0)
+        self._learn_frame_interval(since)
+        dt = min(since, 0.2)
         self._last_step = now
         if err is not None:
             self._last_error = err
@@ -466,7 +545,10 @@ class DockingSession:
         away: the tag lost at the face for 0.4 s took it to 0.1 m/s, a 7 mm miss)."""
         c, t = self.config, self._target
         stale = self._last_fresh is None or now - self._last_fresh > c.lead_fresh_s
-        if err.along > c.lead_within_m or stale:
+        # Frames farther apart than that: every one is "fresh", but a rate of change taken
+        # over them (with our own commands acting late) is noise the lead would amplify.
+        slow = self._frame_interval > c.lead_fresh_s
+        if err.along > c.lead_within_m or stale or slow:
             return t
         lead = c.feedforward_lead_s
         return BodyVelocity(
@@ -490,7 +572,10 @@ class DockingSession:
             own.up + a * (command.up - own.up),
         )
         if measured is not None:
-            band = self.config.own_velocity_band
+            # With slow or late frames the model runs ahead of the vehicle (our commands act
+            # late), and the target velocity estimated from it would follow our own commands:
+            # trust the autopilot's estimate more (a tighter band) as the gains fall.
+            band = self.config.own_velocity_band * self.gain**2
             seen = (measured.forward, measured.right, measured.up)
             model = tuple(min(max(m, s - band), s + band) for m, s in zip(model, seen, strict=True))
         self._own = BodyVelocity(forward=model[0], right=model[1], up=model[2])
@@ -503,7 +588,9 @@ class DockingSession:
         )
 
     def _status(self, command: BodyVelocity) -> DockStatus:
-        return DockStatus(self.state, self.attempts, self._last_error, command, self.reason)
+        return DockStatus(
+            self.state, self.attempts, self._last_error, command, self.reason, self._frame_interval
+        )
 
     # -- states
 
@@ -570,7 +657,8 @@ class DockingSession:
     def _track(self, now: float, err: LineError | None, fresh: bool) -> BodyVelocity:
         c = self.config
         last = self._last_error
-        lost_after = c.lost_after(last.along) if last is not None else c.lost_after_s
+        interval = self._frame_interval
+        lost_after = c.lost_after(last.along if last is not None else 0.0, interval)
         if self._last_fresh is None or now - self._last_fresh > lost_after or err is None:
             near = last is not None and last.along - c.contact_m < c.near_m
             far = last is not None and last.along > c.far_m
@@ -589,19 +677,62 @@ class DockingSession:
                 self._start_backoff(now, "tag lost")
             return self._backoff(now, None, False)
         ctl = self._controller
-        if ctl.ready_for_final(err):
+        if self._ready_for_final(err):
             return self._enter_final(now, err)
-        closing = ctl.aligned(err)
+        closing = self._aligned(err)
         self._enter(DockState.APPROACH if closing else DockState.ALIGN, now)
-        command = ctl.command(err, closing, self._integral, self._led_target(now, err), fresh)
+        gain = self.gain
+        led = self._led_target(now, err)
+        command = ctl.command(self._ahead(err), closing, self._integral, led, fresh, gain)
         gap = err.along - c.contact_m
         if gap <= c.blind_m + 0.03:
             # At the blind-entry gap: hold the gap (the wind pushes both modules) and settle
             # until centred and steady; creep in only when aligned.
             target = c.blind_m - 0.01 if closing else c.blind_m + 0.02
-            forward = self._target.forward + _clamp(c.k_gap * (gap - target), c.settle_speed)
+            hold = c.k_gap * gain * (gap - target)
+            forward = self._target.forward + _clamp(hold, c.settle_speed)
             command = err.body(forward, command.right, command.up, command.yaw_offset)
         return command
+
+    def _aligned(self, err: LineError) -> bool:
+        """Inside the funnel; with slow frames its narrow end is slow_final_cross_m wide (the
+        loop trails a swaying target by more than the 3 mm of 30 Hz frames)."""
+        c = self.config
+        if self.late_s <= 0.0 or err.along > c.pursuit_m:
+            return self._controller.aligned(err)
+        cross_tol, vertical_tol, yaw_tol = c.funnel(err.along)
+        return (
+            abs(err.cross) <= max(cross_tol, c.slow_final_cross_m)
+            and abs(err.vertical) <= max(vertical_tol, c.slow_final_cross_m)
+            and abs(err.yaw) <= yaw_tol
+        )
+
+    def _ready_for_final(self, err: LineError) -> bool:
+        """At 30 Hz: centred, square and steady now (DockingController.ready_for_final). With
+        slow or late frames a swaying target is never that steady at our gains (the loop
+        trails its sway by a few mm/s): then go when the offsets, run on at their rates to
+        when we will touch (our late start plus the blind leg), are inside the tolerances."""
+        late = self.late_s
+        if late <= 0.0:
+            return self._controller.ready_for_final(err)
+        c = self.config
+        gap = err.along - c.contact_m
+        to_contact = late + max(gap, 0.0) / c.final_speed
+        at_contact = replace(
+            err,
+            cross=err.cross + err.cross_rate * to_contact,
+            vertical=err.vertical + err.vertical_rate * to_contact,
+            cross_rate=0.0,
+            vertical_rate=0.0,
+        )
+        steady = max(abs(err.cross_rate), abs(err.vertical_rate)) <= c.slow_final_rate_tol
+        near = abs(err.cross) <= c.slow_final_cross_m and abs(err.vertical) <= c.slow_final_cross_m
+        on_line = (
+            abs(at_contact.cross) <= c.slow_final_at_contact_m
+            and abs(at_contact.vertical) <= c.slow_final_at_contact_m
+        )
+        square = abs(err.yaw) <= c.final_yaw_tol_rad
+        return gap <= c.blind_m and steady and near and on_line and square
 
     def _enter_final(self, now: float, err: LineError) -> BodyVelocity:
         c = self.config
@@ -625,7 +756,7 @@ class DockingSession:
         # command (feed-forward and integral included) is held.
         if fresh and err is not None:
             self._final_lateral = self._controller.lateral(
-                err, self._integral, self._led_target(now, err)
+                self._ahead(err), self._integral, self._led_target(now, err), self.gain
             )
         right, up = self._final_lateral
         return BodyVelocity(forward=c.final_speed + self._target.forward, right=right, up=up)
@@ -671,6 +802,6 @@ class DockingSession:
         # Straight back along the camera axis (the approach line when we were aligned),
         # still centring on the tag if we see it.
         if err is not None:
-            right, up = self._controller.lateral(err)
+            right, up = self._controller.lateral(err, gain=self.gain)
             return BodyVelocity(forward=-c.backoff_speed, right=right, up=up)
         return BodyVelocity(forward=-c.backoff_speed)
