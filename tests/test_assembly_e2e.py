@@ -3,7 +3,7 @@ real processes, real UDP MAVLink and Zenoh on free ports. Docking is by each age
 only; the results are checked against the simulator's truth (report.json from its Zenoh world
 and dock events). Runs that need every camera dock to succeed are marked `flight`: each takes
 minutes on two cores and camera docking is not yet reliable (issue 5), so they run on demand
-(`python3 -m pytest -m flight`), not in the default suite. The fault and Ctrl-C runs need no
+(`python3 -m pytest -m flight -n 0`), not in the default suite. The fault and Ctrl-C runs need no
 successful dock and stay in the default suite."""
 
 from __future__ import annotations

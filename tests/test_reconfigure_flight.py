@@ -7,7 +7,7 @@ simulator without GPS error or wind), then the ground station flies an undock-on
 member takes command of the structure, releases its latch, slides clear and flies off under
 its own command. The full square -> horseshoe reconfiguration starts from the square docked
 on the ground (tests/docked_sitl.py) and needs four camera docks (minutes, not yet reliable):
-it is marked `flight` (opt-in, `python3 -m pytest -m flight`).
+it is marked `flight` (opt-in, `python3 -m pytest -m flight -n 0`).
 """
 
 from __future__ import annotations
