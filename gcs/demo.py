@@ -353,10 +353,13 @@ def run_demo(
         if options.reconfigure_to and report["success"]:
             from gcs.reconfiguration import reconfigure_assembled
 
+            flown = observer.flown_m() if observer is not None else None
             again = reconfigure_assembled(assembly, load_shape(options.reconfigure_to))
             time.sleep(0.5)
             wall = time.monotonic() - wall0
-            report["reconfiguration"] = build_report(again, options.reconfigure_to, observer, wall)
+            report["reconfiguration"] = build_report(
+                again, options.reconfigure_to, observer, wall, flown_before=flown
+            )
             log(f"modquad-gcs demo: reconfiguration: {again.message}")
         if options.report:
             write_report(report, options.report)

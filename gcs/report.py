@@ -6,8 +6,15 @@ report come from there, never from the vehicles' own estimates. Without a simula
 fleet) those fields are left empty.
 
 report.json: {"success", "shape", "n", "algorithm", "docking_steps", "final_cells": [[x, y]...],
-"sim_time_s", "wall_time_s", "total_distance_m", "dockings": [{"step", "docking", "waiting",
+"sim_time_s", "wall_time_s", "total_distance_m", "planned_distance_m", "dockings": [{"step",
+"docking", "waiting",
 "lateral_error_mm", "yaw_error_deg", "time_s"}], "failures": [...], "message"}.
+
+`total_distance_m` is what the modules flew, from the simulator's true poses: the horizontal
+path length of every module over the run (climbs and descents left out, as in the plan's
+distance model), counted in steps of ODOMETER_STEP_M so that hovering in the wind does not add
+up. `planned_distance_m` is the plan's own figure (its distance model, from the start
+positions it was given): the ground station stages every module first, so the two differ.
 """
 
 from __future__ import annotations
@@ -25,6 +32,25 @@ from gcs.assembly import AssemblyState
 from planner.plan import DockAction, Plan
 from sitl_mock.bodies import EVENTS_KEY, WORLD_KEY, WorldSnapshot
 
+ODOMETER_STEP_M = 0.05  # hover jitter is millimetres per snapshot; a flight leg is metres
+
+
+class Odometer:
+    """Horizontal distance flown per module, from true poses, counted once a module has moved
+    ODOMETER_STEP_M from where it last counted (so hovering in the wind adds nothing)."""
+
+    def __init__(self) -> None:
+        self.flown_m: dict[int, float] = {}
+        self._counted_at: dict[int, tuple[float, float]] = {}
+
+    def update(self, snap: WorldSnapshot) -> None:
+        for m in snap.modules:
+            last = self._counted_at.setdefault(m.id, (m.x, m.y))
+            step = math.hypot(m.x - last[0], m.y - last[1])
+            if step >= ODOMETER_STEP_M:
+                self.flown_m[m.id] = self.flown_m.get(m.id, 0.0) + step
+                self._counted_at[m.id] = (m.x, m.y)
+
 
 class WorldObserver:
     """Latest world snapshot and every world event, from the simulator's Zenoh endpoint."""
@@ -36,6 +62,7 @@ class WorldObserver:
         self.snapshot: WorldSnapshot | None = None
         self.events: list[dict[str, Any]] = []
         self.first_t: float | None = None
+        self.odometer = Odometer()
         self._lock = threading.Lock()
         self._subs = [
             self.session.declare_subscriber(WORLD_KEY, self._on_world),
@@ -51,6 +78,12 @@ class WorldObserver:
             self.snapshot = snap
             if self.first_t is None:
                 self.first_t = snap.t
+            self.odometer.update(snap)
+
+    def flown_m(self) -> dict[int, float]:
+        """Horizontal distance each module has flown so far (metres, by module id)."""
+        with self._lock:
+            return dict(self.odometer.flown_m)
 
     def _on_event(self, sample: Any) -> None:
         try:
@@ -113,7 +146,10 @@ def build_report(
     shape_name: str,
     observer: WorldObserver | None,
     wall_time_s: float,
+    flown_before: dict[int, float] | None = None,
 ) -> dict[str, Any]:
+    """`flown_before`: the observer's odometers when this run began (a reconfiguration after
+    an assembly), so that only this run's flying counts."""
     plan = state.plan
     vehicles = sorted(state.assignment.values())
     snapshot = observer.latest() if observer is not None else None
@@ -137,13 +173,23 @@ def build_report(
         "final_structure_matches": structure_ok,
         "sim_time_s": sim_time,
         "wall_time_s": round(wall_time_s, 3),
-        "total_distance_m": plan.metrics.get("total_distance_m") if plan else None,
+        "total_distance_m": _flown_total(observer, vehicles, flown_before or {}),
+        "planned_distance_m": plan.metrics.get("total_distance_m") if plan else None,
         "assignment": {str(k): v for k, v in sorted(state.assignment.items())},
         "dockings": docks,
         "failures": [f.to_dict() for f in state.failures],
         "collisions": _collisions(observer),
         "message": state.message,
     }
+
+
+def _flown_total(
+    observer: WorldObserver | None, vehicles: list[int], before: dict[int, float]
+) -> float | None:
+    if observer is None or observer.latest() is None:
+        return None
+    flown = observer.flown_m()
+    return round(sum(flown.get(v, 0.0) - before.get(v, 0.0) for v in vehicles), 2)
 
 
 def _dockings(state: AssemblyState, observer: WorldObserver | None) -> list[dict[str, Any]]:

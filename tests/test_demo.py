@@ -165,13 +165,36 @@ def test_report_reads_the_final_structure_from_true_poses() -> None:
         _lock = __import__("threading").Lock()
         events = ()  # no collisions
 
+        def flown_m(self) -> dict[int, float]:
+            return {11: 3.0, 12: 1.5, 99: 7.0}  # 99: not one of ours
+
     state = AssemblyState(plan=plan, assignment=vehicle, success=True, message="ok")
     report = build_report(state, "t5", Observer(), 12.5)  # type: ignore[arg-type]
     assert report["success"] and report["final_structure_matches"]
     assert report["sim_time_s"] == 32.0 and report["n"] == 5 and report["docking_steps"] == 3
+    assert report["total_distance_m"] == 4.5  # flown, not the plan's figure
+    again = build_report(state, "t5", Observer(), 12.5, flown_before={11: 1.0})  # type: ignore[arg-type]
+    assert again["total_distance_m"] == 3.5
     (dock,) = report["dockings"]
     assert dock["step"] == 1 and dock["lateral_error_mm"] == 3.2 and dock["time_s"] == 10.0
     assert sorted(dock["docking"] + dock["waiting"]) == [11, 12]
+
+
+def test_the_odometer_counts_flight_legs_not_hovering_in_the_wind() -> None:
+    import math
+
+    from gcs.report import Odometer
+    from sitl_mock.bodies import ModulePose, WorldSnapshot
+
+    odometer = Odometer()
+    for k in range(601):  # 10 s of 60 Hz snapshots
+        t = k / 60
+        flying = ModulePose(1, 0.6 * t, 0.8 * t, 2.5 + 0.1 * t, 0.0)  # 1 m/s, climbing
+        jitter = 0.004 * math.sin(37 * t)
+        hovering = ModulePose(2, 5 + jitter, -3 - jitter, 2.5, 0.0)
+        odometer.update(WorldSnapshot(t=t, modules=[flying, hovering], structures=[[1], [2]]))
+    assert odometer.flown_m[1] == pytest.approx(10.0, abs=0.06)  # horizontal: climb left out
+    assert odometer.flown_m.get(2, 0.0) == 0.0
 
 
 def test_progress_view_shows_steps_and_vehicles() -> None:
