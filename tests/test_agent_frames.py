@@ -22,12 +22,12 @@ def test_a_snapshot_already_seen_gives_no_frame_and_is_not_rendered_again() -> N
     camera = SimCamera(1, lambda: world["now"], paced=False)
     renders: list[float] = []
     render = camera.renderer.render
-    camera.renderer.render = lambda snapshot, viewer: (
+
+    def counted(snapshot: WorldSnapshot, viewer: int) -> object:
         renders.append(snapshot.t)
-        or render(  # type: ignore[method-assign]
-            snapshot, viewer
-        )
-    )
+        return render(snapshot, viewer)
+
+    camera.renderer.render = counted  # type: ignore[method-assign]
     agent = Agent.__new__(Agent)  # only the frame clock is used
     agent._last_frame_time = 0.0
 
