@@ -369,6 +369,20 @@ class Agent:
             self._hover(self._heading())
             await self.autopilot.start_offboard()
 
+    async def _command_own_structure(self) -> None:
+        """Take command of the structure we are in when another member commands it. Staging
+        moves the whole structure, and the simulator moves a structure by its master only;
+        which member that is after a dock is the simulator's choice (the side it saw wait),
+        which can differ from the plan's. Then our setpoints were ignored: a docked pair's
+        STAGE timed out 5.5 m from its place (hourglass41, step 2)."""
+        latch = self.latch
+        if latch is None or not latch.latched() or latch.master in (None, self.id):
+            return
+        log.info("agent %d: taking command of our structure from %s", self.id, latch.master)
+        result = await self.autopilot.command_long(TAKE_COMMAND, [])
+        if result != mavlink.MAV_RESULT_ACCEPTED:
+            raise PhaseFailed(f"vehicle refused to take command (result {result})")
+
     # -- phases
 
     async def _do_takeoff(self, phase: Takeoff) -> None:
@@ -384,6 +398,7 @@ class Agent:
 
     async def _do_stage(self, phase: Stage) -> None:
         await self._ensure_offboard()
+        await self._command_own_structure()
         t = self.autopilot.telemetry
         settled_since: float | None = None
         while True:

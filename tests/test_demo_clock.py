@@ -99,7 +99,9 @@ def test_a_stage_that_times_out_says_how_far_it_still_is(agent: Agent) -> None:
     agent.autopilot = SimpleNamespace(  # type: ignore[assignment]
         telemetry=telemetry, set_velocity=lambda setpoint: None, heading_or_zero=lambda: 92.0
     )
-    agent.latch = SimpleNamespace(sim_time_s=None)  # type: ignore[assignment]
+    agent.latch = SimpleNamespace(  # type: ignore[assignment]
+        sim_time_s=None, latched=lambda face=None: False, master=None
+    )  # alone: nothing to take command of
     lat, lon = offset_to_global(47.0, 8.0, 3.0, 4.0)  # 5 m away; the vehicle does not move
     agent.phases = [Stage(latitude_deg=lat, longitude_deg=lon, altitude_m=2.5, heading_deg=90.0,
                           timeout_s=0.3)]  # fmt: skip

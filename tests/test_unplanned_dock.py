@@ -101,3 +101,28 @@ def test_the_ground_station_does_not_send_a_spare_for_an_unplanned_dock() -> Non
     assert refused is not None and "cannot undo a dock" in refused
     assembly.state.spares = []
     assert assembly._why_no_replacement(timed_out, 1) == "no spare left"
+
+
+def test_staging_takes_command_of_a_structure_another_member_commands(agent_with_latch) -> None:
+    from onboard.agent import TAKE_COMMAND
+
+    agent, session = agent_with_latch
+    sent: list[int] = []
+
+    async def command_long(command: int, params: list[float]) -> int:
+        sent.append(command)
+        return 0  # MAV_RESULT_ACCEPTED
+
+    agent.autopilot.command_long = command_long  # type: ignore[method-assign]
+    assert agent.latch is not None and session.callback is not None
+
+    def after(faces: dict[str, int | None], master: int) -> list[int]:
+        data = json.dumps({"faces": faces, "master": master, "t": 1.0}).encode()
+        session.callback(SimpleNamespace(payload=SimpleNamespace(to_bytes=lambda: data)))
+        sent.clear()
+        asyncio.run(agent._command_own_structure())
+        return list(sent)
+
+    assert after({"left": 3}, master=3) == [TAKE_COMMAND]  # the simulator made 3 our master
+    assert after({"left": 3}, master=9) == []  # we command it already
+    assert after({"left": None}, master=9) == []  # alone: nothing to take
