@@ -61,13 +61,26 @@ def udp_ports_free(ports: list[int]) -> bool:
 
 
 def free_udp_block(count: int) -> int:
-    """A base such that base+1..base+count are free UDP ports on 127.0.0.1."""
+    """A base such that base+1..base+count are free UDP ports on 127.0.0.1, below the kernel's
+    ephemeral range: the block is bound later (each agent binds its own), and meanwhile any
+    socket bound to port 0 (the simulator's own links) could be given one from that range."""
+    low = min(_ephemeral_low(), 60000)
+    if low - count <= 10000:
+        raise RuntimeError(f"no room for {count} UDP ports below the ephemeral range ({low})")
     rng = random.Random()
     for _ in range(200):
-        base = rng.randrange(20000, 60000 - count)
+        base = rng.randrange(10000, low - count)
         if udp_ports_free(list(range(base + 1, base + count + 1))):
             return base
     raise RuntimeError(f"no block of {count} free UDP ports")
+
+
+def _ephemeral_low() -> int:
+    """The lowest port the kernel hands out for port 0 (Linux; else the IANA range)."""
+    try:
+        return int(Path("/proc/sys/net/ipv4/ip_local_port_range").read_text().split()[0])
+    except (OSError, ValueError, IndexError):
+        return 49152
 
 
 def free_tcp_port() -> int:

@@ -225,3 +225,16 @@ def test_progress_view_shows_steps_and_vehicles() -> None:
     assert "assembly: step 1" in text
     assert "3/3" in text and "1/3" in text
     assert "spare" in text  # vehicle 9 has no module
+
+
+def test_port_blocks_for_agents_lie_below_the_kernels_ephemeral_range() -> None:
+    """The simulator binds its own sockets to port 0 before the agents bind their block: a
+    block inside the ephemeral range lost a port to it (three hourglass41 runs died in step 0)."""
+    from pathlib import Path
+
+    from gcs.demo import free_udp_block
+
+    low = int(Path("/proc/sys/net/ipv4/ip_local_port_range").read_text().split()[0])
+    for _ in range(20):
+        base = free_udp_block(41)
+        assert base + 41 < low
