@@ -123,6 +123,11 @@ def agent_command(
     ]
 
 
+# The agents yield the CPU to the simulator: a starved simulator applies commands and
+# publishes the world in bursts (frames 0.1-0.4 s apart in hourglass41's step 1: latency real
+# autopilots do not have), while a starved agent only sees fewer frames, which its docking
+# loop measures and allows for (onboard/docking.py).
+AGENT_NICENESS = 5
 GROUP_AGENTS_ABOVE = 16  # vehicles; one process per agent up to here
 DEFAULT_AGENTS_PER_PROCESS = 8
 
@@ -154,6 +159,7 @@ class Child:
     process: subprocess.Popen[bytes]
     log_path: Path
     command: list[str] = field(default_factory=list)
+    nicer_by: int = 0
 
 
 @dataclass
@@ -166,7 +172,11 @@ class Processes:
     def __post_init__(self) -> None:
         atexit.register(self.stop)
 
-    def start(self, name: str, command: list[str], stdout: int | None = None) -> Child:
+    def start(
+        self, name: str, command: list[str], stdout: int | None = None, nicer_by: int = 0
+    ) -> Child:
+        """`nicer_by`: run the child at that much lower CPU priority (set before it starts any
+        thread, so its threads and children inherit it)."""
         log_path = self.log_dir / f"{name}.log"
         with open(log_path, "wb") as log:
             process = subprocess.Popen(
@@ -175,7 +185,11 @@ class Processes:
                 stderr=log,
                 start_new_session=True,  # its own process group: signals reach its children
             )
-        child = Child(name, process, log_path, list(command))
+        if nicer_by:
+            with contextlib.suppress(OSError):  # gone already, or not allowed: run it as is
+                own = os.getpriority(os.PRIO_PROCESS, 0)
+                os.setpriority(os.PRIO_PROCESS, process.pid, min(19, own + nicer_by))
+        child = Child(name, process, log_path, list(command), nicer_by)
         self.children.append(child)
         with open(self.log_dir / "pids", "a", encoding="utf-8") as pids:  # for whoever checks
             pids.write(f"{process.pid} {name}\n")
@@ -191,7 +205,7 @@ class Processes:
         """Start a dead child again with the same command line (a crash then its watchdog's
         restart, as a test injects it); its log goes to `<name>-restart<k>.log`."""
         k = sum(c.name.startswith(f"{child.name}-restart") for c in self.children) + 1
-        return self.start(f"{child.name}-restart{k}", child.command)
+        return self.start(f"{child.name}-restart{k}", child.command, nicer_by=child.nicer_by)
 
     def stop(self) -> None:
         alive = [c for c in self.children if c.process.poll() is None]
@@ -289,7 +303,11 @@ def _start_agents(
     agents: dict[int, Child] = {}
     for first, last in agent_groups(n, per_process):
         name = f"agent{first}" if first == last else f"agents{first}-{last}"
-        child = processes.start(name, agent_command(first, base, gcs_port, zenoh, key_file, last))
+        child = processes.start(
+            name,
+            agent_command(first, base, gcs_port, zenoh, key_file, last),
+            nicer_by=AGENT_NICENESS,
+        )
         agents.update(dict.fromkeys(range(first, last + 1), child))
     return agents
 

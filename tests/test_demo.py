@@ -238,3 +238,25 @@ def test_port_blocks_for_agents_lie_below_the_kernels_ephemeral_range() -> None:
     for _ in range(20):
         base = free_udp_block(41)
         assert base + 41 < low
+
+
+def test_agents_run_at_a_lower_cpu_priority_than_the_simulator(tmp_path) -> None:
+    """A starved simulator moves the world in bursts; starved agents only see fewer frames."""
+    import os
+    import sys
+
+    from gcs.demo import AGENT_NICENESS, Processes
+
+    processes = Processes(tmp_path)
+    try:
+        sleep = [sys.executable, "-c", "import time; time.sleep(30)"]
+        agent = processes.start("agent", sleep, nicer_by=AGENT_NICENESS)
+        sim = processes.start("sitl", sleep)
+        own = os.getpriority(os.PRIO_PROCESS, 0)
+        assert os.getpriority(os.PRIO_PROCESS, sim.process.pid) == own
+        assert os.getpriority(os.PRIO_PROCESS, agent.process.pid) == min(19, own + AGENT_NICENESS)
+        processes.kill(agent)
+        again = processes.restart(agent)  # a restarted agent keeps its place behind
+        assert os.getpriority(os.PRIO_PROCESS, again.process.pid) == min(19, own + AGENT_NICENESS)
+    finally:
+        processes.stop()
