@@ -771,6 +771,11 @@ class Autopilot:
     def _set_mode(self, mode: Mode) -> None:
         if mode is not self.mode:
             self.speed_override = None
+        if self.mode is Mode.OFFBOARD and mode is not Mode.OFFBOARD:
+            # Offboard set the heading: what follows holds the one the vehicle has now (PX4),
+            # not a yaw target left from before (a stale takeoff heading turned a docked pair
+            # 90 degrees when its master's agent left offboard).
+            self.yaw_target = None
         self.mode = mode
         self._enter_mode(mode)
 

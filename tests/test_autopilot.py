@@ -43,6 +43,10 @@ def test_the_velocity_estimate_is_followed_only_while_a_dock_asks_for_it() -> No
 
 
 @pytest.mark.timeout(90)
+def _heading_off(ap: Autopilot, heading_deg: float) -> float:
+    return abs((ap.telemetry.heading_deg - heading_deg + 180.0) % 360.0 - 180.0)
+
+
 def test_going_passive_stops_the_setpoint_stream_and_the_vehicle_holds() -> None:
     """MAVSDK re-sends the last setpoint at 20 Hz until offboard stops: a passive agent's
     vehicle must not keep flying its last command (the world would follow it the moment that
@@ -64,12 +68,17 @@ def test_going_passive_stops_the_setpoint_stream_and_the_vehicle_holds() -> None
                 assert await _wait_until(lambda: ap.telemetry.flight_mode == FlightMode.OFFBOARD, 5)
                 ap.follow_velocity(True)
                 assert await _wait_until(lambda: ap.telemetry.north_m_s > 0.3, 10.0)  # flying
+                # ... and turned north: it took off facing east (the simulator's grid layout)
+                assert await _wait_until(lambda: _heading_off(ap, 0.0) < 2.0, 10.0)
                 await ap.go_passive()
                 assert await _wait_until(lambda: ap.telemetry.flight_mode == FlightMode.HOLD, 5)
                 assert await _wait_until(lambda: abs(ap.telemetry.north_m_s) < 0.05, 10.0)
                 await asyncio.sleep(2.0)  # no stale setpoint takes it back into offboard
                 assert ap.telemetry.flight_mode == FlightMode.HOLD
                 assert abs(ap.telemetry.north_m_s) < 0.05
+                # Hold keeps the heading it flew, not the one it took off with: a docked pair
+                # whose new master went passive turned 90 degrees (hourglass41, step 2).
+                assert _heading_off(ap, 0.0) < 3.0
             finally:
                 await ap.close()
 
