@@ -1,10 +1,10 @@
 """End to end: modquad-sitl + one modquad-agent per vehicle + the ground station (gcs/demo.py),
 real processes, real UDP MAVLink and Zenoh on free ports. Docking is by each agent's camera
 only; the results are checked against the simulator's truth (report.json from its Zenoh world
-and dock events). Runs that need every camera dock to succeed are marked `flight`: each takes
-minutes on two cores and camera docking is not yet reliable (issue 5), so they run on demand
-(`python3 -m pytest -m flight -n 0`), not in the default suite. The fault and Ctrl-C runs need no
-successful dock and stay in the default suite."""
+and dock events). The paper's T and the square (steps) run in the default suite, about 2 and
+3 minutes on one worker; the other runs that need every camera dock to succeed are marked
+`flight` and run on demand (`python3 -m pytest -m flight -n 0`) to keep the suite short. The
+fault and Ctrl-C runs need no successful dock and stay in the default suite."""
 
 from __future__ import annotations
 
@@ -63,7 +63,7 @@ def _assert_assembled(report: dict, n: int) -> None:
     assert report["failures"] == []
 
 
-@flight
+@pytest.mark.timeout(900)  # a busy machine slows the flight; the steps have their own budget
 def test_t5_assembles_by_local_vision(tmp_path: Path) -> None:
     """The paper's experiment: five modules assemble a T, each dock closed by camera."""
     report, _ = _demo(tmp_path, "t5")
@@ -83,8 +83,8 @@ def test_t5_assembles_by_local_vision(tmp_path: Path) -> None:
     assert (tmp_path / "connections.png").stat().st_size > 0
 
 
-@flight
-@pytest.mark.parametrize("algorithm", ["steps", "distance"])
+@pytest.mark.timeout(900)
+@pytest.mark.parametrize("algorithm", ["steps", pytest.param("distance", marks=flight)])
 def test_square3_assembles(tmp_path: Path, algorithm: str) -> None:
     report, _ = _demo(tmp_path, "square3", algorithm=algorithm)
     _assert_assembled(report, 9)

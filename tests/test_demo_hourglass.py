@@ -1,10 +1,9 @@
 """The 41-module hourglass, end to end (`modquad-gcs demo hourglass41`): simulator, 41 agents
 hosted 8 per process (`--agents-per-process`, docs/ARCHITECTURE.md), the ground station.
 
-Opt-in (`-m flight`): on the shared 2-core machine a run takes 4 min or more of wall time
-before its first six docking steps are through (the simulator falls to 0.3-0.7x real time while
-16 agents dock by camera at once), far more than the CI suite can spend, and it needs 40 camera
-docks in a row to succeed (benchmarks/results/demo.md has the runs and why they stopped).
+Opt-in (`-m flight -n 0`): on the 2-core machine a run takes about 4.5 minutes of both cores
+(259 and 276 s wall in the two runs that assembled it, benchmarks/results/demo.md), which the
+CI suite cannot spend beside its other tests without slowing them all.
 """
 
 from __future__ import annotations
