@@ -166,7 +166,8 @@ class GpsModel:
         self._own = _DriftingBias(self.sigma, init)
         # The shared part: one more receiver on streams of its own, whatever the fleet size.
         self._shared_noise = PerVehicleNormals(1, 3, seed, stream=105)
-        self._shared = _DriftingBias(self.sigma, PerVehicleNormals(1, 6, seed, 104, 1).next())
+        shared_start = PerVehicleNormals(1, 6, seed, stream=104, block=1).next()
+        self._shared = _DriftingBias(self.sigma, shared_start)
         self._white = np.zeros((n, 3))
         self._since_fix = math.inf
         self.heading_bias = init[:, 6] * math.radians(compass)
