@@ -250,6 +250,15 @@ class DockingConfig:
         return max(self.min_gain, min(1.0, self.full_gain_delay_s / max(delay, 1e-9)))
 
 
+def _moved_on(err: LineError, seconds: float) -> LineError:
+    """`err` with its offsets run on at their rates for `seconds` (where a late command acts)."""
+    return replace(
+        err,
+        cross=err.cross + err.cross_rate * seconds,
+        vertical=err.vertical + err.vertical_rate * seconds,
+    )
+
+
 def _toward(distance: float, speed: float, elapsed: float) -> float:
     """Velocity that covers `distance` at `speed`, then stops (zero after distance / speed)."""
     return math.copysign(speed, distance) if elapsed < abs(distance) / speed else 0.0
@@ -265,13 +274,15 @@ class DockingController:
     def __init__(self, config: DockingConfig | None = None) -> None:
         self.config = config or DockingConfig()
 
-    def aligned(self, err: LineError) -> bool:
+    def aligned(self, err: LineError, min_offset_tol: float = 0.0) -> bool:
+        """Inside the funnel (far away: bearing to the tag); `min_offset_tol` widens its narrow
+        end for the offsets (slow frames: DockingSession._aligned)."""
         if err.along > self.config.pursuit_m:
             return abs(math.atan2(err.cross, err.along)) <= self.config.pursuit_bearing
         cross_tol, vertical_tol, yaw_tol = self.config.funnel(err.along)
         return (
-            abs(err.cross) <= cross_tol
-            and abs(err.vertical) <= vertical_tol
+            abs(err.cross) <= max(cross_tol, min_offset_tol)
+            and abs(err.vertical) <= max(vertical_tol, min_offset_tol)
             and abs(err.yaw) <= yaw_tol
         )
 
@@ -427,13 +438,7 @@ class DockingSession:
         """The line error where the command will act: this frame's, moved on by its rate for
         the extra delay of slow frames (none at 30 Hz)."""
         late = self.late_s
-        if late <= 0.0:
-            return err
-        return replace(
-            err,
-            cross=err.cross + err.cross_rate * late,
-            vertical=err.vertical + err.vertical_rate * late,
-        )
+        return _moved_on(err, late) if late > 0.0 else err
 
     @property
     def gain(self) -> float:
@@ -697,15 +702,8 @@ class DockingSession:
     def _aligned(self, err: LineError) -> bool:
         """Inside the funnel; with slow frames its narrow end is slow_final_cross_m wide (the
         loop trails a swaying target by more than the 3 mm of 30 Hz frames)."""
-        c = self.config
-        if self.late_s <= 0.0 or err.along > c.pursuit_m:
-            return self._controller.aligned(err)
-        cross_tol, vertical_tol, yaw_tol = c.funnel(err.along)
-        return (
-            abs(err.cross) <= max(cross_tol, c.slow_final_cross_m)
-            and abs(err.vertical) <= max(vertical_tol, c.slow_final_cross_m)
-            and abs(err.yaw) <= yaw_tol
-        )
+        floor = self.config.slow_final_cross_m if self.late_s > 0.0 else 0.0
+        return self._controller.aligned(err, floor)
 
     def _ready_for_final(self, err: LineError) -> bool:
         """At 30 Hz: centred, square and steady now (DockingController.ready_for_final). With
@@ -717,14 +715,7 @@ class DockingSession:
             return self._controller.ready_for_final(err)
         c = self.config
         gap = err.along - c.contact_m
-        to_contact = late + max(gap, 0.0) / c.final_speed
-        at_contact = replace(
-            err,
-            cross=err.cross + err.cross_rate * to_contact,
-            vertical=err.vertical + err.vertical_rate * to_contact,
-            cross_rate=0.0,
-            vertical_rate=0.0,
-        )
+        at_contact = _moved_on(err, late + max(gap, 0.0) / c.final_speed)
         steady = max(abs(err.cross_rate), abs(err.vertical_rate)) <= c.slow_final_rate_tol
         near = abs(err.cross) <= c.slow_final_cross_m and abs(err.vertical) <= c.slow_final_cross_m
         on_line = (
