@@ -292,7 +292,7 @@ def add_dock_steps(
             else:
                 todo.append(action)
         busy: set[int] = set()
-        for action in todo:
+        for rank, action in enumerate(todo):  # rank: this dock's transit layer, if any
             if isinstance(action, UndockAction):  # pragma: no cover - refused above
                 raise InputError("undock steps are not supported here")
             a, b, d = action.docking_master, action.tag_module, action.direction
@@ -311,7 +311,7 @@ def add_dock_steps(
             back = width + config.standoff_m
             sx, sy = _open_side_shift(cell, components.members[components.master(b)], a, d)
             standoff = (bx - dx * back + sx, by - dy * back + sy)
-            transit = _transit_altitude(components, a, standoff, cell, width, config, len(busy))
+            transit = _transit_altitude(components, a, standoff, cell, width, config, rank)
             legs = [(config.altitude_m, config.acceptance_radius_m)]
             if transit is not None:
                 legs.insert(0, (transit, TRANSIT_RADIUS_M))
