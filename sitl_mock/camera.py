@@ -21,7 +21,7 @@ import math
 import threading
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 
 import cv2
 import numpy as np
@@ -114,14 +114,23 @@ class FaceGeometry:
         return np.array([c - r + u, c + r + u, c + r - u, c - r - u])
 
 
+@dataclass(frozen=True)
+class _FaceTemplates:
+    """The six faces in the body frame, one row each."""
+
+    names: tuple[str, ...]
+    normals: np.ndarray
+    centres: np.ndarray
+    rights: np.ndarray
+    ups: np.ndarray
+    halves: np.ndarray  # half extents along right and up
+
+
 @functools.lru_cache(maxsize=8)
-def _face_templates(
-    width: float, height: float
-) -> tuple[tuple[str, np.ndarray, np.ndarray, np.ndarray, np.ndarray, float, float], ...]:
-    """Each face in the body frame: name, normal, centre, right, up, half extents."""
+def _face_templates(width: float, height: float) -> _FaceTemplates:
     half = {"x": width / 2, "y": width / 2, "z": height / 2}
     world_up = np.array([0.0, 0.0, 1.0])
-    templates = []
+    rows = []
     for name, n_body in _FACE_NORMALS.items():
         n = np.array(n_body)
         axis = "xyz"[int(np.argmax(np.abs(n)))]
@@ -131,33 +140,52 @@ def _face_templates(
         else:
             up = world_up
             extents = (width / 2, height / 2)
-        right = np.cross(up, n)
-        templates.append((name, n, n * half[axis], right, up, *extents))
-    return tuple(templates)
+        rows.append((name, n, n * half[axis], np.cross(up, n), up, extents))
+    names, normals, centres, rights, ups, halves = zip(*rows, strict=True)
+    return _FaceTemplates(names, *(np.array(a) for a in (normals, centres, rights, ups, halves)))
 
 
-def module_faces(module: ModulePose, width: float, height: float) -> list[FaceGeometry]:
-    r_wb = yaw_matrix(module.yaw)
-    centre = np.array([module.x, module.y, module.z])
+def module_faces(
+    module: ModulePose, width: float, height: float, facing: np.ndarray | None = None
+) -> list[FaceGeometry]:
+    """The module's faces in world coordinates; with `facing` (a point), only those turned
+    towards it."""
+    t = _face_templates(width, height)
+    r_bw = yaw_matrix(module.yaw).T  # rows times r_bw: each row rotated into the world
+    normals, rights, ups = t.normals @ r_bw, t.rights @ r_bw, t.ups @ r_bw
+    centres = np.array([module.x, module.y, module.z]) + t.centres @ r_bw
+    if facing is None:
+        chosen = range(len(t.names))
+    else:
+        chosen = np.flatnonzero(((facing - centres) * normals).sum(axis=1) > 0)
     return [
-        FaceGeometry(name, r_wb @ n, centre + r_wb @ c, r_wb @ right, r_wb @ up, hr, hu)
-        for name, n, c, right, up, hr, hu in _face_templates(width, height)
+        FaceGeometry(t.names[i], normals[i], centres[i], rights[i], ups[i], *t.halves[i])
+        for i in chosen
     ]
 
 
-def _contains(module: ModulePose, point: np.ndarray, width: float, height: float) -> bool:
-    """Whether `point` lies in (or on, within a millimetre) the module's cuboid."""
-    local = yaw_matrix(module.yaw).T @ (point - [module.x, module.y, module.z])
+def _any_contains(
+    centres: np.ndarray, yaws: np.ndarray, point: np.ndarray, width: float, height: float
+) -> bool:
+    """Whether `point` lies in (or on, within a millimetre) any of the cuboids (centres N x 3,
+    yaws N)."""
+    offset = point - centres
+    c, s = np.cos(yaws), np.sin(yaws)
+    forward = c * offset[:, 0] + s * offset[:, 1]  # the offset in each module's body frame
+    left = -s * offset[:, 0] + c * offset[:, 1]
     slack = 1e-3
-    return bool(
-        abs(local[0]) <= width / 2 + slack
-        and abs(local[1]) <= width / 2 + slack
-        and abs(local[2]) <= height / 2 + slack
+    inside = (
+        (np.abs(forward) <= width / 2 + slack)
+        & (np.abs(left) <= width / 2 + slack)
+        & (np.abs(offset[:, 2]) <= height / 2 + slack)
     )
+    return bool(inside.any())
 
 
 def clip_near(points_cam: np.ndarray, near: float = NEAR_PLANE_M) -> np.ndarray:
     """Sutherland-Hodgman clip of a convex polygon (N x 3, camera frame) to z >= near."""
+    if points_cam[:, 2].min() >= near:
+        return points_cam  # wholly in front: nothing to clip (the common case)
     out: list[np.ndarray] = []
     n = len(points_cam)
     for i in range(n):
@@ -298,6 +326,10 @@ class Renderer:
         self._rng = np.random.default_rng(self.sensor.seed)
         self._background = self._make_background()
         self._noise = self._make_noise_pool()
+        self._side_planes = self._make_side_planes()
+        markers = self.calibration.markers
+        self._marker_halves = np.array([marker.size_m / 2 for marker in markers])
+        self._marker_offsets = np.array([marker.offset_right_m for marker in markers])
         self._warned_ids: set[int] = set()
 
     # -- static parts --
@@ -314,6 +346,19 @@ class Renderer:
             GROUND_HORIZON + (GROUND_NEAR - GROUND_HORIZON) * below,
         )
         return np.repeat(column[:, None], cal.width, axis=1).round().astype(np.uint8)
+
+    def _make_side_planes(self) -> tuple[np.ndarray, np.ndarray]:
+        """Unit normals, pointing out of the view, of its left/right planes in the camera's
+        (x, z) and of its top/bottom planes in (y, z)."""
+        cal = self.calibration
+        planes = []
+        for focal, lo, hi in (
+            (cal.fx, -cal.cx - 0.5, cal.width - cal.cx - 0.5),
+            (cal.fy, -cal.cy - 0.5, cal.height - cal.cy - 0.5),
+        ):
+            normals = np.array([[focal, -hi], [-focal, lo]])
+            planes.append(normals / np.linalg.norm(normals, axis=1, keepdims=True))
+        return planes[0], planes[1]
 
     def _make_noise_pool(self) -> np.ndarray | None:
         if self.sensor.noise_sigma <= 0:
@@ -334,21 +379,29 @@ class Renderer:
         pose = camera_pose(snapshot.pose(viewer_id), self.calibration)
         others = [m for m in snapshot.modules if m.id != viewer_id]
         width, height = snapshot.module_width_m, snapshot.module_height_m
-        if any(_contains(m, pose.centre, width, height) for m in others):
+        if not others:
+            return self._background.copy()
+        centres = np.array([(m.x, m.y, m.z) for m in others])
+        yaws = np.array([m.yaw for m in others])
+        if _any_contains(centres, yaws, pose.centre, width, height):
             return np.full_like(self._background, LENS_COVERED_GREY)  # e.g. docked on the front
         frame = self._background.copy()
-        visible = [m for m in others if self._may_be_seen(m, pose, width, height)]
+        seen = self._may_be_seen(pose.to_camera(centres), width, height)
+        visible = [m for m, keep in zip(others, seen, strict=True) if keep]
         for module in draw_order(visible, pose.centre, width, height):
             self._draw_module(frame, module, pose, width, height)
         return frame
 
-    def _may_be_seen(
-        self, module: ModulePose, pose: CameraPose, width: float, height: float
-    ) -> bool:
-        """Not wholly behind the near plane nor outside the view (its bounding sphere)."""
+    def _may_be_seen(self, centres_cam: np.ndarray, width: float, height: float) -> np.ndarray:
+        """Per module (its centre in the camera frame): not wholly behind the near plane nor
+        outside the view, judged by its bounding sphere against the four side planes."""
         radius = math.hypot(width, width, height) / 2
-        centre_cam = pose.to_camera(np.array([module.x, module.y, module.z]))
-        return centre_cam[2] >= NEAR_PLANE_M - radius and self._in_frustum(centre_cam, radius)
+        in_front = centres_cam[:, 2] >= NEAR_PLANE_M - radius
+        # Rows: unit normals of the side planes (through the optical centre) in (x, z) and (y, z).
+        x_planes, y_planes = self._side_planes
+        outside_x = centres_cam[:, [0, 2]] @ x_planes.T > radius
+        outside_y = centres_cam[:, [1, 2]] @ y_planes.T > radius
+        return in_front & ~outside_x.any(axis=1) & ~outside_y.any(axis=1)
 
     def apply_sensor(self, frame: np.ndarray) -> np.ndarray:
         s = self.sensor
@@ -366,28 +419,12 @@ class Renderer:
     def _draw_module(
         self, frame: np.ndarray, module: ModulePose, pose: CameraPose, width: float, height: float
     ) -> None:
-        for face in module_faces(module, width, height):
-            if np.dot(pose.centre - face.centre, face.normal) <= 0:
-                continue  # turned away from the camera
+        for face in module_faces(module, width, height, facing=pose.centre):
             light = AMBIENT + (1 - AMBIENT) * max(0.0, float(face.normal @ SUN_DIRECTION))
             self._fill(frame, pose.to_camera(face.corners()), BODY_ALBEDO * light)
             tag_face = _TAG_FACE_NAMES.get(face.name)
             if tag_face is not None:
                 self._draw_tag(frame, module.id, tag_face, face, pose, light)
-
-    def _in_frustum(self, centre_cam: np.ndarray, radius: float) -> bool:
-        """Conservative test of a bounding sphere against the four side planes of the view."""
-        cal = self.calibration
-        z = centre_cam[2]
-        for coord, focal, lo, hi in (
-            (centre_cam[0], cal.fx, -cal.cx - 0.5, cal.width - cal.cx - 0.5),
-            (centre_cam[1], cal.fy, -cal.cy - 0.5, cal.height - cal.cy - 0.5),
-        ):
-            for bound, sign in ((hi, 1.0), (lo, -1.0)):
-                normal = np.array([focal, -bound]) * sign  # plane through the optical centre
-                if (normal @ [coord, z]) / np.linalg.norm(normal) > radius:
-                    return False
-        return True
 
     def _project(self, points_cam: np.ndarray) -> np.ndarray:
         uvw = points_cam @ self.k.T
@@ -398,7 +435,7 @@ class Renderer:
         if len(polygon) < 3:
             return
         pts = np.rint(self._project(polygon) * 16).astype(np.int32)
-        grey_level = round(float(np.clip(grey, 0, 255)))
+        grey_level = round(min(max(float(grey), 0.0), 255.0))
         cv2.fillConvexPoly(frame, pts, grey_level, lineType=cv2.LINE_AA, shift=4)
 
     def _draw_tag(
@@ -411,17 +448,21 @@ class Renderer:
         light: float,
     ) -> None:
         cal = self.calibration
-        for marker in cal.markers:
-            try:
-                tag_id = cal.tag_id(module_id, face, marker)
-            except ValueError:
-                if module_id not in self._warned_ids:
-                    self._warned_ids.add(module_id)
-                    log.warning(
-                        "module %d is outside the tag id range: drawn without tags", module_id
-                    )
-                return
-            self._draw_marker(frame, tag_id, marker, geometry, pose, light)
+        try:
+            tag_ids = [cal.tag_id(module_id, face, marker) for marker in cal.markers]
+        except ValueError:
+            if module_id not in self._warned_ids:
+                self._warned_ids.add(module_id)
+                log.warning("module %d is outside the tag id range: drawn without tags", module_id)
+            return
+        # Every marker of the face at once: one projection instead of one per marker.
+        halves = self._marker_halves[:, None]
+        centres = geometry.centre + geometry.right * self._marker_offsets[:, None]
+        r, u = geometry.right * halves, geometry.up * halves
+        corners = np.stack([centres - r + u, centres + r + u, centres + r - u, centres - r - u], 1)
+        tags_cam = pose.to_camera(corners.reshape(-1, 3)).reshape(-1, 4, 3)
+        for tag_id, marker, tag_cam in zip(tag_ids, cal.markers, tags_cam, strict=True):
+            self._draw_marker(frame, tag_id, marker, geometry, pose, light, tag_cam)
 
     def _draw_marker(
         self,
@@ -431,21 +472,21 @@ class Renderer:
         geometry: FaceGeometry,
         pose: CameraPose,
         light: float,
+        tag_cam: np.ndarray,
     ) -> None:
-        half = marker.size_m / 2
-        placed = replace(geometry, centre=geometry.centre + geometry.right * marker.offset_right_m)
-        tag_cam = pose.to_camera(placed.corners(half, half))
+        """`tag_cam`: the marker's corners in the camera frame (top-left first)."""
         # A tag cut by the near plane cannot be seen whole (so never detected): skip it.
-        if np.any(tag_cam[:, 2] < NEAR_PLANE_M):
+        if tag_cam[:, 2].min() < NEAR_PLANE_M:
             return
         tag_px = self._project(tag_cam)
-        side_px = float(np.min(np.linalg.norm(tag_px - np.roll(tag_px, 1, axis=0), axis=1)))
+        edges = tag_px - tag_px[[3, 0, 1, 2]]
+        side_px = math.sqrt(float(np.min((edges * edges).sum(axis=1))))
         if side_px < 4:
             return
-        supersample = int(np.clip(math.ceil(SUPERSAMPLE_UP_TO_PX / side_px), 1, MAX_SUPERSAMPLE))
+        supersample = min(max(math.ceil(SUPERSAMPLE_UP_TO_PX / side_px), 1), MAX_SUPERSAMPLE)
         level = self.textures.level_for(side_px * supersample)
         texture = self.textures.get(tag_id, marker, level, light)
-        self._warp(frame, texture, marker, level, placed, pose, tag_cam[0], supersample)
+        self._warp(frame, texture, marker, level, geometry, pose, tag_cam[0], supersample)
 
     def _warp(
         self,
