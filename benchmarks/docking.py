@@ -33,7 +33,7 @@ from gcs.missions import StagingConfig  # noqa: E402
 from onboard.docking import DOCKING_FILTER, BodyVelocity, DockingSession, to_rel_pose  # noqa: E402
 from onboard.phases import Dock  # noqa: E402
 from onboard.tag_filter import TagFilter  # noqa: E402
-from onboard.vision import RelativePose, TagDetector  # noqa: E402
+from onboard.vision import FaceTracker, RelativePose, TagDetector  # noqa: E402
 from sitl_mock.bodies import Face, WorldSnapshot  # noqa: E402
 from sitl_mock.calibration import TagMarker, default_calibration  # noqa: E402
 from sitl_mock.camera import Renderer, SensorModel, camera_pose  # noqa: E402
@@ -271,7 +271,7 @@ def run_trial(
 
     calibration = default_calibration()
     renderer = Renderer(calibration, SensorModel(seed=seed))
-    detector = TagDetector(calibration)
+    tracker = FaceTracker(TagDetector(calibration), roles["tag_module"], roles["face"])
     model = ModelCamera(seed, roles["tag_module"], roles["face"]) if camera == "model" else None
     tag_filter = TagFilter(DOCKING_FILTER)
     session = DockingSession(max_attempts=Dock.max_attempts)
@@ -284,9 +284,7 @@ def run_trial(
             measured = model.measure(snapshot, docker)
             detection = None if measured is None else _Measured(measured)
         else:
-            detection = _find(
-                detector, renderer.render(snapshot, docker), roles["tag_module"], roles["face"]
-            )
+            detection = _find(tracker, renderer.render(snapshot, docker))
         if detection is not None:
             tag_filter.update(world.t, detection.relative)
             acquired_at = acquired_at if acquired_at is not None else world.t
@@ -358,9 +356,10 @@ def _trace_row(
     }
 
 
-def _find(detector: TagDetector, frame: np.ndarray, module_id: int, face: Face) -> object:
+def _find(tracker: FaceTracker, frame: np.ndarray) -> object:
+    """As the agent: the face tracked frame to frame."""
     try:
-        return detector.find_face(frame, module_id, face)
+        return tracker.find(frame)
     except ValueError:  # onboard/vision.py can fail on degenerate corners: count as no tag
         _DETECTOR_ERRORS.append(1)
         return None

@@ -510,9 +510,11 @@ class Agent:
             raise PhaseFailed("no latch signal (needs --zenoh in simulation)")
         await self._ensure_offboard()
         from onboard.tag_filter import TagFilter
+        from onboard.vision import FaceTracker
 
         session = DockingSession(max_attempts=phase.max_attempts)
         tag_filter = TagFilter(DOCKING_FILTER)
+        tracker = FaceTracker(self._detector, phase.tag_module, phase.tag_face)
         self.dock_status = None
         camera = self._open_dock_camera()
         self.autopilot.follow_velocity(True)
@@ -522,9 +524,7 @@ class Agent:
                 detection = None
                 if ok and frame is not None:
                     with contextlib.suppress(ValueError):  # degenerate corners: no detection
-                        detection = await asyncio.to_thread(
-                            self._detector.find_face, frame, phase.tag_module, phase.tag_face
-                        )
+                        detection = await asyncio.to_thread(tracker.find, frame)
                 if detection is not None:
                     tag_filter.update(now, detection.relative)
                 pose = to_rel_pose(tag_filter.estimate(now), detection)

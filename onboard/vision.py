@@ -33,6 +33,10 @@ from sitl_mock.calibration import CameraCalibration, TagMarker
 # pixels apart for a pose as good as the far marker's.
 NEAR_PREFERRED_SIDE_PX = 40.0
 
+WINDOW_EDGE_CLEARANCE_PX = 24  # aruco's largest threshold window is 23 px
+NEAR_WINDOW_DEPTH_M = 0.01  # a face point this close to the camera plane: no window
+Window = tuple[int, int, int, int]  # x0, y0, x1, y1: pixel columns x0..x1-1, rows y0..y1-1
+
 
 @dataclass(frozen=True)
 class RelativePose:
@@ -162,6 +166,15 @@ def refine_corners_by_edges(grey: np.ndarray, corners: np.ndarray) -> np.ndarray
     return refined
 
 
+def choose_face_marker(seen: list[TagDetection]) -> TagDetection | None:
+    """Of one face's markers in a frame, the one to dock on (see TagDetector.find_face)."""
+    by_marker = {d.marker: d for d in seen}
+    near, far = by_marker.get("near"), by_marker.get("far")
+    if near is not None and (far is None or near.side_px >= NEAR_PREFERRED_SIDE_PX):
+        return near
+    return far
+
+
 class TagDetector:
     """Detects tags and measures their pose with one camera's calibration."""
 
@@ -176,6 +189,7 @@ class TagDetector:
         dictionary = cv2.aruco.getPredefinedDictionary(
             getattr(cv2.aruco, calibration.tag_dictionary)
         )
+        self._dictionary, self._refinement = dictionary, refinement
         self._detector = cv2.aruco.ArucoDetector(dictionary, make_detector_parameters(refinement))
         self.camera_matrix = np.array(calibration.camera_matrix, dtype=np.float64)
         self.distortion = np.array(calibration.distortion, dtype=np.float64)
@@ -189,33 +203,64 @@ class TagDetector:
             [[-half, half, 0.0], [half, half, 0.0], [half, -half, 0.0], [-half, -half, 0.0]]
         )
 
-    def detect(self, frame: np.ndarray) -> list[TagDetection]:
-        """All tags found in a grey or BGR frame, nearest first; [] when none."""
+    def detect(
+        self,
+        frame: np.ndarray,
+        tag_ids: frozenset[int] | None = None,
+        window: Window | None = None,
+    ) -> list[TagDetection]:
+        """All tags found in a grey or BGR frame (only those in `tag_ids` when given, only
+        inside `window` when given), nearest first; [] when none."""
         grey = frame if frame.ndim == 2 else cv2.cvtColor(frame, cv2.COLOR_BGR2GRAY)
-        corners, ids, _ = self._detector.detectMarkers(grey)
+        x0, y0, x1, y1 = window or (0, 0, grey.shape[1], grey.shape[0])
+        detector = self._detector if window is None else self._window_detector(window, grey)
+        corners, ids, _ = detector.detectMarkers(grey[y0:y1, x0:x1])
         if ids is None or len(ids) == 0:  # OpenCV returns an empty tuple, not None
             return []
+        if x0 or y0:
+            origin = np.array([x0, y0], dtype=np.float64)
+            corners = [c.astype(np.float64) + origin for c in corners]
+        # Refining and solving is most of a crowded view's cost: only for the tags asked for.
+        found = [
+            (int(i), c)
+            for c, i in zip(corners, np.ravel(ids), strict=True)
+            if tag_ids is None or int(i) in tag_ids
+        ]
         detections = [
             d
-            for c, i in zip(corners, np.ravel(ids), strict=True)
-            if (d := self._measure(int(i), self._refine(grey, c.reshape(4, 2)))) is not None
+            for i, c in found
+            if (d := self._measure(i, self._refine(grey, c.reshape(4, 2)))) is not None
         ]
         return sorted(detections, key=lambda d: d.relative.distance_m)
 
     def find(self, frame: np.ndarray, tag_id: int) -> TagDetection | None:
         """The detection of one marker id, or None."""
-        return next((d for d in self.detect(frame) if d.tag_id == tag_id), None)
+        return next(iter(self.detect(frame, frozenset((tag_id,)))), None)
+
+    def _window_detector(self, window: Window, grey: np.ndarray) -> cv2.aruco.ArucoDetector:
+        """aruco's marker size limits are rates of the image's larger side: for a window they
+        are rescaled so that they stay the full frame's in pixels. Left as rates, a small
+        window let noise specks through as candidates and cost more than the whole frame."""
+        params = make_detector_parameters(self._refinement)
+        scale = max(grey.shape) / max(window[2] - window[0], window[3] - window[1])
+        params.minMarkerPerimeterRate *= scale
+        params.maxMarkerPerimeterRate *= scale
+        return cv2.aruco.ArucoDetector(self._dictionary, params)
 
     def find_face(self, frame: np.ndarray, module_id: int, face: Face) -> TagDetection | None:
         """The docking target: the face's near marker once it is big enough in the image (it
         stays in view to ~2 cm, the far one leaves it below ~0.25 m), else the far marker."""
-        seen = {
-            d.marker: d for d in self.detect(frame) if d.module_id == module_id and d.face is face
-        }
-        near, far = seen.get("near"), seen.get("far")
-        if near is not None and (far is None or near.side_px >= NEAR_PREFERRED_SIDE_PX):
-            return near
-        return far
+        ids = self.face_tag_ids(module_id, face)
+        return choose_face_marker(self.detect(frame, ids)) if ids else None
+
+    def face_tag_ids(self, module_id: int, face: Face) -> frozenset[int]:
+        """The ids of every marker on the face; empty for a face or module without tags."""
+        try:
+            return frozenset(
+                self.calibration.tag_id(module_id, face, m) for m in self.calibration.markers
+            )
+        except ValueError:
+            return frozenset()
 
     def _refine(self, grey: np.ndarray, corners: np.ndarray) -> np.ndarray:
         refined = corners.astype(np.float64)
@@ -277,3 +322,93 @@ class TagDetector:
             reprojection_error_px=error,
             marker=marker.name,
         )
+
+
+class FaceTracker:
+    """Finds one face's tag frame after frame, looking first where the face was last seen.
+
+    Why: detectMarkers costs ~5 ms on a full frame with a crowd in view and grows with the
+    area searched; the window around the face is a fraction of it. The window holds every
+    marker the face carries (projected from the last pose) plus room for the motion between
+    frames and for the detector's thresholding neighbourhood, so inside it the detector sees
+    the same pixels around the tag as in the full frame. A frame where the face is not found
+    in the window is searched whole."""
+
+    MOTION_MARGIN = 0.5  # of the face's size in the image, each side
+    MIN_MARGIN_PX = 48  # the edge clearance plus some motion
+
+    def __init__(self, detector: TagDetector, module_id: int, face: Face) -> None:
+        self.detector = detector
+        self.module_id, self.face = module_id, face
+        self.window: Window | None = None
+        cal = detector.calibration
+        # The face's printed area in the face frame (x right of the face centre, y up).
+        reach = [(m.offset_right_m, m.size_m / 2 + m.margin_m) for m in cal.markers]
+        self._extent = (
+            min(o - r for o, r in reach),
+            max(o + r for o, r in reach),
+            max(r for _, r in reach),
+        )
+
+    def find(self, frame: np.ndarray) -> TagDetection | None:
+        ids = self.detector.face_tag_ids(self.module_id, self.face)
+        if not ids:
+            return None
+        seen = None
+        if self.window is not None:
+            seen = self.detector.detect(frame, ids, self.window)
+            if not self._conclusive(seen, frame):
+                seen = None
+        if seen is None:
+            seen = self.detector.detect(frame, ids)
+        detection = choose_face_marker(seen)
+        self.window = None if detection is None else self._window_around(detection, frame)
+        return detection
+
+    def _conclusive(self, seen: list[TagDetection], frame: np.ndarray) -> bool:
+        """Whether the window's result is the full frame's: a marker was found, clear of the
+        window's inner edges (one cut by them might be missed or mis-measured), and the far
+        one was among them unless the near one is big enough to be chosen anyway."""
+        if not seen:
+            return False
+        by_marker = {d.marker: d for d in seen}
+        near = by_marker.get("near")
+        if "far" not in by_marker and (near is None or near.side_px < NEAR_PREFERRED_SIDE_PX):
+            return False
+        x0, y0, x1, y1 = self.window or (0, 0, 0, 0)
+        height, width = frame.shape[:2]
+        clear = WINDOW_EDGE_CLEARANCE_PX
+        for d in seen:
+            (lo_x, lo_y), (hi_x, hi_y) = d.corners_px.min(axis=0), d.corners_px.max(axis=0)
+            if (
+                (x0 > 0 and lo_x < x0 + clear)
+                or (y0 > 0 and lo_y < y0 + clear)
+                or (x1 < width and hi_x > x1 - clear)
+                or (y1 < height and hi_y > y1 - clear)
+            ):
+                return False
+        return True
+
+    def _window_around(self, detection: TagDetection, frame: np.ndarray) -> Window | None:
+        marker = next(m for m in self.detector.calibration.markers if m.name == detection.marker)
+        left, right, half_up = self._extent
+        shift = -marker.offset_right_m  # the detected marker's frame -> the face's printed area
+        area = np.array([[x + shift, y, 0.0] for x in (left, right) for y in (-half_up, half_up)])
+        rotation, _ = cv2.Rodrigues(detection.rvec)
+        if np.min((area @ rotation.T + detection.tvec)[:, 2]) <= NEAR_WINDOW_DEPTH_M:
+            return None  # too close to bound by a projection: search everything
+        pixels, _ = cv2.projectPoints(
+            area,
+            detection.rvec,
+            detection.tvec,
+            self.detector.camera_matrix,
+            self.detector.distortion,
+        )
+        lo, hi = pixels.reshape(-1, 2).min(axis=0), pixels.reshape(-1, 2).max(axis=0)
+        margin = np.maximum(self.MOTION_MARGIN * (hi - lo), self.MIN_MARGIN_PX)
+        height, width = frame.shape[:2]
+        x0, y0 = np.floor(np.maximum(lo - margin, 0)).astype(int)
+        x1, y1 = np.ceil(np.minimum(hi + margin, (width, height))).astype(int)
+        if x1 - x0 >= 0.8 * width and y1 - y0 >= 0.8 * height:
+            return None  # hardly smaller than the frame
+        return int(x0), int(y0), int(x1), int(y1)

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from onboard.tag_filter import FilterConfig, TagFilter
-from onboard.vision import RelativePose, TagDetector
+from onboard.vision import FaceTracker, RelativePose, TagDetector
 from sitl_mock.bodies import Face, ModulePose, WorldSnapshot
 from sitl_mock.calibration import default_calibration
 from sitl_mock.camera import Renderer, SensorModel
@@ -135,6 +135,50 @@ def test_nothing_found_is_an_empty_list_and_bgr_frames_work(detector: TagDetecto
         CAL.tag_id(2, Face.BACK)
     ]
     assert detector.find(bgr, CAL.tag_id(2, Face.LEFT)) is None
+
+
+def crowded_approach(distance: float, lateral: float) -> WorldSnapshot:
+    """The docking scene with a row of other modules 3 m behind the target, in view."""
+    scene = docking_scene(distance, lateral)
+    row = [ModulePose(10 + k, distance + 3.5, -2.0 + 0.8 * k, CAMERA_HEIGHT, 0.0) for k in range(6)]
+    return WorldSnapshot(t=0.0, modules=scene.modules + row, structures=[[1], [2]])
+
+
+def test_face_tracker_searches_near_the_face_and_measures_what_a_full_search_does(
+    detector: TagDetector,
+) -> None:
+    """An approach from 2 m to 0.3 m with the target drifting sideways: after the first frame
+    the tracker looks in a window around the face, and each pose is the full search's."""
+    renderer = Renderer(CAL, SensorModel(seed=4))
+    tracker = FaceTracker(detector, 2, Face.BACK)
+    windows = []
+    for k in range(12):
+        frame = renderer.render(crowded_approach(2.0 - 0.15 * k, 0.02 * k - 0.1), 1)
+        tracker_window = tracker.window
+        got = tracker.find(frame)
+        full = detector.find_face(frame, 2, Face.BACK)
+        assert got is not None and full is not None
+        assert got.marker == full.marker
+        assert np.allclose(got.tvec, full.tvec, atol=1e-4) and np.allclose(
+            got.rvec, full.rvec, atol=1e-4
+        )
+        windows.append(tracker_window)
+    assert windows[0] is None  # nothing known yet: the whole frame
+    assert all(w is not None for w in windows[1:8])  # then the window (far marker in view)
+    x0, y0, x1, y1 = windows[1]
+    assert (x1 - x0) * (y1 - y0) < 0.3 * CAL.width * CAL.height
+
+
+def test_face_tracker_finds_a_face_that_jumped_out_of_its_window(detector: TagDetector) -> None:
+    renderer = Renderer(CAL, SensorModel(seed=5))
+    tracker = FaceTracker(detector, 2, Face.BACK)
+    assert tracker.find(renderer.render(docking_scene(1.5, lateral=-0.6), 1)) is not None
+    assert tracker.window is not None and tracker.window[2] < CAL.width / 2  # left half
+    moved = tracker.find(renderer.render(docking_scene(1.5, lateral=0.6), 1))
+    assert moved is not None and moved.relative.lateral_m > 0.5  # found by the full search
+    assert tracker.window is not None and tracker.window[0] > CAL.width / 2
+    assert tracker.find(np.full((CAL.height, CAL.width), 128, np.uint8)) is None
+    assert tracker.window is None  # lost: the next frame is searched whole
 
 
 # -- filter ----------------------------------------------------------------------------------
