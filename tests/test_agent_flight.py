@@ -128,7 +128,7 @@ def _watch_vehicles(gcs_port: int, seconds: float, vids: list[int]) -> tuple[set
     return modes, texts
 
 
-@pytest.mark.slow
+@pytest.mark.slow(expected_s=40)
 @pytest.mark.timeout(600)
 def test_two_modules_dock_by_camera_undock_and_land() -> None:
     with fleet(2, seed=4) as f:

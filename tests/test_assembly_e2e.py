@@ -63,6 +63,7 @@ def _assert_assembled(report: dict, n: int) -> None:
     assert report["failures"] == []
 
 
+@pytest.mark.slow(expected_s=70)
 @pytest.mark.timeout(900)  # a busy machine slows the flight; the steps have their own budget
 def test_t5_assembles_by_local_vision(tmp_path: Path) -> None:
     """The paper's experiment: five modules assemble a T, each dock closed by camera."""
@@ -83,6 +84,7 @@ def test_t5_assembles_by_local_vision(tmp_path: Path) -> None:
     assert (tmp_path / "connections.png").stat().st_size > 0
 
 
+@pytest.mark.slow(expected_s=130)
 @pytest.mark.timeout(900)
 @pytest.mark.parametrize("algorithm", ["steps", pytest.param("distance", marks=flight)])
 def test_square3_assembles(tmp_path: Path, algorithm: str) -> None:
@@ -115,6 +117,7 @@ def test_a_spare_replaces_a_killed_agent(tmp_path: Path) -> None:
     assert report["final_structure_matches"] is True
 
 
+@pytest.mark.slow(expected_s=40)
 def test_without_a_spare_everything_holds_and_the_failure_is_reported(tmp_path: Path) -> None:
     report, _ = _demo(tmp_path, "t5", hook=_kill_module(3, 1))
     assert not report["success"]
@@ -132,6 +135,7 @@ def test_without_a_spare_everything_holds_and_the_failure_is_reported(tmp_path: 
     assert held == alive
 
 
+@pytest.mark.slow(expected_s=26)
 def test_ctrl_c_during_assemble_holds_then_lands_every_vehicle(tmp_path: Path) -> None:
     """`modquad-gcs assemble` as its own process against a running simulator and agents."""
     import signal

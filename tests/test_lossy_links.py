@@ -120,6 +120,7 @@ def rig(tmp_path: Path) -> Iterator[Rig]:
         session.close()
 
 
+@pytest.mark.slow(expected_s=54)
 def test_upload_barrier_and_abort_survive_30_percent_loss(rig: Rig) -> None:
     # The real run, up to where the camera is needed: upload with read-back, the staging barrier
     # (take off + stage, every agent waits at the next barrier), then the first docking step's

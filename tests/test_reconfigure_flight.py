@@ -272,7 +272,7 @@ def snap_side_by_side(gcs_port: int, watch: WorldWatch) -> None:
             time.sleep(0.2)
 
 
-@pytest.mark.slow
+@pytest.mark.slow(expected_s=35)
 @pytest.mark.timeout(300)
 def test_a_member_takes_command_undocks_and_flies_away_under_its_own_command(
     tmp_path: Path,

@@ -103,6 +103,7 @@ class MidDockKiller:
         self.error = f"restarted agent not heard within {BACK_TIMEOUT_S:g} s"
 
 
+@pytest.mark.slow(expected_s=35)
 def test_an_agent_killed_mid_dock_restarts_rejoins_and_docks_once(tmp_path: Path) -> None:
     shape = tmp_path / "two.txt"
     shape.write_text("##\n")

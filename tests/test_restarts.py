@@ -304,7 +304,7 @@ class AgentStates:
         self.session.close()
 
 
-@pytest.mark.slow
+@pytest.mark.slow(expected_s=20)
 def test_ground_station_killed_then_resume_finishes_without_repeating(tmp_path: Path) -> None:
     """`modquad-gcs assemble --land` of one module hangs (SIGSTOP) while staging, the agent
     finishes staging on its own, then the ground station is killed -9: nothing in the log says
@@ -353,7 +353,7 @@ def test_ground_station_killed_then_resume_finishes_without_repeating(tmp_path: 
     assert after[-1]["kind"] == "mission_end" and after[-1]["success"] is True
 
 
-@pytest.mark.slow
+@pytest.mark.slow(expected_s=26)
 def test_an_agent_killed_and_restarted_rejoins_with_its_remaining_phases(tmp_path: Path) -> None:
     """Two modules; the docking master's agent is killed -9 as the docking step starts and
     started again: the ground station re-uploads the phases of that step on (not the takeoff
