@@ -27,7 +27,7 @@ sys.path[:] = [p for p in sys.path if not p or Path(p).resolve() != _HERE]
 import cv2  # noqa: E402
 import numpy as np  # noqa: E402
 
-from onboard.vision import TagDetector  # noqa: E402
+from onboard.vision import FaceTracker, TagDetector  # noqa: E402
 from sitl_mock.bodies import Face, ModulePose, WorldSnapshot  # noqa: E402
 from sitl_mock.calibration import CameraCalibration, default_calibration  # noqa: E402
 from sitl_mock.camera import Renderer, SensorModel, SimCamera  # noqa: E402
@@ -71,6 +71,16 @@ def crowded_scene() -> WorldSnapshot:
         next_id += 1
     structures = [[1, 2], list(range(3, 12))] + [[i] for i in range(12, next_id)]
     return WorldSnapshot(0.0, modules, structures)
+
+
+def crowd_scene(cal: CameraCalibration) -> WorldSnapshot:
+    """The 1 m dock with 40 more modules beyond it (2 m apart, 3-13 m ahead, 12 m wide), as a
+    41-module fleet hovering at its staging places looks to a docker."""
+    modules = docking_scene(cal, 1.0, 0.0, 0.0).modules
+    for k in range(40):
+        row, col = divmod(k, 7)
+        modules.append(ModulePose(3 + k, 3.0 + 2.0 * row, -6.0 + 2.0 * col, Z, 0.3 * k))
+    return WorldSnapshot(0.0, modules, [[m.id] for m in modules])
 
 
 def truth(cal: CameraCalibration, snap: WorldSnapshot, target: int, face: Face) -> np.ndarray:
@@ -128,10 +138,11 @@ def run(frames: int) -> list[str]:
             (2.0, 0.1, 10),
         )
     ]
+    scenes.append(Scene("dock 1 m, 40 more modules 3-13 m beyond", crowd_scene(cal), back))
     scenes.append(Scene("crowded: 15 modules, 2-3 m", crowded_scene(), None))
     lines = [
-        "| scene | render fr/s (CPU / wall) | detect+pose fr/s (CPU / wall) | tags found | lateral err mm (mean/max) | vertical err mm | distance err mm | yaw err deg |",
-        "|---|---:|---:|---:|---|---|---|---|",
+        "| scene | render fr/s (CPU / wall) | detect+pose fr/s (CPU / wall) | tracked face fr/s (CPU / wall) | tags found | lateral err mm (mean/max) | vertical err mm | distance err mm | yaw err deg |",
+        "|---|---:|---:|---:|---:|---|---|---|---|",
     ]
     for scene in scenes:
         renderer = Renderer(cal, SensorModel(seed=11))
@@ -140,6 +151,10 @@ def run(frames: int) -> list[str]:
         results = [detector.detect(f) for f in rendered]
         detect_fps = rate_over(detector.detect, rendered)
         found = np.mean([len(r) for r in results])
+        tracked_fps = "-"
+        if scene.target_tag is not None:  # as the agent docks: FaceTracker, window after frame 1
+            tracker = FaceTracker(detector, 2, Face.BACK)
+            tracked_fps = str(rate_over(tracker.find, rendered))
         cells = ["-"] * 4
         if scene.target_tag is not None:
             expected = truth(cal, scene.snapshot, 2, Face.BACK)
@@ -155,7 +170,7 @@ def run(frames: int) -> list[str]:
                 errors = np.abs(errors) * [1000, 1000, 1000, 180 / math.pi]
                 cells = [f"{errors[:, k].mean():.2f} / {errors[:, k].max():.2f}" for k in range(4)]
         lines.append(
-            f"| {scene.name} | {render_fps} | {detect_fps} | {found:.1f} | "
+            f"| {scene.name} | {render_fps} | {detect_fps} | {tracked_fps} | {found:.1f} | "
             + " | ".join(cells)
             + " |"
         )

@@ -226,20 +226,35 @@ def _square_radius(angle: float, width: float) -> float:
 
 
 def draw_order(
-    modules: list[ModulePose], cam: np.ndarray, width: float, height: float
+    modules: list[ModulePose],
+    cam: np.ndarray,
+    width: float,
+    height: float,
+    screen_boxes: np.ndarray | None = None,
 ) -> list[ModulePose]:
     """Painter's order: a module that may hide another is drawn after it. Two disjoint convex
     cuboids always have a separating plane; the one on the camera's side may hide the other.
     That relation is not a total order, so a comparison sort cannot use it (sorted() once put a
     docked pair's far module after its near one, drawing the far tag over the near: square3,
     distance plan, seed 1, its step-2 docker never saw the tag). A topological sort does;
-    among the modules it leaves free, and to break a cycle, the farthest goes first."""
+    among the modules it leaves free, and to break a cycle, the farthest goes first.
+    With `screen_boxes` (N x 4: x0, y0, x1, y1 of each module's image), modules whose boxes do
+    not meet are not ordered: neither can cover the other's pixels."""
     n = len(modules)
     distance = [math.dist((m.x, m.y, m.z), cam) for m in modules]
     hides: list[list[int]] = [[] for _ in range(n)]  # hides[i]: drawn after i
     blockers = [0] * n  # how many modules must be drawn before this one
+    if screen_boxes is None:
+        meets = np.ones((n, n), dtype=bool)
+    else:
+        lo, hi = screen_boxes[:, None, :2], screen_boxes[None, :, 2:]
+        meets = np.all(lo <= hi, axis=2) & np.all(
+            np.swapaxes(lo, 0, 1) <= np.swapaxes(hi, 0, 1), axis=2
+        )
     for i in range(n):
         for j in range(i + 1, n):
+            if not meets[i, j]:
+                continue
             side = _camera_side(modules[i], modules[j], cam, width, height)
             if side:
                 near, far = (i, j) if side > 0 else (j, i)
@@ -388,9 +403,44 @@ class Renderer:
         frame = self._background.copy()
         seen = self._may_be_seen(pose.to_camera(centres), width, height)
         visible = [m for m, keep in zip(others, seen, strict=True) if keep]
-        for module in draw_order(visible, pose.centre, width, height):
+        boxes = self._screen_boxes(centres[seen], yaws[seen], pose, width, height)
+        for module in draw_order(visible, pose.centre, width, height, boxes):
             self._draw_module(frame, module, pose, width, height)
         return frame
+
+    def _screen_boxes(
+        self, centres: np.ndarray, yaws: np.ndarray, pose: CameraPose, width: float, height: float
+    ) -> np.ndarray:
+        """Each cuboid's image bounding box (N x 4: x0, y0, x1, y1), widened by the
+        anti-aliased edge's pixels; unbounded for one reaching behind the near plane."""
+        half = np.array([width / 2, width / 2, height / 2])
+        signs = np.array([(a, b, c) for a in (-1, 1) for b in (-1, 1) for c in (-1, 1)])
+        body = signs * half  # 8 x 3
+        c, s = np.cos(yaws)[:, None], np.sin(yaws)[:, None]
+        world = np.stack(
+            [
+                centres[:, None, 0] + c * body[:, 0] - s * body[:, 1],
+                centres[:, None, 1] + s * body[:, 0] + c * body[:, 1],
+                centres[:, None, 2] + body[:, 2],
+            ],
+            axis=2,
+        )  # N x 8 x 3
+        cam = pose.to_camera(world.reshape(-1, 3)).reshape(-1, 8, 3)
+        behind = cam[:, :, 2].min(axis=1) < NEAR_PLANE_M
+        depth = np.where(behind[:, None], 1.0, cam[:, :, 2])
+        uvw = cam @ self.k.T
+        u, v = uvw[:, :, 0] / depth, uvw[:, :, 1] / depth
+        margin = 2.0
+        boxes = np.column_stack(
+            [
+                u.min(axis=1) - margin,
+                v.min(axis=1) - margin,
+                u.max(axis=1) + margin,
+                v.max(axis=1) + margin,
+            ]
+        )
+        boxes[behind] = (-np.inf, -np.inf, np.inf, np.inf)
+        return boxes
 
     def _may_be_seen(self, centres_cam: np.ndarray, width: float, height: float) -> np.ndarray:
         """Per module (its centre in the camera frame): not wholly behind the near plane nor

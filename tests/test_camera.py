@@ -13,6 +13,7 @@ import cv2
 import numpy as np
 import pytest
 
+import sitl_mock.camera as camera_module
 from onboard.vision import TagDetector
 from sitl_mock.bodies import CALIBRATION_KEY, TAG_FACES, WORLD_KEY, Face, ModulePose, WorldSnapshot
 from sitl_mock.calibration import (
@@ -92,6 +93,32 @@ def test_the_frame_does_not_depend_on_the_order_modules_are_listed() -> None:
     forwards = Renderer(CAL, QUIET).render(snapshot(*modules), 1)
     backwards = Renderer(CAL, QUIET).render(snapshot(*reversed(modules)), 1)
     assert np.array_equal(forwards, backwards)
+
+
+def test_a_crowd_renders_as_if_every_pair_of_modules_were_ordered(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """Only modules whose images meet are ordered against each other (the rest cannot cover
+    one another). A 40-module crowd behind two near modules that the farther-first rule would
+    draw wrongly (2 is farther by its centre yet hides part of 3) renders as with every pair
+    ordered."""
+    near = [ModulePose(2, 1.28, -0.42, 1.483, 2.764), ModulePose(3, 1.018, 0.196, 1.677, 1.32)]
+    crowd = [
+        ModulePose(10 + k, 3 + 2.0 * (k // 8), -7 + 2.0 * (k % 8), Z, 0.4 * k) for k in range(40)
+    ]
+    world = snapshot(viewer(), *near, *crowd)
+    pruned = Renderer(CAL, QUIET).render(world, 1)
+    every_pair = camera_module.draw_order
+    monkeypatch.setattr(
+        camera_module, "draw_order", lambda m, cam, w, h, boxes=None: every_pair(m, cam, w, h)
+    )
+    assert np.array_equal(pruned, Renderer(CAL, QUIET).render(world, 1))
+    monkeypatch.setattr(  # the scene does depend on the order: farther-first is not the same
+        camera_module,
+        "draw_order",
+        lambda m, cam, w, h, boxes=None: sorted(m, key=lambda p: -math.dist((p.x, p.y, p.z), cam)),
+    )
+    assert not np.array_equal(pruned, Renderer(CAL, QUIET).render(world, 1))
 
 
 def test_the_near_module_of_a_docked_pair_is_drawn_over_the_far_one(
