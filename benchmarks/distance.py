@@ -63,6 +63,54 @@ NOTES = [
     "above; 8 steps (+3 over the steps planner) give 1.101, and 1.096 only with a nested "
     "16-option pilot over 6 final masters (223 s, not used).",
     "",
+    "Second look at bridge24 seed 1 (same day; figures are this instance at 7 steps unless "
+    "said, CPU time per plan, the planner's code unchanged by it). Both figures of the ratio "
+    "were checked first: the reference equals a brute-force minimum over every assignment "
+    "and the best translation for it (5 modules, 6 seeds), and `total_distance_m` equals a "
+    "recomputation from the starts and cells through the never-moving modules, every module "
+    "ending on one translated copy of the target (tests/test_distance_checks.py); no "
+    "mistake inflates the instance. Then, none of which reaches 1.10: a nested pilot (each "
+    "option completed by a pilot itself) 1.1049 with 8 then 4 options (6 s), 1.1042 with 16 "
+    "then 8 (16 s), 1.1049 with three levels, and on the other instances it was not better "
+    "(bridge24 seed 2 1.072 -> 1.089, random25 seed 0 1.050 -> 1.059, hourglass41 3x the "
+    "CPU); 3 hubs per split and contact cell as pilot options 1.1087 (8 options), 1.1066 "
+    "(16); pilot completions ranked after a swap search of the completed part 1.1087; "
+    "scoring a part's members on their nearest cell instead of the part's centroid 1.118 "
+    "(and worse on seeds 0, 2). For a fixed assignment the best split tree over the same "
+    "candidate splits, found exactly (branch and bound, bound: every module straight to the "
+    "part's hub), is the pilot tree itself; alternating that tree search with the swap "
+    "search from the straight-optimal assignment gives 468.6 m (the plan: 463.1 m), and an "
+    "iterated search over both (30 kicks of 3 random swaps, each followed by the swap search "
+    "and the tree search) leaves the 7- and 8-step plans at 463.1 and 460.0 m: the plan is "
+    "a local optimum of module assignment and split tree together. Every candidate split "
+    "(not 64) and a pilot rebuild of every greedy tree give 1.1057, hourglass41 seed 1 "
+    "1.077, but hourglass41 seed 2 1.059 (was 1.051) and random25 seed 0 1.058 (was 1.050), "
+    "where a cheaper plan with one step fewer now wins the step trade, at twice the CPU "
+    "(hourglass41 17-20 s): not used. Letting a part gather at a hub on any of its cells "
+    "while another module on the contact line guides the dock (the format, the validator "
+    "and the distance model allow it; the ground station refuses it for assembly plans, "
+    "gcs/missions.py builds them without take-command) gains 1.4 m here (461.7 m, before "
+    "headings), and most such trees have no consistent headings (a contact cell's own "
+    "single-module dock fixes its heading another way): not pursued. The budget +3: 8 steps "
+    "460.0 m (1.101), 9 steps 456.1 m (1.092, +4); with four budgets `_choose` can also "
+    "pick a plan two steps shorter that is within 2 % of the best while the plan one step "
+    "shorter than the best is clearly better (hourglass41 seed 1: 7 steps at 1.097 chosen "
+    "over 8 steps 1.5 % shorter), so a fourth budget needs a different step-trade rule.",
+    "",
+    "What is used now (planner/distance.py): up to 32 modules the budget goes to +3 (the "
+    "brief's limit) and the cheapest greedy tree of that budget is also rebuilt by the "
+    "nested pilot (16 options, each completed by the pilot of 8; never costlier than the "
+    "pilot, tests/test_distance.py), and the step trade charges every step above the fewest "
+    "1 % of the distance (`_choose`: the least charged total wins). bridge24 seed 1 then "
+    "takes 8 steps at 457.8 m (1.096; 7 steps stay at 463.1 m); the margin is thin: nested "
+    "pilots of 16/4 or 12/6 options reach only 458.9 m at 8 steps, short of the 1 % a step "
+    "must save, and the plan stays at 7 steps and 1.109. Measured on all 15 instances "
+    "before this table (same code): 15/15 within the goal, median 1.054 (was 1.061); "
+    "ratios changed on square3 seed 0 (1.025 -> 1.006, 5 steps instead of 4), bridge24 "
+    "seed 2 (1.072 -> 1.060, 8 steps), random25 seed 2 (1.092 -> 1.054, 8 steps), "
+    "random64 seed 2 (1.058 -> 1.043, 8 steps instead of 7: the new step trade), the rest "
+    "as before. CPU per plan up to 32 modules 1-14 s (was 0.5-5 s).",
+    "",
 ]
 
 
@@ -180,8 +228,8 @@ def main() -> None:
             f"attainable bound in {within_attainable}/{len(attainable)} (median "
             f"{statistics.median(attainable):.3f}, worst {max(attainable):.3f}). Docking "
             f"steps minus the steps planner's: {', '.join(f'{e:+d}' for e in extra_steps)} "
-            "(the planner tries up to +2 and takes a step more only when it saves at least 1 % "
-            "of the distance).",
+            "(the planner tries up to +3 up to 32 modules, +2 beyond, and counts each step "
+            "above the fewest as 1 % more distance).",
             "",
             *NOTES,
         ]

@@ -34,7 +34,9 @@ Strategies:
     flying via h is cheapest compared with flying straight to the node's master; the
     cheapest option whose parts fit the step budget is taken (randomised rebuilds were
     measured: no better). Trees are built for ROOT_CANDIDATES final masters, the budgets
-    from the steps planner's count up to +EXTRA_STEPS and (small instances) two numbers of
+    from the steps planner's count up to +EXTRA_STEPS (+EXTRA_STEPS_SMALL up to
+    SMALL_MODULES modules, where that tree is also rebuilt by a nested pilot, see
+    `_PilotBuilder`) and (small instances) two numbers of
     candidate splits per node, sharing one `_SplitCache`. Up to PILOT_MAX_MODULES modules
     the PILOT_TREES cheapest per step count are rebuilt by the pilot method
     (`_PilotBuilder`: at every node the PILOT_OPTIONS best-scored options are completed
@@ -42,8 +44,8 @@ Strategies:
     node that the score does not). The POLISH cheapest greedy trees and every pilot tree per
     step count get a pairwise-swap local search over which module sits on which cell (exact
     total; only the docks touching the two cells change) with a few seeded random kicks.
-    The plan with the least distance wins, except that a plan with fewer steps is preferred
-    while it is within STEP_TRADE of the best.
+    The plan with the least distance wins, each docking step above the fewest counted as
+    STEP_TRADE more distance (`_choose`).
 """
 
 from __future__ import annotations
@@ -85,8 +87,10 @@ from planner.shapes import Shape
 
 STRATEGIES = ("assign", "path")
 EXTRA_STEPS = 2  # budgets tried above the steps planner's count
+EXTRA_STEPS_SMALL = 3  # up to SMALL_MODULES (the depth binds most there; trees are cheap)
 EXTRA_STEPS_LARGE = 1  # above LARGE_MODULES (each tree there takes seconds)
 STEP_TRADE = 0.01  # one more docking step must save more than 1 % of the distance
+SMALL_MODULES = 32
 ROOT_CANDIDATES = 3  # final-master choices tried (1 above LARGE_MODULES)
 ROOT_POOL = 12  # cheapest attainable placements found (the final master's are among them)
 LARGE_MODULES = 300
@@ -109,6 +113,11 @@ PILOT_TREES = 2  # greedy trees per step count rebuilt with the pilot builder
 PILOT_TREES_MEDIUM = 1  # above VARIANTS_MAX_MODULES (measured: the same plans, 2/3 the CPU)
 PILOT_OPTIONS = 8  # options completed per node by the pilot builder
 PILOT_MIN_CELLS = 3  # smaller nodes: greedy (a 2-cell node has one option anyway)
+# Up to SMALL_MODULES, the cheapest greedy tree of the largest budget is also rebuilt by a
+# nested pilot: each node completes its 16 best options with the pilot (8 options each,
+# greedy below). About 8 s of CPU at 24 modules; 16/4 and 12/6 were measured too (5-6 s,
+# bridge24 seed 1 stays at 1.109 with them, 1.096 with 16/8).
+NESTED_PILOT_OPTIONS = (16, PILOT_OPTIONS)
 
 
 def plan_distance(
@@ -117,9 +126,12 @@ def plan_distance(
     progress: ProgressFn | None = None,
     strategy: str = "assign",
     width: float = DEFAULT_MODULE_WIDTH_M,
-    extra_steps: int = EXTRA_STEPS,
+    extra_steps: int | None = None,
 ) -> Plan:
-    """A distance-minimal plan: module id i (from `starts`) ends on the cell it is given."""
+    """A distance-minimal plan: module id i (from `starts`) ends on the cell it is given.
+
+    `extra_steps`: budgets tried above the steps planner's count (None: EXTRA_STEPS_SMALL up
+    to SMALL_MODULES modules, else EXTRA_STEPS)."""
     if starts is None:
         raise InputError("algorithm 'distance' needs start positions (--starts STARTS.json)")
     if strategy not in STRATEGIES:
@@ -127,6 +139,8 @@ def plan_distance(
     started = time.perf_counter()
     cells = shape.sorted_cells()
     n = len(cells)
+    if extra_steps is None:
+        extra_steps = EXTRA_STEPS_SMALL if n <= SMALL_MODULES else EXTRA_STEPS
     points = np.array([starts[i] for i in range(1, n + 1)], dtype=float)
     if progress:
         progress("reference placement", 0.0)
@@ -456,23 +470,38 @@ class _PilotBuilder(_GroupBuilder):
     come out at all, the greedy trees still stand (`_pilot_trees` skips it).
     The greedy score sees only the node's own dock and straight flights below; completing
     the options sees the detours of every dock below too (measured: 1.145 -> 1.077 on
-    random25_branchy_s1 seed 1 at 7 steps)."""
+    random25_branchy_s1 seed 1 at 7 steps).
 
-    completing = False  # inside a greedy completion: plain greedy below
+    `options` per level nests it: with (16, 8) each node completes its 16 best options by
+    the pilot of 8 (greedy below that); by the same induction never costlier than the pilot
+    of 8, whose choice is among the 16 completed."""
+
+    def __init__(
+        self,
+        cells: list[Cell],
+        points: np.ndarray,
+        width: float,
+        splits: int,
+        cache: _SplitCache,
+        options: tuple[int, ...] = (PILOT_OPTIONS,),
+    ) -> None:
+        super().__init__(cells, points, width, splits, cache)
+        self.options_per_level = options
+        self.level = 0  # completions under way above this node (0: the tree being built)
 
     def build(
         self, cells: frozenset[Cell], master: Cell, members: np.ndarray, m: int, budget: int
     ) -> tuple[float, MetaModule] | None:
-        if self.completing or len(cells) < PILOT_MIN_CELLS:
+        if self.level >= len(self.options_per_level) or len(cells) < PILOT_MIN_CELLS:
             return super().build(cells, master, members, m, budget)
         best: tuple[float, _Option] | None = None
         options = self.feasible_options(cells, master, members, m, budget)
-        for option in islice(options, PILOT_OPTIONS):
-            self.completing = True
+        for option in islice(options, self.options_per_level[self.level]):
+            self.level += 1
             try:
                 built = self.complete(cells, master, members, m, budget, option)
             finally:
-                self.completing = False
+                self.level -= 1
             if built is not None and (best is None or built[0] < best[0]):
                 best = (built[0], option)
         if best is None:
@@ -677,14 +706,16 @@ def _split_variants(n: int) -> tuple[int, ...]:
 
 
 def _choose(best_by_budget: dict[int, tuple[float, Plan]]) -> Plan:
-    """The least distance, or fewer steps while each step saved costs < STEP_TRADE more."""
-    least_steps = min(best_by_budget, key=lambda s: best_by_budget[s][0])
-    least = best_by_budget[least_steps][0]
-    for steps in sorted(best_by_budget):
-        total, plan = best_by_budget[steps]
-        if steps >= least_steps or total <= least * (1 + STEP_TRADE * (least_steps - steps)):
-            return plan
-    return best_by_budget[least_steps][1]
+    """The least distance with each step above the fewest counted as STEP_TRADE more: one
+    more step is taken only when it saves that much. (Comparing every step count with the
+    least-distance plan instead, as before, could take a plan two steps shorter within 2 %
+    of it while the plan one step shorter was clearly better than that one.)"""
+    fewest = min(best_by_budget)
+
+    def charged(steps: int) -> tuple[float, int]:
+        return best_by_budget[steps][0] * (1 + STEP_TRADE) ** (steps - fewest), steps
+
+    return best_by_budget[min(best_by_budget, key=charged)][1]
 
 
 @dataclass
@@ -728,14 +759,24 @@ def _pilot_trees(
     per_steps: int,
 ) -> list[_Built]:
     """The `per_steps` cheapest greedy trees per step count rebuilt by the pilot builder
-    (each costs about PILOT_OPTIONS times its depth greedy trees, so not all of them)."""
+    (each costs about PILOT_OPTIONS times its depth greedy trees, so not all of them), and up
+    to SMALL_MODULES the cheapest greedy tree of the largest budget by the nested pilot."""
+    rebuilds = [
+        (b, (PILOT_OPTIONS,))
+        for steps in sorted(built)
+        for b in sorted(built[steps], key=lambda b: b.cost)[:per_steps]
+    ]
+    if len(cells) <= SMALL_MODULES:
+        everything = [b for found in built.values() for b in found]
+        top = max(b.budget for b in everything)
+        deepest = min((b for b in everything if b.budget == top), key=lambda b: b.cost)
+        rebuilds.append((deepest, NESTED_PILOT_OPTIONS))
     pilots = []
-    for steps in sorted(built):
-        for b in sorted(built[steps], key=lambda b: b.cost)[:per_steps]:
-            builder = _PilotBuilder(cells, points, width, b.splits, cache)
-            found = _build_for_root(builder, offsets, b.root_module, b.root_cell, b.budget)
-            if found is not None:
-                pilots.append(found)
+    for b, options in rebuilds:
+        builder = _PilotBuilder(cells, points, width, b.splits, cache, options)
+        found = _build_for_root(builder, offsets, b.root_module, b.root_cell, b.budget)
+        if found is not None:
+            pilots.append(found)
     return pilots
 
 

@@ -99,7 +99,7 @@ def test_distance_plan_beats_the_step_plan_on_spread_starts() -> None:
     steps_plan = make_plan(shape, "steps", starts)
     distance_plan = make_plan(shape, "distance", starts)
     assert distance_plan.metrics["total_distance_m"] < 0.8 * steps_plan.metrics["total_distance_m"]
-    assert distance_plan.docking_steps <= steps_plan.docking_steps + 2
+    assert distance_plan.docking_steps <= steps_plan.docking_steps + distance.EXTRA_STEPS_SMALL
 
 
 @settings(max_examples=10, deadline=None, suppress_health_check=[HealthCheck.too_slow])
@@ -126,6 +126,44 @@ def test_pilot_trees_never_fly_more_than_greedy_trees(
     # Each module on exactly one cell, the root module where it was put.
     assert sorted(pilot.assignment.module_at.tolist()) == list(range(n))
     assert pilot.assignment.module_at[root_cell] == 0
+
+
+@settings(max_examples=6, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(n=st.integers(6, 14), shape_seed=st.integers(0, 10_000), start_seed=st.integers(0, 10_000))
+def test_nested_pilot_trees_never_fly_more_than_pilot_trees(
+    n: int, shape_seed: int, start_seed: int
+) -> None:
+    shape = random_polyomino(n, shape_seed)
+    cells = shape.sorted_cells()
+    points = np.array(list(random_starts(n, start_seed).values()))
+    offsets = cell_positions(cells, 0.5)
+    root_cell = cells.index(select_master(cells))
+    budget = plan_assembly(shape).docking_steps + 2
+    cache = distance._SplitCache(0.5, 24)
+
+    def build(options: tuple[int, ...]) -> distance._Built:
+        builder = distance._PilotBuilder(cells, points, 0.5, 24, cache, options)
+        found = distance._build_for_root(builder, offsets, 0, root_cell, budget)
+        assert found is not None and found.root.steps <= budget
+        return found
+
+    pilot, nested = build((8,)), build((16, 8))
+    assert nested.cost <= pilot.cost + 1e-6
+    assert sorted(nested.assignment.module_at.tolist()) == list(range(n))
+
+
+def test_each_step_above_the_fewest_must_save_its_share_of_the_distance() -> None:
+    plans = {steps: make_plan(load_shape("t5"), "steps") for steps in (7, 8, 9)}
+
+    def choose(totals: dict[int, float]) -> int:
+        chosen = distance._choose({s: (t, plans[s]) for s, t in totals.items()})
+        return next(s for s in totals if plans[s] is chosen)
+
+    # 8 steps save 1.5 % over 7 and 9 save only 0.5 % more: 8 (the old rule, comparing
+    # everything with the least distance, took 7: within 2 % of 9 steps).
+    assert choose({7: 814.21, 8: 802.13, 9: 798.5}) == 8
+    assert choose({7: 100.0, 8: 99.5, 9: 99.2}) == 7  # under 1 % per step: fewest
+    assert choose({7: 100.0, 8: 98.0, 9: 96.0}) == 9  # 2 % per step: the least distance
 
 
 def test_reference_search_finds_the_exact_optimum_of_a_translated_copy() -> None:

@@ -61,7 +61,7 @@ def distance_from_anchors(plan: Plan) -> tuple[float, dict[int, np.ndarray]]:
     return total, ends
 
 
-@pytest.mark.parametrize(("name", "seed"), [("bridge24", 1), ("square3", 0), ("t5", 3)])
+@pytest.mark.parametrize(("name", "seed"), [("ring12", 0), ("square3", 0), ("t5", 3)])
 def test_plan_total_matches_a_recomputation_from_its_starts_and_cells(name: str, seed: int) -> None:
     shape = load_shape(name)
     starts = random_starts(len(shape), seed)
