@@ -109,7 +109,10 @@ NOTES = [
     "ratios changed on square3 seed 0 (1.025 -> 1.006, 5 steps instead of 4), bridge24 "
     "seed 2 (1.072 -> 1.060, 8 steps), random25 seed 2 (1.092 -> 1.054, 8 steps), "
     "random64 seed 2 (1.058 -> 1.043, 8 steps instead of 7: the new step trade), the rest "
-    "as before. CPU per plan up to 32 modules 1-14 s (was 0.5-5 s).",
+    "as before. CPU per plan up to 32 modules 1-14 s (was 0.5-5 s; wall clock in the table "
+    "up to 39 s, the machine shared at a load of 4-7); from 41 modules on only the step "
+    "trade changed (the 1,000-module row: 11.3 s CPU against 15.3 s in the table before, the "
+    "machine was quieter).",
     "",
 ]
 
