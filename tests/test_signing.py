@@ -289,16 +289,34 @@ def test_unsigned_client_cannot_move_a_flying_vehicle_the_signed_one_can(
     )
 
 
-def test_the_simulator_logs_what_signing_rejected(sitl: Sitl) -> None:
-    deadline = time.monotonic() + 8.0  # the periodic report comes every 5 s
-    while "signing: rejected" not in sitl.stderr_text() and time.monotonic() < deadline:
+def test_the_simulator_logs_what_signing_rejected(signed: GroundStation, sitl: Sitl) -> None:
+    """Every kind of refusal this test makes itself (other tests may run on another worker,
+    against another simulator) shows in the simulator's periodic report."""
+    with attacker(signed) as intruder:
+        intruder.send(1, arm_message(True))  # unsigned
+    with attacker(signed, new_key()) as forger:
+        forger.send(1, arm_message(True))  # signed with another key
+    captured = mavlink.MAVLink_command_long_message(
+        1, 1, mavlink.MAV_CMD_REQUEST_MESSAGE, 0, 242, 0, 0, 0, 0, 0, 0
+    ).pack(signed.mav)  # a harmless signed request (HOME_POSITION), then replayed twice
+    signed.mav.seq = (signed.mav.seq + 1) % 256
+    for _ in range(3):
+        signed.send_bytes(1, captured)
+
+    def report() -> dict[str, int] | None:
+        lines = [line for line in sitl.stderr_text().splitlines() if "signing: rejected " in line]
+        if not lines:
+            return None
+        parts = lines[-1].split("signing: rejected ")[1].split()
+        counts = {name: int(value) for name, value in (part.split("=") for part in parts)}
+        rejected = (counts["unsigned"], counts["bad_signature"], counts["replayed"])
+        return counts if min(rejected) > 0 and counts["replayed"] >= 2 else None
+
+    deadline = time.monotonic() + 12.0  # the periodic report comes every 5 s
+    while report() is None and time.monotonic() < deadline:
         time.sleep(0.2)
-    text = sitl.stderr_text()
-    assert "vehicle 1 gcs link: signing on:" in text  # the first refusal, logged at once
-    last = [line for line in text.splitlines() if "signing: rejected" in line][-1]
-    counts = dict(part.split("=") for part in last.split("signing: rejected ")[1].split())
-    assert int(counts["unsigned"]) > 0 and int(counts["bad_signature"]) > 0
-    assert int(counts["replayed"]) >= 2
+    assert report() is not None, sitl.stderr_text()[-2000:]
+    assert "vehicle 1 gcs link: signing on:" in sitl.stderr_text()  # the first refusal, at once
 
 
 def test_the_simulator_refuses_a_key_file_others_can_read(key: FleetKey, tmp_path: Path) -> None:

@@ -98,18 +98,25 @@ def test_health_reports_global_position_home_and_armable(drone: Drone) -> None:
 
 
 def test_telemetry_position_battery_in_air_and_flight_mode(drone: Drone) -> None:
-    position = drone.run(drone.telemetry.position())
+    # MAVSDK reports NaN until the first GLOBAL_POSITION_INT of a new connection.
+    position = drone.wait_until(
+        drone.telemetry.position, lambda p: not math.isnan(p.latitude_deg), timeout=10
+    )
     # Metre-level GPS around PX4's default home (1 deg lat ~ 111 km).
     assert abs(position.latitude_deg - ORIGIN[0]) < 1e-4
     assert abs(position.longitude_deg - ORIGIN[1]) < 1e-4
     assert abs(position.absolute_altitude_m - 488.0) < 5.0
-    battery = drone.run(drone.telemetry.battery())
+    battery = drone.wait_until(
+        drone.telemetry.battery, lambda b: not math.isnan(b.remaining_percent), timeout=10
+    )
     assert 50.0 <= battery.remaining_percent <= 100.0
     assert battery.voltage_v > 14.0
     assert drone.run(drone.telemetry.in_air()) is False
     assert drone.run(drone.telemetry.armed()) is False
-    assert drone.run(drone.telemetry.flight_mode()) == FlightMode.HOLD
-    home = drone.run(drone.telemetry.home())
+    drone.wait_until(drone.telemetry.flight_mode, lambda mode: mode == FlightMode.HOLD, timeout=10)
+    home = drone.wait_until(
+        drone.telemetry.home, lambda h: not math.isnan(h.latitude_deg), timeout=10
+    )
     assert abs(home.latitude_deg - ORIGIN[0]) < 1e-4
 
 
