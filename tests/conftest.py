@@ -1,9 +1,11 @@
-"""Suite-wide collection order: the longest tests start first.
+"""Suite-wide collection order: the longest tests start first, each on its own worker.
 
-pytest-xdist hands tests to its workers in collection order. A minutes-long test collected
-late starts when the other worker has little left and runs on alone at the end; started first,
-it runs beside the many short ones. Tests marked `slow(expected_s=...)` go first, longest
-first; the rest keep their order."""
+pytest-xdist hands tests to its workers in collection order (with `--maxschedchunk 1`, two to
+each worker to start with, then one at a time as they finish). A minutes-long test collected
+late starts when the others are nearly done and runs on alone at the end. So tests marked
+`slow(expected_s=...)` come first, longest first, each followed by one short test: the two
+that a worker is handed at the start are then one long and one short, and the long ones spread
+over the workers instead of queueing behind each other. The rest keep their order."""
 
 from __future__ import annotations
 
@@ -18,4 +20,12 @@ def _expected_seconds(item: pytest.Item) -> float:
 
 
 def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
-    items.sort(key=_expected_seconds, reverse=True)  # stable: equal keys keep their order
+    ranked = sorted(items, key=_expected_seconds, reverse=True)  # stable for equal keys
+    long = [item for item in ranked if _expected_seconds(item) > 0]
+    short = ranked[len(long) :]
+    interleaved: list[pytest.Item] = []
+    for k, item in enumerate(long):
+        interleaved.append(item)
+        if k < len(short):
+            interleaved.append(short[k])
+    items[:] = interleaved + short[len(long) :]

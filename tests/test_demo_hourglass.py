@@ -1,9 +1,10 @@
 """The 41-module hourglass, end to end (`modquad-gcs demo hourglass41`): simulator, 41 agents
 hosted 8 per process (`--agents-per-process`, docs/ARCHITECTURE.md), the ground station.
 
-Opt-in (`-m flight -n 0`): on the 2-core machine a run takes about 4.5 minutes of both cores
-(259 and 276 s wall in the two runs that assembled it, benchmarks/results/demo.md), which the
-CI suite cannot spend beside its other tests without slowing them all.
+In the default suite: about 240 s alone on the 2-core machine and 250-340 s beside the other
+tests (it starts first, tests/conftest.py). It fits since the simulated camera renders a crowd
+in half the time and the docking agent searches a window around the tag
+(benchmarks/results/demo.md has the runs).
 """
 
 from __future__ import annotations
@@ -19,7 +20,7 @@ from planner.shapes import load_shape
 N = 41
 
 
-@pytest.mark.flight
+@pytest.mark.slow(expected_s=260)
 @pytest.mark.timeout(1800)
 def test_hourglass41_assembles(tmp_path: Path) -> None:
     runs: list[DemoRun] = []

@@ -48,6 +48,7 @@ def assert_valid(plan: Plan, shape: Shape) -> None:
     assert violations == [], "\n".join(v.message for v in violations[:5])
 
 
+@pytest.mark.slow(expected_s=48)
 @settings(max_examples=25, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(n=st.integers(2, 10), shape_seed=st.integers(0, 10_000), start_seed=st.integers(0, 10_000))
 def test_random_instances_give_valid_plans_near_the_reference(
@@ -128,6 +129,7 @@ def test_pilot_trees_never_fly_more_than_greedy_trees(
     assert pilot.assignment.module_at[root_cell] == 0
 
 
+@pytest.mark.slow(expected_s=23)
 @settings(max_examples=6, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(n=st.integers(6, 14), shape_seed=st.integers(0, 10_000), start_seed=st.integers(0, 10_000))
 def test_nested_pilot_trees_never_fly_more_than_pilot_trees(
