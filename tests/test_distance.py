@@ -103,18 +103,30 @@ def test_distance_plan_beats_the_step_plan_on_spread_starts() -> None:
     assert distance_plan.docking_steps <= steps_plan.docking_steps + distance.EXTRA_STEPS_SMALL
 
 
+def _tree_instance(n: int, shape_seed: int, start_seed: int) -> tuple:
+    """A random shape and starts, as the tree builders take them: shape, cells, start points,
+    cell offsets, the steps planner's master cell and a split cache."""
+    shape = random_polyomino(n, shape_seed)
+    cells = shape.sorted_cells()
+    points = np.array(list(random_starts(n, start_seed).values()))
+    root_cell = cells.index(select_master(cells))
+    return (
+        shape,
+        cells,
+        points,
+        cell_positions(cells, 0.5),
+        root_cell,
+        distance._SplitCache(0.5, 24),
+    )
+
+
 @settings(max_examples=10, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(n=st.integers(4, 16), shape_seed=st.integers(0, 10_000), start_seed=st.integers(0, 10_000))
 def test_pilot_trees_never_fly_more_than_greedy_trees(
     n: int, shape_seed: int, start_seed: int
 ) -> None:
-    shape = random_polyomino(n, shape_seed)
-    cells = shape.sorted_cells()
-    points = np.array(list(random_starts(n, start_seed).values()))
-    offsets = cell_positions(cells, 0.5)
-    root_cell = cells.index(select_master(cells))
+    shape, cells, points, offsets, root_cell, cache = _tree_instance(n, shape_seed, start_seed)
     budget = plan_assembly(shape).docking_steps + 1
-    cache = distance._SplitCache(0.5, 24)
     greedy = distance._build_for_root(
         distance._GroupBuilder(cells, points, 0.5, 24, cache), offsets, 0, root_cell, budget
     )
@@ -135,13 +147,8 @@ def test_pilot_trees_never_fly_more_than_greedy_trees(
 def test_nested_pilot_trees_never_fly_more_than_pilot_trees(
     n: int, shape_seed: int, start_seed: int
 ) -> None:
-    shape = random_polyomino(n, shape_seed)
-    cells = shape.sorted_cells()
-    points = np.array(list(random_starts(n, start_seed).values()))
-    offsets = cell_positions(cells, 0.5)
-    root_cell = cells.index(select_master(cells))
+    shape, cells, points, offsets, root_cell, cache = _tree_instance(n, shape_seed, start_seed)
     budget = plan_assembly(shape).docking_steps + 2
-    cache = distance._SplitCache(0.5, 24)
 
     def build(options: tuple[int, ...]) -> distance._Built:
         builder = distance._PilotBuilder(cells, points, 0.5, 24, cache, options)
