@@ -341,6 +341,7 @@ class FaceTracker:
         self.detector = detector
         self.module_id, self.face = module_id, face
         self.window: Window | None = None
+        self._ids = detector.face_tag_ids(module_id, face)
         cal = detector.calibration
         # The face's printed area in the face frame (x right of the face centre, y up).
         reach = [(m.offset_right_m, m.size_m / 2 + m.margin_m) for m in cal.markers]
@@ -351,16 +352,15 @@ class FaceTracker:
         )
 
     def find(self, frame: np.ndarray) -> TagDetection | None:
-        ids = self.detector.face_tag_ids(self.module_id, self.face)
-        if not ids:
+        if not self._ids:
             return None
         seen = None
         if self.window is not None:
-            seen = self.detector.detect(frame, ids, self.window)
+            seen = self.detector.detect(frame, self._ids, self.window)
             if not self._conclusive(seen, frame):
                 seen = None
         if seen is None:
-            seen = self.detector.detect(frame, ids)
+            seen = self.detector.detect(frame, self._ids)
         detection = choose_face_marker(seen)
         self.window = None if detection is None else self._window_around(detection, frame)
         return detection

@@ -247,10 +247,8 @@ def draw_order(
     if screen_boxes is None:
         meets = np.ones((n, n), dtype=bool)
     else:
-        lo, hi = screen_boxes[:, None, :2], screen_boxes[None, :, 2:]
-        meets = np.all(lo <= hi, axis=2) & np.all(
-            np.swapaxes(lo, 0, 1) <= np.swapaxes(hi, 0, 1), axis=2
-        )
+        lo, hi = screen_boxes[:, :2], screen_boxes[:, 2:]
+        meets = np.all((lo[:, None] <= hi[None]) & (lo[None] <= hi[:, None]), axis=2)
     for i in range(n):
         for j in range(i + 1, n):
             if not meets[i, j]:
