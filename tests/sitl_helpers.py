@@ -29,6 +29,10 @@ from sitl_mock.sim import READY_PREFIX
 
 ROOT = Path(__file__).resolve().parents[1]
 READY_TIMEOUT_S = 20.0
+# Camera-docking flights run the simulator at twice real time (`--speed`): the agents' camera,
+# phases and docking loop run on its clock, so a flight is the same in simulated time and takes
+# about half the wall time (and less CPU: the agents' wall-clock loops run for half as long).
+FLIGHT_SPEED = 2.0
 
 
 def free_udp_port() -> int:

@@ -1,10 +1,9 @@
 """End to end: modquad-sitl + one modquad-agent per vehicle + the ground station (gcs/demo.py),
 real processes, real UDP MAVLink and Zenoh on free ports. Docking is by each agent's camera
 only; the results are checked against the simulator's truth (report.json from its Zenoh world
-and dock events). The paper's T and the square (steps) run in the default suite, about 2 and
-3 minutes on one worker; the other runs that need every camera dock to succeed are marked
-`flight` and run on demand (`python3 -m pytest -m flight -n 0`) to keep the suite short. The
-fault and Ctrl-C runs need no successful dock and stay in the default suite."""
+and dock events). The flights run the simulator at twice real time (FLIGHT_SPEED): the paper's
+T, the square by both algorithms and the spare replacing a killed agent, each 1-2 minutes on
+one worker. The fault and Ctrl-C runs need no successful dock."""
 
 from __future__ import annotations
 
@@ -14,12 +13,12 @@ from typing import Any
 
 import pytest
 from pymavlink import mavutil
+from sitl_helpers import FLIGHT_SPEED
 
 from gcs.demo import DemoOptions, DemoRun, run_demo
 from gcs.events import read_events
 
 pytestmark = pytest.mark.slow
-flight = pytest.mark.flight
 
 # The assembly's own budget (per docking step) keeps a broken run from hanging the suite.
 STEP_TIMEOUT_S = 240.0
@@ -43,7 +42,7 @@ def _demo(tmp_path: Path, shape: str, hook: Any = None, **kw: Any) -> tuple[dict
         tlog=str(tmp_path / "run.tlog"),
         step_timeout_s=STEP_TIMEOUT_S,
         log_dir=str(tmp_path / "logs"),
-        **kw,
+        **{"speed": FLIGHT_SPEED, **kw},
     )
     report = run_demo(options, on_step=on_step, log=lambda line: None)
     assert json.loads((tmp_path / "report.json").read_text()) == report
@@ -84,9 +83,9 @@ def test_t5_assembles_by_local_vision(tmp_path: Path) -> None:
     assert (tmp_path / "connections.png").stat().st_size > 0
 
 
-@pytest.mark.slow(expected_s=130)
+@pytest.mark.slow(expected_s=100)
 @pytest.mark.timeout(900)
-@pytest.mark.parametrize("algorithm", ["steps", pytest.param("distance", marks=flight)])
+@pytest.mark.parametrize("algorithm", ["steps", "distance"])
 def test_square3_assembles(tmp_path: Path, algorithm: str) -> None:
     report, _ = _demo(tmp_path, "square3", algorithm=algorithm)
     _assert_assembled(report, 9)
@@ -105,7 +104,8 @@ def _kill_module(module: int, at_step: int):
     return hook
 
 
-@flight
+@pytest.mark.slow(expected_s=80)
+@pytest.mark.timeout(900)
 def test_a_spare_replaces_a_killed_agent(tmp_path: Path) -> None:
     # Module 3 of t5 stays alone until the last step: killed at step 1, a spare takes over.
     report, _ = _demo(tmp_path, "t5", hook=_kill_module(3, 1), spares=1)

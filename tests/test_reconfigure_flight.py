@@ -24,7 +24,7 @@ from typing import Any
 import pytest
 from cli_helpers import run_gcs, run_main
 from pymavlink.dialects.v20 import common as mavlink
-from sitl_helpers import GroundStation, running_sitl
+from sitl_helpers import FLIGHT_SPEED, GroundStation, running_sitl
 from sitl_helpers import _wait_ready as wait_ready
 
 from gcs.assembly import AssemblyOptions
@@ -363,8 +363,8 @@ def take_off_together(gcs_port: int, ids: list[int], watch: WorldWatch) -> None:
             assert station.command(v, mavlink.MAV_CMD_DO_SET_MODE, *hold).result == accepted
 
 
-@pytest.mark.flight
-@pytest.mark.timeout(2400)
+@pytest.mark.slow(expected_s=75)
+@pytest.mark.timeout(1200)
 def test_the_square_reconfigures_into_the_horseshoe_by_camera(tmp_path: Path) -> None:
     """Issue 6: the 3x3 square flying (started docked: its assembly is the other flight tests'
     job) becomes the 9-module horseshoe through `modquad-gcs reconfigure`, four camera docks."""
@@ -379,7 +379,8 @@ def test_the_square_reconfigures_into_the_horseshoe_by_camera(tmp_path: Path) ->
         sitl = processes.start(
             "sitl",
             [sys.executable, str(Path(__file__).with_name("docked_sitl.py")), str(square),
-             "--offboard-port-base", str(base), "--gcs-port", str(gcs_port), "--zenoh", zenoh],
+             "--offboard-port-base", str(base), "--gcs-port", str(gcs_port), "--zenoh", zenoh,
+             "--speed", str(FLIGHT_SPEED)],
             stdout=subprocess.PIPE,
         )  # fmt: skip
         wait_ready(sitl.process, 30)
