@@ -165,6 +165,7 @@ class FaultProxy:
         self._selector.register(self._listen, selectors.EVENT_READ, None)
         self._due: list[tuple[float, int, socket.socket, Address, bytes, str]] = []
         self._order = itertools.count()
+        self._in_flight = 0  # copies scheduled and not yet sent (or failed to send)
         self._lock = threading.Lock()
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, name="fault-proxy", daemon=True)
@@ -179,6 +180,11 @@ class FaultProxy:
     @property
     def stats(self) -> dict[str, DirectionStats]:
         return {name: d.stats for name, d in self._directions.items()}
+
+    @property
+    def idle(self) -> bool:
+        """Nothing queued: every datagram read so far has been sent on or dropped."""
+        return self._in_flight == 0
 
     @property
     def peers(self) -> int:
@@ -250,6 +256,7 @@ class FaultProxy:
     def _schedule(self, direction: str, sock: socket.socket, to: Address, data: bytes) -> None:
         now = time.monotonic()
         for delay, copy in self._directions[direction].fates(data):
+            self._in_flight += 1
             heapq.heappush(self._due, (now + delay, next(self._order), sock, to, copy, direction))
 
     def _send_due(self, now: float) -> None:
@@ -261,6 +268,7 @@ class FaultProxy:
                 stats.sent += 1
             except OSError:
                 stats.send_errors += 1
+            self._in_flight -= 1
 
 
 # ---------------------------------------------------------------- command line

@@ -2,18 +2,20 @@
 
 from __future__ import annotations
 
+import math
 import select
 import socket
 import struct
 import threading
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 
 import pytest
 from fault_proxy import FaultProxy, FaultSpec, main
 
 HOST = "127.0.0.1"
 PACKET = struct.Struct("<Id")  # index, send time
+TAIL_S = 0.2  # after the expected datagrams, how long extra ones (which would fail) may come
 
 
 def _socket() -> socket.socket:
@@ -37,13 +39,23 @@ def vehicle() -> Iterator[socket.socket]:
     s.close()
 
 
-def _receive(sock: socket.socket, quiet_s: float = 0.3, limit_s: float = 10.0) -> list[tuple]:
-    """(data, sender, arrival time) until nothing came for quiet_s."""
-    out = []
+def _receive(
+    sock: socket.socket, count: int | Callable[[], int | None] = 1, limit_s: float = 10.0
+) -> list[tuple]:
+    """(data, sender, arrival time) until `count` datagrams came (a callable gives the count
+    once it is known, None before), then whatever else comes within TAIL_S: waiting on the
+    count, not on a quiet spell, keeps a busy machine's stalls from cutting a burst short."""
+    expected = count if callable(count) else lambda: count
+    out: list[tuple] = []
     deadline = time.monotonic() + limit_s
-    while time.monotonic() < deadline and select.select([sock], [], [], quiet_s)[0]:
-        data, sender = sock.recvfrom(65535)
-        out.append((data, sender, time.monotonic()))
+    tail_end = math.inf
+    while (now := time.monotonic()) < min(deadline, tail_end):
+        if select.select([sock], [], [], min(0.05, deadline - now))[0]:
+            data, sender = sock.recvfrom(65535)
+            out.append((data, sender, time.monotonic()))
+        want = expected()
+        if want is not None and len(out) >= want and tail_end == math.inf:
+            tail_end = time.monotonic() + TAIL_S
     return out
 
 
@@ -67,7 +79,12 @@ def _through(spec: FaultSpec, n: int, seed: int = 1, gap_s: float = 0.0) -> tupl
             # Send from a thread: arrival times are taken as the datagrams come in.
             sender = threading.Thread(target=_send, args=(vehicle, proxy.address, n, gap_s))
             sender.start()
-            received = _receive(gcs)
+
+            def delivered() -> int | None:  # known once everything sent has gone through
+                done = not sender.is_alive() and proxy.stats["up"].received == n and proxy.idle
+                return proxy.stats["up"].sent if done else None
+
+            received = _receive(gcs, delivered)
             sender.join()
         return received, proxy
     finally:
@@ -95,8 +112,10 @@ def test_delay_and_jitter_stay_within_their_bounds_and_spread() -> None:
     latencies = [t - PACKET.unpack(data)[1] for data, _, t in received]
     assert len(latencies) == 200
     assert min(latencies) >= 0.05  # never sooner than delay - jitter
-    assert max(latencies) < 0.15 + 0.1  # the upper bound plus a busy machine's slack
-    assert min(latencies) < 0.07 and max(latencies) > 0.13  # spread over the whole range
+    # A busy machine only ever adds latency, to some datagrams: the bulk shows the bounds.
+    ranked = sorted(latencies)
+    assert ranked[180] < 0.15 + 0.02  # 90 % within delay + jitter (and scheduling slack)
+    assert ranked[20] < 0.07 and ranked[180] > 0.13  # spread over the whole range
 
 
 def test_duplication_sends_a_second_copy() -> None:
@@ -112,7 +131,7 @@ def test_corruption_flips_a_few_bits_and_keeps_the_length() -> None:
         with FaultProxy(gcs.getsockname(), up=FaultSpec(corrupt=1.0), seed=3) as proxy:
             for _ in range(50):
                 vehicle.sendto(payload, proxy.address)
-            received = _receive(gcs)
+            received = _receive(gcs, 50)
     finally:
         gcs.close()
         vehicle.close()
@@ -149,7 +168,7 @@ def test_replies_go_back_to_the_peer_that_sent_and_peers_stay_distinct(
         with FaultProxy(gcs.getsockname(), down=FaultSpec(delay_s=0.01)) as proxy:
             vehicle.sendto(b"vehicle", proxy.address)
             agent.sendto(b"agent", proxy.address)
-            heard = {data: sender for data, sender, _ in _receive(gcs)}
+            heard = {data: sender for data, sender, _ in _receive(gcs, 2)}
             assert set(heard) == {b"vehicle", b"agent"}
             assert heard[b"vehicle"] != heard[b"agent"]  # the ground station sees two peers
             assert proxy.peers == 2

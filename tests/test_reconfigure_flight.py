@@ -6,8 +6,8 @@ The undock flight needs no camera: two modules are snapped together by GPS-exact
 simulator without GPS error or wind), then the ground station flies an undock-only plan: a
 member takes command of the structure, releases its latch, slides clear and flies off under
 its own command. The full square -> horseshoe reconfiguration starts from the square docked
-on the ground (tests/docked_sitl.py) and needs four camera docks (minutes, not yet reliable):
-it is marked `flight` (opt-in, `python3 -m pytest -m flight -n 0`).
+on the ground (tests/docked_sitl.py) and needs four camera docks (about 75 s alone with the
+simulator at twice real time).
 """
 
 from __future__ import annotations
