@@ -27,7 +27,7 @@ from gcs.commands_rt import DEFAULT_ATTEMPTS, DEFAULT_INTERVAL_S, CommandSender
 from gcs.events import EventLog
 from gcs.link import FastHandler, LinkHub, MessageHandler, Peer
 from gcs.tlog import TlogWriter
-from onboard.phases import AGENT_COMPONENT, NO_SEQ, DockState, ModeWord, PhaseKind
+from onboard.phases import AGENT_COMPONENT, LATCH_NAMES, NO_SEQ, DockState, ModeWord, PhaseKind
 
 _log = logging.getLogger(__name__)
 
@@ -42,6 +42,8 @@ _AUTOPILOT_INVALID = mavlink.MAV_AUTOPILOT_INVALID
 _AUTOPILOT_PX4 = mavlink.MAV_AUTOPILOT_PX4
 _TYPE_GCS = mavlink.MAV_TYPE_GCS
 _STATUSTEXT = mavlink.MAVLINK_MSG_ID_STATUSTEXT
+_NAMED_VALUE_INT = mavlink.MAVLINK_MSG_ID_NAMED_VALUE_INT
+_LATCH_FACES = {name: face.value for face, name in LATCH_NAMES.items()}
 
 # PX4 custom_mode: main mode in bits 16-23, sub mode in bits 24-31 (px4_custom_mode.h).
 PX4_MAIN_MODES = {
@@ -183,6 +185,9 @@ class Agent:
     mode_word: ModeWord | None = None
     last_heartbeat: float = 0.0
     link: ComponentLink = field(default_factory=ComponentLink)
+    # Its latch sensor (NAMED_VALUE_INT LATCH_*): face name -> the module latched there.
+    latches: dict[str, int] = field(default_factory=dict)
+    latches_at: float | None = None  # when a latch report last came
 
 
 @dataclass(slots=True)
@@ -328,6 +333,8 @@ class Fleet:
                 self._agent_heartbeat(vehicle, msg)
             elif msg_id == _STATUSTEXT:
                 self._statustext(vehicle, compid, msg)
+            elif msg_id == _NAMED_VALUE_INT:
+                self._agent_value(vehicle, msg)
         elif msg_id == 0:
             self._heartbeat(vehicle, compid, msg)
         else:
@@ -440,6 +447,17 @@ class Fleet:
             agent.mode_word = agent_mode_word(msg.custom_mode)
             agent.phase = agent_phase_name(msg.custom_mode)
             self._emit("phase", vehicle, agent.phase)
+
+    def _agent_value(self, vehicle: Vehicle, msg: mavlink.MAVLink_message) -> None:
+        face = _LATCH_FACES.get(msg.name)
+        agent = vehicle.agent
+        if face is None or agent is None:
+            return
+        if msg.value > 0:
+            agent.latches[face] = int(msg.value)
+        else:
+            agent.latches.pop(face, None)
+        agent.latches_at = vehicle.last_heard
 
     def _global_position(self, v: Vehicle, compid: int, msg: mavlink.MAVLink_message) -> None:
         v.lat = msg.lat * 1e-7

@@ -1,9 +1,10 @@
 """One reconfiguration run: the structure flying now becomes another shape.
 
 The same runner as an assembly (gcs/assembly.py: upload, barriers, faults, abort); what differs
-is where it starts. The structure is given as the ground station knows it (the plan of the
-assembly that built it, or a structure file: module ids = system ids, cells, headings), and
-checked against what the vehicles report: every module heard with its agent, flying, and where
+is where it starts. The structure is read from what the agents and telemetry report (their latch
+sensors and headings, gcs/flying_structure.py), or given as the ground station knows it (the
+plan of the assembly that built it, or a structure file: module ids = system ids, cells,
+headings); either way it is checked against what the vehicles report: every module heard with its agent, flying, and where
 the structure says it is (GPS, within the error the staging allows for). Then the
 reconfiguration planner (planner/reconfigure.py) gives undock steps and docks, and
 gcs/missions.py `build_reconfiguration_missions` turns them into phased missions (take command,
@@ -17,6 +18,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import time
+from collections.abc import Callable
 
 import numpy as np
 from pymavlink.dialects.v20 import common as mavlink
@@ -24,6 +26,12 @@ from pymavlink.dialects.v20 import common as mavlink
 from gcs.assembly import POLL_S, Assembly, AssemblyFailed, AssemblyOptions, AssemblyState, Failure
 from gcs.events import EventLog
 from gcs.fleet import FleetSession, Vehicle
+from gcs.flying_structure import (
+    ModuleReport,
+    StructureReportError,
+    grid_direction,
+    structure_from_reports,
+)
 from gcs.mission_upload import AgentLink
 from gcs.missions import MissionSet, build_reconfiguration_missions
 from planner.plan import DEFAULT_MODULE_WIDTH_M, Plan
@@ -34,6 +42,8 @@ PLACE_TOLERANCE_SIGMAS = 4.0  # a module further than this from its place is not
 MIN_PLACE_TOLERANCE_M = 2.0
 # A docked member whose own takeoff has not "arrived" (its GPS altitude bias) still says TAKEOFF.
 FLYING = (mavlink.MAV_LANDED_STATE_IN_AIR, mavlink.MAV_LANDED_STATE_TAKEOFF)
+# The latch reports come at 1 Hz: unchanged for this long, the structure they give is read.
+REPORTS_SETTLE_S = 3.0
 
 
 class Reconfiguration(Assembly):
@@ -42,25 +52,46 @@ class Reconfiguration(Assembly):
         session: FleetSession,
         agents: AgentLink,
         options: AssemblyOptions,
-        structure: Structure,
+        structure: Structure | None,
         events: EventLog | None = None,
         plan: Plan | None = None,
+        on_plan: Callable[[Plan], None] | None = None,
+        plan_only: bool = False,
     ) -> None:
-        """`plan`: fly this reconfiguration plan (its `initial` is `structure`) instead of
-        planning one."""
+        """`structure`: None to read it from the agents' latch reports. `plan`: fly this
+        reconfiguration plan (its `initial` is `structure`) instead of planning one. `on_plan`
+        is called with the plan before anything flies; `plan_only` stops there."""
         super().__init__(session, agents, options, events)
         self.structure = structure
         self.given_plan = plan
+        self.on_plan = on_plan
+        self.plan_only = plan_only
+
+    def _assemble(self) -> None:
+        vehicles = self._wait_for_fleet()
+        missions = self._plan_and_assign(vehicles)
+        s = self.state
+        assert s.plan is not None
+        if self.on_plan is not None:
+            self.on_plan(s.plan)
+        if self.plan_only:
+            s.success, s.phase = True, "planned"
+            s.message = f"planned the reconfiguration into {self.options.shape.name}; nothing flown"
+            self.log("mission_end", success=True, message=s.message)
+            return
+        self.run_from(missions)
 
     def run(self) -> AssemblyState:
         state = super().run()
-        if state.success:
+        if state.success and not self.plan_only:
             state.message = (
                 f"reconfigured {len(self.structure.modules)} modules into {self.options.shape.name}"
             )
         return state
 
     def _wait_for_fleet(self) -> list[Vehicle]:
+        if self.structure is None:
+            self.structure = self._read_flying_structure()
         ids = sorted(m.id for m in self.structure.modules)
         self.state.phase = f"waiting for the structure's {len(ids)} vehicles"
         self.log("decision", what="wait_for_structure", modules=ids)
@@ -88,6 +119,48 @@ class Reconfiguration(Assembly):
             raise AssemblyFailed(f"modules {grounded} are not flying: take off first")
         return vehicles
 
+    def _read_flying_structure(self) -> Structure:
+        """The structure the agents' latch reports and the vehicles' headings give, once the
+        reports have stayed the same for REPORTS_SETTLE_S (and give one structure)."""
+        self.state.phase = "reading the flying structure from the agents' latch reports"
+        self.log("decision", what="read_flying_structure")
+        deadline = time.monotonic() + self.options.wait_timeout_s
+        seen: dict[int, ModuleReport] | None = None
+        since = time.monotonic()
+        problem = "no agent has reported its latches"
+        while True:
+            reports = self._latch_reports()
+            if reports != seen:
+                seen, since = reports, time.monotonic()
+            elif reports and time.monotonic() - since >= REPORTS_SETTLE_S:
+                try:
+                    structure = structure_from_reports(reports)
+                except StructureReportError as exc:
+                    problem = str(exc)
+                else:
+                    self.log("decision", what="flying_structure",
+                             modules={m.id: [*m.cell, m.heading.value] for m in structure.modules})  # fmt: skip
+                    return structure
+            if time.monotonic() > deadline:
+                raise AssemblyFailed(
+                    f"could not read the flying structure within {self.options.wait_timeout_s:g} "
+                    f"s: {problem}; give it with --from PLAN_OR_STRUCTURE"
+                )
+            self._sleep(POLL_S)
+
+    def _latch_reports(self) -> dict[int, ModuleReport]:
+        """Every vehicle heard with its agent's latch report and a heading (system id keyed)."""
+        reports = {}
+        for v in self.session.fleet:
+            agent = v.agent
+            if agent is None or agent.latches_at is None or v.attitude is None:
+                continue
+            yaw_deg = 90.0 - math.degrees(v.attitude[2])  # NED yaw -> ENU
+            # On the grid: a hovering module's yaw wanders by a degree, its cell does not.
+            grid_yaw = grid_direction(yaw_deg).yaw_deg
+            reports[v.system_id] = ModuleReport(grid_yaw, dict(agent.latches))
+        return reports
+
     def _plan_and_assign(self, vehicles: list[Vehicle]) -> MissionSet:
         s = self.state
         first = vehicles[0]
@@ -97,6 +170,7 @@ class Reconfiguration(Assembly):
         s.keys = {v.system_id: v.key for v in vehicles}
         self._check_places(positions)
         s.phase = "planning"
+        assert self.structure is not None
         plan = self.given_plan or plan_reconfiguration(self.structure, self.options.shape)
         s.plan = plan
         s.assignment = {m.id: m.id for m in plan.modules}
@@ -119,6 +193,7 @@ class Reconfiguration(Assembly):
 
     def _check_places(self, positions: dict[int, tuple[float, float]]) -> None:
         """Each module near its place in the structure (as a rigid body fitted to the GPS)."""
+        assert self.structure is not None
         width = DEFAULT_MODULE_WIDTH_M  # the planner plans structures at this cell size
         cells = {m.id: m.cell for m in self.structure.modules}
         offset = np.mean(

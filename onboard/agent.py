@@ -106,6 +106,7 @@ class LatchSource:
         self.latches: dict[str, int] = {}
         self.master: int | None = None
         self.sim_time_s: float | None = None  # the simulator's clock, as of the latest sample
+        self.heard = False  # a sample has come: the latches are known
         self._lock = threading.Lock()
         self._sub = session.declare_subscriber(latch_key(module_id), self._on_sample)
 
@@ -120,8 +121,14 @@ class LatchSource:
         with self._lock:
             self.latches = faces
             self.master = master
+            self.heard = True
             if isinstance(stamp, int | float) and math.isfinite(stamp):
                 self.sim_time_s = max(self.sim_time_s or 0.0, float(stamp))
+
+    def faces(self) -> dict[str, int]:
+        """A copy of the latches: face name -> the module latched there."""
+        with self._lock:
+            return dict(self.latches)
 
     def latched(self, face: Face | None = None) -> bool:
         with self._lock:
@@ -666,6 +673,8 @@ class Agent:
                     else mavlink.MAV_STATE_ACTIVE
                 )
                 self.gcs.send_heartbeat(self.mode_word(), system_status)
+                if self.latch is not None and self.latch.heard:
+                    self.gcs.send_latches(self.latch.faces())
             if self.phases:
                 self.gcs.send_progress(
                     self.seq if self.seq != NO_SEQ else 0, len(self.phases), self.mission_state()

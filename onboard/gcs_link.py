@@ -23,7 +23,7 @@ import os
 import socket
 import sys
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from typing import Any, ClassVar, Protocol
 
@@ -38,6 +38,7 @@ from onboard.phases import (
     DOCK_STATE_NAME,
     DOCK_TRY_NAME,
     DOCK_YAW_NAME,
+    LATCH_NAMES,
     MISSION_TYPE,
     MissionItemFields,
     ModeWord,
@@ -422,6 +423,12 @@ class GcsLink:
             self.mav.debug_vect_send(DOCK_ERR_NAME.encode(), t * 1000, *error)
         if yaw_deg is not None:
             self.mav.named_value_float_send(t, DOCK_YAW_NAME.encode(), yaw_deg)
+
+    def send_latches(self, latches: Mapping[str, int]) -> None:
+        """Every face's latch, by face name: the module latched there, 0 when open."""
+        t = self.time_boot_ms()
+        for face, name in LATCH_NAMES.items():
+            self.mav.named_value_int_send(t, name.encode(), latches.get(face.value, 0))
 
     def statustext(self, text: str, severity: int = mavlink.MAV_SEVERITY_INFO) -> None:
         """One STATUSTEXT, or MAVLink 2 chunks (id != 0) when longer than 50 characters."""

@@ -554,6 +554,14 @@ DOCK_TRY_NAME = "DOCK_TRY"  # NAMED_VALUE_INT: attempts started in this DOCK pha
 DOCK_ERR_NAME = "DOCK_ERR"  # DEBUG_VECT: x lateral (m, + = tag right of the axis), y vertical
 #                             (m, + = tag above), z distance along the optical axis (m)
 DOCK_YAW_NAME = "DOCK_YAW"  # NAMED_VALUE_FLOAT: relative yaw to the tag face (deg)
+# The latch on each face (NAMED_VALUE_INT, 1 Hz): the module latched there, 0 = open. The
+# ground station reads the structure flying now from these (gcs/flying_structure.py).
+LATCH_NAMES: dict[Face, str] = {
+    Face.FRONT: "LATCH_F",
+    Face.LEFT: "LATCH_L",
+    Face.BACK: "LATCH_B",
+    Face.RIGHT: "LATCH_R",
+}
 
 
 # ---------------------------------------------------------------- position helpers

@@ -227,6 +227,26 @@ def test_agent_is_component_191_with_its_phase(fleet: Fleet, events) -> None:
     assert [e.detail for e in events if e.kind == "phase"][-1] == "DONE #5 LAND"
 
 
+def test_the_agents_latch_reports_give_each_face_its_partner(fleet: Fleet) -> None:
+    autopilot, agent = Vehicle(fleet, 4), Vehicle(fleet, 4, compid=191)
+    autopilot.heartbeat()
+    agent.heartbeat(0, 0, type=mavlink.MAV_TYPE_ONBOARD_CONTROLLER)
+    vehicle = fleet.get(0, 4)
+    assert vehicle.agent is not None and vehicle.agent.latches_at is None
+
+    def report(**faces: int) -> None:
+        for name, value in faces.items():
+            agent.send(mavlink.MAVLink_named_value_int_message(0, name.encode(), value))
+
+    report(LATCH_F=0, LATCH_L=7, LATCH_B=0, LATCH_R=2)
+    assert vehicle.agent.latches == {"left": 7, "right": 2}
+    assert vehicle.agent.latches_at is not None
+    report(LATCH_L=0, DOCK_ST=3)  # a face opens; other named values are not latches
+    assert vehicle.agent.latches == {"right": 2}
+    autopilot.send(mavlink.MAVLink_named_value_int_message(0, b"LATCH_F", 9))
+    assert vehicle.agent.latches == {"right": 2}  # only the agent's latch sensor counts
+
+
 def test_statustext_from_autopilot_and_agent_becomes_an_event(fleet: Fleet, events) -> None:
     autopilot, agent = Vehicle(fleet, 11), Vehicle(fleet, 11, compid=191)
     autopilot.heartbeat()

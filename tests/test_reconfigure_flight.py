@@ -29,6 +29,7 @@ from sitl_helpers import _wait_ready as wait_ready
 
 from gcs.assembly import AssemblyOptions
 from gcs.demo import Processes, agent_command, free_tcp_port, free_udp_block
+from gcs.events import read_events
 from gcs.fleet import FleetSession
 from gcs.mission_upload import AgentLink
 from gcs.missions import RISE_M, SLIDE_M, StagingConfig, build_reconfiguration_missions
@@ -37,7 +38,7 @@ from onboard.phases import Lead, Ride, Stage, Undock
 from planner.geometry import Direction
 from planner.plan import InitialModule, Plan, PlanModule, Step, UndockAction, load_plan
 from planner.reconfigure import plan_reconfiguration
-from planner.shapes import Shape, Structure, StructureModule, load_shape
+from planner.shapes import Shape, Structure, StructureModule, load_shape, load_structure
 from sitl_mock.bodies import EVENTS_KEY, WORLD_KEY, Face, WorldSnapshot
 from sitl_mock.gps import enu_to_geodetic
 from sitl_mock.zenoh_session import open_session
@@ -201,6 +202,13 @@ def test_without_the_structure_in_the_air_it_says_which_modules_it_did_not_hear(
     )  # fmt: skip
     assert result.returncode == 1
     assert "modules [1, 2, 3, 4, 5, 6, 7, 8, 9] of the structure not heard" in result.stderr
+
+
+def test_without_from_and_nothing_docked_in_the_air_it_asks_for_the_structure() -> None:
+    result = run_main("reconfigure", "horseshoe9", "--link", "udpin:127.0.0.1:0", "--wait", "1")
+    assert result.returncode == 1
+    assert "could not read the flying structure within 1 s" in result.stderr
+    assert "no agent has reported its latches; give it with --from" in result.stderr
 
 
 # ---------------------------------------------------------------- flights
@@ -367,7 +375,9 @@ def take_off_together(gcs_port: int, ids: list[int], watch: WorldWatch) -> None:
 @pytest.mark.timeout(1200)
 def test_the_square_reconfigures_into_the_horseshoe_by_camera(tmp_path: Path) -> None:
     """Issue 6: the 3x3 square flying (started docked: its assembly is the other flight tests'
-    job) becomes the 9-module horseshoe through `modquad-gcs reconfigure`, four camera docks."""
+    job) becomes the 9-module horseshoe through `modquad-gcs reconfigure`, four camera docks.
+    The ground station is not told the structure: it reads it from the agents' latch reports
+    and the vehicles' headings."""
     square = square_plan(tmp_path)
     n = 9
     base = free_udp_block(n + 1)
@@ -394,7 +404,7 @@ def test_the_square_reconfigures_into_the_horseshoe_by_camera(tmp_path: Path) ->
             processes.start(f"agent{v}", agent_command(v, base, gcs_port, zenoh))
         plan_out = tmp_path / "reconf.json"
         result = run_gcs(
-            "reconfigure", "horseshoe9", "--from", str(square), "--plan-out", str(plan_out),
+            "reconfigure", "horseshoe9", "--plan-out", str(plan_out),
             "--link", f"udpin:127.0.0.1:{gcs_port}", "--wait", "120", "--step-timeout", "400",
             "--events", str(tmp_path / "events.jsonl"), "--report", str(tmp_path / "r.json"),
             timeout=2100,
@@ -406,5 +416,13 @@ def test_the_square_reconfigures_into_the_horseshoe_by_camera(tmp_path: Path) ->
             watch.close()
         processes.stop()
     assert result.returncode == 0, result.stderr[-2000:] + _logs(tmp_path)
+    (read,) = [
+        e["modules"]
+        for e in read_events(tmp_path / "events.jsonl").events
+        if e.get("what") == "flying_structure"
+    ]
+    assert read == {  # the square as planned (its cells start at 0 like the read ones)
+        str(m.id): [*m.cell, m.heading.value] for m in load_structure(str(square)).modules
+    }
     assert snapshot is not None and snapshot.structures == [list(range(1, n + 1))]
     assert same_shape(final_cells(snapshot, list(range(1, n + 1))), load_plan(plan_out))

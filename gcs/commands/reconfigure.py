@@ -1,13 +1,15 @@
-"""`modquad-gcs reconfigure SHAPE --from STRUCTURE`: turn the structure flying now into SHAPE.
+"""`modquad-gcs reconfigure SHAPE`: turn the structure flying now into SHAPE.
 
-    modquad-gcs reconfigure SHAPE --from PLAN_OR_STRUCTURE [--plan-out plan.json] [--plan-only]
+    modquad-gcs reconfigure SHAPE [--from PLAN_OR_STRUCTURE] [--plan-out plan.json] [--plan-only]
                             [--link URL ...] [--report report.json] [--tlog run.tlog]
                             [--events events.jsonl] [--land] [--step-timeout S] ...
 
-STRUCTURE is the structure as the ground station knows it: the plan of the assembly that built
-it (its final cells and headings; module ids are the vehicles' system ids) or a structure file
-(planner/shapes.py load_structure). The vehicles must report it: every module heard with its
-agent, flying, each where the structure puts it (GPS). The reconfiguration planner gives undock
+Without --from, the structure is read from what the fleet reports: the agents' latch sensors
+(which module is latched on which face) and the vehicles' headings (gcs/flying_structure.py).
+With it, STRUCTURE is the structure as the ground station knows it: the plan of the assembly
+that built it (its final cells and headings; module ids are the vehicles' system ids) or a
+structure file (planner/shapes.py load_structure). Either way the vehicles must report it: every
+module heard with its agent, flying, each where the structure puts it (GPS). The reconfiguration planner gives undock
 steps, then docks; gcs/reconfiguration.py flies them with the assembly's runner. `--plan-only`
 plans and prints without flying. Exit 0 when reconfigured (or planned), 1 when the run failed
 (every vehicle holds; the message says what failed and what to do), 2 for bad input.
@@ -23,6 +25,7 @@ from gcs.commands.assemble import add_run_arguments, check_run_arguments, execut
 from gcs.missions import StagingConfig
 from gcs.reconfiguration import Reconfiguration
 from planner.errors import InputError
+from planner.plan import Plan
 from planner.reconfigure import plan_reconfiguration
 from planner.shapes import load_shape, load_structure
 
@@ -37,9 +40,9 @@ def register(subparsers: Any) -> None:
     parser.add_argument(
         "--from",
         dest="structure",
-        required=True,
         metavar="PLAN_OR_STRUCTURE",
-        help="the structure flying now: the assembly's plan.json or a structure file",
+        help="the structure flying now: the assembly's plan.json or a structure file "
+        "(default: as the agents' latch reports and the headings give it)",
     )
     parser.add_argument("--plan-out", metavar="PATH", help="write the reconfiguration plan")
     parser.add_argument("--plan-only", action="store_true", help="plan and print; fly nothing")
@@ -52,18 +55,7 @@ def run(args: argparse.Namespace) -> int:
     check_run_arguments(args)
     if args.spares:
         raise InputError("reconfigure takes no --spares (the structure's modules are the fleet)")
-    structure = load_structure(args.structure)
     target = load_shape(args.shape)
-    plan = plan_reconfiguration(structure, target)
-    if args.plan_out:
-        plan.write(args.plan_out)
-    undocks = sum(1 for s in plan.steps if s.kind == "undock")
-    print(
-        f"reconfiguration of {len(structure.modules)} modules into {target.name}: "
-        f"{undocks} undock steps, {plan.docking_steps} docking steps"
-    )
-    if args.plan_only:
-        return 0
     options = AssemblyOptions(
         shape=target,
         config=StagingConfig(
@@ -75,9 +67,32 @@ def run(args: argparse.Namespace) -> int:
         wait_timeout_s=args.wait,
         step_timeout_s=args.step_timeout,
     )
+
+    def announce(plan: Plan) -> None:
+        if args.plan_out:
+            plan.write(args.plan_out)
+        undocks = sum(1 for s in plan.steps if s.kind == "undock")
+        print(
+            f"reconfiguration of {len(plan.modules)} modules into {target.name}: "
+            f"{undocks} undock steps, {plan.docking_steps} docking steps",
+            flush=True,
+        )
+
+    if args.structure is None:  # read from the fleet: plan (and maybe fly) once it is read
+        return execute(
+            args,
+            lambda session, agents, events: Reconfiguration(
+                session, agents, options, None, events, on_plan=announce, plan_only=args.plan_only
+            ),
+        )
+    structure = load_structure(args.structure)
+    plan = plan_reconfiguration(structure, target)
+    announce(plan)
+    if args.plan_only:
+        return 0
     return execute(
         args,
         lambda session, agents, events: Reconfiguration(
-            session, agents, options, structure, events
+            session, agents, options, structure, events, plan=plan
         ),
     )
