@@ -14,7 +14,8 @@ heartbeat's mode word. The run:
    step k (each docking master reported DOCKED, each tag module felt the latch). Timeout per
    step.
 5. Faults: an agent silent for 3 s (nothing at all heard from it), or FAILED (a failed dock, a
-   phase timeout), fails its module. If no spare could take a silent module's place, it gets
+   phase timeout), or reporting a latch the plan's parts do not have after the step under way
+   (an unplanned dock: any module's latch reports, passive ones too), fails its module. If no spare could take a silent module's place, it gets
    `restart_grace_s` (15 s) more first: failing would only make everyone hold, and a crashed
    agent started again (its watchdog) takes seconds to be heard (1.7-12.6 s measured on two
    busy cores); meanwhile its vehicle holds (the autopilot's offboard-loss failsafe).
@@ -49,12 +50,14 @@ from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any
 
+import networkx as nx
 import numpy as np
 from pymavlink.dialects.v20 import common as mavlink
 from scipy.optimize import linear_sum_assignment
 
 from gcs.events import EventLog
 from gcs.fleet import FleetSession, Vehicle
+from gcs.flying_structure import latches_of
 from gcs.mission_upload import COMMAND_WAIT_S, AgentKey, AgentLink
 from gcs.missions import (
     AgentMission,
@@ -75,7 +78,7 @@ from onboard.phases import (
 from planner.api import make_plan
 from planner.errors import InputError, PlanningError
 from planner.plan import DockAction, Plan
-from planner.shapes import Shape
+from planner.shapes import Shape, Structure, StructureModule
 
 if TYPE_CHECKING:
     from gcs.commands.resume import SavedRun
@@ -177,6 +180,10 @@ class AssemblyState:
 
 
 class Assembly:
+    # Every agent's latch reports are checked against the plan's parts (a reconfiguration's
+    # parts come apart as well as together: it does not check).
+    checks_latches = True
+
     def __init__(
         self,
         session: FleetSession,
@@ -200,6 +207,8 @@ class Assembly:
         self._uploaded_at: dict[int, float] = {}  # vehicle -> when its mission was confirmed
         self._step_done: set[int] = set()  # vehicles done with the current step
         self._start_sent: dict[int, float] = {}  # vehicle -> when its last start was sent
+        # plan step -> (the plan, module -> face -> partner)
+        self._latch_cache: dict[int, tuple[Plan, dict[int, dict[str, int]]]] = {}
         self._awaited: set[int] = set()  # silent vehicles given time to restart (logged once)
 
     # -- helpers ---------------------------------------------------------------------------
@@ -507,6 +516,50 @@ class Assembly:
                 continue
             k = self._recover(failure)
 
+    def _unplanned_latch(self, k: int, plan_step: int) -> Failure | None:
+        """A latch the plan does not have once plan_step is done: a part passing by bumped a
+        module and the magnets caught. The docking pair's agents catch their own faces; this
+        sees every module's, passive ones too (from their agents' latch reports)."""
+        s = self.state
+        if not self.checks_latches or s.plan is None:
+            return None
+        expected = self._latches_after(plan_step)
+        vehicle_module = {vehicle: module for module, vehicle in s.assignment.items()}
+        for module, vehicle in sorted(s.assignment.items()):
+            v = self._vehicle(vehicle)
+            for face, partner in sorted((v.agent.latches if v and v.agent else {}).items()):
+                if vehicle_module.get(partner) != expected.get(module, {}).get(face):
+                    return Failure(
+                        module,
+                        vehicle,
+                        k,
+                        f"{UNPLANNED_DOCK}: its {face} face latched to vehicle {partner}, which "
+                        f"the plan does not put there (after step {plan_step})",
+                    )
+        return None
+
+    def _latches_after(self, plan_step: int) -> dict[int, dict[str, int]]:
+        """Module -> face -> partner module: the latches of the plan's parts after plan_step."""
+        plan = self.state.plan
+        assert plan is not None
+        cached = self._latch_cache.get(plan_step)
+        if cached is not None and cached[0] is plan:  # a spare's re-plan is another plan
+            return cached[1]
+        parts = nx.Graph()
+        parts.add_nodes_from(m.id for m in plan.modules)
+        for step in plan.steps:
+            if step.kind == "dock" and step.index <= plan_step:
+                for action in step.actions:
+                    nx.add_path(parts, [*action.docking, *action.waiting])
+        part_of = {m: k for k, c in enumerate(nx.connected_components(parts)) for m in c}
+        final = Structure(tuple(StructureModule(m.id, m.cell, m.heading) for m in plan.modules))
+        expected = {
+            module: {f: p for f, p in faces.items() if part_of[p] == part_of[module]}
+            for module, faces in latches_of(final).items()
+        }
+        self._latch_cache[plan_step] = (plan, expected)
+        return expected
+
     def _step_timeout(self, k: int) -> float:
         return self.options.stage_timeout_s if k == 0 else self.options.step_timeout_s
 
@@ -535,6 +588,12 @@ class Assembly:
         while len(done) < len(modules):
             if self._abort.is_set():
                 raise KeyboardInterrupt
+            # Staging (k = 0) may follow docks already made (a resume, a spare's re-plan):
+            # the latches of the first step to run are allowed then.
+            failure = self._unplanned_latch(k, plan_step if k > 0 else s.missions.first_step)
+            if failure is not None:
+                record.ended = time.monotonic()
+                return failure
             for module in modules:
                 mission = s.missions.missions[module]  # a rejoined agent's is renumbered
                 failure = self._check(mission, k, pending)

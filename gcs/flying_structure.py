@@ -44,6 +44,21 @@ def face_direction(heading: Direction, face: Face) -> Direction:
     return grid_direction(heading.yaw_deg + math.degrees(face.yaw_offset))
 
 
+def latches_of(structure: Structure) -> dict[int, dict[str, int]]:
+    """The latches a structure holds (module -> face name -> partner): the magnets of every face
+    that looks at a neighbour's cell hold that neighbour."""
+    at = {m.cell: m.id for m in structure.modules}
+    held: dict[int, dict[str, int]] = {}
+    for m in structure.modules:
+        faces = {}
+        for face in Face:
+            partner = at.get(step(m.cell, face_direction(m.heading, face)))
+            if partner is not None:
+                faces[face.value] = partner
+        held[m.id] = faces
+    return held
+
+
 def structure_from_reports(reports: Mapping[int, ModuleReport], name: str = "flying") -> Structure:
     """The one docked structure the reports describe (StructureReportError otherwise)."""
     headings = {i: grid_direction(r.yaw_deg) for i, r in reports.items()}

@@ -47,6 +47,8 @@ REPORTS_SETTLE_S = 3.0
 
 
 class Reconfiguration(Assembly):
+    checks_latches = False  # its parts come apart first; the undock steps are not modelled here
+
     def __init__(
         self,
         session: FleetSession,

@@ -13,29 +13,25 @@ from gcs.flying_structure import (
     ModuleReport,
     StructureReportError,
     face_direction,
+    latches_of,
     structure_from_reports,
 )
-from planner.geometry import Direction, step
+from planner.geometry import Direction
 from planner.random_shapes import random_polyomino
 from planner.shapes import Structure, StructureModule
 from sitl_mock.bodies import Face
 
 
 def reports_of(structure: Structure, yaw_noise_deg: float = 0.0, seed: int = 0) -> dict:
-    """What each module's latch sensor and heading would say: a face latches the module in the
-    cell it looks at."""
+    """What each module's latch sensor and heading would say."""
     rng = random.Random(seed)
-    at = {m.cell: m.id for m in structure.modules}
-    reports = {}
-    for m in structure.modules:
-        latches = {}
-        for face in Face:
-            partner = at.get(step(m.cell, face_direction(m.heading, face)))
-            if partner is not None:
-                latches[face.value] = partner
-        yaw = m.heading.yaw_deg + rng.uniform(-yaw_noise_deg, yaw_noise_deg)
-        reports[m.id] = ModuleReport(yaw, latches)
-    return reports
+    held = latches_of(structure)
+    return {
+        m.id: ModuleReport(
+            m.heading.yaw_deg + rng.uniform(-yaw_noise_deg, yaw_noise_deg), held[m.id]
+        )
+        for m in structure.modules
+    }
 
 
 def normalised(structure: Structure) -> set:
@@ -88,6 +84,14 @@ def _pair(heading_b: Direction = Direction.PX) -> dict:
 
 def _face_toward(heading: Direction, world: Direction) -> Face:
     return next(f for f in Face if face_direction(heading, f) == world)
+
+
+def test_a_structure_holds_a_latch_on_every_face_that_looks_at_a_neighbour() -> None:
+    # 1 faces north at (0, 0); 2 faces east at (1, 0), so 1's right face and 2's back face meet.
+    pair = Structure(
+        (StructureModule(1, (0, 0), Direction.PY), StructureModule(2, (1, 0), Direction.PX))
+    )
+    assert latches_of(pair) == {1: {"right": 2}, 2: {"back": 1}}
 
 
 def test_a_pair_gets_cells_from_the_faces_and_headings() -> None:

@@ -126,3 +126,50 @@ def test_staging_takes_command_of_a_structure_another_member_commands(agent_with
     assert after({"left": 3}, master=3) == [TAKE_COMMAND]  # the simulator made 3 our master
     assert after({"left": 3}, master=9) == []  # we command it already
     assert after({"left": None}, master=9) == []  # alone: nothing to take
+
+
+def test_the_ground_station_sees_a_passive_module_latched_where_the_plan_has_no_latch() -> None:
+    """Every agent reports its latches (LATCH_* at 1 Hz); the ground station checks them all
+    against the plan's parts, so a hovering module bumped onto a passing part is caught even
+    though its own agent expects no latch."""
+    from gcs.assembly import Assembly, AssemblyOptions
+    from gcs.flying_structure import latches_of
+    from planner.api import make_plan
+    from planner.shapes import Structure, StructureModule, load_shape
+
+    shape = load_shape("square3")
+    assembly = Assembly(None, None, AssemblyOptions(shape=shape))  # type: ignore[arg-type]
+    plan = assembly.state.plan = make_plan(shape, "steps")
+    vehicle_of = {m.id: m.id + 20 for m in plan.modules}  # vehicle ids are not module ids
+    assembly.state.assignment = dict(vehicle_of)
+    reports: dict[int, dict[str, int]] = {v: {} for v in vehicle_of.values()}
+    assembly._vehicle = lambda v: SimpleNamespace(agent=SimpleNamespace(latches=reports[v]))  # type: ignore[method-assign]
+    final = latches_of(
+        Structure(tuple(StructureModule(m.id, m.cell, m.heading) for m in plan.modules))
+    )
+    (first,) = plan.steps[0].actions[:1]
+    pair = [*first.docking, *first.waiting]
+    for module in pair:  # step 1's first dock made: its faces hold each other
+        reports[vehicle_of[module]] = {
+            f: vehicle_of[p] for f, p in final[module].items() if p in pair
+        }
+    assert assembly._unplanned_latch(2, 1) is None
+    failure = assembly._unplanned_latch(0, 0)  # before step 1 nothing may be latched
+    assert failure is not None and UNPLANNED_DOCK in failure.reason
+    # A module of another part, hovering, latches onto the pair: its neighbour in the end,
+    # but not yet in the same part.
+    face, partner = next(
+        (f, p)
+        for m in plan.modules
+        if m.id not in pair
+        for f, p in final[m.id].items()
+        if p in pair
+    )
+    bumped = next(
+        m.id for m in plan.modules if m.id not in pair and final[m.id].get(face) == partner
+    )
+    reports[vehicle_of[bumped]] = {face: vehicle_of[partner]}
+    failure = assembly._unplanned_latch(2, 1)
+    assert failure is not None and (failure.module, failure.vehicle) == (bumped, vehicle_of[bumped])
+    assert f"its {face} face latched to vehicle {vehicle_of[partner]}" in failure.reason
+    assert "cannot undo a dock" in (assembly._why_no_replacement(failure, 1) or "")
