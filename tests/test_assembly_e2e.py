@@ -19,6 +19,9 @@ from gcs.demo import DemoOptions, DemoRun, run_demo
 from gcs.events import read_events
 
 pytestmark = pytest.mark.slow
+# The camera flights run one after another on one worker (`--dist loadgroup`, pyproject): side
+# by side on two cores each starved the others' cameras, and late frames cost searches.
+camera_flight = pytest.mark.xdist_group("camera_flights")
 
 # The assembly's own budget (per docking step) keeps a broken run from hanging the suite.
 STEP_TIMEOUT_S = 240.0
@@ -62,6 +65,7 @@ def _assert_assembled(report: dict, n: int) -> None:
     assert report["failures"] == []
 
 
+@camera_flight
 @pytest.mark.slow(expected_s=70)
 @pytest.mark.timeout(900)  # a busy machine slows the flight; the steps have their own budget
 def test_t5_assembles_by_local_vision(tmp_path: Path) -> None:
@@ -83,6 +87,7 @@ def test_t5_assembles_by_local_vision(tmp_path: Path) -> None:
     assert (tmp_path / "connections.png").stat().st_size > 0
 
 
+@camera_flight
 @pytest.mark.slow(expected_s=100)
 @pytest.mark.timeout(900)
 @pytest.mark.parametrize("algorithm", ["steps", "distance"])
@@ -104,6 +109,7 @@ def _kill_module(module: int, at_step: int):
     return hook
 
 
+@camera_flight
 @pytest.mark.slow(expected_s=80)
 @pytest.mark.timeout(900)
 def test_a_spare_replaces_a_killed_agent(tmp_path: Path) -> None:

@@ -371,6 +371,7 @@ def take_off_together(gcs_port: int, ids: list[int], watch: WorldWatch) -> None:
             assert station.command(v, mavlink.MAV_CMD_DO_SET_MODE, *hold).result == accepted
 
 
+@pytest.mark.xdist_group("camera_flights")  # one after another (tests/test_assembly_e2e.py)
 @pytest.mark.slow(expected_s=75)
 @pytest.mark.timeout(1200)
 def test_the_square_reconfigures_into_the_horseshoe_by_camera(tmp_path: Path) -> None:
