@@ -1,8 +1,9 @@
 """The 41-module hourglass, end to end (`modquad-gcs demo hourglass41`): simulator, 41 agents
 hosted 8 per process (`--agents-per-process`, docs/ARCHITECTURE.md), the ground station.
 
-In the default suite: about 240 s alone on the 2-core machine and 250-340 s beside the other
-tests (it starts first, tests/conftest.py). It fits since the simulated camera renders a crowd
+In the default suite: about 240 s alone on the 2-core machine and 375-450 s beside the other
+tests and the camera flights (it starts first, tests/conftest.py; at twice real time it took
+longer, see benchmarks/results/demo.md, so it runs at real time). It fits since the simulated camera renders a crowd
 in half the time and the docking agent searches a window around the tag
 (benchmarks/results/demo.md has the runs).
 """
