@@ -4,9 +4,9 @@
 A latch on face F of module A to module B puts B one cell from A in the world direction F faces
 (A's heading turned by F's angle). Starting from the lowest id, that gives every latched
 module's cell (then shifted so the cells start at 0, as in shapes and plans); its heading is
-its own, rounded to the grid. Both sides of a latch must agree
-(B reports A on the face looking back at A), and no two modules may share a cell. Modules
-latched to nobody are loose, not part of the structure. Module ids are system ids.
+its own, rounded to the grid. Both sides of a latch must agree (B reports A on the face looking
+back at A), and no two modules may share a cell. Modules latched to nobody are loose, not part
+of the structure. Module ids are system ids.
 """
 
 from __future__ import annotations
@@ -90,7 +90,7 @@ def structure_from_reports(reports: Mapping[int, ModuleReport], name: str = "fly
             raise StructureReportError(
                 f"modules {other} and {module} would share a cell: headings and latches disagree"
             )
-    # Cells from (0, 0) up, as shapes and plans have them (the planner places by cell).
+    # Cells from (0, 0) up, as shapes and plans have them.
     low = (min(c[0] for c in cells.values()), min(c[1] for c in cells.values()))
     modules = tuple(
         StructureModule(i, (cells[i][0] - low[0], cells[i][1] - low[1]), headings[i])

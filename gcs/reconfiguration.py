@@ -4,9 +4,9 @@ The same runner as an assembly (gcs/assembly.py: upload, barriers, faults, abort
 is where it starts. The structure is read from what the agents and telemetry report (their latch
 sensors and headings, gcs/flying_structure.py), or given as the ground station knows it (the
 plan of the assembly that built it, or a structure file: module ids = system ids, cells,
-headings); either way it is checked against what the vehicles report: every module heard with its agent, flying, and where
-the structure says it is (GPS, within the error the staging allows for). Then the
-reconfiguration planner (planner/reconfigure.py) gives undock steps and docks, and
+headings); either way it is checked against what the vehicles report: every module heard with
+its agent, flying, and where the structure says it is (GPS, within the error the staging
+allows for). Then the reconfiguration planner (planner/reconfigure.py) gives undock steps and docks, and
 gcs/missions.py `build_reconfiguration_missions` turns them into phased missions (take command,
 release, slide clear, regroup at the target's expanded configuration, dock).
 

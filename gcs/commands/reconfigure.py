@@ -8,10 +8,11 @@ Without --from, the structure is read from what the fleet reports: the agents' l
 (which module is latched on which face) and the vehicles' headings (gcs/flying_structure.py).
 With it, STRUCTURE is the structure as the ground station knows it: the plan of the assembly
 that built it (its final cells and headings; module ids are the vehicles' system ids) or a
-structure file (planner/shapes.py load_structure). Either way the vehicles must report it: every
-module heard with its agent, flying, each where the structure puts it (GPS). The reconfiguration planner gives undock
-steps, then docks; gcs/reconfiguration.py flies them with the assembly's runner. `--plan-only`
-plans and prints without flying. Exit 0 when reconfigured (or planned), 1 when the run failed
+structure file (planner/shapes.py load_structure). Either way the vehicles must report it:
+every module heard with its agent, flying, each where the structure puts it (GPS). The
+reconfiguration planner gives undock steps, then docks; gcs/reconfiguration.py flies them with
+the assembly's runner. `--plan-only` plans and prints without flying (without --from it still
+connects, to read the structure). Exit 0 when reconfigured (or planned), 1 when the run failed
 (every vehicle holds; the message says what failed and what to do), 2 for bad input.
 """
 
