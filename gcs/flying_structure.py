@@ -11,12 +11,12 @@ of the structure. Module ids are system ids.
 
 from __future__ import annotations
 
-import math
 from collections.abc import Mapping
 from dataclasses import dataclass
 
 import networkx as nx
 
+from gcs.missions import face_direction
 from planner.geometry import Direction, step
 from planner.shapes import Structure, StructureModule
 from sitl_mock.bodies import Face
@@ -37,11 +37,6 @@ class ModuleReport:
 def grid_direction(yaw_deg: float) -> Direction:
     """The grid direction nearest to an ENU yaw."""
     return _GRID[round(yaw_deg / 90.0) % 4]
-
-
-def face_direction(heading: Direction, face: Face) -> Direction:
-    """The world direction a face looks in, for a module with this heading."""
-    return grid_direction(heading.yaw_deg + math.degrees(face.yaw_offset))
 
 
 def latches_of(structure: Structure) -> dict[int, dict[str, int]]:

@@ -157,6 +157,15 @@ def face_towards(heading: Direction, world: Direction) -> Face:
     return (Face.FRONT, Face.LEFT, Face.BACK, Face.RIGHT)[turn]
 
 
+def face_direction(heading: Direction, face: Face) -> Direction:
+    """The world direction a face of a module with camera `heading` looks in (face_towards'
+    inverse)."""
+    turn = {Face.FRONT: 0, Face.LEFT: 1, Face.BACK: 2, Face.RIGHT: 3}[face]
+    return (Direction.PX, Direction.PY, Direction.NX, Direction.NY)[
+        (round(heading.yaw_deg / 90.0) + turn) % 4
+    ]
+
+
 def heading_deg(direction: Direction) -> float:
     """Compass heading (0 = north, clockwise) of a grid direction (x east, y north)."""
     return (90.0 - direction.yaw_deg) % 360.0

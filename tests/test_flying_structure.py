@@ -12,14 +12,13 @@ from hypothesis import strategies as st
 from gcs.flying_structure import (
     ModuleReport,
     StructureReportError,
-    face_direction,
     latches_of,
     structure_from_reports,
 )
+from gcs.missions import face_towards
 from planner.geometry import Direction
 from planner.random_shapes import random_polyomino
 from planner.shapes import Structure, StructureModule
-from sitl_mock.bodies import Face
 
 
 def reports_of(structure: Structure, yaw_noise_deg: float = 0.0, seed: int = 0) -> dict:
@@ -78,12 +77,8 @@ def _pair(heading_b: Direction = Direction.PX) -> dict:
     b_yaw = heading_b.yaw_deg
     return {
         1: ModuleReport(0.0, {"left": 2}),
-        2: ModuleReport(b_yaw, {_face_toward(heading_b, Direction.NY).value: 1}),
+        2: ModuleReport(b_yaw, {face_towards(heading_b, Direction.NY).value: 1}),
     }
-
-
-def _face_toward(heading: Direction, world: Direction) -> Face:
-    return next(f for f in Face if face_direction(heading, f) == world)
 
 
 def test_a_structure_holds_a_latch_on_every_face_that_looks_at_a_neighbour() -> None:
