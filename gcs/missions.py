@@ -27,22 +27,27 @@ initial STAGE (autocontinue). An optional LAND closes every mission.
 Reconfiguration (`build_reconfiguration_missions`, from a structure already flying): mission
 step 0 LEAD: the leader of each piece takes command of it (the simulator moves a structure by
 its master only, and which member that is after an assembly is the simulator's business); per
-undock step two mission steps: "release" (every module on the moving side of a cut opens each
-of its latches across it: UNDOCK, partial; the part splits off when its last latch opens) and
-"lead" (the leader of each part takes command, the moving part climbing RISE_M, out of reach of
-the faces it would slide past (they would snap), and sliding SLIDE_M clear along the undock
-direction); then "climb" (each part's leader climbs it in place to a transit layer of its
+undock step two mission steps: "release" (each module on the moving side of a cut but one, its
+closer, opens each of its latches across it: UNDOCK, partial, the structure stays rigid) and
+"lead": the closer opens the cut's last latch, the part splits off, and with no barrier between
+it takes command of the part, climbs it RISE_M, out of reach of the faces it would slide past
+(they would snap), and slides it SLIDE_M clear along the undock direction (parts left hovering
+side by side until a barrier drift back into the magnets' reach and snap again); the staying
+part's leader takes command of it. The closer leads the moving part from then on: its next
+docking master if that one is on the cut, else the cut's module with the fewest latches across
+it. Then "climb" (each part's leader climbs it in place to a transit layer of its
 own, above every part), "regroup" (at that layer to its leader's place in the target's expanded
 configuration) and "settle" (down to the staging altitude); then the dock steps as
 in an assembly, a docking master that does not command its structure taking command first
-(LEAD before its STAGE). A part's leader is its next docking master, else its lowest id.
+(LEAD before its STAGE). A staying part's leader is its next docking master, else its
+lowest id.
 """
 
 from __future__ import annotations
 
 import math
 from collections.abc import Mapping
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 from onboard.phases import (
     MAX_RISE_M,
@@ -538,12 +543,19 @@ def build_reconfiguration_missions(
     key = 0
     _add_roles(missions, comps, assignment, key, "lead", {k: [_lead()] for k in comps.members})
     for step in undocks:
-        release = _releases(step, cell0, heading0)
-        _add_roles(missions, comps, assignment, key + 1, "release", release)
-        parts = {}
+        cuts = []  # (action, its faces across per moving module, its closer)
         for action in step.actions:
             assert isinstance(action, UndockAction)
-            parts.update(_undock_action(action, comps, cell0, width, leaders))
+            faces = _faces_across(action, cell0, heading0)
+            cuts.append((action, faces, _closer(faces, leaders.of(set(action.moving)))))
+        early = {m: _undock_phases(f) for _, fs, c in cuts for m, f in fs.items() if m != c}
+        _add_roles(missions, comps, assignment, key + 1, "release", early)
+        parts: dict[int, list[Phase]] = {}
+        for action, fs, closer in cuts:
+            parts.update(_undock_action(action, comps, cell0, width, closer, leaders))
+            # The closer opens the cut's last latch and leads its part clear at once: parts
+            # left hovering side by side until the next barrier drift back into the magnets.
+            parts[closer] = [*_undock_phases(fs[closer]), replace(parts[closer][0], barrier=False)]
             for m in action.moving:
                 rises[m] += RISE_M
         _add_roles(missions, comps, assignment, key + 2, "lead", parts)
@@ -631,22 +643,31 @@ def _initial_components(
     return comps
 
 
-def _releases(
-    step: Step, cell0: Mapping[int, Cell], heading0: Mapping[int, Direction]
-) -> dict[int, list[Phase]]:
-    """Per module on the moving side of a cut: UNDOCK of each of its faces across it."""
-    out: dict[int, list[Phase]] = {}
-    for action in step.actions:
-        assert isinstance(action, UndockAction)
-        for m in sorted(action.moving):
-            for s in sorted(action.staying):
-                dx, dy = cell0[s][0] - cell0[m][0], cell0[s][1] - cell0[m][1]
-                if abs(dx) + abs(dy) != 1:
-                    continue
-                face = face_towards(heading0[m], Direction.from_vector((dx, dy)))
-                first = m not in out
-                out.setdefault(m, []).append(Undock(face=face, retreat_m=0.0, barrier=first))
+def _faces_across(
+    action: UndockAction, cell0: Mapping[int, Cell], heading0: Mapping[int, Direction]
+) -> dict[int, list[Face]]:
+    """Per module on the moving side of a cut: its faces latched across it."""
+    out: dict[int, list[Face]] = {}
+    for m in sorted(action.moving):
+        for s in sorted(action.staying):
+            dx, dy = cell0[s][0] - cell0[m][0], cell0[s][1] - cell0[m][1]
+            if abs(dx) + abs(dy) == 1:
+                out.setdefault(m, []).append(
+                    face_towards(heading0[m], Direction.from_vector((dx, dy)))
+                )
     return out
+
+
+def _closer(faces: Mapping[int, list[Face]], leader: int) -> int:
+    """Who opens a cut's last latch (and then leads the part away): the part's leader if it
+    is on the cut, else the module with the fewest latches across it."""
+    if leader in faces:
+        return leader
+    return min(faces, key=lambda m: (len(faces[m]), m))
+
+
+def _undock_phases(faces: list[Face]) -> list[Phase]:
+    return [Undock(face=f, retreat_m=0.0, barrier=i == 0) for i, f in enumerate(faces)]
 
 
 def _undock_action(
@@ -654,11 +675,13 @@ def _undock_action(
     comps: _Components,
     cell0: Mapping[int, Cell],
     width: float,
+    lead_moving: int,
     leaders: _Leaders,
 ) -> dict[int, list[Phase]]:
-    """Split the component in the GCS's model; the LEAD phases of both parts' leaders."""
+    """Split the component in the GCS's model; the LEAD phases of both parts' leaders (the
+    moving part is led by `lead_moving`, who opened its last latch)."""
     moving, staying = set(action.moving), set(action.staying)
-    lead_moving, lead_staying = leaders.of(moving), leaders.of(staying)
+    lead_staying = leaders.of(staying)
     dx, dy = action.direction.vector
     mx, my = comps.where(lead_moving, cell0, width)
     comps.split(

@@ -75,27 +75,27 @@ def test_square_to_horseshoe_missions_give_every_piece_one_commander_per_step(
         assert sorted(mission.steps) == list(range(n_steps))
     by_step = {k: {m: missions.missions[m].roles[k] for m in ids} for k in range(n_steps)}
     assert list(by_step[0].values()).count("lead") == 1  # one structure, one leader
-    # Every release step opens exactly the latches the plan cuts, from the moving side.
+    # Every undock step opens each latch the plan cuts once, from the moving side; one module
+    # per cut opens its last latch in the lead step and, no barrier between, leads its part
+    # clear (climbing, then sliding along the undock direction).
     for number, step in enumerate(plan.steps[:undocks]):
         k = 1 + 2 * number
-        opened = set()
-        for m in ids:
-            first, last = missions.missions[m].steps[k]
-            for phase in missions.missions[m].phases[first : last + 1]:
-                if isinstance(phase, Undock):
-                    opened.add(m)
-        moving = {i for a in step.actions for i in a.moving}  # type: ignore[union-attr]
-        assert opened and opened <= moving
-        # After it, each part gets a leader; a moving part slides along the undock direction.
-        leads = [
-            missions.missions[m].phases[missions.missions[m].steps[k + 1][0]]
+        phases = {
+            (m, j): missions.missions[m].phases[first : last + 1]
             for m in ids
-            if by_step[k + 1][m] == "lead"
-        ]
-        assert len(leads) == 2 * len(step.actions)
-        assert sum(1 for p in leads if isinstance(p, Lead) and p.slide_m == SLIDE_M) == len(
-            step.actions
-        )
+            for j, (first, last) in [(j, missions.missions[m].steps[j]) for j in (k, k + 1)]
+        }
+        opened = [(m, p.face) for (m, _), ps in phases.items() for p in ps if isinstance(p, Undock)]
+        moving = {i for a in step.actions for i in a.moving}  # type: ignore[union-attr]
+        assert len(opened) == len(set(opened)) == cut_latches(plan, step)
+        assert {m for m, _ in opened} <= moving
+        slides = [ps for (_, j), ps in phases.items() if j == k + 1 and isinstance(ps[-1], Lead)]
+        assert len(slides) == 2 * len(step.actions)  # each part gets a leader
+        closers = [ps for ps in slides if ps[-1].slide_m == SLIDE_M]  # type: ignore[attr-defined]
+        assert len(closers) == len(step.actions)
+        for ps in closers:
+            assert isinstance(ps[0], Undock) and ps[0].barrier
+            assert not any(p.barrier for p in ps[1:])
     # Riders name a master that is itself commanding in that step (no orphaned structure).
     for k, roles in by_step.items():
         for m, role in roles.items():
@@ -103,6 +103,18 @@ def test_square_to_horseshoe_missions_give_every_piece_one_commander_per_step(
                 first, _ = missions.missions[m].steps[k]
                 ride = missions.missions[m].phases[first]
                 assert isinstance(ride, Ride) and roles[ride.master] != "ride", (k, m)
+
+
+def cut_latches(plan: Plan, step: Step) -> int:
+    """How many latches of the initial structure an undock step's cuts cross."""
+    assert plan.initial is not None
+    cell = {m.id: m.cell for m in plan.initial}
+    return sum(
+        abs(cell[a][0] - cell[b][0]) + abs(cell[a][1] - cell[b][1]) == 1
+        for action in step.actions
+        for a in action.moving  # type: ignore[union-attr]
+        for b in action.staying  # type: ignore[union-attr]
+    )
 
 
 def undock_only_plan() -> Plan:
@@ -122,26 +134,28 @@ def test_an_undock_only_plan_gives_take_command_release_slide_and_regroup() -> N
         plan, {1: 1, 2: 2}, ORIGIN[:2], {1: (1.5, 0.0), 2: (2.0, 0.0)}, (1.75, 0.0)
     )
     m1, m2 = missions.missions[1], missions.missions[2]
-    roles = ["lead", "release", "lead", "climb", "regroup", "settle"]
+    roles = ["lead", "hold", "lead", "climb", "regroup", "settle"]
     assert [m1.roles[k] for k in range(6)] == roles
     assert [m2.roles[k] for k in range(6)] == ["ride", "ride", *roles[2:]]
-    assert m1.phases[1] == Undock(face=Face.FRONT, retreat_m=0.0, barrier=True)
-    slide = m1.phases[2]
+    # 1 is the cut's only module: it opens the latch and, with no barrier between, slides clear.
+    assert m1.steps[2] == (2, 3)
+    assert m1.phases[2] == Undock(face=Face.FRONT, retreat_m=0.0, barrier=True)
+    slide = m1.phases[3]
     assert isinstance(slide, Lead) and slide.slide_m == SLIDE_M and slide.bearing_deg == 270.0
-    assert slide.rise_m == RISE_M  # above 2's faces, which 1's would otherwise snap to
+    assert slide.rise_m == RISE_M and not slide.barrier  # above 2's faces: they would snap
     # Each part climbs in place to a layer of its own above both (one step), flies there (the
     # next), and settles at the staging altitude (the last); 1 rose 0.4 m when it left.
-    rise1, rise2 = m1.phases[3], m2.phases[3]
+    rise1, rise2 = m1.phases[4], m2.phases[3]
     assert isinstance(rise1, Lead) and isinstance(rise2, Lead)
     assert rise1.slide_m == rise2.slide_m == 0.0
-    layer1, layer2 = m1.phases[4], m2.phases[4]
+    layer1, layer2 = m1.phases[5], m2.phases[4]
     assert isinstance(layer1, Stage) and isinstance(layer2, Stage)
     assert layer1.altitude_m - rise1.rise_m == pytest.approx(2.5 + RISE_M)
     assert layer2.altitude_m - rise2.rise_m == pytest.approx(2.5)
     assert abs(layer1.altitude_m - layer2.altitude_m) >= 0.5  # two module heights apart
     assert min(layer1.altitude_m, layer2.altitude_m) > 2.5 + RISE_M
     assert layer1.barrier and layer2.barrier
-    settle = m1.phases[5]
+    settle = m1.phases[6]
     assert isinstance(settle, Stage) and settle.altitude_m == 2.5 and settle.barrier
 
 
@@ -157,9 +171,10 @@ def test_transit_layers_are_climbed_relative_and_flown_in_each_vehicles_own_alti
         altitudes=biased,
     )  # fmt: skip
     for module, risen, climb in ((1, RISE_M, 0.5), (2, 0.0, 1.4)):  # 1 rose when it left
-        phases = missions.missions[module].phases
-        assert phases[3] == Lead(rise_m=pytest.approx(climb), timeout_s=phases[3].timeout_s)
-        assert phases[4].altitude_m == pytest.approx(biased[module] + risen + climb)
+        mission = missions.missions[module]
+        phases = mission.phases[mission.steps[3][0] :]  # climb, regroup
+        assert phases[0] == Lead(rise_m=pytest.approx(climb), timeout_s=phases[0].timeout_s)
+        assert phases[1].altitude_m == pytest.approx(biased[module] + risen + climb)
 
 
 # ---------------------------------------------------------------- command line
