@@ -7,8 +7,7 @@ simulator without GPS error or wind), then the ground station flies an undock-on
 member takes command of the structure, releases its latch, slides clear and flies off under
 its own command. The full square -> horseshoe reconfiguration starts from the square docked
 on the ground (tests/docked_sitl.py) and needs three camera docks (about 75 s alone with the
-simulator at twice real time); it is opt-in (`python3 -m pytest -m flight -n 0`) until its
-release -> slide window is mended (see the test).
+simulator at twice real time).
 """
 
 from __future__ import annotations
@@ -252,6 +251,18 @@ class WorldWatch:
         with self._lock:
             self.snapshot = snapshot
 
+    def next_snapshot(self, timeout_s: float) -> WorldSnapshot | None:
+        """The first snapshot published after now (None if none within timeout_s)."""
+        with self._lock:
+            before = self.snapshot.t if self.snapshot is not None else -math.inf
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            with self._lock:
+                if self.snapshot is not None and self.snapshot.t > before:
+                    return self.snapshot
+            time.sleep(0.05)
+        return None
+
     def of_type(self, kind: str) -> list[dict[str, Any]]:
         with self._lock:
             return [e for e in self.events if e.get("type") == kind]
@@ -387,13 +398,11 @@ def take_off_together(gcs_port: int, ids: list[int], watch: WorldWatch) -> None:
             assert station.command(v, mavlink.MAV_CMD_DO_SET_MODE, *hold).result == accepted
 
 
-# Opt-in (`-m flight`): it failed 2 of 8 runs. Once: between the release step and the slide
-# step (a barrier apart, ~1 s) the just-split parts bounced more than RESNAP_GAP_M apart and
-# drifted back, and module 5 snapped onto 8 again (sitl_mock/world.py re-snap rule; the
-# missions' release -> lead window). Once: a STAGE timed out 10 m from its place.
-@pytest.mark.flight
+# It failed 2 of 8 runs while each part's slide waited for a barrier after the release (the
+# split parts hovered side by side ~1 s and could drift back and re-snap); with the closer
+# leading its part clear at once it passed 12 of 12 (6 beside a busy core).
 @pytest.mark.xdist_group("camera_flights")  # one after another (tests/test_assembly_e2e.py)
-@pytest.mark.slow(expected_s=75)
+@pytest.mark.slow(expected_s=82)
 @pytest.mark.timeout(1200)
 def test_the_square_reconfigures_into_the_horseshoe_by_camera(tmp_path: Path) -> None:
     """Issue 6: the 3x3 square flying (started docked: its assembly is the other flight tests'
@@ -431,8 +440,7 @@ def test_the_square_reconfigures_into_the_horseshoe_by_camera(tmp_path: Path) ->
             "--events", str(tmp_path / "events.jsonl"), "--report", str(tmp_path / "r.json"),
             timeout=2100,
         )  # fmt: skip
-        time.sleep(1.0)  # the last snapshot
-        snapshot = watch.snapshot
+        snapshot = watch.next_snapshot(timeout_s=10)  # the world after the run
     finally:
         if watch is not None:
             watch.close()
