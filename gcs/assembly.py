@@ -66,6 +66,7 @@ from gcs.missions import (
     build_missions,
     resume_missions,
     staging_layout,
+    starts_staging,
 )
 from onboard.phases import (
     NO_SEQ,
@@ -402,13 +403,20 @@ class Assembly:
             starts = {i + 1: (*pos[vid], 0.0) for i, vid in enumerate(chosen)}
             plan = make_plan(opts.shape, "distance", starts=starts)
             assignment = {i + 1: vid for i, vid in enumerate(chosen)}
+            # Fly it from the starts (the distance it was planned for) when that is safe.
+            staging, why = starts_staging(
+                plan, {m: pos[v] for m, v in assignment.items()}, opts.config
+            )
+            at = "starts" if staging is not None else "expanded configuration"
+            self.log("decision", what="staging", at=at, why=why or None)
         else:
             plan = make_plan(opts.shape, opts.algorithm)
             assignment = self._assign(plan, pos, centre)
+            staging = None
         s.plan = plan
         s.assignment = assignment
         s.spares = sorted(set(pos) - set(assignment.values()))
-        missions = build_missions(plan, assignment, self._origin, centre, opts.config)
+        missions = build_missions(plan, assignment, self._origin, centre, opts.config, staging)
         self.log(
             "decision",
             what="plan",

@@ -34,6 +34,7 @@ from gcs.mission_upload import AgentLink
 from gcs.missions import StagingConfig
 from gcs.report import WorldObserver, build_report, plot_connections, write_report
 from onboard.signing import FleetKey, load_key, new_key, write_key
+from planner.plan import DEFAULT_MODULE_WIDTH_M
 from planner.shapes import load_shape
 from sitl_mock.gps import DEFAULT_COMMON_FRACTION
 from sitl_mock.sim import READY_PREFIX  # the simulator defines its ready line
@@ -281,6 +282,16 @@ class DemoOptions:
     fleet_port: Callable[[int], int] | None = None
 
 
+def start_layout(algorithm: str, config: StagingConfig) -> list[str]:
+    """The simulator's start layout: a distance plan is about flying from where the modules
+    start, so they start scattered (seeded), far enough apart to be staged where they are
+    (gcs/missions.py `starts_staging`: a pitch, plus GPS error); else the default 2 m grid."""
+    if algorithm != "distance":
+        return []
+    spacing = config.pitch_m(DEFAULT_MODULE_WIDTH_M) + 2 * config.gps_sigma_m
+    return ["--layout", "random", "--spacing", f"{spacing:.2f}"]
+
+
 @dataclass
 class DemoRun:
     """What a running demo exposes (to hooks and tests)."""
@@ -338,8 +349,12 @@ def run_demo(
         base = free_udp_block(n)
         zenoh = f"tcp/127.0.0.1:{free_tcp_port()}"
         session.start()
+        config = StagingConfig(
+            gps_sigma_m=max(options.gps_noise_m, 0.3), time_scale=max(1.0, 1.0 / options.speed)
+        )
         sim_options = [
             *("--speed", str(options.speed), "--seed", str(options.seed)),
+            *start_layout(options.algorithm, config),
             *("--gps-noise", str(options.gps_noise_m), "--gps-common", str(options.gps_common)),
             *([] if options.wind else ["--no-wind"]),
             *("--key", key_file),
@@ -363,10 +378,7 @@ def run_demo(
                 shape=shape,
                 algorithm=options.algorithm,
                 spares=options.spares,
-                config=StagingConfig(
-                    gps_sigma_m=max(options.gps_noise_m, 0.3),
-                    time_scale=max(1.0, 1.0 / options.speed),
-                ),
+                config=config,
                 step_timeout_s=options.step_timeout_s * max(1.0, 1.0 / options.speed),
                 # 41 agents importing OpenCV, MAVSDK and Zenoh on two busy cores take a while.
                 wait_timeout_s=60.0 + 4.0 * n,

@@ -249,13 +249,18 @@ def build_missions(
     origin: tuple[float, float],
     centre: EN,
     config: StagingConfig = StagingConfig(),
+    staging: Mapping[int, EN] | None = None,
 ) -> MissionSet:
     """Missions for an assembly plan. `assignment`: plan module id -> vehicle (system) id;
-    `origin` is the (lat, lon) of the ENU frame `centre` is given in."""
+    `origin` is the (lat, lon) of the ENU frame `centre` is given in. `staging`: where each
+    module stages (by default the expanded configuration around `centre`; a distance plan's
+    starts, see `starts_staging`)."""
     if any(s.kind != "dock" for s in plan.steps):
         raise InputError("assembly missions take dock steps only (use reconfigure for undocks)")
     _check_assignment(plan, assignment)
-    staging = staging_layout(plan, centre, config.pitch_m(plan.module_width_m))
+    if staging is None:
+        staging = staging_layout(plan, centre, config.pitch_m(plan.module_width_m))
+    staging = dict(staging)
     missions = {m.id: AgentMission(vehicle=assignment[m.id], module=m.id) for m in plan.modules}
     for rank, m in enumerate(plan.modules):
         missions[m.id].add(
@@ -320,11 +325,7 @@ def add_dock_steps(
                     f"(its master is {components.master(a)}); the simulator moves a structure "
                     "by its master only"
                 )
-            bx, by = components.where(b, cell, width)
-            dx, dy = d.vector
-            back = width + config.standoff_m
-            sx, sy = _open_side_shift(cell, components.members[components.master(b)], a, d)
-            standoff = (bx - dx * back + sx, by - dy * back + sy)
+            standoff = _standoff_pose(components, action, cell, width, config)
             transit = _transit_altitude(components, a, standoff, cell, width, config, rank)
             legs = [(config.altitude_m, config.acceptance_radius_m)]
             if transit is not None:
@@ -370,6 +371,96 @@ def add_dock_steps(
                 mission.add(key, "ride", Ride(master=assignment[master]))
         for action in todo:
             components.dock(action.docking_master, action.tag_module)
+
+
+def _standoff_pose(
+    components: _Components,
+    action: DockAction,
+    cell: Mapping[int, Cell],
+    width: float,
+    config: StagingConfig,
+) -> EN:
+    """Where the docking master stages before DOCK: its docked place moved back `standoff`
+    against the docking direction (and off the line toward the open side at a corner)."""
+    a, b, d = action.docking_master, action.tag_module, action.direction
+    bx, by = components.where(b, cell, width)
+    dx, dy = d.vector
+    back = width + config.standoff_m
+    sx, sy = _open_side_shift(cell, components.members[components.master(b)], a, d)
+    return (bx - dx * back + sx, by - dy * back + sy)
+
+
+def starts_staging(
+    plan: Plan, starts: Mapping[int, EN], config: StagingConfig
+) -> tuple[dict[int, EN] | None, str]:
+    """Stage a distance plan where its modules start, so that it flies the distance it was
+    planned for, when that is safe: (the starts, "") if they are at least a pitch apart (the
+    expanded configuration's spacing, which keeps a docker out of its partner's GPS error) and
+    no dock's stand-off pose, approach or docked place comes within PATH_CLEARANCE_M of a part
+    not in that dock; else (None, why not)."""
+    pitch = config.pitch_m(plan.module_width_m)
+    ids = sorted(starts)
+    for i, m in enumerate(ids):
+        for n in ids[i + 1 :]:
+            if math.dist(starts[m], starts[n]) < pitch:
+                return None, (
+                    f"modules {m} and {n} start {math.dist(starts[m], starts[n]):.1f} m apart, "
+                    f"less than the {pitch:.1f} m staging pitch"
+                )
+    conflict = _first_dock_conflict(plan, starts, config)
+    return (None, conflict) if conflict else (dict(starts), "")
+
+
+def _first_dock_conflict(
+    plan: Plan, staging: Mapping[int, EN], config: StagingConfig
+) -> str | None:
+    """The first dock of `plan` (staged at `staging`) whose docking part, from its stand-off
+    pose to its docked place, passes within PATH_CLEARANCE_M of a module outside the dock
+    (where it hovers, or where a parallel dock puts it)."""
+    cell = {m.id: m.cell for m in plan.modules}
+    width = plan.module_width_m
+    reach = width + PATH_CLEARANCE_M  # centre to centre
+    comps = _Components.singletons(staging)
+    for step in plan.steps:
+        actions = [a for a in step.actions if isinstance(a, DockAction)]
+        sweeps = {}  # docking master -> its part's members' (stand-off, docked) positions
+        for action in actions:
+            a, b = action.docking_master, action.tag_module
+            here, standoff = (
+                comps.where(a, cell, width),
+                _standoff_pose(comps, action, cell, width, config),
+            )
+            bx, by = comps.where(b, cell, width)
+            docked = (
+                bx + (cell[a][0] - cell[b][0]) * width,
+                by + (cell[a][1] - cell[b][1]) * width,
+            )
+            sweeps[a] = []
+            for m in comps.members[comps.master(a)]:
+                px, py = comps.where(m, cell, width)
+                start = (px + standoff[0] - here[0], py + standoff[1] - here[1])
+                end = (px + docked[0] - here[0], py + docked[1] - here[1])
+                sweeps[a].append((m, start, (end[0] - start[0], end[1] - start[1])))
+        for action in actions:
+            a, b = action.docking_master, action.tag_module
+            inside = comps.members[comps.master(a)] | comps.members[comps.master(b)]
+            obstacles = [(m, comps.where(m, cell, width)) for m in comps.of if m not in inside]
+            obstacles += [
+                (m, (p[0] + v[0], p[1] + v[1]))
+                for o, sweep in sweeps.items()
+                if o != a
+                for m, p, v in sweep
+            ]
+            for m, p, v in sweeps[a]:
+                for o, q in obstacles:
+                    if _segment_distance(p, v, q) < reach:
+                        return (
+                            f"step {step.index}: module {m} docking would pass "
+                            f"{_segment_distance(p, v, q):.1f} m from module {o}"
+                        )
+        for action in actions:
+            comps.dock(action.docking_master, action.tag_module)
+    return None
 
 
 def _transit_altitude(

@@ -14,7 +14,9 @@ report.json: {"success", "shape", "n", "algorithm", "docking_steps", "final_cell
 path length of every module over the run (climbs and descents left out, as in the plan's
 distance model), counted in steps of ODOMETER_STEP_M so that hovering in the wind does not add
 up. `planned_distance_m` is the plan's own figure (its distance model, from the start
-positions it was given): the ground station stages every module first, so the two differ.
+positions it was given). They differ: a distance plan is flown from its starts when they allow
+it (gcs/missions.py `starts_staging`), with a stand-off approach per dock and the GPS error on
+top of the model's straight flights; otherwise every module stages first.
 """
 
 from __future__ import annotations

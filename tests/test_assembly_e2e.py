@@ -95,6 +95,14 @@ def test_square3_assembles(tmp_path: Path, algorithm: str) -> None:
     report, _ = _demo(tmp_path, "square3", algorithm=algorithm)
     _assert_assembled(report, 9)
     assert report["algorithm"] == algorithm
+    if algorithm == "distance":  # scattered starts (gcs/demo.py start_layout), flown from there
+        (staging,) = [
+            e for e in read_events(tmp_path / "events.jsonl").events if e.get("what") == "staging"
+        ]
+        assert staging["at"] == "starts", staging["why"]
+        # The plan's straight flights plus each dock's stand-off approach and GPS error (one
+        # run: 166 m flown for 108 planned; 187 m staged in the expanded configuration).
+        assert report["total_distance_m"] < 2.0 * report["planned_distance_m"]
 
 
 def _kill_module(module: int, at_step: int):

@@ -504,3 +504,68 @@ def test_step_timeouts_run_on_the_vehicles_clocks() -> None:
     unknown = VehicleClock([SimpleNamespace(boot_s=None), None], wall=lambda: wall[0])  # type: ignore[list-item]
     wall[0] += 3.0
     assert unknown.elapsed() == pytest.approx(3.0)  # nobody reports a clock: wall time
+
+
+def _scattered_starts(n: int, spacing: float, seed: int) -> dict[int, tuple[float, float]]:
+    """Seeded scattered starts, as the simulator lays them out for a distance demo."""
+    from sitl_mock.world import _start_layout
+
+    xy = _start_layout(n, "random", spacing, 0.5, seed)
+    return {i + 1: (float(xy[i, 0]), float(xy[i, 1])) for i in range(n)}
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_a_distance_plan_is_flown_from_where_its_modules_start(seed: int) -> None:
+    cfg = StagingConfig()
+    starts = _scattered_starts(9, cfg.pitch_m(0.5) + 2.0, seed)
+    plan = make_plan(
+        load_shape("square3"), "distance", starts={m: (*p, 0.0) for m, p in starts.items()}
+    )
+    staging, why = missions.starts_staging(plan, starts, cfg)
+    assert staging == starts and why == ""
+    ms = build_missions(plan, {m: m for m in starts}, ORIGIN, (0.0, 0.0), cfg, staging)
+    for m, mission in ms.missions.items():  # everyone takes off and hovers where it is
+        stage = mission.phases[1]
+        assert isinstance(stage, Stage)
+        east, north = global_to_offset(*ORIGIN, stage.latitude_deg, stage.longitude_deg)
+        assert math.dist((east, north), starts[m]) < 0.01
+    # The first step's dockers stage one stand-off from their partners' starts, as the
+    # distance model has them fly: straight from where they are to the waiting module.
+    for action in plan.steps[0].actions:
+        assert isinstance(action, DockAction)
+        mission = ms.missions[action.docking_master]
+        first, last = mission.steps[1]
+        stage = [p for p in mission.phases[first : last + 1] if isinstance(p, Stage)][-1]
+        east, north = global_to_offset(*ORIGIN, stage.latitude_deg, stage.longitude_deg)
+        gap = math.dist((east, north), starts[action.tag_module])
+        assert gap == pytest.approx(0.5 + cfg.standoff_m, abs=missions.OPEN_SIDE_SHIFT_M + 0.01)
+
+
+def test_starts_too_close_or_in_a_docks_way_are_not_staged_at() -> None:
+    from planner.plan import Plan, PlanModule, Step
+
+    cfg = StagingConfig()
+    px = Direction.PX
+    plan = Plan(
+        algorithm="distance",
+        modules=[PlanModule(1, (0, 0), px), PlanModule(2, (1, 0), px), PlanModule(3, (2, 0), px)],
+        master=3,
+        steps=[
+            Step(1, "dock", [DockAction([1], [2], 1, 2, px)]),
+            Step(2, "dock", [DockAction([1, 2], [3], 2, 3, px)]),
+        ],
+    )
+    clear = {1: (-10.0, 0.0), 2: (0.0, 0.0), 3: (10.0, 0.0)}
+    assert missions.starts_staging(plan, clear, cfg) == (clear, "")
+    near = {**clear, 3: (0.0, 3.0)}
+    assert missions.starts_staging(plan, near, cfg) == (
+        None,
+        f"modules 2 and 3 start 3.0 m apart, less than the {cfg.pitch_m(0.5):.1f} m staging pitch",
+    )
+    # 3 hovers between 1's stand-off pose (3.8 m west of 2) and its docked place: in the way.
+    in_the_way = {**clear, 3: (-2.0, 0.5)}
+    assert missions._first_dock_conflict(plan, in_the_way, cfg) == (
+        "step 1: module 1 docking would pass 0.5 m from module 3"
+    )
+    beside = {**clear, 3: (-2.0, 1.6)}  # 1.1 m between edges: clear
+    assert missions._first_dock_conflict(plan, beside, cfg) is None

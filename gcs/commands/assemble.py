@@ -61,7 +61,12 @@ def register(subparsers: Any) -> None:
         description="Plan, assign, upload phased missions and run the assembly of SHAPE.",
     )
     parser.add_argument("shape", help="bundled shape name (e.g. square3) or shape file")
-    parser.add_argument("--algorithm", default="steps", choices=("steps", "distance"))
+    parser.add_argument(
+        "--algorithm",
+        default="steps",
+        choices=("steps", "distance"),
+        help="distance: flown from the vehicles' positions when they are far enough apart",
+    )
     parser.add_argument("--plot", metavar="PNG", help="draw the plan (Fig. 4 style)")
     add_run_arguments(parser)
     parser.set_defaults(func=run)

@@ -4,7 +4,9 @@
                      [--report report.json] [--plot plan.png] [--connections conn.png]
                      [--events events.jsonl] [--tlog run.tlog] [--agents-per-process K]
 
-Everything it starts is stopped at the end, also on Ctrl-C or failure (gcs/demo.py).
+With `--algorithm distance` the simulated modules start scattered (seeded by --seed) rather
+than on a 2 m grid, and the plan is flown from where they start when that is safe
+(gcs/missions.py `starts_staging`). Everything it starts is stopped at the end, also on Ctrl-C or failure (gcs/demo.py).
 Exit 0 on success, 1 if the assembly failed, 2 for bad input.
 """
 
@@ -31,7 +33,12 @@ def register(subparsers: Any) -> None:
         "assemble SHAPE; write report.json and the pictures; stop everything.",
     )
     parser.add_argument("shape", nargs="?", default="square3", help="bundled name or file")
-    parser.add_argument("--algorithm", default="steps", choices=("steps", "distance"))
+    parser.add_argument(
+        "--algorithm",
+        default="steps",
+        choices=("steps", "distance"),
+        help="distance: the modules start scattered (seeded) and are flown from there",
+    )
     parser.add_argument("--speed", type=float, default=1.0, help="sim time / wall time")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--spares", type=int, default=0)
