@@ -426,10 +426,8 @@ def _first_dock_conflict(
         sweeps = {}  # docking master -> its part's members' (stand-off, docked) positions
         for action in actions:
             a, b = action.docking_master, action.tag_module
-            here, standoff = (
-                comps.where(a, cell, width),
-                _standoff_pose(comps, action, cell, width, config),
-            )
+            here = comps.where(a, cell, width)
+            standoff = _standoff_pose(comps, action, cell, width, config)
             bx, by = comps.where(b, cell, width)
             docked = (
                 bx + (cell[a][0] - cell[b][0]) * width,
