@@ -423,22 +423,21 @@ def _first_dock_conflict(
     comps = _Components.singletons(staging)
     for step in plan.steps:
         actions = [a for a in step.actions if isinstance(a, DockAction)]
-        sweeps = {}  # docking master -> its part's members' (stand-off, docked) positions
+        sweeps = {}  # docking master -> (member, at the stand-off, move to its docked place)
         for action in actions:
             a, b = action.docking_master, action.tag_module
             here = comps.where(a, cell, width)
             standoff = _standoff_pose(comps, action, cell, width, config)
             bx, by = comps.where(b, cell, width)
-            docked = (
-                bx + (cell[a][0] - cell[b][0]) * width,
-                by + (cell[a][1] - cell[b][1]) * width,
+            move = (
+                bx + (cell[a][0] - cell[b][0]) * width - standoff[0],
+                by + (cell[a][1] - cell[b][1]) * width - standoff[1],
             )
-            sweeps[a] = []
-            for m in comps.members[comps.master(a)]:
-                px, py = comps.where(m, cell, width)
-                start = (px + standoff[0] - here[0], py + standoff[1] - here[1])
-                end = (px + docked[0] - here[0], py + docked[1] - here[1])
-                sweeps[a].append((m, start, (end[0] - start[0], end[1] - start[1])))
+            sweeps[a] = [
+                (m, (p[0] + standoff[0] - here[0], p[1] + standoff[1] - here[1]), move)
+                for m in comps.members[comps.master(a)]
+                for p in [comps.where(m, cell, width)]
+            ]
         for action in actions:
             a, b = action.docking_master, action.tag_module
             inside = comps.members[comps.master(a)] | comps.members[comps.master(b)]
@@ -449,13 +448,12 @@ def _first_dock_conflict(
                 if o != a
                 for m, p, v in sweep
             ]
-            for m, p, v in sweeps[a]:
-                for o, q in obstacles:
-                    if _segment_distance(p, v, q) < reach:
-                        return (
-                            f"step {step.index}: module {m} docking would pass "
-                            f"{_segment_distance(p, v, q):.1f} m from module {o}"
-                        )
+            closest = _closest_pass(sweeps[a], obstacles)
+            if closest is not None and closest[0] < reach:
+                gap, m, o = closest
+                return (
+                    f"step {step.index}: module {m} docking would pass {gap:.1f} m from module {o}"
+                )
         for action in actions:
             comps.dock(action.docking_master, action.tag_module)
     return None
@@ -476,13 +474,22 @@ def _transit_altitude(
     start = components.where(docker, cell, width)
     move = (standoff[0] - start[0], standoff[1] - start[1])
     mine = components.members[components.master(docker)]
-    others = [components.where(m, cell, width) for m in components.of if m not in mine]
+    sweep = [(m, components.where(m, cell, width), move) for m in mine]
+    others = [(m, components.where(m, cell, width)) for m in components.of if m not in mine]
+    closest = _closest_pass(sweep, others)
     reach = width + PATH_CLEARANCE_M  # centre to centre: two half-widths plus the clearance
-    for member in mine:
-        p = components.where(member, cell, width)
-        if any(_segment_distance(p, move, q) < reach for q in others):
-            return config.altitude_m + TRANSIT_LAYER_M * (1 + rank % TRANSIT_LAYERS)
+    if closest is not None and closest[0] < reach:
+        return config.altitude_m + TRANSIT_LAYER_M * (1 + rank % TRANSIT_LAYERS)
     return None
+
+
+def _closest_pass(
+    sweep: list[tuple[int, EN, EN]], obstacles: list[tuple[int, EN]]
+) -> tuple[float, int, int] | None:
+    """How close a moving part comes to other modules: (distance, member, obstacle) of the
+    nearest approach, `sweep` holding each member's (id, start, move); None with no obstacle."""
+    passes = [(_segment_distance(p, move, q), m, o) for m, p, move in sweep for o, q in obstacles]
+    return min(passes, default=None)
 
 
 def _segment_distance(start: EN, move: EN, point: EN) -> float:
