@@ -16,9 +16,10 @@ heartbeat's mode word. The run:
 5. Faults: an agent silent for 3 s (nothing at all heard from it), or FAILED (a failed dock, a
    phase timeout), or reporting a latch the plan's parts do not have after the step under way
    (an unplanned dock: any module's latch reports, passive ones too), fails its module. If no
-   spare could take a silent module's place, it gets `restart_grace_s` (15 s) more first: failing would only make everyone hold, and a crashed
-   agent started again (its watchdog) takes seconds to be heard (1.7-12.6 s measured on two
-   busy cores); meanwhile its vehicle holds (the autopilot's offboard-loss failsafe).
+   spare could take a silent module's place, it gets `restart_grace_s` (15 s) more first:
+   failing would only make everyone hold, and a crashed agent started again (its watchdog)
+   takes seconds to be heard (1.7-12.6 s measured on two busy cores); meanwhile its vehicle
+   holds (the autopilot's offboard-loss failsafe).
    With a spare, the failed module still alone (not docked yet) and the failure not an unplanned
    dock (onboard/phases.py UNPLANNED_DOCK: no spare undoes a dock), the failed vehicle is sent
    to land, everyone holds, the spare takes the module's place and the remaining steps are

@@ -6,9 +6,9 @@ sensors and headings, gcs/flying_structure.py), or given as the ground station k
 plan of the assembly that built it, or a structure file: module ids = system ids, cells,
 headings); either way it is checked against what the vehicles report: every module heard with
 its agent, flying, and where the structure says it is (GPS, within the error the staging
-allows for). Then the reconfiguration planner (planner/reconfigure.py) gives undock steps and docks, and
-gcs/missions.py `build_reconfiguration_missions` turns them into phased missions (take command,
-release, slide clear, regroup at the target's expanded configuration, dock).
+allows for). Then the reconfiguration planner (planner/reconfigure.py) gives undock steps and
+docks, and gcs/missions.py `build_reconfiguration_missions` turns them into phased missions
+(take command, release, slide clear, regroup at the target's expanded configuration, dock).
 
 No spares: a module that fails stops the run with every vehicle holding.
 """
@@ -140,8 +140,8 @@ class Reconfiguration(Assembly):
                 except StructureReportError as exc:
                     problem = str(exc)
                 else:
-                    self.log("decision", what="flying_structure",
-                             modules={m.id: [*m.cell, m.heading.value] for m in structure.modules})  # fmt: skip
+                    modules = {m.id: [*m.cell, m.heading.value] for m in structure.modules}
+                    self.log("decision", what="flying_structure", modules=modules)
                     return structure
             if time.monotonic() > deadline:
                 raise AssemblyFailed(
