@@ -404,11 +404,13 @@ class Agent:
         await ap.start_offboard()
 
     async def _do_stage(self, phase: Stage) -> None:
+        if self._dock_ahead_made():
+            return
         await self._ensure_offboard()
         await self._command_own_structure()
         t = self.autopilot.telemetry
         settled_since: float | None = None
-        while True:
+        while not self._dock_ahead_made():
             east, north = global_to_offset(
                 t.latitude_deg, t.longitude_deg, phase.latitude_deg, phase.longitude_deg
             )
@@ -437,6 +439,33 @@ class Agent:
                 settled_since = None
             await asyncio.sleep(0.05)
         self._hover(phase.heading_deg)
+
+    def _dock_ahead(self) -> Dock | None:
+        """The DOCK that the current STAGE phase (and any STAGE after it) leads to, if any."""
+        for phase in self.phases[self.seq + 1 :]:
+            if phase.barrier:
+                return None
+            if isinstance(phase, Dock):
+                return phase
+            if not isinstance(phase, Stage):
+                return None
+        return None
+
+    def _dock_ahead_made(self) -> bool:
+        """True if the DOCK this STAGE leads to has happened already: our front face is
+        latched to its tag module (another module there is an unplanned dock: PhaseFailed).
+        A hold can stop an approach centimetres from the face, and the magnets catch while
+        we hover, or the GPS-guided stage back to the stand-off drives us onto it. The
+        simulator then gives the pair to the waiting side's master and ignores our
+        setpoints: a re-staged docker's STAGE timed out 1.6 m from its place (the t5 spare
+        test). There is nothing left to stage for, and the DOCK sees the latch at once."""
+        dock = self._dock_ahead()
+        latch = self.latch
+        if dock is None or latch is None or not latch.latched(Face.FRONT):
+            return False
+        latch.check_partner(Face.FRONT, dock.tag_module)
+        self.gcs.statustext(f"phase {self.seq} STAGE: already docked onto {dock.tag_module}")
+        return True
 
     async def _do_hold(self, phase: Hold) -> None:
         if not self.passive:

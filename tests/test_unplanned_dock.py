@@ -14,7 +14,7 @@ from typing import Any
 import pytest
 
 from onboard.agent import Agent, LatchSource, PhaseFailed, build_parser, hosted_args
-from onboard.phases import UNPLANNED_DOCK, DockedInto
+from onboard.phases import UNPLANNED_DOCK, Dock, DockedInto, Hold, Stage, offset_to_global
 from sitl_mock.bodies import Face
 
 
@@ -173,3 +173,82 @@ def test_the_ground_station_sees_a_passive_module_latched_where_the_plan_has_no_
     assert failure is not None and (failure.module, failure.vehicle) == (bumped, vehicle_of[bumped])
     assert f"its {face} face latched to vehicle {vehicle_of[partner]}" in failure.reason
     assert "cannot undo a dock" in (assembly._why_no_replacement(failure, 1) or "")
+
+
+def _staging_towards_a_dock(agent: Agent, tag_module: int = 4) -> Stage:
+    """Phases of one dock step (stand-off STAGE, then DOCK onto `tag_module`), 2 m away from
+    the stand-off, current phase the STAGE; the autopilot needs no connection."""
+    stage = Stage(latitude_deg=47.0, longitude_deg=8.0, altitude_m=2.5, heading_deg=90.0)
+    agent.phases, agent.seq = [stage, Dock(tag_module=tag_module, barrier=False)], 0
+    t = agent.autopilot.telemetry
+    lat, lon = offset_to_global(stage.latitude_deg, stage.longitude_deg, 2.0, 0.0)
+    t.latitude_deg, t.longitude_deg, t.relative_altitude_m, t.heading_deg = lat, lon, 2.5, 90.0
+
+    async def offboard() -> None:
+        return None
+
+    agent._ensure_offboard = offboard  # type: ignore[method-assign]
+    return stage
+
+
+def _stage_then_latch(agent: Agent, session: _Session, faces: dict[str, int | None]) -> None:
+    """Run the STAGE, latch `faces` while it flies, and wait (2 s) for the STAGE to end."""
+    stage = _staging_towards_a_dock(agent)
+
+    async def run() -> None:
+        staging = asyncio.create_task(agent._do_stage(stage))
+        await asyncio.sleep(0.3)
+        assert not staging.done()  # 2 m to go
+        assert session.callback is not None
+        session.callback(_sample(faces))
+        await asyncio.wait_for(staging, 2.0)
+
+    asyncio.run(run())
+
+
+def test_a_stage_whose_dock_is_made_while_it_flies_ends_at_once(agent_with_latch) -> None:
+    """A hold stopped a docker's approach; its re-staging drove it back onto the face and the
+    magnets caught: the STAGE ends (its setpoints no longer move the pair) and the DOCK
+    that follows completes on the latch."""
+    agent, session = agent_with_latch
+    _stage_then_latch(agent, session, {"front": 4})
+
+
+def test_a_stage_whose_dock_was_made_during_a_hold_does_not_fly(agent_with_latch) -> None:
+    agent, session = agent_with_latch
+    stage = _staging_towards_a_dock(agent)
+    assert session.callback is not None
+    session.callback(_sample({"front": 4}))
+    agent.autopilot._setpoint = None
+
+    async def take_command(command: int, params: list[float]) -> int:
+        raise AssertionError("a finished dock's pair must not be taken and flown")
+
+    agent.autopilot.command_long = take_command  # type: ignore[method-assign]
+    asyncio.run(asyncio.wait_for(agent._do_stage(stage), 1.0))
+    assert agent.autopilot._setpoint is None  # no setpoint: nothing flown
+
+
+def test_another_module_on_the_front_face_while_staging_is_an_unplanned_dock(
+    agent_with_latch,
+) -> None:
+    agent, session = agent_with_latch
+    with pytest.raises(PhaseFailed, match="front face latched to module 5, not to 4"):
+        _stage_then_latch(agent, session, {"front": 5})
+
+
+def test_a_staging_stage_with_no_dock_ahead_goes_on_flying_when_latched(agent_with_latch) -> None:
+    """Staging a docked structure (a resume) has no DOCK ahead: its latches are not news."""
+    agent, session = agent_with_latch
+    stage = _staging_towards_a_dock(agent)
+    agent.phases = [stage, Hold(duration_s=0.0, barrier=True)]
+    assert session.callback is not None
+    session.callback(_sample({"front": 4}))
+
+    async def run() -> None:
+        staging = asyncio.create_task(agent._do_stage(stage))
+        await asyncio.sleep(0.5)
+        assert not staging.done()
+        staging.cancel()
+
+    asyncio.run(run())
