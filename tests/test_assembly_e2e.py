@@ -8,6 +8,7 @@ one worker. The fault and Ctrl-C runs need no successful dock."""
 from __future__ import annotations
 
 import json
+import threading
 from pathlib import Path
 from typing import Any
 
@@ -130,6 +131,33 @@ def test_a_spare_replaces_a_killed_agent(tmp_path: Path) -> None:
     assert failure["replaced_by"] is not None and failure["replaced_by"] != failure["vehicle"]
     assert report["assignment"]["3"] == failure["replaced_by"]
     assert report["final_structure_matches"] is True
+
+
+@pytest.mark.flight
+@pytest.mark.timeout(900)
+def test_a_spare_replaces_an_agent_killed_while_a_neighbour_closes_its_dock(
+    tmp_path: Path,
+) -> None:
+    """Killed 0.7 s into step 1, module 3's silence holds everyone 3 s later, when module 1 is
+    centimetres from module 2's face: the magnets caught during the hold in 4 of 4 runs, and
+    the re-staged docker must still finish. Opt-in (a minute on the flights' worker). The
+    mechanism is tested in test_unplanned_dock.py; this flight also passed before it, when the
+    catch came before the STAGE began (the STAGE took command and flew the pair to the
+    stand-off); the CI failure it stands for (a STAGE stuck for 120 s, its setpoints ignored)
+    fits a catch during the STAGE."""
+    killed = threading.Event()
+
+    def hook(run: DemoRun, k: int) -> None:
+        if k == 1 and not killed.is_set():
+            killed.set()
+            vehicle = run.assembly.state.assignment[3]  # type: ignore[union-attr]
+            threading.Timer(0.7, run.processes.kill, [run.agents[vehicle]]).start()
+
+    report, _ = _demo(tmp_path, "t5", hook=hook, spares=1)
+    assert report["success"], report["message"]
+    assert report["final_structure_matches"] is True
+    (failure,) = report["failures"]
+    assert failure["module"] == 3 and failure["replaced_by"] is not None
 
 
 @pytest.mark.slow(expected_s=40)
