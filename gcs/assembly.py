@@ -75,6 +75,7 @@ from onboard.phases import (
     WALL_TIMEOUT_FACTOR,
     AgentStatus,
     ModeWord,
+    PhaseKind,
     global_to_offset,
 )
 from planner.api import make_plan
@@ -783,6 +784,7 @@ class Assembly:
             self._land_vehicle(failure.vehicle)
             s.assignment[failure.module] = spare
             done = self._done_actions(plan_step)
+            from_dock = self._stopped_in_dock(plan_step, done, failure.module)
             self.log(
                 "decision",
                 durable=True,
@@ -792,10 +794,18 @@ class Assembly:
                 spare=spare,
                 resume_step=max(plan_step, 1),
                 actions_done=[list(a) for a in sorted(done)],
+                actions_from_dock=[list(a) for a in sorted(from_dock)],
             )
             restage = {failure.module} | self._not_staged(failure.step)
             s.missions = resume_missions(
-                s.plan, s.assignment, self._origin, s.missions, max(plan_step, 1), done, restage
+                s.plan,
+                s.assignment,
+                self._origin,
+                s.missions,
+                max(plan_step, 1),
+                done,
+                restage,
+                from_dock,
             )
             self._record_missions()
             self._upload(s.missions, sorted(s.assignment.values()))
@@ -858,6 +868,27 @@ class Assembly:
             if k in mission.steps and self._completed(mission, k):
                 done.add((plan_step, index))
         return done
+
+    def _stopped_in_dock(
+        self, plan_step: int, done: set[tuple[int, int]], failed: int
+    ) -> set[tuple[int, int]]:
+        """(step, action index) of the docks of `plan_step` not done whose docking master the
+        hold stopped in its DOCK phase (its agent's heartbeat: HELD in a DOCK), the failed
+        module in neither part: they go on from the DOCK (add_dock_steps `from_dock`)."""
+        s = self.state
+        assert s.plan is not None
+        if plan_step < 1:
+            return set()
+        stopped = set()
+        for index, action in enumerate(s.plan.steps[plan_step - 1].actions):
+            assert isinstance(action, DockAction)
+            if (plan_step, index) in done or failed in (*action.docking, *action.waiting):
+                continue
+            v = self._vehicle(s.assignment[action.docking_master])
+            word = v.agent.mode_word if v is not None and v.agent is not None else None
+            if word is not None and word.status is AgentStatus.HELD and word.kind == PhaseKind.DOCK:
+                stopped.add((plan_step, index))
+        return stopped
 
     def _land_vehicle(self, vehicle: int) -> None:
         key = s_key = self.state.keys.get(vehicle)

@@ -46,7 +46,7 @@ lowest id.
 from __future__ import annotations
 
 import math
-from collections.abc import Mapping
+from collections.abc import Mapping, Set
 from dataclasses import dataclass, field, replace
 
 from onboard.phases import (
@@ -287,10 +287,14 @@ def add_dock_steps(
     done: set[tuple[int, int]],
     key_base: int = 0,
     take_command: bool = False,
+    from_dock: Set[tuple[int, int]] = frozenset(),
 ) -> None:
     """Append one barrier phase per step (from `first_step`) to every module's mission; mission
     step k + key_base is plan step first_step + k - 1. `done`: (plan step, action index) of docks
-    already made in `first_step` (they are left out; their modules hold or ride).
+    already made in `first_step` (they are left out; their modules hold or ride). `from_dock`:
+    docks a hold stopped in their DOCK phase; they go on from the DOCK, not staged again (the
+    camera had the tag, and staging by GPS near the face misses by the GPS error: a docker
+    re-staged beside its partner searched 5-6 times of 8, the t5 spare test).
     `take_command`: a docking master that does not command its structure takes command (LEAD)
     before it stages, instead of the plan being refused."""
     cell = {m.id: m.cell for m in plan.modules}
@@ -304,12 +308,15 @@ def add_dock_steps(
             continue
         key = number - first_step + 1 + key_base
         todo = []
+        resumed = set()
         for index, action in enumerate(step.actions):
             assert isinstance(action, DockAction)
             if (number, index) in done:
                 components.dock(action.docking_master, action.tag_module)
             else:
                 todo.append(action)
+                if (number, index) in from_dock:
+                    resumed.add(action.docking_master)
         busy: set[int] = set()
         for rank, action in enumerate(todo):  # rank: this dock's transit layer, if any
             if isinstance(action, UndockAction):  # pragma: no cover - refused above
@@ -331,6 +338,8 @@ def add_dock_steps(
             if transit is not None:
                 legs.insert(0, (transit, TRANSIT_RADIUS_M))
             lat, lon = _to_global(origin, *standoff)
+            if a in resumed:
+                legs = []
             stages = [
                 Stage(
                     latitude_deg=lat,
@@ -348,7 +357,7 @@ def add_dock_steps(
                 tag_face=face_towards(heading[b], d.opposite),
                 max_attempts=DOCK_ATTEMPTS,
                 timeout_s=config.dock_timeout_s,
-                barrier=False,
+                barrier=not lead and not stages,
             )
             missions[a].add(key, "dock", *lead, *stages, dock)
             missions[b].add(
@@ -524,10 +533,12 @@ def resume_missions(
     first_step: int,
     done: set[tuple[int, int]],
     replaced: set[int],
+    from_dock: Set[tuple[int, int]] = frozenset(),
 ) -> MissionSet:
     """Missions that go on from plan step `first_step` after a failure: modules in `replaced`
     have a new (spare) vehicle, which takes off and stages at the module's staging place in
-    mission step 0 while everyone else holds; then the remaining docks, as planned."""
+    mission step 0 while everyone else holds; then the remaining docks, as planned (those in
+    `from_dock` from their DOCK phase: add_dock_steps)."""
     config = previous.config
     missions = {m.id: AgentMission(vehicle=assignment[m.id], module=m.id) for m in plan.modules}
     for rank, m in enumerate(plan.modules):
@@ -540,7 +551,17 @@ def resume_missions(
         else:
             missions[m.id].add(0, "hold", Hold(duration_s=0.0))
     components = _Components.singletons(previous.staging)
-    add_dock_steps(plan, missions, components, assignment, origin, config, first_step, done)
+    add_dock_steps(
+        plan,
+        missions,
+        components,
+        assignment,
+        origin,
+        config,
+        first_step,
+        done,
+        from_dock=from_dock,
+    )
     if config.land_at_end:
         for mission in missions.values():
             mission.add(len(plan.steps) - first_step + 2, "land", Land(barrier=True))

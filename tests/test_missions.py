@@ -28,6 +28,7 @@ from onboard.phases import (
     Hold,
     ModeWord,
     Phase,
+    PhaseKind,
     Ride,
     Stage,
     Takeoff,
@@ -569,3 +570,60 @@ def test_starts_too_close_or_in_a_docks_way_are_not_staged_at() -> None:
     )
     beside = {**clear, 3: (-2.0, 1.6)}  # 1.1 m between edges: clear
     assert missions._first_dock_conflict(plan, beside, cfg) is None
+
+
+def _step_phases(mission: missions.AgentMission, k: int) -> list[Phase]:
+    first, last = mission.steps[k]
+    return mission.phases[first : last + 1]
+
+
+def test_a_dock_the_hold_stopped_in_its_dock_phase_goes_on_from_the_dock() -> None:
+    """After a spare's re-plan, a docker held mid-DOCK (the camera on the tag, centimetres
+    from the face) docks from where it hovers; a docker held before its DOCK stages again."""
+    plan, ms = _missions("t5")
+    first = plan.steps[0].actions
+    stopped, staged = first[0].docking_master, first[1].docking_master
+    resumed = missions.resume_missions(
+        plan, {m.id: m.id for m in plan.modules}, ORIGIN, ms, 1, set(), set(), {(1, 0)}
+    )
+    phases = _step_phases(resumed.missions[stopped], 1)
+    assert [type(p) for p in phases] == [Dock] and phases[0].barrier
+    assert phases[0].tag_module == first[0].tag_module
+    phases = _step_phases(resumed.missions[staged], 1)
+    assert isinstance(phases[0], Stage) and phases[0].barrier
+    assert isinstance(phases[-1], Dock) and not phases[-1].barrier
+    again = missions.resume_missions(
+        plan, {m.id: m.id for m in plan.modules}, ORIGIN, ms, 1, set(), set()
+    )
+    assert isinstance(_step_phases(again.missions[stopped], 1)[0], Stage)
+    for later in (2, 3):  # the steps after are as planned either way
+        assert [_step_phases(m, later) for m in resumed.missions.values()] == [
+            _step_phases(m, later) for m in again.missions.values()
+        ]
+
+
+def test_the_ground_station_resumes_from_the_dock_only_docks_held_in_their_dock() -> None:
+    from types import SimpleNamespace
+
+    from gcs.assembly import Assembly, AssemblyOptions
+
+    shape = load_shape("square3")
+    assembly = Assembly(None, None, AssemblyOptions(shape=shape))  # type: ignore[arg-type]
+    plan = assembly.state.plan = make_plan(shape, "steps")
+    assembly.state.assignment = {m.id: m.id + 20 for m in plan.modules}
+    actions = plan.steps[0].actions
+    assert len(actions) >= 3
+    held = {a.docking_master + 20: PhaseKind.DOCK for a in actions}
+    held[actions[1].docking_master + 20] = PhaseKind.STAGE  # held before its DOCK began
+
+    def vehicle(v: int) -> SimpleNamespace:
+        word = ModeWord(3, held.get(v, PhaseKind.HOLD), AgentStatus.HELD, DockState.APPROACH)
+        return SimpleNamespace(agent=SimpleNamespace(mode_word=word))
+
+    assembly._vehicle = vehicle  # type: ignore[method-assign]
+    everyone = {(1, i) for i in range(len(actions))} - {(1, 1)}
+    assert assembly._stopped_in_dock(1, set(), failed=0) == everyone
+    assert assembly._stopped_in_dock(1, {(1, 0)}, failed=0) == everyone - {(1, 0)}
+    failed = actions[2].waiting[0]  # a module of that dock failed: it starts over
+    assert assembly._stopped_in_dock(1, set(), failed=failed) == everyone - {(1, 2)}
+    assert assembly._stopped_in_dock(0, set(), failed=0) == set()  # failed while staging
