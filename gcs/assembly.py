@@ -23,7 +23,8 @@ heartbeat's mode word. The run:
    With a spare, the failed module still alone (not docked yet) and the failure not an unplanned
    dock (onboard/phases.py UNPLANNED_DOCK: no spare undoes a dock), the failed vehicle is sent
    to land, everyone holds, the spare takes the module's place and the remaining steps are
-   issued again (new missions from the current step, the actions already docked left out).
+   issued again (new missions from the current step, the actions already docked left out;
+   a docker the hold stopped in its DOCK phase goes on from the DOCK, not staged again).
    Otherwise everything holds and the operator is told what failed and what to do.
 6. Ctrl-C / abort: every agent holds, then lands (the agent's abort command).
 7. An agent that restarts (its heartbeat comes back with no mission, IDLE) gets the phases it
