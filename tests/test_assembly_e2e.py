@@ -138,13 +138,11 @@ def test_a_spare_replaces_a_killed_agent(tmp_path: Path) -> None:
 def test_a_spare_replaces_an_agent_killed_while_a_neighbour_closes_its_dock(
     tmp_path: Path,
 ) -> None:
-    """Killed 0.7 s into step 1, module 3's silence holds everyone 3 s later, when module 1 is
-    centimetres from module 2's face: the magnets caught during the hold in 4 of 4 runs, and
-    the re-staged docker must still finish. Opt-in (a minute on the flights' worker). The
-    mechanism is tested in test_unplanned_dock.py; this flight also passed before it, when the
-    catch came before the STAGE began (the STAGE took command and flew the pair to the
-    stand-off); the CI failure it stands for (a STAGE stuck for 120 s, its setpoints ignored)
-    fits a catch during the STAGE."""
+    """Killed 0.7 s into step 1, module 3's silence holds everyone 3 s later, as step 1's docks
+    close: each dock is then made before the hold, caught by the magnets during it (4 of 4
+    runs before docks held in their DOCK resumed there), or stopped in its DOCK, and the
+    assembly must complete whichever it is. Opt-in (a minute on the flights' worker); the
+    agent's side is tested in test_unplanned_dock.py, the re-plan's in test_missions.py."""
     killed = threading.Event()
 
     def hook(run: DemoRun, k: int) -> None:
