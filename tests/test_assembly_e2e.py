@@ -139,9 +139,8 @@ def test_a_spare_replaces_an_agent_killed_while_a_neighbour_closes_its_dock(
     tmp_path: Path,
 ) -> None:
     """Killed 0.7 s into step 1, module 3's silence holds everyone 3 s later, as step 1's docks
-    close: each dock is then made before the hold, caught by the magnets during it (4 of 4
-    runs before docks held in their DOCK resumed there), or stopped in its DOCK, and the
-    assembly must complete whichever it is. Opt-in (a minute on the flights' worker); the
+    close: each dock is then made before the hold, caught by the magnets during it, or
+    stopped in its DOCK, and the assembly must complete whichever it is. Opt-in (a minute on the flights' worker); the
     agent's side is tested in test_unplanned_dock.py, the re-plan's in test_missions.py."""
     killed = threading.Event()
 
