@@ -29,7 +29,7 @@ heartbeat's mode word. The run:
 6. Ctrl-C / abort: every agent holds, then lands (the agent's abort command).
 7. An agent that restarts (its heartbeat comes back with no mission, IDLE) gets the phases it
    has left, from the first phase of the current step (or the next step, if it had finished
-   this one), re-numbered from 0, and is started again.
+   this one; from its DOCK if it died in it), re-numbered from 0, and is started again.
 
 While a run lasts the ground station sends a 1 Hz GCS HEARTBEAT to every agent: the agents'
 lost-ground-station failsafe (onboard/failsafe.py) holds, then lands, when they stop.
@@ -49,7 +49,7 @@ import threading
 import time
 from collections.abc import Callable, Sequence
 from concurrent.futures import ThreadPoolExecutor
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import TYPE_CHECKING, Any
 
 import networkx as nx
@@ -209,6 +209,8 @@ class Assembly:
         self._centre: tuple[float, float] = (0.0, 0.0)
         self._beating = threading.Event()  # set: stop the agents' heartbeat
         self._uploaded_at: dict[int, float] = {}  # vehicle -> when its mission was confirmed
+        # vehicle -> its agent's last mode word that was not IDLE, and when it was heard
+        self._last_word: dict[int, tuple[ModeWord, float]] = {}
         self._step_done: set[int] = set()  # vehicles done with the current step
         self._start_sent: dict[int, float] = {}  # vehicle -> when its last start was sent
         # plan step -> (the plan, module -> face -> partner)
@@ -662,6 +664,8 @@ class Assembly:
         if age > self.options.silent_after_s and not self._may_come_back(mission, k, age):
             return Failure(mission.module, mission.vehicle, k, f"agent silent for {age:.1f} s")
         word = v.agent.mode_word
+        if word is not None and word.status is not AgentStatus.IDLE:
+            self._last_word[mission.vehicle] = (word, v.agent.last_heartbeat)
         if self._restarted(mission.vehicle, v):
             return self._rejoin(mission, k, pending)
         if word is not None and word.status is AgentStatus.FAILED:
@@ -747,9 +751,11 @@ class Assembly:
         if first not in mission.steps:  # it had finished everything: nothing left to give it
             self._uploaded_at[vid] = self.session.clock()
             return None
-        remaining = remaining_mission(mission, first)
+        in_dock = self._died_in_dock(mission, first) if first == k else None
+        remaining = remaining_mission(mission, first, in_dock)
         self.log("decision", durable=True, what="rejoin", vehicle=vid, module=mission.module,
-                 from_step=first, items=len(remaining.phases))  # fmt: skip
+                 from_step=first, from_dock=in_dock is not None,
+                 items=len(remaining.phases))  # fmt: skip
         result = self.agents.upload_verified(s.keys[vid], remaining.phases)
         self.log("upload", vehicle=vid, ok=result.ok, items=len(remaining.phases),
                  attempts=result.attempts, resends=result.resends, reason=result.reason,
@@ -767,6 +773,23 @@ class Assembly:
         if first == k:
             self._send_start(vid, remaining.steps[k][0], pending)
         return None
+
+    def _died_in_dock(self, mission: AgentMission, k: int) -> int | None:
+        """The DOCK phase of step k the restarted agent was running or held in when last heard
+        (for this mission), or None. It goes on from there: its vehicle held where the camera
+        had the tag, and staging again by GPS near the face misses by the GPS error (see
+        add_dock_steps `from_dock`)."""
+        last = self._last_word.get(mission.vehicle)
+        uploaded = self._uploaded_at.get(mission.vehicle)
+        if last is None or uploaded is None or last[1] <= uploaded:
+            return None
+        word = last[0]
+        first, final = mission.steps[k]
+        if word.kind != PhaseKind.DOCK or not first <= word.seq <= final:
+            return None
+        if word.status not in (AgentStatus.RUNNING, AgentStatus.HELD):
+            return None
+        return word.seq
 
     # -- faults ----------------------------------------------------------------------------
 
@@ -937,13 +960,19 @@ class Assembly:
             raise KeyboardInterrupt
 
 
-def remaining_mission(mission: AgentMission, first_step: int) -> AgentMission:
-    """The phases of `mission` from step `first_step` on, renumbered from seq 0."""
-    offset = mission.steps[first_step][0]
+def remaining_mission(
+    mission: AgentMission, first_step: int, from_seq: int | None = None
+) -> AgentMission:
+    """The phases of `mission` from step `first_step` on, renumbered from seq 0. `from_seq` (a
+    phase of that step): start there instead, that phase waiting for the start (a barrier)."""
+    offset = mission.steps[first_step][0] if from_seq is None else from_seq
     out = AgentMission(vehicle=mission.vehicle, module=mission.module)
     out.phases = list(mission.phases[offset:])
+    out.phases[0] = replace(out.phases[0], barrier=True)
     out.steps = {
-        k: (a - offset, b - offset) for k, (a, b) in mission.steps.items() if k >= first_step
+        k: (max(a - offset, 0), b - offset)
+        for k, (a, b) in mission.steps.items()
+        if k >= first_step
     }
     out.roles = {k: r for k, r in mission.roles.items() if k >= first_step}
     return out

@@ -7,8 +7,9 @@ ALIGN or APPROACH (its heartbeat's mode word, as the ground station sees it), it
 gets SIGKILL; the vehicle, no longer fed setpoints, holds (the autopilot's offboard-loss
 failsafe), and the agent is started again with the same command line. The ground station's
 defaults tolerate the silence (no spare could take the module's place, so it waits up to
-`restart_grace_s` beyond the 3 s silence rule), sees the restarted agent IDLE, uploads the phases it has left (STAGE + DOCK of the docking step, no takeoff) and
-starts them; the dock is flown again from the start and made once.
+`restart_grace_s` beyond the 3 s silence rule), sees the restarted agent IDLE, uploads the
+phases it has left from the DOCK it died in (no STAGE, no takeoff) and starts them; the dock
+is flown again from where the vehicle held and made once.
 """
 
 from __future__ import annotations
@@ -132,7 +133,9 @@ def test_an_agent_killed_mid_dock_restarts_rejoins_and_docks_once(tmp_path: Path
     uploads = [e for e in events if e["kind"] == "upload" and e["vehicle"] == vid]
     assert [u.get("rejoin", False) for u in uploads] == [False, True]
     assert all(u["ok"] for u in uploads)
-    assert uploads[1]["items"] == 2 < uploads[0]["items"]  # STAGE + DOCK again, no TAKEOFF
+    # It died in its DOCK: the DOCK again, from where its vehicle held (no STAGE, no TAKEOFF).
+    assert rejoin["from_dock"] is True
+    assert uploads[1]["items"] == 1 < uploads[0]["items"]
     assert not any(e["kind"] == "failure" for e in events)
     awaited = [e for e in events if e.get("what") == "await_restart"]
     assert all(e["vehicle"] == vid for e in awaited)

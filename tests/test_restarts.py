@@ -208,6 +208,36 @@ def test_remaining_mission_is_renumbered_from_the_step() -> None:
     assert rest.phases[0].barrier  # waits for the ground station's start
 
 
+def test_an_agent_that_died_in_its_dock_gets_its_phases_from_the_dock() -> None:
+    from onboard.phases import AgentStatus, Dock, DockState, ModeWord, PhaseKind
+
+    plan = make_plan(load_shape("t5"), "steps")
+    missions = build_missions(plan, {m.id: m.id for m in plan.modules}, ORIGIN, (0.0, 0.0))
+    docker = plan.steps[0].actions[0].docking_master
+    mission = missions.missions[docker]
+    first, final = mission.steps[1]
+    dock_seq = next(n for n in range(first, final + 1) if isinstance(mission.phases[n], Dock))
+    assert dock_seq > first  # it stages first
+    rest = remaining_mission(mission, 1, dock_seq)
+    assert isinstance(rest.phases[0], Dock) and rest.phases[0].barrier
+    assert rest.phases[1:] == mission.phases[dock_seq + 1 :]
+    assert rest.steps[1] == (0, final - dock_seq)
+    assert rest.steps[2] == tuple(n - dock_seq for n in mission.steps[2])
+
+    assembly = Assembly(None, None, AssemblyOptions(shape=load_shape("t5")))  # type: ignore[arg-type]
+    assembly._uploaded_at[docker] = 10.0
+
+    def heard(seq: int, kind: PhaseKind, status: AgentStatus, at: float = 11.0) -> int | None:
+        assembly._last_word[docker] = (ModeWord(seq, kind, status, DockState.ALIGN), at)
+        return assembly._died_in_dock(mission, 1)
+
+    assert heard(dock_seq, PhaseKind.DOCK, AgentStatus.RUNNING) == dock_seq
+    assert heard(dock_seq, PhaseKind.DOCK, AgentStatus.HELD) == dock_seq
+    assert heard(first, PhaseKind.STAGE, AgentStatus.RUNNING) is None  # stages again
+    assert heard(dock_seq, PhaseKind.DOCK, AgentStatus.FAILED) is None  # a failed dock
+    assert heard(dock_seq, PhaseKind.DOCK, AgentStatus.RUNNING, at=9.0) is None  # older mission
+
+
 @pytest.mark.parametrize(
     "content",
     ["", '{"t":1,"kind":"decision"}\n', '{"t":1,"kind":"mission_start","plan":{}}\n', "\x00\xff"],
