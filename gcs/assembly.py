@@ -783,13 +783,7 @@ class Assembly:
         uploaded = self._uploaded_at.get(mission.vehicle)
         if last is None or uploaded is None or last[1] <= uploaded:
             return None
-        word = last[0]
-        first, final = mission.steps[k]
-        if word.kind != PhaseKind.DOCK or not first <= word.seq <= final:
-            return None
-        if word.status not in (AgentStatus.RUNNING, AgentStatus.HELD):
-            return None
-        return word.seq
+        return _dock_phase(last[0], mission, k)
 
     # -- faults ----------------------------------------------------------------------------
 
@@ -900,17 +894,19 @@ class Assembly:
         hold stopped in its DOCK phase (its agent's heartbeat: HELD in a DOCK), the failed
         module in neither part: they go on from the DOCK (add_dock_steps `from_dock`)."""
         s = self.state
-        assert s.plan is not None
+        assert s.plan is not None and s.missions is not None
         if plan_step < 1:
             return set()
+        k = plan_step - s.missions.first_step + 1
         stopped = set()
         for index, action in enumerate(s.plan.steps[plan_step - 1].actions):
             assert isinstance(action, DockAction)
             if (plan_step, index) in done or failed in (*action.docking, *action.waiting):
                 continue
-            v = self._vehicle(s.assignment[action.docking_master])
+            mission = s.missions.missions[action.docking_master]
+            v = self._vehicle(mission.vehicle)
             word = v.agent.mode_word if v is not None and v.agent is not None else None
-            if word is not None and word.status is AgentStatus.HELD and word.kind == PhaseKind.DOCK:
+            if _dock_phase(word, mission, k) is not None:
                 stopped.add((plan_step, index))
         return stopped
 
@@ -979,6 +975,17 @@ def remaining_mission(
 
 
 _RUN_STATES = (AgentStatus.RUNNING, AgentStatus.DONE, AgentStatus.FAILED, AgentStatus.LANDING)
+
+
+def _dock_phase(word: ModeWord | None, mission: AgentMission, k: int) -> int | None:
+    """The seq of a DOCK of `mission`'s step k that `word` says its agent is running or is
+    held in (the hold stopped it there), or None."""
+    if word is None or word.kind != PhaseKind.DOCK:
+        return None
+    if word.status not in (AgentStatus.RUNNING, AgentStatus.HELD):
+        return None
+    first, final = mission.steps.get(k, (1, 0))
+    return word.seq if first <= word.seq <= final else None
 
 
 def _status(v: Vehicle | None) -> AgentStatus | None:

@@ -610,14 +610,19 @@ def test_the_ground_station_resumes_from_the_dock_only_docks_held_in_their_dock(
     shape = load_shape("square3")
     assembly = Assembly(None, None, AssemblyOptions(shape=shape))  # type: ignore[arg-type]
     plan = assembly.state.plan = make_plan(shape, "steps")
-    assembly.state.assignment = {m.id: m.id + 20 for m in plan.modules}
+    assignment = assembly.state.assignment = {m.id: m.id + 20 for m in plan.modules}
+    ms = assembly.state.missions = build_missions(plan, assignment, ORIGIN, (0.0, 0.0))
     actions = plan.steps[0].actions
     assert len(actions) >= 3
+    by_vehicle = ms.by_vehicle()
     held = {a.docking_master + 20: PhaseKind.DOCK for a in actions}
     held[actions[1].docking_master + 20] = PhaseKind.STAGE  # held before its DOCK began
 
     def vehicle(v: int) -> SimpleNamespace:
-        word = ModeWord(3, held.get(v, PhaseKind.HOLD), AgentStatus.HELD, DockState.APPROACH)
+        kind = held.get(v, PhaseKind.HOLD)
+        first, dock = by_vehicle[v].steps[1]  # a docker's step: STAGE ... DOCK
+        seq = dock if kind == PhaseKind.DOCK else first
+        word = ModeWord(seq, kind, AgentStatus.HELD, DockState.APPROACH)
         return SimpleNamespace(agent=SimpleNamespace(mode_word=word))
 
     assembly._vehicle = vehicle  # type: ignore[method-assign]
