@@ -47,7 +47,7 @@ import dataclasses
 import math
 import threading
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field, replace
 from typing import TYPE_CHECKING, Any
@@ -871,21 +871,25 @@ class Assembly:
                     return False
         return True
 
-    def _done_actions(self, plan_step: int) -> set[tuple[int, int]]:
-        """(step, action index) of the docks of `plan_step` whose docking master is done."""
+    def _docks_of(self, plan_step: int) -> Iterator[tuple[int, DockAction, AgentMission, int]]:
+        """(action index, action, its docking master's mission, mission step) of each dock of
+        `plan_step` (none for staging, plan step 0)."""
         s = self.state
         assert s.plan is not None and s.missions is not None
         if plan_step < 1:
-            return set()
+            return
         k = plan_step - s.missions.first_step + 1
-        done = set()
-        step = s.plan.steps[plan_step - 1]
-        for index, action in enumerate(step.actions):
+        for index, action in enumerate(s.plan.steps[plan_step - 1].actions):
             assert isinstance(action, DockAction)
-            mission = s.missions.missions[action.docking_master]
-            if k in mission.steps and self._completed(mission, k):
-                done.add((plan_step, index))
-        return done
+            yield index, action, s.missions.missions[action.docking_master], k
+
+    def _done_actions(self, plan_step: int) -> set[tuple[int, int]]:
+        """(step, action index) of the docks of `plan_step` whose docking master is done."""
+        return {
+            (plan_step, index)
+            for index, _, mission, k in self._docks_of(plan_step)
+            if k in mission.steps and self._completed(mission, k)
+        }
 
     def _stopped_in_dock(
         self, plan_step: int, done: set[tuple[int, int]], failed: int
@@ -893,17 +897,10 @@ class Assembly:
         """(step, action index) of the docks of `plan_step` not done whose docking master the
         hold stopped in its DOCK phase (its agent's heartbeat: HELD in a DOCK), the failed
         module in neither part: they go on from the DOCK (add_dock_steps `from_dock`)."""
-        s = self.state
-        assert s.plan is not None and s.missions is not None
-        if plan_step < 1:
-            return set()
-        k = plan_step - s.missions.first_step + 1
         stopped = set()
-        for index, action in enumerate(s.plan.steps[plan_step - 1].actions):
-            assert isinstance(action, DockAction)
+        for index, action, mission, k in self._docks_of(plan_step):
             if (plan_step, index) in done or failed in (*action.docking, *action.waiting):
                 continue
-            mission = s.missions.missions[action.docking_master]
             v = self._vehicle(mission.vehicle)
             word = v.agent.mode_word if v is not None and v.agent is not None else None
             if _dock_phase(word, mission, k) is not None:
