@@ -23,6 +23,7 @@ import platform
 import statistics
 import sys
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -32,7 +33,13 @@ _HERE = Path(__file__).resolve().parent
 sys.path[:] = [p for p in sys.path if Path(p or ".").resolve() != _HERE]
 
 from planner.api import make_plan  # noqa: E402
-from planner.distance import plan_distance  # noqa: E402
+from planner.distance import (  # noqa: E402
+    DISTANCE_GOAL,
+    STEP_TRADE,
+    StepTrade,
+    choose_steps,
+    plan_distance,
+)
 from planner.plan import Plan  # noqa: E402
 from planner.random_shapes import random_polyomino  # noqa: E402
 from planner.shapes import Shape, load_shape  # noqa: E402
@@ -97,7 +104,7 @@ NOTES = [
     "shorter than the best is clearly better (hourglass41 seed 1: 7 steps at 1.097 chosen "
     "over 8 steps 1.5 % shorter), so a fourth budget needs a different step-trade rule.",
     "",
-    "What is used now (planner/distance.py): up to 32 modules the budget goes to +3 (the "
+    "What was used from then (planner/distance.py): up to 32 modules the budget goes to +3 (the "
     "brief's limit) and the cheapest greedy tree of that budget is also rebuilt by the "
     "nested pilot (16 options, each completed by the pilot of 8; never costlier than the "
     "pilot, tests/test_distance.py), and the step trade charges every step above the fewest "
@@ -113,6 +120,18 @@ NOTES = [
     "up to 39 s, the machine shared at a load of 4-7); from 41 modules on only the step "
     "trade changed (the 1,000-module row: 11.3 s CPU against 15.3 s in the table before, the "
     "machine was quieter).",
+    "",
+    "The step trade (2026-12-14). The 1 % rule above took +2 docking steps over the steps "
+    "planner in 11 of these 15 instances and +3 in 3 (square3 seeds 1 and 2 in 6 steps where "
+    "the steps planner needs 4, for 2.5-3.5 % less distance). A docking step costs every "
+    "module a stage and a camera approach (tens of seconds in the flights of tests/) and is "
+    "one more dock that can fail, while 3 % of the distance is under a metre per module "
+    "here. So the default now asks 3 % per step, and never takes fewer steps than the fewest "
+    "whose distance meets the 1.10 goal while some count meets it (bridge24 seed 1 needs 8, "
+    "its 7-step plan flies 1.109). The plans built per step count are unchanged; only the "
+    "choice among them moved (the trade table above). `modquad-gcs plan --algorithm "
+    "distance` takes `--max-steps N`, `--step-trade PCT` and `--distance-goal R` to choose "
+    "otherwise per plan, and prints the distance of every step count it found.",
     "",
 ]
 
@@ -136,7 +155,13 @@ def timed_plan(shape: Shape, starts: dict) -> tuple[Plan, float, float]:
     return plan, time.perf_counter() - wall, time.process_time() - cpu
 
 
-def row(shape: Shape, seed: int, with_path: bool) -> tuple[str, float, float, int]:
+@dataclass
+class Result:
+    metrics: dict
+    steps_planner_steps: int
+
+
+def row(shape: Shape, seed: int, with_path: bool) -> tuple[str, Result]:
     n = len(shape)
     starts = starts_for(n, seed)
     plan, wall, cpu = timed_plan(shape, starts)
@@ -153,9 +178,56 @@ def row(shape: Shape, seed: int, with_path: bool) -> tuple[str, float, float, in
         f"| {shape.name} | {n} | {seed} | {reference:.1f} | **{ratio:.3f}** | "
         f"{m['placement_reference_m']:.1f} | {m['placement_ratio']:.3f} | "
         f"{m['docking_steps']} | {path} | {steps_ratio:.3f} / {steps_plan.docking_steps} | "
-        f"{m['lower_bound_steps']} | {wall:.2f} / {cpu:.2f} |"
+        f"{m['lower_bound_steps']} | {by_steps(m)} | {wall:.2f} / {cpu:.2f} |"
     )
-    return line, ratio, m["placement_ratio"], m["docking_steps"] - steps_plan.docking_steps
+    return line, Result(m, steps_plan.docking_steps)
+
+
+def by_steps(metrics: dict) -> str:
+    """Ratio of the least distance found per docking step count; the chosen one in bold."""
+    reference = metrics["reference_distance_m"]
+    parts = []
+    for steps, total in metrics.get("distance_by_steps", {}).items():
+        text = f"{steps}: {total / reference:.3f}"
+        parts.append(f"**{text}**" if int(steps) == metrics["docking_steps"] else text)
+    return ", ".join(parts) or "-"
+
+
+TRADES = (
+    ("0 (least distance)", StepTrade(per_step=0.0)),
+    ("1 (the default before 2026-12-14)", StepTrade(per_step=0.01)),
+    ("2", StepTrade(per_step=0.02)),
+    (f"{STEP_TRADE * 100:g} (default)", StepTrade()),
+    ("100 (fewest steps within the goal)", StepTrade(per_step=1.0)),
+)
+
+
+def trade_table(results: list[Result]) -> list[str]:
+    """What other `--step-trade` values pick on the same instances: the step counts are
+    re-chosen from each plan's `distance_by_steps` (planner/distance.py choose_steps)."""
+    lines = [
+        "The step trade on these instances (`--step-trade PCT`, distance goal "
+        f"{DISTANCE_GOAL:.2f}; re-chosen from each row's distance per docking step count):",
+        "",
+        "| step trade (%) | within the goal | median ratio | worst ratio | docking steps "
+        "minus the steps planner's | median | total |",
+        "|---|---:|---:|---:|---|---:|---:|",
+    ]
+    for label, trade in TRADES:
+        ratios, extras = [], []
+        for r in results:
+            totals = {int(k): v for k, v in r.metrics["distance_by_steps"].items()}
+            reference = r.metrics["reference_distance_m"]
+            steps = choose_steps(totals, trade, reference)
+            ratios.append(totals[steps] / reference)
+            extras.append(steps - r.steps_planner_steps)
+        lines.append(
+            f"| {label} | {sum(x <= GOAL for x in ratios)}/{len(ratios)} | "
+            f"{statistics.median(ratios):.3f} | {max(ratios):.3f} | "
+            f"{', '.join(f'{e:+d}' for e in extras)} | {statistics.median(extras):+g} | "
+            f"{sum(extras):+d} |"
+        )
+    return lines
 
 
 def timing(n: int) -> str:
@@ -166,7 +238,7 @@ def timing(n: int) -> str:
         f"| {shape.name} | {n} | 0 | {m['reference_distance_m']:.1f} | "
         f"**{m['distance_ratio']:.3f}** | {m['placement_reference_m']:.1f} | "
         f"{m['placement_ratio']:.3f} | {m['docking_steps']} | - | - | "
-        f"{m['lower_bound_steps']} | {wall:.1f} / {cpu:.1f} |"
+        f"{m['lower_bound_steps']} | {by_steps(m)} | {wall:.1f} / {cpu:.1f} |"
     )
 
 
@@ -178,20 +250,20 @@ def main() -> None:
     lines = [
         "| shape | n | seed | reference (m) | ratio (assign) | attainable (m) | "
         "ratio to attainable | docking steps | paper path: ratio / steps | "
-        "steps planner: ratio / steps | ceil(log2 n) | time (s): wall / CPU |",
-        "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
+        "steps planner: ratio / steps | ceil(log2 n) | ratio by docking steps | "
+        "time (s): wall / CPU |",
+        "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---|---:|",
     ]
-    ratios = []
-    attainable = []
-    extra_steps = []
+    results = []
     for shape in shapes(args.quick):
         for seed in SEEDS:
-            line, ratio, placement_ratio, extra = row(shape, seed, with_path=len(shape) <= 64)
+            line, result = row(shape, seed, with_path=len(shape) <= 64)
             lines.append(line)
-            ratios.append(ratio)
-            attainable.append(placement_ratio)
-            extra_steps.append(extra)
+            results.append(result)
             print(line, flush=True)
+    ratios = [r.metrics["distance_ratio"] for r in results]
+    attainable = [r.metrics["placement_ratio"] for r in results]
+    extra_steps = [r.metrics["docking_steps"] - r.steps_planner_steps for r in results]
     if not args.quick:
         line = timing(args.large)
         lines.append(line)
@@ -231,8 +303,11 @@ def main() -> None:
             f"attainable bound in {within_attainable}/{len(attainable)} (median "
             f"{statistics.median(attainable):.3f}, worst {max(attainable):.3f}). Docking "
             f"steps minus the steps planner's: {', '.join(f'{e:+d}' for e in extra_steps)} "
-            "(the planner tries up to +3 up to 32 modules, +2 beyond, and counts each step "
-            "above the fewest as 1 % more distance).",
+            "(the planner tries up to +3 up to 32 modules, +2 beyond; the step trade passes "
+            f"over step counts above {DISTANCE_GOAL:.2f} x the reference while one meets it, "
+            f"then one more step must save {STEP_TRADE * 100:g} % of the distance).",
+            "",
+            *trade_table(results),
             "",
             *NOTES,
         ]

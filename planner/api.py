@@ -1,11 +1,12 @@
 """The single planning entry point used by the CLI and the ground station: `make_plan`.
 
-Planners are looked up in PLANNERS by algorithm name. Each takes (shape, progress, starts)
-and returns a Plan over module ids 1..n (the steps planner numbers them in
+Planners are looked up in PLANNERS by algorithm name. Each takes (shape, progress, starts,
+trade) and returns a Plan over module ids 1..n (the steps planner numbers them in
 `Shape.sorted_cells()` order; the distance planner gives module i the cell it assigns it,
 so ids match the starts); `make_plan` then
 attaches start positions (if given) and fills the metrics that do not depend on the algorithm
-(total_distance_m through planner.distance_model).
+(total_distance_m through planner.distance_model). `trade` (docking steps against distance,
+planner.distance.StepTrade) means something to the distance planner only.
 """
 
 from __future__ import annotations
@@ -13,26 +14,34 @@ from __future__ import annotations
 from collections.abc import Callable, Mapping
 
 from planner.assembly import ProgressFn, plan_assembly
-from planner.distance import plan_distance
+from planner.distance import StepTrade, plan_distance
 from planner.distance_model import total_distance_m
 from planner.errors import InputError
 from planner.plan import Plan, Point
 from planner.shapes import Shape
 from planner.starts import check_starts
 
-PlannerFn = Callable[[Shape, ProgressFn | None, Mapping[int, Point] | None], Plan]
+PlannerFn = Callable[[Shape, ProgressFn | None, Mapping[int, Point] | None, StepTrade | None], Plan]
 
 
 def _plan_steps(
-    shape: Shape, progress: ProgressFn | None, starts: Mapping[int, Point] | None
+    shape: Shape,
+    progress: ProgressFn | None,
+    starts: Mapping[int, Point] | None,
+    trade: StepTrade | None,
 ) -> Plan:
+    if trade is not None:  # it already takes the fewest steps it can find
+        raise InputError("a step budget (max steps, step trade) needs algorithm 'distance'")
     return plan_assembly(shape, progress=progress)
 
 
 def _plan_distance(
-    shape: Shape, progress: ProgressFn | None, starts: Mapping[int, Point] | None
+    shape: Shape,
+    progress: ProgressFn | None,
+    starts: Mapping[int, Point] | None,
+    trade: StepTrade | None,
 ) -> Plan:
-    return plan_distance(shape, starts, progress)
+    return plan_distance(shape, starts, progress, trade=trade or StepTrade())
 
 
 # ---- Dispatch table: algorithm name -> planner. -----------------------------------------
@@ -49,6 +58,7 @@ def make_plan(
     algorithm: str = "steps",
     starts: Mapping[int, Point] | None = None,
     progress: ProgressFn | None = None,
+    trade: StepTrade | None = None,
 ) -> Plan:
     """Plan the assembly of `shape` with `algorithm`; starts (id -> metres) are optional."""
     planner = PLANNERS.get(algorithm)
@@ -61,7 +71,7 @@ def make_plan(
         raise InputError(f"unknown algorithm {algorithm!r} (available: {available})")
     if starts is not None:
         check_starts(starts, len(shape))
-    plan = planner(shape, progress, starts)
+    plan = planner(shape, progress, starts, trade)
     if starts is not None:
         for module in plan.modules:
             module.start = tuple(float(v) for v in starts[module.id])  # type: ignore[assignment]

@@ -44,8 +44,13 @@ Strategies:
     node that the score does not). The POLISH cheapest greedy trees and every pilot tree per
     step count get a pairwise-swap local search over which module sits on which cell (exact
     total; only the docks touching the two cells change) with a few seeded random kicks.
-    The plan with the least distance wins, each docking step above the fewest counted as
-    STEP_TRADE more distance (`_choose`).
+    Then the step trade: step counts whose plan flies more than DISTANCE_GOAL x
+    the reference are passed over while a count that meets it exists, and from the fewest
+    steps left each step more is taken only if it saves STEP_TRADE of the distance
+    (`choose_steps`).
+    `StepTrade` lets the caller cap the budgets, set that charge and the goal
+    (`modquad-gcs plan --max-steps N --step-trade PCT --distance-goal R`); the metrics record
+    the least distance found per step count (`distance_by_steps`) so the trade is visible.
 """
 
 from __future__ import annotations
@@ -89,7 +94,12 @@ STRATEGIES = ("assign", "path")
 EXTRA_STEPS = 2  # budgets tried above the steps planner's count
 EXTRA_STEPS_SMALL = 3  # up to SMALL_MODULES (the depth binds most there; trees are cheap)
 EXTRA_STEPS_LARGE = 1  # above LARGE_MODULES (each tree there takes seconds)
-STEP_TRADE = 0.01  # one more docking step must save more than 1 % of the distance
+# One more docking step must save 3 % of the distance: a step costs every module a stage and a
+# camera approach (tens of seconds) and is one more dock that can fail, while 3 % of the
+# distance is under a metre per module on the benchmark's 50 m box (benchmarks/distance.py
+# measured 1 %, 2 %, 3 %: 3 % keeps 15/15 within the goal at +1 step median, 1 % at +2).
+STEP_TRADE = 0.03
+DISTANCE_GOAL = 1.10  # fewer steps than needed to fly within 1.10 x the reference: not taken
 SMALL_MODULES = 32
 ROOT_CANDIDATES = 3  # final-master choices tried (1 above LARGE_MODULES)
 ROOT_POOL = 12  # cheapest attainable placements found (the final master's are among them)
@@ -120,6 +130,29 @@ PILOT_MIN_CELLS = 3  # smaller nodes: greedy (a 2-cell node has one option anywa
 NESTED_PILOT_OPTIONS = (16, PILOT_OPTIONS)
 
 
+@dataclass(frozen=True)
+class StepTrade:
+    """What the caller accepts in docking steps for less distance.
+
+    `max_steps`: no plan with more docking steps (None: the budgets stop EXTRA_STEPS_SMALL
+    (up to SMALL_MODULES modules) or EXTRA_STEPS above the steps planner's count; a larger
+    cap does not raise that). `per_step`: the fraction of the distance one more step must
+    save to be taken (0: the least distance found at any step count). `goal`: step counts
+    whose distance exceeds goal x the reference are not taken while some count meets it."""
+
+    max_steps: int | None = None
+    per_step: float = STEP_TRADE
+    goal: float = DISTANCE_GOAL
+
+    def __post_init__(self) -> None:
+        if self.max_steps is not None and self.max_steps < 1:
+            raise InputError(f"max steps {self.max_steps}: must be at least 1")
+        if not (math.isfinite(self.per_step) and 0.0 <= self.per_step <= 1.0):
+            raise InputError(f"step trade {self.per_step!r}: must be a fraction from 0 to 1")
+        if not (math.isfinite(self.goal) and self.goal >= 1.0):
+            raise InputError(f"distance goal {self.goal!r}: must be a ratio of 1 or more")
+
+
 def plan_distance(
     shape: Shape,
     starts: Mapping[int, Point] | None,
@@ -127,15 +160,18 @@ def plan_distance(
     strategy: str = "assign",
     width: float = DEFAULT_MODULE_WIDTH_M,
     extra_steps: int | None = None,
+    trade: StepTrade = StepTrade(),
 ) -> Plan:
     """A distance-minimal plan: module id i (from `starts`) ends on the cell it is given.
 
     `extra_steps`: budgets tried above the steps planner's count (None: EXTRA_STEPS_SMALL up
-    to SMALL_MODULES modules, else EXTRA_STEPS)."""
+    to SMALL_MODULES modules, else EXTRA_STEPS); `trade` caps them and prices a step."""
     if starts is None:
         raise InputError("algorithm 'distance' needs start positions (--starts STARTS.json)")
     if strategy not in STRATEGIES:
         raise InputError(f"unknown distance strategy {strategy!r} ({', '.join(STRATEGIES)})")
+    if strategy == "path" and trade != StepTrade():
+        raise InputError("the paper's path strategy has no step budget (max steps, step trade)")
     started = time.perf_counter()
     cells = shape.sorted_cells()
     n = len(cells)
@@ -147,13 +183,15 @@ def plan_distance(
     reference = reference_placement(points, cells, width)
     offsets = cell_positions(cells, width)
     placements = best_root_placements(points, offsets, ROOT_POOL, near=reference.translation)
+    by_steps: dict[int, tuple[float, Plan]] = {}
     if n == 1:
         plan = _single(cells, points, width)
     elif strategy == "path":
         plan = _path_strategy(cells, points, width)
     else:
         roots = _root_candidates(cells, points, offsets, placements, reference)
-        plan = _assign_strategy(cells, points, width, roots, extra_steps, progress)
+        by_steps = _assign_strategy(cells, points, width, roots, extra_steps, trade, progress)
+        plan = _choose(by_steps, trade, reference.cost_m)
     total = total_distance_m(plan)
     assert total is not None
     # The plan's own placement with straight flights bounds both references from above
@@ -172,6 +210,10 @@ def plan_distance(
         "strategy": strategy,
         "planning_time_s": round(time.perf_counter() - started, 4),
     }
+    if by_steps:  # the trade the step budget offered: least distance found per step count
+        plan.metrics["distance_by_steps"] = {
+            str(steps): round(total, 6) for steps, (total, _) in sorted(by_steps.items())
+        }
     return plan
 
 
@@ -656,14 +698,23 @@ def _assign_strategy(
     width: float,
     roots: list[tuple[int, int]],
     extra_steps: int,
+    trade: StepTrade,
     progress: ProgressFn | None,
-) -> Plan:
+) -> dict[int, tuple[float, Plan]]:
+    """The least-distance plan found per docking step count, with its distance."""
     n = len(cells)
     offsets = cell_positions(cells, width)
     large = n > LARGE_MODULES
     base_steps = plan_assembly(Shape(frozenset(cells))).docking_steps
     if large:
         extra_steps = min(extra_steps, EXTRA_STEPS_LARGE)
+    if trade.max_steps is not None:
+        if trade.max_steps < base_steps:
+            raise InputError(
+                f"max steps {trade.max_steps}: the planner needs {base_steps} docking steps "
+                f"for this shape (the steps planner's count)"
+            )
+        extra_steps = min(extra_steps, trade.max_steps - base_steps)
     variants = _split_variants(n)
     cache = _SplitCache(width, max(variants))
     built: dict[int, list[_Built]] = {}
@@ -693,7 +744,7 @@ def _assign_strategy(
     for steps, candidates in chosen.items():
         polished = [_polish(cells, width, b, partners) for b in candidates]
         best_by_budget[steps] = min(polished, key=lambda p: p[0])
-    return _choose(best_by_budget)
+    return best_by_budget
 
 
 def _split_variants(n: int) -> tuple[int, ...]:
@@ -705,17 +756,27 @@ def _split_variants(n: int) -> tuple[int, ...]:
     return SPLITS_SMALL if n <= VARIANTS_MAX_MODULES else SPLITS_SMALL[-1:]
 
 
-def _choose(best_by_budget: dict[int, tuple[float, Plan]]) -> Plan:
-    """The least distance with each step above the fewest counted as STEP_TRADE more: one
-    more step is taken only when it saves that much. (Comparing every step count with the
-    least-distance plan instead, as before, could take a plan two steps shorter within 2 %
-    of it while the plan one step shorter was clearly better than that one.)"""
-    fewest = min(best_by_budget)
+def choose_steps(totals: Mapping[int, float], trade: StepTrade, reference_m: float) -> int:
+    """The step count the trade takes, given the least distance found per count: from the
+    fewest steps whose distance meets the goal (the fewest found when none does), the least
+    distance with each step above them counted as `trade.per_step` more, so one more step is
+    taken only when it saves that much. (Comparing every step count with the least-distance
+    plan instead, as once, could take a plan two steps shorter within 2 % of it while the
+    plan one step shorter was clearly better than that one.)"""
+    within = [steps for steps, total in totals.items() if total <= trade.goal * reference_m]
+    fewest = min(within or totals)
 
     def charged(steps: int) -> tuple[float, int]:
-        return best_by_budget[steps][0] * (1 + STEP_TRADE) ** (steps - fewest), steps
+        return totals[steps] * (1 + trade.per_step) ** (steps - fewest), steps
 
-    return best_by_budget[min(best_by_budget, key=charged)][1]
+    return min((steps for steps in totals if steps >= fewest), key=charged)
+
+
+def _choose(
+    best_by_budget: dict[int, tuple[float, Plan]], trade: StepTrade, reference_m: float
+) -> Plan:
+    totals = {steps: total for steps, (total, _) in best_by_budget.items()}
+    return best_by_budget[choose_steps(totals, trade, reference_m)][1]
 
 
 @dataclass

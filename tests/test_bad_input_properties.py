@@ -361,6 +361,18 @@ GCS_BAD_COMMANDS = st.one_of(
         st.text(max_size=8).filter(lambda t: t not in ("steps", "distance")),
     ),
     st.builds(
+        lambda n: ["plan", "square3", "--algorithm=distance", f"--max-steps={n}"],
+        bad_int_for(1, 10**1000),
+    ),
+    st.builds(
+        lambda v: ["plan", "square3", "--algorithm=distance", f"--step-trade={v}"],
+        bad_float_for(lambda x: 0.0 <= x <= 100.0),
+    ),
+    st.builds(
+        lambda v: ["plan", "square3", "--algorithm=distance", f"--distance-goal={v}"],
+        bad_float_for(lambda x: math.isfinite(x) and x >= 1.0),
+    ),
+    st.builds(
         lambda s: ["assemble", "square3", LINK0, f"--spares={s}"],
         bad_int_for(0, 10**1000).filter(lambda t: not t.isdigit()),
     ),

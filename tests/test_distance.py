@@ -20,7 +20,13 @@ from planner.assignment import (
     cell_positions,
     reference_placement,
 )
-from planner.distance import hamiltonian_path, path_length, plan_distance
+from planner.distance import (
+    StepTrade,
+    choose_steps,
+    hamiltonian_path,
+    path_length,
+    plan_distance,
+)
 from planner.distance_model import module_positions_after, total_distance_m
 from planner.errors import InputError
 from planner.master import select_master
@@ -28,7 +34,7 @@ from planner.plan import Plan, load_plan
 from planner.random_shapes import random_polyomino
 from planner.shapes import Shape, load_shape
 from planner.validate import validate_plan
-from tests.cli_helpers import run_gcs
+from tests.cli_helpers import run_gcs, run_main
 
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 # Not a theorem: the largest ratio seen over many random instances was well below this;
@@ -162,17 +168,26 @@ def test_nested_pilot_trees_never_fly_more_than_pilot_trees(
 
 
 def test_each_step_above_the_fewest_must_save_its_share_of_the_distance() -> None:
-    plans = {steps: make_plan(load_shape("t5"), "steps") for steps in (7, 8, 9)}
+    def choose(totals: dict[int, float], per_step: float) -> int:
+        return choose_steps(totals, StepTrade(per_step=per_step, goal=10.0), 100.0)
 
-    def choose(totals: dict[int, float]) -> int:
-        chosen = distance._choose({s: (t, plans[s]) for s, t in totals.items()})
-        return next(s for s in totals if plans[s] is chosen)
+    # At 1 %: 8 steps save 1.5 % over 7 and 9 save only 0.5 % more: 8 (the old rule,
+    # comparing everything with the least distance, took 7: within 2 % of 9 steps).
+    assert choose({7: 814.21, 8: 802.13, 9: 798.5}, 0.01) == 8
+    assert choose({7: 100.0, 8: 99.5, 9: 99.2}, 0.01) == 7  # under 1 % per step: fewest
+    assert choose({7: 100.0, 8: 98.0, 9: 96.0}, 0.01) == 9  # 2 % per step: the least distance
+    assert choose({7: 100.0, 8: 98.0, 9: 96.0}, 0.03) == 7  # the default asks 3 %
+    assert choose({7: 100.0, 8: 98.0, 9: 96.0}, 0.0) == 9
 
-    # 8 steps save 1.5 % over 7 and 9 save only 0.5 % more: 8 (the old rule, comparing
-    # everything with the least distance, took 7: within 2 % of 9 steps).
-    assert choose({7: 814.21, 8: 802.13, 9: 798.5}) == 8
-    assert choose({7: 100.0, 8: 99.5, 9: 99.2}) == 7  # under 1 % per step: fewest
-    assert choose({7: 100.0, 8: 98.0, 9: 96.0}) == 9  # 2 % per step: the least distance
+
+def test_step_counts_that_miss_the_distance_goal_are_passed_over() -> None:
+    def choose(totals: dict[int, float], goal: float) -> int:
+        return choose_steps(totals, StepTrade(per_step=0.03, goal=goal), 100.0)
+
+    totals = {5: 112.0, 6: 109.5, 7: 109.0}  # 6 saves 2.2 %, 7 only 0.5 % more
+    assert choose(totals, 1.10) == 6  # 5 misses the goal
+    assert choose(totals, 1.12) == 5  # 5 meets it and 6 does not save 3 %
+    assert choose(totals, 1.05) == 5  # nothing meets it: the trade alone decides
 
 
 def test_reference_search_finds_the_exact_optimum_of_a_translated_copy() -> None:
@@ -311,3 +326,80 @@ def test_cli_distance_without_starts_or_with_bad_json_is_exit_2(tmp_path: Path) 
     result = run_gcs("plan", "t5", "--algorithm", "distance", "--starts", "bad.json", cwd=tmp_path)
     assert result.returncode == 2
     assert len(result.stderr.strip().splitlines()) == 1 and "invalid JSON" in result.stderr
+
+
+# ---------------------------------------------------------------- the step trade
+
+
+def test_a_step_cap_bounds_the_plan_and_every_alternative_it_reports() -> None:
+    shape, starts = load_shape("square3"), random_starts(9, 1)
+    free = plan_distance(shape, starts, trade=StepTrade(per_step=0.0))  # least distance
+    fewest = plan_assembly(shape).docking_steps
+    assert free.docking_steps > fewest  # else the cap below would not be tested
+    capped = plan_distance(shape, starts, trade=StepTrade(max_steps=fewest, per_step=0.0))
+    assert_valid(capped, shape)
+    assert capped.docking_steps == fewest
+    assert list(capped.metrics["distance_by_steps"]) == [str(fewest)]
+    found = free.metrics["distance_by_steps"]
+    assert capped.metrics["total_distance_m"] == pytest.approx(found[str(fewest)])
+    assert free.metrics["total_distance_m"] == pytest.approx(found[str(free.docking_steps)])
+
+
+def test_the_step_trade_sets_what_one_more_step_must_save() -> None:
+    shape, starts = load_shape("square3"), random_starts(9, 1)
+    least = plan_distance(shape, starts, trade=StepTrade(per_step=0.0))
+    found = {int(k): v for k, v in least.metrics["distance_by_steps"].items()}
+    assert least.metrics["total_distance_m"] == pytest.approx(min(found.values()))
+    fewest = plan_distance(shape, starts, trade=StepTrade(per_step=1.0))  # a step: 2x
+    assert fewest.docking_steps == min(found)
+
+
+def test_cli_summary_lists_the_distance_per_step_count(tmp_path: Path) -> None:
+    write_starts(tmp_path / "starts.json", random_starts(9, 1))
+    result = run_main(
+        "plan", "square3", "--algorithm", "distance", "--starts", str(tmp_path / "starts.json"),
+        "--out", str(tmp_path / "plan.json"), "--max-steps", "5", "--step-trade", "0",
+    )  # fmt: skip
+    assert result.returncode == 0, result.stderr
+    plan = load_plan(tmp_path / "plan.json")
+    assert plan.docking_steps <= 5
+    line = next(x for x in result.stdout.splitlines() if "by docking steps" in x)
+    total = plan.metrics["total_distance_m"]
+    assert f"{plan.docking_steps}: {total:.2f} m (" in line and "chosen" in line
+    assert line.count("chosen") == 1 and " 6: " not in line
+
+
+@pytest.mark.parametrize(
+    ("args", "expected"),
+    [
+        (("--max-steps", "3"), "needs 4 docking steps"),
+        (("--max-steps", "0"), "--max-steps 0: must be at least 1"),
+        (("--step-trade", "-1"), "--step-trade -1.0: must be a percentage from 0 to 100"),
+        (("--step-trade", "nan"), "--step-trade nan: must be a percentage"),
+        (("--step-trade", "101"), "must be a percentage from 0 to 100"),
+        (("--max-steps", "five"), "invalid int value"),
+        (("--distance-goal", "0.9"), "--distance-goal 0.9: must be a ratio of 1 or more"),
+        (("--distance-goal", "inf"), "must be a ratio of 1 or more"),
+    ],
+)
+def test_cli_bad_step_budget_is_one_line_exit_2(
+    tmp_path: Path, args: tuple[str, ...], expected: str
+) -> None:
+    write_starts(tmp_path / "starts.json", random_starts(9, 1))
+    out = tmp_path / "plan.json"
+    result = run_main(
+        "plan", "square3", "--algorithm", "distance", "--starts", str(tmp_path / "starts.json"),
+        "--out", str(out), *args,
+    )  # fmt: skip
+    assert result.returncode == 2
+    lines = result.stderr.strip().splitlines()
+    assert len(lines) == 1 and expected in lines[0], result.stderr
+    assert not out.exists()
+
+
+def test_cli_step_budget_without_the_distance_algorithm_is_exit_2(tmp_path: Path) -> None:
+    result = run_main("plan", "square3", "--max-steps", "5", "--out", str(tmp_path / "p.json"))
+    assert result.returncode == 2
+    assert "need --algorithm distance" in result.stderr
+    assert len(result.stderr.strip().splitlines()) == 1
+    assert not (tmp_path / "p.json").exists()

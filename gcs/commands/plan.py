@@ -10,6 +10,7 @@ planner bug, reported with exit code 1 and never written.
 from __future__ import annotations
 
 import argparse
+import math
 import sys
 from collections.abc import Iterator
 from contextlib import contextmanager
@@ -17,6 +18,7 @@ from pathlib import Path
 
 from planner.api import make_plan
 from planner.assembly import ProgressFn
+from planner.distance import DISTANCE_GOAL, STEP_TRADE, StepTrade
 from planner.errors import InputError, PlanningError
 from planner.plan import ALGORITHMS, Plan
 from planner.shapes import Shape, bundled_shape_names, load_shape
@@ -41,6 +43,26 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         help="steps: fewest sequential docking steps (default); distance: least flying",
     )
     parser.add_argument("--starts", metavar="STARTS.json", help="module start positions (m)")
+    parser.add_argument(
+        "--max-steps",
+        type=int,
+        metavar="N",
+        help="distance: at most N docking steps (default: up to 3 above the steps planner's)",
+    )
+    parser.add_argument(
+        "--step-trade",
+        type=float,
+        metavar="PCT",
+        help=f"distance: one more docking step must save PCT %% of the distance "
+        f"(default {STEP_TRADE * 100:g}; 0: least distance at any step count)",
+    )
+    parser.add_argument(
+        "--distance-goal",
+        type=float,
+        metavar="R",
+        help=f"distance: no fewer steps than it takes to fly within R x the straight-flight "
+        f"reference, when some step count does (default {DISTANCE_GOAL:g})",
+    )
     parser.add_argument("--out", default="plan.json", help="plan file to write (plan.json)")
     parser.add_argument("--plot", metavar="PLAN.png", help="also draw the plan to this PNG")
     parser.add_argument("--list", action="store_true", help="list the bundled shapes and exit")
@@ -58,11 +80,12 @@ def run(args: argparse.Namespace) -> int:
     check_outputs(args.out, args.plot)
     shape = load_shape(args.shape)
     starts = load_starts(args.starts, len(shape)) if args.starts else None
+    trade = _step_trade(args)
     try:
         # A bar only where someone watches: large shapes, stderr a terminal.
         show = len(shape) > PROGRESS_MIN_MODULES and sys.stderr.isatty()
         with _progress(show) as progress:
-            plan = make_plan(shape, args.algorithm, starts, progress)
+            plan = make_plan(shape, args.algorithm, starts, progress, trade)
         problems = _validate(plan, shape)
     except PlanningError as exc:
         print(f"modquad-gcs plan: planner bug: {exc}", file=sys.stderr)
@@ -93,9 +116,37 @@ def run(args: argparse.Namespace) -> int:
             f"  placement ratio {metrics['placement_ratio']:.3f} x attainable "
             f"{metrics['placement_reference_m']:.2f} m (final master unmoved, straight flights)"
         )
+    if "distance_by_steps" in metrics:
+        print(f"  by docking steps: {_by_steps(metrics)}")
     if args.plot:
         write_plot(plan, args.plot, shape.name)
     return 0
+
+
+def _step_trade(args: argparse.Namespace) -> StepTrade | None:
+    if args.max_steps is None and args.step_trade is None and args.distance_goal is None:
+        return None
+    if args.algorithm != "distance":
+        raise InputError("--max-steps, --step-trade and --distance-goal need --algorithm distance")
+    if args.max_steps is not None and args.max_steps < 1:
+        raise InputError(f"--max-steps {args.max_steps}: must be at least 1")
+    percent = STEP_TRADE * 100 if args.step_trade is None else args.step_trade
+    if not (math.isfinite(percent) and 0.0 <= percent <= 100.0):
+        raise InputError(f"--step-trade {args.step_trade}: must be a percentage from 0 to 100")
+    goal = DISTANCE_GOAL if args.distance_goal is None else args.distance_goal
+    if not (math.isfinite(goal) and goal >= 1.0):
+        raise InputError(f"--distance-goal {args.distance_goal}: must be a ratio of 1 or more")
+    return StepTrade(args.max_steps, percent / 100, goal)
+
+
+def _by_steps(metrics: dict) -> str:
+    """The least distance found per step count, its ratio, and which one the trade chose."""
+    reference = metrics["reference_distance_m"]
+    parts = []
+    for steps, total in metrics["distance_by_steps"].items():
+        chosen = ", chosen" if int(steps) == metrics["docking_steps"] else ""
+        parts.append(f"{steps}: {total:.2f} m ({total / reference:.3f}x{chosen})")
+    return "; ".join(parts)
 
 
 def _validate(plan: Plan, shape: Shape) -> list[str]:
