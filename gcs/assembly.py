@@ -80,6 +80,7 @@ from onboard.phases import (
     global_to_offset,
 )
 from planner.api import make_plan
+from planner.distance import StepTrade
 from planner.errors import InputError, PlanningError
 from planner.plan import DockAction, Plan
 from planner.shapes import Shape, Structure, StructureModule
@@ -114,6 +115,7 @@ class AssemblyOptions:
     step_timeout_s: float = 240.0
     silent_after_s: float = SILENT_AFTER_S
     restart_grace_s: float = RESTART_GRACE_S  # more silence allowed when no spare can replace
+    trade: StepTrade | None = None  # distance: docking steps against distance (planner default)
 
 
 class VehicleClock:
@@ -406,7 +408,7 @@ class Assembly:
             chosen = sorted(pos, key=lambda vid: math.dist(pos[vid], centre))[:n]
             chosen.sort()
             starts = {i + 1: (*pos[vid], 0.0) for i, vid in enumerate(chosen)}
-            plan = make_plan(opts.shape, "distance", starts=starts)
+            plan = make_plan(opts.shape, "distance", starts=starts, trade=opts.trade)
             assignment = {i + 1: vid for i, vid in enumerate(chosen)}
             # Fly it from the starts (the distance it was planned for) when that is safe.
             staging, why = starts_staging(

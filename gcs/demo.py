@@ -34,6 +34,7 @@ from gcs.mission_upload import AgentLink
 from gcs.missions import StagingConfig
 from gcs.report import WorldObserver, build_report, plot_connections, write_report
 from onboard.signing import FleetKey, load_key, new_key, write_key
+from planner.distance import StepTrade
 from planner.plan import DEFAULT_MODULE_WIDTH_M
 from planner.shapes import load_shape
 from sitl_mock.gps import DEFAULT_COMMON_FRACTION
@@ -256,6 +257,7 @@ def _wait_ready(child: Child, timeout: float) -> str:
 class DemoOptions:
     shape: str = "square3"
     algorithm: str = "steps"
+    trade: StepTrade | None = None  # distance: the planner's step budget (default: its own)
     spares: int = 0
     speed: float = 1.0
     seed: int = 0
@@ -377,6 +379,7 @@ def run_demo(
             AssemblyOptions(
                 shape=shape,
                 algorithm=options.algorithm,
+                trade=options.trade,
                 spares=options.spares,
                 config=config,
                 step_timeout_s=options.step_timeout_s * max(1.0, 1.0 / options.speed),

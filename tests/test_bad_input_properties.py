@@ -373,6 +373,15 @@ GCS_BAD_COMMANDS = st.one_of(
         bad_float_for(lambda x: math.isfinite(x) and x >= 1.0),
     ),
     st.builds(
+        lambda v: ["assemble", "square3", LINK0, "--algorithm=distance", f"--step-trade={v}"],
+        bad_float_for(lambda x: 0.0 <= x <= 100.0),
+    ),
+    st.builds(  # the same check as plan's, before the demo starts anything
+        lambda v: ["demo", "square3", "--algorithm=distance", f"--distance-goal={v}"],
+        bad_float_for(lambda x: math.isfinite(x) and x >= 1.0),
+    ),
+    st.just(["assemble", "square3", LINK0, "--max-steps=4"]),  # needs --algorithm distance
+    st.builds(
         lambda s: ["assemble", "square3", LINK0, f"--spares={s}"],
         bad_int_for(0, 10**1000).filter(lambda t: not t.isdigit()),
     ),

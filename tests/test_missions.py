@@ -632,3 +632,30 @@ def test_the_ground_station_resumes_from_the_dock_only_docks_held_in_their_dock(
     failed = actions[2].waiting[0]  # a module of that dock failed: it starts over
     assert assembly._stopped_in_dock(1, set(), failed=failed) == everyone - {(1, 2)}
     assert assembly._stopped_in_dock(0, set(), failed=0) == set()  # failed while staging
+
+
+def test_the_ground_station_plans_a_distance_assembly_within_the_step_budget_given() -> None:
+    from types import SimpleNamespace
+
+    from gcs.assembly import Assembly, AssemblyOptions
+    from onboard.phases import offset_to_global
+    from planner.distance import StepTrade
+
+    shape = load_shape("square3")
+    starts = _scattered_starts(9, 12.0, 1)
+
+    def plan_with(trade: StepTrade) -> int:
+        options = AssemblyOptions(shape=shape, algorithm="distance", trade=trade)
+        assembly = Assembly(None, None, options)  # type: ignore[arg-type]
+        vehicles = [
+            SimpleNamespace(system_id=m, key=(0, m), lat=lat, lon=lon)
+            for m, (lat, lon) in ((m, offset_to_global(*ORIGIN, *p)) for m, p in starts.items())
+        ]
+        assembly._plan_and_assign(vehicles)  # type: ignore[arg-type]
+        plan = assembly.state.plan
+        assert plan is not None and plan.algorithm == "distance"
+        return plan.docking_steps
+
+    fewest = make_plan(shape, "steps").docking_steps
+    assert plan_with(StepTrade(per_step=0.0)) > fewest  # least distance: more steps here
+    assert plan_with(StepTrade(max_steps=fewest, per_step=0.0)) == fewest

@@ -1,6 +1,7 @@
 """`modquad-gcs assemble SHAPE`: assemble a structure with the fleet heard on the links.
 
     modquad-gcs assemble SHAPE [--algorithm steps|distance] [--spares K] [--link URL ...]
+                         [--max-steps N] [--step-trade PCT] [--distance-goal R]
                          [--plot plan.png] [--report report.json] [--tlog run.tlog]
                          [--events events.jsonl] [--key FILE] [--land]
 
@@ -20,6 +21,7 @@ from typing import Any
 
 from gcs.assembly import Assembly, AssemblyOptions
 from gcs.commands.link_args import add_link_arguments, open_session
+from gcs.commands.plan import add_step_trade_arguments, step_trade
 from gcs.mission_upload import AgentLink
 from gcs.missions import StagingConfig
 from gcs.progress import ProgressView
@@ -68,6 +70,7 @@ def register(subparsers: Any) -> None:
         help="distance: flown from the vehicles' positions when they are far enough apart",
     )
     parser.add_argument("--plot", metavar="PNG", help="draw the plan (Fig. 4 style)")
+    add_step_trade_arguments(parser)
     add_run_arguments(parser)
     parser.set_defaults(func=run)
 
@@ -84,6 +87,7 @@ def check_run_arguments(args: argparse.Namespace) -> None:
 def run(args: argparse.Namespace) -> int:
     check_run_arguments(args)
     shape = load_shape(args.shape)
+    trade = step_trade(args)
     options = AssemblyOptions(
         shape=shape,
         algorithm=args.algorithm,
@@ -93,6 +97,7 @@ def run(args: argparse.Namespace) -> int:
         ),
         wait_timeout_s=args.wait,
         step_timeout_s=args.step_timeout,
+        trade=trade,
     )
     return execute(args, lambda session, agents, events: Assembly(session, agents, options, events))
 

@@ -1,6 +1,7 @@
 """`modquad-gcs demo [SHAPE]`: simulator + agents + ground station, assembling SHAPE.
 
     modquad-gcs demo [SHAPE] [--algorithm steps|distance] [--speed K] [--seed S] [--spares K]
+                     [--max-steps N] [--step-trade PCT] [--distance-goal R]
                      [--report report.json] [--plot plan.png] [--connections conn.png]
                      [--events events.jsonl] [--tlog run.tlog] [--agents-per-process K]
 
@@ -19,6 +20,7 @@ import signal
 from types import FrameType
 from typing import Any
 
+from gcs.commands.plan import add_step_trade_arguments, step_trade
 from gcs.demo import DemoOptions, default_agents_per_process, run_demo
 from onboard.signing import load_key
 from planner.errors import InputError
@@ -40,6 +42,7 @@ def register(subparsers: Any) -> None:
         choices=("steps", "distance"),
         help="distance: the modules start scattered (seeded) and are flown from there",
     )
+    add_step_trade_arguments(parser)
     parser.add_argument("--speed", type=float, default=1.0, help="sim time / wall time")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--spares", type=int, default=0)
@@ -92,6 +95,7 @@ def run(args: argparse.Namespace) -> int:
     if args.agents_per_process is not None and args.agents_per_process < 1:
         raise InputError(f"--agents-per-process must be >= 1, got {args.agents_per_process}")
     shape = load_shape(args.shape)  # a bad shape is one line before anything starts
+    trade = step_trade(args)
     if args.reconfigure_to:
         _check_reconfiguration(args.shape, args.reconfigure_to)
     if args.key:
@@ -102,6 +106,7 @@ def run(args: argparse.Namespace) -> int:
         DemoOptions(
             shape=args.shape,
             algorithm=args.algorithm,
+            trade=trade,
             spares=args.spares,
             speed=args.speed,
             seed=args.seed,

@@ -1,6 +1,9 @@
 """`modquad-gcs plan SHAPE`: plan the assembly of a shape, write the plan (and a picture).
 
 SHAPE is a bundled shape name (`modquad-gcs plan --list`) or a shape file (ASCII or JSON).
+`--algorithm distance --starts STARTS.json` plans the least flying from those starts;
+`--max-steps`, `--step-trade` and `--distance-goal` set what it gives up in docking steps for
+it (planner/distance.py StepTrade; assemble and demo take the same three).
 Prints a short summary; shows progress on stderr (when it is a terminal) for shapes above
 PROGRESS_MIN_MODULES modules.
 The plan is checked by the validator before it is written: a plan breaking a rule is a
@@ -43,6 +46,15 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         help="steps: fewest sequential docking steps (default); distance: least flying",
     )
     parser.add_argument("--starts", metavar="STARTS.json", help="module start positions (m)")
+    add_step_trade_arguments(parser)
+    parser.add_argument("--out", default="plan.json", help="plan file to write (plan.json)")
+    parser.add_argument("--plot", metavar="PLAN.png", help="also draw the plan to this PNG")
+    parser.add_argument("--list", action="store_true", help="list the bundled shapes and exit")
+    parser.set_defaults(func=run)
+
+
+def add_step_trade_arguments(parser: argparse.ArgumentParser) -> None:
+    """The distance planner's step budget: shared by plan, assemble and demo."""
     parser.add_argument(
         "--max-steps",
         type=int,
@@ -63,10 +75,6 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         help=f"distance: no fewer steps than it takes to fly within R x the straight-flight "
         f"reference, when some step count does (default {DISTANCE_GOAL:g})",
     )
-    parser.add_argument("--out", default="plan.json", help="plan file to write (plan.json)")
-    parser.add_argument("--plot", metavar="PLAN.png", help="also draw the plan to this PNG")
-    parser.add_argument("--list", action="store_true", help="list the bundled shapes and exit")
-    parser.set_defaults(func=run)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -80,7 +88,7 @@ def run(args: argparse.Namespace) -> int:
     check_outputs(args.out, args.plot)
     shape = load_shape(args.shape)
     starts = load_starts(args.starts, len(shape)) if args.starts else None
-    trade = _step_trade(args)
+    trade = step_trade(args)
     try:
         # A bar only where someone watches: large shapes, stderr a terminal.
         show = len(shape) > PROGRESS_MIN_MODULES and sys.stderr.isatty()
@@ -123,7 +131,8 @@ def run(args: argparse.Namespace) -> int:
     return 0
 
 
-def _step_trade(args: argparse.Namespace) -> StepTrade | None:
+def step_trade(args: argparse.Namespace) -> StepTrade | None:
+    """The step budget given on the command line (None: the planner's defaults)."""
     if args.max_steps is None and args.step_trade is None and args.distance_goal is None:
         return None
     if args.algorithm != "distance":
