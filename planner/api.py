@@ -31,7 +31,9 @@ def _plan_steps(
     trade: StepTrade | None,
 ) -> Plan:
     if trade is not None:  # it already takes the fewest steps it can find
-        raise InputError("a step budget (max steps, step trade) needs algorithm 'distance'")
+        raise InputError(
+            "a step budget (max steps, step trade, distance goal) needs algorithm 'distance'"
+        )
     return plan_assembly(shape, progress=progress)
 
 

@@ -403,3 +403,14 @@ def test_cli_step_budget_without_the_distance_algorithm_is_exit_2(tmp_path: Path
     assert "need --algorithm distance" in result.stderr
     assert len(result.stderr.strip().splitlines()) == 1
     assert not (tmp_path / "p.json").exists()
+
+
+def test_a_step_budget_is_refused_where_it_means_nothing() -> None:
+    with pytest.raises(InputError, match="needs algorithm 'distance'"):
+        make_plan(load_shape("t5"), "steps", trade=StepTrade(max_steps=3))
+    starts = random_starts(5, 0)
+    with pytest.raises(InputError, match="path strategy has no step budget"):
+        plan_distance(load_shape("t5"), starts, strategy="path", trade=StepTrade(max_steps=3))
+    for bad in ({"max_steps": 0}, {"per_step": 1.5}, {"per_step": float("nan")}, {"goal": 0.5}):
+        with pytest.raises(InputError, match="must be"):
+            StepTrade(**bad)  # type: ignore[arg-type]

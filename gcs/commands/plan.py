@@ -21,7 +21,16 @@ from pathlib import Path
 
 from planner.api import make_plan
 from planner.assembly import ProgressFn
-from planner.distance import DISTANCE_GOAL, STEP_TRADE, StepTrade
+from planner.distance import (
+    DISTANCE_GOAL,
+    EXTRA_STEPS,
+    EXTRA_STEPS_LARGE,
+    EXTRA_STEPS_SMALL,
+    LARGE_MODULES,
+    SMALL_MODULES,
+    STEP_TRADE,
+    StepTrade,
+)
 from planner.errors import InputError, PlanningError
 from planner.plan import ALGORITHMS, Plan
 from planner.shapes import Shape, bundled_shape_names, load_shape
@@ -59,7 +68,9 @@ def add_step_trade_arguments(parser: argparse.ArgumentParser) -> None:
         "--max-steps",
         type=int,
         metavar="N",
-        help="distance: at most N docking steps (default: up to 3 above the steps planner's)",
+        help=f"distance: at most N docking steps (default: the steps planner's count + "
+        f"{EXTRA_STEPS_SMALL}, +{EXTRA_STEPS} above {SMALL_MODULES} modules, "
+        f"+{EXTRA_STEPS_LARGE} above {LARGE_MODULES})",
     )
     parser.add_argument(
         "--step-trade",
