@@ -47,7 +47,7 @@ import dataclasses
 import math
 import threading
 import time
-from collections.abc import Callable, Iterator, Sequence
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field, replace
 from typing import TYPE_CHECKING, Any
@@ -294,11 +294,12 @@ class Assembly:
         point = saved.resume_point(self._fresh_words(assigned, since))
         self.log("decision", durable=True, what="resume_point", first_step=point.first_step,
                  done=[list(a) for a in sorted(point.all_done)], restage=sorted(point.restage),
-                 docks_done=len(point.all_done))  # fmt: skip
+                 docks_done=len(point.all_done),
+                 actions_from_dock=[list(a) for a in sorted(point.from_dock)])  # fmt: skip
         previous = MissionSet({}, saved.staging, saved.origin, saved.config, saved.first_step)
         missions = resume_missions(
             s.plan, s.assignment, self._origin, previous, point.first_step, point.done,
-            point.restage,
+            point.restage, point.from_dock,
         )  # fmt: skip
         self.run_from(missions)
 
@@ -785,7 +786,7 @@ class Assembly:
         uploaded = self._uploaded_at.get(mission.vehicle)
         if last is None or uploaded is None or last[1] <= uploaded:
             return None
-        return _dock_phase(last[0], mission, k)
+        return dock_phase(last[0], mission.steps, k)
 
     # -- faults ----------------------------------------------------------------------------
 
@@ -905,7 +906,7 @@ class Assembly:
                 continue
             v = self._vehicle(mission.vehicle)
             word = v.agent.mode_word if v is not None and v.agent is not None else None
-            if _dock_phase(word, mission, k) is not None:
+            if dock_phase(word, mission.steps, k) is not None:
                 stopped.add((plan_step, index))
         return stopped
 
@@ -976,14 +977,14 @@ def remaining_mission(
 _RUN_STATES = (AgentStatus.RUNNING, AgentStatus.DONE, AgentStatus.FAILED, AgentStatus.LANDING)
 
 
-def _dock_phase(word: ModeWord | None, mission: AgentMission, k: int) -> int | None:
-    """The seq of a DOCK of `mission`'s step k that `word` says its agent is running or is
-    held in (the hold stopped it there), or None."""
+def dock_phase(word: ModeWord | None, steps: Mapping[int, tuple[int, int]], k: int) -> int | None:
+    """The seq of a DOCK of mission step k (`steps`: step -> first and last seq) that `word`
+    says its agent is running or is held in (the hold stopped it there), or None."""
     if word is None or word.kind != PhaseKind.DOCK:
         return None
     if word.status not in (AgentStatus.RUNNING, AgentStatus.HELD):
         return None
-    first, final = mission.steps.get(k, (1, 0))
+    first, final = steps.get(k, (1, 0))
     return word.seq if first <= word.seq <= final else None
 
 

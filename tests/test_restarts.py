@@ -134,6 +134,51 @@ def test_resume_point_during_staging_restages_only_the_unstaged(tmp_path: Path) 
     assert point.first_step == 1 and point.restage == {2}
 
 
+def test_resume_point_goes_on_from_the_dock_a_docker_was_held_in(tmp_path: Path) -> None:
+    from gcs.missions import resume_missions
+    from onboard.phases import Dock, DockState
+
+    assembly, missions, path = _logged_run(tmp_path, "####")  # step 1: two docks
+    plan = assembly.state.plan
+    assert plan is not None
+    held, staging = (a.docking_master for a in plan.steps[0].actions)
+    assembly.log("step_complete", step=0, plan_step=0, seconds=1.0)
+    assembly.log("phase_change", step=1, plan_step=1, modules=4)
+    assert assembly.events is not None
+    assembly.events.close()
+    saved = SavedRun.from_log(path)
+
+    def word(module: int, kind: PhaseKind) -> ModeWord:
+        mission = missions.missions[module]
+        first, last = mission.steps[1]
+        seq = next(n for n in range(first, last + 1) if mission.phases[n].kind == kind)
+        return ModeWord(seq, kind, AgentStatus.HELD, DockState.ALIGN)
+
+    vid = saved.assignment
+    words = {vid[held]: word(held, PhaseKind.DOCK), vid[staging]: word(staging, PhaseKind.STAGE)}
+    point = saved.resume_point(words)
+    assert point.first_step == 1 and point.done == set() and point.from_dock == {(1, 0)}
+    previous = MissionSet({}, saved.staging, saved.origin, saved.config, saved.first_step)
+    resumed = resume_missions(
+        plan, saved.assignment, saved.origin, previous, 1, point.done, set(), point.from_dock
+    )
+
+    def kinds(module: int) -> list[PhaseKind]:
+        mission = resumed.missions[module]
+        first, last = mission.steps[1]
+        return [p.kind for p in mission.phases[first : last + 1]]
+
+    assert PhaseKind.STAGE not in kinds(held) and kinds(held)[-1] == PhaseKind.DOCK
+    assert PhaseKind.STAGE in kinds(staging)  # held while staging: stages again
+    dock = resumed.missions[held].phases[resumed.missions[held].steps[1][0]]
+    assert isinstance(dock, Dock) and dock.barrier
+    # A docker held in its STAGE, or one whose dock is already made, is not resumed in a DOCK.
+    assert saved.resume_point({vid[held]: word(held, PhaseKind.STAGE)}).from_dock == set()
+    last = missions.missions[held].steps[1][1]
+    made = {vid[held]: ModeWord(last, PhaseKind.DOCK, AgentStatus.DONE, DockState.DOCKED)}
+    assert saved.resume_point(made).from_dock == set()
+
+
 def test_a_replacement_in_the_log_changes_the_assignment(tmp_path: Path) -> None:
     assembly, _missions, path = _logged_run(tmp_path, "##")
     assembly.state.assignment[2] = 99

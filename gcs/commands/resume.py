@@ -15,7 +15,8 @@ set uploaded, and every step and dock completed. Then, with the fleet:
    a docking master that completed its dock of the step in progress counts as docked even if
    the ground station died before it saw that;
 4. rebuild the missions from the first plan step with a dock not made (the docks made are left
-   out; staging is repeated only by modules that had not finished it), upload them and run
+   out; staging is repeated only by modules that had not finished it; a docking master the
+   hold stopped in its DOCK goes on from the DOCK, not staged again), upload them and run
    them to the end with the same runner as `assemble` (Assembly.run_from).
 
 Exit 0 when assembled, 1 when the run failed again, 2 for a log it cannot use.
@@ -31,7 +32,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from gcs.assembly import Assembly, AssemblyOptions
+from gcs.assembly import Assembly, AssemblyOptions, dock_phase
 from gcs.commands.link_args import add_link_arguments
 from gcs.events import read_events
 from gcs.missions import StagingConfig
@@ -49,6 +50,9 @@ class ResumePoint:
     done: set[Dock]  # docks of `first_step` already made
     restage: set[int]  # modules that take off and stage again
     all_done: set[Dock]  # every dock made
+    # docks of `first_step` the hold stopped in their DOCK phase: they go on from the DOCK
+    # (gcs/missions.py add_dock_steps `from_dock`), not staged again beside their partner
+    from_dock: set[Dock] = field(default_factory=set)
 
 
 @dataclass
@@ -203,7 +207,25 @@ class SavedRun:
             len(self.plan.steps) + 1,
         )
         in_first = {d for d in done if d[0] == first}
-        return ResumePoint(first, in_first, restage, done)
+        from_dock = self._held_in_dock(k, words, done) if k is not None and k >= 1 else set()
+        in_dock = {d for d in from_dock if d[0] == first}
+        return ResumePoint(first, in_first, restage, done, in_dock)
+
+    def _held_in_dock(
+        self, k: int, words: Mapping[int, ModeWord | None], done: set[Dock]
+    ) -> set[Dock]:
+        """Docks of mission step k not made whose docking master reports itself in (or held
+        in) that step's DOCK phase."""
+        plan_step = self.first_step + k - 1
+        out = set()
+        for index, action in _actions(self.plan, plan_step):
+            vid = self.assignment.get(action.docking_master)
+            m = self.missions.get(vid) if vid is not None else None
+            if (plan_step, index) in done or m is None:
+                continue
+            if dock_phase(words.get(vid), m.steps, k) is not None:
+                out.add((plan_step, index))
+        return out
 
     def _reported_docks(self, k: int, words: Mapping[int, ModeWord | None]) -> set[Dock]:
         """Docks of mission step k whose docking master reports that step's phases done."""
