@@ -38,6 +38,10 @@ from onboard.phases import (
 from onboard.signing import FleetKey, SigningCounts, enable_signing
 
 GCS_SYSTEM = 255
+# A modquad-agent process is up (its first IDLE heartbeat) after importing OpenCV, MAVSDK and
+# Zenoh: 2-13 s measured on two cores busy with the suite's flights, and once over 20 s (a CI
+# run beside the 41-module hourglass). A wait on the heartbeat, so a quick start costs nothing.
+AGENT_UP_TIMEOUT_S = 60.0
 GCS_COMPONENT = mavlink.MAV_COMP_ID_MISSIONPLANNER
 
 
@@ -228,7 +232,7 @@ class AgentHarness:
 def agent_without_vehicle(
     harness: AgentHarness,
     *extra_args: str,
-    up_within_s: float = 15.0,
+    up_within_s: float = AGENT_UP_TIMEOUT_S,
     autopilot: str | None = None,
 ) -> Iterator[subprocess.Popen[str]]:
     """`modquad-agent` talking to `harness` as its ground station. Without `autopilot` its

@@ -14,7 +14,7 @@ import sys
 from collections.abc import Iterator
 
 import pytest
-from agent_harness import AgentHarness, agent_without_vehicle, free_udp_port
+from agent_harness import AGENT_UP_TIMEOUT_S, AgentHarness, agent_without_vehicle, free_udp_port
 from pymavlink.dialects.v20 import common as mavlink
 
 from onboard.phases import (
@@ -167,7 +167,7 @@ def test_signal_stops_the_agent_cleanly(sig: signal.Signals) -> None:
         text=True,
     )
     try:
-        assert harness.wait_status(AgentStatus.IDLE, None, 15) is not None
+        assert harness.wait_status(AgentStatus.IDLE, None, AGENT_UP_TIMEOUT_S) is not None
         process.send_signal(sig)
         _, stderr = process.communicate(timeout=10)
         assert process.returncode == 0

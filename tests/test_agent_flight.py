@@ -18,7 +18,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import pytest
-from agent_harness import AgentHarness, free_udp_port
+from agent_harness import AGENT_UP_TIMEOUT_S, AgentHarness, free_udp_port
 from pymavlink.dialects.v20 import common as mavlink
 from sitl_helpers import GroundStation, Sitl, px4_mode, running_sitl
 
@@ -150,7 +150,9 @@ def test_two_modules_dock_by_camera_undock_and_land() -> None:
             Land(barrier=False),
         ]
         for h, mission in ((h1, m1), (h2, m2)):
-            assert h.wait_status(AgentStatus.IDLE, None, 20) is not None, "agent not up"
+            assert h.wait_status(AgentStatus.IDLE, None, AGENT_UP_TIMEOUT_S) is not None, (
+                "agent not up"
+            )
             assert h.upload(mission) == mavlink.MAV_MISSION_ACCEPTED
         for h in (h1, h2):
             deadline = time.monotonic() + 20
@@ -258,7 +260,9 @@ def test_a_three_module_structure_docks_onto_a_pair() -> None:
             3: [up, stage(2.0, -3.5, 0.0), dock(2, Face.RIGHT), Ride(master=2)],
         }
         for vid, mission in missions.items():
-            assert h[vid].wait_status(AgentStatus.IDLE, None, 30) is not None, f"agent {vid} not up"
+            assert h[vid].wait_status(AgentStatus.IDLE, None, AGENT_UP_TIMEOUT_S) is not None, (
+                f"agent {vid} not up"
+            )
             assert h[vid].upload(mission) == mavlink.MAV_MISSION_ACCEPTED
         deadline = time.monotonic() + 30
         for vid in missions:

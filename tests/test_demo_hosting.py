@@ -17,7 +17,7 @@ import sys
 import time
 
 import pytest
-from agent_harness import AgentHarness, free_udp_port
+from agent_harness import AGENT_UP_TIMEOUT_S, AgentHarness, free_udp_port
 from sitl_helpers import GroundStation, px4_mode, running_sitl
 
 os.environ.setdefault("MAVLINK20", "1")
@@ -148,7 +148,9 @@ def test_three_hosted_agents_fly_their_own_vehicles() -> None:
         )
         try:
             for h in harness.values():
-                assert h.wait_status(AgentStatus.IDLE, None, 30) is not None, "agent not up"
+                assert h.wait_status(AgentStatus.IDLE, None, AGENT_UP_TIMEOUT_S) is not None, (
+                    "agent not up"
+                )
                 assert h.upload([Takeoff(altitude_m=2.0), Hold()]) == 0
             for h in harness.values():
                 deadline = time.monotonic() + 30

@@ -14,7 +14,7 @@ from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
-from agent_harness import AgentHarness, agent_without_vehicle
+from agent_harness import AGENT_UP_TIMEOUT_S, AgentHarness, agent_without_vehicle
 from pymavlink.dialects.v20 import common as mavlink
 from sitl_helpers import GroundStation, running_sitl
 
@@ -237,7 +237,7 @@ def test_lost_ground_station_holds_then_lands_a_flying_vehicle(
 ) -> None:
     harness, watcher, _ = flying_agent
     with Beater(harness) as beater:
-        assert harness.wait_status(AgentStatus.IDLE, None, 20.0) is not None
+        assert harness.wait_status(AgentStatus.IDLE, None, AGENT_UP_TIMEOUT_S) is not None
         assert harness.upload([Takeoff(altitude_m=1.5), Hold(duration_s=600.0, barrier=False)]) == 0
         deadline = time.monotonic() + 30
         while harness.start(0) != mavlink.MAV_RESULT_ACCEPTED:  # autopilot may still connect
@@ -269,7 +269,7 @@ def test_ground_station_back_before_landing_keeps_it_held(
 ) -> None:
     harness, watcher, _ = flying_agent
     with Beater(harness) as beater:
-        assert harness.wait_status(AgentStatus.IDLE, None, 20.0) is not None
+        assert harness.wait_status(AgentStatus.IDLE, None, AGENT_UP_TIMEOUT_S) is not None
         assert harness.upload([Takeoff(altitude_m=1.5), Hold(duration_s=600.0, barrier=False)]) == 0
         deadline = time.monotonic() + 30
         while harness.start(0) != mavlink.MAV_RESULT_ACCEPTED:
@@ -301,7 +301,7 @@ def test_with_a_fleet_key_an_unsigned_gcs_heartbeat_does_not_count(tmp_path: Pat
     key.parent.mkdir(mode=0o700)
     assert run_main("keys", "new", "--key", str(key)).returncode == 0
     harness = AgentHarness(1)  # unsigned
-    with agent_without_vehicle(harness, "--key", str(key), up_within_s=30.0):
+    with agent_without_vehicle(harness, "--key", str(key)):
         for _ in range(3):
             harness.mav.heartbeat_send(
                 mavlink.MAV_TYPE_GCS, mavlink.MAV_AUTOPILOT_INVALID, 0, 0, mavlink.MAV_STATE_ACTIVE

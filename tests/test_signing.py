@@ -452,7 +452,7 @@ def test_fleet_command_with_a_key_sees_the_signed_vehicle_and_counts_refusals(
 @pytest.fixture(scope="module")
 def agent_and_harness(key: FleetKey) -> Iterator[tuple[subprocess.Popen[str], AgentHarness]]:
     harness = AgentHarness(9)  # no key yet: the test adds it after the unsigned attempts
-    with agent_without_vehicle(harness, "--key", str(key.path), up_within_s=20) as process:
+    with agent_without_vehicle(harness, "--key", str(key.path)) as process:
         yield process, harness
 
 
