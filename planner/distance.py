@@ -134,9 +134,8 @@ NESTED_PILOT_OPTIONS = (16, PILOT_OPTIONS)
 class StepTrade:
     """What the caller accepts in docking steps for less distance.
 
-    `max_steps`: no plan with more docking steps (None: the budgets stop EXTRA_STEPS_SMALL
-    (up to SMALL_MODULES modules) or EXTRA_STEPS above the steps planner's count; a larger
-    cap does not raise that). `per_step`: the fraction of the distance one more step must
+    `max_steps`: no plan with more docking steps (None: the budgets stop `_extra_steps` above
+    the steps planner's count; a larger cap does not raise that). `per_step`: the fraction of the distance one more step must
     save to be taken (0: the least distance found at any step count). `goal`: step counts
     whose distance exceeds goal x the reference are not taken while some count meets it."""
 
@@ -145,12 +144,13 @@ class StepTrade:
     goal: float = DISTANCE_GOAL
 
     def __post_init__(self) -> None:
+        # Worded for `--max-steps`, `--step-trade PCT`, `--distance-goal`, which pass through.
         if self.max_steps is not None and self.max_steps < 1:
             raise InputError(f"max steps {self.max_steps}: must be at least 1")
         if not (math.isfinite(self.per_step) and 0.0 <= self.per_step <= 1.0):
-            raise InputError(f"step trade {self.per_step!r}: must be a fraction from 0 to 1")
+            raise InputError(f"step trade {self.per_step * 100:g} %: must be from 0 to 100 %")
         if not (math.isfinite(self.goal) and self.goal >= 1.0):
-            raise InputError(f"distance goal {self.goal!r}: must be a ratio of 1 or more")
+            raise InputError(f"distance goal {self.goal:g}: must be a ratio of 1 or more")
 
 
 def plan_distance(
@@ -159,24 +159,21 @@ def plan_distance(
     progress: ProgressFn | None = None,
     strategy: str = "assign",
     width: float = DEFAULT_MODULE_WIDTH_M,
-    extra_steps: int | None = None,
     trade: StepTrade = StepTrade(),
 ) -> Plan:
-    """A distance-minimal plan: module id i (from `starts`) ends on the cell it is given.
-
-    `extra_steps`: budgets tried above the steps planner's count (None: EXTRA_STEPS_SMALL up
-    to SMALL_MODULES modules, else EXTRA_STEPS); `trade` caps them and prices a step."""
+    """A distance-minimal plan: module id i (from `starts`) ends on the cell it is given;
+    `trade` caps the step budgets and prices a step."""
     if starts is None:
         raise InputError("algorithm 'distance' needs start positions (--starts STARTS.json)")
     if strategy not in STRATEGIES:
         raise InputError(f"unknown distance strategy {strategy!r} ({', '.join(STRATEGIES)})")
     if strategy == "path" and trade != StepTrade():
-        raise InputError("the paper's path strategy has no step budget (max steps, step trade)")
+        raise InputError(
+            "the paper's path strategy has no step budget (max steps, step trade, distance goal)"
+        )
     started = time.perf_counter()
     cells = shape.sorted_cells()
     n = len(cells)
-    if extra_steps is None:
-        extra_steps = EXTRA_STEPS_SMALL if n <= SMALL_MODULES else EXTRA_STEPS
     points = np.array([starts[i] for i in range(1, n + 1)], dtype=float)
     if progress:
         progress("reference placement", 0.0)
@@ -190,8 +187,9 @@ def plan_distance(
         plan = _path_strategy(cells, points, width)
     else:
         roots = _root_candidates(cells, points, offsets, placements, reference)
-        by_steps = _assign_strategy(cells, points, width, roots, extra_steps, trade, progress)
-        plan = _choose(by_steps, trade, reference.cost_m)
+        by_steps = _assign_strategy(cells, points, width, roots, trade, progress)
+        totals = {steps: total for steps, (total, _) in by_steps.items()}
+        plan = by_steps[choose_steps(totals, trade, reference.cost_m)][1]
     total = total_distance_m(plan)
     assert total is not None
     # The plan's own placement with straight flights bounds both references from above
@@ -697,17 +695,14 @@ def _assign_strategy(
     points: np.ndarray,
     width: float,
     roots: list[tuple[int, int]],
-    extra_steps: int,
     trade: StepTrade,
     progress: ProgressFn | None,
 ) -> dict[int, tuple[float, Plan]]:
     """The least-distance plan found per docking step count, with its distance."""
     n = len(cells)
     offsets = cell_positions(cells, width)
-    large = n > LARGE_MODULES
     base_steps = plan_assembly(Shape(frozenset(cells))).docking_steps
-    if large:
-        extra_steps = min(extra_steps, EXTRA_STEPS_LARGE)
+    extra_steps = _extra_steps(n)
     if trade.max_steps is not None:
         if trade.max_steps < base_steps:
             raise InputError(
@@ -747,6 +742,14 @@ def _assign_strategy(
     return best_by_budget
 
 
+def _extra_steps(n: int) -> int:
+    """Budgets tried above the steps planner's count (the depth binds most on small shapes,
+    where trees are cheap; above LARGE_MODULES each tree takes seconds)."""
+    if n > LARGE_MODULES:
+        return EXTRA_STEPS_LARGE
+    return EXTRA_STEPS_SMALL if n <= SMALL_MODULES else EXTRA_STEPS
+
+
 def _split_variants(n: int) -> tuple[int, ...]:
     """Candidate splits per node, one tree per entry: the estimate is greedy, and on small
     instances trees from two different numbers of candidates differ by a few per cent either
@@ -770,13 +773,6 @@ def choose_steps(totals: Mapping[int, float], trade: StepTrade, reference_m: flo
         return totals[steps] * (1 + trade.per_step) ** (steps - fewest), steps
 
     return min((steps for steps in totals if steps >= fewest), key=charged)
-
-
-def _choose(
-    best_by_budget: dict[int, tuple[float, Plan]], trade: StepTrade, reference_m: float
-) -> Plan:
-    totals = {steps: total for steps, (total, _) in best_by_budget.items()}
-    return best_by_budget[choose_steps(totals, trade, reference_m)][1]
 
 
 @dataclass

@@ -373,12 +373,12 @@ def test_cli_summary_lists_the_distance_per_step_count(tmp_path: Path) -> None:
     ("args", "expected"),
     [
         (("--max-steps", "3"), "needs 4 docking steps"),
-        (("--max-steps", "0"), "--max-steps 0: must be at least 1"),
-        (("--step-trade", "-1"), "--step-trade -1.0: must be a percentage from 0 to 100"),
-        (("--step-trade", "nan"), "--step-trade nan: must be a percentage"),
-        (("--step-trade", "101"), "must be a percentage from 0 to 100"),
+        (("--max-steps", "0"), "max steps 0: must be at least 1"),
+        (("--step-trade", "-1"), "step trade -1 %: must be from 0 to 100 %"),
+        (("--step-trade", "nan"), "step trade nan %: must be from 0 to 100 %"),
+        (("--step-trade", "101"), "step trade 101 %: must be from 0 to 100 %"),
         (("--max-steps", "five"), "invalid int value"),
-        (("--distance-goal", "0.9"), "--distance-goal 0.9: must be a ratio of 1 or more"),
+        (("--distance-goal", "0.9"), "distance goal 0.9: must be a ratio of 1 or more"),
         (("--distance-goal", "inf"), "must be a ratio of 1 or more"),
     ],
 )

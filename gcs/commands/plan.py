@@ -13,7 +13,6 @@ planner bug, reported with exit code 1 and never written.
 from __future__ import annotations
 
 import argparse
-import math
 import sys
 from collections.abc import Iterator
 from contextlib import contextmanager
@@ -148,15 +147,10 @@ def step_trade(args: argparse.Namespace) -> StepTrade | None:
         return None
     if args.algorithm != "distance":
         raise InputError("--max-steps, --step-trade and --distance-goal need --algorithm distance")
-    if args.max_steps is not None and args.max_steps < 1:
-        raise InputError(f"--max-steps {args.max_steps}: must be at least 1")
-    percent = STEP_TRADE * 100 if args.step_trade is None else args.step_trade
-    if not (math.isfinite(percent) and 0.0 <= percent <= 100.0):
-        raise InputError(f"--step-trade {args.step_trade}: must be a percentage from 0 to 100")
-    goal = DISTANCE_GOAL if args.distance_goal is None else args.distance_goal
-    if not (math.isfinite(goal) and goal >= 1.0):
-        raise InputError(f"--distance-goal {args.distance_goal}: must be a ratio of 1 or more")
-    return StepTrade(args.max_steps, percent / 100, goal)
+    default = StepTrade()
+    per_step = default.per_step if args.step_trade is None else args.step_trade / 100
+    goal = default.goal if args.distance_goal is None else args.distance_goal
+    return StepTrade(args.max_steps, per_step, goal)  # it refuses bad values
 
 
 def _by_steps(metrics: dict) -> str:
