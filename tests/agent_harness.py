@@ -38,11 +38,11 @@ from onboard.phases import (
 from onboard.signing import FleetKey, SigningCounts, enable_signing
 
 GCS_SYSTEM = 255
+GCS_COMPONENT = mavlink.MAV_COMP_ID_MISSIONPLANNER
 # A modquad-agent process is up (its first IDLE heartbeat) after importing OpenCV, MAVSDK and
 # Zenoh: 2-13 s measured on two cores busy with the suite's flights, and once over 20 s (a CI
 # run beside the 41-module hourglass). A wait on the heartbeat, so a quick start costs nothing.
 AGENT_UP_TIMEOUT_S = 60.0
-GCS_COMPONENT = mavlink.MAV_COMP_ID_MISSIONPLANNER
 
 
 def free_udp_port() -> int:

@@ -647,10 +647,10 @@ def test_the_ground_station_plans_a_distance_assembly_within_the_step_budget_giv
     def plan_with(trade: StepTrade) -> int:
         options = AssemblyOptions(shape=shape, algorithm="distance", trade=trade)
         assembly = Assembly(None, None, options)  # type: ignore[arg-type]
-        vehicles = [
-            SimpleNamespace(system_id=m, key=(0, m), lat=lat, lon=lon)
-            for m, (lat, lon) in ((m, offset_to_global(*ORIGIN, *p)) for m, p in starts.items())
-        ]
+        vehicles = []
+        for m, (east, north) in starts.items():
+            lat, lon = offset_to_global(*ORIGIN, east, north)
+            vehicles.append(SimpleNamespace(system_id=m, key=(0, m), lat=lat, lon=lon))
         assembly._plan_and_assign(vehicles)  # type: ignore[arg-type]
         plan = assembly.state.plan
         assert plan is not None and plan.algorithm == "distance"

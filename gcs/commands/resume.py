@@ -27,7 +27,7 @@ from __future__ import annotations
 import argparse
 import math
 import sys
-from collections.abc import Iterable, Mapping
+from collections.abc import Iterable, Iterator, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -185,9 +185,16 @@ class SavedRun:
     def resume_point(self, words: Mapping[int, ModeWord | None]) -> ResumePoint:
         """Where to go on from, given each vehicle's current report (None: not heard)."""
         done = set(self.docks_done)
+        held: set[Dock] = set()
         k = self.step_in_progress()
         if k is not None and k >= 1:
-            done |= self._reported_docks(k, words)
+            masters = list(self._docking_masters(k, words))
+            done |= {d for d, word, steps in masters if _completed(word, steps[k][1])}
+            held = {  # held in (or running) that step's DOCK: it goes on from there
+                d
+                for d, word, steps in masters
+                if d not in done and dock_phase(word, steps, k) is not None
+            }
         restage: set[int] = set()
         if k == 0:
             finished = self.step_done.get(0, set())
@@ -207,36 +214,19 @@ class SavedRun:
             len(self.plan.steps) + 1,
         )
         in_first = {d for d in done if d[0] == first}
-        from_dock = self._held_in_dock(k, words, done) if k is not None and k >= 1 else set()
-        in_dock = {d for d in from_dock if d[0] == first}
-        return ResumePoint(first, in_first, restage, done, in_dock)
+        return ResumePoint(first, in_first, restage, done, {d for d in held if d[0] == first})
 
-    def _held_in_dock(
-        self, k: int, words: Mapping[int, ModeWord | None], done: set[Dock]
-    ) -> set[Dock]:
-        """Docks of mission step k not made whose docking master reports itself in (or held
-        in) that step's DOCK phase."""
+    def _docking_masters(
+        self, k: int, words: Mapping[int, ModeWord | None]
+    ) -> Iterator[tuple[Dock, ModeWord | None, dict[int, tuple[int, int]]]]:
+        """Each dock of mission step k whose docking master's logged mission has that step,
+        with the master's report and its mission's step -> seq map."""
         plan_step = self.first_step + k - 1
-        out = set()
         for index, action in _actions(self.plan, plan_step):
             vid = self.assignment.get(action.docking_master)
             m = self.missions.get(vid) if vid is not None else None
-            if (plan_step, index) in done or m is None:
-                continue
-            if dock_phase(words.get(vid), m.steps, k) is not None:
-                out.add((plan_step, index))
-        return out
-
-    def _reported_docks(self, k: int, words: Mapping[int, ModeWord | None]) -> set[Dock]:
-        """Docks of mission step k whose docking master reports that step's phases done."""
-        plan_step = self.first_step + k - 1
-        out = set()
-        for index, action in _actions(self.plan, plan_step):
-            vid = self.assignment.get(action.docking_master)
-            m = self.missions.get(vid) if vid is not None else None
-            if m is not None and k in m.steps and _completed(words.get(vid), m.steps[k][1]):
-                out.add((plan_step, index))
-        return out
+            if m is not None and k in m.steps:
+                yield (plan_step, index), words.get(vid), m.steps
 
 
 def _actions(plan: Plan, plan_step: int) -> Iterable[tuple[int, DockAction]]:
