@@ -324,10 +324,10 @@ def test_three_module_structure_docks_to_a_two_module_structure() -> None:
     poses = {v: world.truth(v) for v in world.module_ids()}
     origin = poses[1]
     cells = {
-        v: ((p.x - origin.x) / world.width, (p.y - origin.y) / world.width)
+        v: (round((p.x - origin.x) / world.width, 9), round((p.y - origin.y) / world.width, 9))
         for v, p in poses.items()
     }
-    assert cells == pytest.approx({1: (0, 0), 2: (1, 0), 3: (2, 0), 4: (1, 1), 5: (2, 1)}, abs=1e-9)
+    assert cells == {1: (0, 0), 2: (1, 0), 3: (2, 0), 4: (1, 1), 5: (2, 1)}
     # Moving the master moves all five rigidly.
     world.command(5, MotionTarget(position=(0.0, 0.0, ALT), yaw=0.0))
     run_for(world, 10.0)
