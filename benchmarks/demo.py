@@ -24,6 +24,7 @@ sys.path[:] = [p for p in sys.path if Path(p or ".").resolve() != Path(__file__)
 
 from gcs.demo import DemoOptions, default_agents_per_process, run_demo  # noqa: E402
 from planner.shapes import load_shape  # noqa: E402
+from sitl_mock.sim import Options as SimOptions  # noqa: E402
 
 RESULTS = Path(__file__).resolve().parent / "results" / "demo.md"
 NOTES_MARKER = "<!-- NOTES: kept by benchmarks/demo.py -->"
@@ -35,8 +36,7 @@ def one(shape: str, speed: float, seed: int, step_timeout: float, per_process: i
         report = run_demo(
             DemoOptions(
                 shape=shape,
-                speed=speed,
-                seed=seed,
+                simulator=SimOptions(speed=speed, seed=seed),
                 report=os.path.join(tmp, "report.json"),
                 step_timeout_s=step_timeout,
                 log_dir=os.path.join(tmp, "logs"),

@@ -14,7 +14,7 @@ would measure two busy cores, not the link. Time = from the first MISSION_COUNT 
 agent's mission is verified.
 
 Demo: `modquad-gcs demo SHAPE` (gcs.demo.run_demo) with the proxy inserted between the
-simulator + agents and the ground station (DemoOptions.fleet_port); success over seeds.
+simulator + agents and the ground station (run_demo's fleet_port); success over seeds.
 """
 
 from __future__ import annotations
@@ -157,7 +157,7 @@ def upload_run(agents: int, loss: float, seed: int) -> UploadRun:
             t0 = time.monotonic()
             reason = ""
             try:
-                assembly._upload(missions, sorted(assignment.values()))  # what run() does
+                assembly.uploader.upload(missions, sorted(assignment.values()))  # as run() does
             except AssemblyFailed as exc:
                 reason = str(exc)
             seconds = time.monotonic() - t0
@@ -208,6 +208,7 @@ class DemoRunResult:
 
 def demo_run(shape: str, loss: float, seed: int, speed: float, log_dir: Path) -> DemoRunResult:
     from gcs.demo import DemoOptions, run_demo
+    from sitl_mock.sim import Options as SimOptions
 
     spec = faults(loss)
     proxies: list[FaultProxy] = []
@@ -219,15 +220,13 @@ def demo_run(shape: str, loss: float, seed: int, speed: float, log_dir: Path) ->
 
     options = DemoOptions(
         shape=shape,
-        seed=seed,
-        speed=speed,
+        simulator=SimOptions(seed=seed, speed=speed),
         report=None,
         log_dir=str(log_dir),
-        fleet_port=through_proxy,
     )
     t0 = time.monotonic()
     try:
-        report = run_demo(options, log=lambda line: None)
+        report = run_demo(options, log=lambda line: None, fleet_port=through_proxy)
         success, message = bool(report["success"]), str(report.get("message", ""))
         docks = f"{len(report['dockings'])}/{report['n'] - 1}"
     except Exception as exc:  # a crashed run is a failed run, reported as such

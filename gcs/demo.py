@@ -2,7 +2,8 @@
 
 Starts `modquad-sitl` (N vehicles on free UDP ports, its own Zenoh endpoint on a free TCP port),
 one `modquad-agent` per vehicle (simulated camera, latch signal over Zenoh), runs the assembly
-in-process, writes the report and pictures, and shuts everything down: each child runs in its
+in-process with the ground station's runner (gcs/runner.py), writes the report and pictures,
+and shuts everything down: each child runs in its
 own process group; at the end (also on Ctrl-C, failure or interpreter exit) every group gets
 SIGINT, then SIGKILL after a timeout. No process is left behind.
 
@@ -24,21 +25,20 @@ import sys
 import tempfile
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
 from gcs.assembly import SILENT_AFTER_S, Assembly, AssemblyOptions
-from gcs.fleet import FleetSession
-from gcs.mission_upload import AgentLink
 from gcs.missions import StagingConfig
-from gcs.report import WorldObserver, build_report, plot_connections, write_report
+from gcs.report import WorldObserver, build_report
+from gcs.runner import OBSERVER_SETTLE_S, LinkOptions, RunOutputs, fly, ground_station
 from onboard.signing import FleetKey, load_key, new_key, write_key
 from planner.distance import StepTrade
 from planner.plan import DEFAULT_MODULE_WIDTH_M
 from planner.shapes import load_shape
-from sitl_mock.gps import DEFAULT_COMMON_FRACTION
 from sitl_mock.sim import READY_PREFIX  # the simulator defines its ready line
+from sitl_mock.sim import Options as SimOptions
 
 SITL_READY_TIMEOUT_S = 30.0
 STOP_TIMEOUT_S = 5.0
@@ -94,16 +94,20 @@ def free_tcp_port() -> int:
 # ---------------------------------------------------------------- processes
 
 
+def simulator_command(options: SimOptions) -> list[str]:
+    """The simulator process with these options."""
+    return [sys.executable, "-m", "sitl_mock.sim", *options.argv()]
+
+
 def sitl_command(
     vehicles: int, offboard_base: int, gcs_port: int, zenoh: str, extra: list[str] | None = None
 ) -> list[str]:
-    """The simulator process: vehicle i's offboard link on offboard_base + i."""
-    return [
-        *(sys.executable, "-m", "sitl_mock.sim", "--vehicles", str(vehicles)),
-        *("--offboard-port-base", str(offboard_base), "--gcs-port", str(gcs_port)),
-        *("--zenoh", zenoh),
-        *(extra or []),
-    ]
+    """The simulator process: vehicle i's offboard link on offboard_base + i (`extra`: more of
+    its command line)."""
+    options = SimOptions(
+        vehicles=vehicles, offboard_port_base=offboard_base, gcs_port=gcs_port, zenoh=zenoh
+    )
+    return [*simulator_command(options), *(extra or [])]
 
 
 def agent_command(
@@ -230,7 +234,9 @@ class Processes:
                 child.process.stdout.close()
 
 
-def _wait_ready(child: Child, timeout: float) -> str:
+def wait_for_sitl_ready(child: Child, timeout: float) -> str:
+    """The simulator's ready line (sitl_mock/sim.py READY_PREFIX) from the child's stdout (a
+    pipe), once it prints it; RuntimeError if it exits first, TimeoutError after `timeout`."""
     assert child.process.stdout is not None
     fd = child.process.stdout.fileno()
     deadline = time.monotonic() + timeout
@@ -250,6 +256,9 @@ def _wait_ready(child: Child, timeout: float) -> str:
     raise TimeoutError(f"modquad-sitl not ready within {timeout:g} s")
 
 
+_wait_ready = wait_for_sitl_ready  # the old name, until the tests import the new one
+
+
 # ---------------------------------------------------------------- the demo
 
 
@@ -259,11 +268,9 @@ class DemoOptions:
     algorithm: str = "steps"
     trade: StepTrade | None = None  # distance: the planner's step budget (default: its own)
     spares: int = 0
-    speed: float = 1.0
-    seed: int = 0
-    gps_noise_m: float = 1.0
-    gps_common: float = DEFAULT_COMMON_FRACTION
-    wind: bool = True
+    # The simulated world (pace, seed, GPS error, wind) as the simulator takes it; the demo
+    # sets the fleet's size, ports, Zenoh endpoint, key and (distance) start layout.
+    simulator: SimOptions = field(default_factory=SimOptions)
     report: str | None = "report.json"
     plot: str | None = None
     connections_plot: str | None = None
@@ -279,19 +286,17 @@ class DemoOptions:
     # Agents hosted per process (`modquad-agent --id A-B`): 1 = one process per agent, as on
     # real vehicles; more fits a big simulated fleet on a small machine (docs/ARCHITECTURE.md).
     agents_per_process: int = 1
-    # Where the simulator and agents send, given the ground station's port (default: there).
-    # Tests and benchmarks put a fault proxy in between (tests/fault_proxy.py).
-    fleet_port: Callable[[int], int] | None = None
 
 
-def start_layout(algorithm: str, config: StagingConfig) -> list[str]:
+def start_layout(algorithm: str, config: StagingConfig, simulator: SimOptions) -> SimOptions:
     """The simulator's start layout: a distance plan is about flying from where the modules
     start, so they start scattered (seeded), far enough apart to be staged where they are
-    (gcs/missions.py `starts_staging`: a pitch, plus GPS error); else the default 2 m grid."""
+    (gcs/missions.py `starts_staging`: a pitch, plus GPS error); else as `simulator` has it
+    (the default 2 m grid)."""
     if algorithm != "distance":
-        return []
+        return simulator
     spacing = config.pitch_m(DEFAULT_MODULE_WIDTH_M) + 2 * config.gps_sigma_m
-    return ["--layout", "random", "--spacing", f"{spacing:.2f}"]
+    return replace(simulator, layout="random", spacing=round(spacing, 2))
 
 
 @dataclass
@@ -329,99 +334,106 @@ def run_demo(
     options: DemoOptions,
     on_step: Callable[[DemoRun, int], None] | None = None,
     log: Callable[[str], None] = lambda line: print(line, file=sys.stderr, flush=True),
+    fleet_port: Callable[[int], int] | None = None,
 ) -> dict[str, Any]:
-    """Run the whole demo; returns the report (also written to options.report)."""
+    """Run the whole demo; returns the report (also written to options.report). `on_step` is
+    called as each step starts; `fleet_port`: where the simulator and agents send, given the
+    ground station's port (default: there; tests and benchmarks put a fault proxy between,
+    tests/fault_proxy.py)."""
     shape = load_shape(options.shape)
     n = len(shape) + options.spares
     log_dir = Path(options.log_dir or tempfile.mkdtemp(prefix="modquad-demo-"))
     log_dir.mkdir(parents=True, exist_ok=True)
-    key = demo_key(options.key, log_dir)
-    key_file = str(key.path)
+    key_file = str(demo_key(options.key, log_dir).path)
     processes = Processes(log_dir)
-    wall0 = time.monotonic()
-    session = FleetSession.open(["udpin:127.0.0.1:0"], options.tlog, options.events)
-    session.hub.enable_signing(key)
-    hub, events = session.hub, session.events
-    agent_link = AgentLink(session)
+    started = time.monotonic()
+    link = LinkOptions(("udpin:127.0.0.1:0",), key_file, options.tlog, options.events)
     observer: WorldObserver | None = None
-    try:
-        gcs_port = hub.links[0].address[1]
-        if options.fleet_port is not None:
-            gcs_port = options.fleet_port(gcs_port)
-        base = free_udp_block(n)
-        zenoh = f"tcp/127.0.0.1:{free_tcp_port()}"
-        session.start()
-        config = StagingConfig(
-            gps_sigma_m=max(options.gps_noise_m, 0.3), time_scale=max(1.0, 1.0 / options.speed)
-        )
-        sim_options = [
-            *("--speed", str(options.speed), "--seed", str(options.seed)),
-            *start_layout(options.algorithm, config),
-            *("--gps-noise", str(options.gps_noise_m), "--gps-common", str(options.gps_common)),
-            *([] if options.wind else ["--no-wind"]),
-            *("--key", key_file),
-        ]
-        sitl = processes.start(
-            "sitl",
-            sitl_command(n, base, gcs_port, zenoh, sim_options),
-            stdout=subprocess.PIPE,
-        )
-        _wait_ready(sitl, SITL_READY_TIMEOUT_S)
-        log(f"modquad-gcs demo: simulator up ({n} vehicles, zenoh {zenoh}, logs in {log_dir})")
-        observer = WorldObserver(zenoh)
-        agents = _start_agents(
-            processes, n, options.agents_per_process, base, gcs_port, zenoh, key_file
-        )
-        run = DemoRun(processes, agents, sitl)
-        assembly = Assembly(
-            session,
-            agent_link,
-            AssemblyOptions(
-                shape=shape,
-                algorithm=options.algorithm,
-                trade=options.trade,
-                spares=options.spares,
-                config=config,
-                step_timeout_s=options.step_timeout_s * max(1.0, 1.0 / options.speed),
-                # 41 agents importing OpenCV, MAVSDK and Zenoh on two busy cores take a while.
-                wait_timeout_s=60.0 + 4.0 * n,
-                silent_after_s=options.silent_after_s,
-            ),
-            events,
-        )
-        run.assembly = assembly
-        if on_step is not None:
-            assembly.on_step = lambda k: on_step(run, k)
-        state = assembly.run()
-        time.sleep(0.5)  # the last dock event and snapshot are on their way
-        report = build_report(state, options.shape, observer, time.monotonic() - wall0)
-        log(f"modquad-gcs demo: {'SUCCESS' if report['success'] else 'FAILED'}: {state.message}")
-        if options.reconfigure_to and report["success"]:
-            from gcs.reconfiguration import reconfigure_assembled
-
-            flown = observer.flown_m() if observer is not None else None
-            again = reconfigure_assembled(assembly, load_shape(options.reconfigure_to))
-            time.sleep(0.5)
-            wall = time.monotonic() - wall0
-            report["reconfiguration"] = build_report(
-                again, options.reconfigure_to, observer, wall, flown_before=flown
+    with ground_station(link) as (session, agent_link):
+        try:
+            gcs_port = session.hub.links[0].address[1]
+            if fleet_port is not None:
+                gcs_port = fleet_port(gcs_port)
+            base = free_udp_block(n)
+            zenoh = f"tcp/127.0.0.1:{free_tcp_port()}"
+            session.start()
+            world = options.simulator
+            config = StagingConfig(
+                gps_sigma_m=max(world.gps_noise, 0.3), time_scale=world.time_scale
             )
-            log(f"modquad-gcs demo: reconfiguration: {again.message}")
-        if options.report:
-            write_report(report, options.report)
-        if options.plot and state.plan is not None:
-            from planner.plot import plot_plan
+            simulator = replace(
+                start_layout(options.algorithm, config, world),
+                vehicles=n,
+                offboard_port_base=base,
+                gcs_port=gcs_port,
+                zenoh=zenoh,
+                key=key_file,
+            )
+            sitl = processes.start("sitl", simulator_command(simulator), stdout=subprocess.PIPE)
+            wait_for_sitl_ready(sitl, SITL_READY_TIMEOUT_S)
+            log(f"modquad-gcs demo: simulator up ({n} vehicles, zenoh {zenoh}, logs in {log_dir})")
+            observer = WorldObserver(zenoh)
+            agents = _start_agents(
+                processes, n, options.agents_per_process, base, gcs_port, zenoh, key_file
+            )
+            run = DemoRun(processes, agents, sitl)
+            assembly = Assembly(
+                session,
+                agent_link,
+                AssemblyOptions(
+                    shape=shape,
+                    algorithm=options.algorithm,
+                    trade=options.trade,
+                    spares=options.spares,
+                    config=config,
+                    step_timeout_s=options.step_timeout_s * world.time_scale,
+                    # 41 agents importing OpenCV, MAVSDK and Zenoh on two busy cores take a while.
+                    wait_timeout_s=60.0 + 4.0 * n,
+                    silent_after_s=options.silent_after_s,
+                ),
+                session.events,
+            )
+            run.assembly = assembly
+            if on_step is not None:
+                assembly.on_step = lambda k: on_step(run, k)
+            outputs = RunOutputs(
+                shape_name=options.shape,
+                report=options.report,
+                plot=options.plot,
+                plot_title=options.shape,
+                connections_plot=options.connections_plot,
+            )
 
-            plot_plan(state.plan, options.plot, title=f"{options.shape} ({state.plan.algorithm})")
-        if options.connections_plot:
-            from planner.plot import connections_by_step
+            def then(assembly: Assembly, report: dict[str, Any]) -> None:
+                state = assembly.state
+                outcome = "SUCCESS" if report["success"] else "FAILED"
+                log(f"modquad-gcs demo: {outcome}: {state.message}")
+                if options.reconfigure_to and report["success"]:
+                    report["reconfiguration"] = _reconfigure(
+                        assembly, options.reconfigure_to, observer, started
+                    )
+                    log(
+                        f"modquad-gcs demo: reconfiguration: {report['reconfiguration']['message']}"
+                    )
 
-            total = connections_by_step(state.plan)[1] if state.plan is not None else None
-            plot_connections(report, options.connections_plot, total)
-        return report
-    finally:
-        if observer is not None:
-            observer.close()
-        processes.stop()
-        agent_link.close()
-        session.close()
+            _state, report = fly(
+                assembly, outputs, started, observer, show_progress=False, then=then
+            )
+            return report
+        finally:
+            if observer is not None:
+                observer.close()
+            processes.stop()
+
+
+def _reconfigure(
+    assembly: Assembly, target: str, observer: WorldObserver | None, started: float
+) -> dict[str, Any]:
+    """Reconfigure what `assembly` built into `target`; its report."""
+    from gcs.reconfiguration import reconfigure_assembled
+
+    flown = observer.flown_m() if observer is not None else None
+    again = reconfigure_assembled(assembly, load_shape(target))
+    time.sleep(OBSERVER_SETTLE_S)
+    wall = time.monotonic() - started
+    return build_report(again, target, observer, wall, flown_before=flown)

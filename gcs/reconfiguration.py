@@ -1,7 +1,7 @@
 """One reconfiguration run: the structure flying now becomes another shape.
 
 The same runner as an assembly (gcs/assembly.py: upload, barriers, faults, abort); what differs
-is where it starts. The structure is read from what the agents and telemetry report (their latch
+is where it starts (`ReconfigurationSetup`) and what a failure costs (`HoldOnFailure`). The structure is read from what the agents and telemetry report (their latch
 sensors and headings, gcs/flying_structure.py), or given as the ground station knows it (the
 plan of the assembly that built it, or a structure file: module ids = system ids, cells,
 headings); either way it is checked against what the vehicles report: every module heard with
@@ -23,7 +23,7 @@ from collections.abc import Callable
 import numpy as np
 from pymavlink.dialects.v20 import common as mavlink
 
-from gcs.assembly import POLL_S, Assembly, AssemblyFailed, AssemblyOptions, AssemblyState, Failure
+from gcs.assembly import Assembly
 from gcs.events import EventLog
 from gcs.fleet import FleetSession, Vehicle
 from gcs.flying_structure import (
@@ -34,6 +34,14 @@ from gcs.flying_structure import (
 )
 from gcs.mission_upload import AgentLink
 from gcs.missions import MissionSet, build_reconfiguration_missions
+from gcs.run_context import (
+    POLL_S,
+    AssemblyFailed,
+    AssemblyOptions,
+    AssemblyState,
+    Failure,
+    RunContext,
+)
 from planner.plan import DEFAULT_MODULE_WIDTH_M, Plan
 from planner.reconfigure import plan_reconfiguration
 from planner.shapes import Shape, Structure, StructureModule
@@ -46,16 +54,14 @@ FLYING = (mavlink.MAV_LANDED_STATE_IN_AIR, mavlink.MAV_LANDED_STATE_TAKEOFF)
 REPORTS_SETTLE_S = 3.0
 
 
-class Reconfiguration(Assembly):
-    checks_latches = False  # its parts come apart first; the undock steps are not modelled here
+class ReconfigurationSetup:
+    """The setup of a reconfiguration: the structure flying now (read from the agents' latch
+    reports when not given), its vehicles heard and flying where it says, and the
+    reconfiguration plan's missions."""
 
     def __init__(
         self,
-        session: FleetSession,
-        agents: AgentLink,
-        options: AssemblyOptions,
         structure: Structure | None,
-        events: EventLog | None = None,
         plan: Plan | None = None,
         on_plan: Callable[[Plan], None] | None = None,
         plan_only: bool = False,
@@ -63,47 +69,45 @@ class Reconfiguration(Assembly):
         """`structure`: None to read it from the agents' latch reports. `plan`: fly this
         reconfiguration plan (its `initial` is `structure`) instead of planning one. `on_plan`
         is called with the plan before anything flies; `plan_only` stops there."""
-        super().__init__(session, agents, options, events)
         self.structure = structure
         self.given_plan = plan
         self.on_plan = on_plan
         self.plan_only = plan_only
 
-    def _assemble(self) -> None:
-        vehicles = self._wait_for_fleet()
-        missions = self._plan_and_assign(vehicles)
-        s = self.state
+    def prepare(self, ctx: RunContext) -> MissionSet | None:
+        vehicles = self._wait_for_fleet(ctx)
+        missions = self._plan_and_assign(ctx, vehicles)
+        s = ctx.state
         assert s.plan is not None
         if self.on_plan is not None:
             self.on_plan(s.plan)
         if self.plan_only:
             s.success, s.phase = True, "planned"
-            s.message = f"planned the reconfiguration into {self.options.shape.name}; nothing flown"
-            self.log("mission_end", success=True, message=s.message)
-            return
-        self.run_from(missions)
+            s.message = f"planned the reconfiguration into {ctx.options.shape.name}; nothing flown"
+            ctx.log("mission_end", success=True, message=s.message)
+            return None
+        return missions
 
-    def run(self) -> AssemblyState:
-        state = super().run()
-        if state.success and not self.plan_only:
-            state.message = (
-                f"reconfigured {len(self.structure.modules)} modules into {self.options.shape.name}"
+    def on_success(self, ctx: RunContext) -> None:
+        if not self.plan_only:
+            assert self.structure is not None
+            ctx.state.message = (
+                f"reconfigured {len(self.structure.modules)} modules into {ctx.options.shape.name}"
             )
-        return state
 
-    def _wait_for_fleet(self) -> list[Vehicle]:
+    def _wait_for_fleet(self, ctx: RunContext) -> list[Vehicle]:
         if self.structure is None:
-            self.structure = self._read_flying_structure()
+            self.structure = self._read_flying_structure(ctx)
         ids = sorted(m.id for m in self.structure.modules)
-        self.state.phase = f"waiting for the structure's {len(ids)} vehicles"
-        self.log("decision", what="wait_for_structure", modules=ids)
-        deadline = time.monotonic() + self.options.wait_timeout_s
+        ctx.state.phase = f"waiting for the structure's {len(ids)} vehicles"
+        ctx.log("decision", what="wait_for_structure", modules=ids)
+        deadline = time.monotonic() + ctx.options.wait_timeout_s
         while True:
             # Ready, and its landed state heard (EXTENDED_SYS_STATE comes at 1 Hz).
             ready = {
                 v.system_id: v
-                for v in self.session.fleet
-                if self._ready(v) and v.landed_state != mavlink.MAV_LANDED_STATE_UNDEFINED
+                for v in ctx.session.fleet
+                if ctx.ready(v) and v.landed_state != mavlink.MAV_LANDED_STATE_UNDEFINED
             }
             missing = [i for i in ids if i not in ready]
             if not missing:
@@ -111,27 +115,27 @@ class Reconfiguration(Assembly):
             if time.monotonic() > deadline:
                 raise AssemblyFailed(
                     f"modules {missing} of the structure not heard with GPS and an onboard agent "
-                    f"within {self.options.wait_timeout_s:g} s (module ids are system ids); "
+                    f"within {ctx.options.wait_timeout_s:g} s (module ids are system ids); "
                     "is this the structure flying now?"
                 )
-            self._sleep(POLL_S)
+            ctx.sleep(POLL_S)
         vehicles = [ready[i] for i in ids]
         grounded = [v.system_id for v in vehicles if v.landed_state not in FLYING]
         if grounded:
             raise AssemblyFailed(f"modules {grounded} are not flying: take off first")
         return vehicles
 
-    def _read_flying_structure(self) -> Structure:
+    def _read_flying_structure(self, ctx: RunContext) -> Structure:
         """The structure the agents' latch reports and the vehicles' headings give, once the
         reports have stayed the same for REPORTS_SETTLE_S (and give one structure)."""
-        self.state.phase = "reading the flying structure from the agents' latch reports"
-        self.log("decision", what="read_flying_structure")
-        deadline = time.monotonic() + self.options.wait_timeout_s
+        ctx.state.phase = "reading the flying structure from the agents' latch reports"
+        ctx.log("decision", what="read_flying_structure")
+        deadline = time.monotonic() + ctx.options.wait_timeout_s
         seen: dict[int, ModuleReport] | None = None
         since = time.monotonic()
         problem = "no agent has reported its latches"
         while True:
-            reports = self._latch_reports()
+            reports = _latch_reports(ctx)
             if reports != seen:
                 seen, since = reports, time.monotonic()
             elif reports and time.monotonic() - since >= REPORTS_SETTLE_S:
@@ -141,49 +145,36 @@ class Reconfiguration(Assembly):
                     problem = str(exc)
                 else:
                     modules = {m.id: [*m.cell, m.heading.value] for m in structure.modules}
-                    self.log("decision", what="flying_structure", modules=modules)
+                    ctx.log("decision", what="flying_structure", modules=modules)
                     return structure
             if time.monotonic() > deadline:
                 raise AssemblyFailed(
-                    f"could not read the flying structure within {self.options.wait_timeout_s:g} "
+                    f"could not read the flying structure within {ctx.options.wait_timeout_s:g} "
                     f"s: {problem}; give it with --from PLAN_OR_STRUCTURE"
                 )
-            self._sleep(POLL_S)
+            ctx.sleep(POLL_S)
 
-    def _latch_reports(self) -> dict[int, ModuleReport]:
-        """Every vehicle heard with its agent's latch report and a heading (system id keyed)."""
-        reports = {}
-        for v in self.session.fleet:
-            agent = v.agent
-            if agent is None or agent.latches_at is None or v.attitude is None:
-                continue
-            yaw_deg = 90.0 - math.degrees(v.attitude[2])  # NED yaw -> ENU
-            # On the grid: a hovering module's yaw wanders by a degree, its cell does not.
-            grid_yaw = grid_direction(yaw_deg).yaw_deg
-            reports[v.system_id] = ModuleReport(grid_yaw, dict(agent.latches))
-        return reports
-
-    def _plan_and_assign(self, vehicles: list[Vehicle]) -> MissionSet:
-        s = self.state
+    def _plan_and_assign(self, ctx: RunContext, vehicles: list[Vehicle]) -> MissionSet:
+        s = ctx.state
         first = vehicles[0]
         assert first.lat is not None and first.lon is not None
-        self._origin = (first.lat, first.lon)
-        positions = {v.system_id: self._en(v) for v in vehicles}
+        ctx.origin = (first.lat, first.lon)
+        positions = {v.system_id: ctx.east_north(v) for v in vehicles}
         s.keys = {v.system_id: v.key for v in vehicles}
-        self._check_places(positions)
+        self._check_places(ctx, positions)
         s.phase = "planning"
         assert self.structure is not None
-        plan = self.given_plan or plan_reconfiguration(self.structure, self.options.shape)
+        plan = self.given_plan or plan_reconfiguration(self.structure, ctx.options.shape)
         s.plan = plan
         s.assignment = {m.id: m.id for m in plan.modules}
         s.spares = []
         centre = tuple(np.mean(list(positions.values()), axis=0))
         altitudes = {v.system_id: v.relative_alt for v in vehicles if v.relative_alt is not None}
         missions = build_reconfiguration_missions(
-            plan, s.assignment, self._origin, positions, centre, self.options.config, altitudes
+            plan, s.assignment, ctx.origin, positions, centre, ctx.options.config, altitudes
         )
         undocks = sum(1 for step in plan.steps if step.kind == "undock")
-        self.log(
+        ctx.log(
             "decision",
             what="plan",
             algorithm=plan.algorithm,
@@ -193,7 +184,7 @@ class Reconfiguration(Assembly):
         )
         return missions
 
-    def _check_places(self, positions: dict[int, tuple[float, float]]) -> None:
+    def _check_places(self, ctx: RunContext, positions: dict[int, tuple[float, float]]) -> None:
         """Each module near its place in the structure (as a rigid body fitted to the GPS)."""
         assert self.structure is not None
         width = DEFAULT_MODULE_WIDTH_M  # the planner plans structures at this cell size
@@ -202,7 +193,7 @@ class Reconfiguration(Assembly):
             [np.subtract(positions[i], np.multiply(c, width)) for i, c in cells.items()], axis=0
         )
         tolerance = max(
-            MIN_PLACE_TOLERANCE_M, PLACE_TOLERANCE_SIGMAS * self.options.config.gps_sigma_m
+            MIN_PLACE_TOLERANCE_M, PLACE_TOLERANCE_SIGMAS * ctx.options.config.gps_sigma_m
         )
         for module, cell in sorted(cells.items()):
             off = math.dist(positions[module], tuple(offset + np.multiply(cell, width)))
@@ -212,16 +203,63 @@ class Reconfiguration(Assembly):
                     f"tolerance {tolerance:g} m): the structure given is not the one flying now"
                 )
 
-    def _recover(self, failure: Failure) -> int:
-        s = self.state
-        s.failures.append(failure)
-        self.log("failure", durable=True, **failure.to_dict())
-        self.hold_all(exclude={failure.vehicle})
+
+def _latch_reports(ctx: RunContext) -> dict[int, ModuleReport]:
+    """Every vehicle heard with its agent's latch report and a heading (system id keyed)."""
+    reports = {}
+    for v in ctx.session.fleet:
+        agent = v.agent
+        if agent is None or agent.latches_at is None or v.attitude is None:
+            continue
+        yaw_deg = 90.0 - math.degrees(v.attitude[2])  # NED yaw -> ENU
+        # On the grid: a hovering module's yaw wanders by a degree, its cell does not.
+        grid_yaw = grid_direction(yaw_deg).yaw_deg
+        reports[v.system_id] = ModuleReport(grid_yaw, dict(agent.latches))
+    return reports
+
+
+class HoldOnFailure:
+    """A reconfiguration has no spares: a module that fails stops the run, every vehicle
+    holding."""
+
+    def __init__(self, ctx: RunContext) -> None:
+        self.ctx = ctx
+
+    def replaces_at_once(self, module: int, plan_step: int) -> bool:
+        return False
+
+    def recover(self, failure: Failure) -> int:
+        self.ctx.record_failure(failure)
         raise AssemblyFailed(
             f"module {failure.module} failed in mission step {failure.step}: {failure.reason}; "
             "every vehicle holds. To go on: `modquad-gcs abort` lands everything; or bring the "
             "agent back and run `modquad-gcs reconfigure` again from the structure as it is now"
         )
+
+
+def reconfiguration(
+    session: FleetSession,
+    agents: AgentLink,
+    options: AssemblyOptions,
+    structure: Structure | None,
+    events: EventLog | None = None,
+    plan: Plan | None = None,
+    on_plan: Callable[[Plan], None] | None = None,
+    plan_only: bool = False,
+) -> Assembly:
+    """The run of a reconfiguration (ReconfigurationSetup's arguments): the assembly's runner
+    with this setup, no spares and no check of the latches against the plan's parts (they
+    come apart first; the undock steps are not modelled there)."""
+    setup = ReconfigurationSetup(structure, plan, on_plan, plan_only)
+    return Assembly(
+        session,
+        agents,
+        options,
+        events,
+        setup=setup,
+        recovery=lambda ctx, _uploader, _progress: HoldOnFailure(ctx),
+        latches=None,
+    )
 
 
 def reconfigure_assembled(assembly: Assembly, target: Shape) -> AssemblyState:
@@ -240,6 +278,6 @@ def reconfigure_assembled(assembly: Assembly, target: Shape) -> AssemblyState:
         spares=0,
         config=dataclasses.replace(assembly.options.config, takeoff=False),
     )
-    again = Reconfiguration(assembly.session, assembly.agents, options, structure, assembly.events)
+    again = reconfiguration(assembly.session, assembly.agents, options, structure, assembly.events)
     again.on_step = assembly.on_step
     return again.run()

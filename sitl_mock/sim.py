@@ -28,7 +28,7 @@ import signal
 import sys
 import time
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 from types import FrameType
 from typing import Any
 
@@ -65,22 +65,28 @@ class _Parser(argparse.ArgumentParser):
         return super()._get_values(action, arg_strings)
 
 
-def build_parser() -> argparse.ArgumentParser:
-    p = _Parser(prog="modquad-sitl", description=__doc__.split("\n\n")[0])
-    p.add_argument("--vehicles", type=int, required=True, help="number of vehicles (ids 1..N)")
-    p.add_argument("--layout", choices=("grid", "random"), default="grid")
-    p.add_argument("--spacing", type=float, default=2.0, help="start spacing, m")
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--speed", type=float, default=1.0, help="sim time / wall time target")
-    p.add_argument("--gps-noise", type=float, default=1.0, metavar="SIGMA_M")
-    p.add_argument(
+def add_world_arguments(parser: argparse.ArgumentParser) -> None:
+    """The simulated world's options a demo passes on (`modquad-gcs demo` declares them with
+    this too, so each is declared once): pace, seed, GPS error, wind."""
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--speed", type=float, default=1.0, help="sim time / wall time target")
+    parser.add_argument("--gps-noise", type=float, default=1.0, metavar="SIGMA_M")
+    parser.add_argument(
         "--gps-common",
         type=float,
         default=DEFAULT_COMMON_FRACTION,
         metavar="FRACTION",
         help="share of the GPS error variance all vehicles have in common (0: independent)",
     )
-    p.add_argument("--no-wind", action="store_true")
+    parser.add_argument("--no-wind", action="store_true", help="simulate without wind")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = _Parser(prog="modquad-sitl", description=__doc__.split("\n\n")[0])
+    p.add_argument("--vehicles", type=int, required=True, help="number of vehicles (ids 1..N)")
+    p.add_argument("--layout", choices=("grid", "random"), default="grid")
+    p.add_argument("--spacing", type=float, default=2.0, help="start spacing, m")
+    add_world_arguments(p)
     p.add_argument(
         "--offboard-port-base",
         type=int,
@@ -100,9 +106,11 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
-@dataclass
+@dataclass(frozen=True)
 class Options:
-    vehicles: int
+    """The simulator's options, one field per command-line option (`argv` renders them)."""
+
+    vehicles: int = 1
     layout: str = "grid"
     spacing: float = 2.0
     seed: int = 0
@@ -117,6 +125,25 @@ class Options:
     zenoh_connect: str | None = None
     light: bool = False
     key: str | None = None
+
+    def argv(self) -> list[str]:
+        """The command line that parses back into these options (a switch when true, nothing
+        for an option not set)."""
+        out: list[str] = []
+        for f in fields(self):
+            value = getattr(self, f.name)
+            flag = "--" + f.name.replace("_", "-")
+            if value is True:
+                out.append(flag)
+            elif value is not None and value is not False:
+                out += [flag, str(value)]
+        return out
+
+    @property
+    def time_scale(self) -> float:
+        """How many times slower than real time the vehicles fly (at least 1): what a timeout
+        in wall time is stretched by."""
+        return max(1.0, 1.0 / self.speed)
 
 
 def parse_options(argv: Sequence[str] | None) -> Options:

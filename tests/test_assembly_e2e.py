@@ -18,6 +18,7 @@ from sitl_helpers import FLIGHT_SPEED
 
 from gcs.demo import DemoOptions, DemoRun, run_demo
 from gcs.events import read_events
+from sitl_mock.sim import Options as SimOptions
 
 pytestmark = pytest.mark.slow
 # The camera flights run one after another on one worker (`--dist loadgroup`, pyproject): side
@@ -46,7 +47,8 @@ def _demo(tmp_path: Path, shape: str, hook: Any = None, **kw: Any) -> tuple[dict
         tlog=str(tmp_path / "run.tlog"),
         step_timeout_s=STEP_TIMEOUT_S,
         log_dir=str(tmp_path / "logs"),
-        **{"speed": FLIGHT_SPEED, **kw},
+        simulator=SimOptions(speed=FLIGHT_SPEED),
+        **kw,
     )
     report = run_demo(options, on_step=on_step, log=lambda line: None)
     assert json.loads((tmp_path / "report.json").read_text()) == report

@@ -468,25 +468,25 @@ def test_abort_with_no_agent_says_so() -> None:
 
 
 def test_a_start_counts_as_taken_only_when_the_agent_runs_or_passed_the_phase() -> None:
-    from gcs.assembly import _started
+    from gcs.step_runner import start_taken
 
     def word(seq: int, status: AgentStatus) -> ModeWord:
         return ModeWord(seq, 1, status, DockState.IDLE)
 
-    assert not _started(word(0, AgentStatus.WAITING), 0)  # uploaded, waiting for its start
-    assert not _started(word(2, AgentStatus.HELD), 2)
-    assert not _started(word(NO_SEQ, AgentStatus.IDLE), 0)
-    assert not _started(None, 0)
-    assert _started(word(0, AgentStatus.RUNNING), 0)
-    assert _started(word(1, AgentStatus.RUNNING), 0)  # autocontinued to the next phase
-    assert _started(word(3, AgentStatus.WAITING), 2)  # done with it already
+    assert not start_taken(word(0, AgentStatus.WAITING), 0)  # uploaded, waiting for its start
+    assert not start_taken(word(2, AgentStatus.HELD), 2)
+    assert not start_taken(word(NO_SEQ, AgentStatus.IDLE), 0)
+    assert not start_taken(None, 0)
+    assert start_taken(word(0, AgentStatus.RUNNING), 0)
+    assert start_taken(word(1, AgentStatus.RUNNING), 0)  # autocontinued to the next phase
+    assert start_taken(word(3, AgentStatus.WAITING), 2)  # done with it already
 
 
 def test_step_timeouts_run_on_the_vehicles_clocks() -> None:
     """A simulator at half speed gets twice the wall time; a stopped one still times out."""
     from types import SimpleNamespace
 
-    from gcs.assembly import VehicleClock
+    from gcs.step_runner import VehicleClock
     from onboard.phases import WALL_TIMEOUT_FACTOR
 
     wall = [100.0]
@@ -625,19 +625,20 @@ def test_the_ground_station_resumes_from_the_dock_only_docks_held_in_their_dock(
         word = ModeWord(seq, kind, AgentStatus.HELD, DockState.APPROACH)
         return SimpleNamespace(agent=SimpleNamespace(mode_word=word))
 
-    assembly._vehicle = vehicle  # type: ignore[method-assign]
+    assembly.context.vehicle = vehicle  # type: ignore[method-assign]
     everyone = {(1, i) for i in range(len(actions))} - {(1, 1)}
-    assert assembly._stopped_in_dock(1, set(), failed=0) == everyone
-    assert assembly._stopped_in_dock(1, {(1, 0)}, failed=0) == everyone - {(1, 0)}
+    assert assembly.recovery.stopped_in_dock(1, set(), failed=0) == everyone
+    assert assembly.recovery.stopped_in_dock(1, {(1, 0)}, failed=0) == everyone - {(1, 0)}
     failed = actions[2].waiting[0]  # a module of that dock failed: it starts over
-    assert assembly._stopped_in_dock(1, set(), failed=failed) == everyone - {(1, 2)}
-    assert assembly._stopped_in_dock(0, set(), failed=0) == set()  # failed while staging
+    assert assembly.recovery.stopped_in_dock(1, set(), failed=failed) == everyone - {(1, 2)}
+    assert assembly.recovery.stopped_in_dock(0, set(), failed=0) == set()  # failed while staging
 
 
 def test_the_ground_station_plans_a_distance_assembly_within_the_step_budget_given() -> None:
     from types import SimpleNamespace
 
     from gcs.assembly import Assembly, AssemblyOptions
+    from gcs.assignment import plan_and_assign
     from onboard.phases import offset_to_global
     from planner.distance import StepTrade
 
@@ -651,7 +652,7 @@ def test_the_ground_station_plans_a_distance_assembly_within_the_step_budget_giv
         for m, (east, north) in starts.items():
             lat, lon = offset_to_global(*ORIGIN, east, north)
             vehicles.append(SimpleNamespace(system_id=m, key=(0, m), lat=lat, lon=lon))
-        assembly._plan_and_assign(vehicles)  # type: ignore[arg-type]
+        plan_and_assign(assembly.context, vehicles)  # type: ignore[arg-type]
         plan = assembly.state.plan
         assert plan is not None and plan.algorithm == "distance"
         return plan.docking_steps

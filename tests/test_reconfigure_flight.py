@@ -355,7 +355,7 @@ def test_a_member_takes_command_undocks_and_flies_away_under_its_own_command(
 
 
 def _fly_undock(session: FleetSession, agents: AgentLink) -> Any:
-    from gcs.reconfiguration import Reconfiguration
+    from gcs.reconfiguration import reconfiguration
 
     plan = undock_only_plan()
     structure = Structure(tuple(StructureModule(m.id, m.cell, m.heading) for m in plan.initial))
@@ -366,7 +366,7 @@ def _fly_undock(session: FleetSession, agents: AgentLink) -> Any:
         stage_timeout_s=60.0,
         step_timeout_s=60.0,
     )
-    return Reconfiguration(session, agents, options, structure, plan=plan).run()
+    return reconfiguration(session, agents, options, structure, plan=plan).run()
 
 
 def _logs(folder: Path) -> str:

@@ -29,13 +29,21 @@ from typing import Any
 import pytest
 from sitl_helpers import free_udp_port
 
-from gcs.assembly import Assembly, AssemblyOptions, remaining_mission
-from gcs.commands.resume import SavedRun
-from gcs.demo import Child, Processes, _wait_ready, free_tcp_port, free_udp_block, sitl_command
+from gcs.assembly import Assembly, AssemblyOptions
+from gcs.demo import (
+    Child,
+    Processes,
+    free_tcp_port,
+    free_udp_block,
+    sitl_command,
+    wait_for_sitl_ready,
+)
 from gcs.events import EventLog, read_events
 from gcs.fleet import FleetSession
 from gcs.mission_upload import AgentLink
 from gcs.missions import MissionSet, build_missions
+from gcs.recovery import remaining_mission
+from gcs.run_log import SavedRun, record_missions, record_start
 from onboard.phases import NO_SEQ, AgentStatus, ModeWord, PhaseKind
 from planner.api import make_plan
 from planner.shapes import load_shape, parse_shape
@@ -57,8 +65,8 @@ def _logged_run(tmp_path: Path, text: str) -> tuple[Assembly, MissionSet, Path]:
     assembly.state.plan, assembly.state.assignment = plan, assignment
     assembly.state.keys = {v: (0, v) for v in assignment.values()}
     assembly.state.missions = missions
-    assembly._record_start(missions)
-    assembly._record_missions()
+    record_start(assembly.context, missions)
+    record_missions(assembly.context)
     return assembly, missions, path
 
 
@@ -185,7 +193,7 @@ def test_a_replacement_in_the_log_changes_the_assignment(tmp_path: Path) -> None
     assembly.state.missions = build_missions(
         assembly.state.plan, assembly.state.assignment, ORIGIN, (0.0, 0.0)
     )  # type: ignore[arg-type]
-    assembly._record_missions()
+    record_missions(assembly.context)
     assert assembly.events is not None
     assembly.events.close()
     saved = SavedRun.from_log(path)
@@ -205,7 +213,7 @@ def test_a_second_resume_knows_the_docks_the_first_one_found(tmp_path: Path) -> 
     assembly.state.missions = resume_missions(
         plan, assembly.state.assignment, ORIGIN, _missions, 2, set(), set()
     )
-    assembly._record_missions()
+    record_missions(assembly.context)
     assert assembly.events is not None
     assembly.events.close()
     point = SavedRun.from_log(path).resume_point({})
@@ -220,12 +228,12 @@ def test_only_this_runs_events_count(tmp_path: Path) -> None:
     assembly.state.missions = build_missions(
         assembly.state.plan, {1: 50, 2: 51}, ORIGIN, (0.0, 0.0)
     )  # type: ignore[arg-type]
-    assembly._record_missions()  # not this run's
+    record_missions(assembly.context)  # not this run's
     assert assembly.events is not None
     saved = SavedRun.from_events(read_events(path).events)
     assert set(saved.missions) == {11, 12} and saved.ended == "module 2 failed"
     assembly.log("decision", what="resume", log=str(path))
-    assembly._record_missions()
+    record_missions(assembly.context)
     assembly.events.close()
     saved = SavedRun.from_log(path)
     assert set(saved.missions) == {50, 51} and not saved.closed
@@ -270,11 +278,11 @@ def test_an_agent_that_died_in_its_dock_gets_its_phases_from_the_dock() -> None:
     assert rest.steps[2] == tuple(n - dock_seq for n in mission.steps[2])
 
     assembly = Assembly(None, None, AssemblyOptions(shape=load_shape("t5")))  # type: ignore[arg-type]
-    assembly._uploaded_at[docker] = 10.0
+    assembly.uploader.uploaded_at[docker] = 10.0
 
     def heard(seq: int, kind: PhaseKind, status: AgentStatus, at: float = 11.0) -> int | None:
-        assembly._last_word[docker] = (ModeWord(seq, kind, status, DockState.ALIGN), at)
-        return assembly._died_in_dock(mission, 1)
+        assembly.rejoin.last_word[docker] = (ModeWord(seq, kind, status, DockState.ALIGN), at)
+        return assembly.rejoin.died_in_dock(mission, 1)
 
     assert heard(dock_seq, PhaseKind.DOCK, AgentStatus.RUNNING) == dock_seq
     assert heard(dock_seq, PhaseKind.DOCK, AgentStatus.HELD) == dock_seq
@@ -335,7 +343,7 @@ def fleet(tmp_path: Path, n: int, gcs_port: int, agent_args: list[str]) -> Itera
         sitl = processes.start(
             "sitl", sitl_command(n, base, gcs_port, zenoh), stdout=subprocess.PIPE
         )
-        _wait_ready(sitl, 30.0)
+        wait_for_sitl_ready(sitl, 30.0)
         f = Fleet(processes, gcs_port, base, zenoh, agent_args, {})
         for vid in range(1, n + 1):
             f.start_agent(vid)

@@ -95,12 +95,12 @@ def test_the_ground_station_does_not_send_a_spare_for_an_unplanned_dock() -> Non
     assembly.state.spares = [10]
     lone = assembly.state.plan.steps[0].actions[0].docking_master  # docks first: alone in step 1
     timed_out = Failure(lone, lone, 1, "agent FAILED phase 3: phase 3 DOCK timed out after 180 s")
-    assert assembly._why_no_replacement(timed_out, 1) is None  # the spare takes its place
+    assert assembly.recovery.why_no_replacement(timed_out, 1) is None  # the spare takes its place
     text = f"agent FAILED phase 5: {UNPLANNED_DOCK}: our left face latched to module 5, not to 3"
-    refused = assembly._why_no_replacement(Failure(lone, lone, 1, text), 1)
+    refused = assembly.recovery.why_no_replacement(Failure(lone, lone, 1, text), 1)
     assert refused is not None and "cannot undo a dock" in refused
     assembly.state.spares = []
-    assert assembly._why_no_replacement(timed_out, 1) == "no spare left"
+    assert assembly.recovery.why_no_replacement(timed_out, 1) == "no spare left"
 
 
 def test_staging_takes_command_of_a_structure_another_member_commands(agent_with_latch) -> None:
@@ -143,7 +143,7 @@ def test_the_ground_station_sees_a_passive_module_latched_where_the_plan_has_no_
     vehicle_of = {m.id: m.id + 20 for m in plan.modules}  # vehicle ids are not module ids
     assembly.state.assignment = dict(vehicle_of)
     reports: dict[int, dict[str, int]] = {v: {} for v in vehicle_of.values()}
-    assembly._vehicle = lambda v: SimpleNamespace(agent=SimpleNamespace(latches=reports[v]))  # type: ignore[method-assign]
+    assembly.context.vehicle = lambda v: SimpleNamespace(agent=SimpleNamespace(latches=reports[v]))  # type: ignore[method-assign]
     final = latches_of(
         Structure(tuple(StructureModule(m.id, m.cell, m.heading) for m in plan.modules))
     )
@@ -153,8 +153,8 @@ def test_the_ground_station_sees_a_passive_module_latched_where_the_plan_has_no_
         reports[vehicle_of[module]] = {
             f: vehicle_of[p] for f, p in final[module].items() if p in pair
         }
-    assert assembly._unplanned_latch(2, 1) is None
-    failure = assembly._unplanned_latch(0, 0)  # before step 1 nothing may be latched
+    assert assembly.runner.latches.unplanned_latch(2, 1) is None
+    failure = assembly.runner.latches.unplanned_latch(0, 0)  # before step 1 nothing may be latched
     assert failure is not None and UNPLANNED_DOCK in failure.reason
     # A module of another part, hovering, latches onto the pair: its neighbour in the end,
     # but not yet in the same part.
@@ -169,10 +169,10 @@ def test_the_ground_station_sees_a_passive_module_latched_where_the_plan_has_no_
         m.id for m in plan.modules if m.id not in pair and final[m.id].get(face) == partner
     )
     reports[vehicle_of[bumped]] = {face: vehicle_of[partner]}
-    failure = assembly._unplanned_latch(2, 1)
+    failure = assembly.runner.latches.unplanned_latch(2, 1)
     assert failure is not None and (failure.module, failure.vehicle) == (bumped, vehicle_of[bumped])
     assert f"its {face} face latched to vehicle {vehicle_of[partner]}" in failure.reason
-    assert "cannot undo a dock" in (assembly._why_no_replacement(failure, 1) or "")
+    assert "cannot undo a dock" in (assembly.recovery.why_no_replacement(failure, 1) or "")
 
 
 def _staging_towards_a_dock(agent: Agent, tag_module: int = 4) -> Stage:

@@ -15,8 +15,9 @@ import time
 from typing import Any
 
 from gcs.assembly import abort_fleet
-from gcs.commands.link_args import add_link_arguments, open_session
+from gcs.commands.link_args import add_link_arguments, link_options
 from gcs.mission_upload import AgentLink
+from gcs.runner import open_session
 from planner.errors import InputError
 
 
@@ -42,7 +43,7 @@ def register(subparsers: Any) -> None:
 def run(args: argparse.Namespace) -> int:
     if not (math.isfinite(args.listen) and args.listen > 0):
         raise InputError(f"--listen must be a positive number of seconds, got {args.listen:g}")
-    session = open_session(args)
+    session = open_session(link_options(args))
     events = session.events
     agents = AgentLink(session)
     try:

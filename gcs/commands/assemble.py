@@ -6,7 +6,8 @@
                          [--events events.jsonl] [--key FILE] [--land]
 
 Waits for enough vehicles with onboard agents, plans, assigns vehicles to module ids, uploads
-each agent's phased mission with read-back and runs the phases with barriers (gcs/assembly.py).
+each agent's phased mission with read-back and runs the phases with barriers (gcs/assembly.py,
+run by gcs/runner.py).
 Exit 0 when assembled, 1 when the run failed or was aborted (every vehicle holds; the message
 says what failed and what to do), 2 for bad input. Ctrl-C: every vehicle holds, then lands.
 """
@@ -15,17 +16,13 @@ from __future__ import annotations
 
 import argparse
 import math
-import sys
-import time
 from typing import Any
 
 from gcs.assembly import Assembly, AssemblyOptions
-from gcs.commands.link_args import add_link_arguments, open_session
+from gcs.commands.link_args import add_link_arguments, link_options
 from gcs.commands.plan import add_step_trade_arguments, step_trade
-from gcs.mission_upload import AgentLink
 from gcs.missions import StagingConfig
-from gcs.progress import ProgressView
-from gcs.report import build_report, write_report
+from gcs.runner import RunOutputs, execute
 from planner.errors import InputError
 from planner.shapes import load_shape
 
@@ -99,36 +96,13 @@ def run(args: argparse.Namespace) -> int:
         step_timeout_s=args.step_timeout,
         trade=trade,
     )
-    return execute(args, lambda session, agents, events: Assembly(session, agents, options, events))
+    return execute(
+        link_options(args),
+        run_outputs(args),
+        lambda session, agents: Assembly(session, agents, options, session.events),
+    )
 
 
-def execute(args: argparse.Namespace, make: Any) -> int:
-    """Open links and logs, run the assembly made by `make`, report; shared with reconfigure."""
-    session = open_session(args)
-    hub, events = session.hub, session.events
-    agents = AgentLink(session)
-    print(f"listening on {', '.join(link.url for link in hub.links)}", file=sys.stderr, flush=True)
-    wall0 = time.monotonic()
-    try:
-        session.start()
-        assembly = make(session, agents, events)
-        try:
-            with ProgressView(assembly):
-                state = assembly.run()
-        except KeyboardInterrupt:
-            assembly.abort_all()
-            raise
-        report = build_report(
-            state, getattr(args, "shape", "structure"), None, time.monotonic() - wall0
-        )
-        if args.report:
-            write_report(report, args.report)
-        if getattr(args, "plot", None) and state.plan is not None:
-            from planner.plot import plot_plan
-
-            plot_plan(state.plan, args.plot)
-        print(f"modquad-gcs: {state.message}", file=sys.stderr)
-        return 0 if state.success else 1
-    finally:
-        agents.close()
-        session.close()
+def run_outputs(args: argparse.Namespace) -> RunOutputs:
+    """What the run writes: the report, and the plan's picture where the command has --plot."""
+    return RunOutputs(shape_name=args.shape, report=args.report, plot=getattr(args, "plot", None))

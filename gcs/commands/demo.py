@@ -25,7 +25,9 @@ from gcs.demo import DemoOptions, default_agents_per_process, run_demo
 from onboard.signing import load_key
 from planner.errors import InputError
 from planner.shapes import load_shape
-from sitl_mock.gps import DEFAULT_COMMON_FRACTION
+from sitl_mock.sim import CliError, add_world_arguments
+from sitl_mock.sim import Options as SimOptions
+from sitl_mock.sim import validate as validate_sim_options
 
 
 def register(subparsers: Any) -> None:
@@ -43,18 +45,8 @@ def register(subparsers: Any) -> None:
         help="distance: the modules start scattered (seeded) and are flown from there",
     )
     add_step_trade_arguments(parser)
-    parser.add_argument("--speed", type=float, default=1.0, help="sim time / wall time")
-    parser.add_argument("--seed", type=int, default=0)
+    add_world_arguments(parser)  # --speed, --seed, --gps-noise, ...: the simulator's own
     parser.add_argument("--spares", type=int, default=0)
-    parser.add_argument("--gps-noise", type=float, default=1.0, metavar="SIGMA_M")
-    parser.add_argument(
-        "--gps-common",
-        type=float,
-        default=DEFAULT_COMMON_FRACTION,
-        metavar="FRACTION",
-        help="share of the simulated GPS error all vehicles have in common (0: independent)",
-    )
-    parser.add_argument("--no-wind", action="store_true", help="simulate without wind")
     parser.add_argument("--report", default="report.json", metavar="PATH")
     parser.add_argument("--plot", default="plan.png", metavar="PNG")
     parser.add_argument("--connections", default="connections.png", metavar="PNG")
@@ -83,15 +75,28 @@ def _interrupt(signum: int, frame: FrameType | None) -> None:
     raise KeyboardInterrupt
 
 
+def simulator_options(args: argparse.Namespace) -> SimOptions:
+    """The simulated world the demo asked for, checked as the simulator checks it."""
+    world = SimOptions(
+        seed=args.seed,
+        speed=args.speed,
+        gps_noise=args.gps_noise,
+        gps_common=args.gps_common,
+        no_wind=args.no_wind,
+    )
+    try:
+        validate_sim_options(world)
+    except CliError as exc:
+        raise InputError(str(exc)) from None
+    return world
+
+
 def run(args: argparse.Namespace) -> int:
-    for name in ("speed", "step_timeout"):
-        value = getattr(args, name)
-        if not (math.isfinite(value) and value > 0):
-            raise InputError(f"--{name.replace('_', '-')} must be a positive number, got {value:g}")
-    if args.spares < 0 or not (math.isfinite(args.gps_noise) and args.gps_noise >= 0):
-        raise InputError("--spares and --gps-noise must be >= 0")
-    if not 0.0 <= args.gps_common <= 1.0:  # also false for NaN
-        raise InputError(f"--gps-common must be a fraction in 0..1, got {args.gps_common:g}")
+    if not (math.isfinite(args.step_timeout) and args.step_timeout > 0):
+        raise InputError(f"--step-timeout must be a positive number, got {args.step_timeout:g}")
+    if args.spares < 0:
+        raise InputError(f"--spares must be >= 0, got {args.spares}")
+    world = simulator_options(args)
     if args.agents_per_process is not None and args.agents_per_process < 1:
         raise InputError(f"--agents-per-process must be >= 1, got {args.agents_per_process}")
     shape = load_shape(args.shape)  # a bad shape is one line before anything starts
@@ -108,11 +113,7 @@ def run(args: argparse.Namespace) -> int:
             algorithm=args.algorithm,
             trade=trade,
             spares=args.spares,
-            speed=args.speed,
-            seed=args.seed,
-            gps_noise_m=args.gps_noise,
-            gps_common=args.gps_common,
-            wind=not args.no_wind,
+            simulator=world,
             report=args.report,
             plot=args.plot,
             connections_plot=args.connections,

@@ -20,8 +20,9 @@ from rich.console import Console
 from rich.live import Live
 from rich.table import Table
 
-from gcs.commands.link_args import add_link_arguments, open_session
+from gcs.commands.link_args import add_link_arguments, link_options
 from gcs.fleet import FleetSession, Vehicle
+from gcs.runner import open_session
 from gcs.state_publisher import FleetStatePublisher
 from planner.errors import InputError
 
@@ -60,7 +61,7 @@ def run(args: argparse.Namespace) -> int:
         raise InputError(f"--duration must be a positive number of seconds, got {duration:g}")
     publisher = None if args.zenoh is None else FleetStatePublisher.open(args.zenoh)  # first
     try:
-        session = open_session(args)
+        session = open_session(link_options(args))
     except InputError:
         if publisher is not None:
             publisher.close()

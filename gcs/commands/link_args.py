@@ -1,17 +1,15 @@
 """The link arguments every command that talks to vehicles shares: --link and --key.
 
-`add_link_arguments` adds them once; `open_session` opens the links (signed when --key is
-given) with the tlog and event log. The key is read before any socket is bound, so a bad key
-file is one line and exit 2 with nothing opened.
+`add_link_arguments` adds them once; `link_options` reads them (with --tlog and --events, where
+the command has them) into gcs/runner.py `LinkOptions`, which `open_session` opens.
 """
 
 from __future__ import annotations
 
 import argparse
 
-from gcs.fleet import FleetSession
 from gcs.link import DEFAULT_URL
-from onboard.signing import load_key
+from gcs.runner import LinkOptions
 
 
 def add_link_arguments(parser: argparse.ArgumentParser) -> None:
@@ -28,12 +26,12 @@ def add_link_arguments(parser: argparse.ArgumentParser) -> None:
     )
 
 
-def open_session(args: argparse.Namespace) -> FleetSession:
-    """A FleetSession on args.link (default DEFAULT_URL) with args.tlog / args.events."""
-    key = load_key(args.key) if args.key else None
-    session = FleetSession.open(
-        args.link or [DEFAULT_URL], getattr(args, "tlog", None), getattr(args, "events", None)
+def link_options(args: argparse.Namespace) -> LinkOptions:
+    """The links (default DEFAULT_URL), the key, and the tlog and event log if the command has
+    those arguments."""
+    return LinkOptions(
+        urls=tuple(args.link or [DEFAULT_URL]),
+        key=args.key,
+        tlog=getattr(args, "tlog", None),
+        events=getattr(args, "events", None),
     )
-    if key is not None:
-        session.hub.enable_signing(key)  # before start(): even the first heartbeat is signed
-    return session

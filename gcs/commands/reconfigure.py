@@ -22,9 +22,11 @@ import argparse
 from typing import Any
 
 from gcs.assembly import AssemblyOptions
-from gcs.commands.assemble import add_run_arguments, check_run_arguments, execute
+from gcs.commands.assemble import add_run_arguments, check_run_arguments, run_outputs
+from gcs.commands.link_args import link_options
 from gcs.missions import StagingConfig
-from gcs.reconfiguration import Reconfiguration
+from gcs.reconfiguration import reconfiguration
+from gcs.runner import execute
 from planner.errors import InputError
 from planner.plan import Plan
 from planner.reconfigure import plan_reconfiguration
@@ -81,9 +83,16 @@ def run(args: argparse.Namespace) -> int:
 
     if args.structure is None:  # read from the fleet: plan (and maybe fly) once it is read
         return execute(
-            args,
-            lambda session, agents, events: Reconfiguration(
-                session, agents, options, None, events, on_plan=announce, plan_only=args.plan_only
+            link_options(args),
+            run_outputs(args),
+            lambda session, agents: reconfiguration(
+                session,
+                agents,
+                options,
+                None,
+                session.events,
+                on_plan=announce,
+                plan_only=args.plan_only,
             ),
         )
     structure = load_structure(args.structure)
@@ -92,8 +101,9 @@ def run(args: argparse.Namespace) -> int:
     if args.plan_only:
         return 0
     return execute(
-        args,
-        lambda session, agents, events: Reconfiguration(
-            session, agents, options, structure, events, plan=plan
+        link_options(args),
+        run_outputs(args),
+        lambda session, agents: reconfiguration(
+            session, agents, options, structure, session.events, plan=plan
         ),
     )

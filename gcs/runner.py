@@ -1,0 +1,125 @@
+"""The one runner of a ground-station run, for the command line (`assemble`, `reconfigure`,
+`resume`: gcs/commands/) and the demo (gcs/demo.py): open the links and logs, run the assembly,
+build and write the report and the pictures, close everything.
+
+What it is given is typed (`LinkOptions`, `RunOutputs`), never a command line's namespace: the
+commands parse theirs into these.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import sys
+import time
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass
+from typing import Any
+
+from gcs.assembly import Assembly
+from gcs.fleet import FleetSession
+from gcs.link import DEFAULT_URL
+from gcs.mission_upload import AgentLink
+from gcs.progress import ProgressView
+from gcs.report import WorldObserver, build_report, plot_connections, write_report
+from gcs.run_context import AssemblyState
+from onboard.signing import load_key
+
+# The last dock's world event and snapshot are on their way when the run ends.
+OBSERVER_SETTLE_S = 0.5
+
+
+@dataclass(frozen=True)
+class LinkOptions:
+    """The ground station's links and logs."""
+
+    urls: tuple[str, ...] = (DEFAULT_URL,)
+    key: str | None = None  # fleet key file: sign every packet, refuse unsigned ones
+    tlog: str | None = None
+    events: str | None = None
+
+
+@dataclass(frozen=True)
+class RunOutputs:
+    """What a run writes at the end (None: not written)."""
+
+    shape_name: str = "structure"  # the shape as the report names it
+    report: str | None = None
+    plot: str | None = None  # the plan's picture
+    plot_title: str | None = None  # its title, the plan's algorithm after it (None: no title)
+    connections_plot: str | None = None  # connections per step, planned and made
+
+
+def open_session(link: LinkOptions) -> FleetSession:
+    """A FleetSession on the links with the tlog and event log. The key is read before any
+    socket is bound, so a bad key file is one line and exit 2 with nothing opened."""
+    key = load_key(link.key) if link.key else None
+    session = FleetSession.open(list(link.urls), link.tlog, link.events)
+    if key is not None:
+        session.hub.enable_signing(key)  # before start(): even the first heartbeat is signed
+    return session
+
+
+@contextlib.contextmanager
+def ground_station(link: LinkOptions) -> Iterator[tuple[FleetSession, AgentLink]]:
+    """The session and the agents' link on it, closed at the end."""
+    session = open_session(link)
+    agents = AgentLink(session)
+    try:
+        yield session, agents
+    finally:
+        agents.close()
+        session.close()
+
+
+def fly(
+    assembly: Assembly,
+    outputs: RunOutputs,
+    started: float,
+    observer: WorldObserver | None = None,
+    show_progress: bool = True,
+    then: Callable[[Assembly, dict[str, Any]], None] | None = None,
+) -> tuple[AssemblyState, dict[str, Any]]:
+    """Run `assembly` (Ctrl-C: every vehicle holds, then lands), build its report (with the
+    simulator's truth from `observer`), call `then` with it (it may add to the report), write
+    the report and the pictures. `started`: time.monotonic() when the run's wall clock began;
+    `show_progress`: the live view on a terminal."""
+    try:
+        with ProgressView(assembly) if show_progress else contextlib.nullcontext():
+            state = assembly.run()
+    except KeyboardInterrupt:
+        assembly.abort_all()
+        raise
+    if observer is not None:
+        time.sleep(OBSERVER_SETTLE_S)
+    report = build_report(state, outputs.shape_name, observer, time.monotonic() - started)
+    if then is not None:
+        then(assembly, report)
+    if outputs.report:
+        write_report(report, outputs.report)
+    if outputs.plot and state.plan is not None:
+        from planner.plot import plot_plan
+
+        title = outputs.plot_title
+        plot_plan(state.plan, outputs.plot, title=title and f"{title} ({state.plan.algorithm})")
+    if outputs.connections_plot:
+        from planner.plot import connections_by_step
+
+        total = connections_by_step(state.plan)[1] if state.plan is not None else None
+        plot_connections(report, outputs.connections_plot, total)
+    return state, report
+
+
+MakeAssembly = Callable[[FleetSession, AgentLink], Assembly]
+
+
+def execute(link: LinkOptions, outputs: RunOutputs, make: MakeAssembly) -> int:
+    """The command line's run: listen on the links, run the assembly `make` builds, report.
+    Exit 0 when it succeeded, 1 when it failed."""
+    with ground_station(link) as (session, agents):
+        urls = ", ".join(hub_link.url for hub_link in session.hub.links)
+        print(f"listening on {urls}", file=sys.stderr, flush=True)
+        started = time.monotonic()
+        session.start()
+        state, _report = fly(make(session, agents), outputs, started)
+        print(f"modquad-gcs: {state.message}", file=sys.stderr)
+        return 0 if state.success else 1
