@@ -103,11 +103,25 @@ class Assembly:
         self._beating = threading.Event()  # set: stop the agents' heartbeat
 
     # The run's collaborators and state, for whoever runs it (CLI, demo, reconfiguration).
-    session = property(lambda self: self.context.session)
-    agents = property(lambda self: self.context.agents)
-    options = property(lambda self: self.context.options)
-    events = property(lambda self: self.context.events)
-    state = property(lambda self: self.context.state)
+    @property
+    def session(self) -> FleetSession:
+        return self.context.session
+
+    @property
+    def agents(self) -> AgentLink:
+        return self.context.agents
+
+    @property
+    def options(self) -> AssemblyOptions:
+        return self.context.options
+
+    @property
+    def events(self) -> EventLog | None:
+        return self.context.events
+
+    @property
+    def state(self) -> AssemblyState:
+        return self.context.state
 
     @property
     def on_step(self) -> Callable[[int], None] | None:

@@ -278,7 +278,7 @@ class DemoOptions:
     tlog: str | None = None
     step_timeout_s: float = 240.0
     # Silence that fails an agent's module; above an agent's restart time (~5-10 s on two busy
-    # cores), a killed agent that is started again rejoins instead (gcs/assembly.py).
+    # cores), a killed agent that is started again rejoins instead (gcs/recovery.py).
     silent_after_s: float = SILENT_AFTER_S
     log_dir: str | None = None
     reconfigure_to: str | None = None  # then reconfigure the assembled structure into this

@@ -260,3 +260,25 @@ def test_agents_run_at_a_lower_cpu_priority_than_the_simulator(tmp_path) -> None
         assert os.getpriority(os.PRIO_PROCESS, again.process.pid) == min(19, own + AGENT_NICENESS)
     finally:
         processes.stop()
+
+
+def test_the_demo_gives_the_simulator_its_own_options_object() -> None:
+    """The demo's world options are the simulator's (declared once, sitl_mock/sim.py), and the
+    command line it starts the simulator with parses back into the same options."""
+    from gcs.cli import build_parser
+    from gcs.commands.demo import simulator_options
+    from gcs.demo import start_layout
+    from gcs.missions import StagingConfig
+    from sitl_mock.sim import Options, parse_options
+
+    args = build_parser().parse_args(
+        ["demo", "t5", "--speed", "0.5", "--seed", "7", "--gps-noise", "0.25", "--no-wind"]
+    )
+    world = simulator_options(args)
+    assert world == Options(speed=0.5, seed=7, gps_noise=0.25, no_wind=True)
+    assert world.time_scale == 2.0  # half speed: timeouts in wall time twice as long
+    scattered = start_layout("distance", StagingConfig(), world)
+    assert scattered.layout == "random" and scattered.seed == 7
+    full = Options(vehicles=9, zenoh="tcp/127.0.0.1:7447", key="fleet.key", light=True)
+    for options in (world, scattered, full):
+        assert parse_options(options.argv()) == options
