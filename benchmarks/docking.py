@@ -332,7 +332,7 @@ def _trace_row(
     x, y, z = cam.to_camera(np.array([centre]))[0]
     geom = world._facing(docker - 1, roles["tag_module"] - 1)  # diagnostics only
     seen = None if detection is None else detection.relative
-    side = np.array([-geom["normal"][1], geom["normal"][0]])  # the face pair's lateral axis
+    side = np.array([-geom.normal[1], geom.normal[0]])  # the face pair's lateral axis
     ours, theirs = world.truth(docker), world.truth(roles["tag_module"])
     return {
         "t": world.t,
@@ -344,9 +344,9 @@ def _trace_row(
         "true_lateral": float(x),
         "true_vertical": float(-y),
         "true_distance": float(z),
-        "face_lateral": geom["lateral"],
-        "face_gap": geom["gap"],
-        "face_yaw": geom["yaw_error"],
+        "face_lateral": geom.lateral,
+        "face_gap": geom.gap,
+        "face_yaw": geom.yaw_error,
         "our_side_v": float(side @ (ours.vx, ours.vy)),
         "their_side_v": float(side @ (theirs.vx, theirs.vy)),
         "our_right_v": enu_to_body(ours.vx, ours.vy, ours.vz, ours.yaw).right,
