@@ -379,6 +379,49 @@ def test_undock_splits_and_the_parts_fly_apart_without_re_snapping() -> None:
     assert world.truth(2).x - world.truth(1).x > world.width + 0.1
 
 
+PUBLISHED_EVENT_FIELDS = {  # docs/ARCHITECTURE.md "Events": the format on modquad/sim/events
+    "dock": {
+        "type", "t", "ids", "faces", "docking", "waiting", "docking_face", "waiting_face",
+        "lateral_mm", "vertical_mm", "yaw_error_deg", "closing_speed_ms", "gap_mm", "master",
+        "structure", "latched",
+    },
+    "collision": {
+        "type", "t", "ids", "faces", "lateral_mm", "vertical_mm", "yaw_error_deg",
+        "closing_speed_ms", "gap_mm", "reasons",
+    },
+    "undock": {"type", "t", "ids", "released", "parts", "masters"},
+    "take_command": {"type", "t", "ids", "master", "previous", "structure"},
+}  # fmt: skip
+
+
+def plain_values(value: object) -> bool:
+    """Only JSON's own Python types all the way down (no numpy scalars, tuples or enums)."""
+    if isinstance(value, dict):
+        return all(type(k) is str and plain_values(v) for k, v in value.items())
+    if isinstance(value, list):
+        return all(plain_values(v) for v in value)
+    return type(value) in (str, int, float, bool)
+
+
+def test_world_events_carry_the_published_fields_as_plain_values() -> None:
+    world = quiet_world([(0.0, 0.0, 0.0), (2.0, 0.0, 0.0), (0.0, 3.0, 0.0), (2.0, 3.0, 0.0)])
+    take_off(world, [1, 2, 3, 4])
+    events = approach(world, 1, Face.FRONT, 2, Face.BACK)
+    assert world.take_command(1)
+    events += world.step(DT)
+    assert world.undock(1, "front")
+    events += world.step(DT)
+    events += approach(world, 3, Face.FRONT, 4, Face.BACK, lateral_m=0.05)
+    assert [e["type"] for e in events] == ["dock", "take_command", "undock", "collision"]
+    for event in events:
+        assert set(event) == PUBLISHED_EVENT_FIELDS[event["type"]], event["type"]
+        assert plain_values(event), event
+    dock, _, undock, collision = events
+    assert dock["latched"] == [[1, "front", 2, "back"]]
+    assert undock["released"] == [[2, "back", 1, "front"]] and undock["masters"] == [1, 2]
+    assert any("lateral" in r for r in collision["reasons"])
+
+
 def test_undock_of_a_loop_cuts_along_the_straight_line_behind_the_face() -> None:
     world = quiet_world([(0, 0, 0), (1.2, 0, 0), (0, 3, 0), (1.2, 3, 0)])
     take_off(world, [1, 2, 3, 4])
