@@ -18,7 +18,7 @@ from pymavlink.dialects.v20 import common as mavlink
 from sitl_mock.autopilot.frames import yaw_enu_to_ned
 from sitl_mock.autopilot.navigator import Task
 from sitl_mock.autopilot.sensors import Attitude
-from sitl_mock.autopilot.wire import Mode
+from sitl_mock.autopilot.wire import base_mode_flags
 from sitl_mock.links import UdpLink
 
 if TYPE_CHECKING:
@@ -131,27 +131,6 @@ class PendingSend:
     due: float
     link: UdpLink
     message: Message
-
-
-_MANUAL_LIKE = {Mode.MANUAL, Mode.ALTCTL, Mode.POSCTL}
-
-
-def base_mode_flags(mode: Mode, armed: bool) -> int:
-    """HEARTBEAT.base_mode as PX4 reports it for `mode`."""
-    flags = mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
-    if armed:
-        flags |= mavlink.MAV_MODE_FLAG_SAFETY_ARMED
-    if mode in _MANUAL_LIKE:
-        flags |= (
-            mavlink.MAV_MODE_FLAG_MANUAL_INPUT_ENABLED | mavlink.MAV_MODE_FLAG_STABILIZE_ENABLED
-        )
-    else:
-        flags |= mavlink.MAV_MODE_FLAG_STABILIZE_ENABLED | mavlink.MAV_MODE_FLAG_GUIDED_ENABLED
-        if mode is not Mode.OFFBOARD:
-            flags |= mavlink.MAV_MODE_FLAG_AUTO_ENABLED
-    if mode is Mode.POSCTL:
-        flags |= mavlink.MAV_MODE_FLAG_GUIDED_ENABLED
-    return flags
 
 
 class Telemetry:

@@ -1,8 +1,9 @@
 """The wire facts the mock autopilot shares with the agent and the ground station.
 
-The one place in `sitl_mock/autopilot/` that defines them: ModQuad's custom vehicle commands and
-PX4's flight-mode table (custom_mode encoding). Every service of the package imports them from
-here, so pointing them at the stack's common definitions is one edit of this file.
+The one place in `sitl_mock/autopilot/` that defines them: ModQuad's custom vehicle commands
+and PX4's flight-mode table (custom_mode, and the base_mode flags PX4 reports per mode). Every
+service of the package imports them from here, so pointing them at the stack's common
+definitions is one edit of this file.
 """
 
 from __future__ import annotations
@@ -42,3 +43,24 @@ class Mode(Enum):
             if mode.value == (main, sub) or (mode.value[0] == main and main != 4):
                 return mode
         return None
+
+
+_MANUAL_LIKE = {Mode.MANUAL, Mode.ALTCTL, Mode.POSCTL}
+
+
+def base_mode_flags(mode: Mode, armed: bool) -> int:
+    """HEARTBEAT.base_mode as PX4 reports it for `mode`."""
+    flags = mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
+    if armed:
+        flags |= mavlink.MAV_MODE_FLAG_SAFETY_ARMED
+    if mode in _MANUAL_LIKE:
+        flags |= (
+            mavlink.MAV_MODE_FLAG_MANUAL_INPUT_ENABLED | mavlink.MAV_MODE_FLAG_STABILIZE_ENABLED
+        )
+    else:
+        flags |= mavlink.MAV_MODE_FLAG_STABILIZE_ENABLED | mavlink.MAV_MODE_FLAG_GUIDED_ENABLED
+        if mode is not Mode.OFFBOARD:
+            flags |= mavlink.MAV_MODE_FLAG_AUTO_ENABLED
+    if mode is Mode.POSCTL:
+        flags |= mavlink.MAV_MODE_FLAG_GUIDED_ENABLED
+    return flags
