@@ -100,14 +100,19 @@ def test_every_snapshot_published_while_the_world_steps_arrives_rate_limited(ses
                 time.sleep(-lag)
         sent = publisher.published - already
         assert sent > 0
-        wait_for(lambda: q.qsize() >= sent, "every published snapshot")
-        samples = drain(q)
+        snaps: list[WorldSnapshot] = []
+
+        def all_arrived() -> bool:  # a snapshot sent before the loop may still land first
+            fresh = (WorldSnapshot.from_bytes(p) for _, _, p in drain(q))
+            snaps.extend(s for s in fresh if s.t > sim_start)
+            return len(snaps) >= sent
+
+        wait_for(all_arrived, "every snapshot sent in the loop")
     finally:
         sub.undeclare()
         publisher.close()
-    assert len(samples) == sent, f"{len(samples)} of {sent} arrived"
-    assert len(samples) <= 2.0 * 60 + 2  # rate-limited to 60 Hz wall
-    snaps = [WorldSnapshot.from_bytes(p) for _, _, p in samples]
+    assert len(snaps) == sent, f"{len(snaps)} of {sent} arrived"
+    assert len(snaps) <= 2.0 * 60 + 2  # rate-limited to 60 Hz wall
     sim_times = [s.t for s in snaps]
     assert sim_times == sorted(sim_times)
     assert len(snaps[-1].modules) == 10
