@@ -45,7 +45,7 @@ sys.path[:] = [p for p in sys.path if Path(p or ".").resolve() != _HERE]
 sys.path.insert(0, str(ROOT))  # tests.agent_harness
 
 from gcs.demo import Processes, _wait_ready, free_tcp_port, free_udp_block, sitl_command  # noqa: E402
-from onboard.phases import AgentStatus, Hold, Takeoff  # noqa: E402
+from onboard.interfaces.phases import AgentStatus, Hold, Takeoff  # noqa: E402
 from tests.agent_harness import AgentHarness  # noqa: E402
 
 RESULTS = ROOT / "benchmarks" / "results" / "agent_cpu.md"

@@ -31,11 +31,12 @@ import numpy as np  # noqa: E402
 
 from gcs.missions import StagingConfig  # noqa: E402
 from onboard.docking import DOCKING_FILTER, BodyVelocity, DockingSession, to_rel_pose  # noqa: E402
-from onboard.phases import Dock  # noqa: E402
+from onboard.interfaces.calibration import TagMarker, default_calibration  # noqa: E402
+from onboard.interfaces.faces import Face  # noqa: E402
+from onboard.interfaces.phases import Dock  # noqa: E402
 from onboard.tag_filter import TagFilter  # noqa: E402
 from onboard.vision import FaceTracker, RelativePose, TagDetector  # noqa: E402
-from sitl_mock.bodies import Face, WorldSnapshot  # noqa: E402
-from sitl_mock.calibration import TagMarker, default_calibration  # noqa: E402
+from sitl_mock.bodies import WorldSnapshot  # noqa: E402
 from sitl_mock.camera import Renderer, SensorModel, camera_pose  # noqa: E402
 from sitl_mock.world import MotionTarget, World  # noqa: E402
 

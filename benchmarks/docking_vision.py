@@ -27,9 +27,10 @@ sys.path[:] = [p for p in sys.path if not p or Path(p).resolve() != _HERE]
 import cv2  # noqa: E402
 import numpy as np  # noqa: E402
 
+from onboard.interfaces.calibration import CameraCalibration, default_calibration  # noqa: E402
+from onboard.interfaces.faces import Face  # noqa: E402
 from onboard.vision import FaceTracker, TagDetector  # noqa: E402
-from sitl_mock.bodies import Face, ModulePose, WorldSnapshot  # noqa: E402
-from sitl_mock.calibration import CameraCalibration, default_calibration  # noqa: E402
+from sitl_mock.bodies import ModulePose, WorldSnapshot  # noqa: E402
 from sitl_mock.camera import Renderer, SensorModel, SimCamera  # noqa: E402
 
 RESULTS = Path(__file__).resolve().parent / "results" / "docking_vision.md"

@@ -42,7 +42,7 @@ from gcs.fleet import FleetSession  # noqa: E402
 from gcs.mission_upload import AgentLink, same_item  # noqa: E402
 from gcs.missions import build_missions  # noqa: E402
 from onboard.gcs_link import GcsLink  # noqa: E402
-from onboard.phases import AgentStatus, ModeWord, Phase, encode_phase  # noqa: E402
+from onboard.interfaces.phases import AgentStatus, ModeWord, Phase, encode_phase  # noqa: E402
 from planner.api import make_plan  # noqa: E402
 from planner.shapes import load_shape  # noqa: E402
 from tests.fault_proxy import FaultProxy, FaultSpec  # noqa: E402

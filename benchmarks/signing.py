@@ -26,7 +26,7 @@ from pymavlink.dialects.v20 import common as mavlink  # noqa: E402
 
 from gcs.fleet import Fleet  # noqa: E402
 from gcs.link import LinkSpec, UdpLink  # noqa: E402
-from onboard.signing import FleetKey, enable_signing, new_key  # noqa: E402
+from onboard.interfaces.signing import FleetKey, enable_signing, new_key  # noqa: E402
 
 RUNS = 5
 

@@ -35,9 +35,10 @@ from pathlib import Path
 _HERE = Path(__file__).resolve().parent
 sys.path[:] = [p for p in sys.path if not p or Path(p).resolve() != _HERE]
 
+from onboard.interfaces.calibration import default_calibration  # noqa: E402
+from onboard.interfaces.faces import MODULE_WIDTH_M  # noqa: E402
 from sitl_mock.autopilot import GCS_LINK_RATES, OFFBOARD_LINK_RATES  # noqa: E402
-from sitl_mock.bodies import MODULE_WIDTH_M, ModulePose, WorldSnapshot  # noqa: E402
-from sitl_mock.calibration import default_calibration  # noqa: E402
+from sitl_mock.bodies import ModulePose, WorldSnapshot  # noqa: E402
 from sitl_mock.camera import Renderer, SensorModel  # noqa: E402
 from sitl_mock.sim import READY_PREFIX, SYSIDS_PER_GCS_PORT  # noqa: E402
 

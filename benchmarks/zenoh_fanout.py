@@ -32,8 +32,9 @@ from pymavlink.dialects.v20 import common as mavlink  # noqa: E402
 
 from gcs.demo import free_tcp_port  # noqa: E402
 from gcs.fleet import Fleet  # noqa: E402
-from gcs.state_publisher import FLEET_KEY, FleetStatePublisher, fleet_dict  # noqa: E402
-from sitl_mock.zenoh_session import open_session  # noqa: E402
+from gcs.state_publisher import FleetStatePublisher, fleet_dict  # noqa: E402
+from onboard.interfaces.enums import FLEET_KEY  # noqa: E402
+from onboard.interfaces.zenoh_session import open_session  # noqa: E402
 
 ROOT = _HERE.parent
 FLEET_SIZES = (9, 41, 100)

@@ -70,7 +70,7 @@ from gcs.missions import (
     staging_layout,
     starts_staging,
 )
-from onboard.phases import (
+from onboard.interfaces.phases import (
     NO_SEQ,
     UNPLANNED_DOCK,
     WALL_TIMEOUT_FACTOR,

@@ -33,7 +33,7 @@ from gcs.fleet import FleetSession
 from gcs.mission_upload import AgentLink
 from gcs.missions import StagingConfig
 from gcs.report import WorldObserver, build_report, plot_connections, write_report
-from onboard.signing import FleetKey, load_key, new_key, write_key
+from onboard.interfaces.signing import FleetKey, load_key, new_key, write_key
 from planner.distance import StepTrade
 from planner.plan import DEFAULT_MODULE_WIDTH_M
 from planner.shapes import load_shape

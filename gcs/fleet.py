@@ -27,7 +27,8 @@ from gcs.commands_rt import DEFAULT_ATTEMPTS, DEFAULT_INTERVAL_S, CommandSender
 from gcs.events import EventLog
 from gcs.link import FastHandler, LinkHub, MessageHandler, Peer
 from gcs.tlog import TlogWriter
-from onboard.phases import AGENT_COMPONENT, LATCH_NAMES, NO_SEQ, DockState, ModeWord, PhaseKind
+from onboard.interfaces.enums import AGENT_COMPONENT
+from onboard.interfaces.phases import LATCH_NAMES, NO_SEQ, DockState, ModeWord, PhaseKind
 
 _log = logging.getLogger(__name__)
 

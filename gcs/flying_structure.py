@@ -17,9 +17,9 @@ from dataclasses import dataclass
 import networkx as nx
 
 from gcs.missions import face_direction
+from onboard.interfaces.faces import Face
 from planner.geometry import Direction, step
 from planner.shapes import Structure, StructureModule
-from sitl_mock.bodies import Face
 
 _GRID = (Direction.PX, Direction.PY, Direction.NX, Direction.NY)  # ENU yaw 0, 90, 180, 270
 

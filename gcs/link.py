@@ -29,7 +29,7 @@ from typing import Any
 
 from pymavlink.dialects.v20 import common as mavlink
 
-from onboard.signing import FleetKey, SigningCounts, Verifier, enable_signing
+from onboard.interfaces.signing import FleetKey, SigningCounts, Verifier, enable_signing
 from planner.errors import InputError
 
 DEFAULT_HOST = "127.0.0.1"

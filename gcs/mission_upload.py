@@ -34,14 +34,8 @@ from pymavlink.dialects.v20 import common as mavlink
 from gcs.commands_rt import DEFAULT_INTERVAL_S, CommandResult, CommandSender
 from gcs.fleet import FleetSession
 from gcs.link import Peer
-from onboard.phases import (
-    ABORT_COMMAND,
-    AGENT_COMPONENT,
-    MISSION_TYPE,
-    MissionItemFields,
-    Phase,
-    encode_phase,
-)
+from onboard.interfaces.enums import ABORT_COMMAND, AGENT_COMPONENT
+from onboard.interfaces.phases import MISSION_TYPE, MissionItemFields, Phase, encode_phase
 
 AgentKey = tuple[int, int]  # (link index, system id)
 

@@ -49,7 +49,8 @@ import math
 from collections.abc import Mapping, Set
 from dataclasses import dataclass, field, replace
 
-from onboard.phases import (
+from onboard.interfaces.faces import Face
+from onboard.interfaces.phases import (
     MAX_RISE_M,
     Dock,
     DockedInto,
@@ -66,7 +67,6 @@ from onboard.phases import (
 from planner.errors import InputError
 from planner.geometry import Cell, Direction, components
 from planner.plan import DockAction, Plan, Step, UndockAction
-from sitl_mock.bodies import Face
 
 EN = tuple[float, float]
 

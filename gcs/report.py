@@ -1,7 +1,7 @@
 """The run's report (report.json) and pictures, with the simulator's truth when there is one.
 
 `WorldObserver` subscribes to the simulator's Zenoh world snapshots and events
-(sitl_mock/bodies.py WORLD_KEY / EVENTS_KEY): the final cells and the docking errors in the
+(onboard/interfaces/enums.py WORLD_KEY / WORLD_EVENTS_KEY): the final cells and the docking errors in the
 report come from there, never from the vehicles' own estimates. Without a simulator (a real
 fleet) those fields are left empty.
 
@@ -31,8 +31,9 @@ from pathlib import Path
 from typing import Any
 
 from gcs.assembly import AssemblyState
+from onboard.interfaces.enums import WORLD_EVENTS_KEY, WORLD_KEY
 from planner.plan import DockAction, Plan
-from sitl_mock.bodies import EVENTS_KEY, WORLD_KEY, WorldSnapshot
+from sitl_mock.bodies import WorldSnapshot
 
 ODOMETER_STEP_M = 0.05  # hover jitter is millimetres per snapshot; a flight leg is metres
 
@@ -58,7 +59,7 @@ class WorldObserver:
     """Latest world snapshot and every world event, from the simulator's Zenoh endpoint."""
 
     def __init__(self, endpoint: str) -> None:
-        from sitl_mock.zenoh_session import open_session
+        from onboard.interfaces.zenoh_session import open_session
 
         self.session: Any = open_session(connect=[endpoint], mode="client")
         self.snapshot: WorldSnapshot | None = None
@@ -68,7 +69,7 @@ class WorldObserver:
         self._lock = threading.Lock()
         self._subs = [
             self.session.declare_subscriber(WORLD_KEY, self._on_world),
-            self.session.declare_subscriber(EVENTS_KEY, self._on_event),
+            self.session.declare_subscriber(WORLD_EVENTS_KEY, self._on_event),
         ]
 
     def _on_world(self, sample: Any) -> None:

@@ -1,19 +1,19 @@
 """The ground station's fleet state and events on Zenoh, for dashboards and other hosts.
 
-Keys (docs/PROTOCOL.md, Zenoh table):
+Keys (docs/PROTOCOL.md, Zenoh table; defined in onboard/interfaces/enums.py):
 
 - ``FLEET_KEY`` (``modquad/gcs/fleet``): one JSON object per sample, at most ``rate_hz``
   (default 4, the fleet's tick) per second: ``{"t": unix s, "seq": n, "vehicles": [...]}``, one
   entry per vehicle in (link, system id) order, with the fields of ``vehicle_dict``. Congestion
   control DROP: a slow subscriber never stalls the ground station's MAVLink intake; the next
   sample carries the whole state again.
-- ``EVENTS_KEY`` (``modquad/gcs/events``): one JSON object per fleet event (discovered, lost,
+- ``FLEET_EVENTS_KEY`` (``modquad/gcs/events``): one JSON object per fleet event (discovered, lost,
   regained, agent_discovered, phase, statustext): ``{"t", "kind", "link", "sysid", "detail"}``,
   reliable (BLOCK): events are few and each matters.
 
 The session is a Zenoh client (or peer) that connects to a router's endpoint (``zenohd`` or a
 session in router mode), never multicast, like every other process of the stack
-(``sitl_mock.zenoh_session.open_session``). Use: ``FleetSession.publisher =
+(``onboard.interfaces.zenoh_session.open_session``). Use: ``FleetSession.publisher =
 FleetStatePublisher.open(endpoint)``; the session publishes from its intake thread.
 """
 
@@ -29,11 +29,10 @@ from typing import Any
 import zenoh
 
 from gcs.fleet import Fleet, FleetEvent, Vehicle
+from onboard.interfaces.enums import FLEET_EVENTS_KEY, FLEET_KEY
+from onboard.interfaces.zenoh_session import error_reason, open_session
 from planner.errors import InputError
-from sitl_mock.zenoh_session import error_reason, open_session
 
-FLEET_KEY = "modquad/gcs/fleet"
-EVENTS_KEY = "modquad/gcs/events"
 DEFAULT_RATE_HZ = 4.0
 
 
@@ -103,7 +102,7 @@ class FleetStatePublisher:
             FLEET_KEY, congestion_control=zenoh.CongestionControl.DROP
         )
         self._events = session.declare_publisher(
-            EVENTS_KEY,
+            FLEET_EVENTS_KEY,
             congestion_control=zenoh.CongestionControl.BLOCK,
             reliability=zenoh.Reliability.RELIABLE,
         )

@@ -20,14 +20,12 @@ from __future__ import annotations
 import argparse
 import asyncio
 import contextlib
-import json
 import logging
 import math
 import signal
 import sys
-import threading
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from typing import Any
 
@@ -49,8 +47,15 @@ from onboard.docking import (
 )
 from onboard.failsafe import FailsafeDriver, add_failsafe_arguments, config_from_args
 from onboard.gcs_link import GcsLink, LinkUrlError, parse_gcs_url
-from onboard.phases import (
+from onboard.interfaces.enums import (
     ABORT_COMMAND,
+    SLIDE_SPEED_MS,
+    TAKE_COMMAND,
+    UNDOCK_COMMAND,
+    UNDOCK_PARTIAL,
+)
+from onboard.interfaces.faces import Face
+from onboard.interfaces.phases import (
     NO_SEQ,
     UNPLANNED_DOCK,
     WALL_TIMEOUT_FACTOR,
@@ -70,18 +75,23 @@ from onboard.phases import (
     describe,
     global_to_offset,
 )
-from onboard.signing import load_key
+from onboard.interfaces.sensors import (
+    CAMERA_GROUP,
+    Clock,
+    Frame,
+    FrameSource,
+    LatchSensor,
+    SensorContext,
+    open_latch_sensor,
+    registered,
+)
+from onboard.interfaces.signing import load_key
 from onboard.state_publisher import StatePublisher
-from sitl_mock.bodies import Face
-from sitl_mock.world_publisher import latch_key
 
 log = logging.getLogger("modquad-agent")
 EXIT_BAD_INPUT = 2
-UNDOCK_COMMAND = mavlink.MAV_CMD_USER_1  # to the vehicle: param1 face 0 front 1 left 2 back 3 right
-UNDOCK_FACE_PARAM = {Face.FRONT: 0, Face.LEFT: 1, Face.BACK: 2, Face.RIGHT: 3}
-UNDOCK_PARTIAL = 1.0  # param2: open our latch only; the part splits when its last latch opens
-TAKE_COMMAND = mavlink.MAV_CMD_USER_4  # to the vehicle: become our structure's master
-SLIDE_SPEED = 0.3  # m/s, a part sliding clear after an undock (LEAD)
+NO_LATCH_SENSOR = "none"  # --latch-sensor none: fly without one (no DOCK, no DOCKED_INTO)
+SIM_SENSORS = "sim"  # the simulator's camera and latch sensor (sitl_mock/sensors.py)
 REPORT_HZ = 4.0
 STAGE_GAIN = 0.8  # 1/s
 STAGE_MAX_SPEED = 1.5  # m/s
@@ -96,50 +106,53 @@ class PhaseFailed(RuntimeError):
     """A phase that cannot complete; its message goes to the ground station."""
 
 
-class LatchSource:
-    """The contact signal. In simulation: the simulator's latch sensor on Zenoh
-    (`modquad/sim/latch/<id>`: {"faces": {face: other id or null}, "master", ...}, sent on
-    change and every second); on hardware a latch sensor would publish the same."""
+class Latches:
+    """The agent's view of its latch sensor (onboard/interfaces/sensors.py LatchSensor): which
+    face holds which module, and the checks the phases make on it."""
 
-    def __init__(self, session: Any, module_id: int) -> None:
-        self.module_id = module_id
-        self.latches: dict[str, int] = {}
-        self.master: int | None = None
-        self.sim_time_s: float | None = None  # the simulator's clock, as of the latest sample
-        self.heard = False  # a sample has come: the latches are known
-        self._lock = threading.Lock()
-        self._sub = session.declare_subscriber(latch_key(module_id), self._on_sample)
+    def __init__(self, sensor: LatchSensor) -> None:
+        self.sensor = sensor
 
-    def _on_sample(self, sample: Any) -> None:
-        try:
-            data = json.loads(sample.payload.to_bytes())
-            faces = {f: o for f, o in data.get("faces", {}).items() if o is not None}
-            master = data.get("master")
-            stamp = data.get("t")
-        except (ValueError, AttributeError):
-            return
-        with self._lock:
-            self.latches = faces
-            self.master = master
-            self.heard = True
-            if isinstance(stamp, int | float) and math.isfinite(stamp):
-                self.sim_time_s = max(self.sim_time_s or 0.0, float(stamp))
+    def _faces(self) -> Mapping[Face, int]:
+        state = self.sensor.state()
+        return {} if state is None else state.faces
+
+    @property
+    def heard(self) -> bool:
+        """A sample has come: the latches are known."""
+        return self.sensor.state() is not None
+
+    @property
+    def master(self) -> int | None:
+        state = self.sensor.state()
+        return None if state is None else state.master
+
+    def simulated_time(self) -> Callable[[], float] | None:
+        """The simulator's clock as of the latest sample, when the sensor runs on it and has
+        been heard; else None."""
+        if self.sensor.clock is not Clock.SIMULATED or not self.heard:
+            return None
+        sensor = self.sensor
+
+        def now() -> float:
+            state = sensor.state()
+            return 0.0 if state is None else state.time_s
+
+        return now
 
     def faces(self) -> dict[str, int]:
         """A copy of the latches: face name -> the module latched there."""
-        with self._lock:
-            return dict(self.latches)
+        return {face.value: other for face, other in self._faces().items()}
 
     def latched(self, face: Face | None = None) -> bool:
-        with self._lock:
-            return bool(self.latches) if face is None else face.value in self.latches
+        faces = self._faces()
+        return bool(faces) if face is None else face in faces
 
     def check_partner(self, face: Face, planned: int) -> None:
         """PhaseFailed if `face` is latched to another module than the `planned` one: a part
         passing by bumped us, or a docker missed its own face. The structure is then not the
         plan's, and only the operator can decide what to undo."""
-        with self._lock:
-            partner = self.latches.get(face.value)
+        partner = self._faces().get(face)
         if partner is not None and partner != planned:
             raise PhaseFailed(
                 f"{UNPLANNED_DOCK}: our {face.value} face latched to module {partner}, "
@@ -148,7 +161,7 @@ class LatchSource:
 
     def close(self) -> None:
         with contextlib.suppress(Exception):
-            self._sub.undeclare()
+            self.sensor.close()
 
 
 class Agent:
@@ -163,7 +176,7 @@ class Agent:
         key = load_key(args.key) if args.key else None  # signs the ground-station link
         self.gcs = GcsLink(parse_gcs_url(args.gcs), self.id, self, key=key)
         self.failsafe = FailsafeDriver(self, config_from_args(args))  # lost ground station
-        self._last_frame_time = 0.0
+        self._last_frame_time = 0.0  # the newest simulated frame time (Clock.SIMULATED)
         self.phases: list[Phase] = []
         self.seq = NO_SEQ
         self.status = AgentStatus.IDLE
@@ -176,9 +189,9 @@ class Agent:
         self._progress = ""  # where the running phase stands (told with a timeout)
         self.zenoh: Any = zenoh
         self._owns_zenoh = zenoh is None
-        self.latch: LatchSource | None = None
+        self.latch: Latches | None = None
         self.publisher: StatePublisher | None = None
-        self._camera: Any = None
+        self._camera: FrameSource | None = None
         self._detector: Any = None
         self._calibration: Any = None
 
@@ -306,10 +319,8 @@ class Agent:
         stamps every sample, at least once a second): a simulator slowed down by a busy
         machine then gets its phases as much simulated time as at full speed (a STAGE of
         hourglass41 timed out after 120 wall seconds at 0.4x real time). Else monotonic."""
-        latch = self.latch
-        if latch is None or latch.sim_time_s is None:
-            return time.monotonic
-        return lambda: latch.sim_time_s or 0.0
+        simulated = None if self.latch is None else self.latch.simulated_time()
+        return simulated or time.monotonic
 
     async def _within(self, work: Any, timeout_s: float) -> None:
         """Await `work`; TimeoutError after `timeout_s` on the phase clock, or after
@@ -480,14 +491,14 @@ class Agent:
         if not self.passive:
             self._hover()
         if self.latch is None:
-            raise PhaseFailed("no latch signal (needs --zenoh in simulation)")
+            raise PhaseFailed("no latch signal (--latch-sensor; in simulation --zenoh)")
         while not self.latch.latched(phase.face):
             await asyncio.sleep(0.05)
         self.latch.check_partner(phase.face, phase.docking_master)
 
     async def _do_undock(self, phase: Undock) -> None:
         result = await self.autopilot.command_long(
-            UNDOCK_COMMAND, [UNDOCK_FACE_PARAM[phase.face], UNDOCK_PARTIAL]
+            UNDOCK_COMMAND, [float(phase.face.quarter), UNDOCK_PARTIAL]
         )
         if result != mavlink.MAV_RESULT_ACCEPTED:
             raise PhaseFailed(f"vehicle refused undock of {phase.face.value} (result {result})")
@@ -517,14 +528,16 @@ class Agent:
         t = self.autopilot.telemetry
         if phase.rise_m > 0:
             top = t.relative_altitude_m + phase.rise_m
-            self.autopilot.set_velocity(VelocitySetpoint(0.0, 0.0, -SLIDE_SPEED, heading))
+            self.autopilot.set_velocity(VelocitySetpoint(0.0, 0.0, -SLIDE_SPEED_MS, heading))
             while t.relative_altitude_m < top:
                 await asyncio.sleep(0.05)
         if phase.slide_m > 0:
             start = (t.latitude_deg, t.longitude_deg)
             b = math.radians(phase.bearing_deg)
             self.autopilot.set_velocity(
-                VelocitySetpoint(SLIDE_SPEED * math.cos(b), SLIDE_SPEED * math.sin(b), 0.0, heading)
+                VelocitySetpoint(
+                    SLIDE_SPEED_MS * math.cos(b), SLIDE_SPEED_MS * math.sin(b), 0.0, heading
+                )
             )
             while math.hypot(*global_to_offset(*start, t.latitude_deg, t.longitude_deg)) < (
                 phase.slide_m
@@ -540,10 +553,11 @@ class Agent:
             await asyncio.sleep(0.1)
 
     async def _do_dock(self, phase: Dock) -> None:
-        if self._detector is None:
+        camera = self._camera
+        if self._detector is None or camera is None:
             raise PhaseFailed("no camera (--camera)")
         if self.latch is None:
-            raise PhaseFailed("no latch signal (needs --zenoh in simulation)")
+            raise PhaseFailed("no latch signal (--latch-sensor; in simulation --zenoh)")
         await self._ensure_offboard()
         from onboard.tag_filter import TagFilter
         from onboard.vision import FaceTracker
@@ -552,15 +566,15 @@ class Agent:
         tag_filter = TagFilter(DOCKING_FILTER)
         tracker = FaceTracker(self._detector, phase.tag_module, phase.tag_face)
         self.dock_status = None
-        camera = self._open_dock_camera()
+        camera.start()
         self.autopilot.follow_velocity(True)
         try:
             while True:
-                ok, frame, now = await self._next_frame(camera)
+                frame, now = await self._next_frame(camera)
                 detection = None
-                if ok and frame is not None:
+                if frame is not None:
                     with contextlib.suppress(ValueError):  # degenerate corners: no detection
-                        detection = await asyncio.to_thread(tracker.find, frame)
+                        detection = await asyncio.to_thread(tracker.find, frame.image)
                 if detection is not None:
                     tag_filter.update(now, detection.relative)
                 pose = to_rel_pose(tag_filter.estimate(now), detection)
@@ -589,8 +603,7 @@ class Agent:
                 self._command_body(status.command)
         finally:
             self.autopilot.follow_velocity(False)
-            if camera is not self._camera:
-                camera.release()
+            camera.stop()
             if self.dock_status is not None and self.dock_status.state is not DockState.DOCKED:
                 self._hover()
         # Snapped: the waiting structure's master commands us now.
@@ -598,46 +611,17 @@ class Agent:
         await self.autopilot.go_passive()
         self.latch.check_partner(Face.FRONT, phase.tag_module)
 
-    def _open_dock_camera(self) -> Any:
-        """The camera for one DOCK phase. The simulated camera subscribes to the world truth
-        (41 modules at 60 Hz) only while docking, on the agent's own Zenoh session: held open
-        all the time it was an idle agent's largest cost. A real camera stays open."""
-        if self._camera is not None:
-            return self._camera
-        from sitl_mock.camera import SimCamera, ZenohWorldSource
-
-        return SimCamera(self.id, ZenohWorldSource(self.zenoh), self._calibration)
-
-    async def _next_frame(self, camera: Any) -> tuple[bool, Any, float]:
-        """The next frame and the docking loop's time for it (see _frame_time). A simulated
-        camera's frame of a world snapshot already seen is not drawn and searched again: a
-        starved simulator published one snapshot for up to a second of wall time, and 16
-        docking agents (hourglass41, step 1) each rendered and detected it up to 6 times, CPU
-        the simulator was short of. Such a read gives no frame (the loop's time stands still)."""
-        from sitl_mock.camera import SimCamera
-
-        if not isinstance(camera, SimCamera):
-            ok, frame = await asyncio.to_thread(camera.read)
-            return ok, frame, self._frame_time(camera)
-        seen = self._last_frame_time
-        ok = await asyncio.to_thread(camera.grab)
-        now = self._frame_time(camera)
-        if not ok or now <= seen:
-            return False, None, now
-        ok, frame = await asyncio.to_thread(camera.retrieve)
-        return ok, frame, now
-
-    def _frame_time(self, camera: Any) -> float:
-        """The docking loop's clock. In simulation the frame's simulated time stamp, so rates
-        and timeouts match the simulator's physics even when it runs slower than real time
-        (the last stamp while no frame arrives); on hardware the monotonic clock."""
-        from sitl_mock.camera import SimCamera
-
-        if not isinstance(camera, SimCamera):
-            return time.monotonic()
-        stamp_s = camera.get(0) / 1000.0  # 0 = cv2.CAP_PROP_POS_MSEC
-        self._last_frame_time = max(self._last_frame_time, stamp_s)
-        return self._last_frame_time
+    async def _next_frame(self, camera: FrameSource) -> tuple[Frame | None, float]:
+        """The next new frame (None if none came) and the docking loop's time for it. On the
+        simulator's clock that is the frame's simulated time stamp, so rates and timeouts match
+        the simulator's physics even when it runs slower than real time (the newest stamp while
+        no frame comes: the loop's time stands still); on hardware the monotonic clock."""
+        frame = await asyncio.to_thread(camera.read)
+        if camera.clock is not Clock.SIMULATED:
+            return frame, frame.time_s if frame is not None else time.monotonic()
+        if frame is not None:
+            self._last_frame_time = max(self._last_frame_time, frame.time_s)
+        return frame, self._last_frame_time
 
     def _body_velocity(self) -> BodyVelocity | None:
         """The autopilot's velocity estimate in our body frame (forward, right, up)."""
@@ -723,24 +707,28 @@ class Agent:
             await asyncio.sleep(1.0 / REPORT_HZ)
 
     def open_side_channels(self) -> None:
-        """Zenoh (latch signal, state publishing) and the camera, when asked for."""
+        """Zenoh (state publishing), the latch sensor and the camera, when asked for."""
         if self.args.zenoh:
-            from sitl_mock.zenoh_session import open_session
+            from onboard.interfaces.zenoh_session import open_session
 
             if self.zenoh is None:
                 self.zenoh = open_session(connect=[self.args.zenoh], mode="client")
-            self.latch = LatchSource(self.zenoh, self.id)
             self.publisher = StatePublisher(self.zenoh, self.id)
+        latch_sensor = latch_sensor_name(self.args)
+        if latch_sensor is None and not self.args.camera:
+            return
+        from onboard.interfaces.calibration import default_calibration, load_calibration
+
+        self._calibration = (
+            load_calibration(self.args.config) if self.args.config else default_calibration()
+        )
+        context = SensorContext(self.id, self.zenoh, self._calibration, self.args.camera or "")
+        if latch_sensor is not None:
+            self.latch = Latches(open_latch_sensor(latch_sensor, context))
         if self.args.camera:
             from onboard.vision import TagDetector
-            from sitl_mock.calibration import default_calibration, load_calibration
-            from sitl_mock.camera import open_camera
 
-            self._calibration = (
-                load_calibration(self.args.config) if self.args.config else default_calibration()
-            )
-            if self.args.camera != "sim":  # the simulated one opens per DOCK phase
-                self._camera = open_camera(self.args.camera, calibration=self._calibration)
+            self._camera = open_camera(self.args.camera, context)
             self._detector = TagDetector(self._calibration)
 
     async def run(self, stop: asyncio.Event) -> None:
@@ -778,7 +766,7 @@ class Agent:
     def close(self) -> None:
         if self._camera is not None:
             with contextlib.suppress(Exception):
-                self._camera.release()
+                self._camera.close()
         if self.latch is not None:
             self.latch.close()
         if self.publisher is not None:
@@ -837,13 +825,40 @@ def build_parser() -> argparse.ArgumentParser:
         help="ground station, e.g. udpout:127.0.0.1:14550 (with --id A-B: one, or one per id "
         "separated by commas)",
     )
-    p.add_argument("--camera", help='"sim" (simulated, needs --zenoh) or a device (0, /dev/video0)')
+    p.add_argument(
+        "--camera",
+        help=f'a registered camera ("{SIM_SENSORS}": the simulator\'s, needs --zenoh) or an OpenCV '
+        "device (0, /dev/video0) with --config",
+    )
+    p.add_argument(
+        "--latch-sensor",
+        metavar="NAME",
+        help=f'a registered latch sensor, or "{NO_LATCH_SENSOR}" (default: "{SIM_SENSORS}", the '
+        "simulator's, when --zenoh is given, else none)",
+    )
     p.add_argument("--config", help="camera/tag calibration JSON (default: the bundled one)")
     p.add_argument("--zenoh", help="Zenoh endpoint to connect to, e.g. tcp/127.0.0.1:7447")
     p.add_argument("--key", metavar="FILE", help="fleet key: sign the ground-station link")
     add_failsafe_arguments(p)
     p.add_argument("-v", "--verbose", action="store_true")
     return p
+
+
+def open_camera(name: str, context: SensorContext) -> FrameSource:
+    """The camera registered as `name`, else the OpenCV device `name` (a number or a path)."""
+    factory = registered(CAMERA_GROUP).get(name)
+    if factory is not None:
+        return factory(context)
+    from onboard.opencv_camera import OpenCvCamera  # cv2's capture only for a real camera
+
+    return OpenCvCamera(name)
+
+
+def latch_sensor_name(args: argparse.Namespace) -> str | None:
+    """The latch sensor to open: --latch-sensor, by default the simulator's when --zenoh is
+    given (its latch samples come over Zenoh); None for none."""
+    name = args.latch_sensor or (SIM_SENSORS if args.zenoh else NO_LATCH_SENSOR)
+    return None if name == NO_LATCH_SENSOR else name
 
 
 def _autopilot_url(url: str, offset: int) -> str:
@@ -866,8 +881,10 @@ def hosted_args(args: argparse.Namespace) -> list[argparse.Namespace]:
         raise ValueError(
             f"--gcs: {len(gcs_urls)} URLs for {len(ids)} agents (give 1 or {len(ids)})"
         )
-    if len(ids) > 1 and args.camera not in (None, "sim"):
-        raise ValueError("--id A-B (several agents in one process) is for simulation: --camera sim")
+    if len(ids) > 1 and args.camera not in (None, SIM_SENSORS):
+        raise ValueError(
+            f"--id A-B (several agents in one process) is for simulation: --camera {SIM_SENSORS}"
+        )
     hosted = []
     for k, module_id in enumerate(ids):
         gcs = gcs_urls[k if len(gcs_urls) > 1 else 0]
@@ -884,8 +901,6 @@ def main(argv: Sequence[str] | None = None) -> int:
         hosted = hosted_args(args)
         if args.key:
             load_key(args.key)  # missing, open to others or malformed: one line, exit 2
-        if args.camera == "sim" and not args.zenoh:
-            raise ValueError("--camera sim needs --zenoh (the simulator's world state)")
     except (AutopilotUrlError, LinkUrlError, ValueError) as exc:
         print(f"modquad-agent: error: {exc}", file=sys.stderr)
         return EXIT_BAD_INPUT
@@ -897,7 +912,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     shared_zenoh: Any = None
     try:
         if len(hosted) > 1 and args.zenoh:
-            from sitl_mock.zenoh_session import open_session
+            from onboard.interfaces.zenoh_session import open_session
 
             shared_zenoh = open_session(connect=[args.zenoh], mode="client")
         for one in hosted:

@@ -9,7 +9,7 @@ the face (yaw); only when those errors are inside a funnel that narrows with the
 close the distance, with the speed falling as the gap closes and a final approach slower than
 the magnets' capture speed.
 Far away it steers on the face's far marker, in the last ~0.3 m on its near marker at the face
-centre (sitl_mock/calibration.py); only the last ~2 cm, where even that overfills the image, are
+centre (onboard/interfaces/calibration.py); only the last ~2 cm, where even that overfills the image, are
 flown blind: on the line, square, slow.
 """
 
@@ -19,7 +19,7 @@ import math
 from dataclasses import dataclass, field, replace
 from typing import Any
 
-from onboard.phases import DockState
+from onboard.interfaces.phases import DockState
 from onboard.tag_filter import FilterConfig, FilteredPose
 
 # The tag filter as the docking loop uses it: it keeps predicting across the blind leg.

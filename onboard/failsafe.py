@@ -40,14 +40,11 @@ from typing import Any
 
 from pymavlink.dialects.v20 import common as mavlink
 
+from onboard.interfaces.enums import failsafe_key
+
 DEFAULT_LOSS_TIMEOUT_S = 5.0
 DEFAULT_LAND_AFTER_S = 30.0
 TICK_S = 0.25
-FAILSAFE_KEY = "modquad/agent/{id}/failsafe"
-
-
-def failsafe_key(module_id: int) -> str:
-    return FAILSAFE_KEY.format(id=module_id)
 
 
 class LinkState(Enum):

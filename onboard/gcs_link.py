@@ -32,8 +32,8 @@ os.environ.setdefault("MAVLINK20", "1")  # before mavutil picks its dialect: spe
 from pymavlink import mavutil
 from pymavlink.dialects.v20 import common as mavlink
 
-from onboard.phases import (
-    AGENT_COMPONENT,
+from onboard.interfaces.enums import AGENT_COMPONENT
+from onboard.interfaces.phases import (
     DOCK_ERR_NAME,
     DOCK_STATE_NAME,
     DOCK_TRY_NAME,
@@ -46,7 +46,13 @@ from onboard.phases import (
     PhaseItemError,
     decode_item,
 )
-from onboard.signing import REPORT_EVERY_S, FleetKey, SigningCounts, Verifier, enable_signing
+from onboard.interfaces.signing import (
+    REPORT_EVERY_S,
+    FleetKey,
+    SigningCounts,
+    Verifier,
+    enable_signing,
+)
 
 MAX_ITEMS = 200  # seq must fit the 8 bits it has in the HEARTBEAT mode word
 REQUEST_RETRY_S = 0.25  # re-request a missing item this often (PX4 does the same)

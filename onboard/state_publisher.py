@@ -15,11 +15,7 @@ import json
 import time
 from typing import Any
 
-STATE_KEY = "modquad/agent/{id}/state"
-
-
-def state_key(module_id: int) -> str:
-    return STATE_KEY.format(id=module_id)
+from onboard.interfaces.enums import state_key
 
 
 def state_dict(agent: Any) -> dict[str, Any]:

@@ -3,7 +3,7 @@
 `TagDetector(calibration).detect(frame)` finds DICT_APRILTAG_36h11 markers (cv2.aruco), decodes
 each id to (module id, face, marker) with the calibration's mapping, and measures the marker's
 pose in the camera frame with cv2.solvePnP(SOLVEPNP_IPPE_SQUARE). Every tag face carries a far
-and a near marker (sitl_mock/calibration.py); a detection's `relative` pose is that of the FACE
+and a near marker (onboard/interfaces/calibration.py); a detection's `relative` pose is that of the FACE
 CENTRE (the docking target) computed from whichever marker it saw, and
 `find_face(frame, module, face)` picks the better of the two for docking.
 
@@ -26,8 +26,8 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from sitl_mock.bodies import Face
-from sitl_mock.calibration import CameraCalibration, TagMarker
+from onboard.interfaces.calibration import CameraCalibration, TagMarker
+from onboard.interfaces.faces import Face
 
 # The near marker is preferred once it is this big in the image: below, its corners are too few
 # pixels apart for a pose as good as the far marker's.

@@ -1,6 +1,7 @@
-"""The simulator's world-state model: module geometry, true poses, and the snapshot that the
-simulator publishes on Zenoh (key WORLD_KEY). The simulator serves this interface; the camera
-model, the onboard agent (in simulation) and tests read it.
+"""The simulator's world-state model: true poses, and the snapshot that the simulator publishes
+on Zenoh (key WORLD_KEY, onboard/interfaces/enums.py). The simulator serves this interface; the
+camera model and tests read it. The faces and the module's size are the module's own
+definitions (onboard/interfaces/faces.py).
 
 Frames: world ENU (x east, y north, z up), metres; yaw in radians, 0 = facing +x (east),
 counter-clockwise positive. A module's camera is on its FRONT face (the +heading side).
@@ -11,34 +12,8 @@ from __future__ import annotations
 import json
 import math
 from dataclasses import dataclass, field
-from enum import Enum
 
-MODULE_WIDTH_M = 0.5  # square footprint side (paper: w)
-MODULE_HEIGHT_M = 0.25  # frame height (paper: h)
-
-KEY_PREFIX = "modquad/sim"
-WORLD_KEY = f"{KEY_PREFIX}/world"  # WorldSnapshot JSON, >= 50 Hz
-EVENTS_KEY = f"{KEY_PREFIX}/events"  # one JSON event per sample (dock, collision, undock)
-CALIBRATION_KEY = f"{KEY_PREFIX}/calibration"  # camera + tag calibration JSON (queryable)
-
-
-class Face(Enum):
-    """A module's vertical faces in its own frame. FRONT carries the camera; the others tags."""
-
-    FRONT = "front"
-    LEFT = "left"
-    BACK = "back"
-    RIGHT = "right"
-
-    @property
-    def yaw_offset(self) -> float:
-        """Angle of the face's outward normal relative to the module's heading (radians)."""
-        return {"front": 0.0, "left": math.pi / 2, "back": math.pi, "right": -math.pi / 2}[
-            self.value
-        ]
-
-
-TAG_FACES = (Face.LEFT, Face.RIGHT, Face.BACK)
+from onboard.interfaces.faces import MODULE_HEIGHT_M, MODULE_WIDTH_M, Face
 
 
 @dataclass

@@ -1,13 +1,13 @@
 """The simulated front camera of a module: renders what it sees from the world truth.
 
-A pinhole camera (sitl_mock/calibration.py: 640x480, 90 deg horizontal field of view, no
+A pinhole camera (onboard/interfaces/calibration.py: 640x480, 90 deg horizontal field of view, no
 distortion) sits at the centre of the module's FRONT face looking along its heading. Every other
 module is drawn as a shaded cuboid with cv2.aruco DICT_APRILTAG_36h11 tags on its LEFT, RIGHT and
 BACK faces, in perspective, with occlusion, near-plane clipping, per-frame exposure variation and
 seeded Gaussian sensor noise. Frames are grey uint8 (H x W) unless CAP_PROP_CONVERT_RGB is set.
 
 `SimCamera` has the cv2.VideoCapture interface (isOpened, read, grab, retrieve, release, get,
-set), so the onboard agent cannot tell it from a real camera; `open_camera(spec)` picks one.
+set); sitl_mock/sensors.py serves it to the agent as its `sim` camera.
 
 Frames (see docs/CAMERA.md): world ENU; module body x forward, y left, z up; camera (OpenCV)
 x right, y down, z along the optical axis.
@@ -26,8 +26,10 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from sitl_mock.bodies import TAG_FACES, WORLD_KEY, Face, ModulePose, WorldSnapshot
-from sitl_mock.calibration import CameraCalibration, TagMarker, default_calibration
+from onboard.interfaces.calibration import CameraCalibration, TagMarker, default_calibration
+from onboard.interfaces.enums import WORLD_KEY
+from onboard.interfaces.faces import TAG_FACES, Face
+from sitl_mock.bodies import ModulePose, WorldSnapshot
 
 log = logging.getLogger(__name__)
 
@@ -673,7 +675,7 @@ class SimCamera:
     def from_zenoh(
         cls, module_id: int, connect: list[str], calibration: CameraCalibration | None = None, **kw
     ) -> SimCamera:
-        from sitl_mock.zenoh_session import open_session
+        from onboard.interfaces.zenoh_session import open_session
 
         source = ZenohWorldSource(open_session(connect=connect), owns_session=True)
         return cls(module_id, source, calibration, **kw)
@@ -768,22 +770,3 @@ class SimCamera:
             if latest is not None and latest.t >= due:
                 return
             time.sleep(min(0.004, 0.5 / self._fps))
-
-
-def open_camera(
-    spec: str | int,
-    module_id: int | None = None,
-    connect: list[str] | None = None,
-    calibration: CameraCalibration | None = None,
-) -> SimCamera | cv2.VideoCapture:
-    """ "sim" -> SimCamera on the simulator's Zenoh world (needs module_id and connect);
-    a number ("0") or a device path/URL -> cv2.VideoCapture. ValueError for an unusable spec."""
-    if isinstance(spec, int) or (isinstance(spec, str) and spec.isdigit()):
-        return cv2.VideoCapture(int(spec))
-    if spec == "sim":
-        if module_id is None or not connect:
-            raise ValueError('camera "sim" needs a module id and a Zenoh endpoint to connect to')
-        return SimCamera.from_zenoh(module_id, connect=connect, calibration=calibration)
-    if not spec:
-        raise ValueError("empty camera spec")
-    return cv2.VideoCapture(spec)

@@ -19,7 +19,7 @@ from dataclasses import dataclass, field
 
 from pymavlink.dialects.v20 import common as mavlink
 
-from onboard.signing import FleetKey, SigningCounts, Verifier, enable_signing
+from onboard.interfaces.signing import FleetKey, SigningCounts, Verifier, enable_signing
 
 AUTOPILOT_COMPONENT = mavlink.MAV_COMP_ID_AUTOPILOT1
 MAX_DATAGRAM_BYTES = 1400  # below the Ethernet MTU, as PX4 packs its UDP datagrams

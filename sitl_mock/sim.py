@@ -32,12 +32,12 @@ from dataclasses import dataclass
 from types import FrameType
 from typing import Any
 
-from onboard.signing import FleetKey, load_key
+from onboard.interfaces.signing import FleetKey, load_key
+from onboard.interfaces.zenoh_session import error_reason
 from sitl_mock.autopilot import Autopilot
 from sitl_mock.gps import DEFAULT_COMMON_FRACTION
 from sitl_mock.links import UdpLink
 from sitl_mock.world import World
-from sitl_mock.zenoh_session import error_reason
 
 READY_PREFIX = "modquad-sitl: ready"
 SYSIDS_PER_GCS_PORT = 240  # keeps clear of 245 (MAVSDK), 250-255 (QGC, MAVProxy, pymavlink)

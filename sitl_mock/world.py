@@ -122,7 +122,8 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial import cKDTree
 
-from sitl_mock.bodies import MODULE_HEIGHT_M, Face, ModulePose, WorldSnapshot
+from onboard.interfaces.faces import MODULE_HEIGHT_M, Face
+from sitl_mock.bodies import ModulePose, WorldSnapshot
 from sitl_mock.gps import DEFAULT_COMMON_FRACTION, GpsModel, PerVehicleNormals, enu_to_geodetic
 
 KP_XY = 1.0

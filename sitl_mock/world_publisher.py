@@ -1,25 +1,25 @@
 """Publishes the simulated world's truth over Zenoh.
 
-Keys (all under ``bodies.KEY_PREFIX`` = ``modquad/sim``):
+Keys (all under ``SIM_KEY_PREFIX`` = ``modquad/sim``, defined in onboard/interfaces/enums.py):
 
-- ``bodies.WORLD_KEY`` (``modquad/sim/world``): one ``WorldSnapshot`` JSON per sample
+- ``WORLD_KEY`` (``modquad/sim/world``): one ``WorldSnapshot`` JSON per sample
   (``WorldSnapshot.from_bytes`` reads it), at most ``max_rate_hz`` (default 60) per wall-clock
   second; congestion control DROP, so a slow subscriber never stalls the physics.
-- ``bodies.EVENTS_KEY`` (``modquad/sim/events``): one JSON object per world event (dock,
+- ``WORLD_EVENTS_KEY`` (``modquad/sim/events``): one JSON object per world event (dock,
   collision, undock; fields in ``sitl_mock/world.py``), reliable and never dropped (BLOCK).
 - ``LATCH_KEY_FORMAT`` (``modquad/sim/latch/<id>``): the latch sensor of module ``<id>``:
   ``{"id": 3, "t": 12.5, "faces": {"front": 2, "left": null, "back": null, "right": null},
   "master": 2, "structure": [2, 3]}`` (a face maps to the module latched there, or null).
   Sent when it changes (checked at each snapshot publish) and every ``LATCH_REFRESH_S`` (1 s)
   for every module, so a late subscriber learns the state within a second.
-- ``bodies.CALIBRATION_KEY`` (``modquad/sim/calibration``): a queryable answering with the camera
-  calibration JSON (``sitl_mock.calibration.calibration_dict()`` unless one is given).
+- ``CALIBRATION_KEY`` (``modquad/sim/calibration``): a queryable answering with the camera
+  calibration JSON (``onboard.interfaces.calibration.calibration_dict()`` unless one is given).
 
 Use: ``pub = WorldPublisher(session)`` then ``pub.publish(world.snapshot())`` (returns False when
 rate-limited; check ``pub.due()`` first to skip building the snapshot) and
 ``pub.publish_events(events)`` with what ``World.step`` returned; ``pub.close()`` at the end.
 Extension: ``WorldPublisher(world, listen=[...], connect=[...])`` opens (and later closes) its own
-session with ``zenoh_session.open_session`` and ``publish()`` with no snapshot takes
+session with ``onboard.interfaces.zenoh_session.open_session`` and ``publish()`` with no snapshot takes
 ``world.snapshot()`` when due; ``extra=`` merges keys into the snapshot's ``extra``.
 """
 
@@ -32,17 +32,14 @@ from typing import Any
 
 import zenoh
 
-from sitl_mock.bodies import CALIBRATION_KEY, EVENTS_KEY, KEY_PREFIX, WORLD_KEY, Face, WorldSnapshot
+from onboard.interfaces.enums import CALIBRATION_KEY, WORLD_EVENTS_KEY, WORLD_KEY, latch_key
+from onboard.interfaces.faces import Face
+from onboard.interfaces.zenoh_session import open_session
+from sitl_mock.bodies import WorldSnapshot
 from sitl_mock.world import World
-from sitl_mock.zenoh_session import open_session
 
-LATCH_KEY_FORMAT = KEY_PREFIX + "/latch/{id}"
 LATCH_REFRESH_S = 1.0
 DEFAULT_MAX_RATE_HZ = 60.0
-
-
-def latch_key(module_id: int) -> str:
-    return LATCH_KEY_FORMAT.format(id=module_id)
 
 
 class WorldPublisher:
@@ -77,12 +74,12 @@ class WorldPublisher:
             WORLD_KEY, congestion_control=zenoh.CongestionControl.DROP
         )
         self._events = self._session.declare_publisher(
-            EVENTS_KEY,
+            WORLD_EVENTS_KEY,
             congestion_control=zenoh.CongestionControl.BLOCK,
             reliability=zenoh.Reliability.RELIABLE,
         )
         if calibration is None:
-            from sitl_mock.calibration import calibration_dict
+            from onboard.interfaces.calibration import calibration_dict
 
             calibration = calibration_dict()
         self._calibration = json.dumps(calibration).encode()

@@ -23,8 +23,8 @@ os.environ.setdefault("MAVLINK20", "1")
 from pymavlink import mavutil
 from pymavlink.dialects.v20 import common as mavlink
 
-from onboard.phases import (
-    AGENT_COMPONENT,
+from onboard.interfaces.enums import AGENT_COMPONENT
+from onboard.interfaces.phases import (
     DOCK_STATE_NAME,
     MISSION_TYPE,
     AgentStatus,
@@ -35,7 +35,7 @@ from onboard.phases import (
     decode_item,
     encode_phase,
 )
-from onboard.signing import FleetKey, SigningCounts, enable_signing
+from onboard.interfaces.signing import FleetKey, SigningCounts, enable_signing
 
 GCS_SYSTEM = 255
 GCS_COMPONENT = mavlink.MAV_COMP_ID_MISSIONPLANNER

@@ -19,7 +19,7 @@ from onboard.docking import (
     LineError,
     RelPose,
 )
-from onboard.phases import DockState
+from onboard.interfaces.phases import DockState
 
 ROOT = Path(__file__).resolve().parents[1]
 

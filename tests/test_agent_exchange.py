@@ -17,7 +17,8 @@ import pytest
 from agent_harness import AGENT_UP_TIMEOUT_S, AgentHarness, agent_without_vehicle, free_udp_port
 from pymavlink.dialects.v20 import common as mavlink
 
-from onboard.phases import (
+from onboard.interfaces.faces import Face
+from onboard.interfaces.phases import (
     AgentStatus,
     Dock,
     DockedInto,
@@ -26,7 +27,6 @@ from onboard.phases import (
     Takeoff,
     encode_phase,
 )
-from sitl_mock.bodies import Face
 
 AGENT_ID = 7
 

@@ -22,7 +22,9 @@ from agent_harness import AGENT_UP_TIMEOUT_S, AgentHarness, free_udp_port
 from pymavlink.dialects.v20 import common as mavlink
 from sitl_helpers import GroundStation, Sitl, px4_mode, running_sitl
 
-from onboard.phases import (
+from onboard.interfaces.enums import WORLD_EVENTS_KEY
+from onboard.interfaces.faces import Face
+from onboard.interfaces.phases import (
     AgentStatus,
     Dock,
     DockedInto,
@@ -35,8 +37,7 @@ from onboard.phases import (
     Undock,
     offset_to_global,
 )
-from sitl_mock.bodies import EVENTS_KEY, Face
-from sitl_mock.zenoh_session import open_session
+from onboard.interfaces.zenoh_session import open_session
 
 ORIGIN = (47.397742, 8.545594)  # the simulator's default origin (sitl_mock/world.py)
 ALTITUDE = 1.5
@@ -87,7 +88,7 @@ def fleet(vehicles: int, seed: int) -> Iterator[Fleet]:
             with lock:
                 events.append(json.loads(sample.payload.to_bytes()))
 
-        subscriber = session.declare_subscriber(EVENTS_KEY, on_event)
+        subscriber = session.declare_subscriber(WORLD_EVENTS_KEY, on_event)
         harness = {vid: AgentHarness(vid) for vid in range(1, vehicles + 1)}
         agents = {vid: _start_agent(sitl, vid, harness[vid], endpoint) for vid in harness}
         try:

@@ -10,8 +10,9 @@ from hypothesis import given
 from hypothesis import strategies as st
 from pymavlink.dialects.v20 import common as mavlink
 
-from onboard.phases import (
-    PHASE_COMMAND,
+from onboard.interfaces.enums import PHASE_COMMAND
+from onboard.interfaces.faces import Face
+from onboard.interfaces.phases import (
     AgentStatus,
     Dock,
     DockedInto,
@@ -31,7 +32,6 @@ from onboard.phases import (
     heading_deg_to_enu_yaw,
     offset_to_global,
 )
-from sitl_mock.bodies import Face
 
 EXAMPLES = [
     Takeoff(altitude_m=1.5),

@@ -14,9 +14,8 @@ import numpy as np
 import pytest
 
 import sitl_mock.camera as camera_module
-from onboard.vision import TagDetector
-from sitl_mock.bodies import CALIBRATION_KEY, TAG_FACES, WORLD_KEY, Face, ModulePose, WorldSnapshot
-from sitl_mock.calibration import (
+from onboard.agent import open_camera
+from onboard.interfaces.calibration import (
     CalibrationError,
     CameraCalibration,
     calibration_bytes,
@@ -24,8 +23,14 @@ from sitl_mock.calibration import (
     fetch_calibration,
     load_calibration,
 )
-from sitl_mock.camera import Renderer, SensorModel, SimCamera, open_camera
-from sitl_mock.zenoh_session import open_session
+from onboard.interfaces.enums import CALIBRATION_KEY, WORLD_KEY
+from onboard.interfaces.faces import TAG_FACES, Face
+from onboard.interfaces.sensors import SensorContext
+from onboard.interfaces.zenoh_session import open_session
+from onboard.opencv_camera import OpenCvCamera
+from onboard.vision import TagDetector
+from sitl_mock.bodies import ModulePose, WorldSnapshot
+from sitl_mock.camera import Renderer, SensorModel, SimCamera
 
 CAL = default_calibration()
 Z = 1.5
@@ -240,11 +245,15 @@ def test_sim_camera_read_fails_without_a_snapshot_or_its_module() -> None:
     assert SimCamera(1, lambda: other, paced=False).read() == (False, None)
 
 
-def test_open_camera_specs() -> None:
-    with pytest.raises(ValueError, match="module id"):
-        open_camera("sim")
-    capture = open_camera("/nonexistent/video.avi")
-    assert isinstance(capture, cv2.VideoCapture) and not capture.isOpened()
+def test_cameras_are_chosen_by_name_or_else_are_opencv_devices() -> None:
+    context = SensorContext(module_id=1, zenoh=None, calibration=CAL)
+    with pytest.raises(ValueError, match="needs --zenoh"):
+        open_camera("sim", context)  # registered by sitl_mock: needs the simulator's session
+    device = open_camera("/nonexistent/video.avi", context)  # no camera of that name: a device
+    try:
+        assert isinstance(device, OpenCvCamera) and device.read() is None
+    finally:
+        device.close()
 
 
 def free_tcp_port() -> int:

@@ -14,8 +14,24 @@ from types import SimpleNamespace
 
 import pytest
 
-from onboard.agent import Agent, build_parser, hosted_args
-from onboard.phases import WALL_TIMEOUT_FACTOR
+from onboard.agent import Agent, Latches, build_parser, hosted_args
+from onboard.interfaces.phases import WALL_TIMEOUT_FACTOR
+from onboard.interfaces.sensors import Clock, LatchState
+
+
+class _LatchSensor:
+    """On the simulator's clock, nothing latched; `time_s` None: no sample has come yet."""
+
+    clock = Clock.SIMULATED
+
+    def __init__(self, time_s: float | None) -> None:
+        self.time_s = time_s
+
+    def state(self) -> LatchState | None:
+        return None if self.time_s is None else LatchState({}, None, self.time_s)
+
+    def close(self) -> None:
+        pass
 
 
 @pytest.fixture
@@ -32,13 +48,13 @@ def agent() -> Iterator[Agent]:
 def _timed(agent: Agent, seconds: float, timeout_s: float, tick: float = 0.0) -> tuple[bool, float]:
     """Run a phase of `seconds` (wall) under `timeout_s`, the sim clock advancing `tick` s every
     50 ms; (timed out, wall seconds taken)."""
-    latch = SimpleNamespace(sim_time_s=100.0)
-    agent.latch = latch  # type: ignore[assignment]
+    sensor = _LatchSensor(100.0)
+    agent.latch = Latches(sensor)
 
     async def advance() -> None:
         while True:
             await asyncio.sleep(0.05)
-            latch.sim_time_s += tick
+            sensor.time_s = (sensor.time_s or 0.0) + tick
 
     async def run() -> bool:
         clock = asyncio.create_task(advance())
@@ -73,7 +89,7 @@ def test_a_stopped_simulator_still_times_out_on_the_wall_clock(agent: Agent) -> 
 
 
 def test_without_a_sim_stamp_the_phase_runs_on_the_monotonic_clock(agent: Agent) -> None:
-    agent.latch = SimpleNamespace(sim_time_s=None)  # type: ignore[assignment]
+    agent.latch = Latches(_LatchSensor(None))
 
     async def run() -> bool:
         try:
@@ -90,7 +106,7 @@ def test_a_stage_that_times_out_says_how_far_it_still_is(agent: Agent) -> None:
     """The operator sees why a STAGE did not settle: distance, heading, altitude, mode."""
     from mavsdk.asyncio.plugins.telemetry import FlightMode
 
-    from onboard.phases import Stage, offset_to_global
+    from onboard.interfaces.phases import Stage, offset_to_global
 
     telemetry = SimpleNamespace(
         latitude_deg=47.0, longitude_deg=8.0, relative_altitude_m=2.4, heading_deg=92.0,
@@ -99,9 +115,7 @@ def test_a_stage_that_times_out_says_how_far_it_still_is(agent: Agent) -> None:
     agent.autopilot = SimpleNamespace(  # type: ignore[assignment]
         telemetry=telemetry, set_velocity=lambda setpoint: None, heading_or_zero=lambda: 92.0
     )
-    agent.latch = SimpleNamespace(  # type: ignore[assignment]
-        sim_time_s=None, latched=lambda face=None: False, master=None
-    )  # alone: nothing to take command of
+    agent.latch = Latches(_LatchSensor(None))  # alone: nothing to take command of
     lat, lon = offset_to_global(47.0, 8.0, 3.0, 4.0)  # 5 m away; the vehicle does not move
     agent.phases = [Stage(latitude_deg=lat, longitude_deg=lon, altitude_m=2.5, heading_deg=90.0,
                           timeout_s=0.3)]  # fmt: skip

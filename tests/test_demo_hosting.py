@@ -25,7 +25,8 @@ from pymavlink.dialects.v20 import common as mavlink
 
 from gcs.demo import agent_groups
 from onboard.agent import build_parser, hosted_args
-from onboard.phases import AGENT_COMPONENT, AgentStatus, Hold, Takeoff
+from onboard.interfaces.enums import AGENT_COMPONENT
+from onboard.interfaces.phases import AgentStatus, Hold, Takeoff
 from tests.cli_helpers import run_gcs
 
 PX4_OFFBOARD = 6

@@ -10,7 +10,7 @@ from dataclasses import dataclass, field
 import pytest
 
 from onboard.docking import BodyVelocity, DockingConfig, DockingSession, RelPose
-from onboard.phases import DockState
+from onboard.interfaces.phases import DockState
 
 PLANT_DT = 1.0 / 120.0
 AUTOPILOT_LAG_S = 0.25

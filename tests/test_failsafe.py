@@ -25,7 +25,7 @@ from onboard.failsafe import (
     GcsLossMonitor,
     LinkState,
 )
-from onboard.phases import AgentStatus, Hold, Takeoff
+from onboard.interfaces.phases import AgentStatus, Hold, Takeoff
 
 CONFIG = FailsafeConfig(loss_timeout_s=5.0, land_after_s=10.0)
 

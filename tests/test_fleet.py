@@ -16,7 +16,7 @@ from gcs import cli
 from gcs.events import read_events
 from gcs.fleet import Fleet, FleetEvent, FleetSession, px4_mode_name
 from gcs.link import LinkHub
-from onboard.phases import AgentStatus, DockState, ModeWord, PhaseKind
+from onboard.interfaces.phases import AgentStatus, DockState, ModeWord, PhaseKind
 
 ROOT = Path(__file__).resolve().parents[1]
 PEER = ("127.0.0.1", 40000)

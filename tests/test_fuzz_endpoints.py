@@ -32,8 +32,9 @@ from sitl_helpers import GroundStation, running_sitl
 
 from gcs.fleet import FleetSession, plausible_heartbeat
 from gcs.link import LinkHub
-from onboard.phases import (
-    AGENT_COMPONENT,
+from onboard.interfaces.enums import AGENT_COMPONENT
+from onboard.interfaces.faces import Face
+from onboard.interfaces.phases import (
     MISSION_TYPE,
     AgentStatus,
     Dock,
@@ -44,7 +45,6 @@ from onboard.phases import (
     Takeoff,
     decode_item,
 )
-from sitl_mock.bodies import Face
 
 SEED = 20261213
 NAN, INF = math.nan, math.inf

@@ -41,14 +41,8 @@ from gcs.events import read_events
 from gcs.fleet import FleetSession, Vehicle
 from gcs.mission_upload import AgentLink, same_item
 from onboard.gcs_link import GcsLink
-from onboard.phases import (
-    ABORT_COMMAND,
-    AGENT_COMPONENT,
-    MISSION_TYPE,
-    AgentStatus,
-    Takeoff,
-    encode_phase,
-)
+from onboard.interfaces.enums import ABORT_COMMAND, AGENT_COMPONENT
+from onboard.interfaces.phases import MISSION_TYPE, AgentStatus, Takeoff, encode_phase
 from planner.shapes import parse_shape
 
 pytestmark = pytest.mark.slow

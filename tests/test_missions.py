@@ -19,7 +19,8 @@ from gcs.link import LinkHub
 from gcs.mission_upload import AgentLink, same_item
 from gcs.missions import StagingConfig, build_missions, face_towards, staging_layout
 from onboard.gcs_link import GcsLink
-from onboard.phases import (
+from onboard.interfaces.faces import Face
+from onboard.interfaces.phases import (
     NO_SEQ,
     AgentStatus,
     Dock,
@@ -40,7 +41,6 @@ from planner.api import make_plan
 from planner.geometry import Direction, step
 from planner.plan import DockAction
 from planner.shapes import load_shape
-from sitl_mock.bodies import Face
 
 ORIGIN = (47.397742, 8.545594)
 
@@ -399,7 +399,7 @@ def test_abort_command_reaches_every_agent(tmp_path) -> None:
     import sys
     from pathlib import Path
 
-    from onboard.phases import ABORT_COMMAND
+    from onboard.interfaces.enums import ABORT_COMMAND
     from tests.agent_harness import free_udp_port
 
     port = free_udp_port()
@@ -487,7 +487,7 @@ def test_step_timeouts_run_on_the_vehicles_clocks() -> None:
     from types import SimpleNamespace
 
     from gcs.assembly import VehicleClock
-    from onboard.phases import WALL_TIMEOUT_FACTOR
+    from onboard.interfaces.phases import WALL_TIMEOUT_FACTOR
 
     wall = [100.0]
     fleet = [
@@ -638,7 +638,7 @@ def test_the_ground_station_plans_a_distance_assembly_within_the_step_budget_giv
     from types import SimpleNamespace
 
     from gcs.assembly import Assembly, AssemblyOptions
-    from onboard.phases import offset_to_global
+    from onboard.interfaces.phases import offset_to_global
     from planner.distance import StepTrade
 
     shape = load_shape("square3")

@@ -34,14 +34,16 @@ from gcs.fleet import FleetSession
 from gcs.mission_upload import AgentLink
 from gcs.missions import RISE_M, SLIDE_M, StagingConfig, build_reconfiguration_missions
 from gcs.report import final_cells, same_shape
-from onboard.phases import Lead, Ride, Stage, Undock
+from onboard.interfaces.enums import WORLD_EVENTS_KEY, WORLD_KEY
+from onboard.interfaces.faces import Face
+from onboard.interfaces.phases import Lead, Ride, Stage, Undock
+from onboard.interfaces.zenoh_session import open_session
 from planner.geometry import Direction
 from planner.plan import InitialModule, Plan, PlanModule, Step, UndockAction, load_plan
 from planner.reconfigure import plan_reconfiguration
 from planner.shapes import Shape, Structure, StructureModule, load_shape, load_structure
-from sitl_mock.bodies import EVENTS_KEY, WORLD_KEY, Face, WorldSnapshot
+from sitl_mock.bodies import WorldSnapshot
 from sitl_mock.gps import enu_to_geodetic
-from sitl_mock.zenoh_session import open_session
 
 ORIGIN = (47.397742, 8.545594, 488.0)  # the simulator's default geodetic origin
 PX = Direction.PX
@@ -238,7 +240,7 @@ class WorldWatch:
         self.snapshot: WorldSnapshot | None = None
         self._lock = threading.Lock()
         self._subs = [
-            self.session.declare_subscriber(EVENTS_KEY, self._on_event),
+            self.session.declare_subscriber(WORLD_EVENTS_KEY, self._on_event),
             self.session.declare_subscriber(WORLD_KEY, self._on_world),
         ]
 

@@ -26,7 +26,7 @@ from test_assembly_e2e import _demo
 from gcs.assembly import SILENT_AFTER_S
 from gcs.demo import DemoRun
 from gcs.events import read_events
-from onboard.phases import DockState, PhaseKind
+from onboard.interfaces.phases import DockState, PhaseKind
 
 # ~45 s on a quiet machine, ~90 s at load 40 (one camera dock, its approach flown twice).
 pytestmark = pytest.mark.slow

@@ -36,7 +36,7 @@ from gcs.events import EventLog, read_events
 from gcs.fleet import FleetSession
 from gcs.mission_upload import AgentLink
 from gcs.missions import MissionSet, build_missions
-from onboard.phases import NO_SEQ, AgentStatus, ModeWord, PhaseKind
+from onboard.interfaces.phases import NO_SEQ, AgentStatus, ModeWord, PhaseKind
 from planner.api import make_plan
 from planner.shapes import load_shape, parse_shape
 
@@ -63,7 +63,7 @@ def _logged_run(tmp_path: Path, text: str) -> tuple[Assembly, MissionSet, Path]:
 
 
 def _word(seq: int, status: AgentStatus) -> ModeWord:
-    from onboard.phases import DockState
+    from onboard.interfaces.phases import DockState
 
     return ModeWord(seq, 0, status, DockState.IDLE)
 
@@ -136,7 +136,7 @@ def test_resume_point_during_staging_restages_only_the_unstaged(tmp_path: Path) 
 
 def test_resume_point_goes_on_from_the_dock_a_docker_was_held_in(tmp_path: Path) -> None:
     from gcs.missions import resume_missions
-    from onboard.phases import Dock, DockState
+    from onboard.interfaces.phases import Dock, DockState
 
     assembly, missions, path = _logged_run(tmp_path, "####")  # step 1: two docks
     plan = assembly.state.plan
@@ -254,7 +254,7 @@ def test_remaining_mission_is_renumbered_from_the_step() -> None:
 
 
 def test_an_agent_that_died_in_its_dock_gets_its_phases_from_the_dock() -> None:
-    from onboard.phases import AgentStatus, Dock, DockState, ModeWord, PhaseKind
+    from onboard.interfaces.phases import AgentStatus, Dock, DockState, ModeWord, PhaseKind
 
     plan = make_plan(load_shape("t5"), "steps")
     missions = build_missions(plan, {m.id: m.id for m in plan.modules}, ORIGIN, (0.0, 0.0))
@@ -364,7 +364,7 @@ class AgentStates:
     """The agents' own state reports on Zenoh (modquad/agent/<id>/state)."""
 
     def __init__(self, endpoint: str) -> None:
-        from sitl_mock.zenoh_session import open_session
+        from onboard.interfaces.zenoh_session import open_session
 
         self.session: Any = open_session(connect=[endpoint], mode="client")
         self.latest: dict[int, dict[str, Any]] = {}

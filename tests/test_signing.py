@@ -31,8 +31,8 @@ from sitl_helpers import GroundStation, Sitl, px4_mode, running_sitl
 from gcs.fleet import FleetSession
 from gcs.link import LinkHub
 from onboard.gcs_link import GcsLink, parse_gcs_url
-from onboard.phases import Land, Takeoff
-from onboard.signing import (
+from onboard.interfaces.phases import Land, Takeoff
+from onboard.interfaces.signing import (
     FleetKey,
     enable_signing,
     load_key,

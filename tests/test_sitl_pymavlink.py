@@ -19,12 +19,13 @@ import pytest
 from pymavlink.dialects.v20 import common as mavlink
 from sitl_helpers import GroundStation, Sitl, free_udp_port, px4_mode, running_sitl
 
-from sitl_mock.bodies import WORLD_KEY, WorldSnapshot
+from onboard.interfaces.enums import WORLD_KEY
+from onboard.interfaces.zenoh_session import open_session
+from sitl_mock.bodies import WorldSnapshot
 from sitl_mock.gps import geodetic_to_enu
 from sitl_mock.params import float_bytes_to_int, int_to_float_bytes
 from sitl_mock.sim import Options, Simulator
 from sitl_mock.world import World
-from sitl_mock.zenoh_session import open_session
 
 VEHICLES = (1, 2, 3, 4)
 NAN = math.nan

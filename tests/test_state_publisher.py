@@ -7,7 +7,7 @@ from types import SimpleNamespace
 
 from onboard.agent import AgentStatus
 from onboard.docking import BodyVelocity, DockStatus, LineError
-from onboard.phases import DockState
+from onboard.interfaces.phases import DockState
 from onboard.state_publisher import state_dict
 
 

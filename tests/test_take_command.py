@@ -15,7 +15,7 @@ from pymavlink.dialects.v20 import common as mavlink
 from sitl_helpers import GroundStation, free_udp_port
 from test_world import ALT, check_structure_invariants, only, polyomino, run_for, run_until
 
-from onboard.phases import Lead, PhaseItemError, decode_item, encode_phase
+from onboard.interfaces.phases import Lead, PhaseItemError, decode_item, encode_phase
 from sitl_mock.autopilot import TAKE_COMMAND, UNDOCK_COMMAND
 from sitl_mock.sim import Options, Simulator
 from sitl_mock.world import MotionTarget, World

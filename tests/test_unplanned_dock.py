@@ -1,7 +1,8 @@
 """A face latched to another module than the plan's is reported as a failed phase: a part
 passing by can bump a hovering one onto a face nobody planned (square3, distance plan: a pair
 latched onto module 5 while its partner searched), and the ground station must hear of it.
-The latch sensor is the agent's real LatchSource, fed the simulator's latch samples."""
+The latch sensor is the simulator's (sitl_mock/sensors.py), fed latch samples, behind the
+agent's own Latches."""
 
 from __future__ import annotations
 
@@ -13,9 +14,17 @@ from typing import Any
 
 import pytest
 
-from onboard.agent import Agent, LatchSource, PhaseFailed, build_parser, hosted_args
-from onboard.phases import UNPLANNED_DOCK, Dock, DockedInto, Hold, Stage, offset_to_global
-from sitl_mock.bodies import Face
+from onboard.agent import Agent, Latches, PhaseFailed, build_parser, hosted_args
+from onboard.interfaces.faces import Face
+from onboard.interfaces.phases import (
+    UNPLANNED_DOCK,
+    Dock,
+    DockedInto,
+    Hold,
+    Stage,
+    offset_to_global,
+)
+from sitl_mock.sensors import SimLatchSensor
 
 
 class _Session:
@@ -41,7 +50,7 @@ def agent_with_latch() -> Iterator[tuple[Agent, _Session]]:
     )
     agent = Agent(hosted_args(args)[0])
     session = _Session()
-    agent.latch = LatchSource(session, 9)
+    agent.latch = Latches(SimLatchSensor(session, 9))
     agent.passive = True  # riding in a structure: DOCKED_INTO only waits for the latch
     yield agent, session
     agent.close()
@@ -104,7 +113,7 @@ def test_the_ground_station_does_not_send_a_spare_for_an_unplanned_dock() -> Non
 
 
 def test_staging_takes_command_of_a_structure_another_member_commands(agent_with_latch) -> None:
-    from onboard.agent import TAKE_COMMAND
+    from onboard.interfaces.enums import TAKE_COMMAND
 
     agent, session = agent_with_latch
     sent: list[int] = []

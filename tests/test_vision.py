@@ -8,10 +8,11 @@ import cv2
 import numpy as np
 import pytest
 
+from onboard.interfaces.calibration import default_calibration
+from onboard.interfaces.faces import Face
 from onboard.tag_filter import FilterConfig, TagFilter
 from onboard.vision import FaceTracker, RelativePose, TagDetector
-from sitl_mock.bodies import Face, ModulePose, WorldSnapshot
-from sitl_mock.calibration import default_calibration
+from sitl_mock.bodies import ModulePose, WorldSnapshot
 from sitl_mock.camera import Renderer, SensorModel
 
 CAL = default_calibration()

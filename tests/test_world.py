@@ -10,7 +10,8 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from sitl_mock.bodies import Face, WorldSnapshot
+from onboard.interfaces.faces import Face
+from sitl_mock.bodies import WorldSnapshot
 from sitl_mock.world import (
     CAPTURE_GAP_M,
     LATERAL_TOL_M,

@@ -12,11 +12,18 @@ from typing import Any
 import pytest
 import zenoh
 
-from sitl_mock.bodies import EVENTS_KEY, KEY_PREFIX, WORLD_KEY, WorldSnapshot
-from sitl_mock.calibration import CalibrationError, default_calibration, fetch_calibration
+from onboard.interfaces.calibration import CalibrationError, default_calibration, fetch_calibration
+from onboard.interfaces.enums import (
+    LATCH_KEY_FORMAT,
+    SIM_KEY_PREFIX,
+    WORLD_EVENTS_KEY,
+    WORLD_KEY,
+    latch_key,
+)
+from onboard.interfaces.zenoh_session import open_session
+from sitl_mock.bodies import WorldSnapshot
 from sitl_mock.world import MotionTarget, World
-from sitl_mock.world_publisher import LATCH_KEY_FORMAT, WorldPublisher, latch_key
-from sitl_mock.zenoh_session import open_session
+from sitl_mock.world_publisher import WorldPublisher
 
 TIMEOUT_S = 10.0
 
@@ -123,7 +130,7 @@ def test_dock_events_and_latch_states_reach_a_subscriber(sessions) -> None:
         return publisher.publish(world.snapshot())
 
     publisher = WorldPublisher(sim, clock=lambda: now[0])
-    sub_events, events_q = collect(viewer, EVENTS_KEY)
+    sub_events, events_q = collect(viewer, WORLD_EVENTS_KEY)
     sub_latch, latch_q = collect(viewer, LATCH_KEY_FORMAT.format(id="*"))
     sub_world, world_q = collect(viewer, WORLD_KEY)
     try:
@@ -137,7 +144,7 @@ def test_dock_events_and_latch_states_reach_a_subscriber(sessions) -> None:
         assert publisher.publish_events(events) == 1
         wait_for(lambda: not events_q.empty(), "the dock event")
         (_, key, payload) = events_q.get_nowait()
-        assert key == EVENTS_KEY
+        assert key == WORLD_EVENTS_KEY
         dock = json.loads(payload)
         assert dock["type"] == "dock" and sorted(dock["ids"]) == [1, 2]
         assert dock["gap_mm"] == pytest.approx(5.0, abs=0.01)
@@ -146,7 +153,7 @@ def test_dock_events_and_latch_states_reach_a_subscriber(sessions) -> None:
         wait_for(lambda: latch_q.qsize() >= 2, "the changed latch states")
         states = {json.loads(p)["id"]: (k, json.loads(p)) for _, k, p in drain(latch_q)}
         key1, state1 = states[1]
-        assert key1 == latch_key(1) == f"{KEY_PREFIX}/latch/1"
+        assert key1 == latch_key(1) == f"{SIM_KEY_PREFIX}/latch/1"
         assert state1["faces"]["front"] == 2 and state1["faces"]["back"] is None
         assert states[2][1]["faces"]["back"] == 1
         assert state1["structure"] == [1, 2] and state1["master"] == states[2][1]["master"]

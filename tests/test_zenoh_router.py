@@ -23,10 +23,9 @@ from cli_helpers import run_main
 from sitl_helpers import ROOT, free_udp_port, running_sitl
 
 from gcs.demo import free_tcp_port
-from gcs.state_publisher import EVENTS_KEY, FLEET_KEY
-from onboard.state_publisher import state_key
-from sitl_mock.bodies import WORLD_KEY, WorldSnapshot
-from sitl_mock.zenoh_session import open_session
+from onboard.interfaces.enums import FLEET_EVENTS_KEY, FLEET_KEY, WORLD_KEY, state_key
+from onboard.interfaces.zenoh_session import open_session
+from sitl_mock.bodies import WorldSnapshot
 
 
 class Inbox:
@@ -73,7 +72,7 @@ def test_two_simulators_and_the_ground_station_meet_only_through_the_router(rout
     viewer = open_session(connect=[router], mode="client")
     world = Inbox(viewer, WORLD_KEY)
     fleet = Inbox(viewer, FLEET_KEY)
-    events = Inbox(viewer, EVENTS_KEY)
+    events = Inbox(viewer, FLEET_EVENTS_KEY)
     agent_state = Inbox(viewer, state_key(AGENT_ID))
     agent = start_agent(router)
     try:

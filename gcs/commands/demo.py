@@ -22,7 +22,7 @@ from typing import Any
 
 from gcs.commands.plan import add_step_trade_arguments, step_trade
 from gcs.demo import DemoOptions, default_agents_per_process, run_demo
-from onboard.signing import load_key
+from onboard.interfaces.signing import load_key
 from planner.errors import InputError
 from planner.shapes import load_shape
 from sitl_mock.gps import DEFAULT_COMMON_FRACTION

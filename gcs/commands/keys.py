@@ -17,7 +17,14 @@ import argparse
 from pathlib import Path
 from typing import Any
 
-from onboard.signing import DEFAULT_KEY_PATH, FleetKey, key_path, load_key, new_key, write_key
+from onboard.interfaces.signing import (
+    DEFAULT_KEY_PATH,
+    FleetKey,
+    key_path,
+    load_key,
+    new_key,
+    write_key,
+)
 
 
 def register(subparsers: Any) -> None:

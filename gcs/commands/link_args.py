@@ -11,7 +11,7 @@ import argparse
 
 from gcs.fleet import FleetSession
 from gcs.link import DEFAULT_URL
-from onboard.signing import load_key
+from onboard.interfaces.signing import load_key
 
 
 def add_link_arguments(parser: argparse.ArgumentParser) -> None:

@@ -36,7 +36,7 @@ from gcs.assembly import Assembly, AssemblyOptions, dock_phase
 from gcs.commands.link_args import add_link_arguments
 from gcs.events import read_events
 from gcs.missions import StagingConfig
-from onboard.phases import AgentStatus, ModeWord
+from onboard.interfaces.phases import AgentStatus, ModeWord
 from planner.errors import InputError, PlanFormatError
 from planner.plan import DockAction, Plan, plan_from_dict
 from planner.shapes import Shape

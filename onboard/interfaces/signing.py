@@ -2,9 +2,8 @@
 
 This is the one place that knows the key-file format and how signing is set up; the ground
 station (gcs/link.py), the agent (onboard/gcs_link.py) and the simulator (sitl_mock/links.py)
-all call `enable_signing`. It lives in `onboard/` because all three may import it: gcs and
-sitl_mock already import onboard (gcs imports onboard.phases), the agent is onboard, and it
-imports nothing but pymavlink and `planner.errors` (so "planner imports nothing" holds).
+all call `enable_signing`. It is one of the module's definitions (onboard/interfaces/), which
+all three may import; it imports nothing but pymavlink and `planner.errors`.
 
 Key file (`modquad-key/1`), created 0600 and refused when group or others may read it:
 

@@ -24,8 +24,9 @@ with x = y = 0 unless stated.
 | 8    | LAND        | -                      | -                    | 0              | 0          |
 | 9    | LEAD        | slide bearing deg      | slide distance m     | 0              | rise m     |
 
-For STAGE, y = longitude deg * 1e7. Face codes: 1 left, 2 right, 3 back, 4 front (the camera
-face; only UNDOCK and DOCKED_INTO accept it, since the front carries no tag).
+For STAGE, y = longitude deg * 1e7. Face codes (FACE_CODES, derived from the tag-face order in
+onboard/interfaces/faces.py): 1 left, 2 right, 3 back, 4 front (the camera face; only UNDOCK and
+DOCKED_INTO accept it, since the front carries no tag).
 """
 
 from __future__ import annotations
@@ -37,17 +38,16 @@ from typing import Any, ClassVar
 
 from pymavlink.dialects.v20 import common as mavlink
 
-from sitl_mock.bodies import Face
+from onboard.interfaces.enums import PHASE_COMMAND
+from onboard.interfaces.faces import FACE_ORDER, TAG_FACES, Face
 
-PHASE_COMMAND = mavlink.MAV_CMD_USER_2  # 31011: one command id for every phase; param1 = kind
-ABORT_COMMAND = mavlink.MAV_CMD_USER_3  # 31012: COMMAND_LONG "abort": hold, then land
-AGENT_COMPONENT = mavlink.MAV_COMP_ID_ONBOARD_COMPUTER  # 191
 MISSION_TYPE = mavlink.MAV_MISSION_TYPE_MISSION
 
 FRAME_POSITION = mavlink.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT
 FRAME_NONE = mavlink.MAV_FRAME_MISSION
 
-FACE_CODES: dict[Face, int] = {Face.LEFT: 1, Face.RIGHT: 2, Face.BACK: 3, Face.FRONT: 4}
+# Face codes: the tag faces by tag index from 1 (1 left, 2 right, 3 back), then FRONT (4).
+FACE_CODES: dict[Face, int] = {face: code for code, face in enumerate((*TAG_FACES, Face.FRONT), 1)}
 FACE_BY_CODE: dict[int, Face] = {code: face for face, code in FACE_CODES.items()}
 
 MAX_MODULE_ID = 255  # MAVLink system ids, and so module ids, stop here
@@ -556,12 +556,7 @@ DOCK_ERR_NAME = "DOCK_ERR"  # DEBUG_VECT: x lateral (m, + = tag right of the axi
 DOCK_YAW_NAME = "DOCK_YAW"  # NAMED_VALUE_FLOAT: relative yaw to the tag face (deg)
 # The latch on each face (NAMED_VALUE_INT, 1 Hz): the module latched there, 0 = open. The
 # ground station reads the structure flying now from these (gcs/flying_structure.py).
-LATCH_NAMES: dict[Face, str] = {
-    Face.FRONT: "LATCH_F",
-    Face.LEFT: "LATCH_L",
-    Face.BACK: "LATCH_B",
-    Face.RIGHT: "LATCH_R",
-}
+LATCH_NAMES: dict[Face, str] = {face: face.latch_name for face in FACE_ORDER}
 
 
 # ---------------------------------------------------------------- position helpers

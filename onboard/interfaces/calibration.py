@@ -26,8 +26,9 @@ from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
 from typing import Any
 
+from onboard.interfaces.enums import CALIBRATION_KEY
+from onboard.interfaces.faces import MODULE_HEIGHT_M, MODULE_WIDTH_M, TAG_FACES, Face
 from planner.errors import InputError
-from sitl_mock.bodies import CALIBRATION_KEY, MODULE_HEIGHT_M, MODULE_WIDTH_M, TAG_FACES, Face
 
 FORMAT = "modquad-camera/1"
 DEFAULT_CALIBRATION_PATH = Path(__file__).with_name("calibration.json")
@@ -271,7 +272,7 @@ def load_calibration(path: str | Path) -> CameraCalibration:
 
 
 def default_calibration() -> CameraCalibration:
-    """The documented calibration file shipped beside this module (sitl_mock/calibration.json)."""
+    """The documented calibration file shipped beside this module (onboard/interfaces/calibration.json)."""
     return load_calibration(DEFAULT_CALIBRATION_PATH)
 
 
