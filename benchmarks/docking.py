@@ -32,7 +32,7 @@ import numpy as np  # noqa: E402
 from gcs.missions import StagingConfig  # noqa: E402
 from onboard.docking import DOCKING_FILTER, BodyVelocity, DockingSession, to_rel_pose  # noqa: E402
 from onboard.interfaces.calibration import TagMarker, default_calibration  # noqa: E402
-from onboard.interfaces.faces import Face  # noqa: E402
+from onboard.interfaces.faces import TAG_FACES, Face  # noqa: E402
 from onboard.interfaces.phases import Dock  # noqa: E402
 from onboard.tag_filter import TagFilter  # noqa: E402
 from onboard.vision import FaceTracker, RelativePose, TagDetector  # noqa: E402
@@ -93,7 +93,7 @@ def _layouts(kind: str, rng: np.random.Generator) -> tuple[list[tuple[float, flo
     """Start layout and roles. 'pair': module 1 waits, 2 docks. 'big': 1+2 wait, 3(+4,5) dock."""
     yaw_w = float(rng.uniform(-math.pi, math.pi))
     if kind == "pair":
-        face = [Face.LEFT, Face.RIGHT, Face.BACK][int(rng.integers(3))]
+        face = TAG_FACES[int(rng.integers(3))]
         waiting = [(0.0, 0.0, yaw_w)]
         docking_rel = [(0.0, 0.0)]
         roles = {"waiting_master": 1, "tag_module": 1, "face": face, "docking_master": 2}

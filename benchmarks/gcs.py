@@ -49,7 +49,7 @@ SLOTS_PER_TICK = 10  # each tick is sent in 10 evenly spaced slots of 10 ms
 HOME_LAT, HOME_LON = 39.9526, -75.1652
 PX4_POSCTL = 3 << 16
 AGENT_COMPONENT = mavlink.MAV_COMP_ID_ONBOARD_COMPUTER
-# The agent's HEARTBEAT custom_mode (onboard/phases.py ModeWord): phase 0, HOLD, WAITING.
+# The agent's HEARTBEAT custom_mode (onboard/interfaces/phases.py ModeWord): phase 0, HOLD, WAITING.
 AGENT_MODE_WORD = 0 | 3 << 8 | 1 << 16
 
 

@@ -1,5 +1,5 @@
 """What MAVLink 2 signing costs the ground station: per-frame receive and send time, unsigned vs
-signed with the fleet key (onboard/signing.py).
+signed with the fleet key (onboard/interfaces/signing.py).
 
     python3 benchmarks/signing.py [--frames 50000]     # table + benchmarks/results/signing.md
 

@@ -23,7 +23,8 @@ from dataclasses import dataclass, field
 
 from pymavlink.dialects.v20 import common as mavlink
 
-from gcs.link import GCS_COMPONENT_ID, GCS_SYSTEM_ID, Peer
+from onboard.interfaces.datagram import Peer
+from onboard.interfaces.enums import GCS_COMPONENT, GCS_SYSTEM_ID
 
 _log = logging.getLogger(__name__)
 
@@ -179,7 +180,7 @@ class CommandSender:
         # An ACK addressed to another ground station is not ours (0 = not filled in: accept).
         if msg.target_system not in (0, GCS_SYSTEM_ID) or msg.target_component not in (
             0,
-            GCS_COMPONENT_ID,
+            GCS_COMPONENT,
         ):
             return
         now = self.clock()

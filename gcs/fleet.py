@@ -25,14 +25,14 @@ from pymavlink.dialects.v20 import common as mavlink
 
 from gcs.commands_rt import DEFAULT_ATTEMPTS, DEFAULT_INTERVAL_S, CommandSender
 from gcs.events import EventLog
-from gcs.link import FastHandler, LinkHub, MessageHandler, Peer
+from gcs.link import LinkHub
 from gcs.tlog import TlogWriter
-from onboard.interfaces.enums import AGENT_COMPONENT
+from onboard.interfaces.datagram import FastHandler, MessageHandler, Peer
+from onboard.interfaces.enums import AGENT_COMPONENT, px4_mode_name
 from onboard.interfaces.phases import LATCH_NAMES, NO_SEQ, DockState, ModeWord, PhaseKind
 
 _log = logging.getLogger(__name__)
 
-AGENT_COMPONENT_ID = AGENT_COMPONENT  # 191
 LOST_AFTER_S = 3.0
 STATUSTEXT_CHUNK_CHARS = 50  # MAVLink STATUSTEXT.text; longer texts come in chunks (id != 0)
 SYSTEM_IDS = 256
@@ -46,31 +46,6 @@ _STATUSTEXT = mavlink.MAVLINK_MSG_ID_STATUSTEXT
 _NAMED_VALUE_INT = mavlink.MAVLINK_MSG_ID_NAMED_VALUE_INT
 _LATCH_FACES = {name: face.value for face, name in LATCH_NAMES.items()}
 
-# PX4 custom_mode: main mode in bits 16-23, sub mode in bits 24-31 (px4_custom_mode.h).
-PX4_MAIN_MODES = {
-    1: "MANUAL",
-    2: "ALTCTL",
-    3: "POSCTL",
-    4: "AUTO",
-    5: "ACRO",
-    6: "OFFBOARD",
-    7: "STABILIZED",
-    8: "RATTITUDE",
-    9: "SIMPLE",
-    10: "TERMINATION",
-}
-PX4_AUTO_SUB_MODES = {
-    1: "READY",
-    2: "TAKEOFF",
-    3: "LOITER",
-    4: "MISSION",
-    5: "RTL",
-    6: "LAND",
-    8: "FOLLOW_TARGET",
-    9: "PRECLAND",
-    10: "VTOL_TAKEOFF",
-}
-
 
 def _wire_indices(message_type: type[mavlink.MAVLink_message], *names: str) -> tuple[int, ...]:
     """Positions of fields in a payload tuple, which is in wire (size-sorted) order."""
@@ -82,18 +57,6 @@ _GLOBAL_FIELDS = _wire_indices(
 )
 _ATTITUDE_FIELDS = _wire_indices(mavlink.MAVLink_attitude_message, "roll", "pitch", "yaw")
 _LOCAL_FIELDS = _wire_indices(mavlink.MAVLink_local_position_ned_message, "x", "y", "z")
-
-
-def px4_mode_name(custom_mode: int) -> str:
-    """PX4 flight mode of a HEARTBEAT's custom_mode, e.g. ``POSCTL`` or ``AUTO.LOITER``."""
-    main = (custom_mode >> 16) & 0xFF
-    sub = (custom_mode >> 24) & 0xFF
-    name = PX4_MAIN_MODES.get(main)
-    if name is None:
-        return f"PX4({main}.{sub})"
-    if main == 4:
-        return f"AUTO.{PX4_AUTO_SUB_MODES.get(sub, str(sub))}"
-    return name
 
 
 def mode_name(autopilot: int, base_mode: int, custom_mode: int) -> str:
@@ -130,7 +93,7 @@ def _severity_name(severity: int) -> str:
 
 
 def agent_mode_word(custom_mode: int) -> ModeWord | None:
-    """The agent's status word from its heartbeat's custom_mode (onboard/phases.py), if valid."""
+    """The agent's status word from its heartbeat's custom_mode (onboard/interfaces/phases.py), if valid."""
     try:
         return ModeWord.decode(custom_mode)
     except ValueError:  # status or dock state outside the agent's enums
@@ -329,7 +292,7 @@ class Fleet:
         vehicle = self._note(link, peer, sysid, compid, seq)
         if vehicle is None:
             return
-        if compid == AGENT_COMPONENT_ID:
+        if compid == AGENT_COMPONENT:
             if msg_id == 0:
                 self._agent_heartbeat(vehicle, msg)
             elif msg_id == _STATUSTEXT:
@@ -354,7 +317,7 @@ class Fleet:
             return None
         vehicle.last_heard = self.clock()
         vehicle.messages += 1
-        if compid == AGENT_COMPONENT_ID:
+        if compid == AGENT_COMPONENT:
             agent = vehicle.agent
             if agent is None:
                 agent = vehicle.agent = Agent()
@@ -384,7 +347,7 @@ class Fleet:
         self, link: int, peer: Peer, sysid: int, compid: int, seq: int, values: tuple[Any, ...]
     ) -> None:
         v = self._note(link, peer, sysid, compid, seq)
-        if v is not None and compid != AGENT_COMPONENT_ID:
+        if v is not None and compid != AGENT_COMPONENT:
             lat, lon, alt, rel = _GLOBAL_FIELDS
             v.lat = values[lat] * 1e-7
             v.lon = values[lon] * 1e-7
@@ -395,7 +358,7 @@ class Fleet:
         self, link: int, peer: Peer, sysid: int, compid: int, seq: int, values: tuple[Any, ...]
     ) -> None:
         v = self._note(link, peer, sysid, compid, seq)
-        if v is not None and compid != AGENT_COMPONENT_ID:
+        if v is not None and compid != AGENT_COMPONENT:
             roll, pitch, yaw = _ATTITUDE_FIELDS
             v.attitude = (values[roll], values[pitch], values[yaw])
 
@@ -403,7 +366,7 @@ class Fleet:
         self, link: int, peer: Peer, sysid: int, compid: int, seq: int, values: tuple[Any, ...]
     ) -> None:
         v = self._note(link, peer, sysid, compid, seq)
-        if v is not None and compid != AGENT_COMPONENT_ID:
+        if v is not None and compid != AGENT_COMPONENT:
             x, y, z = _LOCAL_FIELDS
             v.local_ned = (values[x], values[y], values[z])
 
@@ -507,7 +470,7 @@ class Fleet:
                 v.text_chunks.clear()
             text = "".join(parts[k] for k in sorted(parts))
         v.last_text = (msg.severity, text)
-        who = "agent" if compid == AGENT_COMPONENT_ID else f"component {compid}"
+        who = "agent" if compid == AGENT_COMPONENT else f"component {compid}"
         self._emit("statustext", v, f"{who} [{_severity_name(msg.severity)}] {text}")
 
     def _home_position(self, v: Vehicle, compid: int, msg: mavlink.MAVLink_message) -> None:

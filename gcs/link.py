@@ -1,16 +1,16 @@
 """UDP MAVLink endpoints for the ground station.
 
 One plain UDP socket per link, read with ``recvfrom`` so every datagram's peer address is known
-(mavutil's ``udpin`` cannot tell two vehicles on one port apart). Each datagram is split into
-frames here and every frame is decoded by pymavlink's ``MAVLink.decode`` (CRC, payload unpack).
-A datagram is parsed on its own: a truncated frame at its end is counted and dropped, never glued
-to the next datagram, which may come from another peer.
+(mavutil's ``udpin`` cannot tell two vehicles on one port apart). Each datagram is parsed on its
+own by the stack's one datagram parser (onboard/interfaces/datagram.py): a truncated frame at
+its end is counted and dropped, never glued to the next datagram, which may come from another
+peer.
 
 MAVLink 1 frames are accepted (decoded and delivered like MAVLink 2 ones) and counted in
 ``LinkStats.mavlink1``. Garbage bytes, bad-CRC frames, truncated frames and unknown message ids
 are counted and skipped; no input stops the intake.
 
-With a fleet key (`UdpLink.enable_signing`, onboard/signing.py) every frame sent is signed and
+With a fleet key (`UdpLink.enable_signing`, onboard/interfaces/signing.py) every frame sent is signed and
 every frame received must be signed with that key and newer than its stream's last: unsigned,
 badly signed and replayed frames are dropped and counted in ``LinkStats.signing``, on the fast
 path too. MAVLink 1 frames cannot be signed and are dropped then.
@@ -21,14 +21,20 @@ from __future__ import annotations
 import logging
 import selectors
 import socket
-import struct
 import threading
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
-from typing import Any
 
 from pymavlink.dialects.v20 import common as mavlink
 
+from onboard.interfaces.datagram import (
+    DatagramParser,
+    FastHandler,
+    MessageHandler,
+    ParseStats,
+    Peer,
+)
+from onboard.interfaces.enums import GCS_COMPONENT, GCS_SYSTEM_ID
 from onboard.interfaces.signing import FleetKey, SigningCounts, Verifier, enable_signing
 from planner.errors import InputError
 
@@ -36,8 +42,6 @@ DEFAULT_HOST = "127.0.0.1"
 DEFAULT_PORT = 14550
 DEFAULT_URL = f"udpin:{DEFAULT_HOST}:{DEFAULT_PORT}"
 
-GCS_SYSTEM_ID = 255
-GCS_COMPONENT_ID = mavlink.MAV_COMP_ID_MISSIONPLANNER  # 190, what QGC and MAVProxy use
 
 # Bursts from hundreds of vehicles overflow the default ~208 KB receive buffer (see the facts note).
 RECEIVE_BUFFER_BYTES = 8 * 1024 * 1024
@@ -45,29 +49,7 @@ MAX_DATAGRAM = 65535
 # Datagrams read per link per wake-up before yielding to the other links and to timers.
 BATCH_DATAGRAMS = 512
 
-_V2_MAGIC = mavlink.PROTOCOL_MARKER_V2  # 0xFD
-_V1_MAGIC = mavlink.PROTOCOL_MARKER_V1  # 0xFE
-_V2_HEADER = 10
-_V1_HEADER = 6
-_CHECKSUM = 2
-_SIGNATURE = mavlink.MAVLINK_SIGNATURE_BLOCK_LEN
-_IFLAG_SIGNED = mavlink.MAVLINK_IFLAG_SIGNED
-_UNKNOWN = mavlink.MAVLink_unknown
-_x25crc = mavlink.x25crc  # uses fastcrc (a pymavlink dependency) when present
-
-Peer = tuple[str, int]
 log = logging.getLogger("modquad.signing")
-# handler(link index, peer address, system id, component id, sequence number, message)
-MessageHandler = Callable[[int, Peer, int, int, int, mavlink.MAVLink_message], None]
-# fast handler(link index, peer, system id, component id, sequence, payload tuple in wire order)
-FastHandler = Callable[[int, Peer, int, int, int, tuple[Any, ...]], None]
-
-
-@dataclass(frozen=True)
-class _FastPath:
-    crc_extra: bytes  # one byte, appended to the CRC input
-    unpacker: struct.Struct
-    handler: FastHandler
 
 
 @dataclass(frozen=True)
@@ -102,21 +84,14 @@ def parse_link_url(url: str) -> LinkSpec:
 
 
 @dataclass
-class LinkStats:
-    """What a link has seen; every rejected byte lands in one of these counters."""
+class LinkStats(ParseStats):
+    """What a link has seen: the parser's counters (every rejected byte lands in one of them),
+    and the link's own."""
 
     datagrams: int = 0
     bytes: int = 0
-    messages: int = 0  # decoded frames delivered to the handler (known message ids)
-    mavlink1: int = 0  # of which MAVLink 1 frames
-    bad_frames: int = 0  # CRC or payload failed to decode
-    truncated: int = 0  # a frame header promised more bytes than the datagram held
-    garbage_bytes: int = 0  # bytes skipped while hunting for a frame start
-    unknown_ids: int = 0  # CRC unverifiable: message id not in our dialect
     sent: int = 0
     send_errors: int = 0
-    signing: SigningCounts = field(default_factory=SigningCounts)  # refusals with a key set
-    signed_without_key: int = 0  # signed frames heard by a link without a key (not checked)
 
 
 @dataclass
@@ -139,35 +114,40 @@ class UdpLink:
         self._sock.setblocking(False)
         self._address: Peer = self._sock.getsockname()
         # Decoder and encoder: decode() keeps no stream state; the encoder owns our sequence.
-        self.mav = mavlink.MAVLink(None, srcSystem=GCS_SYSTEM_ID, srcComponent=GCS_COMPONENT_ID)
-        self._decoder = mavlink.MAVLink(None)
+        self.mav = mavlink.MAVLink(None, srcSystem=GCS_SYSTEM_ID, srcComponent=GCS_COMPONENT)
+        # The parser's decoder is its own: signing it keeps receive checks apart from sending.
+        self._parser = DatagramParser(stats=self.stats, index=self.index)
+        self._parser.on_signed_without_key = self._signed_without_key
         self._verifier: Verifier | None = None
         self._send_lock = threading.Lock()
-        self._fast: dict[int, _FastPath] = {}
-        # Raw-frame hooks (link index, packet), e.g. the tlog: every accepted frame, every send.
-        self.on_received: Callable[[int, bytes], None] | None = None
+        # Raw-frame hook (link index, packet), e.g. the tlog: every send (`on_received`: every
+        # accepted frame).
         self.on_sent: Callable[[int, bytes], None] | None = None
+
+    @property
+    def on_received(self) -> Callable[[int, bytes], None] | None:
+        return self._parser.on_received
+
+    @on_received.setter
+    def on_received(self, hook: Callable[[int, bytes], None] | None) -> None:
+        self._parser.on_received = hook
 
     def add_fast_path(
         self, message_type: type[mavlink.MAVLink_message], handler: FastHandler
     ) -> None:
-        """Deliver MAVLink 2 frames of this type to ``handler`` as the unpacked payload tuple, in
-        wire order (``message_type.ordered_fieldnames``), instead of a message object.
-
-        The CRC (with CRC-extra) is checked and truncated payloads are zero-filled exactly as
-        pymavlink's decode does; only the message object is not built, which is most of the
-        decode cost. Meant for the few telemetry messages that arrive at 10 Hz per vehicle.
-        """
-        self._fast[message_type.id] = _FastPath(
-            bytes([message_type.crc_extra]), message_type.unpacker, handler
-        )
+        """The parser's fast path (onboard/interfaces/datagram.py DatagramParser.add_fast_path):
+        frames of this type reach ``handler`` as payload tuples in wire order."""
+        self._parser.add_fast_path(message_type, handler)
 
     def enable_signing(self, key: FleetKey) -> None:
         """Sign what this link sends; accept only frames signed with `key` (see module doc)."""
         name = f"gcs link {self.url}"
         link_id = self.index + 1
         enable_signing(self.mav, key, self.stats.signing, link_id, name)
-        self._verifier = enable_signing(self._decoder, key, self.stats.signing, link_id, name)
+        self._verifier = enable_signing(
+            self._parser.decoder, key, self.stats.signing, link_id, name
+        )
+        self._parser.verifier = self._verifier
 
     @property
     def signing(self) -> Verifier | None:
@@ -195,6 +175,7 @@ class UdpLink:
     def read_available(self, handler: MessageHandler, limit: int = BATCH_DATAGRAMS) -> int:
         """Read up to ``limit`` queued datagrams without blocking; returns how many were read."""
         recvfrom = self._sock.recvfrom
+        parse = self._parser.parse
         stats = self.stats
         count = 0
         while count < limit:
@@ -206,127 +187,22 @@ class UdpLink:
                 continue
             count += 1
             stats.bytes += len(data)
-            self.parse_datagram(data, peer, handler)
+            parse(data, peer, handler)
         stats.datagrams += count
         return count
 
     def parse_datagram(self, data: bytes, peer: Peer, handler: MessageHandler) -> None:
-        """Split one datagram into frames, decode each and hand it over.
-
-        After a bad or truncated frame, parsing resumes at the next start byte after that
-        frame's first byte (its length byte may be the corrupt one); failures met while
-        resynchronising inside the same corrupt region are not counted again.
-        """
-        stats = self.stats
-        decode = self._decoder.decode
-        verifier = self._verifier
-        fast_paths = self._fast
-        on_received = self.on_received
-        end = len(data)
-        i = 0
-        resyncing = False
-        while i < end:
-            magic = data[i]
-            if magic == _V2_MAGIC:
-                header, length = _V2_HEADER, _V2_HEADER + _CHECKSUM
-            elif magic == _V1_MAGIC:
-                header, length = _V1_HEADER, _V1_HEADER + _CHECKSUM
-            else:
-                i = self._skip_garbage(data, i, counted=not resyncing)
-                continue
-            if i + header <= end:
-                length += data[i + 1]
-                if magic == _V2_MAGIC and data[i + 2] & _IFLAG_SIGNED:
-                    length += _SIGNATURE
-                    if verifier is None:
-                        self._signed_without_key()
-            if i + header > end or i + length > end:
-                if not resyncing:
-                    stats.truncated += 1
-                resyncing = True
-                i = self._skip_garbage(data, i + 1, counted=False)
-                continue
-            if magic == _V2_MAGIC and fast_paths:
-                fast = fast_paths.get(data[i + 7] | data[i + 8] << 8 | data[i + 9] << 16)
-                if fast is not None:
-                    if self._fast_frame(data, i, length, peer, fast):
-                        i += length
-                        resyncing = False
-                    else:
-                        if not resyncing:
-                            stats.bad_frames += 1
-                        resyncing = True
-                        i = self._skip_garbage(data, i + 1, counted=False)
-                    continue
-            frame = bytearray(data[i : i + length])
-            refused = verifier.counts.rejected if verifier is not None else 0
-            try:
-                msg = decode(frame)
-            except Exception:  # pymavlink raises more than MAVError on hostile bytes
-                if verifier is not None and verifier.counts.rejected != refused:
-                    i += length  # a whole frame, only not signed with our key: skip it
-                    resyncing = False
-                    continue
-                if not resyncing:
-                    stats.bad_frames += 1
-                resyncing = True
-                i = self._skip_garbage(data, i + 1, counted=False)
-                continue
-            i += length
-            resyncing = False
-            if type(msg) is _UNKNOWN:  # id outside our dialect: its CRC cannot be checked
-                stats.unknown_ids += 1
-                continue
-            stats.messages += 1
-            if on_received is not None:
-                on_received(self.index, frame)
-            if magic == _V2_MAGIC:
-                handler(self.index, peer, frame[5], frame[6], frame[4], msg)
-            else:
-                stats.mavlink1 += 1
-                handler(self.index, peer, frame[3], frame[4], frame[2], msg)
-
-    def _fast_frame(self, data: bytes, i: int, length: int, peer: Peer, fast: _FastPath) -> bool:
-        """Check and deliver one fast-path frame at ``data[i:i+length]``; False if corrupt."""
-        payload_len = data[i + 1]
-        crc_at = i + _V2_HEADER + payload_len
-        crc = _x25crc(data[i + 1 : crc_at] + fast.crc_extra).crc
-        if crc != data[crc_at] | data[crc_at + 1] << 8:
-            return False
-        verifier = self._verifier
-        if verifier is not None and not verifier.verify_frame(data[i : i + length]):
-            return True  # a sound frame, refused (and counted) by signing: skip it
-        payload = data[i + _V2_HEADER : crc_at]
-        size = fast.unpacker.size
-        if payload_len < size:  # MAVLink 2 strips trailing zero bytes
-            payload += bytes(size - payload_len)
-        elif payload_len > size:  # extension fields newer than our dialect
-            payload = payload[:size]
-        self.stats.messages += 1
-        if self.on_received is not None:
-            self.on_received(self.index, data[i : i + length])
-        fast.handler(
-            self.index, peer, data[i + 5], data[i + 6], data[i + 4], fast.unpacker.unpack(payload)
-        )
-        return True
+        """Split one datagram into frames, decode each and hand it over (the shared parser)."""
+        self._parser.parse(data, peer, handler)
 
     def _signed_without_key(self) -> None:
         """Signing vehicles ignore an unsigned ground station: say so once per link."""
-        self.stats.signed_without_key += 1
         if self.stats.signed_without_key == 1:
             log.warning(
                 "%s: the vehicles sign their packets but no --key was given: "
                 "they will ignore our commands",
                 self.url,
             )
-
-    def _skip_garbage(self, data: bytes, start: int, counted: bool = True) -> int:
-        """Index of the next possible frame start at or after ``start`` (or the end)."""
-        candidates = [p for p in (data.find(b"\xfd", start), data.find(b"\xfe", start)) if p >= 0]
-        nxt = min(candidates) if candidates else len(data)
-        if counted:
-            self.stats.garbage_bytes += nxt - start
-        return nxt
 
     # -- sending ---------------------------------------------------------------------------
 

@@ -1,4 +1,4 @@
-"""The ground station's side of the agent exchange (onboard/phases.py, docs/PROTOCOL.md):
+"""The ground station's side of the agent exchange (onboard/interfaces/phases.py, docs/PROTOCOL.md):
 mission upload with read-back, and the agent commands (start phase, hold, continue, abort).
 
 Rides on a running ``FleetSession`` (its links, intake thread and tlog): listeners pick the
@@ -33,7 +33,7 @@ from pymavlink.dialects.v20 import common as mavlink
 
 from gcs.commands_rt import DEFAULT_INTERVAL_S, CommandResult, CommandSender
 from gcs.fleet import FleetSession
-from gcs.link import Peer
+from onboard.interfaces.datagram import Peer
 from onboard.interfaces.enums import ABORT_COMMAND, AGENT_COMPONENT
 from onboard.interfaces.phases import MISSION_TYPE, MissionItemFields, Phase, encode_phase
 

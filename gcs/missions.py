@@ -1,4 +1,4 @@
-"""From a plan to one phased mission per agent (onboard/phases.py), and where everyone stages.
+"""From a plan to one phased mission per agent (onboard/interfaces/phases.py), and where everyone stages.
 
 Geometry (ENU metres around a local origin; the plan's grid x = east, y = north):
 
@@ -49,6 +49,7 @@ import math
 from collections.abc import Mapping, Set
 from dataclasses import dataclass, field, replace
 
+from onboard.interfaces.enums import SLIDE_SPEED_MS
 from onboard.interfaces.faces import Face
 from onboard.interfaces.phases import (
     MAX_RISE_M,
@@ -80,7 +81,6 @@ TRANSIT_LAYERS = 5
 TRANSIT_RADIUS_M = 1.0
 SLIDE_M = 1.5  # an undocked part slides this far clear before it regroups
 RISE_M = 0.4  # ...after climbing above the part it left (module height 0.25 m + margin)
-SLIDE_SPEED_MS = 0.3  # the agent's (onboard/agent.py SLIDE_SPEED)
 LEAD_TIMEOUT_S = 30.0
 # Docking into a corner, the neighbour beside the face hides the tag's far marker from that
 # side of the line: stage this far off the line toward the open side (GPS puts the docker
@@ -158,16 +158,14 @@ class MissionSet:
 
 def face_towards(heading: Direction, world: Direction) -> Face:
     """The face of a module with camera `heading` whose outward normal points along `world`."""
-    turn = round((world.yaw_deg - heading.yaw_deg) % 360.0) // 90
-    return (Face.FRONT, Face.LEFT, Face.BACK, Face.RIGHT)[turn]
+    return Face.from_quarter(round((world.yaw_deg - heading.yaw_deg) % 360.0) // 90)
 
 
 def face_direction(heading: Direction, face: Face) -> Direction:
     """The world direction a face of a module with camera `heading` looks in (face_towards'
     inverse)."""
-    turn = {Face.FRONT: 0, Face.LEFT: 1, Face.BACK: 2, Face.RIGHT: 3}[face]
     return (Direction.PX, Direction.PY, Direction.NX, Direction.NY)[
-        (round(heading.yaw_deg / 90.0) + turn) % 4
+        (round(heading.yaw_deg / 90.0) + face.quarter) % 4
     ]
 
 

@@ -2,7 +2,7 @@
 
 It is the only thing that commands its autopilot during an assembly (MAVSDK: onboard/autopilot.py),
 receives its phased mission from the ground station (MAVLink component 191: onboard/gcs_link.py,
-phases in onboard/phases.py), executes the phases (docking by camera: onboard/docking.py) and
+phases in onboard/interfaces/phases.py), executes the phases (docking by camera: onboard/docking.py) and
 publishes its state on Zenoh (onboard/state_publisher.py). Exchange: docs/PROTOCOL.md.
 
     modquad-agent --id I --autopilot udpin://127.0.0.1:14541 --gcs udpout:127.0.0.1:14550

@@ -4,9 +4,9 @@ The agent is component MAV_COMP_ID_ONBOARD_COMPUTER (191) of its vehicle's syste
 module id). It receives its phased mission through the standard mission protocol (upload,
 download, clear), the barrier's "start phase k" (MAV_CMD_DO_SET_MISSION_CURRENT or
 MISSION_SET_CURRENT) and the hold / land / abort commands, and reports its progress. What the
-messages mean is defined in onboard/phases.py and docs/PROTOCOL.md; this module only moves them.
+messages mean is defined in onboard/interfaces/phases.py and docs/PROTOCOL.md; this module only moves them.
 
-With a fleet key (onboard/signing.py) everything sent is signed and every frame not signed with
+With a fleet key (onboard/interfaces/signing.py) everything sent is signed and every frame not signed with
 that key (unsigned, badly signed, replayed) is dropped before it is looked at; the refusals are
 counted (`signing_counts`), logged and reported to the ground station as a STATUSTEXT at most
 every REPORT_EVERY_S.
@@ -32,6 +32,7 @@ os.environ.setdefault("MAVLINK20", "1")  # before mavutil picks its dialect: spe
 from pymavlink import mavutil
 from pymavlink.dialects.v20 import common as mavlink
 
+from onboard.interfaces.datagram import DatagramParser, ParseStats
 from onboard.interfaces.enums import AGENT_COMPONENT
 from onboard.interfaces.phases import (
     DOCK_ERR_NAME,
@@ -149,6 +150,11 @@ class GcsLink:
         if key is not None:
             name = f"agent {system_id} gcs link"
             self._verifier = enable_signing(self.mav, key, self.signing_counts, 1, name)
+        # Each datagram on its own (the stack's one parser): a truncated or garbage frame at its
+        # end is dropped, not left to swallow the next datagram's valid frames (mavutil's stream
+        # parsing lost ~49 of 50 commands that each followed a 5-byte garbage datagram).
+        self._parser = DatagramParser(self.mav, ParseStats(signing=self.signing_counts))
+        self._parser.verifier = self._verifier
         self._signing_reported = -float("inf")
         self.items: list[MissionItemFields] = []  # the accepted mission, verbatim, for download
         self._upload: _Upload | None = None
@@ -169,7 +175,7 @@ class GcsLink:
             data = self.conn.recv()  # one datagram ("" when none); udpin: remembers the sender
             if not data:
                 break
-            for msg in self._parse_datagram(data):
+            for msg in self._parser.messages(data):
                 try:
                     # Parsing bypasses mavutil's recv_msg: run its hooks as it would (the
                     # lost-ground-station failsafe listens there).
@@ -181,24 +187,6 @@ class GcsLink:
                     print(f"modquad-agent: message ignored: {error!r}", file=sys.stderr, flush=True)
         self._retry_upload()
         self._report_refusals()
-
-    def _parse_datagram(self, data: bytes) -> list[Any]:
-        """The frames of one datagram. Each datagram is parsed on its own (as the ground
-        station and the simulator do): a truncated or garbage frame at its end is dropped, not
-        left in the parser to swallow the next datagram's valid frames (mavutil's stream
-        parsing lost ~49 of 50 commands that each followed a 5-byte garbage datagram)."""
-        mav = self.mav
-        try:
-            return mav.parse_buffer(data) or []
-        except Exception as error:  # robust parsing should not raise; never stop the agent
-            self.errors += 1
-            print(f"modquad-agent: datagram ignored: {error!r}", file=sys.stderr, flush=True)
-            return []
-        finally:
-            mav.buf = bytearray()
-            mav.buf_index = 0
-            mav.expected_length = mavlink.HEADER_LEN_V1 + 2
-            mav.have_prefix_error = False
 
     def _report_refusals(self) -> None:
         """Tell the ground station what signing refused (first time at once, then rate-limited)."""

@@ -2,11 +2,12 @@
 
 A link binds its own local UDP port (ephemeral unless given), sends to a default remote address
 (e.g. 127.0.0.1:14540+i where MAVSDK listens with udpin), and from then on answers whichever
-address last sent it a valid MAVLink 2 frame. Every datagram is parsed on its own: a truncated or
-corrupt frame never swallows the start of the next datagram. Outgoing messages are batched into
+address last sent it a valid MAVLink 2 frame. Every datagram is parsed on its own by the stack's
+one datagram parser (onboard/interfaces/datagram.py): a truncated or corrupt frame never
+swallows the start of the next datagram; MAVLink 1 frames are counted and dropped. Outgoing messages are batched into
 datagrams of up to MAX_DATAGRAM_BYTES (PX4 does the same), sent by `flush`.
 
-With a fleet key (`enable_signing`, onboard/signing.py) the link signs what it sends and drops
+With a fleet key (`enable_signing`, onboard/interfaces/signing.py) the link signs what it sends and drops
 every frame not signed with that key (unsigned, badly signed, replayed), counting them in
 `LinkStats.signing`; such frames never count as "heard" and never move the peer address.
 """
@@ -15,27 +16,29 @@ from __future__ import annotations
 
 import errno
 import socket
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 from pymavlink.dialects.v20 import common as mavlink
 
-from onboard.interfaces.signing import FleetKey, SigningCounts, Verifier, enable_signing
+from onboard.interfaces.datagram import DatagramParser, ParseStats
+from onboard.interfaces.enums import AUTOPILOT_COMPONENT
+from onboard.interfaces.signing import FleetKey, Verifier, enable_signing
 
-AUTOPILOT_COMPONENT = mavlink.MAV_COMP_ID_AUTOPILOT1
+# (sitl_mock/autopilot.py still imports AUTOPILOT_COMPONENT from here: to be switched to
+# onboard.interfaces.enums after the autopilot's split.)
 MAX_DATAGRAM_BYTES = 1400  # below the Ethernet MTU, as PX4 packs its UDP datagrams
 _MAX_DATAGRAMS_PER_POLL = 64  # bound the work one busy peer can cause per loop turn
 _TRANSIENT_SEND_ERRORS = {errno.ECONNREFUSED, errno.ENOBUFS, errno.EAGAIN, errno.EHOSTUNREACH}
 
 
 @dataclass
-class LinkStats:
+class LinkStats(ParseStats):
+    """The parser's counters (MAVLink 1 frames are dropped: the simulator speaks MAVLink 2
+    only) and the link's own."""
+
     rx_datagrams: int = 0
-    rx_messages: int = 0
-    rx_bad: int = 0  # bad CRC, bad prefix, truncated, unknown id
-    rx_mavlink1: int = 0  # dropped: the simulator speaks MAVLink 2 only
     tx_messages: int = 0
     tx_dropped: int = 0
-    signing: SigningCounts = field(default_factory=SigningCounts)  # refusals with a key set
 
 
 class UdpLink:
@@ -56,8 +59,7 @@ class UdpLink:
         self.sock.setblocking(False)
         self.sock.bind((bind_host, local_port))
         self._encoder = mavlink.MAVLink(None, srcSystem=system_id, srcComponent=AUTOPILOT_COMPONENT)
-        self._parser = mavlink.MAVLink(None, srcSystem=system_id, srcComponent=AUTOPILOT_COMPONENT)
-        self._parser.robust_parsing = True
+        self._parser = DatagramParser(stats=self.stats, mavlink1=False)
         self.peer_heard = False  # a valid frame arrived at least once
         self.signing: Verifier | None = None
         self._outbox: list[bytes] = []
@@ -66,7 +68,8 @@ class UdpLink:
     def enable_signing(self, key: FleetKey, link_id: int, name: str) -> None:
         """Sign everything sent; accept only frames signed with `key`."""
         enable_signing(self._encoder, key, self.stats.signing, link_id, name)
-        self.signing = enable_signing(self._parser, key, self.stats.signing, link_id, name)
+        self.signing = enable_signing(self._parser.decoder, key, self.stats.signing, link_id, name)
+        self._parser.verifier = self.signing
 
     @property
     def local_address(self) -> tuple[str, int]:
@@ -116,35 +119,9 @@ class UdpLink:
                     continue  # an ICMP error reported for an earlier send
                 raise
             self.stats.rx_datagrams += 1
-            valid = self._parse_datagram(data)
+            valid = self._parser.messages(data, address)
             if valid:
                 self.remote = address
                 self.peer_heard = True
                 messages.extend(valid)
         return messages
-
-    def _parse_datagram(self, data: bytes) -> list[mavlink.MAVLink_message]:
-        parser = self._parser
-        try:
-            parsed = parser.parse_buffer(data) or []
-        except Exception:  # robust parsing should not raise; a parser bug must not stop the sim
-            parsed = []
-            self.stats.rx_bad += 1
-        # A datagram is self-contained: forget any partial frame it left behind.
-        parser.buf = bytearray()
-        parser.buf_index = 0
-        parser.expected_length = mavlink.HEADER_LEN_V1 + 2
-        parser.have_prefix_error = False
-        valid = []
-        for message in parsed:
-            msg_id = message.get_msgId()
-            if msg_id < 0 and getattr(message, "reason", "") == "Invalid signature":
-                continue  # counted in stats.signing
-            if msg_id < 0 or isinstance(message, mavlink.MAVLink_unknown):
-                self.stats.rx_bad += 1
-            elif message.get_msgbuf()[0] == mavlink.PROTOCOL_MARKER_V1:
-                self.stats.rx_mavlink1 += 1
-            else:
-                valid.append(message)
-        self.stats.rx_messages += len(valid)
-        return valid

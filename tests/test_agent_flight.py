@@ -3,6 +3,9 @@
 A phased mission goes to each agent over the documented exchange (tests/agent_harness.py);
 the simulator's own ground-station link shows what the vehicles do (offboard mode kept, no
 failsafe while the agents wait at a barrier), and its Zenoh event stream shows the dock.
+Each agent's camera and latch sensor are chosen by name (`--camera sim --latch-sensor sim`):
+the simulator's implementations, found through the agent's interfaces
+(onboard/interfaces/sensors.py, entry points registered in pyproject.toml).
 """
 
 from __future__ import annotations
@@ -22,7 +25,7 @@ from agent_harness import AGENT_UP_TIMEOUT_S, AgentHarness, free_udp_port
 from pymavlink.dialects.v20 import common as mavlink
 from sitl_helpers import GroundStation, Sitl, px4_mode, running_sitl
 
-from onboard.interfaces.enums import WORLD_EVENTS_KEY
+from onboard.interfaces.enums import WORLD_EVENTS_KEY, Px4MainMode
 from onboard.interfaces.faces import Face
 from onboard.interfaces.phases import (
     AgentStatus,
@@ -41,7 +44,6 @@ from onboard.interfaces.zenoh_session import open_session
 
 ORIGIN = (47.397742, 8.545594)  # the simulator's default origin (sitl_mock/world.py)
 ALTITUDE = 1.5
-PX4_OFFBOARD = 6
 
 
 @dataclass
@@ -68,6 +70,8 @@ def _start_agent(sitl: Sitl, vid: int, harness: AgentHarness, zenoh: str) -> sub
             "--zenoh",
             zenoh,
             "--camera",
+            "sim",
+            "--latch-sensor",
             "sim",
         ],
         stdout=subprocess.DEVNULL,
@@ -166,7 +170,7 @@ def test_two_modules_dock_by_camera_undock_and_land() -> None:
         # Both wait at the barrier: their 20 Hz setpoint streams must keep the vehicles in
         # offboard (COM_OF_LOSS_T is 1 s: a stalled stream would trip the failsafe).
         modes, failsafes = _watch_vehicles(f.sitl.gcs_port, 6.0, [1, 2])
-        assert modes == {PX4_OFFBOARD} and failsafes == []
+        assert modes == {Px4MainMode.OFFBOARD} and failsafes == []
 
         assert h1.start(1) == mavlink.MAV_RESULT_ACCEPTED
         assert h2.start(2) == mavlink.MAV_RESULT_ACCEPTED

@@ -25,11 +25,9 @@ from pymavlink.dialects.v20 import common as mavlink
 
 from gcs.demo import agent_groups
 from onboard.agent import build_parser, hosted_args
-from onboard.interfaces.enums import AGENT_COMPONENT
+from onboard.interfaces.enums import AGENT_COMPONENT, Px4MainMode
 from onboard.interfaces.phases import AgentStatus, Hold, Takeoff
 from tests.cli_helpers import run_gcs
-
-PX4_OFFBOARD = 6
 
 
 def _agent(*args: str) -> subprocess.Popen[str]:
@@ -162,7 +160,11 @@ def test_three_hosted_agents_fly_their_own_vehicles() -> None:
                 word = h.wait_status(AgentStatus.WAITING, 1, 90)
                 assert word is not None, (i, h.got.statustexts[-4:])
             modes = _vehicle_modes(sitl.gcs_port, 3.0)
-            assert modes == {1: {PX4_OFFBOARD}, 2: {PX4_OFFBOARD}, 3: {PX4_OFFBOARD}}
+            assert modes == {
+                1: {Px4MainMode.OFFBOARD},
+                2: {Px4MainMode.OFFBOARD},
+                3: {Px4MainMode.OFFBOARD},
+            }
         finally:
             err = _stop(process)
             for h in harness.values():

@@ -14,8 +14,9 @@ from pymavlink.dialects.v20 import common as mavlink
 
 from gcs import cli
 from gcs.events import read_events
-from gcs.fleet import Fleet, FleetEvent, FleetSession, px4_mode_name
+from gcs.fleet import Fleet, FleetEvent, FleetSession
 from gcs.link import LinkHub
+from onboard.interfaces.enums import px4_mode_name
 from onboard.interfaces.phases import AgentStatus, DockState, ModeWord, PhaseKind
 
 ROOT = Path(__file__).resolve().parents[1]
