@@ -6,7 +6,12 @@ phases in onboard/interfaces/phases.py), executes the phases (docking by camera:
 publishes its state on Zenoh (onboard/state_publisher.py). Exchange: docs/PROTOCOL.md.
 
     modquad-agent --id I --autopilot udpin://127.0.0.1:14541 --gcs udpout:127.0.0.1:14550
-                  [--camera sim|DEVICE] [--config CALIBRATION.json] [--zenoh tcp/127.0.0.1:7447]
+                  [--camera sim|DEVICE] [--latch-sensor NAME] [--config CALIBRATION.json]
+                  [--zenoh tcp/127.0.0.1:7447]
+
+The camera and the latch sensor are chosen by name through the interfaces of
+onboard/interfaces/sensors.py (entry points; the simulator registers `sim`); the agent imports
+nothing of the simulator.
 
 Simulation only: `--id A-B` hosts agents A..B in this one process (one Python interpreter, one
 asyncio loop, one Zenoh session), so a big simulated fleet fits on a small machine. Each is still
