@@ -850,10 +850,19 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def open_camera(name: str, context: SensorContext) -> FrameSource:
-    """The camera registered as `name`, else the OpenCV device `name` (a number or a path)."""
-    factory = registered(CAMERA_GROUP).get(name)
+    """The camera registered as `name`, else the OpenCV device `name` (a number, a path or a
+    URL); ValueError for a bare name nobody registered (e.g. `sim` when the entry points are
+    not installed: `pip install -e .`), which OpenCV would open as a camera without frames."""
+    cameras = registered(CAMERA_GROUP)
+    factory = cameras.get(name)
     if factory is not None:
         return factory(context)
+    if not (name.isdigit() or any(mark in name for mark in "/.:")):
+        known = ", ".join(cameras) or "none"
+        raise ValueError(
+            f"--camera {name!r}: no camera registered by that name (registered: {known}); "
+            "a device is a number or a path, e.g. 0 or /dev/video0"
+        )
     from onboard.opencv_camera import OpenCvCamera  # cv2's capture only for a real camera
 
     return OpenCvCamera(name)

@@ -249,6 +249,8 @@ def test_cameras_are_chosen_by_name_or_else_are_opencv_devices() -> None:
     context = SensorContext(module_id=1, zenoh=None, calibration=CAL)
     with pytest.raises(ValueError, match="needs --zenoh"):
         open_camera("sim", context)  # registered by sitl_mock: needs the simulator's session
+    with pytest.raises(ValueError, match="no camera registered by that name"):
+        open_camera("webcam", context)  # neither registered nor a device
     device = open_camera("/nonexistent/video.avi", context)  # no camera of that name: a device
     try:
         assert isinstance(device, OpenCvCamera) and device.read() is None
