@@ -1,5 +1,5 @@
 """What MAVLink 2 signing costs the ground station: per-frame receive and send time, unsigned vs
-signed with the fleet key (onboard/signing.py).
+signed with the fleet key (onboard/interfaces/signing.py).
 
     python3 benchmarks/signing.py [--frames 50000]     # table + benchmarks/results/signing.md
 
@@ -26,7 +26,7 @@ from pymavlink.dialects.v20 import common as mavlink  # noqa: E402
 
 from gcs.fleet import Fleet  # noqa: E402
 from gcs.link import LinkSpec, UdpLink  # noqa: E402
-from onboard.signing import FleetKey, enable_signing, new_key  # noqa: E402
+from onboard.interfaces.signing import FleetKey, enable_signing, new_key  # noqa: E402
 
 RUNS = 5
 

@@ -2,7 +2,7 @@
 from its event log after the ground station died.
 
 Spares (`SpareRecovery`): with a spare, the failed module still alone (not docked yet) and the
-failure not an unplanned dock (onboard/phases.py UNPLANNED_DOCK: no spare undoes a dock), the
+failure not an unplanned dock (onboard/interfaces/phases.py UNPLANNED_DOCK: no spare undoes a dock), the
 failed vehicle is sent to land, everyone holds, the spare takes the module's place and the
 remaining steps are issued again (new missions from the current step, the actions already
 docked left out; a docker the hold stopped in its DOCK phase goes on from the DOCK, not staged
@@ -36,7 +36,7 @@ from gcs.run_context import (
 )
 from gcs.run_log import SavedRun, dock_phase, record_missions
 from gcs.run_upload import MissionUploader
-from onboard.phases import UNPLANNED_DOCK, AgentStatus, ModeWord
+from onboard.interfaces.phases import UNPLANNED_DOCK, AgentStatus, ModeWord
 from planner.plan import DockAction
 
 FRESH_REPORT_TIMEOUT_S = 5.0

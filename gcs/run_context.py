@@ -21,7 +21,7 @@ from gcs.events import EventLog
 from gcs.fleet import FleetSession, Vehicle
 from gcs.mission_upload import COMMAND_WAIT_S, AgentKey, AgentLink
 from gcs.missions import AgentMission, MissionSet, StagingConfig
-from onboard.phases import AgentStatus, global_to_offset
+from onboard.interfaces.phases import AgentStatus, global_to_offset
 from planner.distance import StepTrade
 from planner.plan import Plan
 from planner.shapes import Shape

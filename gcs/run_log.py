@@ -18,7 +18,7 @@ from typing import Any
 from gcs.events import read_events
 from gcs.missions import MissionSet, StagingConfig
 from gcs.run_context import RunContext
-from onboard.phases import AgentStatus, ModeWord, PhaseKind
+from onboard.interfaces.phases import AgentStatus, ModeWord, PhaseKind
 from planner.errors import InputError, PlanFormatError
 from planner.plan import DockAction, Plan, plan_from_dict
 

@@ -22,7 +22,7 @@ from gcs.mission_upload import AgentLink
 from gcs.progress import ProgressView
 from gcs.report import WorldObserver, build_report, plot_connections, write_report
 from gcs.run_context import AssemblyState
-from onboard.signing import load_key
+from onboard.interfaces.signing import load_key
 
 # The last dock's world event and snapshot are on their way when the run ends.
 OBSERVER_SETTLE_S = 0.5

@@ -37,7 +37,13 @@ from gcs.run_context import (
     StepRecord,
     plan_step_of,
 )
-from onboard.phases import NO_SEQ, UNPLANNED_DOCK, WALL_TIMEOUT_FACTOR, AgentStatus, ModeWord
+from onboard.interfaces.phases import (
+    NO_SEQ,
+    UNPLANNED_DOCK,
+    WALL_TIMEOUT_FACTOR,
+    AgentStatus,
+    ModeWord,
+)
 from planner.plan import Plan
 from planner.shapes import Structure, StructureModule
 

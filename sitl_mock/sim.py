@@ -11,7 +11,7 @@ has system id ((i - 1) mod 240) + 1 and sends its GCS link to gcs-port + (i - 1)
 One thread: a selector over all sockets, physics at a fixed sim step, the autopilots' control
 at CONTROL_HZ sim time, telemetry scheduled per message on wall time.
 
---key FILE (a fleet key, onboard/signing.py): the ground-station links sign and accept only
+--key FILE (a fleet key, onboard/interfaces/signing.py): the ground-station links sign and accept only
 signed frames. The offboard links stay unsigned: they stand for the vehicle's local link to its
 companion computer, and MAVSDK does not sign (docs/SECURITY.md).
 """
@@ -32,12 +32,13 @@ from dataclasses import dataclass, fields
 from types import FrameType
 from typing import Any
 
-from onboard.signing import FleetKey, load_key
+from onboard.interfaces.faces import MODULE_WIDTH_M
+from onboard.interfaces.signing import FleetKey, load_key
+from onboard.interfaces.zenoh_session import error_reason
 from sitl_mock.autopilot import Autopilot
 from sitl_mock.gps import DEFAULT_COMMON_FRACTION
 from sitl_mock.links import UdpLink
 from sitl_mock.world import World
-from sitl_mock.zenoh_session import error_reason
 
 READY_PREFIX = "modquad-sitl: ready"
 SYSIDS_PER_GCS_PORT = 240  # keeps clear of 245 (MAVSDK), 250-255 (QGC, MAVProxy, pymavlink)
@@ -167,8 +168,10 @@ def validate(o: Options) -> None:
     if not (o.speed > 0 and math.isfinite(o.speed)):
         raise CliError(f"--speed must be > 0, got {o.speed}")
     # NaN passes every comparison test for "too small": finiteness first.
-    if not (math.isfinite(o.spacing) and o.spacing > 0.5):
-        raise CliError(f"--spacing must exceed the module width 0.5 m, got {o.spacing}")
+    if not (math.isfinite(o.spacing) and o.spacing > MODULE_WIDTH_M):
+        raise CliError(
+            f"--spacing must exceed the module width {MODULE_WIDTH_M} m, got {o.spacing}"
+        )
     if not (math.isfinite(o.gps_noise) and o.gps_noise >= 0):
         raise CliError(f"--gps-noise must be a finite number >= 0, got {o.gps_noise}")
     if not 0.0 <= o.gps_common <= 1.0:  # also false for NaN

@@ -60,7 +60,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from sitl_mock.bodies import MODULE_HEIGHT_M, Face, ModulePose, WorldSnapshot
+from onboard.interfaces.faces import MODULE_HEIGHT_M, MODULE_WIDTH_M, Face
+from sitl_mock.bodies import ModulePose, WorldSnapshot
 from sitl_mock.gps import DEFAULT_COMMON_FRACTION, GpsModel, enu_to_geodetic
 from sitl_mock.world_contacts import (
     CAPTURE_GAP_M,
@@ -151,7 +152,7 @@ class World:
         gps_noise_m: float = 1.0,
         gps_common: float = DEFAULT_COMMON_FRACTION,
         wind: bool | float = True,
-        module_width_m: float = 0.5,
+        module_width_m: float = MODULE_WIDTH_M,
         origin: tuple[float, float, float] = (47.397742, 8.545594, 488.0),
         alt_noise_m: float | None = None,
         compass_noise_deg: float | None = None,

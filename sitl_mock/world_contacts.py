@@ -49,9 +49,9 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial import cKDTree
 
-from sitl_mock.bodies import Face
+from onboard.interfaces.faces import Face
 from sitl_mock.world_motion import Motion, wrap_angle
-from sitl_mock.world_structures import FACE_BY_QUARTER, Structures
+from sitl_mock.world_structures import Structures
 
 CAPTURE_GAP_M = 0.010
 MAX_SNAP_PENETRATION_M = 0.025
@@ -137,7 +137,7 @@ def face_pair(a: int, b: int, motion: Motion, structures: Structures, width: flo
 
 def _face_toward(yaw: float, d: np.ndarray) -> Face:
     angle = math.atan2(d[1], d[0]) - yaw
-    return FACE_BY_QUARTER[round(angle / (math.pi / 2)) % 4]
+    return Face.from_quarter(round(angle / (math.pi / 2)))
 
 
 def _tolerance_failures(

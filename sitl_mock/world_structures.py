@@ -15,10 +15,8 @@ from collections.abc import Collection, Sequence
 
 import numpy as np
 
-from sitl_mock.bodies import Face
+from onboard.interfaces.faces import Face
 
-FACE_BY_QUARTER = {0: Face.FRONT, 1: Face.LEFT, 2: Face.BACK, 3: Face.RIGHT}
-QUARTER_BY_FACE = {f: q for q, f in FACE_BY_QUARTER.items()}
 _QUARTER_VECTORS = {0: (1, 0), 1: (0, 1), 2: (-1, 0), 3: (0, -1)}
 _QUARTER_OF_VECTOR = {v: q for q, v in _QUARTER_VECTORS.items()}
 
@@ -65,13 +63,13 @@ class Structures:
         """Cell and quarter-turn, on the waiting structure's grid, of every row of the docking
         structure once ``docking_face`` of row ``docking`` lies against ``waiting_face`` of row
         ``waiting``; None if a cell is taken."""
-        direction = _QUARTER_VECTORS[(self.quarter[waiting] + QUARTER_BY_FACE[waiting_face]) % 4]
+        direction = _QUARTER_VECTORS[(self.quarter[waiting] + waiting_face.quarter) % 4]
         cell_a = (
             int(self.cell[waiting, 0]) + direction[0],
             int(self.cell[waiting, 1]) + direction[1],
         )
         # The docking face must point back along -direction in the waiting frame.
-        quarter_a = (_QUARTER_OF_VECTOR[direction] + 2 - QUARTER_BY_FACE[docking_face]) % 4
+        quarter_a = (_QUARTER_OF_VECTOR[direction] + 2 - docking_face.quarter) % 4
         turn = (quarter_a - int(self.quarter[docking])) % 4
         waiting_rows = self.members[int(self.master[waiting])]
         occupied = {(int(self.cell[r, 0]), int(self.cell[r, 1])) for r in waiting_rows}
@@ -104,7 +102,7 @@ class Structures:
 
     def _face_on(self, r: int, direction: Cell) -> Face:
         """The face of member r whose outward normal points along a grid direction."""
-        return FACE_BY_QUARTER[(_QUARTER_OF_VECTOR[direction] - int(self.quarter[r])) % 4]
+        return Face.from_quarter(_QUARTER_OF_VECTOR[direction] - int(self.quarter[r]))
 
     def _latch_touching(self, docking_rows: list[int], all_rows: list[int]) -> list[LatchRecord]:
         by_cell = {(int(self.cell[r, 0]), int(self.cell[r, 1])): r for r in all_rows}
@@ -139,7 +137,7 @@ class Structures:
         self, i: int, face: Face, members: list[int]
     ) -> tuple[list[int], list[int]] | None:
         """Sides of the straight grid line behind ``face`` of i, if both are connected."""
-        direction = _QUARTER_VECTORS[(int(self.quarter[i]) + QUARTER_BY_FACE[face]) % 4]
+        direction = _QUARTER_VECTORS[(int(self.quarter[i]) + face.quarter) % 4]
         ci = self.cell[i]
 
         def beyond(r: int) -> bool:

@@ -1,7 +1,7 @@
 """`modquad-gcs abort [--link URL ...] [--key FILE]`: every onboard agent heard holds, then lands.
 
 Listens for the agents' heartbeats (1 Hz) for --listen seconds, then sends each agent the abort
-command (onboard/phases.py ABORT_COMMAND; retried until acknowledged) and prints one line per
+command (onboard/interfaces/phases.py ABORT_COMMAND; retried until acknowledged) and prints one line per
 agent. Exit 0 if every agent heard acknowledged, 1 if one did not or none was heard, 2 for bad
 input.
 """

@@ -6,7 +6,7 @@
                                                      copy it for a vehicle or companion (0600)
 
 FILE defaults to ~/.config/modquad/fleet.key. The format and the checks (0600, refused when
-group or others may read it) are in onboard/signing.py; docs/SECURITY.md says how to provision a
+group or others may read it) are in onboard/interfaces/signing.py; docs/SECURITY.md says how to provision a
 fleet. The key itself is never printed or logged. Bad arguments or a missing, open or malformed
 key file: one line, exit 2.
 """
@@ -17,7 +17,14 @@ import argparse
 from pathlib import Path
 from typing import Any
 
-from onboard.signing import DEFAULT_KEY_PATH, FleetKey, key_path, load_key, new_key, write_key
+from onboard.interfaces.signing import (
+    DEFAULT_KEY_PATH,
+    FleetKey,
+    key_path,
+    load_key,
+    new_key,
+    write_key,
+)
 
 
 def register(subparsers: Any) -> None:

@@ -14,9 +14,10 @@ from typing import TYPE_CHECKING, Any
 
 from pymavlink.dialects.v20 import common as mavlink
 
+from onboard.interfaces.faces import Face
 from sitl_mock.autopilot.frames import yaw_ned_to_enu
 from sitl_mock.autopilot.navigator import Task
-from sitl_mock.autopilot.wire import TAKE_COMMAND, UNDOCK_COMMAND, UNDOCK_FACES, Mode
+from sitl_mock.autopilot.wire import TAKE_COMMAND, UNDOCK_COMMAND, UNDOCK_PARTIAL, Mode
 from sitl_mock.gps import geodetic_to_enu
 
 if TYPE_CHECKING:
@@ -312,8 +313,8 @@ class Commander:
         face_index = p[0]
         if face_index not in (0.0, 1.0, 2.0, 3.0):
             return mavlink.MAV_RESULT_DENIED, f"Undock: face {face_index:g} is not 0..3", None
-        face = UNDOCK_FACES[int(face_index)]
-        if not vehicle.world.undock(vehicle.vid, face, partial=p[1] == 1.0):
+        face = Face.from_quarter(int(face_index)).value
+        if not vehicle.world.undock(vehicle.vid, face, partial=p[1] == UNDOCK_PARTIAL):
             return mavlink.MAV_RESULT_DENIED, f"Undock: nothing docked on the {face} face", None
         return mavlink.MAV_RESULT_ACCEPTED, f"Undocked {face} face", None
 

@@ -31,6 +31,7 @@ from typing import TYPE_CHECKING
 
 from pymavlink.dialects.v20 import common as mavlink
 
+from onboard.interfaces.enums import AUTOPILOT_COMPONENT
 from sitl_mock.autopilot.commands import Commander
 from sitl_mock.autopilot.failsafe import Failsafe
 from sitl_mock.autopilot.frames import Vec3
@@ -47,7 +48,7 @@ from sitl_mock.autopilot.telemetry import (
     Telemetry,
 )
 from sitl_mock.autopilot.wire import Mode
-from sitl_mock.links import AUTOPILOT_COMPONENT, UdpLink
+from sitl_mock.links import UdpLink
 from sitl_mock.params import ParamStore
 from sitl_mock.world import Estimate
 

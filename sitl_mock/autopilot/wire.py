@@ -1,9 +1,8 @@
-"""The wire facts the mock autopilot shares with the agent and the ground station.
+"""The mock autopilot's view of the wire: PX4's flight modes as the vehicle flies them.
 
-The one place in `sitl_mock/autopilot/` that defines them: ModQuad's custom vehicle commands
-and PX4's flight-mode table (custom_mode, and the base_mode flags PX4 reports per mode). Every
-service of the package imports them from here, so pointing them at the stack's common
-definitions is one edit of this file.
+The numbers themselves (custom commands, PX4 main and sub modes, the custom_mode layout) are
+defined once, in onboard/interfaces/enums.py; this module only names the modes the mock flies
+and the base_mode flags PX4 reports for each.
 """
 
 from __future__ import annotations
@@ -12,35 +11,43 @@ from enum import Enum
 
 from pymavlink.dialects.v20 import common as mavlink
 
-UNDOCK_COMMAND = mavlink.MAV_CMD_USER_1  # param1: face 0 front, 1 left, 2 back, 3 right
-UNDOCK_FACES = ("front", "left", "back", "right")  # param2 = 1: partial (one latch of a cut)
-TAKE_COMMAND = mavlink.MAV_CMD_USER_4  # this vehicle becomes its structure's master
+from onboard.interfaces.enums import (
+    TAKE_COMMAND,
+    UNDOCK_COMMAND,
+    UNDOCK_PARTIAL,
+    Px4AutoSubMode,
+    Px4MainMode,
+    px4_custom_mode,
+)
+
+__all__ = ["TAKE_COMMAND", "UNDOCK_COMMAND", "UNDOCK_PARTIAL", "Mode", "base_mode_flags"]
+
+_AUTO = Px4MainMode.AUTO
 
 
 class Mode(Enum):
     """PX4 flight modes as (main mode, sub mode) of custom_mode = main << 16 | sub << 24."""
 
-    MANUAL = (1, 0)
-    ALTCTL = (2, 0)
-    POSCTL = (3, 0)
-    AUTO_TAKEOFF = (4, 2)
-    AUTO_LOITER = (4, 3)
-    AUTO_MISSION = (4, 4)
-    AUTO_RTL = (4, 5)
-    AUTO_LAND = (4, 6)
-    OFFBOARD = (6, 0)
+    MANUAL = (Px4MainMode.MANUAL, 0)
+    ALTCTL = (Px4MainMode.ALTCTL, 0)
+    POSCTL = (Px4MainMode.POSCTL, 0)
+    AUTO_TAKEOFF = (_AUTO, Px4AutoSubMode.TAKEOFF)
+    AUTO_LOITER = (_AUTO, Px4AutoSubMode.LOITER)
+    AUTO_MISSION = (_AUTO, Px4AutoSubMode.MISSION)
+    AUTO_RTL = (_AUTO, Px4AutoSubMode.RTL)
+    AUTO_LAND = (_AUTO, Px4AutoSubMode.LAND)
+    OFFBOARD = (Px4MainMode.OFFBOARD, 0)
 
     @property
     def custom_mode(self) -> int:
-        main, sub = self.value
-        return (main << 16) | (sub << 24)
+        return px4_custom_mode(*self.value)
 
     @classmethod
     def from_px4(cls, main: int, sub: int) -> Mode | None:
-        if main == 4 and sub == 0:
+        if main == _AUTO and sub == 0:
             return None
         for mode in cls:
-            if mode.value == (main, sub) or (mode.value[0] == main and main != 4):
+            if mode.value == (main, sub) or (mode.value[0] == main and main != _AUTO):
                 return mode
         return None
 
