@@ -399,7 +399,7 @@ def test_abort_command_reaches_every_agent(tmp_path) -> None:
     import sys
     from pathlib import Path
 
-    from onboard.interfaces.phases import ABORT_COMMAND
+    from onboard.interfaces.enums import ABORT_COMMAND
     from tests.agent_harness import free_udp_port
 
     port = free_udp_port()
