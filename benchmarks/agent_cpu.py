@@ -1,11 +1,11 @@
 """CPU cost of idle and hovering agents and of the simulator, for N vehicles.
 
-    python3 benchmarks/agent_cpu.py [--vehicles 9 41] [--window 10] [--states idle hover]
+    python3 -m benchmarks.agent_cpu [--vehicles 9 41] [--window 10] [--states idle hover]
                                     [--profile] [--agents-per-process K]
 
 Starts `modquad-sitl` (N vehicles, Zenoh world truth) and N `modquad-agent`s as the demo does
 (simulated camera, latch signal and state publishing over Zenoh), each agent with its own
-test ground station (tests/agent_harness.py) on its own UDP port. States:
+test ground station (tests/support/agents.py) on its own UDP port. States:
 
 - idle: agents up, autopilot connected, no mission (what every agent does while the fleet is
   discovered and missions are uploaded);
@@ -39,14 +39,13 @@ from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parents[1]
-_HERE = Path(__file__).resolve().parent
-sys.path[:] = [p for p in sys.path if Path(p or ".").resolve() != _HERE]
-sys.path.insert(0, str(ROOT))  # tests.agent_harness
+from gcs.demo import Processes, sitl_command
+from onboard.phases import AgentStatus, Hold, Takeoff
+from tests.support.agents import AgentHarness
+from tests.support.ports import free_tcp_port, free_udp_block
+from tests.support.sitl import start_sitl
 
-from gcs.demo import Processes, _wait_ready, free_tcp_port, free_udp_block, sitl_command  # noqa: E402
-from onboard.phases import AgentStatus, Hold, Takeoff  # noqa: E402
-from tests.agent_harness import AgentHarness  # noqa: E402
+ROOT = Path(__file__).resolve().parents[1]
 
 RESULTS = ROOT / "benchmarks" / "results" / "agent_cpu.md"
 NOTES_MARKER = "<!-- NOTES: kept by benchmarks/agent_cpu.py -->"
@@ -192,10 +191,7 @@ def fleet(n: int, per_process: int, log_dir: Path) -> Iterator[Fleet]:
     try:
         base = free_udp_block(n)
         zenoh = f"tcp/127.0.0.1:{free_tcp_port()}"
-        sitl = processes.start(
-            "sitl", sitl_command(n, base, sink.getsockname()[1], zenoh), stdout=subprocess.PIPE
-        )
-        _wait_ready(sitl, 30.0)
+        sitl = start_sitl(processes, sitl_command(n, base, sink.getsockname()[1], zenoh))
         pids = _agent_processes(processes, list(harnesses), harnesses, base, zenoh, per_process)
         yield Fleet(processes, sitl.process.pid, sitl.log_path, pids, list(harnesses.values()))
     finally:
@@ -357,7 +353,7 @@ def write_results(args: argparse.Namespace, rows: list[Row], profiles: list[str]
     if RESULTS.exists() and NOTES_MARKER in RESULTS.read_text():
         notes = RESULTS.read_text().split(NOTES_MARKER, 1)[1]
     command = (
-        f"python3 benchmarks/agent_cpu.py --vehicles {' '.join(map(str, args.vehicles))} "
+        f"python3 -m benchmarks.agent_cpu --vehicles {' '.join(map(str, args.vehicles))} "
         f"--window {args.window:g} --states {' '.join(args.states)}"
         + (" --profile" if args.profile else "")
         + f" --agents-per-process {' '.join(map(str, args.agents_per_process))}"

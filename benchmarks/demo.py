@@ -1,7 +1,7 @@
 """Demo benchmark: `modquad-gcs demo` end to end (simulator + one agent per vehicle + ground
 station, real processes), per shape: success, docking steps, docks made, wall and sim time.
 
-    python3 benchmarks/demo.py [--shapes square3 hourglass41] [--speed 1] [--seed 0]
+    python3 -m benchmarks.demo [--shapes square3 hourglass41] [--speed 1] [--seed 0]
                                [--step-timeout 240] [--agents-per-process K]
 
 Agents per process: the demo's default (one process each up to 16 vehicles, 8 per process
@@ -18,12 +18,8 @@ import tempfile
 import time
 from pathlib import Path
 
-# Run as a script, this directory comes first on sys.path, where benchmarks/planner.py would
-# shadow the planner package: take it off.
-sys.path[:] = [p for p in sys.path if Path(p or ".").resolve() != Path(__file__).resolve().parent]
-
-from gcs.demo import DemoOptions, default_agents_per_process, run_demo  # noqa: E402
-from planner.shapes import load_shape  # noqa: E402
+from gcs.demo import DemoOptions, default_agents_per_process, run_demo
+from planner.shapes import load_shape
 
 RESULTS = Path(__file__).resolve().parent / "results" / "demo.md"
 NOTES_MARKER = "<!-- NOTES: kept by benchmarks/demo.py -->"
@@ -79,7 +75,7 @@ def main() -> int:
         [
             "# Demo: end-to-end assembly (modquad-gcs demo)",
             "",
-            f"`python3 benchmarks/demo.py --shapes {' '.join(args.shapes)} --speed {args.speed:g}"
+            f"`python3 -m benchmarks.demo --shapes {' '.join(args.shapes)} --speed {args.speed:g}"
             f" --seed {args.seed}` on the shared 2-core machine (other engineers' work running;"
             " load average in the table). One run per shape: simulator, one agent process per"
             " vehicle (simulated camera, docking by camera only; `agents/proc` agents hosted per"

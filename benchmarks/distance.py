@@ -12,7 +12,7 @@ time for 1,000 modules. Times are wall clock and CPU time of the process (the ma
 shared, so wall clock varies with the load).
 Prints a table and writes it to benchmarks/results/distance.md.
 
-    python3 benchmarks/distance.py [--quick]
+    python3 -m benchmarks.distance [--quick]
 """
 
 from __future__ import annotations
@@ -21,30 +21,25 @@ import argparse
 import os
 import platform
 import statistics
-import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
-# Run as a script, this file's folder comes first on sys.path and would shadow `planner`.
-_HERE = Path(__file__).resolve().parent
-sys.path[:] = [p for p in sys.path if Path(p or ".").resolve() != _HERE]
-
-from planner.api import make_plan  # noqa: E402
-from planner.distance import (  # noqa: E402
+from planner.api import make_plan
+from planner.distance import (
     DISTANCE_GOAL,
     STEP_TRADE,
     StepTrade,
     choose_steps,
     plan_distance,
 )
-from planner.plan import Plan  # noqa: E402
-from planner.random_shapes import random_polyomino  # noqa: E402
-from planner.shapes import Shape, load_shape  # noqa: E402
+from planner.plan import Plan
+from planner.random_shapes import random_polyomino
+from planner.shapes import Shape, load_shape
 
-RESULTS = _HERE / "results" / "distance.md"
+RESULTS = Path(__file__).resolve().parent / "results" / "distance.md"
 SEEDS = (0, 1, 2)
 BOX_M = 50.0
 GOAL = 1.10
@@ -280,7 +275,7 @@ def main() -> None:
         [
             "# Distance-minimal assembly (`make_plan`, algorithm distance)",
             "",
-            f"Machine: {machine}. Command: `python3 benchmarks/distance.py`"
+            f"Machine: {machine}. Command: `python3 -m benchmarks.distance`"
             + (" --quick" if args.quick else "")
             + ".",
             "",

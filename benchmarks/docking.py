@@ -6,7 +6,7 @@ the target tag face, then the agent's own loop (SimCamera renderer -> TagDetecto
 DockingSession) flies it onto the face until the magnets snap. Frames at the camera's 30 Hz,
 world stepped in lock-step (simulated time, as fast as the CPU allows).
 
-    python3 benchmarks/docking.py [--trials 100] [--big-trials 30] [--seed 0]
+    python3 -m benchmarks.docking [--trials 100] [--big-trials 30] [--seed 0]
 
 Prints a table and writes benchmarks/results/docking.md.
 """
@@ -22,22 +22,18 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
-# Run as a script, this directory comes first on sys.path, where benchmarks/planner.py would
-# shadow the planner package: take it off.
-sys.path[:] = [p for p in sys.path if Path(p or ".").resolve() != Path(__file__).resolve().parent]
+import cv2
+import numpy as np
 
-import cv2  # noqa: E402
-import numpy as np  # noqa: E402
-
-from gcs.missions import StagingConfig  # noqa: E402
-from onboard.docking import DOCKING_FILTER, BodyVelocity, DockingSession, to_rel_pose  # noqa: E402
-from onboard.phases import Dock  # noqa: E402
-from onboard.tag_filter import TagFilter  # noqa: E402
-from onboard.vision import FaceTracker, RelativePose, TagDetector  # noqa: E402
-from sitl_mock.bodies import Face, WorldSnapshot  # noqa: E402
-from sitl_mock.calibration import TagMarker, default_calibration  # noqa: E402
-from sitl_mock.camera import Renderer, SensorModel, camera_pose  # noqa: E402
-from sitl_mock.world import MotionTarget, World  # noqa: E402
+from gcs.missions import StagingConfig
+from onboard.docking import DOCKING_FILTER, BodyVelocity, DockingSession, to_rel_pose
+from onboard.phases import Dock
+from onboard.tag_filter import TagFilter
+from onboard.vision import FaceTracker, RelativePose, TagDetector
+from sitl_mock.bodies import Face, WorldSnapshot
+from sitl_mock.calibration import TagMarker, default_calibration
+from sitl_mock.camera import Renderer, SensorModel, camera_pose
+from sitl_mock.world import MotionTarget, World
 
 FRAME_S = 1.0 / 30.0
 ALTITUDE_M = 1.5

@@ -1,8 +1,8 @@
 """Docking vision on one core: simulated camera frames rendered per second, tag detection + pose
 per second, and pose accuracy against the world truth.
 
-    python3 benchmarks/docking_vision.py                 # table, written to results/docking_vision.md
-    python3 benchmarks/docking_vision.py --frames 60     # quicker
+    python3 -m benchmarks.docking_vision                 # table, written to results/docking_vision.md
+    python3 -m benchmarks.docking_vision --frames 60     # quicker
 
 The process is pinned to one CPU and OpenCV to one thread. Each scene is rendered `--frames`
 times with sensor noise (sigma 3 grey levels) and exposure jitter (8 %); detection runs on those
@@ -14,23 +14,18 @@ from __future__ import annotations
 import argparse
 import math
 import os
-import sys
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
-# Run as a script, this folder leads sys.path and benchmarks/planner.py would shadow `planner`.
-_HERE = Path(__file__).resolve().parent
-sys.path[:] = [p for p in sys.path if not p or Path(p).resolve() != _HERE]
+import cv2
+import numpy as np
 
-import cv2  # noqa: E402
-import numpy as np  # noqa: E402
-
-from onboard.vision import FaceTracker, TagDetector  # noqa: E402
-from sitl_mock.bodies import Face, ModulePose, WorldSnapshot  # noqa: E402
-from sitl_mock.calibration import CameraCalibration, default_calibration  # noqa: E402
-from sitl_mock.camera import Renderer, SensorModel, SimCamera  # noqa: E402
+from onboard.vision import FaceTracker, TagDetector
+from sitl_mock.bodies import Face, ModulePose, WorldSnapshot
+from sitl_mock.calibration import CameraCalibration, default_calibration
+from sitl_mock.camera import Renderer, SensorModel, SimCamera
 
 RESULTS = Path(__file__).resolve().parent / "results" / "docking_vision.md"
 Z = 1.5
@@ -197,7 +192,7 @@ def main() -> None:
     header = [
         "# Docking vision: camera rendering and tag detection on one core",
         "",
-        f"`python3 benchmarks/docking_vision.py --frames {args.frames}` ({where}, OpenCV {cv2.__version__}, "
+        f"`python3 -m benchmarks.docking_vision --frames {args.frames}` ({where}, OpenCV {cv2.__version__}, "
         "1 thread; 640x480 grey, 90 deg HFOV, 0.20 m AprilTag 36h11, noise sigma 3, exposure jitter 8 %). "
         "Errors are per frame (unfiltered) against the snapshot geometry; the machine is shared, so rates vary.",
         "",

@@ -7,7 +7,7 @@ the step planner's tree, then the step planner's assembly). Bundled pairs of equ
 then seeded random pairs of 12, 25 and 64 modules, then planning time at 1,000 modules.
 Prints a table and writes it to benchmarks/results/reconfigure.md.
 
-    python3 benchmarks/reconfigure.py [--quick]
+    python3 -m benchmarks.reconfigure [--quick]
 """
 
 from __future__ import annotations
@@ -15,20 +15,16 @@ from __future__ import annotations
 import argparse
 import os
 import platform
-import sys
 import time
 from pathlib import Path
 
-_HERE = Path(__file__).resolve().parent
-sys.path[:] = [p for p in sys.path if Path(p or ".").resolve() != _HERE]
+from planner.api import make_plan
+from planner.random_shapes import random_polyomino
+from planner.reconfigure import plan_reconfiguration
+from planner.shapes import Shape, Structure, StructureModule, load_shape
+from planner.validate import validate_plan
 
-from planner.api import make_plan  # noqa: E402
-from planner.random_shapes import random_polyomino  # noqa: E402
-from planner.reconfigure import plan_reconfiguration  # noqa: E402
-from planner.shapes import Shape, Structure, StructureModule, load_shape  # noqa: E402
-from planner.validate import validate_plan  # noqa: E402
-
-RESULTS = _HERE / "results" / "reconfigure.md"
+RESULTS = Path(__file__).resolve().parent / "results" / "reconfigure.md"
 BUNDLED_PAIRS = (
     ("square3", "horseshoe9"),
     ("horseshoe9", "square3"),
@@ -105,7 +101,7 @@ def main() -> None:
         [
             "# Least-breaking reconfiguration (`modquad-gcs reconfigure-plan`)",
             "",
-            f"Machine: {machine}. Command: `python3 benchmarks/reconfigure.py`"
+            f"Machine: {machine}. Command: `python3 -m benchmarks.reconfigure`"
             + (" --quick" if args.quick else "")
             + ".",
             "",

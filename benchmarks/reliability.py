@@ -1,8 +1,8 @@
-"""Mission upload and the end-to-end demo over lossy links (tests/fault_proxy.py).
+"""Mission upload and the end-to-end demo over lossy links (tests/support/fault_proxy.py).
 
-    python3 benchmarks/reliability.py                       # upload table, results file
-    python3 benchmarks/reliability.py --seeds 3 --sizes 9 41 --losses 0 0.1 0.3 0.5
-    python3 benchmarks/reliability.py --demo t5 --demo-seeds 3 --demo-losses 0 0.3
+    python3 -m benchmarks.reliability                       # upload table, results file
+    python3 -m benchmarks.reliability --seeds 3 --sizes 9 41 --losses 0 0.1 0.3 0.5
+    python3 -m benchmarks.reliability --demo t5 --demo-seeds 3 --demo-losses 0 0.3
 
 Upload: the ground station's real upload path (gcs.assembly's parallel upload: AgentLink's
 MISSION_COUNT / items / ACK, then the read-back compared field by field) of the real missions
@@ -31,21 +31,17 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-ROOT = Path(__file__).resolve().parents[1]
-# Run as a script, this file's folder leads sys.path and would shadow `gcs` and `planner`.
-_HERE = Path(__file__).resolve().parent
-sys.path[:] = [p for p in sys.path if Path(p or ".").resolve() != _HERE]
-sys.path.insert(0, str(ROOT))  # tests.fault_proxy
+from gcs.assembly import Assembly, AssemblyFailed, AssemblyOptions
+from gcs.fleet import FleetSession
+from gcs.mission_upload import AgentLink, same_item
+from gcs.missions import build_missions
+from onboard.gcs_link import GcsLink
+from onboard.phases import AgentStatus, ModeWord, Phase, encode_phase
+from planner.api import make_plan
+from planner.shapes import load_shape
+from tests.support.fault_proxy import FaultProxy, FaultSpec
 
-from gcs.assembly import Assembly, AssemblyFailed, AssemblyOptions  # noqa: E402
-from gcs.fleet import FleetSession  # noqa: E402
-from gcs.mission_upload import AgentLink, same_item  # noqa: E402
-from gcs.missions import build_missions  # noqa: E402
-from onboard.gcs_link import GcsLink  # noqa: E402
-from onboard.phases import AgentStatus, ModeWord, Phase, encode_phase  # noqa: E402
-from planner.api import make_plan  # noqa: E402
-from planner.shapes import load_shape  # noqa: E402
-from tests.fault_proxy import FaultProxy, FaultSpec  # noqa: E402
+ROOT = Path(__file__).resolve().parents[1]
 
 RESULTS = ROOT / "benchmarks" / "results" / "reliability.md"
 SHAPES = {9: "square3", 41: "hourglass41"}
@@ -315,7 +311,7 @@ def main(argv: list[str] | None = None) -> int:
     when = f"on {os.cpu_count()} cores (shared), {time.strftime('%Y-%m-%d')}"
     if upload_runs:
         sections[UPLOAD_TITLE] = [
-            f"`python3 benchmarks/reliability.py --seeds {args.seeds}` {when}. Same faults both "
+            f"`python3 -m benchmarks.reliability --seeds {args.seeds}` {when}. Same faults both "
             "ways; upload = gcs.assembly's parallel upload (16 at a time) with read-back, to the "
             "agents' real MAVLink component (onboard/gcs_link.py), all in one process.",
             "",
@@ -323,7 +319,7 @@ def main(argv: list[str] | None = None) -> int:
         ]
     if demo_runs:
         sections[DEMO_TITLE] = [
-            f"`python3 benchmarks/reliability.py --no-upload --demo {args.demo} --demo-seeds "
+            f"`python3 -m benchmarks.reliability --no-upload --demo {args.demo} --demo-seeds "
             f"{args.demo_seeds} --speed {args.speed:g}` {when}: `modquad-gcs demo` with the proxy "
             "between the simulator + agents and the ground station.",
             "",

@@ -1,7 +1,7 @@
 """What MAVLink 2 signing costs the ground station: per-frame receive and send time, unsigned vs
 signed with the fleet key (onboard/signing.py).
 
-    python3 benchmarks/signing.py [--frames 50000]     # table + benchmarks/results/signing.md
+    python3 -m benchmarks.signing [--frames 50000]     # table + benchmarks/results/signing.md
 
 Receive: `gcs.link.UdpLink.parse_datagram` on pre-encoded one-frame datagrams (no socket), with
 the fleet model's fast paths registered as in a FleetSession: GLOBAL_POSITION_INT takes the fast
@@ -18,15 +18,13 @@ import time
 from collections.abc import Callable
 from pathlib import Path
 
+from pymavlink.dialects.v20 import common as mavlink
+
+from gcs.fleet import Fleet
+from gcs.link import LinkSpec, UdpLink
+from onboard.signing import FleetKey, enable_signing, new_key
+
 ROOT = Path(__file__).resolve().parents[1]
-# Run as a script, this file's folder leads sys.path; the packages are in the root.
-sys.path.insert(0, str(ROOT))
-
-from pymavlink.dialects.v20 import common as mavlink  # noqa: E402
-
-from gcs.fleet import Fleet  # noqa: E402
-from gcs.link import LinkSpec, UdpLink  # noqa: E402
-from onboard.signing import FleetKey, enable_signing, new_key  # noqa: E402
 
 RUNS = 5
 

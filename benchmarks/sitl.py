@@ -10,7 +10,7 @@ Two runs per fleet size: `--speed 1` (does it keep real time, and at what CPU co
 `--speed 1000` (as fast as the CPU allows: the headroom). Telemetry is scheduled on wall time,
 so at high speed the MAVLink cost per wall second stays the same while physics grows.
 
-    python3 benchmarks/sitl.py [--window 10] [--quick]
+    python3 -m benchmarks.sitl [--window 10] [--quick]
 
 Prints a table and writes benchmarks/results/sitl.md (RTF section; other sections of that file,
 e.g. camera frames/s, are kept).
@@ -32,16 +32,13 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
-_HERE = Path(__file__).resolve().parent
-sys.path[:] = [p for p in sys.path if not p or Path(p).resolve() != _HERE]
+from sitl_mock.autopilot import GCS_LINK_RATES, OFFBOARD_LINK_RATES
+from sitl_mock.bodies import MODULE_WIDTH_M, ModulePose, WorldSnapshot
+from sitl_mock.calibration import default_calibration
+from sitl_mock.camera import Renderer, SensorModel
+from sitl_mock.sim import READY_PREFIX, SYSIDS_PER_GCS_PORT
 
-from sitl_mock.autopilot import GCS_LINK_RATES, OFFBOARD_LINK_RATES  # noqa: E402
-from sitl_mock.bodies import MODULE_WIDTH_M, ModulePose, WorldSnapshot  # noqa: E402
-from sitl_mock.calibration import default_calibration  # noqa: E402
-from sitl_mock.camera import Renderer, SensorModel  # noqa: E402
-from sitl_mock.sim import READY_PREFIX, SYSIDS_PER_GCS_PORT  # noqa: E402
-
-ROOT = _HERE.parent
+ROOT = Path(__file__).resolve().parents[1]
 RESULTS = ROOT / "benchmarks" / "results" / "sitl.md"
 SECTION_START = "<!-- sitl-rtf:start -->"
 SECTION_END = "<!-- sitl-rtf:end -->"

@@ -5,7 +5,7 @@ the dynamics, GPS, wind and contact search all run; one row also with all module
 single 10x10 structure (the contact search then sees 100 same-structure neighbours per step).
 CPU time (process_time) of the stepping thread, steps of 5 ms (200 Hz).
 
-    python3 benchmarks/world_step.py [--steps 2000]
+    python3 -m benchmarks.world_step [--steps 2000]
 
 Prints a table and writes benchmarks/results/world_step.md.
 """
@@ -19,12 +19,9 @@ import sys
 import time
 from pathlib import Path
 
-_HERE = Path(__file__).resolve().parent
-sys.path[:] = [p for p in sys.path if not p or Path(p).resolve() != _HERE]
+from sitl_mock.world import MotionTarget, World
 
-from sitl_mock.world import MotionTarget, World  # noqa: E402
-
-ROOT = _HERE.parent
+ROOT = Path(__file__).resolve().parents[1]
 DT = 0.005
 PHYSICS_HZ = 1.0 / DT
 
@@ -107,7 +104,7 @@ def main(argv: list[str] | None = None) -> int:
     load = os.getloadavg()[0]
     text = (
         "# Simulator world: cost per step\n\n"
-        "`python3 benchmarks/world_step.py` (sitl_mock.world.World; all modules armed and "
+        "`python3 -m benchmarks.world_step` (sitl_mock.world.World; all modules armed and "
         "holding 2 m on GPS with 1 m noise, wind on; 5 ms steps; CPU time of one thread).\n\n"
         f"Machine: 2 cores shared with other work (load average {load:.2f} at the end), "
         f"Python {platform.python_version()}.\n\n" + table(rows)

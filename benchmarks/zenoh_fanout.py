@@ -7,7 +7,7 @@ heartbeats and telemetry, published as `modquad/gcs/fleet` JSON), and S subscrib
 moment the publisher samples the fleet (the sample's `t`, wall clock; includes the JSON
 encoding) to each subscriber's callback: one value per sample per subscriber.
 
-    python3 benchmarks/zenoh_fanout.py [--subscribers 10] [--seconds 10] [--rate 20]
+    python3 -m benchmarks.zenoh_fanout [--subscribers 10] [--seconds 10] [--rate 20]
 
 Prints a table and writes benchmarks/results/zenoh_fanout.md.
 """
@@ -25,17 +25,14 @@ import threading
 import time
 from pathlib import Path
 
-_HERE = Path(__file__).resolve().parent
-sys.path[:] = [p for p in sys.path if not p or Path(p).resolve() != _HERE]
+from pymavlink.dialects.v20 import common as mavlink
 
-from pymavlink.dialects.v20 import common as mavlink  # noqa: E402
+from gcs.demo import free_tcp_port
+from gcs.fleet import Fleet
+from gcs.state_publisher import FLEET_KEY, FleetStatePublisher, fleet_dict
+from sitl_mock.zenoh_session import open_session
 
-from gcs.demo import free_tcp_port  # noqa: E402
-from gcs.fleet import Fleet  # noqa: E402
-from gcs.state_publisher import FLEET_KEY, FleetStatePublisher, fleet_dict  # noqa: E402
-from sitl_mock.zenoh_session import open_session  # noqa: E402
-
-ROOT = _HERE.parent
+ROOT = Path(__file__).resolve().parents[1]
 FLEET_SIZES = (9, 41, 100)
 
 
@@ -84,7 +81,7 @@ def run_subscribers(endpoint: str, count: int) -> None:
 
 def _spawn(*args: str) -> subprocess.Popen[str]:
     process = subprocess.Popen(
-        [sys.executable, __file__, *args],
+        [sys.executable, "-m", "benchmarks.zenoh_fanout", *args],
         cwd=ROOT,
         stdin=subprocess.PIPE,
         stdout=subprocess.PIPE,
@@ -203,7 +200,7 @@ def report(rows: list[dict], args: argparse.Namespace) -> str:
     lines = [
         "# Fleet-state fan-out through a Zenoh router",
         "",
-        f"`python3 benchmarks/zenoh_fanout.py --subscribers {args.subscribers} "
+        f"`python3 -m benchmarks.zenoh_fanout --subscribers {args.subscribers} "
         f"--seconds {args.seconds:g} --rate {args.rate:g}`. Router, publisher and the "
         f"{args.subscribers} subscriber sessions are three processes on loopback TCP "
         "(eclipse-zenoh 1.10.2, client sessions, no multicast). The publisher is "

@@ -69,7 +69,7 @@ ProgressFn = Callable[[str, float], None]
 
 # Node expansions allowed per budget try beyond the n - 1 a tree needs anyway (backtracking
 # work); measured on random 200-module polyominoes this keeps a failing try under a second
-# (see benchmarks/planner.py).
+# (see benchmarks/planning.py).
 DEFAULT_MAX_EXPANSIONS = 4000
 # Budgets tried above the lower bound before the budget-free fallback.
 EXTRA_BUDGETS = 2

@@ -14,7 +14,6 @@ import sys
 from collections.abc import Iterator
 
 import pytest
-from agent_harness import AGENT_UP_TIMEOUT_S, AgentHarness, agent_without_vehicle, free_udp_port
 from pymavlink.dialects.v20 import common as mavlink
 
 from onboard.phases import (
@@ -27,6 +26,8 @@ from onboard.phases import (
     encode_phase,
 )
 from sitl_mock.bodies import Face
+from tests.support.agents import AGENT_UP_TIMEOUT_S, AgentHarness, agent_without_vehicle
+from tests.support.ports import free_udp_port
 
 AGENT_ID = 7
 

@@ -1,6 +1,6 @@
 """Agents flying `modquad-sitl` vehicles, all as separate processes over real MAVLink and Zenoh.
 
-A phased mission goes to each agent over the documented exchange (tests/agent_harness.py);
+A phased mission goes to each agent over the documented exchange (tests/support/agents.py);
 the simulator's own ground-station link shows what the vehicles do (offboard mode kept, no
 failsafe while the agents wait at a barrier), and its Zenoh event stream shows the dock.
 """
@@ -18,9 +18,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import pytest
-from agent_harness import AGENT_UP_TIMEOUT_S, AgentHarness, free_udp_port
 from pymavlink.dialects.v20 import common as mavlink
-from sitl_helpers import GroundStation, Sitl, px4_mode, running_sitl
 
 from onboard.phases import (
     AgentStatus,
@@ -37,6 +35,10 @@ from onboard.phases import (
 )
 from sitl_mock.bodies import EVENTS_KEY, Face
 from sitl_mock.zenoh_session import open_session
+from tests.support.agents import AGENT_UP_TIMEOUT_S, AgentHarness
+from tests.support.ground_station import GroundStation, px4_mode
+from tests.support.ports import free_tcp_port
+from tests.support.sitl import Sitl, running_sitl
 
 ORIGIN = (47.397742, 8.545594)  # the simulator's default origin (sitl_mock/world.py)
 ALTITUDE = 1.5
@@ -77,7 +79,7 @@ def _start_agent(sitl: Sitl, vid: int, harness: AgentHarness, zenoh: str) -> sub
 
 @contextlib.contextmanager
 def fleet(vehicles: int, seed: int) -> Iterator[Fleet]:
-    endpoint = f"tcp/127.0.0.1:{free_udp_port()}"
+    endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
     with running_sitl(vehicles, "--zenoh", endpoint, "--seed", str(seed)) as sitl:
         session = open_session(connect=[endpoint], mode="client")
         events: list[dict[str, Any]] = []

@@ -7,53 +7,20 @@ one worker. The fault and Ctrl-C runs need no successful dock."""
 
 from __future__ import annotations
 
-import json
 import threading
 from pathlib import Path
-from typing import Any
 
 import pytest
 from pymavlink import mavutil
-from sitl_helpers import FLIGHT_SPEED
 
-from gcs.demo import DemoOptions, DemoRun, run_demo
+from gcs.demo import DemoRun
 from gcs.events import read_events
+from tests.support.demo import run_test_demo
 
 pytestmark = pytest.mark.slow
 # The camera flights run one after another on one worker (`--dist loadgroup`, pyproject): side
 # by side on two cores each starved the others' cameras, and late frames cost searches.
 camera_flight = pytest.mark.xdist_group("camera_flights")
-
-# The assembly's own budget (per docking step) keeps a broken run from hanging the suite.
-STEP_TIMEOUT_S = 240.0
-
-
-def _demo(tmp_path: Path, shape: str, hook: Any = None, **kw: Any) -> tuple[dict, list[DemoRun]]:
-    runs: list[DemoRun] = []
-
-    def on_step(run: DemoRun, k: int) -> None:
-        if not runs:
-            runs.append(run)
-        if hook is not None:
-            hook(run, k)
-
-    options = DemoOptions(
-        shape=shape,
-        report=str(tmp_path / "report.json"),
-        plot=str(tmp_path / "plan.png"),
-        connections_plot=str(tmp_path / "connections.png"),
-        events=str(tmp_path / "events.jsonl"),
-        tlog=str(tmp_path / "run.tlog"),
-        step_timeout_s=STEP_TIMEOUT_S,
-        log_dir=str(tmp_path / "logs"),
-        **{"speed": FLIGHT_SPEED, **kw},
-    )
-    report = run_demo(options, on_step=on_step, log=lambda line: None)
-    assert json.loads((tmp_path / "report.json").read_text()) == report
-    for run in runs:  # everything the demo started is gone
-        assert run.sitl.process.poll() is not None
-        assert all(a.process.poll() is not None for a in run.agents.values())
-    return report, runs
 
 
 def _assert_assembled(report: dict, n: int) -> None:
@@ -71,7 +38,7 @@ def _assert_assembled(report: dict, n: int) -> None:
 @pytest.mark.timeout(900)  # a busy machine slows the flight; the steps have their own budget
 def test_t5_assembles_by_local_vision(tmp_path: Path) -> None:
     """The paper's experiment: five modules assemble a T, each dock closed by camera."""
-    report, _ = _demo(tmp_path, "t5")
+    report, _ = run_test_demo(tmp_path, "t5")
     _assert_assembled(report, 5)
     assert report["docking_steps"] == 3
     assert sorted({d["step"] for d in report["dockings"]}) == [1, 2, 3]
@@ -93,7 +60,7 @@ def test_t5_assembles_by_local_vision(tmp_path: Path) -> None:
 @pytest.mark.timeout(900)
 @pytest.mark.parametrize("algorithm", ["steps", "distance"])
 def test_square3_assembles(tmp_path: Path, algorithm: str) -> None:
-    report, _ = _demo(tmp_path, "square3", algorithm=algorithm)
+    report, _ = run_test_demo(tmp_path, "square3", algorithm=algorithm)
     _assert_assembled(report, 9)
     assert report["algorithm"] == algorithm
     if algorithm == "distance":  # scattered starts (gcs/demo.py start_layout), flown from there
@@ -124,7 +91,7 @@ def _kill_module(module: int, at_step: int):
 @pytest.mark.timeout(900)
 def test_a_spare_replaces_a_killed_agent(tmp_path: Path) -> None:
     # Module 3 of t5 stays alone until the last step: killed at step 1, a spare takes over.
-    report, _ = _demo(tmp_path, "t5", hook=_kill_module(3, 1), spares=1)
+    report, _ = run_test_demo(tmp_path, "t5", hook=_kill_module(3, 1), spares=1)
     assert report["success"], report["message"]
     (failure,) = report["failures"]
     assert failure["module"] == 3 and "silent" in failure["reason"]
@@ -150,7 +117,7 @@ def test_a_spare_replaces_an_agent_killed_while_a_neighbour_closes_its_dock(
             vehicle = run.assembly.state.assignment[3]  # type: ignore[union-attr]
             threading.Timer(0.7, run.processes.kill, [run.agents[vehicle]]).start()
 
-    report, _ = _demo(tmp_path, "t5", hook=hook, spares=1)
+    report, _ = run_test_demo(tmp_path, "t5", hook=hook, spares=1)
     assert report["success"], report["message"]
     assert report["final_structure_matches"] is True
     (failure,) = report["failures"]
@@ -159,7 +126,7 @@ def test_a_spare_replaces_an_agent_killed_while_a_neighbour_closes_its_dock(
 
 @pytest.mark.slow(expected_s=40)
 def test_without_a_spare_everything_holds_and_the_failure_is_reported(tmp_path: Path) -> None:
-    report, _ = _demo(tmp_path, "t5", hook=_kill_module(3, 1))
+    report, _ = run_test_demo(tmp_path, "t5", hook=_kill_module(3, 1))
     assert not report["success"]
     (failure,) = report["failures"]
     assert failure["module"] == 3 and failure["replaced_by"] is None
@@ -179,20 +146,13 @@ def test_without_a_spare_everything_holds_and_the_failure_is_reported(tmp_path: 
 def test_ctrl_c_during_assemble_holds_then_lands_every_vehicle(tmp_path: Path) -> None:
     """`modquad-gcs assemble` as its own process against a running simulator and agents."""
     import signal
-    import subprocess
     import sys
     import time
 
-    from gcs.demo import (
-        Processes,
-        _wait_ready,
-        agent_command,
-        free_tcp_port,
-        free_udp_block,
-        sitl_command,
-    )
+    from gcs.demo import Processes, agent_command, sitl_command
     from gcs.report import WorldObserver
-    from tests.sitl_helpers import free_udp_port
+    from tests.support.ports import free_tcp_port, free_udp_block, free_udp_port
+    from tests.support.sitl import start_sitl
 
     n = 5
     processes = Processes(tmp_path)
@@ -200,10 +160,7 @@ def test_ctrl_c_during_assemble_holds_then_lands_every_vehicle(tmp_path: Path) -
     try:
         gcs_port, base = free_udp_port(), free_udp_block(n)
         zenoh = f"tcp/127.0.0.1:{free_tcp_port()}"
-        sitl = processes.start(
-            "sitl", sitl_command(n, base, gcs_port, zenoh), stdout=subprocess.PIPE
-        )
-        _wait_ready(sitl, 30.0)
+        start_sitl(processes, sitl_command(n, base, gcs_port, zenoh))
         observer = WorldObserver(zenoh)
         for i in range(1, n + 1):
             processes.start(f"agent{i}", agent_command(i, base, gcs_port, zenoh))

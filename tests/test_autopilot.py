@@ -7,9 +7,9 @@ import math
 import time
 
 import pytest
-from sitl_helpers import running_sitl
 
 from onboard.autopilot import Autopilot, VelocitySetpoint
+from tests.support.sitl import running_sitl
 
 
 async def _wait_until(condition, timeout_s: float) -> bool:

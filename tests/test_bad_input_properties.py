@@ -25,7 +25,6 @@ from typing import Any
 from unittest import mock
 
 import pytest
-from cli_helpers import run_gcs, run_main
 from hypothesis import HealthCheck, example, given, settings
 from hypothesis import strategies as st
 
@@ -38,6 +37,7 @@ from planner.errors import InputError
 from planner.shapes import load_shape, load_structure
 from planner.starts import load_starts
 from sitl_mock import sim as sitl_cli
+from tests.support.cli import run_gcs, run_main
 
 ROOT = Path(__file__).resolve().parents[1]
 SETTINGS = settings(

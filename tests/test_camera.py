@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import json
 import math
-import socket
 import threading
 from pathlib import Path
 
@@ -26,6 +25,7 @@ from sitl_mock.calibration import (
 )
 from sitl_mock.camera import Renderer, SensorModel, SimCamera, open_camera
 from sitl_mock.zenoh_session import open_session
+from tests.support.ports import free_tcp_port
 
 CAL = default_calibration()
 Z = 1.5
@@ -245,12 +245,6 @@ def test_open_camera_specs() -> None:
         open_camera("sim")
     capture = open_camera("/nonexistent/video.avi")
     assert isinstance(capture, cv2.VideoCapture) and not capture.isOpened()
-
-
-def free_tcp_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def test_sim_camera_over_zenoh_and_calibration_query(detector: TagDetector) -> None:

@@ -12,7 +12,7 @@ from pathlib import Path
 
 import pytest
 
-from tests.cli_helpers import run_gcs
+from tests.support.cli import run_gcs
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -232,7 +232,7 @@ def test_port_blocks_for_agents_lie_below_the_kernels_ephemeral_range() -> None:
     block inside the ephemeral range lost a port to it (three hourglass41 runs died in step 0)."""
     from pathlib import Path
 
-    from gcs.demo import free_udp_block
+    from tests.support.ports import free_udp_block
 
     low = int(Path("/proc/sys/net/ipv4/ip_local_port_range").read_text().split()[0])
     for _ in range(20):

@@ -17,8 +17,11 @@ import sys
 import time
 
 import pytest
-from agent_harness import AGENT_UP_TIMEOUT_S, AgentHarness, free_udp_port
-from sitl_helpers import GroundStation, px4_mode, running_sitl
+
+from tests.support.agents import AGENT_UP_TIMEOUT_S, AgentHarness
+from tests.support.ground_station import GroundStation, px4_mode
+from tests.support.ports import free_udp_port
+from tests.support.sitl import running_sitl
 
 os.environ.setdefault("MAVLINK20", "1")
 from pymavlink.dialects.v20 import common as mavlink
@@ -26,7 +29,7 @@ from pymavlink.dialects.v20 import common as mavlink
 from gcs.demo import agent_groups
 from onboard.agent import build_parser, hosted_args
 from onboard.phases import AGENT_COMPONENT, AgentStatus, Hold, Takeoff
-from tests.cli_helpers import run_gcs
+from tests.support.cli import run_gcs
 
 PX4_OFFBOARD = 6
 

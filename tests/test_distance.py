@@ -34,7 +34,7 @@ from planner.plan import Plan, load_plan
 from planner.random_shapes import random_polyomino
 from planner.shapes import Shape, load_shape
 from planner.validate import validate_plan
-from tests.cli_helpers import run_gcs, run_main
+from tests.support.cli import run_gcs, run_main
 
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 # Not a theorem: the largest ratio seen over many random instances was well below this;

@@ -14,9 +14,7 @@ from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
-from agent_harness import AGENT_UP_TIMEOUT_S, AgentHarness, agent_without_vehicle
 from pymavlink.dialects.v20 import common as mavlink
-from sitl_helpers import GroundStation, running_sitl
 
 from onboard.failsafe import (
     Action,
@@ -26,6 +24,9 @@ from onboard.failsafe import (
     LinkState,
 )
 from onboard.phases import AgentStatus, Hold, Takeoff
+from tests.support.agents import AGENT_UP_TIMEOUT_S, AgentHarness, agent_without_vehicle
+from tests.support.ground_station import GroundStation
+from tests.support.sitl import running_sitl
 
 CONFIG = FailsafeConfig(loss_timeout_s=5.0, land_after_s=10.0)
 
@@ -295,7 +296,7 @@ def test_ground_station_back_before_landing_keeps_it_held(
 
 def test_with_a_fleet_key_an_unsigned_gcs_heartbeat_does_not_count(tmp_path: Path) -> None:
     """A forged (unsigned) ground-station heartbeat can neither arm nor feed the failsafe."""
-    from cli_helpers import run_main
+    from tests.support.cli import run_main
 
     key = tmp_path / "keys" / "fleet.key"
     key.parent.mkdir(mode=0o700)

@@ -1,4 +1,4 @@
-"""The UDP fault proxy (tests/fault_proxy.py) does what it is told, reproducibly, and cleans up."""
+"""The UDP fault proxy (tests/support/fault_proxy.py) does what it is told, reproducibly, and cleans up."""
 
 from __future__ import annotations
 
@@ -11,7 +11,8 @@ import time
 from collections.abc import Callable, Iterator
 
 import pytest
-from fault_proxy import FaultProxy, FaultSpec, main
+
+from tests.support.fault_proxy import FaultProxy, FaultSpec, main
 
 HOST = "127.0.0.1"
 PACKET = struct.Struct("<Id")  # index, send time

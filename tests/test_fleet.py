@@ -17,6 +17,7 @@ from gcs.events import read_events
 from gcs.fleet import Fleet, FleetEvent, FleetSession, px4_mode_name
 from gcs.link import LinkHub
 from onboard.phases import AgentStatus, DockState, ModeWord, PhaseKind
+from tests.support.sitl import running_sitl
 
 ROOT = Path(__file__).resolve().parents[1]
 PEER = ("127.0.0.1", 40000)
@@ -359,8 +360,7 @@ def test_fleet_command_shows_the_generated_vehicles(tmp_path: Path) -> None:
 
 
 def test_fleet_command_shows_the_simulators_vehicles() -> None:
-    sitl_helpers = pytest.importorskip("sitl_helpers")
-    with sitl_helpers.running_sitl(3, offboard=False) as sitl:
+    with running_sitl(3, offboard=False) as sitl:
         done = subprocess.run(
             [
                 sys.executable,

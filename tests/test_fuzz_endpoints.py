@@ -1,4 +1,4 @@
-"""Fuzzing every MAVLink endpoint with the seeded mutator of tests/mavlink_fuzz.py.
+"""Fuzzing every MAVLink endpoint with the seeded mutator of tests/support/mavlink_fuzz.py.
 
 Random bytes, corrupted and truncated frames, unknown ids, MAVLink 1, and well-formed frames
 with a valid CRC but wrong field values, for a bounded count (and time) each:
@@ -25,10 +25,7 @@ import time
 from collections.abc import Callable, Iterator
 
 import pytest
-from agent_harness import AgentHarness, agent_without_vehicle
-from mavlink_fuzz import Fuzzer, FuzzReport, Message
 from pymavlink.dialects.v20 import common as mavlink
-from sitl_helpers import GroundStation, running_sitl
 
 from gcs.fleet import FleetSession, plausible_heartbeat
 from gcs.link import LinkHub
@@ -45,6 +42,10 @@ from onboard.phases import (
     decode_item,
 )
 from sitl_mock.bodies import Face
+from tests.support.agents import AgentHarness, agent_without_vehicle
+from tests.support.ground_station import GroundStation
+from tests.support.mavlink_fuzz import Fuzzer, FuzzReport, Message
+from tests.support.sitl import running_sitl
 
 SEED = 20261213
 NAN, INF = math.nan, math.inf

@@ -1,5 +1,5 @@
 """Mission upload, phase barriers and abort over a bad link: 30% loss, 100 ms delay, 50 ms jitter,
-both ways, between the ground station and the fleet (tests/fault_proxy.py).
+both ways, between the ground station and the fleet (tests/support/fault_proxy.py).
 
 Real processes and sockets, every link signed (a fleet key, as the demo does): modquad-sitl
 (light physics) with two vehicles, one modquad-agent per vehicle (no camera: nothing here
@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import select
 import socket
-import subprocess
 import sys
 import time
 from collections.abc import Callable, Iterator
@@ -22,21 +21,10 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import pytest
-from cli_helpers import run_gcs
-from fault_proxy import FaultProxy, FaultSpec
 from pymavlink.dialects.v20 import common as mavlink
-from sitl_helpers import free_udp_port
 
 from gcs.assembly import Assembly, AssemblyOptions
-from gcs.demo import (
-    Child,
-    Processes,
-    _wait_ready,
-    demo_key,
-    free_tcp_port,
-    free_udp_block,
-    sitl_command,
-)
+from gcs.demo import Processes, demo_key, sitl_command
 from gcs.events import read_events
 from gcs.fleet import FleetSession, Vehicle
 from gcs.mission_upload import AgentLink, same_item
@@ -50,6 +38,10 @@ from onboard.phases import (
     encode_phase,
 )
 from planner.shapes import parse_shape
+from tests.support.cli import run_gcs
+from tests.support.fault_proxy import FaultProxy, FaultSpec
+from tests.support.ports import free_tcp_port, free_udp_block, free_udp_port
+from tests.support.sitl import start_sitl
 
 pytestmark = pytest.mark.slow
 
@@ -104,12 +96,7 @@ def rig(tmp_path: Path) -> Iterator[Rig]:
         base = free_udp_block(VEHICLES)
         zenoh = f"tcp/127.0.0.1:{free_tcp_port()}"
         sim_options = ["--light", "--seed", str(SEED), "--key", str(key.path)]
-        sitl: Child = processes.start(
-            "sitl",
-            sitl_command(VEHICLES, base, proxy.port, zenoh, sim_options),
-            stdout=subprocess.PIPE,
-        )
-        _wait_ready(sitl, 30.0)
+        start_sitl(processes, sitl_command(VEHICLES, base, proxy.port, zenoh, sim_options))
         for i in range(1, VEHICLES + 1):
             processes.start(f"agent{i}", _agent_command(i, base, proxy.port, str(key.path)))
         yield Rig(session, agents, proxy, processes, log_dir, str(key.path))

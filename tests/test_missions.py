@@ -400,7 +400,7 @@ def test_abort_command_reaches_every_agent(tmp_path) -> None:
     from pathlib import Path
 
     from onboard.phases import ABORT_COMMAND
-    from tests.agent_harness import free_udp_port
+    from tests.support.ports import free_udp_port
 
     port = free_udp_port()
     agents = []
@@ -509,10 +509,10 @@ def test_step_timeouts_run_on_the_vehicles_clocks() -> None:
 
 def _scattered_starts(n: int, spacing: float, seed: int) -> dict[int, tuple[float, float]]:
     """Seeded scattered starts, as the simulator lays them out for a distance demo."""
-    from sitl_mock.world import _start_layout
+    from sitl_mock.world import World
 
-    xy = _start_layout(n, "random", spacing, 0.5, seed)
-    return {i + 1: (float(xy[i, 0]), float(xy[i, 1])) for i in range(n)}
+    world = World(n, layout="random", spacing=spacing, seed=seed)
+    return {m: world.home(m)[:2] for m in world.module_ids()}
 
 
 @pytest.mark.parametrize("seed", [0, 1, 2])

@@ -13,7 +13,7 @@ from planner.plan import load_plan
 from planner.shapes import load_shape
 from planner.starts import parse_starts
 from planner.validate import validate_plan
-from tests.cli_helpers import run_gcs, run_main
+from tests.support.cli import run_gcs, run_main
 
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 

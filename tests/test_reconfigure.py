@@ -17,7 +17,7 @@ from planner.random_shapes import random_polyomino
 from planner.reconfigure import plan_reconfiguration
 from planner.shapes import Shape, Structure, StructureModule, load_shape, parse_shape
 from planner.validate import validate_plan
-from tests.cli_helpers import run_gcs, run_main
+from tests.support.cli import run_gcs, run_main
 
 
 def structure_of(shape: Shape) -> Structure:

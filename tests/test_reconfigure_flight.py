@@ -6,15 +6,14 @@ The undock flight needs no camera: two modules are snapped together by GPS-exact
 simulator without GPS error or wind), then the ground station flies an undock-only plan: a
 member takes command of the structure, releases its latch, slides clear and flies off under
 its own command. The full square -> horseshoe reconfiguration starts from the square docked
-on the ground (tests/docked_sitl.py) and needs three camera docks (about 75 s alone with the
-simulator at twice real time).
+on the ground (tests/support/docked_sitl.py) and needs three camera docks (about 75 s alone
+with the simulator at twice real time).
 """
 
 from __future__ import annotations
 
 import json
 import math
-import subprocess
 import sys
 import threading
 import time
@@ -22,13 +21,10 @@ from pathlib import Path
 from typing import Any
 
 import pytest
-from cli_helpers import run_gcs, run_main
 from pymavlink.dialects.v20 import common as mavlink
-from sitl_helpers import FLIGHT_SPEED, GroundStation, running_sitl
-from sitl_helpers import _wait_ready as wait_ready
 
 from gcs.assembly import AssemblyOptions
-from gcs.demo import Processes, agent_command, free_tcp_port, free_udp_block
+from gcs.demo import Processes, agent_command
 from gcs.events import read_events
 from gcs.fleet import FleetSession
 from gcs.mission_upload import AgentLink
@@ -42,6 +38,10 @@ from planner.shapes import Shape, Structure, StructureModule, load_shape, load_s
 from sitl_mock.bodies import EVENTS_KEY, WORLD_KEY, Face, WorldSnapshot
 from sitl_mock.gps import enu_to_geodetic
 from sitl_mock.zenoh_session import open_session
+from tests.support.cli import run_gcs, run_main
+from tests.support.ground_station import GroundStation
+from tests.support.ports import free_tcp_port, free_udp_block
+from tests.support.sitl import DOCKED_SITL, FLIGHT_SPEED, running_sitl, start_sitl
 
 ORIGIN = (47.397742, 8.545594, 488.0)  # the simulator's default geodetic origin
 PX = Direction.PX
@@ -417,14 +417,12 @@ def test_the_square_reconfigures_into_the_horseshoe_by_camera(tmp_path: Path) ->
     processes = Processes(tmp_path)
     watch: WorldWatch | None = None
     try:
-        sitl = processes.start(
-            "sitl",
-            [sys.executable, str(Path(__file__).with_name("docked_sitl.py")), str(square),
+        start_sitl(
+            processes,
+            [sys.executable, str(DOCKED_SITL), str(square),
              "--offboard-port-base", str(base), "--gcs-port", str(gcs_port), "--zenoh", zenoh,
              "--speed", str(FLIGHT_SPEED)],
-            stdout=subprocess.PIPE,
         )  # fmt: skip
-        wait_ready(sitl.process, 30)
         watch = WorldWatch(zenoh)
         deadline = time.monotonic() + 10
         while not (watch.snapshot and watch.snapshot.structures == [list(range(1, n + 1))]):

@@ -21,12 +21,12 @@ from typing import Any
 
 import pytest
 from pymavlink import mavutil
-from test_assembly_e2e import _demo
 
 from gcs.assembly import SILENT_AFTER_S
 from gcs.demo import DemoRun
 from gcs.events import read_events
 from onboard.phases import DockState, PhaseKind
+from tests.support.demo import run_test_demo
 
 # ~45 s on a quiet machine, ~90 s at load 40 (one camera dock, its approach flown twice).
 pytestmark = pytest.mark.slow
@@ -110,7 +110,7 @@ def test_an_agent_killed_mid_dock_restarts_rejoins_and_docks_once(tmp_path: Path
     shape.write_text("##\n")
     killer = MidDockKiller()
     wall0 = time.monotonic()
-    report, runs = _demo(tmp_path, str(shape), hook=killer)
+    report, runs = run_test_demo(tmp_path, str(shape), hook=killer)
     wall = time.monotonic() - wall0
     assert killer.thread is not None
     killer.thread.join(5.0)

@@ -17,7 +17,6 @@ import contextlib
 import json
 import os
 import signal
-import subprocess
 import sys
 import threading
 import time
@@ -27,11 +26,10 @@ from pathlib import Path
 from typing import Any
 
 import pytest
-from sitl_helpers import free_udp_port
 
 from gcs.assembly import Assembly, AssemblyOptions, remaining_mission
 from gcs.commands.resume import SavedRun
-from gcs.demo import Child, Processes, _wait_ready, free_tcp_port, free_udp_block, sitl_command
+from gcs.demo import Child, Processes, sitl_command
 from gcs.events import EventLog, read_events
 from gcs.fleet import FleetSession
 from gcs.mission_upload import AgentLink
@@ -39,6 +37,8 @@ from gcs.missions import MissionSet, build_missions
 from onboard.phases import NO_SEQ, AgentStatus, ModeWord, PhaseKind
 from planner.api import make_plan
 from planner.shapes import load_shape, parse_shape
+from tests.support.ports import free_tcp_port, free_udp_block, free_udp_port
+from tests.support.sitl import start_sitl
 
 ORIGIN = (47.397742, 8.545594)
 
@@ -288,7 +288,7 @@ def test_an_agent_that_died_in_its_dock_gets_its_phases_from_the_dock() -> None:
     ["", '{"t":1,"kind":"decision"}\n', '{"t":1,"kind":"mission_start","plan":{}}\n', "\x00\xff"],
 )
 def test_resume_refuses_a_log_it_cannot_use_with_one_line(tmp_path: Path, content: str) -> None:
-    from cli_helpers import run_main
+    from tests.support.cli import run_main
 
     path = tmp_path / "events.jsonl"
     path.write_text(content, errors="surrogateescape")
@@ -332,10 +332,7 @@ def fleet(tmp_path: Path, n: int, gcs_port: int, agent_args: list[str]) -> Itera
     try:
         base = free_udp_block(n)
         zenoh = f"tcp/127.0.0.1:{free_tcp_port()}"
-        sitl = processes.start(
-            "sitl", sitl_command(n, base, gcs_port, zenoh), stdout=subprocess.PIPE
-        )
-        _wait_ready(sitl, 30.0)
+        start_sitl(processes, sitl_command(n, base, gcs_port, zenoh))
         f = Fleet(processes, gcs_port, base, zenoh, agent_args, {})
         for vid in range(1, n + 1):
             f.start_agent(vid)

@@ -18,7 +18,7 @@ from planner.shapes import (
     load_structure,
     parse_shape,
 )
-from tests.cli_helpers import run_gcs, run_main
+from tests.support.cli import run_gcs, run_main
 
 BUNDLED_SIZES = {
     "bridge24": 24,

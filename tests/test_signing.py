@@ -23,10 +23,7 @@ from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
-from agent_harness import AgentHarness, agent_without_vehicle, free_udp_port
-from cli_helpers import run_gcs, run_main
 from pymavlink.dialects.v20 import common as mavlink
-from sitl_helpers import GroundStation, Sitl, px4_mode, running_sitl
 
 from gcs.fleet import FleetSession
 from gcs.link import LinkHub
@@ -40,6 +37,11 @@ from onboard.signing import (
     now_timestamp,
     write_key,
 )
+from tests.support.agents import AgentHarness, agent_without_vehicle
+from tests.support.cli import run_gcs, run_main
+from tests.support.ground_station import GroundStation, px4_mode
+from tests.support.ports import free_udp_port
+from tests.support.sitl import Sitl, running_sitl
 
 NAN = math.nan
 ACCEPTED = mavlink.MAV_RESULT_ACCEPTED

@@ -15,7 +15,10 @@ from collections.abc import Iterator
 
 import pytest
 from pymavlink.dialects.v20 import common as mavlink
-from sitl_helpers import ROOT, GroundStation, Sitl, free_udp_port, running_sitl
+
+from tests.support.ground_station import GroundStation
+from tests.support.ports import free_udp_port
+from tests.support.sitl import ROOT, Sitl, running_sitl
 
 SYSID = 1
 NAN = math.nan

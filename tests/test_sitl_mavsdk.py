@@ -25,7 +25,8 @@ from mavsdk.plugins.action import ActionError
 from mavsdk.plugins.mission import MissionItem, MissionPlan
 from mavsdk.plugins.offboard import VelocityNedYaw
 from mavsdk.plugins.telemetry import FlightMode
-from sitl_helpers import Sitl, running_sitl
+
+from tests.support.sitl import Sitl, running_sitl
 
 T = TypeVar("T")
 CALL_TIMEOUT_S = 10.0

@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import contextlib
 import math
-import socket
 import threading
 import time
 from collections.abc import Iterator
@@ -17,7 +16,6 @@ from typing import Any
 
 import pytest
 from pymavlink.dialects.v20 import common as mavlink
-from sitl_helpers import GroundStation, Sitl, free_udp_port, px4_mode, running_sitl
 
 from sitl_mock.bodies import WORLD_KEY, WorldSnapshot
 from sitl_mock.gps import geodetic_to_enu
@@ -25,6 +23,9 @@ from sitl_mock.params import float_bytes_to_int, int_to_float_bytes
 from sitl_mock.sim import Options, Simulator
 from sitl_mock.world import World
 from sitl_mock.zenoh_session import open_session
+from tests.support.ground_station import GroundStation, px4_mode
+from tests.support.ports import free_tcp_port, free_udp_port
+from tests.support.sitl import Sitl, running_sitl
 
 VEHICLES = (1, 2, 3, 4)
 NAN = math.nan
@@ -247,12 +248,6 @@ def test_offboard_loss_switches_to_hold_after_com_of_loss_t(gcs: GroundStation) 
     wait_mode(gcs, sysid, HOLD, timeout=2)
     assert relative_altitude(gcs, sysid) > 1.5  # holding in the air, not dropping
     assert gcs.command(sysid, mavlink.MAV_CMD_NAV_LAND, *([NAN] * 7)).result == ACCEPTED
-
-
-def free_tcp_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def latest_snapshot(subscriber: Any, timeout: float) -> WorldSnapshot | None:

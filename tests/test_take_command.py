@@ -12,13 +12,14 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 from pymavlink.dialects.v20 import common as mavlink
-from sitl_helpers import GroundStation, free_udp_port
-from test_world import ALT, check_structure_invariants, only, polyomino, run_for, run_until
 
 from onboard.phases import Lead, PhaseItemError, decode_item, encode_phase
 from sitl_mock.autopilot import TAKE_COMMAND, UNDOCK_COMMAND
 from sitl_mock.sim import Options, Simulator
 from sitl_mock.world import MotionTarget, World
+from tests.support.ground_station import GroundStation
+from tests.support.ports import free_udp_port
+from tests.test_world import ALT, check_structure_invariants, only, polyomino, run_for, run_until
 
 NAN = math.nan
 W = 0.5  # module width

@@ -25,7 +25,7 @@ from planner.plan import DockAction, Plan, Step, UndockAction, load_plan, plan_f
 from planner.random_shapes import random_polyomino
 from planner.shapes import Shape, load_shape
 from planner.validate import RULES, Violation, validate_plan
-from tests.cli_helpers import run_gcs, run_main
+from tests.support.cli import run_gcs, run_main
 
 # ---------------------------------------------------------------- plan builders
 

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import json
 import queue
-import socket
 import time
 from collections.abc import Callable, Iterator
 from typing import Any
@@ -17,14 +16,9 @@ from sitl_mock.calibration import CalibrationError, default_calibration, fetch_c
 from sitl_mock.world import MotionTarget, World
 from sitl_mock.world_publisher import LATCH_KEY_FORMAT, WorldPublisher, latch_key
 from sitl_mock.zenoh_session import open_session
+from tests.support.ports import free_tcp_port
 
 TIMEOUT_S = 10.0
-
-
-def free_tcp_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def wait_for(condition: Callable[[], bool], what: str, timeout_s: float = TIMEOUT_S) -> None:

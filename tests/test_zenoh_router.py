@@ -19,14 +19,14 @@ from collections.abc import Callable, Iterator
 from typing import Any
 
 import pytest
-from cli_helpers import run_main
-from sitl_helpers import ROOT, free_udp_port, running_sitl
 
-from gcs.demo import free_tcp_port
 from gcs.state_publisher import EVENTS_KEY, FLEET_KEY
 from onboard.state_publisher import state_key
 from sitl_mock.bodies import WORLD_KEY, WorldSnapshot
 from sitl_mock.zenoh_session import open_session
+from tests.support.cli import run_main
+from tests.support.ports import free_tcp_port, free_udp_port
+from tests.support.sitl import ROOT, running_sitl
 
 
 class Inbox:

@@ -1,8 +1,9 @@
 """Ground-station intake and command round trip under a simulated fleet.
 
-    python3 benchmarks/gcs.py                      # 10, 100, 500, 1000 vehicles, table + results
-    python3 benchmarks/gcs.py --sizes 1000 --duration 10 --tlog
-    python3 benchmarks/gcs.py generate --target 127.0.0.1:14550 --systems 10 --duration 5
+    python3 -m benchmarks.ground_station             # 10, 100, 500, 1000 vehicles, table + results
+    python3 -m benchmarks.ground_station --sizes 1000 --duration 10 --tlog
+    python3 -m benchmarks.ground_station generate --target 127.0.0.1:14550 --systems 10 \
+        --duration 5
 
 The load generator is a separate process (``generate``): N simulated systems per ground-station
 port, 250 at most per port (system ids stop at 255), each sending pre-encoded MAVLink 2 frames
@@ -37,9 +38,6 @@ from pathlib import Path
 from pymavlink.dialects.v20 import common as mavlink
 
 ROOT = Path(__file__).resolve().parents[1]
-# Run as a script, this file's folder leads sys.path and `import gcs` would find this file.
-_HERE = Path(__file__).resolve().parent
-sys.path[:] = [p for p in sys.path if not p or Path(p).resolve() != _HERE]
 
 SYSTEMS_PER_LINK = 250
 SO_TIMESTAMPNS = 35  # Linux; the socket module does not export it (SCM_TIMESTAMPNS is the same)
@@ -332,11 +330,12 @@ def measure(vehicles: int, duration: float, with_tlog: bool, tmpdir: Path) -> Ro
     tlog = TlogWriter(tmpdir / f"bench-{vehicles}.tlog") if with_tlog else None
     session = FleetSession(hub, tlog=tlog).start()
     targets = [f"127.0.0.1:{link.address[1]}" for link in hub.links]
-    cmd = [sys.executable, str(Path(__file__).resolve()), "generate", "--systems", str(per_link)]
+    cmd = [sys.executable, "-m", "benchmarks.ground_station", "generate"]
+    cmd += ["--systems", str(per_link)]
     cmd += ["--duration", str(duration)]
     for target in targets:
         cmd += ["--target", target]
-    gen = subprocess.Popen(cmd, stdout=subprocess.PIPE, text=True)
+    gen = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, text=True)
     rtts: list[float] = []
     held: list[float] = []
     timeouts = 0
@@ -465,7 +464,7 @@ def bench_main(args: argparse.Namespace) -> int:
     table = format_table(rows, args.duration)
     header = (
         "# Ground-station intake and command round trip\n\n"
-        "`python3 benchmarks/gcs.py` runs the real `gcs.fleet.FleetSession`: one intake thread "
+        "`python3 -m benchmarks.ground_station` runs the real `gcs.fleet.FleetSession`: one intake thread "
         "for all links, plain UDP sockets (`recvfrom`, 8 MB `SO_RCVBUF`), frames CRC-checked "
         "and decoded with pymavlink; GLOBAL_POSITION_INT, ATTITUDE and LOCAL_POSITION_NED take "
         "the fast path (payload tuples, no message objects), everything else "
@@ -490,7 +489,7 @@ def bench_main(args: argparse.Namespace) -> int:
         "this code (loss stays 0 while the socket buffers absorb the stalls).\n\n"
     )
     print(table)
-    out = ROOT / "benchmarks" / "results" / "gcs.md"
+    out = ROOT / "benchmarks" / "results" / "ground_station.md"
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(header + table + "\n")
     print(f"written to {out.relative_to(ROOT)}")

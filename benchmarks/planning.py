@@ -2,12 +2,12 @@
 
 Plans the bundled shapes, seeded random polyominoes of 10..200 modules and squares up to
 100x100 (10,000 modules); prints a table (docking steps vs the ceil(log2 n) lower bound,
-planning time, peak memory) and writes it to benchmarks/results/planner.md.
+planning time, peak memory) and writes it to benchmarks/results/planning.md.
 
 Time is measured in a plain run; peak memory (tracemalloc, Python allocations of the planning
 call only) in a second run, since tracing slows the code down.
 
-    python3 benchmarks/planner.py [--quick]
+    python3 -m benchmarks.planning [--quick]
 """
 
 from __future__ import annotations
@@ -16,23 +16,17 @@ import argparse
 import math
 import os
 import platform
-import sys
 import time
 import tracemalloc
 from dataclasses import dataclass
 from pathlib import Path
 
-# Run as a script, this file's folder comes first on sys.path and this file would shadow the
-# `planner` package; drop the folder so the package is imported.
-_HERE = Path(__file__).resolve().parent
-sys.path[:] = [p for p in sys.path if Path(p or ".").resolve() != _HERE]
+from planner.api import make_plan
+from planner.assembly import lower_bound_steps
+from planner.random_shapes import random_polyomino
+from planner.shapes import Shape, bundled_shape_names, load_shape
 
-from planner.api import make_plan  # noqa: E402
-from planner.assembly import lower_bound_steps  # noqa: E402
-from planner.random_shapes import random_polyomino  # noqa: E402
-from planner.shapes import Shape, bundled_shape_names, load_shape  # noqa: E402
-
-RESULTS = Path(__file__).resolve().parent / "results" / "planner.md"
+RESULTS = Path(__file__).resolve().parent / "results" / "planning.md"
 RANDOM_SIZES = (10, 16, 25, 30, 50, 60, 100, 120, 150, 200)
 RANDOM_SEEDS = range(10)
 SQUARE_SIDES = (10, 20, 32, 50, 71, 100)
@@ -135,7 +129,7 @@ def main() -> None:
         [
             "# Planner benchmark: docking-step-minimal assembly (`make_plan`, algorithm steps)",
             "",
-            f"Machine: {machine}. Command: `python3 benchmarks/planner.py`"
+            f"Machine: {machine}. Command: `python3 -m benchmarks.planning`"
             + (" --quick" if args.quick else "")
             + ".",
             "Planning time includes master selection; peak memory is tracemalloc's peak of the",

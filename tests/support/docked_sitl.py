@@ -1,6 +1,6 @@
 """`modquad-sitl` whose vehicles start as one docked structure on the ground (a test helper).
 
-    python3 tests/docked_sitl.py STRUCTURE.json [modquad-sitl options]
+    python3 tests/support/docked_sitl.py STRUCTURE.json [modquad-sitl options]
 
 STRUCTURE.json is a structure or plan file (planner/shapes.py load_structure; module ids must
 be 1..N). Vehicle i starts at its module's cell x 0.5 m, yaw = its heading, so the magnets snap
@@ -15,9 +15,6 @@ import math
 import signal
 import sys
 from collections.abc import Sequence
-from pathlib import Path
-
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from planner.shapes import load_structure
 from sitl_mock.sim import Simulator, parse_options

@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import contextlib
 import os
-import socket
 import subprocess
 import sys
 import time
@@ -36,6 +35,8 @@ from onboard.phases import (
     encode_phase,
 )
 from onboard.signing import FleetKey, SigningCounts, enable_signing
+from tests.support.ports import free_udp_port
+from tests.support.processes import stop_process
 
 GCS_SYSTEM = 255
 GCS_COMPONENT = mavlink.MAV_COMP_ID_MISSIONPLANNER
@@ -43,12 +44,6 @@ GCS_COMPONENT = mavlink.MAV_COMP_ID_MISSIONPLANNER
 # Zenoh: 2-13 s measured on two cores busy with the suite's flights, and once over 20 s (a CI
 # run beside the 41-module hourglass). A wait on the heartbeat, so a quick start costs nothing.
 AGENT_UP_TIMEOUT_S = 60.0
-
-
-def free_udp_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 @dataclass
@@ -250,12 +245,7 @@ def agent_without_vehicle(
         assert up is not None, "no agent heartbeat"
         yield process
     finally:
-        process.terminate()
-        try:
-            process.wait(10)
-        except subprocess.TimeoutExpired:
-            process.kill()
-            process.wait(5)
+        stop_process(process)
         if process.stderr is not None:
             process.stderr.close()
         harness.close()

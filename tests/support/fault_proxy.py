@@ -14,7 +14,7 @@ are lost, duplicated, corrupted, and their delays), whatever the other direction
 One thread (selectors + a heap of packets due), ``stop()`` closes every socket. Counters in
 ``stats["up"]`` (fleet to ground station) and ``stats["down"]``.
 
-    python3 -m tests.fault_proxy --listen 127.0.0.1:14551 --forward 127.0.0.1:14550 \\
+    python3 -m tests.support.fault_proxy --listen 127.0.0.1:14551 --forward 127.0.0.1:14550 \\
         --loss 0.3 --delay 0.1 --jitter 0.05 --seed 1
 """
 
