@@ -3,10 +3,7 @@ seeded docking flown in-process against the simulator's world with the real came
 
 from __future__ import annotations
 
-import importlib.util
 import math
-import sys
-from pathlib import Path
 
 import pytest
 
@@ -20,8 +17,6 @@ from onboard.docking import (
     RelPose,
 )
 from onboard.phases import DockState
-
-ROOT = Path(__file__).resolve().parents[1]
 
 
 def pose(lateral=0.0, vertical=0.0, distance=1.0, yaw_deg=0.0) -> RelPose:
@@ -166,20 +161,10 @@ def test_no_latch_at_the_face_retries() -> None:
     assert session.reason == "no latch at the face"
 
 
-def _benchmark():
-    spec = importlib.util.spec_from_file_location(
-        "docking_benchmark", ROOT / "benchmarks" / "docking.py"
-    )
-    assert spec is not None and spec.loader is not None
-    module = importlib.util.module_from_spec(spec)
-    sys.modules["docking_benchmark"] = module
-    spec.loader.exec_module(module)
-    return module
-
-
 @pytest.mark.slow
 def test_one_seeded_docking_in_process_snaps_within_the_capture_window() -> None:
-    bench = _benchmark()
+    import benchmarks.docking as bench  # OpenCV and the renderer: only for this test
+
     trial = bench.run_trial(4, "pair")  # GPS noise 1 m and wind on; seeded, so repeatable
     assert trial.success, trial.reason
     assert trial.lateral_mm <= 10 and trial.vertical_mm <= 10 and trial.yaw_deg <= 2

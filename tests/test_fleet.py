@@ -331,11 +331,11 @@ def test_fleet_command_shows_the_generated_vehicles(tmp_path: Path) -> None:
         listening = gcs.stderr.readline()
         assert listening.startswith("listening on "), listening
         targets = [url.removeprefix("udpin:").rstrip(",") for url in listening.split()[2:]]
-        cmd = [sys.executable, str(ROOT / "benchmarks" / "gcs.py"), "generate", "--systems", "3"]
+        cmd = [sys.executable, "-m", "benchmarks.ground_station", "generate", "--systems", "3"]
         for target in targets:
             cmd += ["--target", target]
         generator = subprocess.Popen(
-            [*cmd, "--duration", "6", "--agents"], stdout=subprocess.DEVNULL
+            [*cmd, "--duration", "6", "--agents"], cwd=ROOT, stdout=subprocess.DEVNULL
         )
         out, err = gcs.communicate(timeout=60)
     finally:

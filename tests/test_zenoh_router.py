@@ -26,6 +26,7 @@ from sitl_mock.bodies import WORLD_KEY, WorldSnapshot
 from sitl_mock.zenoh_session import open_session
 from tests.support.cli import run_main
 from tests.support.ports import free_tcp_port, free_udp_port
+from tests.support.processes import stop_process
 from tests.support.sitl import ROOT, running_sitl
 
 
@@ -109,8 +110,7 @@ def test_two_simulators_and_the_ground_station_meet_only_through_the_router(rout
         # An agent (a Zenoh client of the router too) publishes its state through it.
         assert agent_state.wait(lambda s: any(x["id"] == AGENT_ID for x in s), 10)
     finally:
-        agent.terminate()
-        agent.wait(10)
+        stop_process(agent)
         for inbox in (world, fleet, events, agent_state):
             inbox.close()
         viewer.close()
