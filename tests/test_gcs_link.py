@@ -18,6 +18,7 @@ from gcs.commands_rt import CommandInFlightError, CommandSender, NoRouteError
 from gcs.fleet import Fleet, FleetSession
 from gcs.link import LinkHub, UdpLink, parse_link_url
 from planner.errors import InputError
+from tests.support.waiting import wait_until
 
 WAIT_S = 5.0
 
@@ -52,15 +53,6 @@ def recv_command(sock: socket.socket) -> mavlink.MAVLink_message:
             continue
         assert msg.get_type() == "COMMAND_LONG"
         return msg
-
-
-def wait_until(condition, timeout: float = WAIT_S) -> bool:
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        if condition():
-            return True
-        time.sleep(0.01)
-    return bool(condition())
 
 
 @pytest.fixture
@@ -165,7 +157,7 @@ def test_listeners_get_the_messages_the_fleet_model_does_not_keep() -> None:
         peer.sendto(heartbeat(mav), hub.links[0].address)
         ack = mav.mission_ack_encode(255, 190, mavlink.MAV_MISSION_ACCEPTED)
         peer.sendto(ack.pack(mav), hub.links[0].address)
-        assert wait_until(lambda: got == [(14, 191, "MISSION_ACK")])
+        assert wait_until(lambda: got == [(14, 191, "MISSION_ACK")], WAIT_S)
     finally:
         session.stop()
         hub.close()
@@ -210,7 +202,9 @@ def test_garbage_bad_crc_and_truncated_frames_are_counted_and_skipped(link: UdpL
     try:
         for data in datagrams:
             sender.sendto(data, link.address)
-        assert wait_until(lambda: link.read_available(got) >= 0 and link.stats.datagrams == 7)
+        assert wait_until(
+            lambda: link.read_available(got) >= 0 and link.stats.datagrams == 7, WAIT_S
+        )
     finally:
         sender.close()
     assert [m[3] for m in got.messages] == ["HEARTBEAT"] * 4
@@ -389,7 +383,7 @@ def test_an_unanswered_command_times_out(session: FleetSession, responder_factor
     outcome = future.result(timeout=WAIT_S)
     assert outcome.timed_out and outcome.name == "TIMEOUT" and outcome.attempts == 5
     assert called == [outcome]
-    assert wait_until(lambda: responder.confirmations == [0, 1, 2, 3, 4])
+    assert wait_until(lambda: responder.confirmations == [0, 1, 2, 3, 4], WAIT_S)
 
 
 def test_command_to_an_unheard_system_fails_at_once(session: FleetSession) -> None:

@@ -42,6 +42,7 @@ from tests.support.cli import run_gcs, run_main
 from tests.support.ground_station import GroundStation, px4_mode
 from tests.support.ports import free_udp_port
 from tests.support.sitl import Sitl, running_sitl
+from tests.support.waiting import wait_until
 
 NAN = math.nan
 ACCEPTED = mavlink.MAV_RESULT_ACCEPTED
@@ -350,15 +351,6 @@ def beat(mav: mavlink.MAVLink) -> bytes:
     return data
 
 
-def wait_for(condition, timeout: float = 5.0) -> bool:  # type: ignore[no-untyped-def]
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        if condition():
-            return True
-        time.sleep(0.02)
-    return condition()
-
-
 def test_ground_station_links_refuse_unsigned_frames_on_the_fast_path_too(key: FleetKey) -> None:
     hub = LinkHub.open(["udpin:127.0.0.1:0"])
     hub.enable_signing(key)
@@ -377,8 +369,8 @@ def test_ground_station_links_refuse_unsigned_frames_on_the_fast_path_too(key: F
             sock.sendto(beat(vehicle), address)
             recorded = global_position(vehicle, 47.5)
             sock.sendto(recorded, address)
-            assert wait_for(lambda: session.fleet.get(0, 5) is not None)
-            assert wait_for(lambda: session.fleet.get(0, 5).lat == pytest.approx(47.5))
+            assert wait_until(lambda: session.fleet.get(0, 5) is not None)
+            assert wait_until(lambda: session.fleet.get(0, 5).lat == pytest.approx(47.5))
             # GLOBAL_POSITION_INT takes the fast path: unsigned, forged and replayed frames of it
             # must be refused there as well as the decoded ones.
             for data in (
@@ -389,12 +381,12 @@ def test_ground_station_links_refuse_unsigned_frames_on_the_fast_path_too(key: F
                 recorded,
             ):
                 sock.sendto(data, address)
-            assert wait_for(lambda: counts.rejected == 5)
+            assert wait_until(lambda: counts.rejected == 5)
             assert (counts.unsigned, counts.bad_signature, counts.replayed) == (3, 1, 1)
             assert session.fleet.get(0, 6) is None
             assert session.fleet.get(0, 5).lat == pytest.approx(47.5)
             sock.sendto(global_position(vehicle, 47.6), address)  # the real one still gets in
-            assert wait_for(lambda: session.fleet.get(0, 5).lat == pytest.approx(47.6))
+            assert wait_until(lambda: session.fleet.get(0, 5).lat == pytest.approx(47.6))
             assert hub.links[0].stats.bad_frames == 0  # refusals are not counted as corruption
 
             # What the ground station sends is signed with the fleet key.
@@ -420,7 +412,7 @@ def test_a_ground_station_without_a_key_says_the_vehicles_sign(
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as sock:
         try:
             sock.sendto(beat(vehicle) + beat(vehicle), hub.links[0].address)
-            assert wait_for(lambda: hub.links[0].stats.signed_without_key == 2)
+            assert wait_until(lambda: hub.links[0].stats.signed_without_key == 2)
             assert session.fleet.get(0, 5) is not None  # heard (signatures are not checked)
         finally:
             session.close()

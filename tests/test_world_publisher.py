@@ -5,7 +5,7 @@ from __future__ import annotations
 import json
 import queue
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Iterator
 from typing import Any
 
 import pytest
@@ -17,17 +17,9 @@ from sitl_mock.world import MotionTarget, World
 from sitl_mock.world_publisher import LATCH_KEY_FORMAT, WorldPublisher, latch_key
 from sitl_mock.zenoh_session import open_session
 from tests.support.ports import free_tcp_port
+from tests.support.waiting import wait_for
 
 TIMEOUT_S = 10.0
-
-
-def wait_for(condition: Callable[[], bool], what: str, timeout_s: float = TIMEOUT_S) -> None:
-    end = time.monotonic() + timeout_s
-    while time.monotonic() < end:
-        if condition():
-            return
-        time.sleep(0.01)
-    raise AssertionError(f"timed out waiting for {what}")
 
 
 @pytest.fixture
@@ -65,7 +57,7 @@ def wait_until_matched(publisher: WorldPublisher, world: World, q: queue.Queue) 
         publisher.publish(world.snapshot())
         return not q.empty()
 
-    wait_for(arrived, "the subscriber to receive a first snapshot")
+    wait_for(arrived, "the subscriber to receive a first snapshot", timeout_s=TIMEOUT_S)
 
 
 def test_snapshots_arrive_at_50_hz_or_more_while_the_world_steps(sessions) -> None:
@@ -89,7 +81,7 @@ def test_snapshots_arrive_at_50_hz_or_more_while_the_world_steps(sessions) -> No
             lag = sim_start + (time.monotonic() - start) - world.t
             if lag < 0:
                 time.sleep(-lag)
-        wait_for(lambda: publisher.published > 0, "publishing")
+        wait_for(lambda: publisher.published > 0, "publishing", timeout_s=TIMEOUT_S)
         time.sleep(0.2)  # let the last samples in flight land before counting
         samples = drain(q)
     finally:
@@ -121,15 +113,19 @@ def test_dock_events_and_latch_states_reach_a_subscriber(sessions) -> None:
     sub_latch, latch_q = collect(viewer, LATCH_KEY_FORMAT.format(id="*"))
     sub_world, world_q = collect(viewer, WORLD_KEY)
     try:
-        wait_for(lambda: publish() and not world_q.empty(), "a first snapshot")
+        wait_for(lambda: publish() and not world_q.empty(), "a first snapshot", timeout_s=TIMEOUT_S)
         # Every module's state is re-sent each (publisher clock) second: a late joiner learns it.
-        wait_for(lambda: publish() and latch_q.qsize() >= 2, "the periodic latch states")
+        wait_for(
+            lambda: publish() and latch_q.qsize() >= 2,
+            "the periodic latch states",
+            timeout_s=TIMEOUT_S,
+        )
         initial = {json.loads(p)["id"]: json.loads(p) for _, _, p in drain(latch_q)}
         assert initial[1]["faces"] == {"front": None, "left": None, "back": None, "right": None}
         events = world.step(0.005)
         assert [e["type"] for e in events] == ["dock"]
         assert publisher.publish_events(events) == 1
-        wait_for(lambda: not events_q.empty(), "the dock event")
+        wait_for(lambda: not events_q.empty(), "the dock event", timeout_s=TIMEOUT_S)
         (_, key, payload) = events_q.get_nowait()
         assert key == EVENTS_KEY
         dock = json.loads(payload)
@@ -137,7 +133,7 @@ def test_dock_events_and_latch_states_reach_a_subscriber(sessions) -> None:
         assert dock["gap_mm"] == pytest.approx(5.0, abs=0.01)
         # A change goes out with the next snapshot, not a second later.
         publish()
-        wait_for(lambda: latch_q.qsize() >= 2, "the changed latch states")
+        wait_for(lambda: latch_q.qsize() >= 2, "the changed latch states", timeout_s=TIMEOUT_S)
         states = {json.loads(p)["id"]: (k, json.loads(p)) for _, k, p in drain(latch_q)}
         key1, state1 = states[1]
         assert key1 == latch_key(1) == f"{KEY_PREFIX}/latch/1"
@@ -149,7 +145,7 @@ def test_dock_events_and_latch_states_reach_a_subscriber(sessions) -> None:
         drain(world_q)
         for _ in range(30):
             assert publish()
-        wait_for(lambda: world_q.qsize() >= 30, "30 more snapshots")
+        wait_for(lambda: world_q.qsize() >= 30, "30 more snapshots", timeout_s=TIMEOUT_S)
         assert latch_q.qsize() <= 2
     finally:
         for sub in (sub_events, sub_latch, sub_world):
@@ -171,7 +167,7 @@ def test_calibration_queryable_serves_the_camera_calibration(sessions) -> None:
                 return False
             return True
 
-        wait_for(answered, "a calibration reply")
+        wait_for(answered, "a calibration reply", timeout_s=TIMEOUT_S)
         assert calibration == default_calibration()
     finally:
         publisher.close()
@@ -189,7 +185,7 @@ def test_publisher_owning_its_session_publishes_its_world() -> None:
             publisher.publish(extra={"rtf": 1.0})
             return not q.empty()
 
-        wait_for(arrived, "a snapshot from the world-owning publisher")
+        wait_for(arrived, "a snapshot from the world-owning publisher", timeout_s=TIMEOUT_S)
         snap = WorldSnapshot.from_bytes(q.get_nowait()[2])
         assert [m.id for m in snap.modules] == [1, 2, 3]
         assert snap.extra["rtf"] == 1.0

@@ -7,6 +7,8 @@
 - `agents`: the agent exchange's test ground station (`AgentHarness`) and an agent without a
   vehicle;
 - `cli`: `modquad-gcs` as its own process or in this one;
+- `demo`: the whole demo run in a test's directory (`run_test_demo`);
+- `waiting`: waiting for a condition with a timeout (`wait_until`, `wait_for`);
 - `fault_proxy`, `mavlink_fuzz`, `docked_sitl`: a lossy-link proxy, a MAVLink fuzzer and a
   simulator started docked (tools, each also runnable with `python3 -m tests.support.NAME`
   where it has a command line).
