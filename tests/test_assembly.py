@@ -24,10 +24,9 @@ from planner.distance_model import total_distance_m
 from planner.errors import InputError
 from planner.geometry import Direction, is_connected, slides_clear, step
 from planner.master import orient_master, select_master
-from planner.plan import Plan
 from planner.random_shapes import random_polyomino
 from planner.shapes import Shape, bundled_shape_names, load_shape, parse_shape
-from planner.validate import validate_plan
+from tests.support.plans import assert_valid
 
 # Docking steps achieved per bundled shape. All equal the lower bound ceil(log2 n) except
 # plus5: its 5 modules would need a 1 + 4 split whose 4-part is the T tetromino, and a T
@@ -46,11 +45,6 @@ EXPECTED_STEPS = {
 
 def rectangle(width: int, height: int) -> Shape:
     return Shape(frozenset((x, y) for x in range(width) for y in range(height)), "rect")
-
-
-def assert_valid(plan: Plan, shape: Shape) -> None:
-    violations = validate_plan(plan, shape)
-    assert violations == [], "\n".join(v.message for v in violations[:5])
 
 
 def test_the_shapes_with_expectations_are_bundled() -> None:

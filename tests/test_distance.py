@@ -30,28 +30,16 @@ from planner.distance import (
 from planner.distance_model import module_positions_after, total_distance_m
 from planner.errors import InputError
 from planner.master import select_master
-from planner.plan import Plan, load_plan
+from planner.plan import load_plan
 from planner.random_shapes import random_polyomino
 from planner.shapes import Shape, load_shape
-from planner.validate import validate_plan
 from tests.support.cli import run_gcs, run_main
+from tests.support.plans import assert_valid, random_starts
 
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 # Not a theorem: the largest ratio seen over many random instances was well below this;
 # the benchmark (benchmarks/distance.py) tracks the real figures and the 1.10 goal.
 RATIO_BOUND = 1.6
-
-
-def random_starts(n: int, seed: int, box_m: float = 50.0) -> dict[int, tuple[float, float, float]]:
-    rng = np.random.default_rng(seed)
-    xy = rng.uniform(0.0, box_m, size=(n, 2))
-    z = rng.uniform(1.0, 3.0, size=n)
-    return {i + 1: (float(xy[i, 0]), float(xy[i, 1]), float(z[i])) for i in range(n)}
-
-
-def assert_valid(plan: Plan, shape: Shape) -> None:
-    violations = validate_plan(plan, shape)
-    assert violations == [], "\n".join(v.message for v in violations[:5])
 
 
 @pytest.mark.slow(expected_s=48)

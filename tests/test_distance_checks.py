@@ -17,7 +17,7 @@ from planner.assignment import best_translation, cell_positions, reference_place
 from planner.plan import DockAction, Plan
 from planner.random_shapes import random_polyomino
 from planner.shapes import load_shape
-from tests.test_distance import random_starts
+from tests.support.plans import random_starts
 
 
 def brute_force_reference(points: np.ndarray, offsets: np.ndarray) -> float:

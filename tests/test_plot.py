@@ -8,12 +8,8 @@ from planner.api import make_plan
 from planner.plan import Plan, UndockAction
 from planner.plot import connections_over_steps, plan_figure, undock_pieces
 from planner.reconfigure import plan_reconfiguration
-from planner.shapes import Shape, Structure, StructureModule, load_shape
-
-
-def structure_of(shape: Shape) -> Structure:
-    plan = make_plan(shape)
-    return Structure(tuple(StructureModule(m.id, m.cell, m.heading) for m in plan.modules))
+from planner.shapes import load_shape
+from tests.support.plans import structure_of
 
 
 def square_to_horseshoe() -> Plan:

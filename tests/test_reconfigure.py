@@ -9,26 +9,14 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from planner.api import make_plan
 from planner.errors import InputError
 from planner.geometry import Direction
 from planner.plan import Plan, load_plan
 from planner.random_shapes import random_polyomino
 from planner.reconfigure import plan_reconfiguration
-from planner.shapes import Shape, Structure, StructureModule, load_shape, parse_shape
-from planner.validate import validate_plan
+from planner.shapes import Structure, StructureModule, load_shape, parse_shape
 from tests.support.cli import run_gcs, run_main
-
-
-def structure_of(shape: Shape) -> Structure:
-    """The structure a steps plan of `shape` leaves behind (cells and headings)."""
-    plan = make_plan(shape)
-    return Structure(tuple(StructureModule(m.id, m.cell, m.heading) for m in plan.modules))
-
-
-def assert_valid(plan: Plan, target: Shape) -> None:
-    violations = validate_plan(plan, target)
-    assert violations == [], "\n".join(v.message for v in violations[:5])
+from tests.support.plans import assert_valid, structure_of
 
 
 def kept_attached(plan: Plan) -> set[int]:

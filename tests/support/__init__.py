@@ -7,6 +7,7 @@
 - `agents`: the agent exchange's test ground station (`AgentHarness`) and an agent without a
   vehicle;
 - `cli`: `modquad-gcs` as its own process or in this one;
+- `plans`: the planner tests' checks (`assert_valid`, `structure_of`, `random_starts`);
 - `demo`: the whole demo run in a test's directory (`run_test_demo`);
 - `waiting`: waiting for a condition with a timeout (`wait_until`, `wait_for`);
 - `fault_proxy`, `mavlink_fuzz`, `docked_sitl`: a lossy-link proxy, a MAVLink fuzzer and a
