@@ -234,29 +234,35 @@ class Processes:
                 child.process.stdout.close()
 
 
-def wait_for_sitl_ready(child: Child, timeout: float) -> str:
-    """The simulator's ready line (sitl_mock/sim.py READY_PREFIX) from the child's stdout (a
-    pipe), once it prints it; RuntimeError if it exits first, TimeoutError after `timeout`."""
-    assert child.process.stdout is not None
-    fd = child.process.stdout.fileno()
+def wait_for_line(
+    process: subprocess.Popen, prefix: str, timeout: float, name: str, log_path: Path | None = None
+) -> str:
+    """The first line `process` writes to its stdout (a pipe) that starts with `prefix`:
+    RuntimeError if it exits first (quoting the end of its log at `log_path`), TimeoutError if
+    none comes within `timeout` seconds."""
+    assert process.stdout is not None, f"{name}: stdout is not a pipe"
+    fd = process.stdout.fileno()
     deadline = time.monotonic() + timeout
     buffer = b""
     while time.monotonic() < deadline:
-        if child.process.poll() is not None:
-            raise RuntimeError(
-                f"modquad-sitl exited with {child.process.returncode}: "
-                + child.log_path.read_text(errors="replace").strip()[-300:]
-            )
-        ready, _, _ = select.select([fd], [], [], 0.1)
-        if ready:
-            buffer += os.read(fd, 4096)
-            for line in buffer.decode(errors="replace").splitlines():
-                if line.startswith(READY_PREFIX):
-                    return line
-    raise TimeoutError(f"modquad-sitl not ready within {timeout:g} s")
+        if process.poll() is not None:
+            log = ""
+            if log_path is not None:
+                log = ": " + log_path.read_text(errors="replace").strip()[-300:]
+            raise RuntimeError(f"{name} exited with {process.returncode} before ready{log}")
+        readable, _, _ = select.select([fd], [], [], 0.1)
+        if not readable:
+            continue
+        buffer += os.read(fd, 4096)
+        for line in buffer.decode(errors="replace").splitlines():
+            if line.startswith(prefix):
+                return line
+    raise TimeoutError(f"{name} not ready within {timeout:g} s")
 
 
-_wait_ready = wait_for_sitl_ready  # the old name, until the tests import the new one
+def wait_for_sitl_ready(child: Child, timeout: float) -> str:
+    """The simulator's ready line (sitl_mock/sim.py READY_PREFIX), once it prints it."""
+    return wait_for_line(child.process, READY_PREFIX, timeout, "modquad-sitl", child.log_path)
 
 
 # ---------------------------------------------------------------- the demo
@@ -339,7 +345,7 @@ def run_demo(
     """Run the whole demo; returns the report (also written to options.report). `on_step` is
     called as each step starts; `fleet_port`: where the simulator and agents send, given the
     ground station's port (default: there; tests and benchmarks put a fault proxy between,
-    tests/fault_proxy.py)."""
+    tests/support/fault_proxy.py)."""
     shape = load_shape(options.shape)
     n = len(shape) + options.spares
     log_dir = Path(options.log_dir or tempfile.mkdtemp(prefix="modquad-demo-"))

@@ -1,6 +1,6 @@
 """Agents flying `modquad-sitl` vehicles, all as separate processes over real MAVLink and Zenoh.
 
-A phased mission goes to each agent over the documented exchange (tests/agent_harness.py);
+A phased mission goes to each agent over the documented exchange (tests/support/agents.py);
 the simulator's own ground-station link shows what the vehicles do (offboard mode kept, no
 failsafe while the agents wait at a barrier), and its Zenoh event stream shows the dock.
 Each agent's camera and latch sensor are chosen by name (`--camera sim --latch-sensor sim`):
@@ -21,9 +21,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import pytest
-from agent_harness import AGENT_UP_TIMEOUT_S, AgentHarness, free_udp_port
 from pymavlink.dialects.v20 import common as mavlink
-from sitl_helpers import GroundStation, Sitl, px4_mode, running_sitl
 
 from onboard.interfaces.enums import WORLD_EVENTS_KEY, Px4MainMode
 from onboard.interfaces.faces import Face
@@ -41,6 +39,10 @@ from onboard.interfaces.phases import (
     offset_to_global,
 )
 from onboard.interfaces.zenoh_session import open_session
+from tests.support.agents import AGENT_UP_TIMEOUT_S, AgentHarness
+from tests.support.ground_station import GroundStation, px4_mode
+from tests.support.ports import free_tcp_port
+from tests.support.sitl import Sitl, running_sitl
 
 ORIGIN = (47.397742, 8.545594)  # the simulator's default origin (sitl_mock/world.py)
 ALTITUDE = 1.5
@@ -82,7 +84,7 @@ def _start_agent(sitl: Sitl, vid: int, harness: AgentHarness, zenoh: str) -> sub
 
 @contextlib.contextmanager
 def fleet(vehicles: int, seed: int) -> Iterator[Fleet]:
-    endpoint = f"tcp/127.0.0.1:{free_udp_port()}"
+    endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
     with running_sitl(vehicles, "--zenoh", endpoint, "--seed", str(seed)) as sitl:
         session = open_session(connect=[endpoint], mode="client")
         events: list[dict[str, Any]] = []

@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import json
 import math
-import socket
 import threading
 from pathlib import Path
 
@@ -31,6 +30,7 @@ from onboard.opencv_camera import OpenCvCamera
 from onboard.vision import TagDetector
 from sitl_mock.bodies import ModulePose, WorldSnapshot
 from sitl_mock.camera import Renderer, SensorModel, SimCamera
+from tests.support.ports import free_tcp_port
 
 CAL = default_calibration()
 Z = 1.5
@@ -256,12 +256,6 @@ def test_cameras_are_chosen_by_name_or_else_are_opencv_devices() -> None:
         assert isinstance(device, OpenCvCamera) and device.read() is None
     finally:
         device.close()
-
-
-def free_tcp_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def test_sim_camera_over_zenoh_and_calibration_query(detector: TagDetector) -> None:

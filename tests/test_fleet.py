@@ -18,6 +18,7 @@ from gcs.fleet import Fleet, FleetEvent, FleetSession
 from gcs.link import LinkHub
 from onboard.interfaces.enums import px4_mode_name
 from onboard.interfaces.phases import AgentStatus, DockState, ModeWord, PhaseKind
+from tests.support.sitl import running_sitl
 
 ROOT = Path(__file__).resolve().parents[1]
 PEER = ("127.0.0.1", 40000)
@@ -331,11 +332,11 @@ def test_fleet_command_shows_the_generated_vehicles(tmp_path: Path) -> None:
         listening = gcs.stderr.readline()
         assert listening.startswith("listening on "), listening
         targets = [url.removeprefix("udpin:").rstrip(",") for url in listening.split()[2:]]
-        cmd = [sys.executable, str(ROOT / "benchmarks" / "gcs.py"), "generate", "--systems", "3"]
+        cmd = [sys.executable, "-m", "benchmarks.ground_station", "generate", "--systems", "3"]
         for target in targets:
             cmd += ["--target", target]
         generator = subprocess.Popen(
-            [*cmd, "--duration", "6", "--agents"], stdout=subprocess.DEVNULL
+            [*cmd, "--duration", "6", "--agents"], cwd=ROOT, stdout=subprocess.DEVNULL
         )
         out, err = gcs.communicate(timeout=60)
     finally:
@@ -360,8 +361,7 @@ def test_fleet_command_shows_the_generated_vehicles(tmp_path: Path) -> None:
 
 
 def test_fleet_command_shows_the_simulators_vehicles() -> None:
-    sitl_helpers = pytest.importorskip("sitl_helpers")
-    with sitl_helpers.running_sitl(3, offboard=False) as sitl:
+    with running_sitl(3, offboard=False) as sitl:
         done = subprocess.run(
             [
                 sys.executable,
