@@ -10,8 +10,6 @@ connections made per step.
     python3 examples/plan_shape.py my_shape.txt --out my_shape.png
 """
 
-from __future__ import annotations
-
 import argparse
 from pathlib import Path
 

@@ -9,8 +9,6 @@ it like any other log. Make both with a demo, then summarise them:
     python3 examples/read_run_logs.py events.jsonl run.tlog
 """
 
-from __future__ import annotations
-
 import argparse
 from collections import Counter
 
