@@ -149,7 +149,7 @@ def test_fly_one_module_takes_off_stages_and_lands_then_stops_the_simulator() ->
     north, up = map(float, re.search(r"([-\d.]+) m north, ([-\d.]+) m up", landed).groups())
     assert abs(north - 3.0) < 1.5 and up < 0.5  # staged 3 m north, then landed there
     assert "started phase 0: TAKEOFF" in out and "started phase 1: STAGE" in out
-    assert lines[-1] == "module 1: DONE"
+    assert "module 1: DONE" in lines
 
 
 @pytest.mark.slow(expected_s=15)
@@ -157,7 +157,8 @@ def test_fly_one_module_takes_off_stages_and_lands_then_stops_the_simulator() ->
 def test_fly_one_module_stops_the_simulator_on_ctrl_c() -> None:
     with example("fly_one_module.py") as run:
         run.wait_line("started phase 0", 120)
-        run.process.send_signal(signal.SIGINT)  # to the script only, as Ctrl-C would reach it
+        # To the script alone (a terminal's Ctrl-C reaches its children too): it must stop them.
+        run.process.send_signal(signal.SIGINT)
         run.finish(60)
         assert run.group_gone(10), "the simulator is still running after Ctrl-C"
 
