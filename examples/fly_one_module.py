@@ -26,17 +26,13 @@ def simulator(agent_port: int, speed: str) -> Iterator[None]:
     """`modquad-sitl --vehicles 1` sending its offboard link to our agent, from its ready line."""
     command = [sys.executable, "-m", "sitl_mock.sim", "--vehicles", "1", "--speed", speed]
     command += ["--offboard-port-base", str(agent_port - 1), "--gcs-port", "0"]
-    sim = subprocess.Popen(command, stdout=subprocess.PIPE, text=True)
-    try:
-        if not any(line.startswith("modquad-sitl: ready") for line in sim.stdout or ()):
-            raise RuntimeError(f"modquad-sitl exited with {sim.wait()} before it was ready")
-        yield
-    finally:
-        sim.terminate()  # it closes its links and exits
-        with contextlib.suppress(subprocess.TimeoutExpired):
-            sim.wait(10)
-        sim.kill()  # nothing if it has exited
-        sim.wait()
+    with subprocess.Popen(command, stdout=subprocess.PIPE, text=True) as sim:
+        try:
+            if not any(line.startswith("modquad-sitl: ready") for line in sim.stdout or ()):
+                raise RuntimeError(f"modquad-sitl exited with {sim.wait()} before it was ready")
+            yield
+        finally:
+            sim.terminate()  # it closes its links and exits; leaving `with` waits for that
 
 
 async def until(condition: Callable[[], bool], timeout_s: float) -> None:

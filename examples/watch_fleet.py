@@ -1,10 +1,10 @@
 """Watch the fleet and its events over Zenoh: print what arrives, for a number of seconds.
 
-Everything the stack publishes is under `modquad/` (docs/PROTOCOL.md, "Zenoh keys"): the
-simulator's world truth and events (`modquad-sitl --zenoh ENDPOINT`), each agent's state, and
-the ground station's fleet state and events (`modquad-gcs fleet --zenoh ENDPOINT`). One
-subscriber takes them all. Events are printed as they come; a state (sent several times a
-second) when what it says changed, at most once a second per key. Try it beside a demo, or:
+The stack publishes under `modquad/` (docs/PROTOCOL.md, "Zenoh keys"): the simulator its world
+truth and events (`modquad-sitl --zenoh`), each agent its state, the ground station the fleet
+and its events (`modquad-gcs fleet --zenoh`). One subscriber takes them all. Events are printed
+as they come, a state (sent many times a second) when it changed, at most once a second per
+key. Try it beside a demo, or:
 
     modquad-sitl --vehicles 2 --zenoh tcp/127.0.0.1:7447 &
     modquad-gcs fleet --zenoh tcp/127.0.0.1:7447 &
@@ -17,29 +17,27 @@ import queue
 import time
 from collections import Counter
 
-from gcs.state_publisher import EVENTS_KEY as GCS_EVENTS_KEY
-from gcs.state_publisher import FLEET_KEY
-from sitl_mock.bodies import EVENTS_KEY as SIM_EVENTS_KEY
-from sitl_mock.bodies import WORLD_KEY, WorldSnapshot
+from gcs import state_publisher as gcs_keys  # the ground station's keys
+from sitl_mock import bodies as sim_keys  # the simulator's
 from sitl_mock.zenoh_session import open_session
 
 
 def describe(key: str, payload: bytes) -> str:
-    if key == WORLD_KEY:
-        world = WorldSnapshot.from_bytes(payload)
+    if key == sim_keys.WORLD_KEY:
+        world = sim_keys.WorldSnapshot.from_bytes(payload)
         where = ", ".join(f"{m.id} at ({m.x:.1f}, {m.y:.1f}, {m.z:.1f})" for m in world.modules)
         return f"world t={world.t:.1f} s, structures {world.structures}: {where}"
     data = json.loads(payload)
-    if key == FLEET_KEY:
+    if key == gcs_keys.FLEET_KEY:
         vehicles = [
             f"vehicle {v['sysid']} {v['mode']} {'armed' if v['armed'] else 'disarmed'}"
             f" agent {(v['agent'] or {}).get('phase', '-')}"
             for v in data["vehicles"]
         ]
         return "fleet: " + ("; ".join(vehicles) or "no vehicle yet")
-    if key == GCS_EVENTS_KEY:
+    if key == gcs_keys.EVENTS_KEY:
         return f"gcs event: {data['kind']} vehicle {data['sysid']} {data['detail']}"
-    if key == SIM_EVENTS_KEY:
+    if key == sim_keys.EVENTS_KEY:
         return f"sim event: {data.pop('type', '?')} {data}"
     if key.startswith("modquad/sim/latch/"):
         latched = {face: other for face, other in data["faces"].items() if other is not None}
@@ -47,8 +45,6 @@ def describe(key: str, payload: bytes) -> str:
     if key.startswith("modquad/agent/") and key.endswith("/state"):
         phase = f"phase {data['seq']} {data['phase']}" if data["phase"] else "no mission"
         return f"agent {data['id']}: {data['status']} {phase}"
-    if key.startswith("modquad/agent/") and key.endswith("/failsafe"):
-        return f"agent {data['id']} failsafe: {data['state']}, {data['reason']}"
     return f"{key}: {data}"
 
 
@@ -76,7 +72,7 @@ def main() -> int:
             counts[key] += 1
             text, now = describe(key, payload), time.monotonic()
             last_time, last_text = printed.get(key, (float("-inf"), ""))
-            is_event = key in (GCS_EVENTS_KEY, SIM_EVENTS_KEY)
+            is_event = key in (gcs_keys.EVENTS_KEY, sim_keys.EVENTS_KEY)
             if is_event or (text != last_text and now - last_time >= 1.0):
                 printed[key] = (now, text)
                 print(text, flush=True)
