@@ -61,6 +61,8 @@ async def fly(agent: Agent) -> AgentStatus:
             _, north = global_to_offset(*home, t.latitude_deg, t.longitude_deg)
             where = f"{north:.1f} m north, {t.relative_altitude_m:.1f} m up"
             print(f"  {agent.status.name} at phase {agent.seq}, {where}")
+            if agent.status is AgentStatus.FAILED:
+                break  # it hovers; its reason went to the ground station as a STATUSTEXT
         return agent.status
     finally:
         stop.set()
