@@ -62,7 +62,7 @@ async def fly(agent: Agent) -> AgentStatus:
             where = f"{north:.1f} m north, {t.relative_altitude_m:.1f} m up"
             print(f"  {agent.status.name} at phase {agent.seq}, {where}")
             if agent.status is AgentStatus.FAILED:
-                break  # it hovers; its reason went to the ground station as a STATUSTEXT
+                break  # it hovers; why is in its log (stderr)
         return agent.status
     finally:
         stop.set()
