@@ -18,7 +18,14 @@ import sys
 from collections.abc import Callable, Iterator
 
 from onboard.agent import Agent, build_parser, hosted_args
-from onboard.phases import AgentStatus, Land, Stage, Takeoff, global_to_offset, offset_to_global
+from onboard.interfaces.phases import (
+    AgentStatus,
+    Land,
+    Stage,
+    Takeoff,
+    global_to_offset,
+    offset_to_global,
+)
 
 
 @contextlib.contextmanager

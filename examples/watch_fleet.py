@@ -17,27 +17,27 @@ import queue
 import time
 from collections import Counter
 
-from gcs import state_publisher as gcs_keys  # the ground station's keys
-from sitl_mock import bodies as sim_keys  # the simulator's
-from sitl_mock.zenoh_session import open_session
+from onboard.interfaces import enums as keys  # every Zenoh key of the stack
+from onboard.interfaces.zenoh_session import open_session
+from sitl_mock.bodies import WorldSnapshot
 
 
 def describe(key: str, payload: bytes) -> str:
-    if key == sim_keys.WORLD_KEY:
-        world = sim_keys.WorldSnapshot.from_bytes(payload)
+    if key == keys.WORLD_KEY:
+        world = WorldSnapshot.from_bytes(payload)
         where = ", ".join(f"{m.id} at ({m.x:.1f}, {m.y:.1f}, {m.z:.1f})" for m in world.modules)
         return f"world t={world.t:.1f} s, structures {world.structures}: {where}"
     data = json.loads(payload)
-    if key == gcs_keys.FLEET_KEY:
+    if key == keys.FLEET_KEY:
         vehicles = [
             f"vehicle {v['sysid']} {v['mode']} {'armed' if v['armed'] else 'disarmed'}"
             f" agent {(v['agent'] or {}).get('phase', '-')}"
             for v in data["vehicles"]
         ]
         return "fleet: " + ("; ".join(vehicles) or "no vehicle yet")
-    if key == gcs_keys.EVENTS_KEY:
+    if key == keys.FLEET_EVENTS_KEY:
         return f"gcs event: {data['kind']} vehicle {data['sysid']} {data['detail']}"
-    if key == sim_keys.EVENTS_KEY:
+    if key == keys.WORLD_EVENTS_KEY:
         return f"sim event: {data.pop('type', '?')} {data}"
     if key.startswith("modquad/sim/latch/"):
         latched = {face: other for face, other in data["faces"].items() if other is not None}
@@ -72,7 +72,7 @@ def main() -> int:
             counts[key] += 1
             text, now = describe(key, payload), time.monotonic()
             last_time, last_text = printed.get(key, (float("-inf"), ""))
-            is_event = key in (gcs_keys.EVENTS_KEY, sim_keys.EVENTS_KEY)
+            is_event = key in (keys.FLEET_EVENTS_KEY, keys.WORLD_EVENTS_KEY)
             if is_event or (text != last_text and now - last_time >= 1.0):
                 printed[key] = (now, text)
                 print(text, flush=True)

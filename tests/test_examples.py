@@ -20,13 +20,13 @@ from pathlib import Path
 
 import pytest
 from pymavlink.dialects.v20 import common as mavlink
-from sitl_helpers import running_sitl
 
-from gcs.demo import free_tcp_port
 from gcs.events import EventLog
 from gcs.tlog import TlogWriter
 from planner.api import make_plan
 from planner.shapes import parse_shape
+from tests.support.ports import free_tcp_port
+from tests.support.sitl import running_sitl
 
 EXAMPLES = Path(__file__).resolve().parents[1] / "examples"
 RUN_HERE = ("plan_shape.py", "fly_one_module.py", "watch_fleet.py", "read_run_logs.py")

@@ -15,7 +15,17 @@ def test_ruff_check_is_clean() -> None:
     if ruff is None:
         pytest.skip("ruff is not installed")
     result = subprocess.run(
-        [ruff, "check", "planner", "gcs", "onboard", "sitl_mock", "tests", "benchmarks"],
+        [
+            ruff,
+            "check",
+            "planner",
+            "gcs",
+            "onboard",
+            "sitl_mock",
+            "tests",
+            "benchmarks",
+            "examples",
+        ],
         cwd=ROOT,
         capture_output=True,
         text=True,
