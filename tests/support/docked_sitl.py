@@ -16,11 +16,10 @@ import signal
 import sys
 from collections.abc import Sequence
 
+from onboard.interfaces.faces import MODULE_WIDTH_M
 from planner.shapes import load_structure
 from sitl_mock.sim import Simulator, parse_options
 from sitl_mock.world import World
-
-WIDTH_M = 0.5
 
 
 def docked_layout(structure_path: str) -> list[tuple[float, float, float]]:
@@ -28,7 +27,8 @@ def docked_layout(structure_path: str) -> list[tuple[float, float, float]]:
     if [m.id for m in modules] != list(range(1, len(modules) + 1)):
         raise SystemExit("docked_sitl: module ids must be 1..N")
     return [
-        (m.cell[0] * WIDTH_M, m.cell[1] * WIDTH_M, math.radians(m.heading.yaw_deg)) for m in modules
+        (m.cell[0] * MODULE_WIDTH_M, m.cell[1] * MODULE_WIDTH_M, math.radians(m.heading.yaw_deg))
+        for m in modules
     ]
 
 

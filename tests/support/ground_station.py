@@ -11,6 +11,8 @@ from typing import Any
 
 from pymavlink.dialects.v20 import common as mavlink
 
+from onboard.interfaces.enums import px4_modes
+
 
 class GroundStation:
     """A minimal MAVLink ground station on one UDP port, like QGC on 14550.
@@ -129,4 +131,4 @@ class GroundStation:
 
 def px4_mode(heartbeat: mavlink.MAVLink_message) -> tuple[int, int]:
     """(main, sub) PX4 mode of a HEARTBEAT."""
-    return (heartbeat.custom_mode >> 16) & 0xFF, (heartbeat.custom_mode >> 24) & 0xFF
+    return px4_modes(heartbeat.custom_mode)
