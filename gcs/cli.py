@@ -23,6 +23,8 @@ COMMAND_MODULES = (
     "gcs.commands.demo",
     "gcs.commands.keys",
     "gcs.commands.resume",
+    "gcs.commands.view",
+    "gcs.commands.replay",
 )
 
 EXIT_BAD_INPUT = 2

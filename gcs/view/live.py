@@ -34,6 +34,7 @@ from typing import Any
 import rerun as rr
 import rerun.blueprint as rrb
 
+from gcs.demo import free_tcp_port
 from gcs.view.feed import ZenohFeed
 from gcs.view.panel import StatusPanel
 from gcs.view.scene import DEFAULT_HFOV_DEG, FleetScene
@@ -62,12 +63,6 @@ def blueprint() -> rrb.Blueprint:
         ),
         collapse_panels=True,
     )
-
-
-def _free_tcp_port(host: str) -> int:
-    with socket.socket() as s:
-        s.bind((host, 0))
-        return s.getsockname()[1]
 
 
 def _load_plan(plan: Any) -> Any:
@@ -161,7 +156,7 @@ class LiveView(_ViewBase):
         self.viewer: subprocess.Popen[bytes] | None = None
         self.panel: StatusPanel | None = None
         try:
-            grpc_port, web_port = _free_tcp_port(host), _free_tcp_port(host)
+            grpc_port, web_port = free_tcp_port(), free_tcp_port()
             self.relay_url = f"rerun+http://{host}:{grpc_port}/relay"
             self.viewer = start_viewer(host, grpc_port, web_port)
             self.viewer_url = f"http://{host}:{web_port}/?url={self.relay_url}"
