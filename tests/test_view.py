@@ -1,0 +1,154 @@
+"""The view's recording and the assembly's plain progress (gcs/view, gcs/progress.py).
+
+A short flight with the real physics (`sitl_mock.world.World`) and the real world publisher on
+Zenoh; a `Recorder` connects as a client, like `modquad-gcs view --record` or the demo's; the
+recording is read back (`gcs.view.readback`): every module's track, every dock, camera frames.
+"""
+
+from __future__ import annotations
+
+import io
+import math
+import time
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+
+pytest.importorskip("rerun", reason="rerun-sdk is not installed (pip install -e '.[test]')")
+
+from gcs.demo import free_tcp_port
+from gcs.view import Recorder
+from gcs.view.readback import read_recording
+from onboard.camera_publisher import CameraPublisher
+from sitl_mock.world import MotionTarget, World
+from sitl_mock.world_publisher import WorldPublisher
+from sitl_mock.zenoh_session import open_session
+
+ALT = 2.0
+NAN = math.nan
+WAIT_S = 30.0
+
+
+def wait_for(condition, timeout_s: float = WAIT_S, what: str = "condition") -> None:
+    deadline = time.monotonic() + timeout_s
+    while not condition():
+        if time.monotonic() > deadline:
+            raise AssertionError(f"{what} not reached within {timeout_s} s")
+        time.sleep(0.02)
+
+
+class PacedFlight:
+    """Steps a quiet world about 5x faster than real time and publishes it, like modquad-sitl."""
+
+    def __init__(self, world: World, publisher: WorldPublisher) -> None:
+        self.world, self.publisher = world, publisher
+        self.events: list[dict] = []
+
+    def run_until(self, done, sim_timeout_s: float) -> None:
+        end = self.world.t + sim_timeout_s
+        while not done():
+            if self.world.t > end:
+                raise AssertionError(f"not reached in {sim_timeout_s} s sim time: {self.events}")
+            for _ in range(5):
+                events = self.world.step(0.01)
+                self.events += events
+                self.publisher.publish_events(events)
+            self.publisher.publish()
+            time.sleep(0.01)  # pacing: the world's clock, not a wait for anything
+
+
+def test_recording_holds_every_track_every_dock_and_camera_frames(tmp_path) -> None:
+    endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
+    world = World(3, layout=[(0, 0, 0), (1.2, 0, 0), (0, 3, 0)], gps_noise_m=0.0, wind=False)
+    publisher = WorldPublisher(world, listen=[endpoint])
+    agent_session = open_session(connect=[endpoint], mode="client")
+    path = tmp_path / "run.rrd"
+    recorder = Recorder(path, endpoint)
+    flight = PacedFlight(world, publisher)
+    camera = CameraPublisher(agent_session, 1, max_hz=50.0)
+    try:
+        flight.run_until(lambda: recorder.status()["frames"] > 0, 20.0)  # subscribed
+        for vid in (1, 2, 3):
+            world.set_armed(vid, True)
+            p = world.truth(vid)
+            world.command(vid, MotionTarget(position=(p.x, p.y, ALT), yaw=0.0))
+        flight.run_until(lambda: all(abs(world.truth(v).z - ALT) < 1e-3 for v in (1, 2, 3)), 20)
+        # Module 1's front closes on module 2's back at 0.1 m/s: one dock.
+        world.command(1, MotionTarget(position=(NAN, NAN, ALT), velocity=(0.1, 0, NAN), yaw=0.0))
+        flight.run_until(lambda: any(e["type"] == "dock" for e in flight.events), 20.0)
+        frame = np.full((120, 160), 90, np.uint8)
+        corners = [(60, 40), (100, 40), (100, 80), (60, 80)]
+        frame[40:80, 60:100] = 255
+        pose = {"along": 0.31, "cross": 0.002, "vertical": -0.004, "yaw_deg": 0.4}
+        wait_for(lambda: camera.publish(frame, world.t, tag_id=2, corners=corners, pose=pose))
+        flight.run_until(lambda: recorder.status()["camera_frames"] > 0, 20.0)
+        flight.run_until(lambda: recorder.status()["docks"] >= 1, 20.0)
+    finally:
+        recorder.close()
+        camera.close()
+        agent_session.close()
+        publisher.close()
+    docks = [e for e in flight.events if e["type"] == "dock"]
+    assert len(docks) == 1
+    record = read_recording(tmp_path)  # the run's folder, as `modquad-gcs replay RUN` takes it
+    assert sorted(record.tracks) == [1, 2, 3]
+    for vid, track in record.tracks.items():
+        assert len(track) >= 5, vid
+        assert track[-1][3] == pytest.approx(ALT, abs=0.05), vid  # it took off
+    assert record.tracks[1][-1][1] > record.tracks[1][0][1] + 0.1  # module 1 flew +x
+    assert len(record.events["dock"]) == len(docks)
+    assert "[1, 2]" in record.events["dock"][0]
+    assert record.camera_frames == {1: 1}
+    assert record.camera_detections == {1: 1}
+
+
+class FakeAssembly:
+    def __init__(self) -> None:
+        self.state = SimpleNamespace(phase="planning", message="", steps=[], failures=[])
+
+
+def test_plain_progress_prints_one_line_per_step_start_end_dock_and_failure() -> None:
+    from gcs.progress import PlainProgress
+
+    assembly = FakeAssembly()
+    plain = PlainProgress()
+    assert plain.lines(assembly) == ["assembly: planning"]  # type: ignore[arg-type]
+    s = assembly.state
+    s.phase = "step 1"
+    s.steps.append(SimpleNamespace(step=1, started=10.0, ended=None, done=0, total=2))
+    assert plain.lines(assembly) == ["assembly: step 1 started (0/2 docks)"]  # type: ignore[arg-type]
+    s.steps[0].done = 2
+    s.steps[0].ended = 41.5
+    s.failures.append(SimpleNamespace(module=5, vehicle=7, step=1, reason="no tag", replaced_by=9))
+    assert plain.lines(assembly) == [  # type: ignore[arg-type]
+        "assembly: step 1 dock 1/2",
+        "assembly: step 1 dock 2/2",
+        "assembly: step 1 ended 2/2 in 31.5 s",
+        "assembly: FAILURE module 5 (vehicle 7) at step 1: no tag, replaced by vehicle 9",
+    ]
+    s.phase, s.message = "assembled", "2 docks"
+    assert plain.lines(assembly) == ["assembly: assembled: 2 docks"]  # type: ignore[arg-type]
+    assert plain.lines(assembly) == []  # type: ignore[arg-type]
+
+
+def test_progress_view_off_a_terminal_writes_plain_lines_to_its_console() -> None:
+    from rich.console import Console
+
+    from gcs.progress import ProgressView
+
+    assembly = FakeAssembly()
+    out = io.StringIO()
+    console = Console(file=out)  # a StringIO is not a terminal
+    assert not console.is_terminal
+    with ProgressView(assembly, console):  # type: ignore[arg-type]
+        wait_for(lambda: "assembly: planning" in out.getvalue(), 5.0, "the first plain line")
+        assembly.state.phase = "step 1"
+        assembly.state.steps.append(
+            SimpleNamespace(step=1, started=0.0, ended=None, done=1, total=1)
+        )
+    assert out.getvalue().splitlines() == [
+        "assembly: planning",
+        "assembly: step 1 started (0/1 docks)",
+        "assembly: step 1 dock 1/1",
+    ]
