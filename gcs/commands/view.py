@@ -3,7 +3,7 @@ the live view of a running fleet, from its Zenoh state (simulator truth when a s
 publishes it, else the ground station's GPS estimates from `modquad-gcs fleet --zenoh`).
 
 Serves a page on 127.0.0.1 (Rerun's web viewer beside a status table) and prints its address
-on stdout as `view: URL`; with --record it also writes the recording. Runs until Ctrl-C or the
+on stdout as `view: URL` (then `viewer: URL`, Rerun's viewer alone); with --record it also writes the recording. Runs until Ctrl-C or the
 end of --duration. Exit 0; 2 for a bad endpoint, plan or duration (one line on stderr).
 """
 
@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import argparse
 import math
-import sys
 import threading
 from typing import Any
 
@@ -57,7 +56,7 @@ def run(args: argparse.Namespace) -> int:
     except Exception as exc:  # zenoh.ZError: bad endpoint or nothing there
         raise InputError(f"--zenoh {args.zenoh}: {error_reason(exc)}") from None
     print(f"view: {view.url}", flush=True)
-    print(f"viewer: {view.viewer_url}", file=sys.stderr, flush=True)
+    print(f"viewer: {view.viewer_url}", flush=True)
     try:
         threading.Event().wait(args.duration)
     except KeyboardInterrupt:

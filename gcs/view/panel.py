@@ -1,6 +1,7 @@
 """The companion page: Rerun's web viewer (an iframe) beside a plain status table that any
-browser, script or test can read (``/status.json``), served on 127.0.0.1 by the standard
-library. Nothing on the page is fetched from outside this machine."""
+browser, script or test can read (``/status.json``; ``/?no-viewer`` shows the table alone),
+served on 127.0.0.1 by the standard library. Nothing on the page is fetched from outside this
+machine."""
 
 from __future__ import annotations
 
@@ -21,7 +22,7 @@ td, th { border-bottom: 1px solid #ccc; padding: 1px 4px; text-align: left; }
 .lost { color: #b00; font-weight: bold; }
 </style></head>
 <body>
-<iframe id="viewer" src="__VIEWER__"></iframe>
+<iframe id="viewer"></iframe>
 <div id="side">
 <div id="step">step: -</div>
 <div id="counts">docks 0, collisions 0</div>
@@ -31,6 +32,13 @@ td, th { border-bottom: 1px solid #ccc; padding: 1px 4px; text-align: left; }
 <h4>events</h4><ul id="events"></ul>
 </div>
 <script>
+// ?no-viewer: the table alone (Rerun's viewer draws in software on a machine with no GPU and
+// can take a whole core; scripts and tests that read the table need none of it).
+if (new URLSearchParams(location.search).has("no-viewer")) {
+  document.getElementById("viewer").remove();
+} else {
+  document.getElementById("viewer").src = "__VIEWER__";
+}
 async function refresh() {
   try {
     const s = await (await fetch("status.json", {cache: "no-store"})).json();
