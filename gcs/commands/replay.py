@@ -12,7 +12,6 @@ from __future__ import annotations
 import argparse
 import os
 import subprocess
-import sys
 from typing import Any
 
 from planner.errors import InputError
@@ -38,7 +37,7 @@ def register(subparsers: Any) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from gcs.demo import free_tcp_port
-    from gcs.view.live import VIEWER_ENV, start_viewer, stop_viewer
+    from gcs.view.live import VIEWER_ENV, start_viewer, stop_viewer, viewer_binary
     from gcs.view.readback import read_recording, recording_path
 
     try:
@@ -57,7 +56,7 @@ def run(args: argparse.Namespace) -> int:
         print(f"  camera frames: {frames} ({sum(record.camera_detections.values())} with a tag)")
         return 0
     if args.native:
-        command = [sys.executable, "-m", "rerun", str(path)]
+        command = [viewer_binary(), str(path)]
         return subprocess.call(command, env={**os.environ, **VIEWER_ENV})
     grpc_port = free_tcp_port()
     web_port = args.port or free_tcp_port()

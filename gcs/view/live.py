@@ -186,11 +186,29 @@ def start_live_view(endpoint: str, **options: Any) -> LiveView:
     return LiveView(endpoint, **options)
 
 
+def viewer_binary() -> str:
+    """The ``rerun`` executable in the ``rerun-sdk`` wheel (``RERUN_CLI_PATH`` overrides it).
+    Started directly: ``python -m rerun`` is a wrapper that leaves the binary running when it
+    is itself terminated."""
+    import rerun_cli
+
+    return os.environ.get("RERUN_CLI_PATH") or str(Path(rerun_cli.__file__).with_name("rerun"))
+
+
+def _die_with_parent() -> None:
+    """In the child, before exec: SIGTERM it when the ground station dies, even by SIGKILL."""
+    import ctypes
+    import signal
+
+    PR_SET_PDEATHSIG = 1
+    ctypes.CDLL(None, use_errno=True).prctl(PR_SET_PDEATHSIG, signal.SIGTERM)
+
+
 def start_viewer(
     host: str, grpc_port: int, web_port: int, files: list[str] | None = None
 ) -> subprocess.Popen[bytes]:
     """Rerun's relay and web viewer as a child process; returns once the page answers."""
-    command = [sys.executable, "-m", "rerun", *(files or []), "--serve-web"]
+    command = [viewer_binary(), *(files or []), "--serve-web"]
     command += ["--bind", host, "--port", str(grpc_port), "--web-viewer-port", str(web_port)]
     process = subprocess.Popen(
         command,
@@ -198,6 +216,7 @@ def start_viewer(
         stdout=subprocess.DEVNULL,
         stderr=subprocess.DEVNULL,
         env={**os.environ, **VIEWER_ENV},
+        preexec_fn=_die_with_parent if sys.platform == "linux" else None,
     )
     deadline = time.monotonic() + VIEWER_READY_TIMEOUT_S
     while time.monotonic() < deadline:
