@@ -12,7 +12,6 @@ import math
 import time
 from types import SimpleNamespace
 
-import numpy as np
 import pytest
 
 pytest.importorskip("rerun", reason="rerun-sdk is not installed (pip install -e '.[test]')")
@@ -21,6 +20,9 @@ from gcs.demo import free_tcp_port
 from gcs.view import Recorder
 from gcs.view.readback import read_recording
 from onboard.camera_publisher import CameraPublisher
+from onboard.vision import TagDetector
+from sitl_mock.calibration import default_calibration
+from sitl_mock.camera import Renderer
 from sitl_mock.world import MotionTarget, World
 from sitl_mock.world_publisher import WorldPublisher
 from sitl_mock.zenoh_session import open_session
@@ -74,14 +76,25 @@ def test_recording_holds_every_track_every_dock_and_camera_frames(tmp_path) -> N
             p = world.truth(vid)
             world.command(vid, MotionTarget(position=(p.x, p.y, ALT), yaw=0.0))
         flight.run_until(lambda: all(abs(world.truth(v).z - ALT) < 1e-3 for v in (1, 2, 3)), 20)
+        # What module 1's camera sees of module 2's back, and the tag found in it: one frame.
+        frame = Renderer().render(world.snapshot(), 1)
+        seen = TagDetector(default_calibration()).detect(frame)
+        assert seen and seen[0].module_id == 2
+        tag = seen[0]
+        pose = {
+            "along": tag.relative.distance_m,
+            "cross": tag.relative.lateral_m,
+            "vertical": tag.relative.vertical_m,
+            "yaw_deg": math.degrees(tag.relative.yaw_rad),
+        }
+        wait_for(
+            lambda: camera.publish(
+                frame, world.t, tag_id=tag.tag_id, corners=tag.corners_px, pose=pose
+            )
+        )
         # Module 1's front closes on module 2's back at 0.1 m/s: one dock.
         world.command(1, MotionTarget(position=(NAN, NAN, ALT), velocity=(0.1, 0, NAN), yaw=0.0))
         flight.run_until(lambda: any(e["type"] == "dock" for e in flight.events), 20.0)
-        frame = np.full((120, 160), 90, np.uint8)
-        corners = [(60, 40), (100, 40), (100, 80), (60, 80)]
-        frame[40:80, 60:100] = 255
-        pose = {"along": 0.31, "cross": 0.002, "vertical": -0.004, "yaw_deg": 0.4}
-        wait_for(lambda: camera.publish(frame, world.t, tag_id=2, corners=corners, pose=pose))
         flight.run_until(lambda: recorder.status()["camera_frames"] > 0, 20.0)
         flight.run_until(lambda: recorder.status()["docks"] >= 1, 20.0)
     finally:
