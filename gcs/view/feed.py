@@ -66,12 +66,14 @@ class ZenohFeed:
         return callback
 
     def _on_world(self, sample: Any) -> None:
+        self.truth_seen = True
+        if not self.scene.world_due():
+            return  # up to 60 snapshots a second arrive; decoding them all was most of the cost
         try:
             snap = WorldSnapshot.from_bytes(sample.payload.to_bytes())
         except (ValueError, TypeError, KeyError):
             self.errors += 1
             return
-        self.truth_seen = True
         self.scene.world(snap)
 
     def _on_fleet(self, sample: Any) -> None:

@@ -132,6 +132,10 @@ class FleetScene:
         self._last_status_log = 0.0
 
     # ------------------------------------------------------------------ world truth
+    def world_due(self) -> bool:
+        """Whether ``world`` would draw now (the feed skips decoding snapshots it would not)."""
+        return time.monotonic() >= self._next_world
+
     def world(self, snap: Any) -> bool:
         """Draw a ``WorldSnapshot`` unless rate-limited; True if drawn."""
         now = time.monotonic()
