@@ -16,6 +16,7 @@ import pytest
 
 pytest.importorskip("rerun", reason="rerun-sdk is not installed (pip install -e '.[test]')")
 
+from gcs.cli import main
 from gcs.demo import free_tcp_port
 from gcs.view import Recorder
 from gcs.view.readback import read_recording
@@ -60,7 +61,7 @@ class PacedFlight:
             time.sleep(0.01)  # pacing: the world's clock, not a wait for anything
 
 
-def test_recording_holds_every_track_every_dock_and_camera_frames(tmp_path) -> None:
+def test_recording_holds_every_track_every_dock_and_camera_frames(tmp_path, capsys) -> None:
     endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
     world = World(3, layout=[(0, 0, 0), (1.2, 0, 0), (0, 3, 0)], gps_noise_m=0.0, wind=False)
     publisher = WorldPublisher(world, listen=[endpoint])
@@ -114,6 +115,18 @@ def test_recording_holds_every_track_every_dock_and_camera_frames(tmp_path) -> N
     assert "[1, 2]" in record.events["dock"][0]
     assert record.camera_frames == {1: 1}
     assert record.camera_detections == {1: 1}
+    assert main(["replay", str(tmp_path), "--summary"]) == 0
+    summary = capsys.readouterr().out
+    assert "3 module tracks" in summary and "events/dock: 1" in summary
+    assert "camera frames: 1 (1 with a tag)" in summary
+
+
+def test_view_and_replay_refuse_bad_input_in_one_line(tmp_path, capsys) -> None:
+    assert main(["replay", str(tmp_path)]) == 2  # a folder with no recording
+    assert main(["view", "--zenoh", "tcp/127.0.0.1:1", "--duration", "1"]) == 2  # nobody there
+    assert main(["view", "--zenoh", "tcp/127.0.0.1:1", "--duration", "0"]) == 2
+    errors = capsys.readouterr().err.strip().splitlines()
+    assert len(errors) == 3 and all(e.startswith("modquad-gcs: error: ") for e in errors), errors
 
 
 class FakeAssembly:

@@ -51,6 +51,8 @@ def run(args: argparse.Namespace) -> int:
         view = start_live_view(
             args.zenoh, plan=args.plan, host=args.host, port=args.port, recording=args.record
         )
+    except InputError:
+        raise  # a bad plan file: its own one-line message
     except (OSError, ValueError) as exc:
         raise InputError(f"view: {exc}") from None
     except Exception as exc:  # zenoh.ZError: bad endpoint or nothing there

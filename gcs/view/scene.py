@@ -279,7 +279,10 @@ class FleetScene:
                 v.mode = entry.get("mode")
                 age = entry.get("heartbeat_age_s")
                 loss = entry.get("loss") or 0.0
-                v.link = "LOST" if entry.get("lost") else f"{age:.1f}s {100 * loss:.0f}%"
+                if entry.get("lost"):
+                    v.link = "LOST"
+                elif age is not None:
+                    v.link = f"{age:.1f}s {100 * loss:.0f}%"
                 lat, lon = entry.get("lat"), entry.get("lon")
                 if v.source != "truth" and lat is not None and lon is not None:
                     if self._gps_origin is None:
