@@ -22,6 +22,7 @@ from gcs.view import Recorder
 from gcs.view.readback import read_recording
 from onboard.camera_publisher import CameraPublisher
 from onboard.vision import TagDetector
+from planner.plan import plan_from_dict
 from sitl_mock.calibration import default_calibration
 from sitl_mock.camera import Renderer
 from sitl_mock.world import MotionTarget, World
@@ -29,6 +30,16 @@ from sitl_mock.world_publisher import WorldPublisher
 from sitl_mock.zenoh_session import open_session
 
 ALT = 2.0
+PAIR_PLAN = {
+    "format": "modquad-plan/1",
+    "algorithm": "steps",
+    "modules": [
+        {"id": 1, "cell": [0, 0], "heading": "+x", "start": [0.0, 0.0, 1.0]},
+        {"id": 2, "cell": [1, 0], "heading": "+x", "start": [3.0, 0.0, 1.0]},
+    ],
+    "master": 2,
+    "steps": [],
+}
 NAN = math.nan
 WAIT_S = 30.0
 
@@ -67,7 +78,7 @@ def test_recording_holds_every_track_every_dock_and_camera_frames(tmp_path, caps
     publisher = WorldPublisher(world, listen=[endpoint])
     agent_session = open_session(connect=[endpoint], mode="client")
     path = tmp_path / "run.rrd"
-    recorder = Recorder(path, endpoint)
+    recorder = Recorder(path, endpoint, plan=plan_from_dict(PAIR_PLAN))
     flight = PacedFlight(world, publisher)
     camera = CameraPublisher(agent_session, 1, max_hz=50.0)
     try:
@@ -107,6 +118,7 @@ def test_recording_holds_every_track_every_dock_and_camera_frames(tmp_path, caps
     assert len(docks) == 1
     record = read_recording(tmp_path)  # the run's folder, as `modquad-gcs replay RUN` takes it
     assert sorted(record.tracks) == [1, 2, 3]
+    assert "/world/target" in record.entities  # the plan's shape, ghosted
     for vid, track in record.tracks.items():
         assert len(track) >= 5, vid
         assert track[-1][3] == pytest.approx(ALT, abs=0.05), vid  # it took off
@@ -178,3 +190,71 @@ def test_progress_view_off_a_terminal_writes_plain_lines_to_its_console() -> Non
         "assembly: step 1 started (0/1 docks)",
         "assembly: step 1 dock 1/1",
     ]
+
+
+def test_without_a_simulator_modules_are_where_the_ground_station_estimates_them(tmp_path) -> None:
+    import rerun as rr
+
+    from gcs.view.scene import FleetScene
+
+    stream = rr.RecordingStream("modquad-vi-test")
+    stream.set_sinks(rr.FileSink(str(tmp_path / "run.rrd")))
+    plan = plan_from_dict(PAIR_PLAN)
+    scene = FleetScene(stream, plan=plan)
+    vehicle = {"link": 0, "mode": "POSCTL", "lost": False, "heartbeat_age_s": 0.4, "loss": 0.0}
+    scene.fleet(
+        {
+            "vehicles": [
+                {**vehicle, "sysid": 1, "lat": 47.0, "lon": 8.0, "relative_alt_m": 1.0},
+                {**vehicle, "sysid": 2, "lat": 47.00001, "lon": 8.0, "relative_alt_m": 1.0,
+                 "agent": {"phase": "TAKEOFF", "code": 1}},
+                {**vehicle, "sysid": 5, "link": 1, "lost": True, "lat": None, "lon": None},
+            ]
+        }
+    )  # fmt: skip
+    status = scene.snapshot()
+    by_id = {m["id"]: m for m in status["modules"]}
+    assert sorted(by_id) == [1, 2, 245]  # vehicle i = sysid + 240 x link (docs/PROTOCOL.md)
+    assert by_id[1]["source"] == by_id[2]["source"] == "gps"
+    assert (by_id[1]["x"], by_id[1]["y"]) == (0.0, 0.0)  # metres from the first vehicle seen
+    assert by_id[2]["y"] == pytest.approx(1.11, abs=0.01) and by_id[2]["x"] == 0.0
+    assert by_id[2]["phase"] == "TAKEOFF" and by_id[1]["link"] == "0.4s 0%"
+    assert by_id[245]["link"] == "LOST" and by_id[245]["x"] is None
+    stream.flush()  # still open, as a run that was killed leaves it: readable all the same
+    entities = read_recording(tmp_path / "run.rrd").entities
+    assert "/world/modules" in entities  # the estimates, drawn grey
+    assert "/world/target" not in entities  # ghosted only once the world's truth places it
+
+
+def test_camera_frames_are_rate_limited_and_carry_their_detection() -> None:
+    import json
+
+    import cv2
+    import numpy as np
+
+    sent: list[tuple[bytes, str]] = []
+
+    class Publisher:
+        def put(self, payload: bytes, attachment: str) -> None:
+            sent.append((payload, attachment))
+
+        def undeclare(self) -> None:
+            pass
+
+    session = SimpleNamespace(declare_publisher=lambda key, **_: Publisher())
+    now = [0.0]
+    camera = CameraPublisher(session, 4, max_hz=2.0, clock=lambda: now[0])
+    frame = np.zeros((48, 64), np.uint8)
+    assert camera.publish(frame, 1.0, tag_id=7, corners=[(1, 2), (3, 2), (3, 4), (1, 4)])
+    now[0] = 0.4
+    assert not camera.due() and not camera.publish(frame, 1.4)
+    now[0] = 0.5
+    assert camera.publish(frame, 1.5)
+    assert camera.published == 2 and len(sent) == 2
+    jpeg, meta = sent[0]
+    assert cv2.imdecode(np.frombuffer(jpeg, np.uint8), cv2.IMREAD_GRAYSCALE).shape == (48, 64)
+    assert json.loads(meta) == {
+        "id": 4, "t": 1.0, "width": 64, "height": 48, "tag_id": 7,
+        "corners": [[1.0, 2.0], [3.0, 2.0], [3.0, 4.0], [1.0, 4.0]], "pose": None,
+    }  # fmt: skip
+    assert json.loads(sent[1][1])["corners"] is None

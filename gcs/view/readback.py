@@ -4,6 +4,7 @@ replays the file with ``modquad-gcs replay``."""
 
 from __future__ import annotations
 
+import warnings
 from collections import defaultdict
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -50,7 +51,12 @@ def read_recording(run: str | Path) -> RunRecording:
     out = RunRecording()
     tracks: dict[int, list[tuple[float, float, float, float]]] = defaultdict(list)
     events: dict[str, list[str]] = defaultdict(list)
-    for chunk in RrdReader(recording_path(run)).store().stream():
+    # Read eagerly: a run that was killed (or is still recording) leaves a file with no footer,
+    # which store() refuses and the reader warns about; its chunks are all readable.
+    with warnings.catch_warnings():
+        warnings.filterwarnings("ignore", message="RRD file has no footer")
+        chunks = list(RrdReader(recording_path(run)).stream().collect().stream())
+    for chunk in chunks:
         entity = chunk.entity_path
         out.entities.add(entity)
         batch = chunk.to_record_batch()

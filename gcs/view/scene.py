@@ -126,7 +126,7 @@ class FleetScene:
         self._world_period = 1.0 / world_hz if world_hz > 0 else 0.0
         self._next_world = 0.0
         self._target_centre = target_centre
-        self._target_drawn = False
+        self._target_z: float | None = None  # the height the ghost was last drawn at
         self._gps_origin: tuple[float, float] | None = None
         self._status_dirty = False
         self._last_status_log = 0.0
@@ -198,10 +198,14 @@ class FleetScene:
                 v.structure = int(groups[row])
                 v.updated = stamp
             centre = pos.mean(axis=0)
-        if self.plan is not None and not self._target_drawn:
-            self._draw_target(
-                self._target_centre or (float(centre[0]), float(centre[1]), float(pos[:, 2].max()))
-            )
+        top = float(pos[:, 2].max())
+        if self.plan is not None and (self._target_z is None or top > self._target_z + 0.5):
+            # Centred where the fleet was first seen (the assembly centres its plan there), at
+            # the height the fleet has climbed to (redrawn as it climbs).
+            if self._target_centre is None:
+                self._target_centre = (float(centre[0]), float(centre[1]), top)
+            x, y, z = self._target_centre
+            self._draw_target((x, y, max(top, z)))
         self._log_status_if_due()
         return True
 
@@ -212,6 +216,7 @@ class FleetScene:
         cells = np.array([m.cell for m in plan.modules], dtype=np.float32) * width
         cells -= cells.mean(axis=0)
         centres = np.column_stack([cells + np.array(centre[:2]), np.full(len(cells), centre[2])])
+        self._target_z = centre[2]
         self.rec.log(
             "world/target",
             rr.Boxes3D(
@@ -224,7 +229,6 @@ class FleetScene:
             ),
             static=True,
         )
-        self._target_drawn = True
 
     def world_event(self, event: dict[str, Any]) -> None:
         """A ``modquad/sim/events`` event (dock, collision, undock, release, take_command)."""
