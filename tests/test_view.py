@@ -38,8 +38,17 @@ PAIR_PLAN = {
         {"id": 2, "cell": [1, 0], "heading": "+x", "start": [3.0, 0.0, 1.0]},
     ],
     "master": 2,
-    "steps": [],
-}
+    "steps": [
+        {
+            "index": 1,
+            "kind": "dock",
+            "actions": [
+                {"docking": [1], "waiting": [2], "docking_master": 1, "tag_module": 2,
+                 "direction": "+x"}
+            ],
+        }
+    ],
+}  # fmt: skip
 NAN = math.nan
 WAIT_S = 30.0
 
@@ -109,6 +118,7 @@ def test_recording_holds_every_track_every_dock_and_camera_frames(tmp_path, caps
         flight.run_until(lambda: any(e["type"] == "dock" for e in flight.events), 20.0)
         flight.run_until(lambda: recorder.status()["camera_frames"] > 0, 20.0)
         flight.run_until(lambda: recorder.status()["docks"] >= 1, 20.0)
+        assert recorder.status()["docks_planned"] == 1  # the pair plan's one dock action
     finally:
         recorder.close()
         camera.close()

@@ -9,6 +9,7 @@ with the reason otherwise. MODQUAD_VIEW_SCREENSHOT=PATH also saves a screenshot 
 
 from __future__ import annotations
 
+import json
 import os
 import select
 import signal
@@ -66,12 +67,39 @@ def read_line_with(process: subprocess.Popen[str], prefix: str, timeout_s: float
     raise AssertionError(f"no '{prefix}' line within {timeout_s} s: {buffer!r}")
 
 
-def test_the_page_shows_the_modules_and_follows_a_takeoff() -> None:
+PAIR_PLAN = {
+    "format": "modquad-plan/1",
+    "algorithm": "steps",
+    "modules": [
+        {"id": 1, "cell": [0, 0], "heading": "+x", "start": [0.0, 0.0, 1.0]},
+        {"id": 2, "cell": [1, 0], "heading": "+x", "start": [2.0, 0.0, 1.0]},
+    ],
+    "master": 2,
+    "steps": [{"index": 1, "kind": "dock", "actions": [
+        {"docking": [1], "waiting": [2], "docking_master": 1, "tag_module": 2, "direction": "+x"}
+    ]}],
+}  # fmt: skip
+
+
+def test_the_page_shows_the_modules_and_follows_a_takeoff(tmp_path) -> None:
     sync_api = pytest.importorskip("playwright.sync_api", reason="playwright is not installed")
     endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
+    plan = tmp_path / "plan.json"
+    plan.write_text(json.dumps(PAIR_PLAN))
     with running_sitl(3, "--zenoh", endpoint) as sitl, GroundStation(sitl.gcs_port) as gcs:
         view = subprocess.Popen(
-            [sys.executable, "-m", "gcs.cli", "view", "--zenoh", endpoint, "--duration", "300"],
+            [
+                sys.executable,
+                "-m",
+                "gcs.cli",
+                "view",
+                "--zenoh",
+                endpoint,
+                "--duration",
+                "300",
+                "--plan",
+                str(plan),
+            ],
             cwd=ROOT,
             stdout=subprocess.PIPE,
             stderr=subprocess.PIPE,
@@ -108,6 +136,7 @@ def test_the_page_shows_the_modules_and_follows_a_takeoff() -> None:
                     )
                     assert sources == ["truth"] * 3  # a simulator: its truth, and the page says so
                     assert "truth" in page.inner_text("#source")
+                    assert page.inner_text("#counts").startswith("docks 0/1,")  # of the plan
                     z_of_1 = "Number(document.querySelector('#modules tr[data-id=\"1\"]')" \
                         ".children[5].textContent)"  # fmt: skip
                     assert page.evaluate(z_of_1) == 0.0

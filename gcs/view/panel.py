@@ -45,7 +45,7 @@ async function refresh() {
     document.getElementById("step").textContent = s.step === null ? "step: -" :
       (s.step === 0 ? "staging" : "step " + s.step) + ": " + s.step_done + "/" + s.step_total;
     document.getElementById("counts").textContent =
-      "docks " + s.docks + ", collisions " + s.collisions + ", sim t " +
+      "docks " + s.docks + (s.docks_planned === null ? "" : "/" + s.docks_planned) + ", collisions " + s.collisions + ", sim t " +
       (s.sim_time === null ? "-" : s.sim_time.toFixed(1)) + " s";
     const body = document.getElementById("modules");
     body.replaceChildren(...s.modules.map(m => {

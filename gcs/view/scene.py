@@ -126,6 +126,13 @@ class FleetScene:
         self._world_period = 1.0 / world_hz if world_hz > 0 else 0.0
         self._next_world = 0.0
         self._target_centre = target_centre
+        # Docks the plan makes (one per dock action): the page's progress when no assembly
+        # runs in this process to give its step (``modquad-gcs view --plan``).
+        self.docks_planned = (
+            None
+            if plan is None
+            else sum(len(step.actions) for step in plan.steps if step.kind == "dock")
+        )
         self._target_z: float | None = None  # the height the ghost was last drawn at
         self._gps_origin: tuple[float, float] | None = None
         self._status_dirty = False
@@ -399,6 +406,7 @@ class FleetScene:
                 "step_done": st.step_done,
                 "step_total": st.step_total,
                 "docks": st.docks,
+                "docks_planned": self.docks_planned,
                 "collisions": st.collisions,
                 "events": list(st.events),
                 "modules": [
