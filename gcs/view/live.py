@@ -43,8 +43,10 @@ APPLICATION_ID = "modquad-vi"
 RECORDING_NAME = "run.rrd"  # the recording's file name in a run's log folder
 VIEWER_READY_TIMEOUT_S = 20.0
 ASSEMBLY_POLL_HZ = 4.0
-# The viewer binary asks before sending anonymous usage data; a ground station never does.
-VIEWER_ENV = {"RERUN_ANALYTICS": "0"}
+# Rerun's viewer binary sends anonymous usage data unless its user config opts out; it never
+# does when CI is set (re_analytics' pipeline: "Analytics disabled on CI"). A ground station
+# sends nothing, so its viewer child always runs with CI set.
+VIEWER_ENV = {"CI": "1"}
 
 
 def blueprint() -> rrb.Blueprint:
