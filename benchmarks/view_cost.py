@@ -97,7 +97,7 @@ def per_frame_us(n: int, frames: int = 200) -> float:
 
 
 def ground_station_cpu(n: int, mode: str, seconds: float) -> dict:
-    from gcs.demo import free_tcp_port, free_udp_block
+    from gcs.ports import free_tcp_port, free_udp_block
 
     endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
     base = free_udp_block(n + 1)

@@ -27,8 +27,8 @@ from pathlib import Path
 
 from pymavlink.dialects.v20 import common as mavlink
 
-from gcs.demo import free_tcp_port
 from gcs.fleet import Fleet
+from gcs.ports import free_tcp_port
 from gcs.state_publisher import FleetStatePublisher, fleet_dict
 from onboard.interfaces.enums import FLEET_KEY
 from onboard.interfaces.zenoh_session import open_session

@@ -16,10 +16,8 @@ from __future__ import annotations
 import atexit
 import contextlib
 import os
-import random
 import select
 import signal
-import socket
 import subprocess
 import sys
 import tempfile
@@ -31,8 +29,10 @@ from typing import Any
 
 from gcs.assembly import SILENT_AFTER_S, Assembly, AssemblyOptions
 from gcs.missions import StagingConfig
+from gcs.ports import free_tcp_port, free_udp_block
 from gcs.report import WorldObserver, build_report
 from gcs.runner import OBSERVER_SETTLE_S, LinkOptions, RunOutputs, fly, ground_station
+from gcs.view import RECORDING_NAME, LiveView, Recorder, start_live_view
 from onboard.interfaces.signing import FleetKey, load_key, new_key, write_key
 from planner.distance import StepTrade
 from planner.plan import DEFAULT_MODULE_WIDTH_M
@@ -42,53 +42,6 @@ from sitl_mock.sim import Options as SimOptions
 
 SITL_READY_TIMEOUT_S = 30.0
 STOP_TIMEOUT_S = 5.0
-
-
-# ---------------------------------------------------------------- ports
-
-
-def udp_ports_free(ports: list[int]) -> bool:
-    sockets = []
-    try:
-        for port in ports:
-            s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-            sockets.append(s)
-            s.bind(("127.0.0.1", port))
-        return True
-    except OSError:
-        return False
-    finally:
-        for s in sockets:
-            s.close()
-
-
-def free_udp_block(count: int) -> int:
-    """A base such that base+1..base+count are free UDP ports on 127.0.0.1, below the kernel's
-    ephemeral range: the block is bound later (each agent binds its own), and meanwhile any
-    socket bound to port 0 (the simulator's own links) could be given one from that range."""
-    low = min(_ephemeral_low(), 60000)
-    if low - count <= 10000:
-        raise RuntimeError(f"no room for {count} UDP ports below the ephemeral range ({low})")
-    rng = random.Random()
-    for _ in range(200):
-        base = rng.randrange(10000, low - count)
-        if udp_ports_free(list(range(base + 1, base + count + 1))):
-            return base
-    raise RuntimeError(f"no block of {count} free UDP ports")
-
-
-def _ephemeral_low() -> int:
-    """The lowest port the kernel hands out for port 0 (Linux; else the IANA range)."""
-    try:
-        return int(Path("/proc/sys/net/ipv4/ip_local_port_range").read_text().split()[0])
-    except (OSError, ValueError, IndexError):
-        return 49152
-
-
-def free_tcp_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 # ---------------------------------------------------------------- processes
@@ -292,6 +245,8 @@ class DemoOptions:
     # Agents hosted per process (`modquad-agent --id A-B`): 1 = one process per agent, as on
     # real vehicles; more fits a big simulated fleet on a small machine (docs/ARCHITECTURE.md).
     agents_per_process: int = 1
+    view: bool = False  # serve the live view in the browser (every run records for replay)
+    progress: bool = False  # the assembly's progress on stderr (a table, or plain lines)
 
 
 def start_layout(algorithm: str, config: StagingConfig, simulator: SimOptions) -> SimOptions:
@@ -355,6 +310,7 @@ def run_demo(
     started = time.monotonic()
     link = LinkOptions(("udpin:127.0.0.1:0",), key_file, options.tlog, options.events)
     observer: WorldObserver | None = None
+    view: Recorder | LiveView | None = None
     with ground_station(link) as (session, agent_link):
         try:
             gcs_port = session.hub.links[0].address[1]
@@ -400,6 +356,13 @@ def run_demo(
                 session.events,
             )
             run.assembly = assembly
+            recording = log_dir / RECORDING_NAME
+            view = start_live_view(zenoh, recording=recording) if options.view else None
+            view = view or Recorder(recording, zenoh)
+            view.watch_assembly(assembly)
+            if isinstance(view, LiveView):
+                log(f"modquad-gcs demo: live view at {view.url}")
+            log(f"modquad-gcs demo: recording {recording} (modquad-gcs replay {log_dir})")
             if on_step is not None:
                 assembly.on_step = lambda k: on_step(run, k)
             outputs = RunOutputs(
@@ -423,10 +386,12 @@ def run_demo(
                     )
 
             _state, report = fly(
-                assembly, outputs, started, observer, show_progress=False, then=then
+                assembly, outputs, started, observer, show_progress=options.progress, then=then
             )
             return report
         finally:
+            if view is not None:
+                view.close()
             if observer is not None:
                 observer.close()
             processes.stop()

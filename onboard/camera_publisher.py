@@ -20,13 +20,10 @@ import time
 from collections.abc import Callable, Sequence
 from typing import Any
 
-CAMERA_KEY = "modquad/agent/{id}/camera"
+from onboard.interfaces.enums import camera_key
+
 DEFAULT_MAX_HZ = 2.0
 JPEG_QUALITY = 70
-
-
-def camera_key(module_id: int) -> str:
-    return CAMERA_KEY.format(id=module_id)
 
 
 def encode_frame(frame: Any, quality: int = JPEG_QUALITY) -> bytes:

@@ -17,17 +17,17 @@ import pytest
 pytest.importorskip("rerun", reason="rerun-sdk is not installed (pip install -e '.[test]')")
 
 from gcs.cli import main
-from gcs.demo import free_tcp_port
 from gcs.view import Recorder
 from gcs.view.readback import read_recording
 from onboard.camera_publisher import CameraPublisher
+from onboard.interfaces.calibration import default_calibration
+from onboard.interfaces.zenoh_session import open_session
 from onboard.vision import TagDetector
 from planner.plan import plan_from_dict
-from sitl_mock.calibration import default_calibration
 from sitl_mock.camera import Renderer
 from sitl_mock.world import MotionTarget, World
 from sitl_mock.world_publisher import WorldPublisher
-from sitl_mock.zenoh_session import open_session
+from tests.support.ports import free_tcp_port
 
 ALT = 2.0
 PAIR_PLAN = {

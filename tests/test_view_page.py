@@ -11,18 +11,18 @@ from __future__ import annotations
 
 import json
 import os
-import select
 import signal
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import pytest
 from pymavlink.dialects.v20 import common as mavlink
-from sitl_helpers import ROOT, GroundStation, running_sitl
 
-from gcs.demo import free_tcp_port
+from tests.support.ground_station import GroundStation
+from tests.support.ports import free_tcp_port
+from tests.support.processes import wait_for_line
+from tests.support.sitl import ROOT, running_sitl
 
 CHROMIUM = Path(os.environ.get("MODQUAD_CHROMIUM", "/usr/bin/chromium"))
 CHROMIUM_ARGS = [
@@ -52,19 +52,9 @@ pytestmark = [
 
 
 def read_line_with(process: subprocess.Popen[str], prefix: str, timeout_s: float) -> str:
-    assert process.stdout is not None
-    deadline = time.monotonic() + timeout_s
-    buffer = ""
-    while time.monotonic() < deadline:
-        if process.poll() is not None:
-            raise AssertionError(f"exited with {process.returncode}: {process.stderr.read()}")
-        readable, _, _ = select.select([process.stdout], [], [], 0.2)
-        if readable:
-            buffer += os.read(process.stdout.fileno(), 4096).decode()
-            for line in buffer.splitlines():
-                if line.startswith(prefix):
-                    return line.removeprefix(prefix).strip()
-    raise AssertionError(f"no '{prefix}' line within {timeout_s} s: {buffer!r}")
+    return (
+        wait_for_line(process, prefix, timeout_s, "modquad-gcs view").removeprefix(prefix).strip()
+    )
 
 
 PAIR_PLAN = {

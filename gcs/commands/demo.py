@@ -47,6 +47,12 @@ def register(subparsers: Any) -> None:
     add_step_trade_arguments(parser)
     add_world_arguments(parser)  # --speed, --seed, --gps-noise, ...: the simulator's own
     parser.add_argument("--spares", type=int, default=0)
+    parser.add_argument(
+        "--view",
+        action="store_true",
+        help="serve the live view of the fleet on 127.0.0.1 (the URL is printed); every run "
+        "records run.rrd in its log folder for `modquad-gcs replay`",
+    )
     parser.add_argument("--report", default="report.json", metavar="PATH")
     parser.add_argument("--plot", default="plan.png", metavar="PNG")
     parser.add_argument("--connections", default="connections.png", metavar="PNG")
@@ -125,6 +131,8 @@ def run(args: argparse.Namespace) -> int:
             key=args.key,
             agents_per_process=args.agents_per_process
             or default_agents_per_process(len(shape) + args.spares),
+            view=args.view,
+            progress=True,
         )
     )
     print(

@@ -36,7 +36,7 @@ def register(subparsers: Any) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from gcs.demo import free_tcp_port
+    from gcs.ports import free_tcp_port
     from gcs.view.live import VIEWER_ENV, start_viewer, stop_viewer, viewer_binary
     from gcs.view.readback import read_recording, recording_path
 

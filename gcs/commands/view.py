@@ -14,8 +14,8 @@ import math
 import threading
 from typing import Any
 
+from onboard.interfaces.zenoh_session import error_reason
 from planner.errors import InputError
-from sitl_mock.zenoh_session import error_reason
 
 
 def register(subparsers: Any) -> None:

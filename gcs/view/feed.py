@@ -7,13 +7,14 @@ import contextlib
 import json
 from typing import Any
 
-from gcs.state_publisher import EVENTS_KEY as GCS_EVENTS_KEY
-from gcs.state_publisher import FLEET_KEY
 from gcs.view.scene import FleetScene
-from onboard.camera_publisher import CAMERA_KEY
-from onboard.state_publisher import STATE_KEY
-from sitl_mock.bodies import CALIBRATION_KEY, EVENTS_KEY, WORLD_KEY, WorldSnapshot
-from sitl_mock.zenoh_session import open_session
+from onboard.interfaces.enums import AGENT_STATE_KEY_FORMAT as STATE_KEY
+from onboard.interfaces.enums import CALIBRATION_KEY, FLEET_KEY, WORLD_KEY
+from onboard.interfaces.enums import CAMERA_KEY_FORMAT as CAMERA_KEY
+from onboard.interfaces.enums import FLEET_EVENTS_KEY as GCS_EVENTS_KEY
+from onboard.interfaces.enums import WORLD_EVENTS_KEY as EVENTS_KEY
+from onboard.interfaces.zenoh_session import open_session
+from sitl_mock.bodies import WorldSnapshot
 
 
 def _agent_id(key: str) -> int | None:

@@ -34,7 +34,7 @@ from typing import Any
 import rerun as rr
 import rerun.blueprint as rrb
 
-from gcs.demo import free_tcp_port
+from gcs.ports import free_tcp_port
 from gcs.view.feed import ZenohFeed
 from gcs.view.panel import StatusPanel
 from gcs.view.scene import DEFAULT_HFOV_DEG, FleetScene
@@ -95,6 +95,8 @@ class _ViewBase:
 
         def run() -> None:
             while not self._stop.wait(1.0 / ASSEMBLY_POLL_HZ):
+                if self.scene.plan is None and assembly.state.plan is not None:
+                    self.scene.set_plan(assembly.state.plan)
                 steps = assembly.state.steps
                 if steps:
                     record = steps[-1]

@@ -128,15 +128,19 @@ class FleetScene:
         self._target_centre = target_centre
         # Docks the plan makes (one per dock action): the page's progress when no assembly
         # runs in this process to give its step (``modquad-gcs view --plan``).
-        self.docks_planned = (
-            None
-            if plan is None
-            else sum(len(step.actions) for step in plan.steps if step.kind == "dock")
-        )
+        self.docks_planned: int | None = None
+        if plan is not None:
+            self.set_plan(plan)
         self._target_z: float | None = None  # the height the ghost was last drawn at
         self._gps_origin: tuple[float, float] | None = None
         self._status_dirty = False
         self._last_status_log = 0.0
+
+    def set_plan(self, plan: Any) -> None:
+        """The plan whose shape is ghosted (an assembly in this process plans after the view
+        starts)."""
+        self.plan = plan
+        self.docks_planned = sum(len(step.actions) for step in plan.steps if step.kind == "dock")
 
     # ------------------------------------------------------------------ world truth
     def world_due(self) -> bool:

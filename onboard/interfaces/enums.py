@@ -96,6 +96,8 @@ CALIBRATION_KEY = f"{SIM_KEY_PREFIX}/calibration"  # camera + tag calibration JS
 LATCH_KEY_FORMAT = SIM_KEY_PREFIX + "/latch/{id}"
 AGENT_STATE_KEY_FORMAT = "modquad/agent/{id}/state"  # onboard/state_publisher.py
 FAILSAFE_KEY_FORMAT = "modquad/agent/{id}/failsafe"  # onboard/failsafe.py
+# A docking agent's camera frame (JPEG) with its detection (onboard/camera_publisher.py)
+CAMERA_KEY_FORMAT = "modquad/agent/{id}/camera"
 FLEET_KEY = "modquad/gcs/fleet"  # gcs/state_publisher.py: the fleet's state
 FLEET_EVENTS_KEY = "modquad/gcs/events"  # gcs/state_publisher.py: one fleet event per sample
 
@@ -110,6 +112,10 @@ def state_key(module_id: int) -> str:
 
 def failsafe_key(module_id: int) -> str:
     return FAILSAFE_KEY_FORMAT.format(id=module_id)
+
+
+def camera_key(module_id: int) -> str:
+    return CAMERA_KEY_FORMAT.format(id=module_id)
 
 
 # ---------------------------------------------------------------- behaviour the wire relies on

@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import socket
 
-from gcs.demo import free_tcp_port, free_udp_block, udp_ports_free
+from gcs.ports import free_tcp_port, free_udp_block, udp_ports_free
 
 __all__ = ["free_tcp_port", "free_udp_block", "free_udp_port", "udp_ports_free"]
 
