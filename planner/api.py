@@ -17,6 +17,7 @@ from planner.assembly import ProgressFn, plan_assembly
 from planner.distance import StepTrade, plan_distance
 from planner.distance_model import total_distance_m
 from planner.errors import InputError
+from planner.multi import plan_multi
 from planner.plan import Plan, Point
 from planner.shapes import Shape
 from planner.starts import check_starts
@@ -46,10 +47,24 @@ def _plan_distance(
     return plan_distance(shape, starts, progress, trade=trade or StepTrade())
 
 
+def _plan_multi(
+    shape: Shape,
+    progress: ProgressFn | None,
+    starts: Mapping[int, Point] | None,
+    trade: StepTrade | None,
+) -> Plan:
+    if trade is not None:  # it already takes the fewest steps it can find
+        raise InputError(
+            "a step budget (max steps, step trade, distance goal) needs algorithm 'distance'"
+        )
+    return plan_multi(shape, progress=progress)
+
+
 # ---- Dispatch table: algorithm name -> planner. -----------------------------------------
 PLANNERS: dict[str, PlannerFn] = {
     "steps": _plan_steps,
     "distance": _plan_distance,  # paper Sec. III-C (planner/distance.py)
+    "multi": _plan_multi,  # several dockers per waiting part (planner/multi.py, issue 22)
 }
 PLANNED_ALGORITHMS: tuple[str, ...] = ()  # known, not implemented yet
 # -------------------------------------------------------------------------------------------

@@ -69,7 +69,7 @@ SIZE_OFFSETS = (0, -1, 1, -2, 2, -3, 3)
 SMALL_PART = 100
 # Node expansions per budget try beyond the tree's own: a multi node costs up to 2 x 64 peel
 # sequences, so fewer than Algorithm 1's 4000 (measured: hourglass41's failing 3-step tries).
-MULTI_MAX_EXPANSIONS = 300
+MULTI_MAX_EXPANSIONS = 100
 SIZES_SMALL = 3
 
 
@@ -144,7 +144,7 @@ def peeled_splits(
     found: dict[tuple, MultiSplit] = {}
     for k in range(2, min(max_dockers, len(DIRECTIONS)) + 1):
         target = -(-size // (k + 1))
-        for sequence in permutations(DIRECTIONS, k):
+        for sequence in permutations(DIRECTIONS, k) if size <= SMALL_PART else _turning(k):
             for tie in (1, -1):
                 for split in _peeled(
                     cells, master, sequence, tie, target, cap, sizes, width, cache
@@ -152,6 +152,19 @@ def peeled_splits(
                     key = (split.waiting, frozenset(s.docking for s in split.dockers))
                     found.setdefault(key, split)
     return sorted(found.values(), key=lambda s: (s.largest, len(s.dockers)))
+
+
+def _turning(k: int) -> list[tuple[Direction, ...]]:
+    """Sequences going round the part (each next side a quarter turn on, either way; two
+    dockers: opposite sides): the ones large parts try, 8 instead of up to 24."""
+    ring = (Direction.PX, Direction.NY, Direction.NX, Direction.PY)  # left, top, right, bottom
+    if k == 2:
+        return [(d, d.opposite) for d in DIRECTIONS]
+    sequences = []
+    for start in range(4):
+        for way in (1, -1):
+            sequences.append(tuple(ring[(start + way * i) % 4] for i in range(k)))
+    return sequences
 
 
 def _peeled(
@@ -292,7 +305,9 @@ def assemble_multi(
     """The multi tree of fewest steps found, fewer than `below` steps, or None."""
     search = _MultiSearch(len(cells), max_dockers, width)
     for budget in range(dockers_lower_bound_steps(len(cells), max_dockers), below):
-        for max_candidates in (NARROW_CANDIDATES, None):
+        # Large shapes: the narrow try only (a wide one there costs minutes, rarely a step).
+        tries = (NARROW_CANDIDATES, None) if len(cells) <= SMALL_PART else (NARROW_CANDIDATES,)
+        for max_candidates in tries:
             search.expansions = 0
             search.max_candidates = max_candidates
             search.max_expansions = max_expansions + len(cells)

@@ -19,7 +19,7 @@ from planner.geometry import Cell, Direction
 from planner.jsonio import decode_json, read_text
 
 PLAN_FORMAT = "modquad-plan/1"
-ALGORITHMS = ("steps", "distance", "reconfigure")
+ALGORITHMS = ("steps", "distance", "reconfigure", "multi")
 DEFAULT_MODULE_WIDTH_M = 0.5
 
 Point = tuple[float, float, float]

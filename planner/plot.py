@@ -133,16 +133,22 @@ def _adjacent_pairs(occupied: set[Cell]) -> int:
 
 
 def connections_by_step(plan: Plan) -> tuple[list[int], int]:
-    """Cumulative connections after steps 0..k, and the target's number of adjacent pairs."""
+    """Cumulative connections after steps 0..k, and the target's number of adjacent pairs.
+
+    The connections are the adjacent pairs within each component, so several parts docking
+    into one waiting part also count the contacts they make with each other (multi plans)."""
     cell_of = {m.id: m.cell for m in plan.modules}
     total = _adjacent_pairs(set(cell_of.values()))
+    group = {i: frozenset((i,)) for i in cell_of}
     counts = [0]
     for step in plan.steps:
-        made = 0
         for action in step.actions:
             if isinstance(action, DockAction):
-                made += _contacts({cell_of[i] for i in action.docking}, action.waiting, cell_of)
-        counts.append(counts[-1] + made)
+                members = [*action.docking, *action.waiting]
+                joined = frozenset().union(*(group[i] for i in members if i in group))
+                for i in joined:
+                    group[i] = joined
+        counts.append(sum(_adjacent_pairs({cell_of[i] for i in g}) for g in set(group.values())))
     return counts, total
 
 

@@ -17,10 +17,20 @@ from typing import Any
 
 from planner.distance_model import total_distance_m
 from planner.geometry import Cell, Direction, components, is_connected, slides_clear, step
+from planner.multi_geometry import (
+    SEARCH_ROOM_M,
+    STANDOFF_M,
+    Approach,
+    conflicts,
+    multi_lower_bound_steps,
+)
 from planner.plan import ALGORITHMS, DockAction, Plan, Step, UndockAction
 from planner.shapes import Shape
 
-ASSEMBLY_ALGORITHMS = ("steps", "distance")
+ASSEMBLY_ALGORITHMS = ("steps", "distance", "multi")
+# Plans whose steps may dock several parts into one waiting component (planner/multi_geometry.py).
+MULTI_ALGORITHMS = ("multi",)
+WAITING = "waiting"  # the role of a component that other parts dock into
 DISTANCE_REL_TOL = 1e-6
 # Plan files keep starts to 6 decimals (Plan.to_json), so a total computed before writing may
 # differ from the one recomputed from the file: per module moved in a dock, by at most the
@@ -31,7 +41,7 @@ MAX_LISTED = 8  # module ids quoted in one message before eliding
 
 # Every rule id with a one-line summary (docs/PLAN_FORMAT.md explains each in full).
 RULES: dict[str, str] = {
-    "algorithm": "algorithm is one of steps, distance, reconfigure",
+    "algorithm": "algorithm is one of steps, distance, reconfigure, multi",
     "module-width": "module_width_m is a positive finite number",
     "module-ids": "module ids are exactly 1..n, each once (n >= 1)",
     "cells-unique": "no two modules share a final cell",
@@ -50,7 +60,8 @@ RULES: dict[str, str] = {
     "duplicate-id": "no module id appears twice in one action",
     "unknown-module": "every module id in an action is a module of the plan",
     "action-overlap": "the two sides of an action share no module",
-    "component-busy": "a component takes part in at most one action per step",
+    "component-busy": "a component takes part in at most one action per step (multi: or waits "
+    "in several docks)",
     "dock-component": "docking and waiting are each exactly one current component, not the same",
     "docking-master-side": "docking_master is in docking",
     "tag-module-side": "tag_module is in waiting",
@@ -60,6 +71,9 @@ RULES: dict[str, str] = {
     "tag-adjacent": "cell(docking_master) + direction == cell(tag_module)",
     "camera-faces-camera": "the tracked face of the tag module is not its camera face",
     "slide": "the docking component arrives along direction without passing a waiting cell",
+    "multi-sweep": "(multi) the swept paths of two dockers of one waiting part share no cell",
+    "multi-standoff": "(multi) no docker's path or room enters another's stand-off room",
+    "multi-view": "(multi) no docker's final cells block another's view of its tag",
     "undock-component": "moving and staying together are exactly one current component",
     "undock-split": "moving and staying are each 4-connected",
     "undock-slide": "the moving part slides away along direction without passing a staying cell",
@@ -68,7 +82,7 @@ RULES: dict[str, str] = {
     "heading-change": "(reconfigure) a module turns only while alone: attached, it keeps its heading",
     "metrics-type": "known metrics have the right type and are not negative",
     "metrics-docking-steps": "metrics.docking_steps is present and counts the dock steps",
-    "metrics-lower-bound": "(assembly) metrics.lower_bound_steps == ceil(log2 n) if present",
+    "metrics-lower-bound": "(assembly) metrics.lower_bound_steps is the algorithm's bound if present",
     "start-missing": "every module has a start if total_distance_m is given or algorithm is distance",
     "metrics-distance": "metrics.total_distance_m equals the distance model's total",
 }
@@ -179,6 +193,20 @@ def _is_amount(value: Any) -> bool:
     )
 
 
+def _merged(changes: list[list[frozenset[int]]]) -> list[frozenset[int]]:
+    """The step's new components: those sharing a module (docks into one waiting
+    component) are one."""
+    merged: list[set[int]] = []
+    for new_components in changes:
+        for members in new_components:
+            joined = set(members)
+            for other in [m for m in merged if m & joined]:
+                joined |= other
+                merged.remove(other)
+            merged.append(joined)
+    return [frozenset(m) for m in merged]
+
+
 # ---------------------------------------------------------------- the checker
 
 
@@ -195,6 +223,8 @@ class _Checker:
     # heading, which it has from its next dock on).
     heading: dict[int, Direction] = field(default_factory=dict)
     heading_reported: set[int] = field(default_factory=set)
+    # The step's docks whose geometry was checked: (waiting, action number, docker, approach).
+    step_docks: list[tuple[frozenset[int], int, DockAction, Approach]] = field(default_factory=list)
 
     def __post_init__(self) -> None:
         for m in self.plan.modules:  # the first entry wins for a duplicated id
@@ -204,6 +234,10 @@ class _Checker:
     @property
     def reconfigure(self) -> bool:
         return self.plan.algorithm == "reconfigure"
+
+    @property
+    def multi(self) -> bool:
+        return self.plan.algorithm in MULTI_ALGORITHMS
 
     def report(
         self,
@@ -379,7 +413,9 @@ class _Checker:
                 "step-kind", f"kind {plan_step.kind!r} is not dock or undock", step_no=step_no
             )
             return
-        used: dict[frozenset[int], int] = {}  # component -> action number that uses it
+        # component -> (action number that uses it, WAITING when it waits in a multi plan)
+        used: dict[frozenset[int], tuple[int, str]] = {}
+        self.step_docks = []
         changes: list[list[frozenset[int]]] = []
         for action_no, action in enumerate(plan_step.actions, start=1):
             if not isinstance(action, expected):
@@ -396,9 +432,10 @@ class _Checker:
                 change = self.check_undock(step_no, action_no, action, used)
             if change:
                 changes.append(change)
-        # Actions of one step run in parallel: apply them together after checking all.
-        for new_components in changes:
-            self.apply(new_components)
+        self.check_multi_docks(step_no)
+        # Actions of one step run in parallel: apply them together after checking all (docks
+        # into one waiting component in a multi plan merge into one).
+        self.apply(_merged(changes))
 
     def apply(self, new_components: list[frozenset[int]]) -> None:
         for members in new_components:
@@ -411,7 +448,8 @@ class _Checker:
         action_no: int,
         lists: dict[str, list[int]],
         singles: dict[str, int],
-        used: dict[frozenset[int], int],
+        used: dict[frozenset[int], tuple[int, str]],
+        shareable: str | None = None,
     ) -> bool:
         """Checks shared by dock and undock; False if the action cannot be evaluated further."""
         where = {"step_no": step_no, "action_no": action_no}
@@ -436,10 +474,13 @@ class _Checker:
             )
             return False
         touched = {self.component[i] for ids in lists.values() for i in ids}
-        busy = sorted({used[c] for c in touched if c in used})
+        # A multi plan's waiting component may wait in several docks of the step.
+        shared = {self.component[i] for i in lists.get(shareable or "", ())}
+        clash = {c for c in touched if c in used and not (c in shared and used[c][1] == WAITING)}
+        busy = sorted({used[c][0] for c in clash})
         if busy:
             others = ", ".join(str(b) for b in busy)
-            members = [i for c in touched if c in used for i in c]
+            members = [i for c in clash for i in c]
             self.report(
                 "component-busy",
                 f"modules {_ids(members)} already take part in action {others} of this step",
@@ -448,7 +489,7 @@ class _Checker:
             )
             return False
         for c in touched:
-            used[c] = action_no
+            used.setdefault(c, (action_no, WAITING if c in shared else ""))
         return True
 
     def side_component(
@@ -470,11 +511,16 @@ class _Checker:
     # ------------------------------------------------------------ dock
 
     def check_dock(
-        self, step_no: int, action_no: int, a: DockAction, used: dict[frozenset[int], int]
+        self,
+        step_no: int,
+        action_no: int,
+        a: DockAction,
+        used: dict[frozenset[int], tuple[int, str]],
     ) -> list[frozenset[int]] | None:
         lists = {"docking": list(a.docking), "waiting": list(a.waiting)}
         singles = {"docking_master": a.docking_master, "tag_module": a.tag_module}
-        if not self.common_checks(step_no, action_no, lists, singles, used):
+        shareable = "waiting" if self.multi else None
+        if not self.common_checks(step_no, action_no, lists, singles, used, shareable):
             return None
         touched = {self.component[i] for ids in lists.values() for i in ids}
         merged = frozenset(i for c in touched for i in c)
@@ -521,6 +567,9 @@ class _Checker:
             self.check_attached_heading(dm, "docking master", docking, step_no, action_no)
             self.check_attached_heading(tag, "tag module", waiting, step_no, action_no)
             self.check_dock_geometry(step_no, action_no, a, docking, waiting)
+            cells = frozenset(self.final_cell[i] for i in docking)
+            approach = Approach(cells, a.direction, self.final_cell[tag])
+            self.step_docks.append((waiting, action_no, a, approach))
         self.current.update({i: self.final_cell[i] for i in merged})
         return [merged]
 
@@ -612,10 +661,67 @@ class _Checker:
                 **where,
             )
 
+    def check_multi_docks(self, step_no: int) -> None:
+        """The multi-dock model (planner/multi_geometry.py) for each waiting component that
+        several docks of this step close in on."""
+        width = self.plan.module_width_m
+        if not (isinstance(width, int | float) and math.isfinite(width) and width > 0):
+            return
+        by_waiting: dict[frozenset[int], list[tuple[int, DockAction, Approach]]] = {}
+        for waiting, action_no, action, approach in self.step_docks:
+            by_waiting.setdefault(waiting, []).append((action_no, action, approach))
+        for docks in by_waiting.values():
+            if len(docks) < 2:
+                continue
+            for conflict in conflicts([approach for _, _, approach in docks], width):
+                hurt_no, hurt, _ = docks[conflict.hurt]
+                cause_no, cause, _ = docks[conflict.cause]
+                self.report_multi(
+                    step_no, conflict.rule, conflict.cell, hurt_no, hurt, cause_no, cause
+                )
+
+    def report_multi(
+        self,
+        step_no: int,
+        rule: str,
+        cell: Cell | None,
+        hurt_no: int,
+        hurt: DockAction,
+        cause_no: int,
+        cause: DockAction,
+    ) -> None:
+        dm, other = hurt.docking_master, cause.docking_master
+        theirs = f"docking {_ids(cause.docking)} (action {cause_no})"
+        if rule == "multi-sweep":
+            message = (
+                f"the path of docking {_ids(hurt.docking)} and that of {theirs} into the same "
+                f"waiting part cross at cell {list(cell or ())}"
+            )
+            modules: tuple[int, ...] = (dm, other)
+        elif rule == "multi-standoff":
+            message = (
+                f"{theirs} enters the stand-off room of docking {_ids(hurt.docking)} (its box "
+                f"{STANDOFF_M:.2f} m back from its place, grown by {SEARCH_ROOM_M} m), or their "
+                "rooms overlap"
+            )
+            modules = (dm, other)
+        else:
+            blocker = next(i for i in cause.docking if self.final_cell[i] == cell)
+            message = (
+                f"module {blocker} of {theirs} blocks docking master {dm}'s view of tag module "
+                f"{hurt.tag_module}"
+            )
+            modules = (dm, blocker)
+        self.report(rule, message, modules, step_no, hurt_no)
+
     # ------------------------------------------------------------ undock
 
     def check_undock(
-        self, step_no: int, action_no: int, a: UndockAction, used: dict[frozenset[int], int]
+        self,
+        step_no: int,
+        action_no: int,
+        a: UndockAction,
+        used: dict[frozenset[int], tuple[int, str]],
     ) -> list[frozenset[int]] | None:
         lists = {"moving": list(a.moving), "staying": list(a.staying)}
         if not self.common_checks(step_no, action_no, lists, {}, used):
@@ -721,12 +827,16 @@ class _Checker:
             )
         n = len(self.plan.modules)
         if self.plan.algorithm in ASSEMBLY_ALGORITHMS and "lower_bound_steps" in ok and n:
-            bound = (n - 1).bit_length()  # ceil(log2 n), exactly, for integers n >= 1
+            if self.multi:
+                bound = multi_lower_bound_steps(n)
+                name = f"the multi-dock bound for {n} modules"
+            else:
+                bound = (n - 1).bit_length()  # ceil(log2 n), exactly, for integers n >= 1
+                name = f"ceil(log2 {n})"
             if ok["lower_bound_steps"] != bound:
                 self.report(
                     "metrics-lower-bound",
-                    f"metrics.lower_bound_steps is {ok['lower_bound_steps']}, "
-                    f"ceil(log2 {n}) is {bound}",
+                    f"metrics.lower_bound_steps is {ok['lower_bound_steps']}, {name} is {bound}",
                 )
 
     def check_distance_metric(self, ok: dict[str, Any]) -> None:

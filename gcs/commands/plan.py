@@ -51,7 +51,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "--algorithm",
         default="steps",
         choices=[a for a in ALGORITHMS if a != "reconfigure"],
-        help="steps: fewest sequential docking steps (default); distance: least flying",
+        help="steps: fewest sequential docking steps (default); distance: least flying; "
+        "multi: several parts dock into one waiting part per step (fewer steps)",
     )
     parser.add_argument("--starts", metavar="STARTS.json", help="module start positions (m)")
     add_step_trade_arguments(parser)
@@ -122,6 +123,11 @@ def run(args: argparse.Namespace) -> int:
         f"  docking steps {metrics['docking_steps']} (lower bound {metrics['lower_bound_steps']}), "
         f"planned in {metrics['planning_time_s']:.3f} s"
     )
+    if "binary_docking_steps" in metrics:  # multi plans: against the binary plan
+        print(
+            f"  binary plan {metrics['binary_docking_steps']} steps; up to "
+            f"{metrics['most_dockers']} parts dock into one waiting part"
+        )
     if "total_distance_m" in metrics:
         print(f"  total distance {metrics['total_distance_m']:.2f} m")
     if "distance_ratio" in metrics:  # distance plans: vs the straight-flight reference
