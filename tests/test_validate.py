@@ -182,7 +182,89 @@ def with_distance() -> Json:
     return data
 
 
+def multi_t() -> Json:
+    """A multi plan: three lone modules dock into the lone master 1 at once, from the left
+    (+x), the right (-x) and above (-y): a T in one step."""
+    return plan_json(
+        [mod(1, (0, 0), "-y"), mod(2, (-1, 0), "+x"), mod(3, (1, 0), "-x"), mod(4, (0, 1), "-y")],
+        1,
+        steps(
+            (
+                "dock",
+                [
+                    dock([2], [1], 2, 1, "+x"),
+                    dock([3], [1], 3, 1, "-x"),
+                    dock([4], [1], 4, 1, "-y"),
+                ],
+            )
+        ),
+        {"docking_steps": 1, "lower_bound_steps": 1},
+        algorithm="multi",
+    )
+
+
+def multi_side_by_side() -> Json:
+    """Multi: 3 and 4 dock side by side into the pair 1-2, both from above (-y): their
+    stand-off rooms overlap."""
+    return plan_json(
+        [mod(1, (0, 0), "-x"), mod(2, (1, 0), "-x"), mod(3, (0, 1), "-y"), mod(4, (1, 1), "-y")],
+        1,
+        steps(
+            ("dock", [dock([2], [1], 2, 1, "-x")]),
+            ("dock", [dock([3], [1, 2], 3, 1, "-y"), dock([4], [1, 2], 4, 2, "-y")]),
+        ),
+        {"docking_steps": 2, "lower_bound_steps": 1},
+        algorithm="multi",
+    )
+
+
+def multi_crossing() -> Json:
+    """Multi: 2 docks into 1 from the left (+x) along row 0 while the part 3-6 docks into 1
+    from below (+y); 6 ends on row 0 left of 2, so 2's path crosses it."""
+    return plan_json(
+        [
+            mod(1, (0, 0), "+x"),
+            mod(2, (-1, 0), "+x"),
+            mod(3, (0, -1), "+y"),
+            mod(4, (-1, -1), "+x"),
+            mod(5, (-2, -1), "+x"),
+            mod(6, (-2, 0), "-y"),
+        ],
+        1,
+        steps(
+            ("dock", [dock([4], [3], 4, 3, "+x"), dock([6], [5], 6, 5, "-y")]),
+            ("dock", [dock([5, 6], [3, 4], 5, 4, "+x")]),
+            ("dock", [dock([2], [1], 2, 1, "+x"), dock([3, 4, 5, 6], [1], 3, 1, "+y")]),
+        ),
+        {"docking_steps": 3, "lower_bound_steps": 2},
+        algorithm="multi",
+    )
+
+
+def multi_blocked_view() -> Json:
+    """Multi: 2 docks into 1 from the left (+x) while the row 3-4-5 docks into 1 from above
+    (-y); 5 ends above 2's approach, inside its view of the tag on 1."""
+    return plan_json(
+        [
+            mod(1, (0, 0), "-y"),
+            mod(2, (-1, 0), "+x"),
+            mod(3, (0, 1), "-y"),
+            mod(4, (-1, 1), "+x"),
+            mod(5, (-2, 1), "+x"),
+        ],
+        1,
+        steps(
+            ("dock", [dock([5], [4], 5, 4, "+x")]),
+            ("dock", [dock([4, 5], [3], 4, 3, "+x")]),
+            ("dock", [dock([2], [1], 2, 1, "+x"), dock([3, 4, 5], [1], 3, 1, "-y")]),
+        ),
+        {"docking_steps": 3, "lower_bound_steps": 2},
+        algorithm="multi",
+    )
+
+
 VALID = {
+    "multi_t": multi_t,
     "two": two,
     "square": square,
     "u_slot": u_slot,
@@ -587,6 +669,28 @@ CASES: dict[str, Case] = {
     "metrics-lower-bound": Case(
         "metrics-lower-bound", edit(u_slot, setter("metrics", "lower_bound_steps", 2))
     ),
+    "metrics-lower-bound-multi": Case(
+        "metrics-lower-bound", edit(multi_t, setter("metrics", "lower_bound_steps", 2))
+    ),
+    "component-busy-not-multi": Case(
+        # Only multi plans may dock several parts into one waiting part at once.
+        "component-busy",
+        edit(multi_t, setter("algorithm", "steps")),
+        1,
+        2,
+        (1,),
+        frozenset({"not-assembled", "metrics-lower-bound"}),
+    ),
+    "multi-standoff": Case("multi-standoff", as_is(multi_side_by_side), 2, 1, (3, 4)),
+    "multi-sweep": Case(
+        "multi-sweep",
+        as_is(multi_crossing),
+        3,
+        1,
+        (2, 3),
+        frozenset({"multi-standoff", "multi-view"}),
+    ),
+    "multi-view": Case("multi-view", as_is(multi_blocked_view), 3, 1, (2, 5)),
     "start-missing-total": Case(
         "start-missing",
         edit(with_distance, both(setter("algorithm", "steps"), deleter("modules", 1, "start"))),
