@@ -20,8 +20,9 @@ planner. Headings need no tracking (as in Algorithm 1): each docking master stay
 waiting side of every split below it, and the tracked faces point out of the part below.
 
 Search. Budget b: every part must be assemblable in b - 1 steps, so no part may exceed
-(K + 1) ** (b - 1) modules. Budgets from ceil(log_(K+1) n) up, each try bounded by a
-node-expansion counter (first the best NARROW candidates per node, then all), failures
+(K + 1) ** (b - 1) modules. Budgets from one under the binary plan's step count down (each
+success is followed by a try one step under it, down to ceil(log_(K+1) n)), each try bounded
+by a node-expansion counter (first the best NARROW candidates per node, then all), failures
 memoised; if none succeeds below the binary plan's step count, the binary plan is returned
 (a binary plan is a multi plan with one docker per waiting part).
 """
@@ -62,15 +63,17 @@ from planner.shapes import Shape
 
 DEFAULT_MAX_DOCKERS = 4  # one per direction
 NARROW_CANDIDATES = 4
-# Prefix sizes tried around the target, as offsets in this order (the first valid one is kept).
+# Prefix sizes tried around the target, as offsets in this order (the first valid ones kept).
 SIZE_OFFSETS = (0, -1, 1, -2, 2, -3, 3)
-# Up to this many modules a part tries SIZES_SMALL prefix sizes per docker (else only the
-# nearest valid one): small parts are where one module more or less decides a step.
-SMALL_PART = 100
+# Prefix sizes tried per docker by part size (small parts are where one module more or less
+# decides a step; a large part takes the nearest valid size only): (up to n modules, sizes).
+SIZES_BY_PART = ((48, 3),)
+# Up to this many modules a part tries every order of directions and, per budget, a narrow
+# then a wide search; above, only the orders going round it and the narrow search.
+SMALL_PART = 48
 # Node expansions per budget try beyond the tree's own: a multi node costs up to 2 x 64 peel
-# sequences, so fewer than Algorithm 1's 4000 (measured: hourglass41's failing 3-step tries).
+# sequences, so far fewer than Algorithm 1's 4000 (measured: hourglass41's failing tries).
 MULTI_MAX_EXPANSIONS = 100
-SIZES_SMALL = 3
 
 
 @dataclass
@@ -140,7 +143,7 @@ def peeled_splits(
     of one node share their first peels, and nodes share parts."""
     cache = {} if cache is None else cache
     size = len(cells)
-    sizes = SIZES_SMALL if size <= SMALL_PART else 1
+    sizes = next((count for most, count in SIZES_BY_PART if size <= most), 1)
     found: dict[tuple, MultiSplit] = {}
     for k in range(2, min(max_dockers, len(DIRECTIONS)) + 1):
         target = -(-size // (k + 1))
@@ -302,11 +305,20 @@ def assemble_multi(
     width: float = DEFAULT_MODULE_WIDTH_M,
     max_expansions: int = MULTI_MAX_EXPANSIONS,
 ) -> MultiNode | None:
-    """The multi tree of fewest steps found, fewer than `below` steps, or None."""
+    """The multi tree of fewest steps found, fewer than `below` steps, or None.
+
+    Budgets go down: the first try (below - 1, a loose cap) takes the best candidate almost
+    everywhere and comes back fast; each success is followed by a try one step under it,
+    until one fails. Only that last try runs out its counter (going up from the bound, every
+    budget below the answer would)."""
     search = _MultiSearch(len(cells), max_dockers, width)
-    for budget in range(dockers_lower_bound_steps(len(cells), max_dockers), below):
-        # Large shapes: the narrow try only (a wide one there costs minutes, rarely a step).
-        tries = (NARROW_CANDIDATES, None) if len(cells) <= SMALL_PART else (NARROW_CANDIDATES,)
+    floor = dockers_lower_bound_steps(len(cells), max_dockers)
+    # Large shapes: the narrow try only (a wide one there costs minutes, rarely a step).
+    tries = (NARROW_CANDIDATES, None) if len(cells) <= SMALL_PART else (NARROW_CANDIDATES,)
+    best: MultiNode | None = None
+    budget = below - 1
+    while budget >= floor:
+        tree = None
         for max_candidates in tries:
             search.expansions = 0
             search.max_candidates = max_candidates
@@ -316,8 +328,12 @@ def assemble_multi(
             except SearchExhausted:
                 continue
             if tree is not None:
-                return tree
-    return None
+                break
+        if tree is None:
+            break
+        best = tree
+        budget = tree.steps - 1
+    return best
 
 
 def plan_multi(

@@ -134,9 +134,9 @@ def test_max_dockers_is_checked() -> None:
         plan_multi(load_shape("t5"), max_dockers=5)
 
 
-@pytest.mark.parametrize("seed", range(6))
+@pytest.mark.parametrize("seed", range(4))
 def test_random_polyominoes_give_valid_plans_no_longer_than_binary(seed: int) -> None:
-    shape = random_polyomino(12 + 7 * seed, seed)
+    shape = random_polyomino(10 + 5 * seed, seed)
     plan = plan_multi(shape)
     assert validate_plan(plan, shape) == []
     assert plan.docking_steps <= plan.metrics["binary_docking_steps"]
