@@ -13,8 +13,9 @@ D_i is a prefix of the cells left (M minus D_1..D_(i-1)) sorted along d_i (strai
 across d_i one way or the other, as in Algorithm 1), of about |M| / (k + 1) modules, connected,
 leaving a connected rest that holds m. A prefix slides in along d_i without meeting anything
 left after it, so every docker slides clear of W (and of the later dockers). Every ordered
-sequence of k distinct directions and both tie orders are tried (at most 2 x 64 per node); the
-valid ones are tried largest part first, then the fewest dockers; after them come Algorithm 1's
+sequence of k = 2..K distinct directions and both tie orders are tried (2 x 60 per node; parts
+above SMALL_PART modules: the 2 x 20 going round the part, one prefix size each); the valid
+ones are tried largest part first, then the fewest dockers; after them come Algorithm 1's
 binary splits (`candidate_splits`), so the search never has fewer choices than the binary
 planner. Headings need no tracking (as in Algorithm 1): each docking master stays on the
 waiting side of every split below it, and the tracked faces point out of the part below.
@@ -65,12 +66,12 @@ DEFAULT_MAX_DOCKERS = 4  # one per direction
 NARROW_CANDIDATES = 4
 # Prefix sizes tried around the target, as offsets in this order (the first valid ones kept).
 SIZE_OFFSETS = (0, -1, 1, -2, 2, -3, 3)
-# Prefix sizes tried per docker by part size (small parts are where one module more or less
-# decides a step; a large part takes the nearest valid size only): (up to n modules, sizes).
-SIZES_BY_PART = ((48, 3),)
-# Up to this many modules a part tries every order of directions and, per budget, a narrow
-# then a wide search; above, only the orders going round it and the narrow search.
+# Up to this many modules a part tries SMALL_PART_SIZES prefix sizes per docker (small parts
+# are where one module more or less decides a step), every order of directions and, per
+# budget, a narrow then a wide search; above, the nearest valid size, the orders going round
+# the part and the narrow search only.
 SMALL_PART = 48
+SMALL_PART_SIZES = 3
 # Node expansions per budget try beyond the tree's own: a multi node costs up to 2 x 64 peel
 # sequences, so far fewer than Algorithm 1's 4000 (measured: hourglass41's failing tries).
 MULTI_MAX_EXPANSIONS = 100
@@ -119,16 +120,6 @@ def _peels(
     return found
 
 
-def multi_splits(
-    cells: frozenset[Cell], master: Cell, cap: int, max_dockers: int, width: float
-) -> Iterator[MultiSplit]:
-    """Valid multi-splits with every part at most `cap` modules: peeled ones (largest part
-    first, then fewest dockers), then Algorithm 1's binary splits (lazily)."""
-    yield from peeled_splits(cells, master, cap, max_dockers, width)
-    for split in candidate_splits(cells, master, cap):
-        yield MultiSplit(split.waiting, (split,))
-
-
 def peeled_splits(
     cells: frozenset[Cell],
     master: Cell,
@@ -143,7 +134,7 @@ def peeled_splits(
     of one node share their first peels, and nodes share parts."""
     cache = {} if cache is None else cache
     size = len(cells)
-    sizes = next((count for most, count in SIZES_BY_PART if size <= most), 1)
+    sizes = SMALL_PART_SIZES if size <= SMALL_PART else 1
     found: dict[tuple, MultiSplit] = {}
     for k in range(2, min(max_dockers, len(DIRECTIONS)) + 1):
         target = -(-size // (k + 1))
