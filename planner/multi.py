@@ -72,9 +72,13 @@ SIZE_OFFSETS = (0, -1, 1, -2, 2, -3, 3)
 # the part and the narrow search only.
 SMALL_PART = 48
 SMALL_PART_SIZES = 3
-# Node expansions per budget try beyond the tree's own: a multi node costs up to 2 x 64 peel
-# sequences, so far fewer than Algorithm 1's 4000 (measured: hourglass41's failing tries).
-MULTI_MAX_EXPANSIONS = 100
+# Node expansions per budget try beyond the tree's own: a multi node costs up to 2 x 60 peel
+# sequences, so far fewer than Algorithm 1's 4000 (measured on hourglass41 and random
+# 100..1000-module shapes: more buys a step now and then at minutes of planning).
+MULTI_MAX_EXPANSIONS = 300
+# The first budget try's counter, in multiples of MULTI_MAX_EXPANSIONS (measured: a
+# 200-module blob's narrow first try ran out at 1x and fell back to the binary plan).
+FIRST_TRY_FACTOR = 10
 
 
 @dataclass
@@ -310,10 +314,12 @@ def assemble_multi(
     budget = below - 1
     while budget >= floor:
         tree = None
+        # The first, loosest try must not fail for want of counter: it is all there is.
+        counter = max_expansions * (FIRST_TRY_FACTOR if best is None else 1) + len(cells)
         for max_candidates in tries:
             search.expansions = 0
             search.max_candidates = max_candidates
-            search.max_expansions = max_expansions + len(cells)
+            search.max_expansions = counter
             try:
                 tree = search.solve(cells, master, budget)
             except SearchExhausted:
