@@ -122,7 +122,8 @@ load average at the end {load}), {platform.machine()}, {time.strftime("%Y-%m-%d"
 
 Binary: `plan_assembly` (`"algorithm": "steps"`, one docker per waiting part). Multi:
 `plan_multi` (`"algorithm": "multi"`, up to {DEFAULT_MAX_DOCKERS} dockers per waiting part,
-one per direction); every multi plan passed the validator. Random rows: seeded
+one per direction; its time includes the binary plan it starts from, its fallback); every
+multi plan passed the validator. Random rows: seeded
 `random_polyomino(n, seed)` (style mixed), seeds 0.. as listed.
 
 Bounds (docs/PLAN_FORMAT.md, "Multi-dock plans"): ceil(log2 n) is the binary floor; the model
