@@ -50,21 +50,33 @@ PALETTE = (
 
 
 def meta_module_groups(plan: Plan, depth: int = DEPTH) -> list[frozenset[int]]:
-    """The module sets of the meta-modules `depth` splits below the whole structure."""
-    by_union: dict[frozenset[int], DockAction] = {}
+    """The module sets of the meta-modules `depth` splits below the whole structure (a
+    multi plan's split: the waiting part and every part docking into it in that step)."""
+    parts_of: dict[frozenset[int], list[frozenset[int]]] = {}
     for step in plan.steps:
+        dockers: dict[frozenset[int], list[frozenset[int]]] = {}
         for action in step.actions:
             if isinstance(action, DockAction):
-                by_union[frozenset(action.docking) | frozenset(action.waiting)] = action
+                dockers.setdefault(frozenset(action.waiting), []).append(frozenset(action.docking))
+        for waiting, docking in dockers.items():
+            parts_of[waiting.union(*docking)] = [waiting, *docking]
     groups = [frozenset(m.id for m in plan.modules)]
     for _ in range(depth):
         deeper: list[frozenset[int]] = []
         for group in groups:
-            action = by_union.get(group)
-            if action is None:
-                deeper.append(group)
-            else:
-                deeper += [frozenset(action.waiting), frozenset(action.docking)]
+            deeper += parts_of.get(group, [group])
+        groups = deeper
+    return groups
+
+
+def _colour_groups(plan: Plan) -> list[frozenset[int]]:
+    """The deepest meta-modules, down to DEPTH splits, that the palette tells apart (a binary
+    plan: DEPTH; a multi split makes up to 5 parts, so a multi plan often stops higher)."""
+    groups = meta_module_groups(plan, 1)
+    for depth in range(2, DEPTH + 1):
+        deeper = meta_module_groups(plan, depth)
+        if len(deeper) > len(PALETTE):
+            break
         groups = deeper
     return groups
 
@@ -314,7 +326,7 @@ def _draw_structure(ax: Axes, plan: Plan) -> None:
     half = width / 2
     place = _places(plan)
     colour: dict[int, str] = {}
-    for index, group in enumerate(meta_module_groups(plan)):
+    for index, group in enumerate(_colour_groups(plan)):
         for module_id in group:
             colour[module_id] = PALETTE[index % len(PALETTE)]
     squares = [_square(place[m.id], half) for m in plan.modules]
