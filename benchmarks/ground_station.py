@@ -37,6 +37,9 @@ from pathlib import Path
 
 from pymavlink.dialects.v20 import common as mavlink
 
+from onboard.interfaces.enums import AGENT_COMPONENT, Px4MainMode, px4_custom_mode
+from onboard.interfaces.phases import AgentStatus, DockState, ModeWord, PhaseKind
+
 ROOT = Path(__file__).resolve().parents[1]
 
 SYSTEMS_PER_LINK = 250
@@ -45,10 +48,9 @@ SOCKETS_PER_TARGET = 5
 TICK_S = 0.1
 SLOTS_PER_TICK = 10  # each tick is sent in 10 evenly spaced slots of 10 ms
 HOME_LAT, HOME_LON = 39.9526, -75.1652
-PX4_POSCTL = 3 << 16
-AGENT_COMPONENT = mavlink.MAV_COMP_ID_ONBOARD_COMPUTER
-# The agent's HEARTBEAT custom_mode (onboard/interfaces/phases.py ModeWord): phase 0, HOLD, WAITING.
-AGENT_MODE_WORD = 0 | 3 << 8 | 1 << 16
+PX4_POSCTL = px4_custom_mode(Px4MainMode.POSCTL)
+# The agent's HEARTBEAT custom_mode: phase 0, HOLD, WAITING.
+AGENT_MODE_WORD = ModeWord(0, PhaseKind.HOLD, AgentStatus.WAITING, DockState.IDLE).encode()
 
 
 # -------------------------------------------------------------------------- generator
