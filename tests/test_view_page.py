@@ -19,10 +19,12 @@ from pathlib import Path
 import pytest
 from pymavlink.dialects.v20 import common as mavlink
 
+from gcs.view.readback import read_recording
 from tests.support.ground_station import GroundStation
 from tests.support.ports import free_tcp_port
 from tests.support.processes import wait_for_line
 from tests.support.sitl import ROOT, running_sitl
+from tests.support.waiting import wait_for
 
 CHROMIUM = Path(os.environ.get("MODQUAD_CHROMIUM", "/usr/bin/chromium"))
 CHROMIUM_ARGS = [
@@ -152,3 +154,55 @@ def test_the_page_shows_the_modules_and_follows_a_takeoff(tmp_path) -> None:
             code = view.wait(15)
         assert code == 0, view.stderr.read()
     assert all(address.startswith(ALLOWED_REFUSALS) for address in refused), refused
+
+
+def test_a_demo_with_its_view_shows_the_modules_and_the_step_and_records_the_run(
+    tmp_path,
+) -> None:
+    """`modquad-gcs demo --view` of a pair: the page lists both modules and the assembly's
+    step as it goes; the run's recording holds both tracks and the dock."""
+    sync_api = pytest.importorskip("playwright.sync_api", reason="playwright is not installed")
+    shape = tmp_path / "pair.txt"
+    shape.write_text("##\n")
+    logs = tmp_path / "logs"
+    output = tmp_path / "demo.out"  # a file, not a pipe nobody drains while the demo flies
+    prefix = "modquad-gcs demo: live view at "
+    with output.open("w") as out:
+        demo = subprocess.Popen(
+            [sys.executable, "-m", "gcs.cli", "demo", str(shape), "--view", "--speed", "2",
+             "--logs", str(logs), "--report", str(tmp_path / "report.json"),
+             "--plot", str(tmp_path / "plan.png"), "--connections", str(tmp_path / "c.png")],
+            cwd=ROOT, stdout=out, stderr=subprocess.STDOUT, text=True,
+        )  # fmt: skip
+
+    def view_url() -> str | None:
+        lines = output.read_text().splitlines()
+        return next((x.removeprefix(prefix) for x in lines if x.startswith(prefix)), None)
+
+    try:
+        wait_for(lambda: view_url() or demo.poll() is not None, "the demo's live view", 120.0)
+        url = view_url()
+        assert url, output.read_text()
+        with sync_api.sync_playwright() as p:
+            browser = p.chromium.launch(executable_path=str(CHROMIUM), args=CHROMIUM_ARGS)
+            try:
+                page = browser.new_page()
+                page.goto(url + "?no-viewer")
+                page.wait_for_function(
+                    "document.querySelectorAll('#modules tr').length === 2", timeout=120_000
+                )
+                # The step label moves on from staging to the docking step as the run goes.
+                page.wait_for_function(
+                    "document.getElementById('step').textContent.startsWith('step 1')",
+                    timeout=240_000,
+                )
+            finally:
+                browser.close()
+        assert demo.wait(300) == 0, output.read_text()[-2000:]
+    finally:
+        if demo.poll() is None:
+            demo.send_signal(signal.SIGINT)
+            demo.wait(30)
+    record = read_recording(logs)
+    assert sorted(record.tracks) == [1, 2]
+    assert len(record.events["dock"]) == 1
