@@ -3,7 +3,9 @@
     modquad-gcs keys new [--key FILE] [--force]      a new random 32-byte key, file mode 0600
     modquad-gcs keys show [--key FILE]               path and fingerprint (never the key)
     modquad-gcs keys install DEST [--key FILE] [--force]
-                                                     copy it for a vehicle or companion (0600)
+                                                     copy it for a vehicle or companion (0600):
+                                                     DEST/fleet.key if DEST is a directory or
+                                                     ends in /, else the file DEST
 
 FILE defaults to ~/.config/modquad/fleet.key. The format and the checks (0600, refused when
 group or others may read it) are in onboard/interfaces/signing.py; docs/SECURITY.md says how to provision a
@@ -14,6 +16,7 @@ key file: one line, exit 2.
 from __future__ import annotations
 
 import argparse
+import os
 from pathlib import Path
 from typing import Any
 
@@ -25,6 +28,7 @@ from onboard.interfaces.signing import (
     new_key,
     write_key,
 )
+from planner.errors import InputError
 
 
 def register(subparsers: Any) -> None:
@@ -44,7 +48,11 @@ def register(subparsers: Any) -> None:
     show.add_argument("--key", metavar="FILE", help=where)
     show.set_defaults(func=run_show)
     install = actions.add_parser("install", help="copy the key for a vehicle or companion")
-    install.add_argument("dest", metavar="DEST", help="file, or directory (gets fleet.key)")
+    install.add_argument(
+        "dest",
+        metavar="DEST",
+        help="file, or directory (DIR or DIR/: gets fleet.key; DIR/ must exist)",
+    )
     install.add_argument("--key", metavar="FILE", help=where)
     install.add_argument("--force", action="store_true", help="replace an existing file")
     install.set_defaults(func=run_install)
@@ -68,11 +76,21 @@ def run_show(args: argparse.Namespace) -> int:
     return 0
 
 
+def install_path(dest: str) -> Path:
+    """Where `keys install DEST` writes: DEST/fleet.key when DEST is a directory or ends in a
+    slash, else the file DEST. A slash naming no directory is an error, not a new directory:
+    a mistyped or unmounted card must not put the key on the local disk instead."""
+    path = Path(dest).expanduser()
+    if path.is_dir():
+        return path / DEFAULT_KEY_PATH.name
+    if dest.endswith(("/", os.sep)):
+        what = "is not a directory" if path.exists() else "no such directory"
+        raise InputError(f"keys install {dest}: {what} (create or mount it first)")
+    return path
+
+
 def run_install(args: argparse.Namespace) -> int:
     key = load_key(args.key)
-    dest = Path(args.dest).expanduser()
-    if dest.is_dir():
-        dest = dest / DEFAULT_KEY_PATH.name
-    path = write_key(key, dest, overwrite=args.force)
+    path = write_key(key, install_path(args.dest), overwrite=args.force)
     print(f"installed {describe(key, path)}")
     return 0

@@ -20,6 +20,7 @@ Every unsigned packet is refused: no message id is exempt.
 
 from __future__ import annotations
 
+import errno
 import hashlib
 import json
 import logging
@@ -124,29 +125,57 @@ def _parse_key(data: bytes, file: Path) -> bytes:
 def write_key(key: FleetKey, path: str | os.PathLike[str], overwrite: bool = False) -> Path:
     """Write `key` to `path` with mode 0600 (a new directory gets 0700); returns the path.
 
-    Written to a 0600 temporary file beside it, then renamed: never a moment readable by
-    others, never half written."""
+    Written to a 0600 temporary file beside it, then put in place: never a moment readable by
+    others, never half written. Without `overwrite` it is put in place by a hard link, which
+    fails if the name exists, so a file another writer created meanwhile is never replaced."""
     file = key_path(path)
-    if file.exists() and not overwrite:
-        raise KeyFileError(f"key file {file}: exists (use --force to replace it)")
     try:
         file.parent.mkdir(mode=0o700, parents=True, exist_ok=True)
         tmp = file.with_name(f".{file.name}.{secrets.token_hex(4)}.tmp")
-        fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600)
+        text = json.dumps({"format": KEY_FORMAT, "key": key.secret.hex()}) + "\n"
+        _write_new(tmp, text)
         try:
-            with os.fdopen(fd, "w", encoding="utf-8") as handle:
-                json.dump({"format": KEY_FORMAT, "key": key.secret.hex()}, handle)
-                handle.write("\n")
-                handle.flush()
-                os.fsync(handle.fileno())
-            os.chmod(tmp, 0o600)  # whatever the umask did
-            os.replace(tmp, file)
-        except BaseException:
+            if overwrite:
+                os.replace(tmp, file)
+            else:
+                _link_new(tmp, file, text)
+        finally:
             tmp.unlink(missing_ok=True)
-            raise
     except OSError as exc:
         raise KeyFileError(f"key file {file}: {exc.strerror or exc}") from None
     return file
+
+
+def _write_new(file: Path, text: str) -> None:
+    """Create `file` (0600, never an existing one or through a symlink), write it, fsync it."""
+    fd = os.open(file, os.O_WRONLY | os.O_CREAT | os.O_EXCL | os.O_NOFOLLOW, 0o600)
+    try:
+        with os.fdopen(fd, "w", encoding="utf-8") as handle:
+            handle.write(text)
+            handle.flush()
+            os.fchmod(handle.fileno(), 0o600)  # whatever the umask did
+            os.fsync(handle.fileno())
+    except BaseException:
+        file.unlink(missing_ok=True)
+        raise
+
+
+def _link_new(tmp: Path, file: Path, text: str) -> None:
+    """Give `tmp` the name `file` too, unless that name exists (KeyFileError)."""
+    try:
+        try:
+            os.link(tmp, file)  # EEXIST if the name exists, whoever made it and when
+        except OSError as exc:
+            if exc.errno not in _NO_HARD_LINKS:
+                raise
+            # A file system without hard links (a FAT card): create the name itself,
+            # exclusively. A crash while writing can leave it short; load_key refuses that.
+            _write_new(file, text)
+    except FileExistsError:
+        raise KeyFileError(f"key file {file}: exists (use --force to replace it)") from None
+
+
+_NO_HARD_LINKS = {errno.EPERM, errno.ENOTSUP, errno.EOPNOTSUPP, errno.EMLINK, errno.ENOSYS}
 
 
 # ------------------------------------------------------------------ signing on a link
