@@ -52,6 +52,7 @@ from onboard.docking import (
 )
 from onboard.failsafe import FailsafeDriver, add_failsafe_arguments, config_from_args
 from onboard.gcs_link import GcsLink, LinkUrlError, parse_gcs_url
+from onboard.interfaces.bindings import INSECURE_FLAG, INSECURE_HELP, check_link_exposure
 from onboard.interfaces.enums import (
     ABORT_COMMAND,
     SLIDE_SPEED_MS,
@@ -844,6 +845,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--config", help="camera/tag calibration JSON (default: the bundled one)")
     p.add_argument("--zenoh", help="Zenoh endpoint to connect to, e.g. tcp/127.0.0.1:7447")
     p.add_argument("--key", metavar="FILE", help="fleet key: sign the ground-station link")
+    p.add_argument(INSECURE_FLAG, action="store_true", help=INSECURE_HELP)
     add_failsafe_arguments(p)
     p.add_argument("-v", "--verbose", action="store_true")
     return p
@@ -888,7 +890,8 @@ def _autopilot_url(url: str, offset: int) -> str:
 
 def hosted_args(args: argparse.Namespace) -> list[argparse.Namespace]:
     """One namespace per hosted agent (its id, autopilot URL and ground-station URL), checked:
-    AutopilotUrlError, LinkUrlError or ValueError for the first bad one."""
+    AutopilotUrlError, LinkUrlError or ValueError for the first bad one (an unsigned link other
+    machines can reach without --insecure included)."""
     ids: list[int] = args.id
     gcs_urls = args.gcs.split(",")
     if len(gcs_urls) not in (1, len(ids)):
@@ -902,7 +905,10 @@ def hosted_args(args: argparse.Namespace) -> list[argparse.Namespace]:
     hosted = []
     for k, module_id in enumerate(ids):
         gcs = gcs_urls[k if len(gcs_urls) > 1 else 0]
-        parse_gcs_url(gcs)
+        host = parse_gcs_url(gcs).split(":")[1]
+        # udpin listens on host; udpout binds the address that routes to host: off loopback,
+        # either socket takes datagrams from whoever reaches it.
+        check_link_exposure(f"--gcs {gcs}", host, args.key, args.insecure)
         one = argparse.Namespace(**vars(args))
         one.id, one.autopilot, one.gcs = module_id, _autopilot_url(args.autopilot, k), gcs
         hosted.append(one)

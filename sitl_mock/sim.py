@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import argparse
 import heapq
+import ipaddress
 import math
 import random
 import resource
@@ -95,7 +96,9 @@ def build_parser() -> argparse.ArgumentParser:
         help="vehicle i sends its offboard link to base+i; 0: no offboard links",
     )
     p.add_argument("--gcs-port", type=int, default=14550, help="0: no GCS links")
-    p.add_argument("--bind", default="127.0.0.1", help="local address of every link")
+    p.add_argument(
+        "--bind", default="127.0.0.1", help="local address of every link (loopback: 127.x.x.x)"
+    )
     p.add_argument("--zenoh", metavar="ENDPOINT", help="publish world truth, listening here")
     p.add_argument(
         "--zenoh-connect",
@@ -197,8 +200,16 @@ def validate(o: Options) -> None:
                 f"offboard ports {first}..{last} include the GCS port {clash[0]}: "
                 "choose another --offboard-port-base or --gcs-port"
             )
-    if o.bind != "127.0.0.1" and not o.bind.startswith("127."):
-        raise CliError(f"--bind {o.bind}: the simulator serves loopback addresses only")
+    try:
+        address = ipaddress.IPv4Address(o.bind)
+    except ValueError:
+        raise CliError(f"--bind {o.bind!r}: not an IPv4 address (e.g. 127.0.0.1)") from None
+    if not address.is_loopback:
+        # Its vehicles stand for ones on this machine: refused with --key too, never --insecure.
+        raise CliError(
+            f"--bind {o.bind}: refused, the simulator serves loopback addresses only "
+            "(127.x.x.x), signed or not"
+        )
 
 
 # ---------------------------------------------------------------------------------------------
