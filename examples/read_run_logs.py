@@ -3,7 +3,8 @@
 The event log (JSON lines, gcs/events.py) says what the ground station decided and saw: the
 plan it flew, each docking step and when it completed, how the mission ended. The .tlog
 (MAVProxy's format, gcs/tlog.py) holds every MAVLink packet heard and sent; pymavlink reads
-it like any other log. Make both with a demo, then summarise them:
+it like any other log. Which link each packet came in or went out on is in the sidecar
+run.tlog.links, which gcs.tlog.read_tlog reads with it. Make both with a demo, then summarise:
 
     modquad-gcs demo t5 --events events.jsonl --tlog run.tlog
     python3 examples/read_run_logs.py events.jsonl run.tlog
@@ -15,6 +16,7 @@ from collections import Counter
 from pymavlink import mavutil
 
 from gcs.events import read_events
+from gcs.tlog import read_tlog
 from planner.plan import plan_from_dict
 
 
@@ -61,6 +63,15 @@ def summarise_tlog(path: str) -> None:
     print(f"{path}: {sum(by_type.values())} messages over {span:.1f} s")
     print("  by sender: " + ", ".join(f"{s} {n}" for s, n in sorted(by_sender.items())))
     print("  by type: " + ", ".join(f"{t} {n}" for t, n in by_type.most_common()))
+    # The link is not in the tlog (two timestamp bits cannot name it): the sidecar has it.
+    by_link: Counter[tuple[int | None, bool]] = Counter()
+    for record in read_tlog(path):
+        by_link[record.link, record.sent] += 1
+    links = sorted({link for link, _ in by_link}, key=lambda link: (link is None, link))
+    print(
+        "  by link: "
+        + ", ".join(f"{link} in {by_link[link, False]} out {by_link[link, True]}" for link in links)
+    )
 
 
 def main() -> int:

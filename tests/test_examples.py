@@ -215,9 +215,9 @@ def _write_run_logs(events_path: Path, tlog_path: Path) -> None:
             tlog.write(0, vehicle.heartbeat_encode(2, 12, 0, 0, 4).pack(vehicle), t=t0 + i)
         for i in range(2):
             fix = vehicle.global_position_int_encode(i, 473_977_420, 85_455_940, 0, 0, 0, 0, 0, 0)
-            tlog.write(0, fix.pack(vehicle), t=t0 + 3 + i)
+            tlog.write(4, fix.pack(vehicle), t=t0 + 3 + i)  # heard on the fifth link
         land = ground.command_long_encode(1, 1, mavlink.MAV_CMD_NAV_LAND, 0, 0, 0, 0, 0, 0, 0, 0)
-        tlog.write(3, land.pack(ground), t=t0 + 6)
+        tlog.write(0, land.pack(ground), t=t0 + 6, sent=True)
 
 
 def test_read_run_logs_summarises_steps_docks_and_messages(tmp_path: Path) -> None:
@@ -235,3 +235,4 @@ def test_read_run_logs_summarises_steps_docks_and_messages(tmp_path: Path) -> No
     assert f"{tlog}: 6 messages over 6.0 s" in out
     assert "by sender: 1.1 5, 255.190 1" in out
     assert "by type: HEARTBEAT 3, GLOBAL_POSITION_INT 2, COMMAND_LONG 1" in out
+    assert "by link: 0 in 3 out 1, 4 in 2 out 0" in out

@@ -106,10 +106,10 @@ def test_tlog_records_are_timestamp_then_raw_packet(tmp_path: Path) -> None:
     mav = mavlink.MAVLink(None, srcSystem=1, srcComponent=1)
     packet = mav.heartbeat_encode(2, 12, 0, 0, 4).pack(mav)
     with TlogWriter(path) as tlog:
-        tlog.write(2, packet, t=1_700_000_000.123456)
+        tlog.write(2, packet, t=1_700_000_000.123456)  # received on link 2: in the sidecar
     data = path.read_bytes()
     assert data[8:] == packet
-    assert int.from_bytes(data[:8], "big") == 1_700_000_000_123_456 & ~3 | 2
+    assert int.from_bytes(data[:8], "big") == 1_700_000_000_123_456 & ~3  # direction: in
 
 
 # -------------------------------------------------------------------------- events
