@@ -7,8 +7,9 @@ and shuts everything down: each child runs in its
 own process group; at the end (also on Ctrl-C, failure or interpreter exit) every group gets
 SIGINT, then SIGKILL after a timeout. No process is left behind.
 
-Every MAVLink link the demo owns is signed: with --key FILE that fleet key, else a new key
-written (0600) to the log directory for this run only, given to the simulator and each agent.
+Every MAVLink link the demo owns is signed: with --key FILE that fleet key, else a new key for
+this run only, given to the simulator and each agent: written (0600) into a private directory
+outside the log directory (`demo_key`), removed at the end of the run.
 """
 
 from __future__ import annotations
@@ -24,7 +25,7 @@ import subprocess
 import sys
 import tempfile
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
@@ -151,12 +152,29 @@ def agent_groups(n: int, per_process: int) -> list[tuple[int, int]]:
     return [(first, min(n, first + per_process - 1)) for first in range(1, n + 1, per_process)]
 
 
-def demo_key(path: str | None, log_dir: Path) -> FleetKey:
-    """The fleet key at `path`, else a new one for this run, saved 0600 in the log directory."""
+RUN_KEY_PREFIX = "modquad-key-"
+
+
+def run_key_parent() -> str:
+    """Where a run's private key directory goes: $XDG_RUNTIME_DIR (per user, 0700, in memory,
+    emptied at logout) if usable, else the system's temporary directory."""
+    runtime = os.environ.get("XDG_RUNTIME_DIR")
+    if runtime and os.path.isdir(runtime) and os.access(runtime, os.W_OK | os.X_OK):
+        return runtime
+    return tempfile.gettempdir()
+
+
+@contextlib.contextmanager
+def demo_key(path: str | None) -> Iterator[FleetKey]:
+    """The fleet key at `path`, else a new one for this run only: 0600 in a private (0700)
+    directory of its own under run_key_parent(), never in a log folder (where it would sit
+    beside a tlog to replay), removed with its directory when the run ends."""
     if path:
-        return load_key(path)
-    key = new_key()
-    return FleetKey(key.secret, write_key(key, log_dir / "fleet.key", overwrite=True))
+        yield load_key(path)
+        return
+    with tempfile.TemporaryDirectory(prefix=RUN_KEY_PREFIX, dir=run_key_parent()) as private:
+        key = new_key()
+        yield FleetKey(key.secret, write_key(key, Path(private) / "fleet.key"))
 
 
 @dataclass
@@ -350,12 +368,16 @@ def run_demo(
     n = len(shape) + options.spares
     log_dir = Path(options.log_dir or tempfile.mkdtemp(prefix="modquad-demo-"))
     log_dir.mkdir(parents=True, exist_ok=True)
-    key_file = str(demo_key(options.key, log_dir).path)
     processes = Processes(log_dir)
     started = time.monotonic()
-    link = LinkOptions(("udpin:127.0.0.1:0",), key_file, options.tlog, options.events)
     observer: WorldObserver | None = None
-    with ground_station(link) as (session, agent_link):
+    with (
+        demo_key(options.key) as key,  # removed after the processes that read it are stopped
+        ground_station(
+            LinkOptions(("udpin:127.0.0.1:0",), str(key.path), options.tlog, options.events)
+        ) as (session, agent_link),
+    ):
+        key_file = str(key.path)
         try:
             gcs_port = session.hub.links[0].address[1]
             if fleet_port is not None:

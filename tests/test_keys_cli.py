@@ -1,21 +1,35 @@
-"""`modquad-gcs keys install`: where the copy goes, and that no writer's file is ever replaced.
+"""Keys where they belong: `keys install` and the demo's run key.
 
-The key file's format and modes are tested in tests/test_signing.py; here: DEST as a directory
-(with or without a trailing slash), a trailing slash naming no directory, and the race between
-"does the file exist?" and putting the new one in place.
+The key file's format and modes are tested in tests/test_signing.py; here: `keys install` with
+DEST a directory (with or without a trailing slash) or a trailing slash naming no directory, the
+race between "does the file exist?" and putting the new one in place, and the demo's key for one
+run, which lives in a private directory outside the log folder and goes with the run.
 """
 
 from __future__ import annotations
 
 import errno
 import os
+import signal
+import stat
+import subprocess
+import sys
+import tempfile
 from pathlib import Path
 
 import pytest
 
 import onboard.interfaces.signing as signing
-from onboard.interfaces.signing import KeyFileError, load_key, new_key, write_key
+from gcs.demo import RUN_KEY_PREFIX, demo_key
+from onboard.interfaces.signing import KEY_FORMAT, KeyFileError, load_key, new_key, write_key
 from tests.support.cli import run_main
+from tests.support.waiting import wait_for
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def mode_of(path: Path) -> int:
+    return stat.S_IMODE(path.stat().st_mode)
 
 
 @pytest.fixture
@@ -111,3 +125,79 @@ def test_force_still_replaces(tmp_path: Path) -> None:
     key = new_key()
     write_key(key, path, overwrite=True)
     assert load_key(path).secret == key.secret
+
+
+# ------------------------------------------------------------------ the demo's run key
+
+
+def _run_key_dirs(parent: Path) -> list[Path]:
+    return sorted(parent.glob(f"{RUN_KEY_PREFIX}*"))
+
+
+def test_a_run_key_is_private_outside_the_logs_and_removed_after_the_run(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    runtime = tmp_path / "runtime"
+    runtime.mkdir(mode=0o700)
+    monkeypatch.setenv("XDG_RUNTIME_DIR", str(runtime))
+    with demo_key(None) as key:
+        assert key.path is not None and key.path.parent.parent == runtime
+        assert mode_of(key.path.parent) == 0o700 and mode_of(key.path) == 0o600
+        assert load_key(key.path).secret == key.secret
+    assert _run_key_dirs(runtime) == []
+    with pytest.raises(RuntimeError), demo_key(None):  # a failed run removes it too
+        raise RuntimeError("the run failed")
+    assert _run_key_dirs(runtime) == []
+
+
+def test_without_a_runtime_dir_the_run_key_goes_to_the_temp_dir(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    monkeypatch.delenv("XDG_RUNTIME_DIR", raising=False)
+    monkeypatch.setattr(tempfile, "tempdir", str(tmp_path))
+    with demo_key(None) as key:
+        assert key.path is not None and key.path.parent.parent == tmp_path
+
+
+def test_a_given_key_is_used_where_it_is_and_kept(tmp_path: Path, fleet_key: Path) -> None:
+    with demo_key(str(fleet_key)) as key:
+        assert key.path == fleet_key
+    assert fleet_key.exists()
+
+
+def test_the_demo_keeps_its_run_key_out_of_the_log_folder(tmp_path: Path) -> None:
+    logs, runtime = tmp_path / "logs", tmp_path / "runtime"
+    runtime.mkdir(mode=0o700)
+    demo = subprocess.Popen(
+        [
+            *(sys.executable, "-m", "gcs.cli", "demo", "t5", "--logs", str(logs)),
+            *("--tlog", str(logs / "run.tlog"), "--events", str(logs / "events.jsonl")),
+            *("--report", str(tmp_path / "r.json"), "--plot", str(tmp_path / "p.png")),
+        ],
+        cwd=ROOT,
+        env={**os.environ, "XDG_RUNTIME_DIR": str(runtime)},
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    try:
+        pids = logs / "pids"
+        wait_for(lambda: pids.exists() and "agent" in pids.read_text(), "an agent started", 60.0)
+        in_logs = [p for p in logs.rglob("*") if p.is_file()]
+        assert in_logs and not [p for p in in_logs if KEY_FORMAT.encode() in p.read_bytes()]
+        (private,) = _run_key_dirs(runtime)
+        secret = load_key(private / "fleet.key").secret
+        leaked = [p for p in in_logs if _holds(p, secret) or _holds(p, secret.hex().encode())]
+        assert not leaked, leaked
+        demo.send_signal(signal.SIGINT)
+        _, err = demo.communicate(timeout=60)
+    finally:
+        if demo.poll() is None:
+            demo.kill()
+            demo.wait()
+    assert "Traceback" not in err
+    assert _run_key_dirs(runtime) == []  # gone with the run
+
+
+def _holds(path: Path, needle: bytes) -> bool:
+    return needle in path.read_bytes()

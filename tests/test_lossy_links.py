@@ -79,26 +79,26 @@ def _agent_command(module_id: int, offboard_base: int, gcs_port: int, key: str) 
 @pytest.fixture
 def rig(tmp_path: Path) -> Iterator[Rig]:
     log_dir = tmp_path
-    key = demo_key(None, log_dir)  # signed, as the demo and a real fleet run
-    session = FleetSession.open(["udpin:127.0.0.1:0"], None, str(log_dir / "events.jsonl"))
-    session.hub.enable_signing(key)
-    agents = AgentLink(session)
-    proxy = FaultProxy(session.hub.links[0].address, LOSSY, LOSSY, SEED).start()
-    processes = Processes(log_dir)
-    try:
-        session.start()
-        base = free_udp_block(VEHICLES)
-        zenoh = f"tcp/127.0.0.1:{free_tcp_port()}"
-        sim_options = ["--light", "--seed", str(SEED), "--key", str(key.path)]
-        start_sitl(processes, sitl_command(VEHICLES, base, proxy.port, zenoh, sim_options))
-        for i in range(1, VEHICLES + 1):
-            processes.start(f"agent{i}", _agent_command(i, base, proxy.port, str(key.path)))
-        yield Rig(session, agents, proxy, processes, log_dir, str(key.path))
-    finally:
-        processes.stop()
-        proxy.stop()
-        agents.close()
-        session.close()
+    with demo_key(None) as key:  # signed, as the demo and a real fleet run
+        session = FleetSession.open(["udpin:127.0.0.1:0"], None, str(log_dir / "events.jsonl"))
+        session.hub.enable_signing(key)
+        agents = AgentLink(session)
+        proxy = FaultProxy(session.hub.links[0].address, LOSSY, LOSSY, SEED).start()
+        processes = Processes(log_dir)
+        try:
+            session.start()
+            base = free_udp_block(VEHICLES)
+            zenoh = f"tcp/127.0.0.1:{free_tcp_port()}"
+            sim_options = ["--light", "--seed", str(SEED), "--key", str(key.path)]
+            start_sitl(processes, sitl_command(VEHICLES, base, proxy.port, zenoh, sim_options))
+            for i in range(1, VEHICLES + 1):
+                processes.start(f"agent{i}", _agent_command(i, base, proxy.port, str(key.path)))
+            yield Rig(session, agents, proxy, processes, log_dir, str(key.path))
+        finally:
+            processes.stop()
+            proxy.stop()
+            agents.close()
+            session.close()
 
 
 @pytest.mark.slow(expected_s=54)

@@ -57,9 +57,9 @@ def test_five_links_each_packet_is_logged_with_its_own_link(
         FleetSession(hub, tlog=tlog, command_attempts=1, send_heartbeats=False) as session,
     ):
         for link, sock in enumerate(sockets):  # custom_mode says which link it was sent to
-            sock.sendto(vehicle.heartbeat_encode(2, 12, 0, link, 4).pack(vehicle), hub.links[link].address)  # fmt: skip
-        heard = lambda fleet: all(link.stats.messages == 1 for link in hub.links)  # noqa: E731
-        assert session.wait_for(heard, 5.0)
+            heartbeat = vehicle.heartbeat_encode(2, 12, 0, link, 4)
+            sock.sendto(heartbeat.pack(vehicle), hub.links[link].address)
+        assert session.wait_for(lambda _: all(k.stats.messages == 1 for k in hub.links), 5.0)
         for link in (3, 4):  # the links that looked like "sent" (3) and like link 0 (4)
             land = mavlink.MAVLink_command_long_message(VEHICLE, 1, 21, 0, link, 0, 0, 0, 0, 0, 0)
             hub.send(link, sockets[link].getsockname(), land)
@@ -121,7 +121,8 @@ def _accepted_by_a_keyed_receiver(frame: bytes, secret: bytes) -> bool:
 def test_a_signed_frame_is_logged_with_its_signature_zeroed(tmp_path: Path) -> None:
     secret = new_key().secret
     sender = _signing(mavlink.MAVLink(None, srcSystem=3, srcComponent=1), secret, sign=True)
-    frame = bytes(mavlink.MAVLink_command_long_message(3, 1, 400, 0, 1, 0, 0, 0, 0, 0, 0).pack(sender))  # fmt: skip
+    arm = mavlink.MAVLink_command_long_message(3, 1, 400, 0, 1, 0, 0, 0, 0, 0, 0)
+    frame = bytes(arm.pack(sender))
     assert _accepted_by_a_keyed_receiver(frame, secret)  # as heard on the air: replayable
     path = tmp_path / "run.tlog"
     with TlogWriter(path) as tlog:
