@@ -53,13 +53,10 @@ def links_path(tlog: str | Path) -> Path:
 
 def without_signature(packet: bytes | bytearray) -> bytes | bytearray:
     """`packet` with its signature zeroed if it is a signed MAVLink 2 frame, else unchanged."""
-    if (
-        len(packet) > 2
-        and packet[0] == _V2_MAGIC
-        and packet[2] & _SIGNED
-        and len(packet) == _V2_FRAME_OVERHEAD + packet[1] + _SIGNATURE_BLOCK
-    ):
-        return bytes(packet[:-SIGNATURE_BYTES]) + _NO_SIGNATURE
+    size = len(packet)
+    if size > 2 and packet[2] & _SIGNED and packet[0] == _V2_MAGIC:
+        if size == _V2_FRAME_OVERHEAD + packet[1] + _SIGNATURE_BLOCK:
+            return packet[: size - SIGNATURE_BYTES] + _NO_SIGNATURE
     return packet
 
 
@@ -92,12 +89,11 @@ class TlogWriter:
             raise ValueError(f"link {link}: the tlog's sidecar holds links 0..{MAX_LINK}")
         mark = SENT_LINK_BITS if sent else RECEIVED_LINK_BITS
         stamp = int((self._clock() if t is None else t) * 1e6) & ~3 | mark
-        packet = without_signature(packet)
+        record = _TIMESTAMP.pack(stamp) + without_signature(packet)
         with self._lock:
             offset = self._offset
-            self._offset += _TIMESTAMP.size + len(packet)
-            self._file.write(_TIMESTAMP.pack(stamp))
-            self._file.write(packet)
+            self._offset = offset + len(record)
+            self._file.write(record)
             self._links.write(_LINK_ENTRY.pack(offset, link, sent))
             self.records += 1
 
