@@ -54,9 +54,13 @@ def links_path(tlog: str | Path) -> Path:
 def without_signature(packet: bytes | bytearray) -> bytes | bytearray:
     """`packet` with its signature zeroed if it is a signed MAVLink 2 frame, else unchanged."""
     size = len(packet)
-    if size > 2 and packet[2] & _SIGNED and packet[0] == _V2_MAGIC:
-        if size == _V2_FRAME_OVERHEAD + packet[1] + _SIGNATURE_BLOCK:
-            return packet[: size - SIGNATURE_BYTES] + _NO_SIGNATURE
+    if (
+        size > 2
+        and packet[2] & _SIGNED
+        and packet[0] == _V2_MAGIC
+        and size == _V2_FRAME_OVERHEAD + packet[1] + _SIGNATURE_BLOCK
+    ):
+        return packet[: size - SIGNATURE_BYTES] + _NO_SIGNATURE
     return packet
 
 
