@@ -141,44 +141,52 @@ class TlogRecord:
     sent: bool  # we sent it (the timestamp's MAVProxy mark)
 
 
-def read_links(tlog: str | Path) -> dict[int, int]:
-    """Record offset -> link, from the tlog's sidecar (empty if it has none). A torn last
-    entry is ignored; a file that is not a sidecar is a ValueError."""
+def read_links(tlog: str | Path) -> Iterator[tuple[int, int]]:
+    """(record offset, link) for each entry of the tlog's sidecar, in order (none if it has no
+    sidecar). A torn last entry is ignored; a file that is not a sidecar is a ValueError."""
     try:
-        data = links_path(tlog).read_bytes()
+        file = open(links_path(tlog), "rb")  # noqa: SIM115 - closed below, also when abandoned
     except FileNotFoundError:
-        return {}
-    if not data.startswith(LINKS_MAGIC):
-        raise ValueError(f"{links_path(tlog)}: not a tlog links file")
-    body = memoryview(data)[len(LINKS_MAGIC) :]
-    whole = len(body) - len(body) % _LINK_ENTRY.size
-    return {offset: link for offset, link, _ in _LINK_ENTRY.iter_unpack(body[:whole])}
+        return
+    with file:
+        if file.read(len(LINKS_MAGIC)) != LINKS_MAGIC:
+            raise ValueError(f"{links_path(tlog)}: not a tlog links file")
+        while len(entry := file.read(_LINK_ENTRY.size)) == _LINK_ENTRY.size:
+            offset, link, _sent = _LINK_ENTRY.unpack(entry)
+            yield offset, link
 
 
-def _frame_length(data: bytes, i: int) -> int | None:
-    """The length of the MAVLink frame at data[i], or None if none starts there."""
-    if i + 3 > len(data):
+def _frame_length(header: bytes) -> int | None:
+    """The length of the MAVLink frame that starts with these 3 bytes, or None if none does."""
+    if len(header) < 3:
         return None
-    if data[i] == _V2_MAGIC:
-        signed = _SIGNATURE_BLOCK if data[i + 2] & _SIGNED else 0
-        return _V2_FRAME_OVERHEAD + data[i + 1] + signed
-    if data[i] == _V1_MAGIC:
-        return _V1_FRAME_OVERHEAD + data[i + 1]
+    if header[0] == _V2_MAGIC:
+        signed = _SIGNATURE_BLOCK if header[2] & _SIGNED else 0
+        return _V2_FRAME_OVERHEAD + header[1] + signed
+    if header[0] == _V1_MAGIC:
+        return _V1_FRAME_OVERHEAD + header[1]
     return None
 
 
 def read_tlog(path: str | Path) -> Iterator[TlogRecord]:
-    """Every record of a tlog this module wrote, with its link and direction, in order; stops at
-    the first record that is not a whole MAVLink frame (a torn end)."""
-    data = Path(path).read_bytes()
+    """Every record of a tlog this module wrote, with its link and direction, in order, read as
+    a stream (a long run's tlog need not fit in memory); stops at the first record that is not
+    a whole MAVLink frame (a torn end)."""
     links = read_links(path)
-    i = 0
-    while i + _TIMESTAMP.size < len(data):
-        (stamp,) = _TIMESTAMP.unpack_from(data, i)
-        length = _frame_length(data, i + _TIMESTAMP.size)
-        start, end = i + _TIMESTAMP.size, i + _TIMESTAMP.size + (length or 0)
-        if length is None or end > len(data):
-            return
-        sent = stamp & 3 == SENT_LINK_BITS
-        yield TlogRecord(i, (stamp & ~3) / 1e6, data[start:end], links.get(i), sent)
-        i = end
+    pending = next(links, None)
+    with open(path, "rb") as file:
+        offset = 0
+        while len(stamp_bytes := file.read(_TIMESTAMP.size)) == _TIMESTAMP.size:
+            header = file.read(3)
+            length = _frame_length(header)
+            if length is None:
+                return
+            packet = header + file.read(length - len(header))
+            if len(packet) != length:
+                return
+            while pending is not None and pending[0] < offset:  # entries of records skipped
+                pending = next(links, None)
+            link = pending[1] if pending is not None and pending[0] == offset else None
+            (stamp,) = _TIMESTAMP.unpack(stamp_bytes)
+            yield TlogRecord(offset, (stamp & ~3) / 1e6, packet, link, stamp & 3 == SENT_LINK_BITS)
+            offset += _TIMESTAMP.size + length

@@ -156,3 +156,14 @@ def test_the_ground_stations_signed_commands_are_logged_unreplayable(
     assert record.packet == on_air[:-SIGNATURE_BYTES] + bytes(SIGNATURE_BYTES)
     (logged,) = _read_with_mavutil(path)
     assert logged.get_type() == "COMMAND_LONG" and logged.command == 400
+
+
+def test_a_torn_last_record_ends_the_reading_without_an_error(tmp_path: Path) -> None:
+    path = tmp_path / "run.tlog"
+    mav = mavlink.MAVLink(None, srcSystem=1, srcComponent=1)
+    with TlogWriter(path) as tlog:
+        for link in (0, 5):
+            tlog.write(link, mav.heartbeat_encode(2, 12, 0, link, 4).pack(mav), t=1.7e9)
+    with path.open("r+b") as torn:  # a crash in the middle of the second record
+        torn.truncate(path.stat().st_size - 4)
+    assert [r.link for r in read_tlog(path)] == [0]
