@@ -26,7 +26,8 @@ import cv2
 import numpy as np
 
 from gcs.missions import StagingConfig
-from onboard.docking import DOCKING_FILTER, BodyVelocity, DockingSession, to_rel_pose
+from onboard.docking import DOCKING_FILTER, DockingSession
+from onboard.docking_control import BodyVelocity, to_rel_pose
 from onboard.interfaces.calibration import TagMarker, default_calibration
 from onboard.interfaces.faces import TAG_FACES, Face
 from onboard.interfaces.phases import Dock

@@ -17,7 +17,7 @@ import subprocess
 import sys
 from collections.abc import Callable, Iterator
 
-from onboard.agent import Agent, build_parser, hosted_args
+from onboard.agent import build_parser, hosted_args
 from onboard.interfaces.phases import (
     AgentStatus,
     Land,
@@ -26,6 +26,7 @@ from onboard.interfaces.phases import (
     global_to_offset,
     offset_to_global,
 )
+from onboard.mission_agent import Agent
 
 
 @contextlib.contextmanager

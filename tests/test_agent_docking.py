@@ -8,11 +8,11 @@ import math
 import pytest
 
 from gcs.missions import DOCK_TIMEOUT_S
-from onboard.docking import (
+from onboard.docking import DockingSession
+from onboard.docking_control import (
     BodyVelocity,
     DockingConfig,
     DockingController,
-    DockingSession,
     LineError,
     RelPose,
 )

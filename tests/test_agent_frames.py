@@ -9,8 +9,8 @@ import asyncio
 import math
 import time
 
-from onboard.agent import Agent
 from onboard.interfaces.sensors import Clock, Frame
+from onboard.mission_agent import Agent
 from sitl_mock.bodies import ModulePose, WorldSnapshot
 from sitl_mock.camera import SimCamera
 from sitl_mock.sensors import SimFrameSource

@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 
 import sitl_mock.camera as camera_module
-from onboard.agent import open_camera
+from onboard.agent_sensors import open_camera
 from onboard.interfaces.calibration import (
     CalibrationError,
     CameraCalibration,

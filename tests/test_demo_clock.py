@@ -14,9 +14,11 @@ from types import SimpleNamespace
 
 import pytest
 
-from onboard.agent import Agent, Latches, build_parser, hosted_args
+from onboard.agent import build_parser, hosted_args
+from onboard.agent_sensors import Latches
 from onboard.interfaces.phases import WALL_TIMEOUT_FACTOR
 from onboard.interfaces.sensors import Clock, LatchState
+from onboard.mission_agent import Agent
 
 
 class _LatchSensor:

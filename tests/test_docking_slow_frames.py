@@ -9,7 +9,8 @@ from dataclasses import dataclass, field
 
 import pytest
 
-from onboard.docking import BodyVelocity, DockingConfig, DockingSession, RelPose
+from onboard.docking import DockingSession
+from onboard.docking_control import BodyVelocity, DockingConfig, RelPose
 from onboard.interfaces.phases import DockState
 
 PLANT_DT = 1.0 / 120.0

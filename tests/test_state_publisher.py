@@ -5,9 +5,9 @@ from __future__ import annotations
 import json
 from types import SimpleNamespace
 
-from onboard.agent import AgentStatus
-from onboard.docking import BodyVelocity, DockStatus, LineError
-from onboard.interfaces.phases import DockState
+from onboard.docking import DockStatus
+from onboard.docking_control import BodyVelocity, LineError
+from onboard.interfaces.phases import AgentStatus, DockState
 from onboard.state_publisher import state_dict
 
 

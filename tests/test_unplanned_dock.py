@@ -14,7 +14,9 @@ from typing import Any
 
 import pytest
 
-from onboard.agent import Agent, Latches, PhaseFailed, build_parser, hosted_args
+from onboard.agent import build_parser, hosted_args
+from onboard.agent_sensors import Latches
+from onboard.flight_phases import PhaseFailed
 from onboard.interfaces.faces import Face
 from onboard.interfaces.phases import (
     UNPLANNED_DOCK,
@@ -24,6 +26,7 @@ from onboard.interfaces.phases import (
     Stage,
     offset_to_global,
 )
+from onboard.mission_agent import Agent
 from sitl_mock.sensors import SimLatchSensor
 
 
