@@ -25,7 +25,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from gcs.missions import StagingConfig
+from gcs.staging import StagingConfig
 from onboard.docking import DOCKING_FILTER, DockingSession
 from onboard.docking_control import BodyVelocity, to_rel_pose
 from onboard.interfaces.calibration import TagMarker, default_calibration

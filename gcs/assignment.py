@@ -17,9 +17,10 @@ from scipy.optimize import linear_sum_assignment
 
 from gcs.fleet import Vehicle
 from gcs.mission_upload import AgentKey
-from gcs.missions import MissionSet, build_missions, staging_layout, starts_staging
+from gcs.missions import MissionSet, build_missions
 from gcs.run_context import POLL_S, AssemblyFailed, AssemblyOptions, RunContext
 from gcs.run_log import record_start
+from gcs.staging import staging_layout, starts_staging
 from planner.api import make_plan
 from planner.plan import Plan
 

@@ -30,9 +30,9 @@ from pathlib import Path
 from typing import Any
 
 from gcs.assembly import SILENT_AFTER_S, Assembly, AssemblyOptions
-from gcs.missions import StagingConfig
 from gcs.report import WorldObserver, build_report
 from gcs.runner import OBSERVER_SETTLE_S, LinkOptions, RunOutputs, fly, ground_station
+from gcs.staging import StagingConfig
 from onboard.interfaces.signing import FleetKey, load_key, new_key, write_key
 from planner.distance import StepTrade
 from planner.plan import DEFAULT_MODULE_WIDTH_M

@@ -16,7 +16,7 @@ from dataclasses import dataclass
 
 import networkx as nx
 
-from gcs.missions import face_direction
+from gcs.staging import face_direction
 from onboard.interfaces.faces import Face
 from planner.geometry import Direction, step
 from planner.shapes import Structure, StructureModule

@@ -33,7 +33,8 @@ from gcs.flying_structure import (
     structure_from_reports,
 )
 from gcs.mission_upload import AgentLink
-from gcs.missions import MissionSet, build_reconfiguration_missions
+from gcs.missions import MissionSet
+from gcs.reconfiguration_missions import build_reconfiguration_missions
 from gcs.run_context import (
     POLL_S,
     AssemblyFailed,

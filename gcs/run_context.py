@@ -20,7 +20,8 @@ from pymavlink.dialects.v20 import common as mavlink
 from gcs.events import EventLog
 from gcs.fleet import FleetSession, Vehicle
 from gcs.mission_upload import COMMAND_WAIT_S, AgentKey, AgentLink
-from gcs.missions import AgentMission, MissionSet, StagingConfig
+from gcs.missions import AgentMission, MissionSet
+from gcs.staging import StagingConfig
 from onboard.interfaces.phases import AgentStatus, global_to_offset
 from planner.distance import StepTrade
 from planner.plan import Plan

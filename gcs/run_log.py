@@ -16,8 +16,9 @@ from pathlib import Path
 from typing import Any
 
 from gcs.events import read_events
-from gcs.missions import MissionSet, StagingConfig
+from gcs.missions import MissionSet
 from gcs.run_context import RunContext
+from gcs.staging import StagingConfig
 from onboard.interfaces.phases import AgentStatus, ModeWord, PhaseKind
 from planner.errors import InputError, PlanFormatError
 from planner.plan import DockAction, Plan, plan_from_dict

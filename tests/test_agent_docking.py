@@ -7,7 +7,7 @@ import math
 
 import pytest
 
-from gcs.missions import DOCK_TIMEOUT_S
+from gcs.staging import DOCK_TIMEOUT_S
 from onboard.docking import DockingSession
 from onboard.docking_control import (
     BodyVelocity,

@@ -268,7 +268,7 @@ def test_the_demo_gives_the_simulator_its_own_options_object() -> None:
     from gcs.cli import build_parser
     from gcs.commands.demo import simulator_options
     from gcs.demo import start_layout
-    from gcs.missions import StagingConfig
+    from gcs.staging import StagingConfig
     from sitl_mock.sim import Options, parse_options
 
     args = build_parser().parse_args(

@@ -15,7 +15,7 @@ from gcs.flying_structure import (
     latches_of,
     structure_from_reports,
 )
-from gcs.missions import face_towards
+from gcs.staging import face_towards
 from planner.geometry import Direction
 from planner.random_shapes import random_polyomino
 from planner.shapes import Structure, StructureModule

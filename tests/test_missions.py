@@ -17,7 +17,19 @@ from gcs import missions
 from gcs.fleet import FleetSession
 from gcs.link import LinkHub
 from gcs.mission_upload import AgentLink, same_item
-from gcs.missions import StagingConfig, build_missions, face_towards, staging_layout
+from gcs.missions import build_missions
+from gcs.staging import (
+    OPEN_SIDE_SHIFT_M,
+    TRANSIT_LAYER_M,
+    TRANSIT_LAYERS,
+    Components,
+    StagingConfig,
+    face_towards,
+    first_dock_conflict,
+    staging_layout,
+    starts_staging,
+    transit_altitude,
+)
 from onboard.gcs_link import GcsLink
 from onboard.interfaces.faces import Face
 from onboard.interfaces.phases import (
@@ -156,8 +168,8 @@ def test_a_dock_into_a_corner_stages_off_the_line_on_the_open_side(monkeypatch) 
         s for s in (1, -1) if (cell[a][0] + s * side[0], cell[a][1] + s * side[1]) in cell.values()
     ]
     assert len(walled) == 1  # a corner: a neighbour on one side only
-    shifted, shift_m = last_stage(), missions.OPEN_SIDE_SHIFT_M
-    monkeypatch.setattr(missions, "OPEN_SIDE_SHIFT_M", 0.0)
+    shifted, shift_m = last_stage(), OPEN_SIDE_SHIFT_M
+    monkeypatch.setattr("gcs.staging.OPEN_SIDE_SHIFT_M", 0.0)
     on_line = last_stage()
     shift = (shifted[0] - on_line[0], shifted[1] - on_line[1])
     across = shift[0] * side[0] + shift[1] * side[1]
@@ -172,19 +184,19 @@ def test_a_part_whose_way_to_its_stand_off_passes_another_part_flies_over_it() -
     cells = {1: (0, 0), 2: (0, 0), 3: (0, 0)}  # singletons: a module's place is its anchor's
 
     def transit(obstacle: tuple[float, float], rank: int = 0) -> float | None:
-        parts = missions._Components.singletons({1: docker_at, 2: obstacle, 3: (10.0, 0.0)})
-        return missions._transit_altitude(parts, 1, standoff, cells, 0.5, cfg, rank)
+        parts = Components.singletons({1: docker_at, 2: obstacle, 3: (10.0, 0.0)})
+        return transit_altitude(parts, 1, standoff, cells, 0.5, cfg, rank)
 
     assert transit((0.0, 1.2)) is not None  # 1.2 m between centres: 0.7 m between edges
     assert transit((0.0, 1.6)) is None  # 1.1 m between edges: clear
     assert transit((-11.0, 1.2)) is None  # beside the start, not on the way
-    layers = {transit((0.0, 0.0), rank) for rank in range(missions.TRANSIT_LAYERS)}
-    assert len(layers) == missions.TRANSIT_LAYERS  # concurrent docks fly at distinct layers
-    assert min(layers) >= cfg.altitude_m + missions.TRANSIT_LAYER_M  # type: ignore[type-var]
+    layers = {transit((0.0, 0.0), rank) for rank in range(TRANSIT_LAYERS)}
+    assert len(layers) == TRANSIT_LAYERS  # concurrent docks fly at distinct layers
+    assert min(layers) >= cfg.altitude_m + TRANSIT_LAYER_M  # type: ignore[type-var]
 
 
 def test_a_transit_dock_climbs_then_stages_then_docks(monkeypatch) -> None:
-    monkeypatch.setattr(missions, "PATH_CLEARANCE_M", 100.0)  # every way is blocked
+    monkeypatch.setattr("gcs.staging.PATH_CLEARANCE_M", 100.0)  # every way is blocked
     plan, ms = _missions("square3")
     for k, plan_step in enumerate(plan.steps, start=1):
         for action in plan_step.actions:
@@ -522,7 +534,7 @@ def test_a_distance_plan_is_flown_from_where_its_modules_start(seed: int) -> Non
     plan = make_plan(
         load_shape("square3"), "distance", starts={m: (*p, 0.0) for m, p in starts.items()}
     )
-    staging, why = missions.starts_staging(plan, starts, cfg)
+    staging, why = starts_staging(plan, starts, cfg)
     assert staging == starts and why == ""
     ms = build_missions(plan, {m: m for m in starts}, ORIGIN, (0.0, 0.0), cfg, staging)
     for m, mission in ms.missions.items():  # everyone takes off and hovers where it is
@@ -539,7 +551,7 @@ def test_a_distance_plan_is_flown_from_where_its_modules_start(seed: int) -> Non
         stage = [p for p in mission.phases[first : last + 1] if isinstance(p, Stage)][-1]
         east, north = global_to_offset(*ORIGIN, stage.latitude_deg, stage.longitude_deg)
         gap = math.dist((east, north), starts[action.tag_module])
-        assert gap == pytest.approx(0.5 + cfg.standoff_m, abs=missions.OPEN_SIDE_SHIFT_M + 0.01)
+        assert gap == pytest.approx(0.5 + cfg.standoff_m, abs=OPEN_SIDE_SHIFT_M + 0.01)
 
 
 def test_starts_too_close_or_in_a_docks_way_are_not_staged_at() -> None:
@@ -557,19 +569,19 @@ def test_starts_too_close_or_in_a_docks_way_are_not_staged_at() -> None:
         ],
     )
     clear = {1: (-10.0, 0.0), 2: (0.0, 0.0), 3: (10.0, 0.0)}
-    assert missions.starts_staging(plan, clear, cfg) == (clear, "")
+    assert starts_staging(plan, clear, cfg) == (clear, "")
     near = {**clear, 3: (0.0, 3.0)}
-    assert missions.starts_staging(plan, near, cfg) == (
+    assert starts_staging(plan, near, cfg) == (
         None,
         f"modules 2 and 3 start 3.0 m apart, less than the {cfg.pitch_m(0.5):.1f} m staging pitch",
     )
     # 3 hovers between 1's stand-off pose (3.8 m west of 2) and its docked place: in the way.
     in_the_way = {**clear, 3: (-2.0, 0.5)}
-    assert missions._first_dock_conflict(plan, in_the_way, cfg) == (
+    assert first_dock_conflict(plan, in_the_way, cfg) == (
         "step 1: module 1 docking would pass 0.5 m from module 3"
     )
     beside = {**clear, 3: (-2.0, 1.6)}  # 1.1 m between edges: clear
-    assert missions._first_dock_conflict(plan, beside, cfg) is None
+    assert first_dock_conflict(plan, beside, cfg) is None
 
 
 def _step_phases(mission: missions.AgentMission, k: int) -> list[Phase]:

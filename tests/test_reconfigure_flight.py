@@ -28,8 +28,9 @@ from gcs.demo import Processes, agent_command
 from gcs.events import read_events
 from gcs.fleet import FleetSession
 from gcs.mission_upload import AgentLink
-from gcs.missions import RISE_M, SLIDE_M, StagingConfig, build_reconfiguration_missions
+from gcs.reconfiguration_missions import RISE_M, SLIDE_M, build_reconfiguration_missions
 from gcs.report import final_cells, same_shape
+from gcs.staging import StagingConfig
 from onboard.interfaces.enums import WORLD_EVENTS_KEY, WORLD_KEY
 from onboard.interfaces.faces import Face
 from onboard.interfaces.phases import Lead, Ride, Stage, Undock

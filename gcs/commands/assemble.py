@@ -21,8 +21,8 @@ from typing import Any
 from gcs.assembly import Assembly, AssemblyOptions
 from gcs.commands.link_args import add_link_arguments, link_options
 from gcs.commands.plan import add_step_trade_arguments, step_trade
-from gcs.missions import StagingConfig
 from gcs.runner import RunOutputs, execute
+from gcs.staging import StagingConfig
 from planner.errors import InputError
 from planner.shapes import load_shape
 

@@ -24,9 +24,9 @@ from typing import Any
 from gcs.assembly import AssemblyOptions
 from gcs.commands.assemble import add_run_arguments, check_run_arguments, run_outputs
 from gcs.commands.link_args import link_options
-from gcs.missions import StagingConfig
 from gcs.reconfiguration import reconfiguration
 from gcs.runner import execute
+from gcs.staging import StagingConfig
 from planner.errors import InputError
 from planner.plan import Plan
 from planner.reconfigure import plan_reconfiguration
