@@ -34,7 +34,9 @@ from onboard.interfaces.phases import Dock
 from onboard.tag_filter import TagFilter
 from onboard.vision import FaceTracker, RelativePose, TagDetector
 from sitl_mock.bodies import WorldSnapshot
-from sitl_mock.camera import Renderer, SensorModel, camera_pose
+from sitl_mock.camera_geometry import camera_pose
+from sitl_mock.renderer import Renderer
+from sitl_mock.sensor_model import SensorModel
 from sitl_mock.world import MotionTarget, World
 
 FRAME_S = 1.0 / 30.0

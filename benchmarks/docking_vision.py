@@ -26,7 +26,9 @@ from onboard.interfaces.calibration import CameraCalibration, default_calibratio
 from onboard.interfaces.faces import Face
 from onboard.vision import FaceTracker, TagDetector
 from sitl_mock.bodies import ModulePose, WorldSnapshot
-from sitl_mock.camera import Renderer, SensorModel, SimCamera
+from sitl_mock.camera import SimCamera
+from sitl_mock.renderer import Renderer
+from sitl_mock.sensor_model import SensorModel
 
 RESULTS = Path(__file__).resolve().parent / "results" / "docking_vision.md"
 Z = 1.5

@@ -36,7 +36,8 @@ from onboard.interfaces.calibration import default_calibration
 from onboard.interfaces.faces import MODULE_WIDTH_M
 from sitl_mock.autopilot import GCS_LINK_RATES, OFFBOARD_LINK_RATES
 from sitl_mock.bodies import ModulePose, WorldSnapshot
-from sitl_mock.camera import Renderer, SensorModel
+from sitl_mock.renderer import Renderer
+from sitl_mock.sensor_model import SensorModel
 from sitl_mock.sim import READY_PREFIX, SYSIDS_PER_GCS_PORT
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -232,7 +233,7 @@ def write_camera_results(rows: list[tuple[str, float]], frames: int) -> None:
     lines = [
         "## Camera frames rendered per second per core (`benchmarks/sitl.py --camera`)",
         "",
-        f"`sitl_mock.camera.Renderer`, 640x480 grey with sensor noise, {frames} frames per scene,"
+        f"`sitl_mock.renderer.Renderer`, 640x480 grey with sensor noise, {frames} frames per scene,"
         " CPU time of this process (one core). Tag detection speed is in docking_vision.md.",
         "",
         "| scene | frames/s per core |",

@@ -12,7 +12,7 @@ import cv2
 import numpy as np
 import pytest
 
-import sitl_mock.camera as camera_module
+import sitl_mock.renderer as renderer_module
 from onboard.agent_sensors import open_camera
 from onboard.interfaces.calibration import (
     CalibrationError,
@@ -29,7 +29,9 @@ from onboard.interfaces.zenoh_session import open_session
 from onboard.opencv_camera import OpenCvCamera
 from onboard.vision import TagDetector
 from sitl_mock.bodies import ModulePose, WorldSnapshot
-from sitl_mock.camera import Renderer, SensorModel, SimCamera
+from sitl_mock.camera import SimCamera
+from sitl_mock.renderer import Renderer
+from sitl_mock.sensor_model import SensorModel
 from tests.support.ports import free_tcp_port
 
 CAL = default_calibration()
@@ -113,13 +115,13 @@ def test_a_crowd_renders_as_if_every_pair_of_modules_were_ordered(
     ]
     world = snapshot(viewer(), *near, *crowd)
     pruned = Renderer(CAL, QUIET).render(world, 1)
-    every_pair = camera_module.draw_order
+    every_pair = renderer_module.draw_order  # as the renderer calls it
     monkeypatch.setattr(
-        camera_module, "draw_order", lambda m, cam, w, h, boxes=None: every_pair(m, cam, w, h)
+        renderer_module, "draw_order", lambda m, cam, w, h, boxes=None: every_pair(m, cam, w, h)
     )
     assert np.array_equal(pruned, Renderer(CAL, QUIET).render(world, 1))
     monkeypatch.setattr(  # the scene does depend on the order: farther-first is not the same
-        camera_module,
+        renderer_module,
         "draw_order",
         lambda m, cam, w, h, boxes=None: sorted(m, key=lambda p: -math.dist((p.x, p.y, p.z), cam)),
     )

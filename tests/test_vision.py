@@ -13,7 +13,8 @@ from onboard.interfaces.faces import Face
 from onboard.tag_filter import FilterConfig, TagFilter
 from onboard.vision import FaceTracker, RelativePose, TagDetector
 from sitl_mock.bodies import ModulePose, WorldSnapshot
-from sitl_mock.camera import Renderer, SensorModel
+from sitl_mock.renderer import Renderer
+from sitl_mock.sensor_model import SensorModel
 
 CAL = default_calibration()
 CAMERA_HEIGHT = 1.5
