@@ -42,7 +42,7 @@ from sitl_mock.world import MotionTarget, World
 FRAME_S = 1.0 / 30.0
 ALTITUDE_M = 1.5
 # Staging: as far in front of the tag face (by GPS, square to it) as the ground station stages
-# a docker for 1 m GPS noise (gcs/missions.py StagingConfig.standoff_m).
+# a docker for 1 m GPS noise (gcs/staging.py StagingConfig.standoff_m).
 STANDOFF_M = StagingConfig(gps_sigma_m=1.0).standoff_m
 DOCK_TIMEOUT_S = Dock.default_timeout_s
 RESULTS = Path(__file__).resolve().parent / "results" / "docking.md"

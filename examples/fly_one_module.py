@@ -1,7 +1,7 @@
 """Fly one module through TAKEOFF, STAGE and LAND with the onboard agent's own API.
 
-Starts `modquad-sitl` with one vehicle and runs the module's agent (onboard/agent.py) in this
-process on the vehicle's offboard link, with a mission of three phases (onboard/phases.py).
+Starts `modquad-sitl` with one vehicle and runs the module's agent (onboard/mission_agent.py) in
+this process on the vehicle's offboard link, with a mission of three phases (onboard/phases.py).
 The script plays the ground station's part of the phase protocol: TAKEOFF and STAGE are
 barriers (the agent waits, hovering, until they are started); LAND follows STAGE by itself.
 The simulator is stopped at the end, also on an error or Ctrl-C.

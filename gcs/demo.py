@@ -297,7 +297,7 @@ class DemoOptions:
 def start_layout(algorithm: str, config: StagingConfig, simulator: SimOptions) -> SimOptions:
     """The simulator's start layout: a distance plan is about flying from where the modules
     start, so they start scattered (seeded), far enough apart to be staged where they are
-    (gcs/missions.py `starts_staging`: a pitch, plus GPS error); else as `simulator` has it
+    (gcs/staging.py `starts_staging`: a pitch, plus GPS error); else as `simulator` has it
     (the default 2 m grid)."""
     if algorithm != "distance":
         return simulator

@@ -7,8 +7,9 @@ plan of the assembly that built it, or a structure file: module ids = system ids
 headings); either way it is checked against what the vehicles report: every module heard with
 its agent, flying, and where the structure says it is (GPS, within the error the staging
 allows for). Then the reconfiguration planner (planner/reconfigure.py) gives undock steps and
-docks, and gcs/missions.py `build_reconfiguration_missions` turns them into phased missions
-(take command, release, slide clear, regroup at the target's expanded configuration, dock).
+docks, and gcs/reconfiguration_missions.py `build_reconfiguration_missions` turns them into
+phased missions (take command, release, slide clear, regroup at the target's expanded
+configuration, dock).
 
 No spares: a module that fails stops the run with every vehicle holding.
 """

@@ -15,7 +15,7 @@ path length of every module over the run (climbs and descents left out, as in th
 distance model), counted in steps of ODOMETER_STEP_M so that hovering in the wind does not add
 up. `planned_distance_m` is the plan's own figure (its distance model, from the start
 positions it was given). They differ: a distance plan is flown from its starts when they allow
-it (gcs/missions.py `starts_staging`), with a stand-off approach per dock and the GPS error on
+it (gcs/staging.py `starts_staging`), with a stand-off approach per dock and the GPS error on
 top of the model's straight flights; otherwise every module stages first.
 """
 

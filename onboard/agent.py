@@ -2,8 +2,13 @@
 
 It is the only thing that commands its autopilot during an assembly (MAVSDK: onboard/autopilot.py),
 receives its phased mission from the ground station (MAVLink component 191: onboard/gcs_link.py,
-phases in onboard/interfaces/phases.py), executes the phases (docking by camera: onboard/docking.py) and
-publishes its state on Zenoh (onboard/state_publisher.py). Exchange: docs/PROTOCOL.md.
+phases in onboard/interfaces/phases.py), executes the phases and publishes its state on Zenoh
+(onboard/state_publisher.py). Exchange: docs/PROTOCOL.md.
+
+This module is the command line and the hosting of agents; one agent is `Agent`
+(onboard/mission_agent.py: mission state, the phase runner, the report loops), its phases are in
+onboard/flight_phases.py and onboard/dock_phase.py (docking by camera: onboard/docking.py, the
+controller onboard/docking_control.py), its sensors in onboard/agent_sensors.py.
 
     modquad-agent --id I --autopilot udpin://127.0.0.1:14541 --gcs udpout:127.0.0.1:14550
                   [--camera sim|DEVICE] [--latch-sensor NAME] [--config CALIBRATION.json]

@@ -6,8 +6,8 @@ the face (yaw); only when those errors are inside a funnel that narrows with the
 close the distance, with the speed falling as the gap closes and a final approach slower than
 the magnets' capture speed.
 Far away it steers on the face's far marker, in the last ~0.3 m on its near marker at the face
-centre (onboard/interfaces/calibration.py); only the last ~2 cm, where even that overfills the image, are
-flown blind: on the line, square, slow.
+centre (onboard/interfaces/calibration.py); only the last ~2 cm, where even that overfills the
+image, are flown blind: on the line, square, slow.
 """
 
 from __future__ import annotations

@@ -1,6 +1,6 @@
-"""Flying a reconfiguration: missions from a plan (gcs/missions.py), the command line, and real
-flights (modquad-sitl + one modquad-agent per vehicle + the ground station's runner, separate
-processes over real UDP MAVLink and Zenoh on free ports).
+"""Flying a reconfiguration: missions from a plan (gcs/reconfiguration_missions.py), the command
+line, and real flights (modquad-sitl + one modquad-agent per vehicle + the ground station's
+runner, separate processes over real UDP MAVLink and Zenoh on free ports).
 
 The undock flight needs no camera: two modules are snapped together by GPS-exact flying (the
 simulator without GPS error or wind), then the ground station flies an undock-only plan: a

@@ -7,7 +7,7 @@
 
 With `--algorithm distance` the simulated modules start scattered (seeded by --seed) rather
 than on a 2 m grid, and the plan is flown from where they start when that is safe
-(gcs/missions.py `starts_staging`). Everything it starts is stopped at the end, also on Ctrl-C
+(gcs/staging.py `starts_staging`). Everything it starts is stopped at the end, also on Ctrl-C
 or failure (gcs/demo.py).
 Exit 0 on success, 1 if the assembly failed, 2 for bad input.
 """

@@ -115,5 +115,5 @@ def failsafe_key(module_id: int) -> str:
 # ---------------------------------------------------------------- behaviour the wire relies on
 
 # m/s: how fast a LEAD phase rises and slides its part clear; the ground station sizes LEAD's
-# timeout with it (gcs/missions.py).
+# timeout with it (gcs/reconfiguration_missions.py).
 SLIDE_SPEED_MS = 0.3

@@ -6,7 +6,8 @@ through Python entry points (`importlib.metadata`): group `modquad.cameras` for
 names a factory `factory(context: SensorContext) -> FrameSource | LatchSensor` that checks what
 it needs (ValueError, one line, when it cannot work) and opens nothing costly yet. The simulator
 registers `sim` in both groups (sitl_mock/sensors.py); a `--camera` that names no registered
-camera is an OpenCV device (onboard/opencv_camera.py, chosen by onboard/agent.py open_camera).
+camera is an OpenCV device (onboard/opencv_camera.py, chosen by onboard/agent_sensors.py
+open_camera).
 """
 
 from __future__ import annotations
