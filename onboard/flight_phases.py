@@ -11,8 +11,7 @@ from typing import TYPE_CHECKING
 
 from pymavlink.dialects.v20 import common as mavlink
 
-from onboard.autopilot import Autopilot, VelocitySetpoint
-from onboard.gcs_link import GcsLink
+from onboard.autopilot import VelocitySetpoint
 from onboard.interfaces.enums import SLIDE_SPEED_MS, TAKE_COMMAND, UNDOCK_COMMAND, UNDOCK_PARTIAL
 from onboard.interfaces.faces import Face
 from onboard.interfaces.phases import (
@@ -31,6 +30,8 @@ from onboard.interfaces.phases import (
 
 if TYPE_CHECKING:
     from onboard.agent_sensors import Latches
+    from onboard.autopilot import Autopilot
+    from onboard.gcs_link import GcsLink
 
 log = logging.getLogger("modquad-agent")
 STAGE_GAIN = 0.8  # 1/s

@@ -54,7 +54,8 @@ GCS_TICK_S = 0.05  # the link's timers; messages are read as they arrive
 
 
 class Agent(DockPhase):
-    """Mission state + phase execution; answers the ground station through GcsLink."""
+    """Mission state + phase execution; answers the ground station through GcsLink. The phases
+    themselves are the mixins FlightPhases and DockPhase."""
 
     def __init__(self, args: argparse.Namespace, zenoh: Any = None) -> None:
         """`zenoh`: a session shared with other agents hosted in this process (else --zenoh
