@@ -140,6 +140,8 @@ class Renderer:
             planes.append(normals / np.linalg.norm(normals, axis=1, keepdims=True))
         return planes[0], planes[1]
 
+    # -- per frame --
+
     def render(self, snapshot: WorldSnapshot, viewer_id: int) -> np.ndarray:
         """Grey uint8 frame of what `viewer_id`'s camera sees. KeyError if it is not in the
         snapshot."""
