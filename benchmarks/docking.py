@@ -25,21 +25,24 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from gcs.missions import StagingConfig
-from onboard.docking import DOCKING_FILTER, BodyVelocity, DockingSession, to_rel_pose
+from gcs.staging import StagingConfig
+from onboard.docking import DOCKING_FILTER, DockingSession
+from onboard.docking_control import BodyVelocity, to_rel_pose
 from onboard.interfaces.calibration import TagMarker, default_calibration
 from onboard.interfaces.faces import TAG_FACES, Face
 from onboard.interfaces.phases import Dock
 from onboard.tag_filter import TagFilter
 from onboard.vision import FaceTracker, RelativePose, TagDetector
 from sitl_mock.bodies import WorldSnapshot
-from sitl_mock.camera import Renderer, SensorModel, camera_pose
+from sitl_mock.camera_geometry import camera_pose
+from sitl_mock.renderer import Renderer
+from sitl_mock.sensor_model import SensorModel
 from sitl_mock.world import MotionTarget, World
 
 FRAME_S = 1.0 / 30.0
 ALTITUDE_M = 1.5
 # Staging: as far in front of the tag face (by GPS, square to it) as the ground station stages
-# a docker for 1 m GPS noise (gcs/missions.py StagingConfig.standoff_m).
+# a docker for 1 m GPS noise (gcs/staging.py StagingConfig.standoff_m).
 STANDOFF_M = StagingConfig(gps_sigma_m=1.0).standoff_m
 DOCK_TIMEOUT_S = Dock.default_timeout_s
 RESULTS = Path(__file__).resolve().parent / "results" / "docking.md"

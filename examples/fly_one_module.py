@@ -1,7 +1,7 @@
 """Fly one module through TAKEOFF, STAGE and LAND with the onboard agent's own API.
 
-Starts `modquad-sitl` with one vehicle and runs the module's agent (onboard/agent.py) in this
-process on the vehicle's offboard link, with a mission of three phases (onboard/phases.py).
+Starts `modquad-sitl` with one vehicle and runs the module's agent (onboard/mission_agent.py) in
+this process on the vehicle's offboard link, with a mission of three phases (onboard/phases.py).
 The script plays the ground station's part of the phase protocol: TAKEOFF and STAGE are
 barriers (the agent waits, hovering, until they are started); LAND follows STAGE by itself.
 The simulator is stopped at the end, also on an error or Ctrl-C.
@@ -17,7 +17,7 @@ import subprocess
 import sys
 from collections.abc import Callable, Iterator
 
-from onboard.agent import Agent, build_parser, hosted_args
+from onboard.agent import build_parser, hosted_args
 from onboard.interfaces.phases import (
     AgentStatus,
     Land,
@@ -26,6 +26,7 @@ from onboard.interfaces.phases import (
     global_to_offset,
     offset_to_global,
 )
+from onboard.mission_agent import Agent
 
 
 @contextlib.contextmanager

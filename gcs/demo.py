@@ -29,10 +29,10 @@ from pathlib import Path
 from typing import Any
 
 from gcs.assembly import SILENT_AFTER_S, Assembly, AssemblyOptions
-from gcs.missions import StagingConfig
 from gcs.ports import free_tcp_port, free_udp_block
 from gcs.report import WorldObserver, build_report
 from gcs.runner import OBSERVER_SETTLE_S, LinkOptions, RunOutputs, fly, ground_station
+from gcs.staging import StagingConfig
 from gcs.view import RECORDING_NAME, LiveView, Recorder, start_live_view
 from onboard.interfaces.signing import FleetKey, load_key, new_key, write_key
 from planner.distance import StepTrade
@@ -270,7 +270,7 @@ class DemoOptions:
 def start_layout(algorithm: str, config: StagingConfig, simulator: SimOptions) -> SimOptions:
     """The simulator's start layout: a distance plan is about flying from where the modules
     start, so they start scattered (seeded), far enough apart to be staged where they are
-    (gcs/missions.py `starts_staging`: a pitch, plus GPS error); else as `simulator` has it
+    (gcs/staging.py `starts_staging`: a pitch, plus GPS error); else as `simulator` has it
     (the default 2 m grid)."""
     if algorithm != "distance":
         return simulator

@@ -7,12 +7,12 @@ import math
 
 import pytest
 
-from gcs.missions import DOCK_TIMEOUT_S
-from onboard.docking import (
+from gcs.staging import DOCK_TIMEOUT_S
+from onboard.docking import DockingSession
+from onboard.docking_control import (
     BodyVelocity,
     DockingConfig,
     DockingController,
-    DockingSession,
     LineError,
     RelPose,
 )

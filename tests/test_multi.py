@@ -11,7 +11,7 @@ from pathlib import Path
 
 import pytest
 
-from gcs.missions import StagingConfig
+from gcs.staging import StagingConfig
 from planner.api import make_plan
 from planner.assembly import lower_bound_steps, plan_assembly
 from planner.geometry import Direction, slides_clear

@@ -1,6 +1,6 @@
-"""Flying a reconfiguration: missions from a plan (gcs/missions.py), the command line, and real
-flights (modquad-sitl + one modquad-agent per vehicle + the ground station's runner, separate
-processes over real UDP MAVLink and Zenoh on free ports).
+"""Flying a reconfiguration: missions from a plan (gcs/reconfiguration_missions.py), the command
+line, and real flights (modquad-sitl + one modquad-agent per vehicle + the ground station's
+runner, separate processes over real UDP MAVLink and Zenoh on free ports).
 
 The undock flight needs no camera: two modules are snapped together by GPS-exact flying (the
 simulator without GPS error or wind), then the ground station flies an undock-only plan: a
@@ -28,8 +28,9 @@ from gcs.demo import Processes, agent_command
 from gcs.events import read_events
 from gcs.fleet import FleetSession
 from gcs.mission_upload import AgentLink
-from gcs.missions import RISE_M, SLIDE_M, StagingConfig, build_reconfiguration_missions
+from gcs.reconfiguration_missions import RISE_M, SLIDE_M, build_reconfiguration_missions
 from gcs.report import final_cells, same_shape
+from gcs.staging import StagingConfig
 from onboard.interfaces.enums import WORLD_EVENTS_KEY, WORLD_KEY
 from onboard.interfaces.faces import Face
 from onboard.interfaces.phases import Lead, Ride, Stage, Undock

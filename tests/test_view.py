@@ -24,7 +24,7 @@ from onboard.interfaces.calibration import default_calibration
 from onboard.interfaces.zenoh_session import open_session
 from onboard.vision import TagDetector
 from planner.plan import plan_from_dict
-from sitl_mock.camera import Renderer
+from sitl_mock.renderer import Renderer
 from sitl_mock.world import MotionTarget, World
 from sitl_mock.world_publisher import WorldPublisher
 from tests.support.ports import free_tcp_port

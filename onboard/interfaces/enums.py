@@ -121,5 +121,5 @@ def camera_key(module_id: int) -> str:
 # ---------------------------------------------------------------- behaviour the wire relies on
 
 # m/s: how fast a LEAD phase rises and slides its part clear; the ground station sizes LEAD's
-# timeout with it (gcs/missions.py).
+# timeout with it (gcs/reconfiguration_missions.py).
 SLIDE_SPEED_MS = 0.3
