@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import contextlib
 import json
+import math
 import time
 from collections.abc import Callable, Sequence
 from typing import Any
@@ -99,6 +100,21 @@ class CameraPublisher:
         self._pub.put(encode_frame(frame), attachment=json.dumps(meta, separators=(",", ":")))
         self.published += 1
         return True
+
+    def publish_detection(self, image: Any, t: float, detection: Any = None) -> bool:
+        """`publish` with what an onboard/vision.py `TagDetection` (or None) says."""
+        if detection is None:
+            return self.publish(image, t)
+        rel = detection.relative
+        pose = {
+            "along": rel.distance_m,
+            "cross": rel.lateral_m,
+            "vertical": rel.vertical_m,
+            "yaw_deg": math.degrees(rel.yaw_rad),
+        }
+        return self.publish(
+            image, t, tag_id=detection.tag_id, corners=detection.corners_px, pose=pose
+        )
 
     def close(self) -> None:
         with contextlib.suppress(Exception):  # the session may already be closed

@@ -11,6 +11,7 @@ import time
 from typing import Any
 
 from onboard.autopilot import VelocitySetpoint
+from onboard.camera_publisher import CameraPublisher
 from onboard.docking import DOCKING_FILTER, DockingSession, DockStatus
 from onboard.docking_control import BodyVelocity, to_rel_pose
 from onboard.flight_phases import FlightPhases, PhaseFailed
@@ -25,6 +26,7 @@ class DockPhase(FlightPhases):
     """DOCK by camera, on the frame clock (simulated or monotonic)."""
 
     dock_status: DockStatus | None
+    zenoh: Any  # the agent's Zenoh session, if any (its camera frames go out on it)
     _camera: FrameSource | None
     _detector: Any
     _last_frame_time: float
@@ -43,6 +45,8 @@ class DockPhase(FlightPhases):
         tag_filter = TagFilter(DOCKING_FILTER)
         tracker = FaceTracker(self._detector, phase.tag_module, phase.tag_face)
         self.dock_status = None
+        # What the camera saw, for the run's recording (best effort, 2 Hz: never for control).
+        frames = CameraPublisher(self.zenoh, self.id) if self.zenoh is not None else None
         camera.start()
         self.autopilot.follow_velocity(True)
         try:
@@ -54,6 +58,8 @@ class DockPhase(FlightPhases):
                         detection = await asyncio.to_thread(tracker.find, frame.image)
                 if detection is not None:
                     tag_filter.update(now, detection.relative)
+                if frames is not None and frame is not None and frames.due():
+                    frames.publish_detection(frame.image, now, detection)
                 pose = to_rel_pose(tag_filter.estimate(now), detection)
                 status = session.step(
                     now,
@@ -79,6 +85,8 @@ class DockPhase(FlightPhases):
                     raise PhaseFailed(f"docking onto {phase.tag_module}: {status.reason}")
                 self._command_body(status.command)
         finally:
+            if frames is not None:
+                frames.close()
             self.autopilot.follow_velocity(False)
             camera.stop()
             if self.dock_status is not None and self.dock_status.state is not DockState.DOCKED:

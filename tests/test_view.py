@@ -102,17 +102,7 @@ def test_recording_holds_every_track_every_dock_and_camera_frames(tmp_path, caps
         seen = TagDetector(default_calibration()).detect(frame)
         assert seen and seen[0].module_id == 2
         tag = seen[0]
-        pose = {
-            "along": tag.relative.distance_m,
-            "cross": tag.relative.lateral_m,
-            "vertical": tag.relative.vertical_m,
-            "yaw_deg": math.degrees(tag.relative.yaw_rad),
-        }
-        wait_for(
-            lambda: camera.publish(
-                frame, world.t, tag_id=tag.tag_id, corners=tag.corners_px, pose=pose
-            )
-        )
+        wait_for(lambda: camera.publish_detection(frame, world.t, tag))
         # Module 1's front closes on module 2's back at 0.1 m/s: one dock.
         world.command(1, MotionTarget(position=(NAN, NAN, ALT), velocity=(0.1, 0, NAN), yaw=0.0))
         flight.run_until(lambda: any(e["type"] == "dock" for e in flight.events), 20.0)
