@@ -11,9 +11,11 @@ MAVLink 1 frames are accepted (decoded and delivered like MAVLink 2 ones) and co
 are counted and skipped; no input stops the intake.
 
 With a fleet key (`UdpLink.enable_signing`, onboard/interfaces/signing.py) every frame sent is signed and
-every frame received must be signed with that key and newer than its stream's last: unsigned,
-badly signed and replayed frames are dropped and counted in ``LinkStats.signing``, on the fast
-path too. MAVLink 1 frames cannot be signed and are dropped then.
+every frame received must be signed with that key for this link (signing link id = the link's
+index + 1, the same number the vehicles of that link sign with) and newer than its stream's
+last: unsigned, badly signed, replayed and other links' frames are dropped and counted in
+``LinkStats.signing``, on the fast path too. MAVLink 1 frames cannot be signed and are dropped
+then. All links of a hub share one signing clock (the process's, persisted beside the key).
 """
 
 from __future__ import annotations
@@ -35,7 +37,14 @@ from onboard.interfaces.datagram import (
     Peer,
 )
 from onboard.interfaces.enums import GCS_COMPONENT, GCS_SYSTEM_ID
-from onboard.interfaces.signing import FleetKey, SigningCounts, Verifier, enable_signing
+from onboard.interfaces.signing import (
+    FleetKey,
+    SigningClock,
+    SigningCounts,
+    Verifier,
+    enable_signing,
+    pack_signed,
+)
 from planner.errors import InputError
 
 DEFAULT_HOST = "127.0.0.1"
@@ -139,13 +148,16 @@ class UdpLink:
         frames of this type reach ``handler`` as payload tuples in wire order."""
         self._parser.add_fast_path(message_type, handler)
 
-    def enable_signing(self, key: FleetKey) -> None:
-        """Sign what this link sends; accept only frames signed with `key` (see module doc)."""
+    def enable_signing(self, key: FleetKey, clock: SigningClock | None = None) -> None:
+        """Sign what this link sends; accept only frames signed with `key` for this link (see
+        module doc). `clock`: the process's signing clock (default: the key's)."""
         name = f"gcs link {self.url}"
         link_id = self.index + 1
-        enable_signing(self.mav, key, self.stats.signing, link_id, name)
+        clock = clock if clock is not None else SigningClock.for_key(key)
+        # Encoder and decoder share the clock: what the decoder verifies, the encoder signs past.
+        enable_signing(self.mav, key, self.stats.signing, link_id, name, clock)
         self._verifier = enable_signing(
-            self._parser.decoder, key, self.stats.signing, link_id, name
+            self._parser.decoder, key, self.stats.signing, link_id, name, clock
         )
         self._parser.verifier = self._verifier
 
@@ -169,6 +181,8 @@ class UdpLink:
 
     def close(self) -> None:
         self._sock.close()
+        if self._verifier is not None:
+            self._verifier.clock.close()  # the signing time is stored at exit
 
     # -- receiving -------------------------------------------------------------------------
 
@@ -208,9 +222,11 @@ class UdpLink:
 
     def send(self, peer: Peer, msg: mavlink.MAVLink_message) -> bytes:
         """Encode ``msg`` as MAVLink 2 from the ground station (signed when a key is set) and
-        send it to ``peer``."""
+        send it to ``peer``. Returns the frame (b"" when signing is paused: not sent)."""
         with self._send_lock:
-            buf = msg.pack(self.mav)
+            buf = pack_signed(msg, self.mav, self._verifier)
+            if buf is None:
+                return b""
             self.mav.seq = (self.mav.seq + 1) % 256
             try:
                 self._sock.sendto(buf, peer)
@@ -255,20 +271,18 @@ class LinkHub:
     def send(self, link: int, peer: Peer, msg: mavlink.MAVLink_message) -> bytes:
         return self.links[link].send(peer, msg)
 
-    def enable_signing(self, key: FleetKey) -> None:
-        """Every link signs with `key` and refuses what is not signed with it."""
+    def enable_signing(self, key: FleetKey, clock: SigningClock | None = None) -> None:
+        """Every link signs with `key` and refuses what is not signed with it for that link;
+        one signing clock for all (default: the key's, persisted beside the key file)."""
+        clock = clock if clock is not None else SigningClock.for_key(key)
         for link in self.links:
-            link.enable_signing(key)
+            link.enable_signing(key, clock)
 
     def signing_counts(self) -> SigningCounts:
         """Refusals summed over the links (all zero when unsigned)."""
         total = SigningCounts()
         for link in self.links:
-            c = link.stats.signing
-            total.accepted += c.accepted
-            total.unsigned += c.unsigned
-            total.bad_signature += c.bad_signature
-            total.replayed += c.replayed
+            total.add(link.stats.signing)
         return total
 
     def close(self) -> None:

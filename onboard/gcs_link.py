@@ -6,10 +6,13 @@ download, clear), the barrier's "start phase k" (MAV_CMD_DO_SET_MISSION_CURRENT 
 MISSION_SET_CURRENT) and the hold / land / abort commands, and reports its progress. What the
 messages mean is defined in onboard/interfaces/phases.py and docs/PROTOCOL.md; this module only moves them.
 
-With a fleet key (onboard/interfaces/signing.py) everything sent is signed and every frame not signed with
-that key (unsigned, badly signed, replayed) is dropped before it is looked at; the refusals are
-counted (`signing_counts`), logged and reported to the ground station as a STATUSTEXT at most
-every REPORT_EVERY_S.
+With a fleet key (onboard/interfaces/signing.py) everything sent is signed and every frame not
+signed with that key for this link (unsigned, badly signed, replayed, signed for another
+ground-station link) is dropped before it is looked at; the refusals are counted
+(`signing_counts`), logged, reported to the ground station as a STATUSTEXT at most every
+REPORT_EVERY_S, and logged once more at close. The signing link id is the ground-station link
+number + 1 (`link_number`, 0: the ground station's first --link); the signing time is the
+process's (`SigningClock.for_key`: stored beside the key file, shared by hosted agents).
 
 Single-threaded: the owner calls `poll()` when the socket (`fileno()`) is readable and every
 ~50 ms for the timers (upload re-requests, refusal reports); the sockets never block.
@@ -50,6 +53,7 @@ from onboard.interfaces.phases import (
 from onboard.interfaces.signing import (
     REPORT_EVERY_S,
     FleetKey,
+    SigningClock,
     SigningCounts,
     Verifier,
     enable_signing,
@@ -135,6 +139,8 @@ class GcsLink:
         handler: AgentHandler,
         clock: Callable[[], float] = time.monotonic,
         key: FleetKey | None = None,
+        signing_clock: SigningClock | None = None,
+        link_number: int = 0,
     ) -> None:
         self.system_id = system_id
         self.handler = handler
@@ -149,7 +155,12 @@ class GcsLink:
         self._verifier: Verifier | None = None
         if key is not None:
             name = f"agent {system_id} gcs link"
-            self._verifier = enable_signing(self.mav, key, self.signing_counts, 1, name)
+            if signing_clock is None:
+                signing_clock = SigningClock.for_key(key)
+            link_id = link_number + 1
+            self._verifier = enable_signing(
+                self.mav, key, self.signing_counts, link_id, name, signing_clock
+            )
         # Each datagram on its own (the stack's one parser): a truncated or garbage frame at its
         # end is dropped, not left to swallow the next datagram's valid frames (mavutil's stream
         # parsing lost ~49 of 50 commands that each followed a 5-byte garbage datagram).
@@ -438,4 +449,9 @@ class GcsLink:
             self.mav.statustext_send(severity, chunk, self._text_id, n)
 
     def close(self) -> None:
+        if self._verifier is not None:
+            report = self._verifier.take_report()
+            if report is not None:  # what was refused since the last report, at exit
+                print(f"modquad-agent: {report}", file=sys.stderr, flush=True)
+            self._verifier.clock.close()
         self.conn.close()

@@ -8,8 +8,9 @@ swallows the start of the next datagram; MAVLink 1 frames are counted and droppe
 datagrams of up to MAX_DATAGRAM_BYTES (PX4 does the same), sent by `flush`.
 
 With a fleet key (`enable_signing`, onboard/interfaces/signing.py) the link signs what it sends and drops
-every frame not signed with that key (unsigned, badly signed, replayed), counting them in
-`LinkStats.signing`; such frames never count as "heard" and never move the peer address.
+every frame not signed with that key for this link (unsigned, badly signed, replayed, signed
+for another ground-station link), counting them in `LinkStats.signing`; such frames never
+count as "heard" and never move the peer address.
 """
 
 from __future__ import annotations
@@ -22,7 +23,13 @@ from pymavlink.dialects.v20 import common as mavlink
 
 from onboard.interfaces.datagram import DatagramParser, ParseStats
 from onboard.interfaces.enums import AUTOPILOT_COMPONENT
-from onboard.interfaces.signing import FleetKey, Verifier, enable_signing
+from onboard.interfaces.signing import (
+    FleetKey,
+    SigningClock,
+    Verifier,
+    enable_signing,
+    pack_signed,
+)
 
 MAX_DATAGRAM_BYTES = 1400  # below the Ethernet MTU, as PX4 packs its UDP datagrams
 _MAX_DATAGRAMS_PER_POLL = 64  # bound the work one busy peer can cause per loop turn
@@ -63,10 +70,16 @@ class UdpLink:
         self._outbox: list[bytes] = []
         self._outbox_bytes = 0
 
-    def enable_signing(self, key: FleetKey, link_id: int, name: str) -> None:
-        """Sign everything sent; accept only frames signed with `key`."""
-        enable_signing(self._encoder, key, self.stats.signing, link_id, name)
-        self.signing = enable_signing(self._parser.decoder, key, self.stats.signing, link_id, name)
+    def enable_signing(
+        self, key: FleetKey, link_id: int, name: str, clock: SigningClock | None = None
+    ) -> None:
+        """Sign everything sent with `link_id` (the ground-station link number + 1); accept
+        only frames signed with `key` for that link id. `clock`: the process's signing clock,
+        shared by encoder and decoder (and by all the simulator's vehicles)."""
+        clock = clock if clock is not None else SigningClock()
+        stats = self.stats.signing
+        enable_signing(self._encoder, key, stats, link_id, name, clock)
+        self.signing = enable_signing(self._parser.decoder, key, stats, link_id, name, clock)
         self._parser.verifier = self.signing
 
     @property
@@ -81,7 +94,9 @@ class UdpLink:
 
     def send(self, message: mavlink.MAVLink_message) -> None:
         """Queue one message; `flush` sends the batch as one datagram."""
-        data = message.pack(self._encoder)
+        data = pack_signed(message, self._encoder, self.signing)
+        if data is None:
+            return  # signing paused (counted): the clock is behind the stored signing time
         self._encoder.seq = (self._encoder.seq + 1) % 256
         if self._outbox_bytes + len(data) > MAX_DATAGRAM_BYTES:
             self.flush()

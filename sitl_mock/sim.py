@@ -33,7 +33,7 @@ from types import FrameType
 from typing import Any
 
 from onboard.interfaces.faces import MODULE_WIDTH_M
-from onboard.interfaces.signing import FleetKey, load_key
+from onboard.interfaces.signing import FleetKey, SigningClock, SigningCounts, load_key
 from onboard.interfaces.zenoh_session import error_reason
 from sitl_mock.autopilot import Autopilot
 from sitl_mock.gps import DEFAULT_COMMON_FRACTION
@@ -230,6 +230,8 @@ class Simulator:
         self._wall_start = time.monotonic()
         self._publisher: Any = None
         self.key: FleetKey | None = load_key(options.key) if options.key else None
+        # One signing time for every vehicle's link, stored beside the key file.
+        self.signing_clock = SigningClock.for_key(self.key) if self.key is not None else None
         _raise_fd_limit(2 * options.vehicles + 64)
         now = time.monotonic()
         rng = random.Random(options.seed)
@@ -250,8 +252,10 @@ class Simulator:
             offboard = UdpLink("offboard", sysid, ("127.0.0.1", o.offboard_port_base + index), o.bind)  # fmt: skip
         if o.gcs_port:
             gcs = UdpLink("gcs", sysid, ("127.0.0.1", gcs_port_of(o, index)), o.bind)
-            if self.key is not None:
-                gcs.enable_signing(self.key, link_id=1, name=f"vehicle {index} gcs link")
+            if self.key is not None:  # link id: the ground-station link number + 1, as the GCS
+                link_id = (index - 1) // SYSIDS_PER_GCS_PORT + 1
+                name = f"vehicle {index} gcs link"
+                gcs.enable_signing(self.key, link_id, name, self.signing_clock)
         autopilot = Autopilot(index, sysid, self.world, offboard, gcs, now=now, light=o.light, rng=rng)  # fmt: skip
         for state in autopilot.links:
             self.selector.register(state.link.sock, selectors.EVENT_READ, (autopilot, state))
@@ -266,6 +270,8 @@ class Simulator:
         for autopilot in self.autopilots:
             autopilot.close()
         self.selector.close()
+        if self.signing_clock is not None:
+            self.signing_clock.close()  # the signing time is stored at exit
 
     # --- the loop ---------------------------------------------------------------------------
 
@@ -337,11 +343,15 @@ class Simulator:
     def _signing_report(self) -> str:
         if self.key is None:
             return ""
-        links = [s.link.stats.signing for a in self.autopilots for s in a.links]
-        unsigned = sum(c.unsigned for c in links)
-        bad = sum(c.bad_signature for c in links)
-        replayed = sum(c.replayed for c in links)
-        return f" signing: rejected unsigned={unsigned} bad_signature={bad} replayed={replayed}"
+        total = SigningCounts()
+        for autopilot in self.autopilots:
+            for state in autopilot.links:
+                total.add(state.link.stats.signing)
+        return (
+            f" signing: rejected unsigned={total.unsigned} bad_signature={total.bad_signature} "
+            f"replayed={total.replayed} wrong_link={total.wrong_link} "
+            f"clock_behind={total.clock_behind} unsent={total.unsent}"
+        )
 
     def _next_telemetry_due(self) -> float:
         return self._due_heap[0][0] if self._due_heap else math.inf

@@ -396,7 +396,7 @@ def test_ground_station_links_refuse_unsigned_frames_on_the_fast_path_too(key: F
             sock.settimeout(3)
             data, _ = sock.recvfrom(65535)
             checker = mavlink.MAVLink(None)
-            enable_signing(checker, key)
+            enable_signing(checker, key, link_id=1)  # the ground station's link 0
             assert checker.decode(bytearray(data))._signed
         finally:
             session.close()
