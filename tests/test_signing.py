@@ -28,15 +28,19 @@ from pymavlink.dialects.v20 import common as mavlink
 from gcs.fleet import FleetSession
 from gcs.link import LinkHub
 from onboard.gcs_link import GcsLink, parse_gcs_url
+from onboard.interfaces.enums import AGENT_COMPONENT
 from onboard.interfaces.phases import Land, Takeoff
 from onboard.interfaces.signing import (
+    NEW_STREAM_WINDOW,
     FleetKey,
+    SigningClock,
     enable_signing,
     load_key,
     new_key,
     now_timestamp,
     write_key,
 )
+from sitl_mock.links import UdpLink as VehicleLink
 from tests.support.agents import AgentHarness, agent_without_vehicle
 from tests.support.cli import run_gcs, run_main
 from tests.support.ground_station import GroundStation, px4_mode
@@ -438,6 +442,240 @@ def test_fleet_command_with_a_key_sees_the_signed_vehicle_and_counts_refusals(
                 fleet.wait(10)
     assert fleet.returncode == 0, err
     assert "1 vehicles" in out and "signing on: 0 packets rejected" in out
+
+
+def frame_timestamp(frame: bytes) -> int:
+    """The signing timestamp of a signed MAVLink 2 frame (its 6 bytes before the signature)."""
+    return int.from_bytes(frame[-12:-6], "little")
+
+
+def bound_socket() -> socket.socket:
+    sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    sock.bind(("127.0.0.1", 0))
+    sock.settimeout(3)
+    return sock
+
+
+def nothing_arrives(sock: socket.socket) -> bool:
+    sock.setblocking(False)
+    try:
+        sock.recv(65535)
+    except BlockingIOError:
+        return True
+    finally:
+        sock.settimeout(3)
+    return False
+
+
+def test_a_frame_recorded_on_one_ground_station_link_is_refused_on_another() -> None:
+    """System ids repeat across links (the simulator puts vehicles 1-240 on link 0 and 241-480
+    on link 1): vehicle 7's signed heartbeat, recorded on link 0 and replayed to link 1, must
+    not make the ground station take the replayer for system 7 of link 1, and a command for
+    vehicle 7 recorded on link 0 must not be obeyed by system 7 of link 1 (vehicle 247)."""
+    key = new_key()
+    hub = LinkHub.open(["udpin:127.0.0.1:0", "udpin:127.0.0.1:0"])
+    hub.enable_signing(key)
+    session = FleetSession(hub).start()  # with its 1 Hz heartbeat to every vehicle heard
+    vehicle_7 = mavlink.MAVLink(None, srcSystem=7, srcComponent=1)
+    enable_signing(vehicle_7, key, link_id=1)  # link 0's vehicles sign with link id 1
+    vehicle_247 = VehicleLink("gcs", 7, hub.links[1].address)  # system 7 of link 1
+    vehicle_247.enable_signing(key, 2, "vehicle 247 gcs link")
+    link_0, link_1 = hub.links[0].address, hub.links[1].address
+    first, replayer = bound_socket(), bound_socket()
+    try:
+        recorded = beat(vehicle_7)
+        first.sendto(recorded, link_0)
+        assert wait_until(lambda: session.fleet.get(0, 7) is not None)
+        replayer.sendto(recorded, link_1)  # the same signed bytes, on the other link
+        assert wait_until(lambda: hub.links[1].stats.datagrams == 1)  # parsed and handled
+        assert session.fleet.get(1, 7) is None, "the replayer became system 7 of link 1"
+        assert hub.links[1].stats.signing.wrong_link == 1
+
+        vehicle_247.send(vehicle_247_heartbeat())
+        vehicle_247.flush()
+        assert wait_until(lambda: session.fleet.get(1, 7) is not None)
+        replayer.sendto(recorded, link_1)  # once more, now that system 7 of link 1 exists
+        assert wait_until(lambda: hub.links[1].stats.signing.wrong_link == 2)
+        assert session.fleet.peer_of(1, 7) == vehicle_247.local_address
+        # What the ground station sends to system 7 of link 1 goes to vehicle 247 only.
+        hub.send(1, session.fleet.peer_of(1, 7), arm_message(True))
+        assert wait_until(lambda: bool(vehicle_247.receive()) or vehicle_247.peer_heard)
+        assert nothing_arrives(replayer)
+
+        # The other way: a command for vehicle 7, recorded on link 0, replayed to vehicle 247.
+        captured = hub.send(0, first.getsockname(), arm_message(True))
+        before = vehicle_247.stats.rx_datagrams
+        replayer.sendto(captured, vehicle_247.local_address)
+        assert wait_until(
+            lambda: vehicle_247.receive() == [] and vehicle_247.stats.rx_datagrams > before
+        )
+        assert vehicle_247.stats.signing.wrong_link == 1
+    finally:
+        for sock in (first, replayer):
+            sock.close()
+        vehicle_247.close()
+        session.close()
+
+
+def vehicle_247_heartbeat() -> mavlink.MAVLink_message:
+    return mavlink.MAVLink_heartbeat_message(
+        mavlink.MAV_TYPE_QUADROTOR, mavlink.MAV_AUTOPILOT_PX4, 0, 0, 3, 3
+    )
+
+
+HOUR = 3600 * 100_000  # in signing units (10 µs)
+
+
+def test_the_ground_station_signs_past_a_newer_timestamp_it_verified(key: FleetKey) -> None:
+    """The spec's rule: after a verified frame with a newer timestamp, ours go on from there,
+    although the ground station decodes with one MAVLink object and encodes with another."""
+    hub = LinkHub.open(["udpin:127.0.0.1:0"])
+    hub.enable_signing(key, SigningClock())
+    vehicle = mavlink.MAVLink(None, srcSystem=5, srcComponent=1)
+    enable_signing(vehicle, key, link_id=1)
+    vehicle.signing.timestamp = now_timestamp() + HOUR  # a vehicle whose clock runs an hour fast
+    sock = bound_socket()
+    try:
+        ahead = beat(vehicle)
+        sock.sendto(ahead, hub.links[0].address)
+        heard: list[int] = []
+        assert wait_until(
+            lambda: hub.poll(0.05, lambda *m: heard.append(m[2])) >= 0 and heard == [5]
+        )
+        sent = hub.send(0, sock.getsockname(), arm_message(True))
+        assert frame_timestamp(sent) > frame_timestamp(ahead)
+        assert frame_timestamp(sock.recv(65535)) > frame_timestamp(ahead)
+    finally:
+        sock.close()
+        hub.close()
+
+
+def test_the_simulated_vehicle_signs_past_a_newer_timestamp_it_verified(key: FleetKey) -> None:
+    ground = mavlink.MAVLink(None, srcSystem=255, srcComponent=190)
+    enable_signing(ground, key, link_id=1)
+    ground.signing.timestamp = now_timestamp() + HOUR
+    sock = bound_socket()
+    link = VehicleLink("gcs", 1, sock.getsockname())
+    link.enable_signing(key, 1, "vehicle 1 gcs link")
+    try:
+        ahead = bytes(arm_message(True).pack(ground))
+        sock.sendto(ahead, link.local_address)
+        assert wait_until(lambda: bool(link.receive()))
+        link.send(vehicle_247_heartbeat())
+        link.flush()
+        assert frame_timestamp(sock.recv(65535)) > frame_timestamp(ahead)
+    finally:
+        sock.close()
+        link.close()
+
+
+class RecordingAgent:
+    """An AgentHandler that records the commands that reach it."""
+
+    def __init__(self) -> None:
+        self.commands: list[int] = []
+
+    def command(self, command: int, params: tuple[float, ...]) -> tuple[int, str | None]:
+        self.commands.append(command)
+        return ACCEPTED, None
+
+
+DAY_S = 86_400.0
+
+
+def test_a_day_old_recorded_command_is_refused_after_the_clock_was_set_back(
+    key: FleetKey, tmp_path: Path
+) -> None:
+    """A receiver that ran until today, restarted on a board whose clock reads 1970 (no
+    real-time clock, no time sync yet), must not accept a COMMAND_LONG recorded yesterday:
+    with the stored signing time it refuses everything (and signs nothing) until the clock is
+    set, or, told to go on, starts from the stored time, a day past the recording."""
+    today = time.time()
+    store = tmp_path / "fleet.key.timestamp"
+    ground = mavlink.MAVLink(None, srcSystem=255, srcComponent=190)
+    enable_signing(ground, key, link_id=1, clock=SigningClock(time_source=lambda: today - DAY_S))
+    land = mavlink.MAVLink_command_long_message(
+        7, AGENT_COMPONENT, mavlink.MAV_CMD_NAV_LAND, 0, 0, 0, 0, NAN, NAN, NAN, NAN
+    )
+    recorded = bytes(land.pack(ground))  # yesterday, off the air
+    ground.seq += 1
+
+    def receiver(clock: SigningClock) -> tuple[GcsLink, RecordingAgent]:
+        handler = RecordingAgent()
+        url = f"udpin:127.0.0.1:{free_udp_port()}"
+        return GcsLink(url, 7, handler, key=key, signing_clock=clock), handler  # type: ignore[arg-type]
+
+    def deliver(link: GcsLink, data: bytes) -> None:
+        before = link.signing_counts.accepted + link.signing_counts.rejected
+        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as sock:
+            sock.sendto(data, link.conn.port.getsockname())
+        assert wait_until(
+            lambda: (
+                link.poll() is None
+                and link.signing_counts.accepted + link.signing_counts.rejected > before
+            )
+        )
+
+    # Today: the receiver runs with a right clock and stores its signing time at exit.
+    link, handler = receiver(SigningClock(store, time_source=lambda: today))
+    link.close()
+    assert stat.S_IMODE(store.stat().st_mode) == 0o600
+
+    # Restarted with the clock at 1970: nothing accepted, nothing signed.
+    link, handler = receiver(SigningClock(store, time_source=lambda: 0.0))
+    try:
+        deliver(link, recorded)
+        assert handler.commands == [], "a day-old recording was obeyed"
+        assert link.signing_counts.clock_behind == 1
+        unsent = link.signing_counts.unsent  # its report of the refusal was not sent either
+        link.statustext("anything")
+        assert link.signing_counts.unsent == unsent + 1 > 1
+    finally:
+        link.close()
+
+    # Told to go on with the clock behind: the stored time is the start, the recording is old.
+    clock = SigningClock(store, time_source=lambda: 0.0, allow_behind=True)
+    assert clock.now() >= now_timestamp(lambda: today)
+    link, handler = receiver(clock)
+    try:
+        deliver(link, recorded)
+        assert handler.commands == [] and link.signing_counts.replayed == 1
+    finally:
+        link.close()
+
+    # A fresh command (signed now) is obeyed, on a receiver with a right clock.
+    fresh = mavlink.MAVLink(None, srcSystem=255, srcComponent=190)
+    enable_signing(fresh, key, link_id=1)
+    link, handler = receiver(SigningClock(store, time_source=time.time))
+    try:
+        deliver(link, bytes(land.pack(fresh)))
+        assert handler.commands == [mavlink.MAV_CMD_NAV_LAND]
+    finally:
+        link.close()
+
+
+def test_the_signing_clock_starts_from_the_stored_time_and_stores_it_atomically(
+    tmp_path: Path,
+) -> None:
+    store = tmp_path / "fleet.key.timestamp"
+    now = [time.time()]
+    ticks = [0.0]
+    clock = SigningClock(store, time_source=lambda: now[0], monotonic=lambda: ticks[0])
+    assert not store.exists()
+    clock.advance(clock.next_outgoing())
+    assert not store.exists()  # not before SAVE_EVERY_S
+    ticks[0] += 31.0
+    clock.advance(clock.next_outgoing())
+    assert store.exists() and [p.name for p in tmp_path.iterdir()] == [store.name]
+    stored = clock.now()
+    # A clock slow by less than the new-stream window starts from the stored time, unpaused.
+    later = SigningClock(store, time_source=lambda: now[0] - 30.0)
+    assert not later.behind() and later.next_outgoing() > stored - NEW_STREAM_WINDOW
+    assert later.next_outgoing() >= stored
+    # A damaged file is one line naming it.
+    store.write_text("{not json")
+    with pytest.raises(ValueError, match=f"signing time {store}: not a modquad-signing-time/1"):
+        SigningClock(store)
 
 
 # ------------------------------------------------------------------ agent

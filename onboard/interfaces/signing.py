@@ -222,7 +222,7 @@ class SigningClock:
         self._monotonic = monotonic
         self._lock = threading.Lock()
         stored_timestamp, stored_clock = self._load() if store is not None else (0, 0)
-        self._last = stored_timestamp
+        self._last = max(stored_timestamp, stored_clock)  # start from max(clock, stored)
         self._clock_seen = stored_clock  # highest wall-clock reading, stored or seen by us
         self._resume_at = 0 if self.allow_behind else stored_clock - NEW_STREAM_WINDOW
         self._said_behind = False
@@ -318,8 +318,10 @@ class SigningClock:
             return
         self._next_save = self._monotonic() + SAVE_EVERY_S
         with self._lock:
-            self._clock_seen = max(self._clock_seen, self.wall())
-            doc = {"format": TIME_FORMAT, "timestamp": self._last, "clock": self._clock_seen}
+            wall = self.wall()
+            self._clock_seen = max(self._clock_seen, wall)
+            timestamp = max(self._last, wall)
+            doc = {"format": TIME_FORMAT, "timestamp": timestamp, "clock": self._clock_seen}
         tmp = self.store.with_name(f".{self.store.name}.{secrets.token_hex(4)}.tmp")
         try:
             fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600)
