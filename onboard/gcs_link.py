@@ -450,8 +450,9 @@ class GcsLink:
 
     def close(self) -> None:
         if self._verifier is not None:
-            report = self._verifier.take_report()
-            if report is not None:  # what was refused since the last report, at exit
-                print(f"modquad-agent: {report}", file=sys.stderr, flush=True)
+            counts = self._verifier.counts
+            if counts.rejected or counts.unsent:  # the totals, at exit
+                name = self._verifier.name
+                print(f"modquad-agent: {name}: {counts.describe()}", file=sys.stderr, flush=True)
             self._verifier.clock.close()
         self.conn.close()

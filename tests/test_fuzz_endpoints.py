@@ -12,12 +12,20 @@ Each must survive (no crash, no handler error logged), still answer afterwards, 
 state change from the invalid input: the agent keeps its accepted mission, the vehicle stays
 disarmed where it was, the fleet table holds only the real vehicles. Each test prints what it
 sent (`-s` shows it) and asserts the counts are not trivial.
+
+The same endpoints are fuzzed with signing on too (a fleet key on both sides): then the
+fuzzer's well-formed frames are signed correctly, unsigned, with another key, for another link,
+replayed or an hour old, and each endpoint's refusal counters must match what was sent of
+each kind (exactly for replays and other links' frames, at least for the rest, which corrupted
+frames may add to), while the correctly signed hostile content is refused by the handlers as
+before.
 """
 
 from __future__ import annotations
 
 import contextlib
 import math
+import re
 import socket
 import subprocess
 import sys
@@ -42,10 +50,12 @@ from onboard.interfaces.phases import (
     Takeoff,
     decode_item,
 )
+from onboard.interfaces.signing import FleetKey, enable_signing, load_key, new_key, write_key
 from tests.support.agents import AgentHarness, agent_without_vehicle
 from tests.support.ground_station import GroundStation
 from tests.support.mavlink_fuzz import Fuzzer, FuzzReport, Message
 from tests.support.sitl import running_sitl
+from tests.support.waiting import wait_until
 
 SEED = 20261213
 NAN, INF = math.nan, math.inf
@@ -57,6 +67,34 @@ def assert_substantial(report: FuzzReport, datagrams: int) -> None:
     for kind in ("random", "magic", "corrupt", "truncated", "unknown_id", "valid_crc"):
         assert report.counts[kind] >= datagrams // 100, (kind, report.counts)
     assert len(report.message_types) >= 50, report.message_types
+
+
+@pytest.fixture(scope="module")
+def key(tmp_path_factory: pytest.TempPathFactory) -> FleetKey:
+    return load_key(write_key(new_key(), tmp_path_factory.mktemp("fuzz-key") / "fleet.key"))
+
+
+REFUSALS = re.compile(
+    r"(\d+) packets rejected \((\d+) unsigned, (\d+) bad signature, (\d+) replayed, "
+    r"(\d+) wrong link\)"
+)
+
+
+def assert_refusals_match(
+    report: FuzzReport, unsigned: int, bad: int, replayed: int, wrong: int
+) -> None:
+    """An endpoint's signing refusals against what the fuzzer sent of each kind: replays and
+    other links' frames exactly; unsigned and badly signed at least (corrupted frames that
+    still frame correctly add to those)."""
+    sent = report.signing
+    print(
+        f"  refused: {unsigned} unsigned, {bad} bad signature, {replayed} replayed, "
+        f"{wrong} wrong link"
+    )
+    assert wrong == sent["wrong_link"] > 0
+    assert replayed == sent["replayed"] + sent["stale"] > 0
+    assert unsigned >= sent["unsigned"] + report.counts["mavlink1"] > 0
+    assert bad >= sent["wrong_key"] > 0
 
 
 def udp_sender(address: tuple[str, int]) -> tuple[socket.socket, Callable[[bytes], None]]:
@@ -185,6 +223,42 @@ def test_agent_survives_fuzz_and_keeps_its_mission(
     # and a new valid upload still works.
     assert harness.upload(MISSION[:1]) == mavlink.MAV_MISSION_ACCEPTED
     assert harness.download() == MISSION[:1]
+
+
+@pytest.fixture(scope="module")
+def signed_agent(key: FleetKey) -> Iterator[tuple[AgentHarness, subprocess.Popen[str]]]:
+    harness = AgentHarness(AGENT_ID, key=key)
+    with agent_without_vehicle(harness, "--key", str(key.path)) as process:
+        yield harness, process
+
+
+def test_signed_agent_survives_fuzz_and_refuses_what_signing_must(
+    signed_agent: tuple[AgentHarness, subprocess.Popen[str]], key: FleetKey
+) -> None:
+    harness, process = signed_agent
+    assert harness.upload(MISSION) == mavlink.MAV_MISSION_ACCEPTED
+    (address,) = harness.conn.clients
+    harness.conn.port.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4 << 20)
+    sock, send = udp_sender(address)
+    fuzzer = Fuzzer(SEED + 6, protect=[AGENT], key=key)
+    try:
+        report = fuzzer.run(send, 2000, 6.0, agent_invalid, pace_every=10, pace_s=0.005)
+    finally:
+        sock.close()
+    print(report.line("modquad-agent, signed"))
+    replies = drain(harness)
+    print(f"  the agent answered with {replies} messages")
+    assert_substantial(report, 1500)
+    assert replies >= 100  # the correctly signed invalid messages were parsed and refused
+    assert process.poll() is None, "the agent died"
+    assert harness.command(31999) == mavlink.MAV_RESULT_UNSUPPORTED
+    assert harness.download() == MISSION
+    process.terminate()
+    _, stderr = process.communicate(timeout=10)
+    assert "Traceback" not in stderr and "ignored:" not in stderr, stderr[-3000:]
+    last = REFUSALS.findall(stderr)[-1]  # the totals the agent logs at exit
+    _, unsigned, bad, replayed, wrong = map(int, last)
+    assert_refusals_match(report, unsigned, bad, replayed, wrong)
 
 
 @pytest.mark.parametrize("garbage", [b"\xfd\xff\x00\x00\x00", b"\xfe\xff\x00"])
@@ -424,6 +498,45 @@ def test_simulator_survives_fuzz_on_both_links_unchanged() -> None:
         assert "ignored:" not in stderr, stderr[-3000:]  # no handler raised
 
 
+def test_signed_simulator_survives_fuzz_and_refuses_what_signing_must(key: FleetKey) -> None:
+    with (
+        running_sitl(1, "--gps-noise", "0", "--no-wind", "--key", str(key.path)) as sim,
+        GroundStation(sim.gcs_port) as gcs,
+    ):
+        enable_signing(gcs.mav, key, link_id=1, name="test ground station")
+        gcs.discover([1])
+        before = sim_state(gcs)
+        fuzzer = Fuzzer(SEED + 7, protect=[SIM], key=key)
+        report = fuzzer.run(lambda d: gcs.send_bytes(1, d), 3000, 5.0, sim_invalid, pace_every=20)
+        print(report.line("modquad-sitl GCS link, signed"))
+        assert_substantial(report, 2000)
+        acks = count_replies(gcs, ("COMMAND_ACK", "MISSION_ACK", "MISSION_REQUEST_INT"))
+        print(f"  the simulator answered with {acks} ACKs and requests")
+        assert acks >= 50  # the correctly signed invalid messages were parsed and refused
+        assert sim.alive(), "the simulator died"
+        after = sim_state(gcs)
+        for name in before:
+            assert after[name] == before[name], name
+        sent = report.signing
+        expected = f"replayed={sent['replayed'] + sent['stale']} wrong_link={sent['wrong_link']}"
+
+        def refusals() -> tuple[int, ...] | None:  # the simulator's 5 s status line
+            lines = [line for line in sim.stderr_text().splitlines() if expected in line]
+            if not lines:
+                return None
+            counts = dict(
+                part.split("=") for part in lines[-1].split("signing: rejected ")[1].split()
+            )
+            return tuple(
+                int(counts[k]) for k in ("unsigned", "bad_signature", "replayed", "wrong_link")
+            )
+
+        assert wait_until(lambda: refusals() is not None, 12), sim.stderr_text()[-2000:]
+        assert_refusals_match(report, *refusals())  # type: ignore[misc]
+        stderr = sim.stderr_text()
+        assert "Traceback" not in stderr and "ignored:" not in stderr, stderr[-3000:]
+
+
 # ---------------------------------------------------------------- the ground station
 
 REAL = 42  # the one real vehicle on the link
@@ -470,12 +583,16 @@ def gcs_invalid(f: Fuzzer) -> tuple[Message, tuple[int, int]]:
 class FakeVehicle:
     """A real vehicle's heartbeat and position from its own UDP socket."""
 
-    def __init__(self, system_id: int, address: tuple[str, int]) -> None:
+    def __init__(
+        self, system_id: int, address: tuple[str, int], key: FleetKey | None = None
+    ) -> None:
         self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         self.sock.bind(("127.0.0.1", 0))
         self.sock.settimeout(0.1)
         self.address = address
         self.mav = mavlink.MAVLink(None, srcSystem=system_id, srcComponent=1)
+        if key is not None:
+            enable_signing(self.mav, key, link_id=1)  # a vehicle of the ground station's link 0
 
     def beat(self) -> None:
         custom = mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
@@ -534,6 +651,44 @@ def test_ground_station_intake_survives_fuzz_without_phantom_vehicles() -> None:
             assert session.wait_for(lambda fleet: len(fleet) == 2, 3)
         finally:
             newcomer.close()
+        assert real.heard_ground_station()
+    finally:
+        sock.close()
+        real.close()
+        session.close()
+
+
+def test_signed_ground_station_intake_survives_fuzz_and_refuses_what_signing_must() -> None:
+    key = new_key()
+    session = FleetSession(LinkHub.open(["udpin:127.0.0.1:0"]))
+    session.hub.enable_signing(key)
+    session.start()
+    address = session.hub.links[0].address
+    real = FakeVehicle(REAL, address, key)
+    sock, send = udp_sender(address)
+    try:
+        real.beat()
+        assert session.wait_for(lambda fleet: fleet.get(0, REAL) is not None, 3)
+        vehicle = session.fleet.get(0, REAL)
+        stats = session.hub.links[0].stats
+        counts = stats.signing
+        accepted_before, datagrams_before = counts.accepted, stats.datagrams
+        fuzzer = Fuzzer(SEED + 5, exclude_types=["HEARTBEAT"], key=key)
+        report = fuzzer.run(send, 6000, 4.0, gcs_invalid, pace_every=100)
+        print(report.line("modquad-gcs intake (in-process LinkHub), signed"))
+        assert_substantial(report, 4000)
+        assert session.wait_for(lambda _: stats.datagrams >= datagrams_before + report.total, 5)
+        fleet = session.fleet
+        print(f"  {stats}; {fleet.invalid_heartbeats} implausible heartbeats ignored")
+        assert session._thread is not None and session._thread.is_alive(), "intake died"
+        assert [v.key for v in fleet] == [(0, REAL)], "phantom vehicles"
+        assert fleet.invalid_heartbeats >= 100  # signed and implausible: refused by the model
+        assert vehicle is not None
+        assert (vehicle.mode, vehicle.armed, vehicle.component_id) == ("POSCTL", False, 1)
+        assert counts.accepted - accepted_before >= report.signing["signed"]
+        assert_refusals_match(
+            report, counts.unsigned, counts.bad_signature, counts.replayed, counts.wrong_link
+        )
         assert real.heard_ground_station()
     finally:
         sock.close()

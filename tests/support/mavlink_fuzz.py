@@ -13,6 +13,13 @@ It makes five kinds of hostile datagram, and counts each one it makes:
   integers, undecodable text) addressed to someone else, or an endpoint-specific invalid
   message (``Fuzzer.poisoned``) that the test supplies, such as MISSION_COUNT of 65535.
 
+With a fleet key (`Fuzzer(key=...)`) the frames it builds are signed for `link_id`, and each
+well-formed frame (``valid_crc``) is one of these signing kinds, counted in
+``FuzzReport.signing``: ``signed`` (our key, this link, fresh: the endpoint accepts the frame
+and its handlers must refuse the content), ``unsigned``, ``wrong_key``, ``wrong_link`` (our key,
+another link id), ``replayed`` (an earlier ``signed`` frame, byte for byte) and ``stale`` (our
+key, a new stream an hour old). Corrupted and truncated frames are corrupted signed frames.
+
 Each endpoint decides what "invalid" means for the messages addressed to it, so the tests pass
 their own generators; everything else here is generic. Randomness comes from one
 ``random.Random(seed)``: a failure reproduces with the printed seed.
@@ -24,12 +31,14 @@ import math
 import random
 import struct
 import time
-from collections import Counter
+from collections import Counter, deque
 from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
 from pymavlink.dialects.v20 import common as mavlink
+
+from onboard.interfaces.signing import FleetKey, enable_signing, new_key
 
 Message = mavlink.MAVLink_message
 
@@ -47,6 +56,17 @@ INT_RANGES = {
 # Text that is not UTF-8, has NULs inside, or is all padding.
 TEXT_POISON = (b"\xff\xfe\xfd" * 20, b"a\x00b\x00c", b"", b"\xc3" * 60, b"%s%n{}" * 10)
 
+# Signing kinds of the well-formed frames and how often each is made, with a key.
+SIGNING_MIX = (
+    ("signed", 0.5),
+    ("unsigned", 0.15),
+    ("wrong_key", 0.1),
+    ("wrong_link", 0.1),
+    ("replayed", 0.1),
+    ("stale", 0.05),
+)
+STALE_S = 3600.0  # a "stale" frame's timestamp is this far in the past
+
 # Makes one endpoint-specific invalid message, optionally with the source to send it from.
 Generator = Callable[["Fuzzer"], Message | tuple[Message, tuple[int, int]]]
 
@@ -62,6 +82,7 @@ class FuzzReport:
     counts: Counter[str] = field(default_factory=Counter)
     message_types: set[str] = field(default_factory=set)  # types of the valid-CRC frames
     seconds: float = 0.0
+    signing: Counter[str] = field(default_factory=Counter)  # well-formed frames, with a key
 
     @property
     def total(self) -> int:
@@ -69,10 +90,14 @@ class FuzzReport:
 
     def line(self, endpoint: str) -> str:
         kinds = ", ".join(f"{k} {v}" for k, v in sorted(self.counts.items()))
-        return (
+        text = (
             f"fuzz {endpoint}: {self.total} datagrams in {self.seconds:.1f} s ({kinds}); "
             f"{len(self.message_types)} message types with a valid CRC"
         )
+        if self.signing:
+            signing = ", ".join(f"{k} {v}" for k, v in sorted(self.signing.items()))
+            text += f"; signing on, well-formed frames: {signing}"
+        return text
 
 
 class Fuzzer:
@@ -91,11 +116,30 @@ class Fuzzer:
         src_component: int = mavlink.MAV_COMP_ID_MISSIONPLANNER,
         protect: Sequence[tuple[int, int]] = (),
         exclude_types: Iterable[str] = (),
+        key: FleetKey | None = None,
+        link_id: int = 1,
     ) -> None:
         self.seed = seed
         self.rng = random.Random(seed)
         self.source = (src_system, src_component)
         self.mav = mavlink.MAVLink(None, srcSystem=src_system, srcComponent=src_component)
+        self.key = key
+        self._signers: dict[str, mavlink.MAVLink] = {}
+        self._sent_signed: deque[bytes] = deque(maxlen=256)  # for replays
+        if key is not None:
+            enable_signing(self.mav, key, link_id=link_id)
+            self._signers = {"signed": self.mav, "unsigned": mavlink.MAVLink(None)}
+            for kind, signing_key, signing_link in (
+                ("wrong_key", new_key(), link_id),
+                ("wrong_link", key, (link_id + 1) % 256),
+                ("stale", key, link_id),
+            ):
+                self._signers[kind] = mavlink.MAVLink(None)
+                enable_signing(self._signers[kind], signing_key, link_id=signing_link)
+            stale = self._signers["stale"].signing.clock
+            stale.time_source = lambda: time.time() - STALE_S
+            self._signing_kinds = [kind for kind, _ in SIGNING_MIX]
+            self._signing_weights = [weight for _, weight in SIGNING_MIX]
         self.protect = set(protect)
         excluded = set(exclude_types)
         self.types = [c for c in ALL_MESSAGE_TYPES if c.msgname not in excluded]
@@ -104,14 +148,34 @@ class Fuzzer:
     # -- building blocks ------------------------------------------------------------------
 
     def pack(
-        self, message: Message, force_mavlink1: bool = False, source: tuple[int, int] | None = None
+        self,
+        message: Message,
+        force_mavlink1: bool = False,
+        source: tuple[int, int] | None = None,
+        mav: mavlink.MAVLink | None = None,
     ) -> bytes:
         """A correctly framed, correctly checksummed frame (our sequence numbers advance),
-        from ``source`` (system, component) or from the fuzzer's own ids."""
-        self.mav.srcSystem, self.mav.srcComponent = source or self.source
-        data = message.pack(self.mav, force_mavlink1=force_mavlink1)
+        from ``source`` (system, component) or from the fuzzer's own ids; signed when the
+        fuzzer has a key (``mav``: another signer of ``_signers``)."""
+        mav = mav or self.mav
+        mav.srcSystem, mav.srcComponent = source or self.source
+        mav.seq = self.mav.seq
+        data = message.pack(mav, force_mavlink1=force_mavlink1)
         self.mav.seq = (self.mav.seq + 1) % 256
         return bytes(data)
+
+    def signed_variant(self, message: Message, source: tuple[int, int]) -> bytes:
+        """A well-formed frame of ``message`` of a random signing kind (counted)."""
+        kind = self.rng.choices(self._signing_kinds, self._signing_weights)[0]
+        if kind == "replayed" and not self._sent_signed:
+            kind = "signed"
+        self.report.signing[kind] += 1
+        if kind == "replayed":
+            return self.rng.choice(self._sent_signed)
+        data = self.pack(message, source=source, mav=self._signers[kind])
+        if kind == "signed":
+            self._sent_signed.append(data)
+        return data
 
     def float_value(self) -> float:
         if self.rng.random() < 0.6:
@@ -226,6 +290,8 @@ class Fuzzer:
         if roll < 0.48 and type(message).id < 256:  # MAVLink 1 ids are one byte
             return self._count("mavlink1", self.pack(message, True, source))
         self.report.message_types.add(message.get_type())
+        if self.key is not None:
+            return self._count("valid_crc", self.signed_variant(message, source))
         return self._count("valid_crc", self.pack(message, source=source))
 
     def run(
