@@ -15,6 +15,13 @@ agent's mission is verified.
 
 Demo: `modquad-gcs demo SHAPE` (gcs.demo.run_demo) with the proxy inserted between the
 simulator + agents and the ground station (run_demo's fleet_port); success over seeds.
+
+Signing (`--signing`): replays of recorded signed frames against the real links in one process
+(a two-link LinkHub, simulated vehicles' links, the agent's GcsLink): to the other
+ground-station link, to the same link, to a vehicle of the other link, and to a receiver
+restarted with its clock set back a day (stored signing time), counted tried and refused.
+
+    python3 -m benchmarks.reliability --no-upload --signing
 """
 
 from __future__ import annotations
@@ -37,6 +44,7 @@ from gcs.mission_upload import AgentLink, same_item
 from gcs.missions import build_missions
 from onboard.gcs_link import GcsLink
 from onboard.interfaces.phases import AgentStatus, ModeWord, Phase, encode_phase
+from onboard.interfaces.signing import SigningClock, enable_signing, load_key, new_key, write_key
 from planner.api import make_plan
 from planner.shapes import load_shape
 from tests.support.fault_proxy import FaultProxy, FaultSpec
@@ -287,6 +295,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--demo-seeds", type=int, default=2)
     p.add_argument("--speed", type=float, default=1.0, help="the demo's simulator speed")
     p.add_argument("--no-upload", action="store_true", help="only the demo section")
+    p.add_argument("--signing", action="store_true", help="also the signing replay section")
+    p.add_argument("--replay-vehicles", type=int, default=20)
+    p.add_argument("--replay-frames", type=int, default=50, help="recorded per vehicle")
     p.add_argument("--no-write", action="store_true", help="print only")
     args = p.parse_args(argv)
 
@@ -324,6 +335,17 @@ def main(argv: list[str] | None = None) -> int:
             "",
             *demo_table(demo_runs),
         ]
+    if args.signing:
+        rows = signing_replays(args.replay_vehicles, args.replay_frames)
+        sections[SIGNING_TITLE] = [
+            f"`python3 -m benchmarks.reliability --no-upload --signing` {when}: "
+            f"{args.replay_vehicles} vehicles on ground-station link 0, "
+            f"{args.replay_frames} signed frames recorded from each, replayed.",
+            "",
+            "| replay | tried | refused | counted as |",
+            "|---|---:|---:|---|",
+            *(f"| {name} | {tried} | {refused} | {kind} |" for name, tried, refused, kind in rows),
+        ]
     for title, body in sections.items():
         print("\n".join([title, "", *body]) + "\n")
     if not args.no_write:
@@ -333,6 +355,134 @@ def main(argv: list[str] | None = None) -> int:
 
 UPLOAD_TITLE = "## Mission upload through the fault proxy"
 DEMO_TITLE = "## End-to-end demo through the fault proxy"
+SIGNING_TITLE = "## Signing"
+
+
+def signing_replays(vehicles: int, frames: int) -> list[tuple[str, int, int, str]]:
+    """(replay, tried, refused, counted as) for each way of replaying recorded signed frames."""
+    from pymavlink.dialects.v20 import common as mavlink
+
+    from gcs.link import LinkHub
+    from sitl_mock.links import UdpLink as VehicleLink
+
+    rows: list[tuple[str, int, int, str]] = []
+    with tempfile.TemporaryDirectory(prefix="reliability-signing-") as tmp:
+        key = load_key(write_key(new_key(), Path(tmp) / "fleet.key"))
+        hub = LinkHub.open(["udpin:127.0.0.1:0", "udpin:127.0.0.1:0"])
+        hub.enable_signing(key, SigningClock())
+        heard: list[int] = []
+
+        def pump(until: int, link: int, count: Any) -> None:
+            deadline = time.monotonic() + 10
+            while count() < until and time.monotonic() < deadline:
+                hub.poll(0.02, lambda *m: heard.append(m[2]))
+
+        senders = []
+        for sysid in range(1, vehicles + 1):
+            mav = mavlink.MAVLink(None, srcSystem=sysid, srcComponent=1)
+            enable_signing(mav, key, link_id=1)  # link 0's vehicles
+            senders.append(mav)
+        recorded = []
+        with socket_pair() as (sock, _):
+            for _ in range(frames):
+                for mav in senders:
+                    beat = mavlink.MAVLink_heartbeat_message(2, 12, 0, 0, 3, 3)
+                    data = beat.pack(mav)
+                    mav.seq = (mav.seq + 1) % 256
+                    recorded.append(data)
+                    sock.sendto(data, hub.links[0].address)
+            link0, link1 = (hub.links[i].stats.signing for i in (0, 1))
+            pump(len(recorded), 0, lambda: link0.accepted)
+            for data in recorded:
+                sock.sendto(data, hub.links[1].address)
+            pump(len(recorded), 1, lambda: link1.wrong_link)
+            rows.append(("vehicles' frames to the other GCS link", len(recorded), link1.rejected, "wrong link"))  # fmt: skip
+            for data in recorded:
+                sock.sendto(data, hub.links[0].address)
+            pump(len(recorded), 0, lambda: link0.replayed)
+            rows.append(("vehicles' frames to the same GCS link", len(recorded), link0.rejected, "replayed"))  # fmt: skip
+
+            # The ground station's commands to link 0's vehicles, replayed to link 1's.
+            vehicle = VehicleLink("gcs", 1, hub.links[1].address)
+            vehicle.enable_signing(key, 2, "a vehicle of link 1")
+            commands = []
+            for sysid in range(1, vehicles + 1):
+                for _ in range(frames):
+                    land = mavlink.MAVLink_command_long_message(
+                        sysid, 1, mavlink.MAV_CMD_NAV_LAND, 0, 0, 0, 0, 0, 0, 0, 0
+                    )
+                    commands.append(hub.send(0, sock.getsockname(), land))
+            got = 0
+            for i, data in enumerate(commands):
+                sock.sendto(data, vehicle.local_address)
+                if i % 50 == 49 or i == len(commands) - 1:
+                    deadline = time.monotonic() + 5
+                    while vehicle.stats.rx_datagrams <= i and time.monotonic() < deadline:
+                        got += len(vehicle.receive())
+            counts = vehicle.stats.signing
+            rows.append(("GCS commands to a vehicle of the other link", len(commands), counts.rejected, "wrong link"))  # fmt: skip
+            vehicle.close()
+        hub.close()
+
+        # A receiver that ran until a day after the recording restarts with its clock at 1970.
+        store = Path(tmp) / "fleet.key.timestamp"
+        SigningClock(store, time_source=lambda: time.time() + 86_400).close()
+        at_1970 = SigningClock(store, time_source=lambda: 0.0)
+        told_to_go_on = SigningClock(store, time_source=lambda: 0.0, allow_behind=True)
+        for name, clock, kind in (
+            (
+                "GCS commands, a day later, to a receiver whose clock reads 1970",
+                at_1970,
+                "clock behind",
+            ),
+            ("the same, told to go on from the stored time", told_to_go_on, "replayed"),
+        ):
+            handler = _CommandCounter()
+            link = GcsLink(f"udpin:127.0.0.1:{_free_port()}", 1, handler, key=key, signing_clock=clock)  # type: ignore[arg-type]  # fmt: skip
+            day_old = [d for d in commands if d[5] == 255][: vehicles * frames]
+            with socket_pair() as (sock, _):
+                for i, data in enumerate(day_old):
+                    sock.sendto(data, link.conn.port.getsockname())
+                    if i % 100 == 99:
+                        link.poll()
+                deadline = time.monotonic() + 5
+                total = link.signing_counts
+                while (
+                    total.rejected + total.accepted < len(day_old) and time.monotonic() < deadline
+                ):
+                    link.poll()
+                    time.sleep(0.01)
+            rows.append((name, len(day_old), total.rejected, kind))
+            link.close()
+    return rows
+
+
+class _CommandCounter:
+    def __init__(self) -> None:
+        self.commands = 0
+
+    def command(self, command: int, params: tuple[float, ...]) -> tuple[int, str | None]:
+        self.commands += 1
+        return 0, None
+
+
+def _free_port() -> int:
+    from tests.support.ports import free_udp_port
+
+    return free_udp_port()
+
+
+@contextlib.contextmanager
+def socket_pair() -> Any:
+    import socket
+
+    sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    sock.bind(("127.0.0.1", 0))
+    sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 8 << 20)
+    try:
+        yield sock, sock.getsockname()
+    finally:
+        sock.close()
 
 
 def _row_key(line: str) -> tuple[Any, ...]:
@@ -372,10 +522,12 @@ def write_sections(sections: dict[str, list[str]]) -> None:
     kept = {"## " + part.split("\n", 1)[0]: "## " + part for part in parts}
     for title, body in sections.items():
         notes = kept.get(title, "").partition("<!-- notes -->")[2]
-        body = _merge_rows(kept.get(title, ""), body)
+        if title != SIGNING_TITLE:  # its rows are not keyed by loss or shape
+            body = _merge_rows(kept.get(title, ""), body)
         text = "\n".join([title, "", *body]) + "\n"
         kept[title] = text + ("\n<!-- notes -->" + notes if notes else "")
-    order = [UPLOAD_TITLE, DEMO_TITLE] + [t for t in kept if t not in (UPLOAD_TITLE, DEMO_TITLE)]
+    first = (UPLOAD_TITLE, DEMO_TITLE, SIGNING_TITLE)
+    order = [*first, *(t for t in kept if t not in first)]
     body = "\n".join(kept[t].rstrip("\n") + "\n" for t in order if t in kept)
     RESULTS.write_text(head.rstrip("\n") + "\n\n" + body)
 

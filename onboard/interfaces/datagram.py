@@ -13,8 +13,10 @@ skipped; no input stops the parser.
 
 MAVLink 1 frames are decoded and delivered unless the parser refuses them (`mavlink1=False`);
 either way they are counted. With signing on the decoder (onboard/interfaces/signing.py
-`enable_signing`, `DatagramParser.verifier`) every frame must be signed with the key: refusals
-are counted in `ParseStats.signing`, not as corruption; MAVLink 1 frames cannot be signed.
+`enable_signing`, `DatagramParser.verifier`) every frame must be signed with the key for the
+link's own link id and be fresh: refusals (unsigned, bad signature, replayed, wrong link, clock
+behind) are counted in `ParseStats.signing`, not as corruption, and the refused frame is
+skipped whole; MAVLink 1 frames cannot be signed.
 
 A fast path (`add_fast_path`) hands the few high-rate telemetry messages over as payload tuples
 in wire order, the CRC checked but no message object built (most of the decode cost): the

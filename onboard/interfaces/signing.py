@@ -229,7 +229,7 @@ class SigningClock:
         self._next_save = monotonic() + SAVE_EVERY_S
         self._save_failed = False
         if store is not None:
-            atexit.register(self.save)
+            atexit.register(self._save_at_exit)
 
     @classmethod
     def for_key(cls, key: FleetKey) -> SigningClock:
@@ -345,8 +345,14 @@ class SigningClock:
                 )
 
     def close(self) -> None:
-        """Store the time now (at exit); the clock stays usable."""
+        """Store the time now (at exit); the clock stays usable (and is stored again by whoever
+        closes it last)."""
         self.save()
+        atexit.unregister(self._save_at_exit)
+
+    def _save_at_exit(self) -> None:
+        if self.store is not None and self.store.parent.is_dir():  # not a removed temp folder
+            self.save()
 
 
 _CLOCKS: dict[Path, SigningClock] = {}  # SigningClock.for_key: one per time file and process
