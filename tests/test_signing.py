@@ -810,3 +810,20 @@ def test_key_arguments_of_the_commands_that_talk_to_vehicles(tmp_path: Path) -> 
         assert "not found" in result.stderr and len(result.stderr.strip().splitlines()) == 1
     assert run_main("keys").returncode == 2
     assert run_main("keys", "rotate").returncode == 2
+
+
+def test_a_damaged_signing_time_file_is_one_line_and_exit_2(tmp_path: Path) -> None:
+    key_file = write_key(new_key(), tmp_path / "fleet.key")
+    (tmp_path / "fleet.key.timestamp").write_text("{half written")
+    commands = (
+        [sys.executable, "-m", "gcs.cli", "fleet", "--link", "udpin:127.0.0.1:0", "--duration", "1"],
+        [sys.executable, "-m", "sitl_mock.sim", "--vehicles", "1", "--gcs-port", "0"],
+    )  # fmt: skip
+    for command in commands:
+        result = subprocess.run(
+            [*command, "--key", str(key_file)],
+            capture_output=True, text=True, timeout=60, check=False,
+        )  # fmt: skip
+        assert result.returncode == 2, result
+        assert len(result.stderr.strip().splitlines()) == 1, result.stderr
+        assert "fleet.key.timestamp: not a modquad-signing-time/1 file" in result.stderr
