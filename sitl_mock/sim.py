@@ -12,7 +12,8 @@ One thread: a selector over all sockets, physics at a fixed sim step, the autopi
 at CONTROL_HZ sim time, telemetry scheduled per message on wall time.
 
 --key FILE (a fleet key, onboard/interfaces/signing.py): the ground-station links sign and accept only
-signed frames. The offboard links stay unsigned: they stand for the vehicle's local link to its
+signed frames, with link id = the ground-station link number + 1 (vehicle i: (i - 1) // 240 + 1,
+the block its GCS port serves), so a frame is valid on its own link only. The offboard links stay unsigned: they stand for the vehicle's local link to its
 companion computer, and MAVSDK does not sign (docs/SECURITY.md).
 """
 
@@ -253,7 +254,7 @@ class Simulator:
         if o.gcs_port:
             gcs = UdpLink("gcs", sysid, ("127.0.0.1", gcs_port_of(o, index)), o.bind)
             if self.key is not None:  # link id: the ground-station link number + 1, as the GCS
-                link_id = (index - 1) // SYSIDS_PER_GCS_PORT + 1
+                link_id = gcs_port_of(o, index) - o.gcs_port + 1
                 name = f"vehicle {index} gcs link"
                 gcs.enable_signing(self.key, link_id, name, self.signing_clock)
         autopilot = Autopilot(index, sysid, self.world, offboard, gcs, now=now, light=o.light, rng=rng)  # fmt: skip
