@@ -553,13 +553,16 @@ class FleetSession:
 
     @classmethod
     def open(
-        cls, urls: list[str], tlog_path: str | None = None, events_path: str | None = None
+        cls,
+        urls: list[str],
+        tlog_path: str | None = None,
+        events_path: str | EventLog | None = None,
     ) -> FleetSession:
         """A session on new links for `urls`, with a tlog and an event log where paths are
-        given; `close()` ends all of them."""
+        given (or the event log, already open); `close()` ends all of them."""
         hub = LinkHub.open(urls)
         tlog = TlogWriter(tlog_path) if tlog_path else None
-        events = EventLog(events_path) if events_path else None
+        events = EventLog(events_path) if isinstance(events_path, str) else events_path
         return cls(hub, tlog=tlog, events=events)
 
     def close(self) -> None:

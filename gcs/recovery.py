@@ -230,13 +230,13 @@ class Rejoin:
         ctx.log("decision", durable=True, what="rejoin", vehicle=vid, module=mission.module,
                 from_step=first, from_dock=in_dock is not None,
                 items=len(remaining.phases))  # fmt: skip
+        record_missions(ctx, rejoin=True, replacing=remaining)  # written ahead of the upload
         result = self.uploader.upload_rejoin(remaining)
         if not result.ok:
             return Failure(
                 mission.module, vid, k, f"restarted agent: upload failed: {result.reason}"
             )
         s.missions.missions[mission.module] = remaining
-        record_missions(ctx, rejoin=True)
         return Rejoined(remaining.steps[k][0] if first == k else None)
 
     def died_in_dock(self, mission: AgentMission, k: int) -> int | None:

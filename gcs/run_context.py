@@ -13,11 +13,11 @@ import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Any, Protocol
+from typing import Any, NoReturn, Protocol
 
 from pymavlink.dialects.v20 import common as mavlink
 
-from gcs.events import EventLog
+from gcs.events import EventLog, EventLogFailed
 from gcs.fleet import FleetSession, Vehicle
 from gcs.mission_upload import COMMAND_WAIT_S, AgentKey, AgentLink
 from gcs.missions import AgentMission, MissionSet, StagingConfig
@@ -30,6 +30,9 @@ SILENT_AFTER_S = 3.0
 RESTART_GRACE_S = 15.0
 HOLD_CONFIRM_S = 3.0  # for the agents' HELD after a hold-all (their heartbeat is 1 Hz)
 POLL_S = 0.1
+# The write-ahead barrier's patience with a slow disk (an fsync takes ~4 ms here; a stalled
+# NFS or a dying SD card can take forever): then the run stops, every vehicle holding.
+DURABLE_TIMEOUT_S = 30.0
 
 
 class AssemblyFailed(RuntimeError):
@@ -146,6 +149,32 @@ class RunContext:
         if self.events is not None:
             self.events.record(kind, durable=durable, **fields)
 
+    def make_durable(self) -> None:
+        """The write-ahead barrier: every record so far is on disk before the command that
+        depends on it (an upload, a step's starts) is sent, so a resume never reads a log that
+        knows less than the fleet was told. AssemblyFailed, every vehicle holding, if the log
+        cannot get there."""
+        if self.events is None:
+            return
+        try:
+            durable = self.events.wait_durable(DURABLE_TIMEOUT_S)
+        except EventLogFailed as exc:
+            self._log_failed(str(exc))
+        if not durable:
+            self._log_failed(f"{self.events.path} not on disk after {DURABLE_TIMEOUT_S:g} s")
+
+    def check_log(self) -> None:
+        """AssemblyFailed (every vehicle holding) once a write or fsync of the log failed."""
+        if self.events is not None and self.events.failure is not None:
+            self._log_failed(self.events.failure)
+
+    def _log_failed(self, reason: str) -> NoReturn:
+        self.hold_all()
+        raise AssemblyFailed(
+            f"event log: {reason}; the run stops with every vehicle holding, since a resume "
+            "could not trust the log (`modquad-gcs abort` lands them)"
+        )
+
     def request_abort(self) -> None:
         self._abort.set()
 
@@ -154,9 +183,11 @@ class RunContext:
         return self._abort.is_set()
 
     def sleep(self, seconds: float) -> None:
-        """Wait, unless an abort is asked for (KeyboardInterrupt: the run's Ctrl-C path)."""
+        """Wait, unless an abort is asked for (KeyboardInterrupt: the run's Ctrl-C path); the
+        run's loops wait here, so a log that failed stops the run within one wait."""
         if self._abort.wait(seconds):
             raise KeyboardInterrupt
+        self.check_log()
 
     def vehicle(self, vehicle_id: int) -> Vehicle | None:
         key = self.state.keys.get(vehicle_id)

@@ -10,17 +10,21 @@ of every mission set uploaded, and every step and dock completed. `modquad-gcs r
 from __future__ import annotations
 
 import dataclasses
-from collections.abc import Iterable, Iterator, Mapping
+import json
+import math
+import re
+from collections.abc import Callable, Iterable, Iterator, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 from gcs.events import read_events
-from gcs.missions import MissionSet, StagingConfig
+from gcs.missions import AgentMission, MissionSet, StagingConfig
 from gcs.run_context import RunContext
 from onboard.interfaces.phases import AgentStatus, ModeWord, PhaseKind
 from planner.errors import InputError, PlanFormatError
 from planner.plan import DockAction, Plan, plan_from_dict
+from planner.validate import validate_plan
 
 # ---------------------------------------------------------------- the records a run writes
 
@@ -42,11 +46,17 @@ def record_start(ctx: RunContext, missions: MissionSet) -> None:
     )
 
 
-def record_missions(ctx: RunContext, rejoin: bool = False) -> None:
-    """Each mission set as uploaded: which seqs are which step, per vehicle (fsync'ed).
-    `rejoin`: the same set, one restarted agent's mission renumbered."""
+def record_missions(
+    ctx: RunContext, rejoin: bool = False, replacing: AgentMission | None = None
+) -> None:
+    """Each mission set before it is uploaded: which seqs are which step, per vehicle (fsync'ed
+    before the upload: gcs/run_upload.py). `rejoin`: the same set, one restarted agent's
+    mission renumbered (`replacing`: that mission, not yet in ctx.state)."""
     s = ctx.state
     assert s.missions is not None
+    missions = dict(s.missions.missions)
+    if replacing is not None:
+        missions[replacing.module] = replacing
     ctx.log(
         "missions",
         durable=True,
@@ -61,7 +71,7 @@ def record_missions(ctx: RunContext, rejoin: bool = False) -> None:
                 "steps": {str(k): list(r) for k, r in m.steps.items()},
                 "roles": {str(k): r for k, r in m.roles.items()},
             }
-            for m in s.missions.missions.values()
+            for m in missions.values()
         },
     )
 
@@ -111,46 +121,88 @@ class SavedRun:
     ended: str | None = None  # the last mission_end's message, if the run ended
     succeeded: bool = False
     closed: bool = False  # after mission_end, until a resume of this run: not this run's events
+    warnings: list[str] = field(default_factory=list)  # what the reader left out, and why
 
     @classmethod
-    def from_log(cls, path: str | Path) -> SavedRun:
+    def from_log(cls, path: str | Path, force: bool = False) -> SavedRun:
+        """The run of the log's last mission_start. InputError (one line) for a record that
+        cannot be used, and for a damaged line (it may have held a durable record) unless
+        `force`; a partial last line (a crash mid-write) and a fragment a writer sealed are
+        left out with a warning: no command depended on them (write-ahead: docs/PROTOCOL.md)."""
         try:
-            events = read_events(path).events
+            read = read_events(path)
         except OSError as exc:
             raise InputError(f"{path}: cannot read the event log: {exc.strerror}") from None
-        return cls.from_events(events, str(path))
+        warnings = []
+        if read.damaged:
+            (line, why), more = read.damaged[0], len(read.damaged) - 1
+            also = f" (and {more} more damaged line{'s' * (more > 1)})" if more else ""
+            if not force:
+                raise InputError(
+                    f"{path}: line {line} is damaged: {why}{also}; a record the run depends on "
+                    "may be lost, so it is not resumed (`resume --force` goes on without it)"
+                )
+            lines = ", ".join(str(n) for n, _ in read.damaged[:8])
+            warnings.append(f"{path}: --force: damaged lines left out: {lines}{also and ', ...'}")
+        for line in read.sealed:
+            warnings.append(
+                f"{path}: line {line}: a write a crash cut short (sealed when the log was "
+                "reopened): left out"
+            )
+        if read.partial_lines:
+            warnings.append(
+                f"{path}: the last line is cut short ({read.partial_bytes} bytes: a crash "
+                "mid-write): left out"
+            )
+        run = cls.from_events(read.events, str(path), read.lines)
+        run.warnings = warnings
+        return run
 
     @classmethod
-    def from_events(cls, events: list[dict[str, Any]], source: str = "events") -> SavedRun:
+    def from_events(
+        cls, events: list[dict[str, Any]], source: str = "events", lines: list[int] | None = None
+    ) -> SavedRun:
+        """`lines`: each event's line number, for the errors (default: its position + 1)."""
+        numbers = lines if lines is not None else list(range(1, len(events) + 1))
         starts = [i for i, e in enumerate(events) if e.get("kind") == "mission_start"]
         if not starts:
             raise InputError(f"{source}: no mission_start event: not the log of an assembly run")
-        start = events[starts[-1]]
+        first = starts[-1]
+        index = first
         try:
-            run = cls._from_start(start, source)
-            for event in events[starts[-1] + 1 :]:
-                run._apply(event)
-        except (KeyError, TypeError, ValueError, PlanFormatError) as exc:
-            raise InputError(f"{source}: damaged run record: {exc}") from None
+            run = cls._from_start(events[first], source)
+            for index in range(first + 1, len(events)):
+                run._apply(events[index])
+        except _Damaged as exc:
+            event = events[index]
+            raise InputError(
+                f"{source}: line {numbers[index]}: damaged `{event.get('kind')}` record: {exc}"
+            ) from None
+        except PlanFormatError as exc:
+            raise InputError(f"{source}: line {numbers[index]}: {exc}") from None
         if not run.missions:
             raise InputError(f"{source}: the run never uploaded its missions: assemble again")
         return run
 
     @classmethod
     def _from_start(cls, start: dict[str, Any], source: str) -> SavedRun:
-        plan = plan_from_dict(start["plan"], source)
-        config = StagingConfig(**start["config"])
-        lat, lon = (float(v) for v in start["origin"])
-        staging = {int(m): (float(e), float(n)) for m, (e, n) in start["staging"].items()}
+        plan = plan_from_dict(_get(start, "plan"), "mission_start plan")
+        broken = validate_plan(plan)
+        if broken:
+            raise _Damaged(f"`plan` breaks the plan rules: {broken[0]}")
+        modules = {m.id for m in plan.modules}
+        shape = _get(start, "shape", "structure")
+        if not isinstance(shape, str):
+            raise _Damaged(f"`shape` is {_what(shape)}, expected a string")
         return cls(
             source=source,
-            shape=str(start.get("shape", "structure")),
+            shape=shape,
             plan=plan,
-            assignment={int(m): int(v) for m, v in start["assignment"].items()},
-            spares=[int(v) for v in start.get("spares", [])],
-            origin=(lat, lon),
-            staging=staging,
-            config=config,
+            assignment=_assignment(_get(start, "assignment"), modules),
+            spares=_vehicles(_get(start, "spares", []), "spares"),
+            origin=_origin(_get(start, "origin")),
+            staging=_staging(_get(start, "staging"), modules),
+            config=_config(_get(start, "config")),
         )
 
     def _apply(self, e: dict[str, Any]) -> None:
@@ -162,35 +214,47 @@ class SavedRun:
         if kind == "missions":
             self._missions(e)
         elif kind == "step_complete":
-            self.completed_steps.add(int(e["step"]))
-            self._docks_of_step(int(e.get("plan_step", 0)))
+            self.completed_steps.add(_int(_get(e, "step"), "step", low=0))
+            self._docks_of_step(_int(_get(e, "plan_step", 0), "plan_step"))
         elif kind == "step_done":
-            step = int(e["step"])
-            self.step_done.setdefault(step, set()).add(int(e["vehicle"]))
+            step = _int(_get(e, "step"), "step", low=0)
+            self.step_done.setdefault(step, set()).add(_vehicle(_get(e, "vehicle"), "vehicle"))
             if "module" in e:
-                self._dock_of_master(int(e.get("plan_step", 0)), int(e["module"]))
+                plan_step = _int(_get(e, "plan_step", 0), "plan_step")
+                self._dock_of_master(plan_step, _int(e["module"], "module"))
         elif kind == "decision" and e.get("what") in ("replace", "resume_point"):
-            made = e.get("actions_done", e.get("done", []))
-            self.docks_done.update((int(p), int(i)) for p, i in made)
+            name = "actions_done" if "actions_done" in e else "done"
+            made = _list(_get(e, name, []), name)
+            self.docks_done.update(_pair(d, f"{name}[{i}]", _int) for i, d in enumerate(made))
         elif kind == "mission_end":
-            self.ended = str(e.get("message", ""))
-            self.succeeded = bool(e.get("success"))
+            message, success = _get(e, "message", ""), _get(e, "success", False)
+            if not isinstance(success, bool):
+                raise _Damaged(f"`success` is {_what(success)}, expected true or false")
+            self.ended = str(message)
+            self.succeeded = success
             self.closed = True
 
     def _missions(self, e: dict[str, Any]) -> None:
-        if not e.get("rejoin"):  # a new set: its steps start over
-            self.completed_steps, self.step_done = set(), {}
-        self.first_step = int(e["first_step"])
-        self.assignment = {int(m): int(v) for m, v in e["assignment"].items()}
-        self.spares = [int(v) for v in e.get("spares", self.spares)]
-        self.missions = {
-            int(vid): LoggedMissions(
-                module=int(m["module"]),
-                steps={int(k): (int(a), int(b)) for k, (a, b) in m["steps"].items()},
-                roles={int(k): str(r) for k, r in m.get("roles", {}).items()},
-            )
-            for vid, m in e["missions"].items()
+        rejoin = _get(e, "rejoin", False)
+        if not isinstance(rejoin, bool):
+            raise _Damaged(f"`rejoin` is {_what(rejoin)}, expected true or false")
+        modules = {m.id for m in self.plan.modules}
+        first_step = _int(_get(e, "first_step"), "first_step", 1, len(self.plan.steps) + 1)
+        assignment = _assignment(_get(e, "assignment"), modules)
+        spares = _vehicles(_get(e, "spares", self.spares), "spares")
+        missions = {
+            _vehicle_key(vid, "missions"): _logged_mission(m, f"missions[{vid!r}]")
+            for vid, m in _obj(_get(e, "missions"), "missions").items()
         }
+        for vid, m in missions.items():
+            if assignment.get(m.module) != vid:
+                raise _Damaged(
+                    f"`missions[{str(vid)!r}]`: module {m.module} is not assigned to vehicle {vid}"
+                )
+        if not rejoin:  # a new set: its steps start over
+            self.completed_steps, self.step_done = set(), {}
+        self.first_step, self.assignment, self.spares = first_step, assignment, spares
+        self.missions = missions
 
     def _docks_of_step(self, plan_step: int) -> None:
         if 1 <= plan_step <= len(self.plan.steps):
@@ -254,6 +318,164 @@ class SavedRun:
             m = self.missions.get(vid) if vid is not None else None
             if m is not None and k in m.steps:
                 yield (plan_step, index), words.get(vid), m.steps
+
+
+# ---------------------------------------------------------------- a record's fields, checked
+
+_REQUIRED: Any = object()
+MAX_SYSTEM_ID = 255  # a vehicle id is its MAVLink system id
+
+
+class _Damaged(ValueError):
+    """A field of a record that cannot be used (the message names it)."""
+
+
+def _what(value: Any) -> str:
+    if isinstance(value, bool):
+        return json.dumps(value)
+    name = {dict: "an object", list: "a list", str: "a string", type(None): "null"}
+    if type(value) in name:
+        return name[type(value)]
+    return f"{_short(value)}"
+
+
+def _short(value: Any) -> str:
+    text = json.dumps(value, default=str)
+    return text if len(text) <= 40 else text[:37] + "..."
+
+
+def _get(e: dict[str, Any], name: str, default: Any = _REQUIRED) -> Any:
+    if name in e:
+        return e[name]
+    if default is _REQUIRED:
+        raise _Damaged(f"`{name}` is missing")
+    return default
+
+
+def _int(value: Any, where: str, low: int | None = None, high: int | None = None) -> int:
+    if not isinstance(value, int) or isinstance(value, bool):
+        raise _Damaged(f"`{where}` is {_what(value)}, expected an integer")
+    if (low is not None and value < low) or (high is not None and value > high):
+        span = f"{low}..{high}" if high is not None else f">= {low}"
+        raise _Damaged(f"`{where}` is {value}, expected {span}")
+    return value
+
+
+def _number(value: Any, where: str) -> float:
+    if not isinstance(value, int | float) or isinstance(value, bool):
+        raise _Damaged(f"`{where}` is {_what(value)}, expected a number")
+    if not math.isfinite(value):
+        raise _Damaged(f"`{where}` is {value}, expected a finite number")
+    return float(value)
+
+
+def _obj(value: Any, where: str) -> dict[str, Any]:
+    if not isinstance(value, dict):
+        raise _Damaged(f"`{where}` is {_what(value)}, expected an object")
+    return value
+
+
+def _list(value: Any, where: str) -> list[Any]:
+    if not isinstance(value, list):
+        raise _Damaged(f"`{where}` is {_what(value)}, expected a list")
+    return value
+
+
+def _pair(value: Any, where: str, item: Callable[[Any, str], Any]) -> tuple[Any, Any]:
+    if not isinstance(value, list) or len(value) != 2:
+        raise _Damaged(f"`{where}` is {_what(value)}, expected a list of two")
+    return item(value[0], f"{where}[0]"), item(value[1], f"{where}[1]")
+
+
+def _key(key: str, where: str) -> int:
+    """An object's key that names a number (JSON keys are strings)."""
+    if not re.fullmatch(r"-?[0-9]+", key):
+        raise _Damaged(f"`{where}` has the key {key!r}, expected an integer")
+    return int(key)
+
+
+def _vehicle(value: Any, where: str) -> int:
+    return _int(value, where, 1, MAX_SYSTEM_ID)
+
+
+def _vehicle_key(key: str, where: str) -> int:
+    return _vehicle(_key(key, where), f"{where}[{key!r}]")
+
+
+def _vehicles(value: Any, where: str) -> list[int]:
+    return [_vehicle(v, f"{where}[{i}]") for i, v in enumerate(_list(value, where))]
+
+
+def _assignment(value: Any, modules: set[int]) -> dict[int, int]:
+    """module -> vehicle, every module of the plan once, no vehicle twice."""
+    out = {
+        _key(m, "assignment"): _vehicle(v, f"assignment[{m!r}]")
+        for m, v in _obj(value, "assignment").items()
+    }
+    if set(out) != modules:
+        raise _Damaged(f"`assignment` has modules {sorted(out)}, the plan {sorted(modules)}")
+    if len(set(out.values())) != len(out):
+        raise _Damaged("`assignment` gives a vehicle two modules")
+    return out
+
+
+def _origin(value: Any) -> tuple[float, float]:
+    lat, lon = _pair(value, "origin", _number)
+    if not (-90.0 <= lat <= 90.0 and -180.0 <= lon <= 180.0):
+        raise _Damaged(f"`origin` is {_short(value)}, expected [latitude, longitude] in degrees")
+    return lat, lon
+
+
+def _staging(value: Any, modules: set[int]) -> dict[int, tuple[float, float]]:
+    out = {
+        _key(m, "staging"): _pair(en, f"staging[{m!r}]", _number)
+        for m, en in _obj(value, "staging").items()
+    }
+    if set(out) != modules:
+        raise _Damaged(f"`staging` has modules {sorted(out)}, the plan {sorted(modules)}")
+    return out
+
+
+def _config(value: Any) -> StagingConfig:
+    fields = {f.name: f for f in dataclasses.fields(StagingConfig)}
+    given = _obj(value, "config")
+    values: dict[str, Any] = {}
+    for name, v in given.items():
+        if name not in fields:
+            raise _Damaged(f"`config` has {name!r}, not a staging setting")
+        where = f"config.{name}"
+        if isinstance(fields[name].default, bool):
+            if not isinstance(v, bool):
+                raise _Damaged(f"`{where}` is {_what(v)}, expected true or false")
+            values[name] = v
+        else:
+            values[name] = _number(v, where)
+            if values[name] < 0 or (values[name] == 0 and name != "gps_sigma_m"):
+                raise _Damaged(f"`{where}` is {v}, expected a positive number")
+    return StagingConfig(**values)
+
+
+def _logged_mission(value: Any, where: str) -> LoggedMissions:
+    m = _obj(value, where)
+    module = _int(_get(m, "module"), f"{where}.module")
+    steps = {
+        _key(k, f"{where}.steps"): _pair(r, f"{where}.steps[{k!r}]", _seq)
+        for k, r in _obj(_get(m, "steps"), f"{where}.steps").items()
+    }
+    roles = {}
+    for k, role in _obj(m.get("roles", {}), f"{where}.roles").items():
+        if not isinstance(role, str):
+            raise _Damaged(f"`{where}.roles[{k!r}]` is {_what(role)}, expected a string")
+        roles[_key(k, f"{where}.roles")] = role
+    if any(k < 0 for k in steps) or any(a > b for a, b in steps.values()):
+        raise _Damaged(f"`{where}.steps` is not step -> [first, last] seq")
+    if not set(roles) <= set(steps):
+        raise _Damaged(f"`{where}.roles` names steps its `steps` does not have")
+    return LoggedMissions(module=module, steps=steps, roles=roles)
+
+
+def _seq(value: Any, where: str) -> int:
+    return _int(value, where, low=0)
 
 
 def _actions(plan: Plan, plan_step: int) -> Iterable[tuple[int, DockAction]]:

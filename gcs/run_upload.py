@@ -1,6 +1,10 @@
 """A run's mission uploads: every assigned agent's mission with read-back, in parallel
 (gcs/mission_upload.py `AgentLink.upload_verified`), each logged; and when each agent last
-confirmed one (a heartbeat with no mission after that is a restarted agent)."""
+confirmed one (a heartbeat with no mission after that is a restarted agent).
+
+Write-ahead: the `missions` record of what is uploaded is written first (gcs/run_log.py
+`record_missions`) and every upload waits until it is on disk (`RunContext.make_durable`), so a
+resume never finds an agent flying a mission its log does not have."""
 
 from __future__ import annotations
 
@@ -21,6 +25,7 @@ class MissionUploader:
     def upload(self, missions: MissionSet, vehicles: list[int]) -> None:
         """Each vehicle's mission of `missions`; AssemblyFailed if any upload failed."""
         ctx = self.ctx
+        ctx.make_durable()
         ctx.state.phase = "uploading missions"
         by_vehicle = missions.by_vehicle()
 
@@ -41,6 +46,7 @@ class MissionUploader:
 
     def upload_rejoin(self, mission: AgentMission) -> Any:
         """A restarted agent's remaining phases; the upload result (logged)."""
+        self.ctx.make_durable()
         result = self.ctx.agents.upload_verified(
             self.ctx.state.keys[mission.vehicle], mission.phases
         )

@@ -16,6 +16,7 @@ from dataclasses import dataclass
 from typing import Any
 
 from gcs.assembly import Assembly
+from gcs.events import EventLog
 from gcs.fleet import FleetSession
 from gcs.link import DEFAULT_URL
 from gcs.mission_upload import AgentLink
@@ -36,6 +37,9 @@ class LinkOptions:
     key: str | None = None  # fleet key file: sign every packet, refuse unsigned ones
     tlog: str | None = None
     events: str | None = None
+    # False: append to the event log without taking its lock (`abort`: landing everything never
+    # waits for the run that holds it)
+    events_exclusive: bool = True
 
 
 @dataclass(frozen=True)
@@ -49,20 +53,31 @@ class RunOutputs:
     connections_plot: str | None = None  # connections per step, planned and made
 
 
-def open_session(link: LinkOptions) -> FleetSession:
-    """A FleetSession on the links with the tlog and event log. The key is read before any
-    socket is bound, so a bad key file is one line and exit 2 with nothing opened."""
+def open_session(link: LinkOptions, events: EventLog | None = None) -> FleetSession:
+    """A FleetSession on the links with the tlog and event log (`events`: already open, e.g.
+    locked by `resume` before it read it). The key is read and the event log locked before any
+    socket is bound, so a bad key file, or a log another ground station holds, is one line and
+    exit 2 with nothing opened."""
     key = load_key(link.key) if link.key else None
-    session = FleetSession.open(list(link.urls), link.tlog, link.events)
+    if events is None and link.events:
+        events = EventLog(link.events, exclusive=link.events_exclusive)
+    try:
+        session = FleetSession.open(list(link.urls), link.tlog, events)
+    except BaseException:
+        if events is not None:
+            events.close()
+        raise
     if key is not None:
         session.hub.enable_signing(key)  # before start(): even the first heartbeat is signed
     return session
 
 
 @contextlib.contextmanager
-def ground_station(link: LinkOptions) -> Iterator[tuple[FleetSession, AgentLink]]:
-    """The session and the agents' link on it, closed at the end."""
-    session = open_session(link)
+def ground_station(
+    link: LinkOptions, events: EventLog | None = None
+) -> Iterator[tuple[FleetSession, AgentLink]]:
+    """The session and the agents' link on it, closed at the end (`events` with it)."""
+    session = open_session(link, events)
     agents = AgentLink(session)
     try:
         yield session, agents
@@ -112,10 +127,12 @@ def fly(
 MakeAssembly = Callable[[FleetSession, AgentLink], Assembly]
 
 
-def execute(link: LinkOptions, outputs: RunOutputs, make: MakeAssembly) -> int:
+def execute(
+    link: LinkOptions, outputs: RunOutputs, make: MakeAssembly, events: EventLog | None = None
+) -> int:
     """The command line's run: listen on the links, run the assembly `make` builds, report.
-    Exit 0 when it succeeded, 1 when it failed."""
-    with ground_station(link) as (session, agents):
+    Exit 0 when it succeeded, 1 when it failed. `events`: the event log, already open."""
+    with ground_station(link, events) as (session, agents):
         urls = ", ".join(hub_link.url for hub_link in session.hub.links)
         print(f"listening on {urls}", file=sys.stderr, flush=True)
         started = time.monotonic()

@@ -179,6 +179,7 @@ class StepRunner:
         record = StepRecord(k, time.monotonic(), total=len(missions))
         s.steps.append(record)
         ctx.log("phase_change", step=k, plan_step=plan_step, modules=len(missions))
+        ctx.make_durable()  # the step before it complete, on disk before this one starts
         pending: dict[int, Any] = {}
         self._start_tries = {}
         self._retry_at = {}

@@ -218,8 +218,9 @@ def test_only_this_runs_events_count(tmp_path: Path) -> None:
     not taken for this one's; a resume of this run reopens it."""
     assembly, _missions, path = _logged_run(tmp_path, "##")
     assembly.log("mission_end", success=False, message="module 2 failed")
+    assembly.state.assignment = {1: 50, 2: 51}
     assembly.state.missions = build_missions(
-        assembly.state.plan, {1: 50, 2: 51}, ORIGIN, (0.0, 0.0)
+        assembly.state.plan, assembly.state.assignment, ORIGIN, (0.0, 0.0)
     )  # type: ignore[arg-type]
     record_missions(assembly.context)  # not this run's
     assert assembly.events is not None

@@ -15,7 +15,7 @@ from pymavlink import mavutil
 from pymavlink.dialects.v20 import common as mavlink
 
 import gcs.events
-from gcs.events import EventLog, read_events
+from gcs.events import SEALED_KIND, EventLog, read_events
 from gcs.fleet import FleetSession
 from gcs.link import LinkHub
 from gcs.tlog import TlogWriter
@@ -175,12 +175,15 @@ def test_a_crash_mid_write_loses_only_the_partial_line(tmp_path: Path) -> None:
     read = read_events(path)
     assert [e["n"] for e in read.events] == [0, 1, 2]
     assert read.partial_lines == 1
-    # The next run appends on a fresh line; the fragment becomes one counted bad line.
+    # The next run appends on a fresh line; the fragment becomes one counted bad line, marked
+    # as sealed by the record right after it (a write cut short, not damage).
     with EventLog(path) as log:
         log.record("phase", n=4)
     read = read_events(path)
-    assert [e["n"] for e in read.events] == [0, 1, 2, 4]
+    assert [e.get("n") for e in read.events] == [0, 1, 2, None, 4]
+    assert read.events[3] == {"t": read.events[3]["t"], "kind": SEALED_KIND, "bytes": 51}
     assert (read.partial_lines, read.bad_lines) == (0, 1)
+    assert read.sealed == [4] and read.damaged == []
 
 
 def test_fleet_session_logs_discovery_and_loss(tmp_path: Path) -> None:

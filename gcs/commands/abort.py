@@ -9,6 +9,7 @@ input.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import math
 import sys
 import time
@@ -43,7 +44,8 @@ def register(subparsers: Any) -> None:
 def run(args: argparse.Namespace) -> int:
     if not (math.isfinite(args.listen) and args.listen > 0):
         raise InputError(f"--listen must be a positive number of seconds, got {args.listen:g}")
-    session = open_session(link_options(args))
+    # Without the event log's lock: the run that holds it may be the one that hung.
+    session = open_session(dataclasses.replace(link_options(args), events_exclusive=False))
     events = session.events
     agents = AgentLink(session)
     try:
