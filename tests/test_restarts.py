@@ -29,38 +29,20 @@ import pytest
 
 from gcs.assembly import Assembly, AssemblyOptions
 from gcs.demo import Child, Processes, sitl_command
-from gcs.events import EventLog, read_events
+from gcs.events import read_events
 from gcs.fleet import FleetSession
 from gcs.mission_upload import AgentLink
 from gcs.missions import MissionSet, build_missions
 from gcs.recovery import remaining_mission
-from gcs.run_log import SavedRun, record_missions, record_start
+from gcs.run_log import SavedRun, record_missions
 from onboard.interfaces.phases import NO_SEQ, AgentStatus, ModeWord, PhaseKind
 from planner.api import make_plan
 from planner.shapes import load_shape, parse_shape
 from tests.support.ports import free_tcp_port, free_udp_block, free_udp_port
+from tests.support.run_logs import ORIGIN, logged_run
 from tests.support.sitl import start_sitl
 
-ORIGIN = (47.397742, 8.545594)
-
 # ---------------------------------------------------------------- the log -> where to go on
-
-
-def _logged_run(tmp_path: Path, text: str) -> tuple[Assembly, MissionSet, Path]:
-    """An Assembly's own records of a planned run (mission_start, missions) in an event log."""
-    shape = parse_shape(text, "test", "test")
-    plan = make_plan(shape, "steps")
-    assignment = {m.id: 10 + m.id for m in plan.modules}
-    path = tmp_path / "events.jsonl"
-    events = EventLog(path)
-    assembly = Assembly(None, None, AssemblyOptions(shape=shape), events)  # type: ignore[arg-type]
-    missions = build_missions(plan, assignment, ORIGIN, (0.0, 0.0))
-    assembly.state.plan, assembly.state.assignment = plan, assignment
-    assembly.state.keys = {v: (0, v) for v in assignment.values()}
-    assembly.state.missions = missions
-    record_start(assembly.context, missions)
-    record_missions(assembly.context)
-    return assembly, missions, path
 
 
 def _word(seq: int, status: AgentStatus) -> ModeWord:
@@ -70,7 +52,7 @@ def _word(seq: int, status: AgentStatus) -> ModeWord:
 
 
 def test_resume_point_leaves_out_the_docks_made_and_repeats_nothing_done(tmp_path: Path) -> None:
-    assembly, _missions, path = _logged_run(tmp_path, "####")  # 4 in a line: 2 steps
+    assembly, _missions, path = logged_run(tmp_path, "####")  # 4 in a line: 2 steps
     plan = assembly.state.plan
     assert plan is not None and len(plan.steps) == 2
     log = assembly.log
@@ -97,7 +79,7 @@ def test_resume_point_leaves_out_the_docks_made_and_repeats_nothing_done(tmp_pat
 
 
 def test_resume_point_within_a_step_keeps_the_docks_already_reported(tmp_path: Path) -> None:
-    assembly, _missions, path = _logged_run(tmp_path, "####")
+    assembly, _missions, path = logged_run(tmp_path, "####")
     plan = assembly.state.plan
     assert plan is not None
     first, other = plan.steps[0].actions
@@ -124,7 +106,7 @@ def test_resume_point_within_a_step_keeps_the_docks_already_reported(tmp_path: P
 
 
 def test_resume_point_during_staging_restages_only_the_unstaged(tmp_path: Path) -> None:
-    assembly, missions, path = _logged_run(tmp_path, "##")
+    assembly, missions, path = logged_run(tmp_path, "##")
     log = assembly.log
     log("phase_change", step=0, plan_step=0, modules=2)
     staged = missions.missions[1].vehicle
@@ -139,7 +121,7 @@ def test_resume_point_goes_on_from_the_dock_a_docker_was_held_in(tmp_path: Path)
     from gcs.missions import resume_missions
     from onboard.interfaces.phases import Dock, DockState
 
-    assembly, missions, path = _logged_run(tmp_path, "####")  # step 1: two docks
+    assembly, missions, path = logged_run(tmp_path, "####")  # step 1: two docks
     plan = assembly.state.plan
     assert plan is not None
     held, staging = (a.docking_master for a in plan.steps[0].actions)
@@ -181,7 +163,7 @@ def test_resume_point_goes_on_from_the_dock_a_docker_was_held_in(tmp_path: Path)
 
 
 def test_a_replacement_in_the_log_changes_the_assignment(tmp_path: Path) -> None:
-    assembly, _missions, path = _logged_run(tmp_path, "##")
+    assembly, _missions, path = logged_run(tmp_path, "##")
     assembly.state.assignment[2] = 99
     assembly.state.missions = build_missions(
         assembly.state.plan, assembly.state.assignment, ORIGIN, (0.0, 0.0)
@@ -196,7 +178,7 @@ def test_a_replacement_in_the_log_changes_the_assignment(tmp_path: Path) -> None
 def test_a_second_resume_knows_the_docks_the_first_one_found(tmp_path: Path) -> None:
     """Docks only the agents had reported (the log never saw them) are in the first resume's
     record, so a crash of the resumed run does not lose them."""
-    assembly, _missions, path = _logged_run(tmp_path, "####")
+    assembly, _missions, path = logged_run(tmp_path, "####")
     plan = assembly.state.plan
     assert plan is not None
     assembly.log("decision", what="resume_point", first_step=2, done=[[1, 0], [1, 1]],
@@ -216,7 +198,7 @@ def test_a_second_resume_knows_the_docks_the_first_one_found(tmp_path: Path) -> 
 def test_only_this_runs_events_count(tmp_path: Path) -> None:
     """After the run's end, another run's mission sets (a reconfiguration in the same log) are
     not taken for this one's; a resume of this run reopens it."""
-    assembly, _missions, path = _logged_run(tmp_path, "##")
+    assembly, _missions, path = logged_run(tmp_path, "##")
     assembly.log("mission_end", success=False, message="module 2 failed")
     assembly.state.assignment = {1: 50, 2: 51}
     assembly.state.missions = build_missions(

@@ -12,15 +12,20 @@ from pathlib import Path
 from gcs.cli import main as cli_main
 
 
+def gcs_command() -> list[str]:
+    """How to start `modquad-gcs`: the installed entry point, else `-m gcs.cli`."""
+    exe = shutil.which("modquad-gcs")
+    return [exe] if exe else [sys.executable, "-m", "gcs.cli"]
+
+
 def run_gcs(
     *args: str, cwd: str | Path | None = None, timeout: float = 120.0
 ) -> subprocess.CompletedProcess[str]:
-    """`modquad-gcs ARGS` as its own process: the installed entry point, else `-m gcs.cli`."""
-    exe = shutil.which("modquad-gcs")
-    command = [exe] if exe else [sys.executable, "-m", "gcs.cli"]
+    """`modquad-gcs ARGS` as its own process."""
     return subprocess.run(
-        [*command, *args], cwd=cwd, capture_output=True, text=True, timeout=timeout, check=False
-    )
+        [*gcs_command(), *args], cwd=cwd, capture_output=True, text=True, timeout=timeout,
+        check=False,
+    )  # fmt: skip
 
 
 def run_main(*args: str) -> subprocess.CompletedProcess[str]:
