@@ -161,7 +161,9 @@ class Assembly:
     def run_from(self, missions: MissionSet) -> None:
         """Upload `missions` (which start at plan step missions.first_step, mission step 0 being
         staging or holding) to every assigned vehicle and run them to the end, with the fault
-        handling; the one runner of every setup."""
+        handling; the one runner of every setup. The `missions` record is on disk before the
+        upload, and each step's record before the next step starts (write-ahead: the uploader
+        and the step runner wait for the log)."""
         ctx, s = self.context, self.context.state
         s.missions = missions
         record_missions(ctx)

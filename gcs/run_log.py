@@ -1,10 +1,16 @@
 """The run's event log as a ground station that died left it: the records an assembly writes
-for a restart (`record_start`, `record_missions`: fsync'ed as they happen) and the saved-run model
-read back from them (`SavedRun`), with where to go on from (`SavedRun.resume_point`).
+for a restart (`record_start`, `record_missions`: on disk before the upload that depends on
+them, gcs/run_upload.py) and the saved-run model read back from them (`SavedRun`), with where
+to go on from (`SavedRun.resume_point`).
 
 What the log holds: the plan, the vehicle -> module assignment, the staging geometry, the seq map
 of every mission set uploaded, and every step and dock completed. `modquad-gcs resume`
 (gcs/commands/resume.py) reads it; gcs/recovery.py `ResumeFromLog` goes on from it.
+
+Reading it back trusts nothing: every field of this run's records is checked for its type,
+range and consistency with the plan (a damaged one is an InputError naming its line and field),
+so whatever `SavedRun` accepts can be resumed without an exception; a damaged line refuses the
+log unless forced (docs/PROTOCOL.md "Damaged logs").
 """
 
 from __future__ import annotations
