@@ -627,3 +627,14 @@ def test_any_damaged_field_is_refused_or_resumable(
         saved.plan, saved.assignment, saved.origin, previous, point.first_step, point.done,
         point.restage, point.from_dock,
     )  # fmt: skip
+
+
+def test_a_resume_of_a_log_that_is_not_there_does_not_create_it(tmp_path: Path) -> None:
+    """`resume` locks the log by opening it for appending: a mistyped path must not become an
+    empty log."""
+    path = tmp_path / "evnets.jsonl"
+    done = run_main("resume", str(path))
+    assert done.returncode == 2 and "no such event log" in done.stderr, done.stderr
+    assert not path.exists()
+    done = run_main("resume", str(tmp_path))
+    assert done.returncode == 2 and "not a file" in done.stderr, done.stderr

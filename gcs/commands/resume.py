@@ -75,8 +75,9 @@ def run(args: argparse.Namespace) -> int:
         value = getattr(args, name)
         if not (math.isfinite(value) and value > 0):
             raise InputError(f"--{name.replace('_', '-')} must be a positive number, got {value:g}")
-    if not Path(args.events).is_file():
-        raise InputError(f"{args.events}: no such event log")
+    if not Path(args.events).is_file():  # not created by opening it: a typo stays a typo
+        missing = not Path(args.events).exists()
+        raise InputError(f"{args.events}: {'no such event log' if missing else 'not a file'}")
     events = EventLog(args.events)  # locked before it is read: nobody appends behind the read
     try:
         saved = SavedRun.from_log(args.events, force=args.force)
