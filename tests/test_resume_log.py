@@ -285,6 +285,30 @@ def test_a_failed_fsync_is_raised_to_whoever_waits_for_the_disk(tmp_path: Path, 
         log.close()
 
 
+def test_a_write_the_disk_refuses_is_the_same_failure_not_an_exception(tmp_path: Path) -> None:
+    """A full disk: the intake thread records too, so `record` must not raise; the run learns
+    it at its next barrier."""
+
+    class FullDisk:
+        def write(self, text: str) -> int:
+            raise OSError(28, "No space left on device")
+
+        def __getattr__(self, name: str) -> Any:
+            return getattr(real, name)
+
+    log = EventLog(tmp_path / "events.jsonl")
+    real = log._file
+    log._file = FullDisk()  # type: ignore[assignment]
+    try:
+        log.record("step_complete", step=0)
+        assert log.lost == 1 and log.failure is not None and "No space left" in log.failure
+        with pytest.raises(EventLogFailed, match="No space left on device"):
+            log.wait_durable(timeout=10.0)
+    finally:
+        log._file = real
+        log.close()
+
+
 def test_a_log_that_failed_stops_the_run_at_its_next_wait(tmp_path: Path, disk: Disk) -> None:
     disk.fail = True
     planned, _missions, _ = logged_run(tmp_path, "#")

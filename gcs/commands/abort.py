@@ -3,7 +3,8 @@
 Listens for the agents' heartbeats (1 Hz) for --listen seconds, then sends each agent the abort
 command (onboard/interfaces/phases.py ABORT_COMMAND; retried until acknowledged) and prints one line per
 agent. Exit 0 if every agent heard acknowledged, 1 if one did not or none was heard, 2 for bad
-input.
+input. With --events it appends its record without the log's lock (gcs/events.py): the run
+that holds it may be the one that hung.
 """
 
 from __future__ import annotations
