@@ -3,12 +3,14 @@
 Listens for the agents' heartbeats (1 Hz) for --listen seconds, then sends each agent the abort
 command (onboard/interfaces/phases.py ABORT_COMMAND; retried until acknowledged) and prints one line per
 agent. Exit 0 if every agent heard acknowledged, 1 if one did not or none was heard, 2 for bad
-input.
+input. With --events it appends its record without the log's lock (gcs/events.py): the run
+that holds it may be the one that hung.
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import math
 import sys
 import time
@@ -43,7 +45,8 @@ def register(subparsers: Any) -> None:
 def run(args: argparse.Namespace) -> int:
     if not (math.isfinite(args.listen) and args.listen > 0):
         raise InputError(f"--listen must be a positive number of seconds, got {args.listen:g}")
-    session = open_session(link_options(args))
+    # Without the event log's lock: the run that holds it may be the one that hung.
+    session = open_session(dataclasses.replace(link_options(args), events_exclusive=False))
     events = session.events
     agents = AgentLink(session)
     try:
