@@ -17,7 +17,10 @@ given explicitly (they share a gcs/run_context.py `RunContext`: options, state, 
 Ctrl-C / abort: every agent holds, then lands (the agent's abort command).
 
 While a run lasts the ground station sends a GCS HEARTBEAT to every agent: the agents'
-lost-ground-station failsafe (onboard/failsafe.py) holds, then lands, when they stop.
+lost-ground-station failsafe (onboard/failsafe.py) holds, then lands, when they stop. They stop
+as soon as the session's intake is found deaf (gcs/fleet.py `FleetSession.intake_failure`): a
+ground station that no longer hears the fleet must not tell it all is well. The run then fails
+with the reason, without commanding anything (nothing it sends could be confirmed).
 
 Every decision, phase change and failure goes to the event log; what a restart needs (the plan,
 the assignment, the staging geometry, each upload's seq map, every step and dock completed) is
@@ -101,6 +104,7 @@ class Assembly:
             ctx, self.progress, self.rejoin, self.recovery, latches(ctx) if latches else None
         )
         self._beating = threading.Event()  # set: stop the agents' heartbeat
+        self._deaf: str | None = None  # why the heartbeat stopped: the intake is deaf
 
     # The run's collaborators and state, for whoever runs it (CLI, demo, reconfiguration).
     @property
@@ -181,12 +185,14 @@ class Assembly:
             body()
         except (AssemblyFailed, InputError, PlanningError) as exc:
             s.phase = "failed"
-            s.message = str(exc)
+            s.message = self._deaf_message() or str(exc)
             self.log("mission_end", success=False, message=s.message)
         except KeyboardInterrupt:
-            s.phase = "aborted"
-            s.message = "interrupted: every vehicle holds, then lands"
-            self.abort_all()
+            deaf = self._deaf_message()
+            s.phase = "failed" if deaf else "aborted"
+            s.message = deaf or "interrupted: every vehicle holds, then lands"
+            if not deaf:
+                self.abort_all()
             self.log("mission_end", success=False, message=s.message)
         finally:
             s.ended = time.monotonic()
@@ -201,12 +207,25 @@ class Assembly:
             mavlink.MAV_TYPE_GCS, mavlink.MAV_AUTOPILOT_INVALID, 0, 0, mavlink.MAV_STATE_ACTIVE, 3
         )
         while not self._beating.is_set():
+            deaf = self.session.intake_failure()
+            if deaf is not None:
+                self._deaf = deaf
+                self.request_abort()  # the run stops at its next wait; _guarded says why
+                return
             for link, sysid in self.agents.agents():
                 peer = self.agents.peer_of(link, sysid)
                 if peer is not None:
                     with contextlib.suppress(OSError):
                         self.session.hub.send(link, peer, msg)
             self._beating.wait(COMMANDER_HEARTBEAT_S)
+
+    def _deaf_message(self) -> str | None:
+        if self._deaf is None:
+            return None
+        return (
+            f"ground station deaf ({self._deaf}): heartbeats to the agents stopped, so their "
+            "failsafe holds, then lands"
+        )
 
 
 def abort_fleet(

@@ -7,7 +7,13 @@ stores, because at 1,000 vehicles this runs ~31,000 times a second on one core; 
 telemetry comes in through the links' fast path as payload tuples (see ``Fleet.fast_paths``).
 
 ``FleetSession`` (at the end) runs links, fleet, command sender, tlog and event log together in
-one intake thread.
+one intake thread. Each of its handlers is guarded: an error from the tlog (a full disk), the
+event log, a message handler, a listener or the Zenoh publisher is logged and counted
+(``IntakeErrors``) and the intake goes on. If the intake stops anyway (an error outside the
+guards, its thread gone, or a loop that no longer comes round), the session is *deaf*: it stops
+its heartbeats for good, says so (a log line and an ``intake_stopped`` event) and
+``intake_failure()`` names why, so the run stops the agents' heartbeats too and the fleet's
+data-link failsafe takes over.
 
 Time comes from an injectable clock (``time.monotonic`` by default) so tests can drive it.
 """
@@ -507,13 +513,53 @@ class Fleet:
 TICK_INTERVAL_S = 0.25
 HEARTBEAT_INTERVAL_S = 1.0
 POLL_TIMEOUT_S = 0.02  # bounds command resend jitter when the links are quiet
+# An intake that has not come round its loop (which waits at most POLL_TIMEOUT_S) for this
+# long is deaf: as long as a vehicle's silence takes to be called lost.
+INTAKE_STALL_S = LOST_AFTER_S
+
+
+class IntakeErrors:
+    """Errors the intake survived, counted by where they happened ("tlog", "event log",
+    "message handler", "listener", "zenoh", "tick"). The 1st, 10th, 100th... of each kind is
+    logged with its traceback and reported through ``on_report(where, count, error)``, so a
+    handler that fails on every message cannot flood the log. Thread-safe: the tlog of sent
+    frames is written from the senders' threads."""
+
+    def __init__(self) -> None:
+        self.counts: dict[str, int] = {}
+        self.on_report: Callable[[str, int, BaseException], None] | None = None
+        self._lock = threading.Lock()
+
+    def count(self, where: str, error: BaseException) -> None:
+        with self._lock:
+            n = self.counts[where] = self.counts.get(where, 0) + 1
+        if str(n).rstrip("0") != "1":  # only 1, 10, 100, ...
+            return
+        _log.error(
+            "ground station intake: %s failed (%d so far), going on: %s", where, n, error,
+            exc_info=error,
+        )  # fmt: skip
+        if self.on_report is not None:
+            try:
+                self.on_report(where, n, error)
+            except Exception:  # the report goes to the event log, which may be what fails
+                _log.debug("could not record the intake error", exc_info=True)
+
+    @property
+    def total(self) -> int:
+        return sum(self.counts.values())
+
+    def describe(self) -> str:
+        """E.g. ``tlog 1,234, event log 2`` (empty when none)."""
+        return ", ".join(f"{where} {n:,}" for where, n in sorted(self.counts.items()))
 
 
 class FleetSession:
     """Open links, keep the fleet model current, send commands, write the tlog and events.
 
     Everything that touches received traffic runs in one intake thread; ``commands.send`` may be
-    called from any thread.
+    called from any thread. Errors of its handlers are counted in ``intake_errors``; whether the
+    intake still takes MAVLink in, ``intake_failure()``.
     """
 
     def __init__(
@@ -541,15 +587,20 @@ class FleetSession:
         self.publisher: Any = None
         self.intake_cpu_s = 0.0  # CPU time of the intake thread alone
         self.intake_wall_s = 0.0
+        self.intake_errors = IntakeErrors()
+        self.intake_errors.on_report = self._record_intake_error
         self._stop = threading.Event()
         self._listeners: dict[int, list[MessageHandler]] = {}
         self._thread: threading.Thread | None = None
+        self._loop_at = 0.0  # time.monotonic() of the intake loop's last round
+        self._deaf_reason: str | None = None
+        self._deaf_lock = threading.Lock()
         for link in hub.links:
             for message_type, handler in self.fleet.fast_paths().items():
-                link.add_fast_path(message_type, handler)
+                link.add_fast_path(message_type, self._guard_fast(handler))
             if tlog is not None:
-                link.on_received = tlog.write
-                link.on_sent = tlog.write_sent
+                link.on_received = self._tlog_received
+                link.on_sent = self._tlog_sent
 
     @classmethod
     def open(
@@ -574,6 +625,7 @@ class FleetSession:
             self.publisher.close()
 
     def start(self) -> FleetSession:
+        self._loop_at = time.monotonic()
         self._thread = threading.Thread(target=self._run, name="gcs-intake", daemon=True)
         self._thread.start()
         return self
@@ -606,6 +658,74 @@ class FleetSession:
             return self.intake_cpu_s
         return time.clock_gettime(time.pthread_getcpuclockid(self._thread.ident))
 
+    def intake_failure(self) -> str | None:
+        """Why the intake no longer takes MAVLink in, None while it does (or before start and
+        after stop). The first call that finds its thread gone or its loop stalled for
+        INTAKE_STALL_S declares the session deaf (see the module doc); deaf is for good."""
+        if self._deaf_reason is not None:
+            return self._deaf_reason
+        thread = self._thread
+        if thread is None or self._stop.is_set():
+            return None
+        stalled = time.monotonic() - self._loop_at
+        if not thread.is_alive():
+            self._declare_deaf("the intake thread is gone")
+        elif stalled > INTAKE_STALL_S:
+            self._declare_deaf(f"the intake has not come round its loop for {stalled:.1f} s")
+        return self._deaf_reason
+
+    def _declare_deaf(self, reason: str) -> None:
+        with self._deaf_lock:
+            if self._deaf_reason is not None:
+                return
+            self._deaf_reason = reason
+        _log.error(
+            "ground station deaf: %s; its heartbeats stop, so the fleet's data-link failsafe "
+            "takes over", reason,
+        )  # fmt: skip
+        if self.events is not None:
+            try:
+                self.events.record("intake_stopped", durable=True, reason=reason)
+            except Exception:  # the event log may be what broke the intake
+                _log.exception("could not record the intake's stop in the event log")
+
+    def _record_intake_error(self, where: str, count: int, error: BaseException) -> None:
+        if self.events is not None:
+            self.events.record("intake_error", where=where, count=count, error=repr(error))
+
+    # -- the intake's guards: each handler's error is counted, and the intake goes on ---------
+
+    def _tlog_received(self, link: int, packet: bytes) -> None:
+        try:
+            self.tlog.write(link, packet)  # type: ignore[union-attr]
+        except Exception as exc:  # e.g. OSError(ENOSPC): the log is lost, not the intake
+            self.intake_errors.count("tlog", exc)
+
+    def _tlog_sent(self, link: int, packet: bytes) -> None:
+        try:
+            self.tlog.write_sent(link, packet)  # type: ignore[union-attr]
+        except Exception as exc:  # the frame went out; only its log entry is lost
+            self.intake_errors.count("tlog", exc)
+
+    def _guard_fast(self, handler: FastHandler) -> FastHandler:
+        errors = self.intake_errors
+
+        def guarded(
+            link: int, peer: Peer, sysid: int, compid: int, seq: int, values: tuple[Any, ...]
+        ) -> None:
+            try:
+                handler(link, peer, sysid, compid, seq, values)
+            except Exception as exc:
+                errors.count("message handler", exc)
+
+        return guarded
+
+    def _guarded(self, where: str, task: Callable[..., object], *args: Any) -> None:
+        try:
+            task(*args)
+        except Exception as exc:
+            self.intake_errors.count(where, exc)
+
     def wait_for(self, condition: Callable[[Fleet], bool], timeout: float) -> bool:
         """Poll ``condition(fleet)`` until true or ``timeout`` seconds pass."""
         deadline = time.monotonic() + timeout
@@ -616,41 +736,57 @@ class FleetSession:
         return condition(self.fleet)
 
     def _run(self) -> None:
+        try:
+            self._intake()
+        except BaseException as exc:  # outside the guards, or the thread killed: deaf
+            _log.error("ground station intake stopped", exc_info=exc)
+            self._declare_deaf(f"the intake stopped on {type(exc).__name__}: {exc}")
+            return  # said, and the thread ends: nothing to re-raise to
+        if not self._stop.is_set():
+            self._declare_deaf("the intake ended without being stopped")
+
+    def _intake(self) -> None:
         fleet_on_message = self.fleet.on_message
         commands = self.commands
         ack_id = mavlink.MAVLINK_MSG_ID_COMMAND_ACK
-
+        errors = self.intake_errors
         listeners = self._listeners
+        guarded = self._guarded
 
         def on_message(
             link: int, peer: Peer, sysid: int, compid: int, seq: int, msg: mavlink.MAVLink_message
         ) -> None:
-            fleet_on_message(link, peer, sysid, compid, seq, msg)
-            msg_id = msg.get_msgId()
-            if msg_id == ack_id:
-                commands.on_message(link, peer, sysid, compid, seq, msg)
+            try:
+                fleet_on_message(link, peer, sysid, compid, seq, msg)
+                msg_id = msg.get_msgId()
+                if msg_id == ack_id:
+                    commands.on_message(link, peer, sysid, compid, seq, msg)
+            except Exception as exc:  # free until raised (3.11): no cost per message
+                errors.count("message handler", exc)
+                msg_id = msg.get_msgId()
             for listener in listeners.get(msg_id, ()):
                 try:
                     listener(link, peer, sysid, compid, seq, msg)
-                except Exception:  # a listener's bug must not stop the intake
-                    _log.exception("listener for message %d failed", msg_id)
+                except Exception as exc:
+                    errors.count("listener", exc)
 
         cpu0, wall0 = time.thread_time(), time.monotonic()
         next_tick = next_heartbeat = 0.0
         while not self._stop.is_set():
             self.hub.poll(POLL_TIMEOUT_S, on_message)
+            self._loop_at = time.monotonic()
             now = self.clock()
-            commands.tick(now)
+            guarded("tick", commands.tick, now)
             if now >= next_tick:
                 next_tick = now + TICK_INTERVAL_S
-                self.fleet.tick(now)
+                guarded("tick", self.fleet.tick, now)
                 if self.publisher is not None:
-                    self.publisher.publish_fleet(self.fleet, now)
+                    guarded("zenoh", self.publisher.publish_fleet, self.fleet, now)
                 if self.send_heartbeats and now >= next_heartbeat:
                     next_heartbeat = now + HEARTBEAT_INTERVAL_S
-                    self._heartbeat_all()
+                    guarded("tick", self._heartbeat_all)
                 if self.tlog is not None:
-                    self.tlog.maybe_flush(now)
+                    guarded("tlog", self.tlog.maybe_flush, now)
                 self.intake_cpu_s = time.thread_time() - cpu0
                 self.intake_wall_s = time.monotonic() - wall0
         self.intake_cpu_s = time.thread_time() - cpu0
@@ -659,7 +795,9 @@ class FleetSession:
     def _heartbeat_all(self) -> None:
         """1 Hz GCS HEARTBEAT to every vehicle address, as QGC and MAVProxy do: PX4 counts the
         ground station as connected from the first one, and its data-link-loss failsafe
-        (COM_DL_LOSS_T, NAV_DLL_ACT) fires when they stop."""
+        (COM_DL_LOSS_T, NAV_DLL_ACT) fires when they stop: a deaf ground station sends none."""
+        if self._deaf_reason is not None:
+            return
         msg = mavlink.MAVLink_heartbeat_message(
             mavlink.MAV_TYPE_GCS, mavlink.MAV_AUTOPILOT_INVALID, 0, 0, mavlink.MAV_STATE_ACTIVE, 3
         )
@@ -668,17 +806,20 @@ class FleetSession:
 
     def _on_fleet_event(self, event: FleetEvent) -> None:
         if self.publisher is not None:
-            self.publisher.publish_event(event)
+            self._guarded("zenoh", self.publisher.publish_event, event)
         if self.events is None:
             return
         v = event.vehicle
         # An error reported by a vehicle or agent is a failure record: to disk at once.
         error = event.kind == "statustext" and v.last_text is not None and v.last_text[0] <= 3
-        self.events.record(
-            event.kind,
-            durable=error,
-            link=v.link,
-            sysid=v.system_id,
-            peer=f"{v.peer[0]}:{v.peer[1]}",
-            detail=event.detail,
-        )
+        try:
+            self.events.record(
+                event.kind,
+                durable=error,
+                link=v.link,
+                sysid=v.system_id,
+                peer=f"{v.peer[0]}:{v.peer[1]}",
+                detail=event.detail,
+            )
+        except Exception as exc:  # e.g. a full disk: the record is lost, not the intake
+            self.intake_errors.count("event log", exc)

@@ -9,7 +9,10 @@ Keys (docs/PROTOCOL.md, Zenoh table; defined in onboard/interfaces/enums.py):
   sample carries the whole state again.
 - ``FLEET_EVENTS_KEY`` (``modquad/gcs/events``): one JSON object per fleet event (discovered, lost,
   regained, agent_discovered, phase, statustext): ``{"t", "kind", "link", "sysid", "detail"}``,
-  reliable (BLOCK): events are few and each matters.
+  reliable (BLOCK): events are few and each matters. A BLOCK put waits for a slow subscriber
+  (up to Zenoh's 5 s ``wait_before_close``), so it never runs in the intake thread: the intake
+  hands each event to a bounded queue (EVENT_QUEUE_LENGTH) that a thread of its own drains;
+  an event that finds the queue full is dropped and counted (``events_dropped``).
 
 The session is a Zenoh client (or peer) that connects to a router's endpoint (``zenohd`` or a
 session in router mode), never multicast, like every other process of the stack
@@ -21,7 +24,10 @@ from __future__ import annotations
 
 import contextlib
 import json
+import logging
 import math
+import queue
+import threading
 import time
 from collections.abc import Callable, Iterable
 from typing import Any
@@ -34,6 +40,11 @@ from onboard.interfaces.zenoh_session import error_reason, open_session
 from planner.errors import InputError
 
 DEFAULT_RATE_HZ = 4.0
+# Events waiting for a slow subscriber: a barrier's phase changes of a 1,000-module fleet.
+EVENT_QUEUE_LENGTH = 1000
+CLOSE_WAIT_S = 1.0  # for the queued events to go out at close, and again for a blocked put
+
+_log = logging.getLogger(__name__)
 
 
 def _number(value: float | None) -> float | None:
@@ -81,7 +92,8 @@ def event_dict(event: FleetEvent) -> dict[str, Any]:
 
 
 class FleetStatePublisher:
-    """Fleet state (rate-limited) and events on one Zenoh session."""
+    """Fleet state (rate-limited) and events on one Zenoh session. Neither ``publish_fleet``
+    nor ``publish_event`` waits for a subscriber (see the module doc)."""
 
     def __init__(
         self,
@@ -90,6 +102,7 @@ class FleetStatePublisher:
         rate_hz: float = DEFAULT_RATE_HZ,
         owns_session: bool = False,
         clock: Callable[[], float] = time.monotonic,
+        event_queue_length: int = EVENT_QUEUE_LENGTH,
     ) -> None:
         if not rate_hz > 0:
             raise ValueError(f"rate_hz must be > 0, got {rate_hz}")
@@ -107,7 +120,15 @@ class FleetStatePublisher:
             reliability=zenoh.Reliability.RELIABLE,
         )
         self.published = 0  # fleet samples sent
-        self.events_published = 0
+        self.events_published = 0  # events handed to Zenoh (by the drainer thread)
+        self.events_dropped = 0  # events that found the queue full
+        self.event_errors = 0  # puts that raised (e.g. the session closed under them)
+        self._queue: queue.Queue[dict[str, Any] | None] = queue.Queue(event_queue_length)
+        self._abandon = False  # closing with a full queue: its subscriber is stuck, send no more
+        self._drainer = threading.Thread(
+            target=self._drain_events, name="gcs-zenoh-events", daemon=True
+        )
+        self._drainer.start()
 
     @classmethod
     def open(cls, endpoint: str, rate_hz: float = DEFAULT_RATE_HZ) -> FleetStatePublisher:
@@ -136,13 +157,41 @@ class FleetStatePublisher:
         return True
 
     def publish_event(self, event: FleetEvent) -> None:
-        self._events.put(json.dumps(event_dict(event), separators=(",", ":")).encode())
-        self.events_published += 1
+        """Queue the event (as it is now) for the drainer thread; never waits."""
+        try:
+            self._queue.put_nowait(event_dict(event))
+        except queue.Full:
+            self.events_dropped += 1
+            if self.events_dropped == 1:
+                _log.warning(
+                    "Zenoh %s: a subscriber does not keep up; %d events queued, "
+                    "dropping (and counting) the rest",
+                    FLEET_EVENTS_KEY,
+                    self._queue.maxsize,
+                )
+
+    def _drain_events(self) -> None:
+        while True:
+            body = self._queue.get()
+            if body is None or self._abandon:
+                return
+            try:
+                self._events.put(json.dumps(body, separators=(",", ":")).encode())
+                self.events_published += 1
+            except Exception:  # the session closed under a blocked put, or Zenoh failed
+                self.event_errors += 1
 
     def close(self) -> None:
+        """Send what is queued (waiting at most CLOSE_WAIT_S), then close."""
+        try:
+            self._queue.put_nowait(None)
+        except queue.Full:
+            self._abandon = True
+        self._drainer.join(CLOSE_WAIT_S)
         with contextlib.suppress(Exception):  # the session may already be gone
             self._fleet.undeclare()
             self._events.undeclare()
         if self._owns_session:
             with contextlib.suppress(Exception):
                 self.session.close()
+        self._drainer.join(CLOSE_WAIT_S)  # a put blocked until the session closed
