@@ -521,8 +521,9 @@ INTAKE_STALL_S = LOST_AFTER_S
 class IntakeErrors:
     """Errors the intake survived, counted by where they happened ("tlog", "event log",
     "message handler", "listener", "zenoh", "tick"). The 1st, 10th, 100th... of each kind is
-    logged with its traceback and reported through ``on_report(where, count, error)``, so a
-    handler that fails on every message cannot flood the log. Thread-safe: the tlog of sent
+    logged (an OSError in one line, anything else with its traceback) and reported through
+    ``on_report(where, count, error)``, so a handler that fails on every message cannot flood
+    the log. Thread-safe: the tlog of sent
     frames is written from the senders' threads."""
 
     def __init__(self) -> None:
@@ -535,9 +536,11 @@ class IntakeErrors:
             n = self.counts[where] = self.counts.get(where, 0) + 1
         if str(n).rstrip("0") != "1":  # only 1, 10, 100, ...
             return
+        # A full disk is the machine's state, one line says it; anything else is a bug: where.
+        trace = None if isinstance(error, OSError) else error
         _log.error(
             "ground station intake: %s failed (%d so far), going on: %s", where, n, error,
-            exc_info=error,
+            exc_info=trace,
         )  # fmt: skip
         if self.on_report is not None:
             try:
@@ -618,7 +621,7 @@ class FleetSession:
         self.stop()
         self.hub.close()
         if self.tlog is not None:
-            self.tlog.close()
+            self._guarded("tlog", self.tlog.close)  # its last flush may meet a full disk
         if self.events is not None:
             self.events.close()
         if self.publisher is not None:
@@ -636,7 +639,7 @@ class FleetSession:
             self._thread.join(timeout=5.0)
         self.commands.cancel_all()
         if self.tlog is not None:
-            self.tlog.flush()
+            self._guarded("tlog", self.tlog.flush)
 
     def __enter__(self) -> FleetSession:
         return self.start()

@@ -15,7 +15,10 @@ import errno
 import json
 import logging
 import os
+import re
 import socket
+import subprocess
+import sys
 import threading
 from collections.abc import Iterator
 from pathlib import Path
@@ -36,6 +39,7 @@ from gcs.tlog import TlogWriter
 from onboard.interfaces.enums import AGENT_COMPONENT, FLEET_EVENTS_KEY
 from onboard.interfaces.phases import AgentStatus, DockState, ModeWord, PhaseKind
 from planner.shapes import load_shape
+from tests.support.cli import run_main
 from tests.support.ports import free_tcp_port
 from tests.support.waiting import wait_for, wait_until
 
@@ -385,3 +389,53 @@ def test_a_zenoh_subscriber_that_stops_reading_does_not_stall_the_intake(
         stuck.undeclare()
         viewer.close()
         router.close()
+
+
+# ------------------------------------------------------------- what the operator sees
+
+
+def test_the_fleet_command_on_a_full_disk_counts_what_the_intake_survived() -> None:
+    """`--tlog /dev/full`: a real ENOSPC from the OS on every flush of the tlog."""
+    command = [sys.executable, "-m", "gcs.cli", "fleet", "--link", "udpin:127.0.0.1:0"]
+    gcs = subprocess.Popen(
+        [*command, "--duration", "3", "--tlog", "/dev/full"],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    try:
+        assert gcs.stderr is not None
+        listening = gcs.stderr.readline()
+        assert listening.startswith("listening on "), listening
+        host, port = listening.split()[-1].removeprefix("udpin:").split(":")
+        mav = mavlink.MAVLink(None, srcSystem=SYSID, srcComponent=1)
+        frames = [autopilot_heartbeat(), *(attitude(i / 100) for i in range(400))]
+        for i in range(0, len(frames), 20):  # ~18 kB of tlog: more than its 8 kB buffer
+            sock.sendto(b"".join(f.pack(mav) for f in frames[i : i + 20]), (host, int(port)))
+        out, err = gcs.communicate(timeout=60)
+    finally:
+        sock.close()
+        if gcs.poll() is None:
+            gcs.kill()
+            gcs.wait()
+    assert gcs.returncode == 0, err
+    assert "1 vehicles (0 lost, 0 with agents)" in out
+    assert re.search(r"; intake errors \(survived\): tlog \d+", out), out
+    assert "ground station intake: tlog failed (1 so far), going on" in err
+    assert "No space left on device" in err
+
+
+def test_the_fleet_command_stops_and_says_so_when_its_intake_dies(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    def broken_poll(*args: object) -> int:
+        raise OSError(errno.EBADF, "selector on a closed socket")
+
+    monkeypatch.setattr(LinkHub, "poll", broken_poll)
+    done = run_main("fleet", "--link", "udpin:127.0.0.1:0", "--duration", "60")
+    assert done.returncode == 1
+    assert done.stderr.splitlines()[-1] == (
+        "modquad-gcs: error: ground station deaf: the intake stopped on OSError: "
+        "[Errno 9] selector on a closed socket"
+    )

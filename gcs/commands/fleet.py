@@ -4,13 +4,17 @@ Listens on each link (default udpin:127.0.0.1:14550; give --link once per port f
 ~250 vehicles), discovers vehicles by HEARTBEAT and shows per vehicle: link, system id, PX4 mode,
 armed, battery, GPS fix and position, link health (heartbeat age, message rate, loss from MAVLink
 sequence numbers) and the onboard agent (component 191) with its phase. On a terminal the table
-refreshes live; otherwise (or at the end of --duration) it is printed once. Exit 0; 2 for a bad
-URL, a port that cannot be bound, or a bad duration (one line on stderr).
+refreshes live; otherwise (or at the end of --duration) it is printed once. The summary counts
+the errors the intake survived (a full disk under --tlog, ...) and the Zenoh events dropped for
+a slow subscriber. Exit 0; 1 if the intake stopped (the ground station went deaf: it says why
+and stops early); 2 for a bad URL, a port that cannot be bound, or a bad duration (one line on
+stderr).
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import math
 import sys
 import time
@@ -73,26 +77,33 @@ def run(args: argparse.Namespace) -> int:
     print(f"listening on {', '.join(link.url for link in hub.links)}", file=sys.stderr, flush=True)
     try:
         session.start()
-        _watch(session, console, duration)
+        deaf = _watch(session, console, duration)
     finally:
         session.close()
     console.print(fleet_table(session))
     console.print(_summary(session))
+    if deaf is not None:
+        print(f"modquad-gcs: error: ground station deaf: {deaf}", file=sys.stderr)
+        return 1
     return 0
 
 
-def _watch(session: FleetSession, console: Console, duration: float | None) -> None:
+def _watch(session: FleetSession, console: Console, duration: float | None) -> str | None:
+    """Until the duration ends, Ctrl-C, or the intake stops (then: why)."""
     end = math.inf if duration is None else time.monotonic() + duration
+    live = Live(fleet_table(session), console=console, transient=True)
     try:
-        if not console.is_terminal:
-            time.sleep(max(0.0, end - time.monotonic()) if duration is not None else 1e9)
-            return
-        with Live(fleet_table(session), console=console, transient=True) as live:
+        with live if console.is_terminal else contextlib.nullcontext():
             while time.monotonic() < end:
                 time.sleep(min(1.0 / REFRESH_HZ, max(0.0, end - time.monotonic())))
-                live.update(fleet_table(session))
+                deaf = session.intake_failure()
+                if deaf is not None:
+                    return deaf
+                if console.is_terminal:
+                    live.update(fleet_table(session))
     except KeyboardInterrupt:
-        return  # Ctrl-C ends the watch; the final table is still printed
+        pass  # Ctrl-C ends the watch; the final table is still printed
+    return None
 
 
 def fleet_table(session: FleetSession) -> Table:
@@ -171,9 +182,14 @@ def _summary(session: FleetSession) -> str:
     unchecked = sum(s.signed_without_key for s in stats)
     if unchecked:
         signing = f"; {unchecked} signed frames heard but no --key: vehicles ignore our commands"
+    errors = session.intake_errors
+    survived = f"; intake errors (survived): {errors.describe()}" if errors.total else ""
+    publisher = session.publisher
+    dropped = getattr(publisher, "events_dropped", 0)
+    zenoh = f"; {dropped} Zenoh events dropped (a slow subscriber)" if dropped else ""
     return (
         f"{len(session.fleet)} vehicles ({lost} lost, {agents} with agents) on "
         f"{len(stats)} link(s); {sum(s.messages for s in stats)} messages, "
         f"{rejected} frames rejected, {sum(s.garbage_bytes for s in stats)} garbage bytes"
-        f"{signing}"
+        f"{signing}{survived}{zenoh}"
     )
