@@ -523,8 +523,7 @@ class IntakeErrors:
     "message handler", "listener", "zenoh", "tick"). The 1st, 10th, 100th... of each kind is
     logged (an OSError in one line, anything else with its traceback) and reported through
     ``on_report(where, count, error)``, so a handler that fails on every message cannot flood
-    the log. Thread-safe: the tlog of sent
-    frames is written from the senders' threads."""
+    the log. Thread-safe: the tlog of sent frames is written from the senders' threads."""
 
     def __init__(self) -> None:
         self.counts: dict[str, int] = {}
@@ -759,14 +758,13 @@ class FleetSession:
         def on_message(
             link: int, peer: Peer, sysid: int, compid: int, seq: int, msg: mavlink.MAVLink_message
         ) -> None:
+            msg_id = msg.get_msgId()
             try:
                 fleet_on_message(link, peer, sysid, compid, seq, msg)
-                msg_id = msg.get_msgId()
                 if msg_id == ack_id:
                     commands.on_message(link, peer, sysid, compid, seq, msg)
             except Exception as exc:  # free until raised (3.11): no cost per message
                 errors.count("message handler", exc)
-                msg_id = msg.get_msgId()
             for listener in listeners.get(msg_id, ()):
                 try:
                     listener(link, peer, sysid, compid, seq, msg)

@@ -182,7 +182,8 @@ class FleetStatePublisher:
                 self.event_errors += 1
 
     def close(self) -> None:
-        """Send what is queued (waiting at most CLOSE_WAIT_S), then close."""
+        """Send what is queued (waiting at most CLOSE_WAIT_S), then close. A put that a stuck
+        subscriber blocks holds the session's close up to the rest of its wait_before_close."""
         try:
             self._queue.put_nowait(None)
         except queue.Full:
