@@ -13,7 +13,6 @@ from __future__ import annotations
 import ctypes
 import errno
 import json
-import logging
 import os
 import re
 import socket
@@ -278,9 +277,8 @@ def test_a_deaf_ground_station_stops_the_agents_heartbeats_and_says_so(
             kill_thread(session._thread)  # type: ignore[arg-type]
         else:
             agent.send(mavlink.MAVLink_statustext_message(6, b"the listener blocks on this"))
-        with caplog.at_level(logging.ERROR, logger="gcs.fleet"):
-            run.join(DEAF_RUN_ENDS_S)
-            assert not run.is_alive(), "the run went on with a deaf ground station"
+        run.join(DEAF_RUN_ENDS_S)
+        assert not run.is_alive(), "the run went on with a deaf ground station"
 
         (state,) = states
         assert state.phase == "failed"
