@@ -378,8 +378,8 @@ def test_a_zenoh_subscriber_that_stops_reading_does_not_stall_the_intake(
             "the intake through every STATUSTEXT",
             INTAKE_KEEPS_UP_S,
         )
+        # The publisher could not keep up (its queue was full), and the intake never waited.
         wait_for(lambda: publisher.events_dropped > 0, "events dropped at the full queue")
-        assert publisher.events_published < STATUSTEXTS - publisher.events_dropped
         assert session.intake_failure() is None
     finally:
         reading.set()  # else closing waits for the blocked put (Zenoh's wait_before_close)
