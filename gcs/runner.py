@@ -43,6 +43,18 @@ class LinkOptions:
 
 
 @dataclass(frozen=True)
+class ViewOptions:
+    """How a run is watched: the live page in the browser, and the recording for replay."""
+
+    live: bool = False  # serve the live view on 127.0.0.1 (its URL is printed)
+    recording: str | None = None  # write the run's recording (.rrd) here
+
+    @property
+    def wanted(self) -> bool:
+        return self.live or self.recording is not None
+
+
+@dataclass(frozen=True)
 class RunOutputs:
     """What a run writes at the end (None: not written)."""
 
@@ -128,15 +140,42 @@ MakeAssembly = Callable[[FleetSession, AgentLink], Assembly]
 
 
 def execute(
-    link: LinkOptions, outputs: RunOutputs, make: MakeAssembly, events: EventLog | None = None
+    link: LinkOptions,
+    outputs: RunOutputs,
+    make: MakeAssembly,
+    events: EventLog | None = None,
+    view: ViewOptions = ViewOptions(),
 ) -> int:
     """The command line's run: listen on the links, run the assembly `make` builds, report.
-    Exit 0 when it succeeded, 1 when it failed. `events`: the event log, already open."""
+    Exit 0 when it succeeded, 1 when it failed. `events`: the event log, already open; `view`:
+    the live page and the recording (gcs/view/attach.py)."""
     with ground_station(link, events) as (session, agents):
         urls = ", ".join(hub_link.url for hub_link in session.hub.links)
         print(f"listening on {urls}", file=sys.stderr, flush=True)
         started = time.monotonic()
         session.start()
-        state, _report = fly(make(session, agents), outputs, started)
+        with _watched(session, view) as watch:
+            assembly = make(session, agents)
+            if watch is not None:
+                watch.watch_assembly(assembly)
+            state, _report = fly(assembly, outputs, started)
         print(f"modquad-gcs: {state.message}", file=sys.stderr)
         return 0 if state.success else 1
+
+
+@contextlib.contextmanager
+def _watched(session: FleetSession, view: ViewOptions) -> Iterator[Any]:
+    """The run's live view and recording, if `view` wants either (imported only then: the
+    viewer library is large)."""
+    if not view.wanted:
+        yield None
+        return
+    from gcs.view.attach import fleet_view
+
+    with fleet_view(session, live=view.live, recording=view.recording) as watch:
+        if view.live:
+            print(f"live view at {watch.url}", file=sys.stderr, flush=True)
+        if view.recording is not None:
+            print(f"recording {view.recording} (modquad-gcs replay {view.recording})",
+                  file=sys.stderr, flush=True)  # fmt: skip
+        yield watch

@@ -8,8 +8,12 @@ recording is read back (`gcs.view.readback`): every module's track, every dock, 
 from __future__ import annotations
 
 import io
+import json
 import math
+import subprocess
+import sys
 import time
+import urllib.request
 from types import SimpleNamespace
 
 import pytest
@@ -28,6 +32,8 @@ from sitl_mock.renderer import Renderer
 from sitl_mock.world import MotionTarget, World
 from sitl_mock.world_publisher import WorldPublisher
 from tests.support.ports import free_tcp_port
+from tests.support.sitl import running_sitl
+from tests.support.waiting import wait_for
 
 ALT = 2.0
 PAIR_PLAN = {
@@ -51,14 +57,6 @@ PAIR_PLAN = {
 }  # fmt: skip
 NAN = math.nan
 WAIT_S = 30.0
-
-
-def wait_for(condition, timeout_s: float = WAIT_S, what: str = "condition") -> None:
-    deadline = time.monotonic() + timeout_s
-    while not condition():
-        if time.monotonic() > deadline:
-            raise AssertionError(f"{what} not reached within {timeout_s} s")
-        time.sleep(0.02)
 
 
 class PacedFlight:
@@ -102,7 +100,7 @@ def test_recording_holds_every_track_every_dock_and_camera_frames(tmp_path, caps
         seen = TagDetector(default_calibration()).detect(frame)
         assert seen and seen[0].module_id == 2
         tag = seen[0]
-        wait_for(lambda: camera.publish_detection(frame, world.t, tag))
+        wait_for(lambda: camera.publish_detection(frame, world.t, tag), "a camera frame", WAIT_S)
         # Module 1's front closes on module 2's back at 0.1 m/s: one dock.
         world.command(1, MotionTarget(position=(NAN, NAN, ALT), velocity=(0.1, 0, NAN), yaw=0.0))
         flight.run_until(lambda: any(e["type"] == "dock" for e in flight.events), 20.0)
@@ -180,7 +178,7 @@ def test_progress_view_off_a_terminal_writes_plain_lines_to_its_console() -> Non
     console = Console(file=out)  # a StringIO is not a terminal
     assert not console.is_terminal
     with ProgressView(assembly, console):  # type: ignore[arg-type]
-        wait_for(lambda: "assembly: planning" in out.getvalue(), 5.0, "the first plain line")
+        wait_for(lambda: "assembly: planning" in out.getvalue(), "the first plain line", 5.0)
         assembly.state.phase = "step 1"
         assembly.state.steps.append(
             SimpleNamespace(step=1, started=0.0, ended=None, done=1, total=1)
@@ -258,3 +256,39 @@ def test_camera_frames_are_rate_limited_and_carry_their_detection() -> None:
         "corners": [[1.0, 2.0], [3.0, 2.0], [3.0, 4.0], [1.0, 4.0]], "pose": None,
     }  # fmt: skip
     assert json.loads(sent[1][1])["corners"] is None
+
+
+def test_assemble_with_its_view_shows_the_fleet_by_gps_and_records_it(tmp_path) -> None:
+    """`modquad-gcs assemble --view --record` beside a simulator (no agents, so the run fails
+    once its wait runs out): the live page lists the vehicles at their GPS estimates, and the
+    recording holds them."""
+    recording = tmp_path / "run.rrd"
+    output = tmp_path / "assemble.out"
+    with running_sitl(2, offboard=False) as sitl, output.open("w") as out:
+        assemble = subprocess.Popen(
+            [sys.executable, "-m", "gcs.cli", "assemble", "line5", "--wait", "15", "--view",
+             "--record", str(recording), "--link", f"udpin:127.0.0.1:{sitl.gcs_port}"],
+            stdout=out, stderr=subprocess.STDOUT, text=True,
+        )  # fmt: skip
+        try:
+            prefix = "live view at "
+
+            def url() -> str | None:
+                lines = output.read_text().splitlines()
+                return next((x.removeprefix(prefix) for x in lines if x.startswith(prefix)), None)
+
+            wait_for(lambda: url() or assemble.poll() is not None, "the live view", 120.0)
+            assert url(), output.read_text()
+
+            def modules() -> list[dict]:
+                with urllib.request.urlopen(f"{url()}status.json", timeout=5) as reply:
+                    return json.load(reply)["modules"]
+
+            wait_for(lambda: len(modules()) == 2, "both vehicles on the page", 60.0)
+            assert all(m["source"] == "gps" for m in modules())  # no simulator truth here
+            assert assemble.wait(120) == 1, output.read_text()  # no agents: the wait runs out
+        finally:
+            if assemble.poll() is None:
+                assemble.kill()
+                assemble.wait(10)
+    assert "/world/modules" in read_recording(recording).entities

@@ -16,12 +16,13 @@ from __future__ import annotations
 
 import argparse
 import math
+from pathlib import Path
 from typing import Any
 
 from gcs.assembly import Assembly, AssemblyOptions
 from gcs.commands.link_args import add_link_arguments, link_options
 from gcs.commands.plan import add_step_trade_arguments, step_trade
-from gcs.runner import RunOutputs, execute
+from gcs.runner import RunOutputs, ViewOptions, execute
 from gcs.staging import StagingConfig
 from planner.errors import InputError
 from planner.shapes import load_shape
@@ -51,6 +52,20 @@ def add_run_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument("--step-timeout", type=float, default=240.0, metavar="S")
     parser.add_argument("--land", action="store_true", help="land the structure at the end")
+    add_view_arguments(parser)
+
+
+def add_view_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument(
+        "--view",
+        action="store_true",
+        help="serve the live view of the fleet on 127.0.0.1 (its URL is printed)",
+    )
+    parser.add_argument(
+        "--record",
+        metavar="PATH",
+        help="the run's recording for `modquad-gcs replay` (default: beside --events, .rrd)",
+    )
 
 
 def register(subparsers: Any) -> None:
@@ -100,7 +115,17 @@ def run(args: argparse.Namespace) -> int:
         link_options(args),
         run_outputs(args),
         lambda session, agents: Assembly(session, agents, options, session.events),
+        view=view_options(args),
     )
+
+
+def view_options(args: argparse.Namespace) -> ViewOptions:
+    """--view, and the recording: --record, else beside the event log (events.jsonl ->
+    events.rrd), else none."""
+    recording = args.record
+    if recording is None and getattr(args, "events", None):
+        recording = str(Path(args.events).with_suffix(".rrd"))
+    return ViewOptions(live=args.view, recording=recording)
 
 
 def run_outputs(args: argparse.Namespace) -> RunOutputs:

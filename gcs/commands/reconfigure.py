@@ -22,7 +22,12 @@ import argparse
 from typing import Any
 
 from gcs.assembly import AssemblyOptions
-from gcs.commands.assemble import add_run_arguments, check_run_arguments, run_outputs
+from gcs.commands.assemble import (
+    add_run_arguments,
+    check_run_arguments,
+    run_outputs,
+    view_options,
+)
 from gcs.commands.link_args import link_options
 from gcs.reconfiguration import reconfiguration
 from gcs.runner import execute
@@ -94,6 +99,7 @@ def run(args: argparse.Namespace) -> int:
                 on_plan=announce,
                 plan_only=args.plan_only,
             ),
+            view=view_options(args),
         )
     structure = load_structure(args.structure)
     plan = plan_reconfiguration(structure, target)
@@ -106,4 +112,5 @@ def run(args: argparse.Namespace) -> int:
         lambda session, agents: reconfiguration(
             session, agents, options, structure, session.events, plan=plan
         ),
+        view=view_options(args),
     )

@@ -39,11 +39,12 @@ from pathlib import Path
 from typing import Any
 
 from gcs.assembly import Assembly, AssemblyOptions
+from gcs.commands.assemble import add_view_arguments
 from gcs.commands.link_args import add_link_arguments, link_options
 from gcs.events import EventLog
 from gcs.recovery import ResumeFromLog
 from gcs.run_log import SavedRun
-from gcs.runner import RunOutputs, execute
+from gcs.runner import RunOutputs, ViewOptions, execute
 from planner.errors import InputError
 from planner.shapes import Shape
 
@@ -61,6 +62,7 @@ def register(subparsers: Any) -> None:
     parser.add_argument("--tlog", metavar="PATH", help="MAVLink telemetry log")
     parser.add_argument("--wait", type=float, default=60.0, metavar="S")
     parser.add_argument("--step-timeout", type=float, default=240.0, metavar="S")
+    add_view_arguments(parser)
     parser.add_argument(
         "--force",
         action="store_true",
@@ -100,6 +102,8 @@ def run(args: argparse.Namespace) -> int:
                 session, agents, options, session.events, setup=ResumeFromLog(saved)
             ),
             events,
+            # The resumed part of the run: its own recording, beside the event log.
+            ViewOptions(live=args.view, recording=args.record or f"{args.events}.resumed.rrd"),
         )
     finally:
         events.close()
