@@ -25,16 +25,20 @@ from planner.starts import check_starts
 PlannerFn = Callable[[Shape, ProgressFn | None, Mapping[int, Point] | None, StepTrade | None], Plan]
 
 
+def _no_step_budget(trade: StepTrade | None) -> None:
+    if trade is not None:  # the steps and multi planners take the fewest steps they can find
+        raise InputError(
+            "a step budget (max steps, step trade, distance goal) needs algorithm 'distance'"
+        )
+
+
 def _plan_steps(
     shape: Shape,
     progress: ProgressFn | None,
     starts: Mapping[int, Point] | None,
     trade: StepTrade | None,
 ) -> Plan:
-    if trade is not None:  # it already takes the fewest steps it can find
-        raise InputError(
-            "a step budget (max steps, step trade, distance goal) needs algorithm 'distance'"
-        )
+    _no_step_budget(trade)
     return plan_assembly(shape, progress=progress)
 
 
@@ -53,10 +57,7 @@ def _plan_multi(
     starts: Mapping[int, Point] | None,
     trade: StepTrade | None,
 ) -> Plan:
-    if trade is not None:  # it already takes the fewest steps it can find
-        raise InputError(
-            "a step budget (max steps, step trade, distance goal) needs algorithm 'distance'"
-        )
+    _no_step_budget(trade)
     return plan_multi(shape, progress=progress)
 
 

@@ -551,6 +551,17 @@ def plan_assembly(
     return plan
 
 
+def dock_action(split: Split, ids: Mapping[Cell, int]) -> DockAction:
+    """The plan's dock action for `split`, cells given as module ids."""
+    return DockAction(
+        docking=sorted(ids[c] for c in split.docking),
+        waiting=sorted(ids[c] for c in split.waiting),
+        docking_master=ids[split.docking_master],
+        tag_module=ids[split.tag],
+        direction=split.direction,
+    )
+
+
 def tree_to_plan(
     tree: MetaModule,
     cells_in_id_order: list[Cell],
@@ -569,15 +580,7 @@ def tree_to_plan(
             continue
         split = node.split
         headings[split.docking_master] = split.direction
-        by_step.setdefault(node.steps, []).append(
-            DockAction(
-                docking=sorted(ids[c] for c in split.docking),
-                waiting=sorted(ids[c] for c in split.waiting),
-                docking_master=ids[split.docking_master],
-                tag_module=ids[split.tag],
-                direction=split.direction,
-            )
-        )
+        by_step.setdefault(node.steps, []).append(dock_action(split, ids))
         stack.append(node.docking)
         stack.append(node.waiting)
     missing = [c for c in cells_in_id_order if c not in headings]

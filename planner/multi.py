@@ -45,6 +45,7 @@ from planner.assembly import (
     _order,
     _prefix_connected,
     candidate_splits,
+    dock_action,
     lower_bound_steps,
     plan_assembly,
 )
@@ -401,15 +402,7 @@ def multi_tree_to_plan(
             continue
         for split, docker in node.dockers:
             headings[split.docking_master] = split.direction
-            by_step.setdefault(node.steps, []).append(
-                DockAction(
-                    docking=sorted(ids[c] for c in split.docking),
-                    waiting=sorted(ids[c] for c in split.waiting),
-                    docking_master=ids[split.docking_master],
-                    tag_module=ids[split.tag],
-                    direction=split.direction,
-                )
-            )
+            by_step.setdefault(node.steps, []).append(dock_action(split, ids))
             stack.append(docker)
         stack.append(node.waiting)
     missing = [c for c in cells_in_id_order if c not in headings]

@@ -31,30 +31,12 @@ from planner.plan import plan_from_dict
 from sitl_mock.renderer import Renderer
 from sitl_mock.world import MotionTarget, World
 from sitl_mock.world_publisher import WorldPublisher
+from tests.support.plans import pair_plan
 from tests.support.ports import free_tcp_port
 from tests.support.sitl import running_sitl
 from tests.support.waiting import wait_for
 
 ALT = 2.0
-PAIR_PLAN = {
-    "format": "modquad-plan/1",
-    "algorithm": "steps",
-    "modules": [
-        {"id": 1, "cell": [0, 0], "heading": "+x", "start": [0.0, 0.0, 1.0]},
-        {"id": 2, "cell": [1, 0], "heading": "+x", "start": [3.0, 0.0, 1.0]},
-    ],
-    "master": 2,
-    "steps": [
-        {
-            "index": 1,
-            "kind": "dock",
-            "actions": [
-                {"docking": [1], "waiting": [2], "docking_master": 1, "tag_module": 2,
-                 "direction": "+x"}
-            ],
-        }
-    ],
-}  # fmt: skip
 NAN = math.nan
 WAIT_S = 30.0
 
@@ -85,7 +67,7 @@ def test_recording_holds_every_track_every_dock_and_camera_frames(tmp_path, caps
     publisher = WorldPublisher(world, listen=[endpoint])
     agent_session = open_session(connect=[endpoint], mode="client")
     path = tmp_path / "run.rrd"
-    recorder = Recorder(path, endpoint, plan=plan_from_dict(PAIR_PLAN))
+    recorder = Recorder(path, endpoint, plan=plan_from_dict(pair_plan()))
     flight = PacedFlight(world, publisher)
     camera = CameraPublisher(agent_session, 1, max_hz=50.0)
     try:
@@ -197,7 +179,7 @@ def test_without_a_simulator_modules_are_where_the_ground_station_estimates_them
 
     stream = rr.RecordingStream("modquad-vi-test")
     stream.set_sinks(rr.FileSink(str(tmp_path / "run.rrd")))
-    plan = plan_from_dict(PAIR_PLAN)
+    plan = plan_from_dict(pair_plan())
     scene = FleetScene(stream, plan=plan)
     vehicle = {"link": 0, "mode": "POSCTL", "lost": False, "heartbeat_age_s": 0.4, "loss": 0.0}
     scene.fleet(

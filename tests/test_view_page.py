@@ -21,6 +21,7 @@ from pymavlink.dialects.v20 import common as mavlink
 
 from gcs.view.readback import read_recording
 from tests.support.ground_station import GroundStation
+from tests.support.plans import pair_plan
 from tests.support.ports import free_tcp_port
 from tests.support.processes import wait_for_line
 from tests.support.sitl import ROOT, running_sitl
@@ -59,25 +60,11 @@ def read_line_with(process: subprocess.Popen[str], prefix: str, timeout_s: float
     )
 
 
-PAIR_PLAN = {
-    "format": "modquad-plan/1",
-    "algorithm": "steps",
-    "modules": [
-        {"id": 1, "cell": [0, 0], "heading": "+x", "start": [0.0, 0.0, 1.0]},
-        {"id": 2, "cell": [1, 0], "heading": "+x", "start": [2.0, 0.0, 1.0]},
-    ],
-    "master": 2,
-    "steps": [{"index": 1, "kind": "dock", "actions": [
-        {"docking": [1], "waiting": [2], "docking_master": 1, "tag_module": 2, "direction": "+x"}
-    ]}],
-}  # fmt: skip
-
-
 def test_the_page_shows_the_modules_and_follows_a_takeoff(tmp_path) -> None:
     sync_api = pytest.importorskip("playwright.sync_api", reason="playwright is not installed")
     endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
     plan = tmp_path / "plan.json"
-    plan.write_text(json.dumps(PAIR_PLAN))
+    plan.write_text(json.dumps(pair_plan()))
     with running_sitl(3, "--zenoh", endpoint) as sitl, GroundStation(sitl.gcs_port) as gcs:
         view = subprocess.Popen(
             [

@@ -29,3 +29,21 @@ def random_starts(n: int, seed: int, box_m: float = 50.0) -> dict[int, tuple[flo
     xy = rng.uniform(0.0, box_m, size=(n, 2))
     z = rng.uniform(1.0, 3.0, size=n)
     return {i + 1: (float(xy[i, 0]), float(xy[i, 1]), float(z[i])) for i in range(n)}
+
+
+def pair_plan(start_gap_m: float = 3.0) -> dict:
+    """A `modquad-plan/1` document: module 1 docks onto the back of module 2 along +x, from
+    starts `start_gap_m` apart."""
+    return {
+        "format": "modquad-plan/1",
+        "algorithm": "steps",
+        "modules": [
+            {"id": 1, "cell": [0, 0], "heading": "+x", "start": [0.0, 0.0, 1.0]},
+            {"id": 2, "cell": [1, 0], "heading": "+x", "start": [start_gap_m, 0.0, 1.0]},
+        ],
+        "master": 2,
+        "steps": [{"index": 1, "kind": "dock", "actions": [
+            {"docking": [1], "waiting": [2], "docking_master": 1, "tag_module": 2,
+             "direction": "+x"},
+        ]}],
+    }  # fmt: skip
