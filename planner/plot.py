@@ -69,7 +69,7 @@ def meta_module_groups(plan: Plan, depth: int = DEPTH) -> list[frozenset[int]]:
     return groups
 
 
-def _colour_groups(plan: Plan) -> list[frozenset[int]]:
+def colour_groups(plan: Plan) -> list[frozenset[int]]:
     """The deepest meta-modules, down to DEPTH splits, that the palette tells apart (a binary
     plan: DEPTH; a multi split makes up to 5 parts, so a multi plan often stops higher)."""
     groups = meta_module_groups(plan, 1)
@@ -326,7 +326,7 @@ def _draw_structure(ax: Axes, plan: Plan) -> None:
     half = width / 2
     place = _places(plan)
     colour: dict[int, str] = {}
-    for index, group in enumerate(_colour_groups(plan)):
+    for index, group in enumerate(colour_groups(plan)):
         for module_id in group:
             colour[module_id] = PALETTE[index % len(PALETTE)]
     squares = [_square(place[m.id], half) for m in plan.modules]

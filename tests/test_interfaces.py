@@ -10,6 +10,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import networkx as nx
 import pytest
 
 from onboard.interfaces.faces import FACE_ORDER, TAG_FACES, Face
@@ -109,6 +110,27 @@ def test_the_packages_depend_on_each_other_one_way() -> None:
     assert outside == []
     assert _breaking("sitl_mock", ("onboard.interfaces",), ("onboard", "gcs")) == []
     assert _breaking("gcs", ("onboard.interfaces",), ("onboard",)) == []
+
+
+def test_no_import_cycle_inside_gcs_and_its_library_never_imports_its_commands() -> None:
+    """gcs's modules import each other one way (lazy imports included), and no library module
+    imports the command line (gcs/commands/, gcs/cli.py)."""
+    modules = {}
+    for path in (ROOT / "gcs").rglob("*.py"):
+        parts = path.relative_to(ROOT).with_suffix("").parts
+        modules[".".join(parts[:-1] if parts[-1] == "__init__" else parts)] = path
+    graph = nx.DiGraph()
+    for name, path in modules.items():
+        for imported in _imports(path):
+            target = imported
+            while target and target not in modules:  # `from gcs.x import y`: y is a name
+                target = target.rpartition(".")[0]
+            if target and target not in (name, "gcs"):
+                graph.add_edge(name, target)
+    assert sorted(nx.simple_cycles(graph)) == []
+    library = {n for n in modules if n != "gcs.cli" and not n.startswith("gcs.commands.")}
+    into_cli = [f"{a} -> {b}" for a, b in graph.edges if a in library and b not in library]
+    assert into_cli == []
 
 
 def test_every_face_numbering_on_the_wire_comes_from_the_one_face_order() -> None:

@@ -211,10 +211,10 @@ def test_multi_plans_keep_the_binary_slide_rule() -> None:
 
 
 def test_plot_counts_every_contact_and_colours_the_last_steps_parts() -> None:
-    from planner.plot import _colour_groups, connections_by_step
+    from planner.plot import colour_groups, connections_by_step
 
     plan = plan_multi(load_shape("square3"))
     counts, total = connections_by_step(plan)
     assert counts[-1] == total == 12  # docker-docker contacts counted too
-    groups = _colour_groups(plan)
+    groups = colour_groups(plan)
     assert len(groups) == 1 + len(plan.steps[-1].actions)  # the waiting part and each docker
