@@ -514,8 +514,10 @@ TICK_INTERVAL_S = 0.25
 HEARTBEAT_INTERVAL_S = 1.0
 POLL_TIMEOUT_S = 0.02  # bounds command resend jitter when the links are quiet
 # An intake that has not come round its loop (which waits at most POLL_TIMEOUT_S) for this
-# long is deaf: as long as a vehicle's silence takes to be called lost.
-INTAKE_STALL_S = LOST_AFTER_S
+# long is deaf. Far above a vehicle's silence (LOST_AFTER_S): a busy two-core machine stalls the
+# loop for seconds (3.2 s seen in the 41-module demo beside the test suite), and a false "deaf"
+# stops the heartbeats of a healthy run; a loop that is really stuck is caught this late.
+INTAKE_STALL_S = 20.0
 
 
 class IntakeErrors:

@@ -27,9 +27,10 @@ import pytest
 import zenoh
 from pymavlink.dialects.v20 import common as mavlink
 
+import gcs.fleet
 from gcs.assembly import Assembly
 from gcs.events import EventLog, read_events
-from gcs.fleet import INTAKE_STALL_S, Fleet, FleetSession
+from gcs.fleet import Fleet, FleetSession
 from gcs.link import LinkHub
 from gcs.mission_upload import AgentLink
 from gcs.run_context import AssemblyOptions, AssemblyState, RunContext
@@ -44,7 +45,8 @@ from tests.support.waiting import wait_for, wait_until
 
 SYSID = 7
 # A run found deaf ends within the stall time, a heartbeat period and a loaded machine's delay.
-DEAF_RUN_ENDS_S = INTAKE_STALL_S + 12.0
+STUCK_AFTER_S = 3.0  # INTAKE_STALL_S in the stuck-handler test, so it takes seconds
+DEAF_RUN_ENDS_S = STUCK_AFTER_S + 12.0
 SILENCE_S = 1.5  # > the session's 1 Hz heartbeat period and six of the run's 4 Hz ones
 
 
@@ -246,8 +248,13 @@ def kill_thread(thread: threading.Thread) -> None:
 
 @pytest.mark.parametrize("how", ["error outside the guards", "thread killed", "handler stuck"])
 def test_a_deaf_ground_station_stops_the_agents_heartbeats_and_says_so(
-    how: str, hub: LinkHub, tmp_path: Path, caplog: pytest.LogCaptureFixture
+    how: str,
+    hub: LinkHub,
+    tmp_path: Path,
+    caplog: pytest.LogCaptureFixture,
+    monkeypatch: pytest.MonkeyPatch,
 ) -> None:
+    monkeypatch.setattr(gcs.fleet, "INTAKE_STALL_S", STUCK_AFTER_S)
     events_path = tmp_path / "events.jsonl"
     session = FleetSession(hub, events=EventLog(events_path))
     agents = AgentLink(session)

@@ -29,7 +29,7 @@ from planner.plan import DockAction, Plan, load_plan, plan_from_dict
 from planner.random_shapes import random_polyomino
 from planner.shapes import bundled_shape_names, load_shape
 from planner.validate import validate_plan
-from tests.cli_helpers import run_gcs, run_main
+from tests.support.cli import run_gcs, run_main
 
 PX, NX, PY, NY = Direction.PX, Direction.NX, Direction.PY, Direction.NY
 

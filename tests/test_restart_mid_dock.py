@@ -62,7 +62,7 @@ class MidDockKiller:
 
     def _vehicle(self, run: DemoRun) -> Any:
         assert run.assembly is not None and self.vehicle is not None
-        return run.assembly._vehicle(self.vehicle)
+        return run.assembly.context.vehicle(self.vehicle)
 
     def _agent(self, run: DemoRun) -> Any:
         v = self._vehicle(run)
