@@ -263,7 +263,11 @@ class DemoOptions:
     # Agents hosted per process (`modquad-agent --id A-B`): 1 = one process per agent, as on
     # real vehicles; more fits a big simulated fleet on a small machine (docs/ARCHITECTURE.md).
     agents_per_process: int = 1
-    view: bool = False  # serve the live view in the browser (every run records for replay)
+    view: bool = False  # serve the live view in the browser
+    # Record the run (run.rrd in the log folder) for `modquad-gcs replay`. The suite's docking
+    # flights turn it off: on two cores the recording and the agents' camera frames it asks
+    # for cost the docking agents frames (hourglass41 and square3 failed docks with it on).
+    record: bool = True
     progress: bool = False  # the assembly's progress on stderr (a table, or plain lines)
 
 
@@ -378,13 +382,16 @@ def run_demo(
                 session.events,
             )
             run.assembly = assembly
-            recording = log_dir / RECORDING_NAME
-            view = start_live_view(zenoh, recording=recording) if options.view else None
-            view = view or Recorder(recording, zenoh)
-            view.watch_assembly(assembly)
-            if isinstance(view, LiveView):
+            recording = log_dir / RECORDING_NAME if options.record else None
+            if options.view:
+                view = start_live_view(zenoh, recording=recording)
                 log(f"modquad-gcs demo: live view at {view.url}")
-            log(f"modquad-gcs demo: recording {recording} (modquad-gcs replay {log_dir})")
+            elif recording is not None:
+                view = Recorder(recording, zenoh)
+            if view is not None:
+                view.watch_assembly(assembly)
+            if recording is not None:
+                log(f"modquad-gcs demo: recording {recording} (modquad-gcs replay {log_dir})")
             if on_step is not None:
                 assembly.on_step = lambda k: on_step(run, k)
             outputs = RunOutputs(

@@ -81,7 +81,15 @@ class CameraPublisher:
         self.published = 0
 
     def due(self) -> bool:
-        return self._clock() >= self._next
+        """A frame may go out now: the rate allows it and somebody subscribes (with no
+        recorder or view listening, a docking agent spends nothing on JPEGs)."""
+        return self._clock() >= self._next and self._listened()
+
+    def _listened(self) -> bool:
+        try:
+            return bool(self._pub.matching_status.matching)
+        except Exception:  # no matching status on this session: assume someone listens
+            return True
 
     def publish(
         self,

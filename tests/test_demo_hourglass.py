@@ -30,6 +30,7 @@ def test_hourglass41_assembles(tmp_path: Path) -> None:
         report=str(tmp_path / "report.json"),
         log_dir=str(tmp_path / "logs"),
         agents_per_process=default_agents_per_process(N),
+        record=False,  # the docking agents need every core (gcs/demo.py DemoOptions.record)
     )
     report = run_demo(options, on_step=lambda run, k: runs.append(run), log=lambda line: None)
     assert json.loads((tmp_path / "report.json").read_text()) == report

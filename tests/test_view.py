@@ -238,6 +238,10 @@ def test_camera_frames_are_rate_limited_and_carry_their_detection() -> None:
         "corners": [[1.0, 2.0], [3.0, 2.0], [3.0, 4.0], [1.0, 4.0]], "pose": None,
     }  # fmt: skip
     assert json.loads(sent[1][1])["corners"] is None
+    # With nobody subscribed (no recorder, no view) a docking agent encodes nothing.
+    Publisher.matching_status = SimpleNamespace(matching=False)
+    now[0] = 5.0
+    assert not camera.due()
 
 
 def test_assemble_with_its_view_shows_the_fleet_by_gps_and_records_it(tmp_path) -> None:
@@ -263,8 +267,11 @@ def test_assemble_with_its_view_shows_the_fleet_by_gps_and_records_it(tmp_path) 
             assert url(), output.read_text()
 
             def modules() -> list[dict]:
-                with urllib.request.urlopen(f"{url()}status.json", timeout=5) as reply:
-                    return json.load(reply)["modules"]
+                try:
+                    with urllib.request.urlopen(f"{url()}status.json", timeout=5) as reply:
+                        return json.load(reply)["modules"]
+                except OSError:  # a slow answer on a busy machine: ask again
+                    return []
 
             wait_for(lambda: len(modules()) == 2, "both vehicles on the page", 60.0)
             assert all(m["source"] == "gps" for m in modules())  # no simulator truth here

@@ -17,7 +17,7 @@ STEP_TIMEOUT_S = 240.0
 def run_test_demo(
     tmp_path: Path, shape: str, hook: Any = None, **options: Any
 ) -> tuple[dict, list[DemoRun]]:
-    """`run_demo` of `shape` at FLIGHT_SPEED (unless `options` say otherwise) writing its report,
+    """`run_demo` of `shape` at FLIGHT_SPEED, not recorded (unless `options` say otherwise) writing its report,
     plots, events, tlog and logs under `tmp_path`; `hook(run, k)` at each step. Checks that
     the report on disk is the one returned and that every process it started is gone."""
     runs: list[DemoRun] = []
@@ -37,7 +37,7 @@ def run_test_demo(
         tlog=str(tmp_path / "run.tlog"),
         step_timeout_s=STEP_TIMEOUT_S,
         log_dir=str(tmp_path / "logs"),
-        **{"simulator": SimOptions(speed=FLIGHT_SPEED), **options},
+        **{"simulator": SimOptions(speed=FLIGHT_SPEED), "record": False, **options},
     )
     report = run_demo(demo_options, on_step=on_step, log=lambda line: None)
     assert json.loads((tmp_path / "report.json").read_text()) == report
