@@ -273,8 +273,13 @@ def test_assemble_with_its_view_shows_the_fleet_by_gps_and_records_it(tmp_path) 
                 except OSError:  # a slow answer on a busy machine: ask again
                     return []
 
-            wait_for(lambda: len(modules()) == 2, "both vehicles on the page", 60.0)
-            assert all(m["source"] == "gps" for m in modules())  # no simulator truth here
+            # Both listed at their GPS estimates (no simulator truth here); a vehicle is listed
+            # on its first heartbeat, before its first position.
+            wait_for(
+                lambda: [m["source"] for m in modules()] == ["gps", "gps"],
+                "both vehicles on the page at their GPS estimates",
+                60.0,
+            )
             assert assemble.wait(120) == 1, output.read_text()  # no agents: the wait runs out
         finally:
             if assemble.poll() is None:
