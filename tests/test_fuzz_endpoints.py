@@ -204,12 +204,7 @@ def test_agent_survives_fuzz_and_keeps_its_mission(
     (address,) = harness.conn.clients  # the agent is the only one sending to the harness
     # Room for every answer while we are busy sending (the default buffer holds ~250).
     harness.conn.port.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4 << 20)
-    sock, send = udp_sender(address)
-    fuzzer = Fuzzer(SEED, protect=[AGENT])
-    try:
-        report = fuzzer.run(send, 4000, 12.0, agent_invalid, pace_every=10, pace_s=0.005)
-    finally:
-        sock.close()
+    report = _fuzz_agent(address, Fuzzer(SEED, protect=[AGENT]), 4000, 12.0)
     print(report.line("modquad-agent"))
     replies = drain(harness)
     print(f"  the agent answered with {replies} messages (MISSION_ACK, COMMAND_ACK, STATUSTEXT)")
@@ -223,6 +218,15 @@ def test_agent_survives_fuzz_and_keeps_its_mission(
     # and a new valid upload still works.
     assert harness.upload(MISSION[:1]) == mavlink.MAV_MISSION_ACCEPTED
     assert harness.download() == MISSION[:1]
+
+
+def _fuzz_agent(address: tuple[str, int], fuzzer: Fuzzer, count: int, seconds: float) -> FuzzReport:
+    """`count` fuzzed datagrams (at most `seconds`) to the agent's GCS link at `address`, paced."""
+    sock, send = udp_sender(address)
+    try:
+        return fuzzer.run(send, count, seconds, agent_invalid, pace_every=10, pace_s=0.005)
+    finally:
+        sock.close()
 
 
 @pytest.fixture(scope="module")
@@ -239,12 +243,8 @@ def test_signed_agent_survives_fuzz_and_refuses_what_signing_must(
     assert harness.upload(MISSION) == mavlink.MAV_MISSION_ACCEPTED
     (address,) = harness.conn.clients
     harness.conn.port.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4 << 20)
-    sock, send = udp_sender(address)
     fuzzer = Fuzzer(SEED + 6, protect=[AGENT], key=key)
-    try:
-        report = fuzzer.run(send, 2000, 6.0, agent_invalid, pace_every=10, pace_s=0.005)
-    finally:
-        sock.close()
+    report = _fuzz_agent(address, fuzzer, 2000, 6.0)
     print(report.line("modquad-agent, signed"))
     replies = drain(harness)
     print(f"  the agent answered with {replies} messages")
