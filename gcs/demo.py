@@ -392,8 +392,13 @@ def run_demo(
                 view.watch_assembly(assembly)
             if recording is not None:
                 log(f"modquad-gcs demo: recording {recording} (modquad-gcs replay {log_dir})")
-            if on_step is not None:
-                assembly.on_step = lambda k: on_step(run, k)
+
+            def step_started(k: int) -> None:
+                observer.mark_assembly_start()
+                if on_step is not None:
+                    on_step(run, k)
+
+            assembly.on_step = step_started
             outputs = RunOutputs(
                 shape_name=options.shape,
                 report=options.report,

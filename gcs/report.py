@@ -6,9 +6,16 @@ report come from there, never from the vehicles' own estimates. Without a simula
 fleet) those fields are left empty.
 
 report.json: {"success", "shape", "n", "algorithm", "docking_steps", "final_cells": [[x, y]...],
-"sim_time_s", "wall_time_s", "total_distance_m", "planned_distance_m", "dockings": [{"step",
-"docking", "waiting",
+"sim_time_s", "wall_time_s", "assembly_sim_time_s", "assembly_wall_time_s", "simulator",
+"total_distance_m", "planned_distance_m", "dockings": [{"step", "docking", "waiting",
 "lateral_error_mm", "yaw_error_deg", "time_s"}], "failures": [...], "message"}.
+
+`sim_time_s` runs from the observer's first snapshot (the agents' start-up included);
+`assembly_sim_time_s` / `assembly_wall_time_s` from the first step's start to the end: the
+figures to compare between speeds. `simulator`: the paced clock's figures from the last snapshot
+(sitl_mock/sim.py `_snapshot_extra`): {"speed_target", "rtf" (simulated / wall time over the
+assembly), "waited_s" (wall time the world stood for docking cameras), "waited_on" (the modules
+it waited for most, seconds each), "dropped" (cameras given up after the grace period)}.
 
 `total_distance_m` is what the modules flew, from the simulator's true poses: the horizontal
 path length of every module over the run (climbs and descents left out, as in the plan's
@@ -27,6 +34,7 @@ import math
 import os
 import tempfile
 import threading
+import time
 from pathlib import Path
 from typing import Any
 
@@ -65,6 +73,7 @@ class WorldObserver:
         self.snapshot: WorldSnapshot | None = None
         self.events: list[dict[str, Any]] = []
         self.first_t: float | None = None
+        self.assembly_start: tuple[float, float] | None = None  # (world time, wall time)
         self.odometer = Odometer()
         self._lock = threading.Lock()
         self._subs = [
@@ -82,6 +91,12 @@ class WorldObserver:
             if self.first_t is None:
                 self.first_t = snap.t
             self.odometer.update(snap)
+
+    def mark_assembly_start(self) -> None:
+        """The assembly's first step starts now (kept once: later calls change nothing)."""
+        with self._lock:
+            if self.assembly_start is None and self.snapshot is not None:
+                self.assembly_start = (self.snapshot.t, time.monotonic())
 
     def flown_m(self) -> dict[int, float]:
         """Horizontal distance each module has flown so far (metres, by module id)."""
@@ -166,6 +181,11 @@ def build_report(
     if snapshot is not None and observer is not None and observer.first_t is not None:
         sim_time = round(snapshot.t - observer.first_t, 3)
     success = state.success and (structure_ok is not False)
+    assembly_sim = assembly_wall = None
+    if snapshot is not None and observer is not None and observer.assembly_start is not None:
+        t0, wall0 = observer.assembly_start
+        assembly_sim = round(snapshot.t - t0, 3)
+        assembly_wall = round(time.monotonic() - wall0, 3)
     return {
         "success": bool(success),
         "shape": shape_name,
@@ -176,6 +196,9 @@ def build_report(
         "final_structure_matches": structure_ok,
         "sim_time_s": sim_time,
         "wall_time_s": round(wall_time_s, 3),
+        "assembly_sim_time_s": assembly_sim,
+        "assembly_wall_time_s": assembly_wall,
+        "simulator": _simulator_figures(snapshot, assembly_sim, assembly_wall),
         "total_distance_m": _flown_total(observer, vehicles, flown_before or {}),
         "planned_distance_m": plan.metrics.get("total_distance_m") if plan else None,
         "assignment": {str(k): v for k, v in sorted(state.assignment.items())},
@@ -183,6 +206,22 @@ def build_report(
         "failures": [f.to_dict() for f in state.failures],
         "collisions": _collisions(observer),
         "message": state.message,
+    }
+
+
+def _simulator_figures(
+    snapshot: WorldSnapshot | None, sim_s: float | None, wall_s: float | None
+) -> dict[str, Any] | None:
+    if snapshot is None:
+        return None
+    extra = snapshot.extra
+    pacing = extra.get("pacing") or {}
+    return {
+        "speed_target": extra.get("speed_target"),
+        "rtf": round(sim_s / wall_s, 3) if sim_s is not None and wall_s else None,
+        "waited_s": pacing.get("waited_s"),
+        "waited_on": pacing.get("waited_on"),
+        "dropped": pacing.get("dropped"),
     }
 
 

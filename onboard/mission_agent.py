@@ -23,10 +23,10 @@ from onboard.docking import DockStatus
 from onboard.failsafe import FailsafeDriver, config_from_args
 from onboard.flight_phases import PhaseFailed
 from onboard.gcs_link import GcsLink, parse_gcs_url
+from onboard.interfaces.clocks import Deadline
 from onboard.interfaces.enums import ABORT_COMMAND
 from onboard.interfaces.phases import (
     NO_SEQ,
-    WALL_TIMEOUT_FACTOR,
     AgentStatus,
     Dock,
     DockedInto,
@@ -213,19 +213,16 @@ class Agent(DockPhase):
         return simulated or time.monotonic
 
     async def _within(self, work: Any, timeout_s: float) -> None:
-        """Await `work`; TimeoutError after `timeout_s` on the phase clock, or after
-        WALL_TIMEOUT_FACTOR times that in wall time (a simulator that stopped)."""
+        """Await `work`; TimeoutError once `timeout_s` has passed on the phase clock and on
+        the wall clock (onboard/interfaces/clocks.py Deadline)."""
         task = asyncio.ensure_future(work)
-        clock = self._phase_clock()
-        start, wall_start = clock(), time.monotonic()
+        deadline = Deadline(timeout_s, self._phase_clock())
         try:
             while True:
                 done, _ = await asyncio.wait({task}, timeout=min(0.5, timeout_s))
                 if done:
                     return task.result()
-                if clock() - start > timeout_s or (
-                    time.monotonic() - wall_start > WALL_TIMEOUT_FACTOR * timeout_s
-                ):
+                if deadline.expired():
                     raise TimeoutError
         finally:
             if not task.done():

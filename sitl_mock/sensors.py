@@ -4,7 +4,10 @@
 default latch sensor with --zenoh.
 
 - `SimFrameSource`: the module's rendered front camera (sitl_mock/camera.py SimCamera) on the
-  simulator's world truth (Zenoh WORLD_KEY), stamped with the snapshot's simulated time.
+  simulator's world truth (Zenoh WORLD_KEY), stamped with the snapshot's simulated time. While
+  started it paces the simulator's clock (sitl_mock/pacing.py): each read reports the frame the
+  agent has acted on. MODQUAD_SIM_FRAME_DELAY_S (seconds, default 0) makes each frame that much
+  later in wall time: a slow onboard computer, for testing the pacing.
 - `SimLatchSensor`: the simulator's latch states (Zenoh `modquad/sim/latch/<id>`, sent on change
   and every second, sitl_mock/world_publisher.py), stamped with the simulated time.
 """
@@ -13,16 +16,22 @@ from __future__ import annotations
 
 import json
 import math
+import os
 import threading
+import time
 from collections.abc import Callable
 from typing import Any
+
+import cv2
 
 from onboard.interfaces.calibration import CameraCalibration
 from onboard.interfaces.enums import latch_key
 from onboard.interfaces.faces import Face
 from onboard.interfaces.sensors import Clock, Frame, LatchState, SensorContext
 from sitl_mock.camera import SimCamera, SnapshotSource, ZenohWorldSource
+from sitl_mock.pacing import PaceReporter
 
+FRAME_DELAY_ENV = "MODQUAD_SIM_FRAME_DELAY_S"
 NEEDS_ZENOH = "--camera sim needs --zenoh (the simulator's world state)"
 
 
@@ -42,11 +51,15 @@ class SimFrameSource:
         open_world: Callable[[], SnapshotSource],
         calibration: CameraCalibration | None = None,
         paced: bool = True,
+        reporter: PaceReporter | None = None,
+        frame_delay_s: float = 0.0,
     ) -> None:
         self.module_id = module_id
         self._open_world = open_world
         self._calibration = calibration
         self._paced = paced
+        self._reporter = reporter
+        self._frame_delay_s = frame_delay_s
         self._camera: SimCamera | None = None
         self._seen_s = -math.inf  # the newest snapshot time handed out
 
@@ -58,22 +71,35 @@ class SimFrameSource:
 
     def read(self) -> Frame | None:
         camera = self._camera
-        if camera is None or not camera.grab():
+        if camera is None:
+            return None
+        if self._reporter is not None:  # asking again: the agent is done with the last frame
+            seen = self._seen_s if math.isfinite(self._seen_s) else None
+            self._reporter.acted(seen, 1.0 / camera.get(cv2.CAP_PROP_FPS))
+        if not camera.grab():
             return None
         stamp_s = camera.get(0) / 1000.0  # 0 = cv2.CAP_PROP_POS_MSEC: the snapshot's time
         if stamp_s <= self._seen_s:
             return None
         self._seen_s = stamp_s
         ok, image = camera.retrieve()
+        if self._frame_delay_s > 0:
+            time.sleep(self._frame_delay_s)
         return Frame(image, stamp_s) if ok else None
 
     def stop(self) -> None:
         camera, self._camera = self._camera, None
         if camera is not None:
             camera.release()
+            if self._reporter is not None:
+                self._reporter.release()
+        self._seen_s = -math.inf
 
     def close(self) -> None:
         self.stop()
+        if self._reporter is not None:
+            self._reporter.close()
+            self._reporter = None
 
 
 class SimLatchSensor:
@@ -115,7 +141,24 @@ def open_sim_camera(context: SensorContext) -> SimFrameSource:
     session = context.zenoh
     if session is None:
         raise ValueError(NEEDS_ZENOH)
-    return SimFrameSource(context.module_id, lambda: ZenohWorldSource(session), context.calibration)
+    return SimFrameSource(
+        context.module_id,
+        lambda: ZenohWorldSource(session),
+        context.calibration,
+        reporter=PaceReporter(session, context.module_id),
+        frame_delay_s=_frame_delay_s(),
+    )
+
+
+def _frame_delay_s() -> float:
+    text = os.environ.get(FRAME_DELAY_ENV, "0")
+    try:
+        delay = float(text)
+    except ValueError:
+        raise ValueError(f"{FRAME_DELAY_ENV}={text!r}: not a number of seconds") from None
+    if not (math.isfinite(delay) and 0 <= delay <= 10):
+        raise ValueError(f"{FRAME_DELAY_ENV}={text!r}: must be 0..10 s")
+    return delay
 
 
 def open_sim_latch_sensor(context: SensorContext) -> SimLatchSensor:

@@ -11,6 +11,10 @@ has system id ((i - 1) mod 240) + 1 and sends its GCS link to gcs-port + (i - 1)
 One thread: a selector over all sockets, physics at a fixed sim step, the autopilots' control
 at CONTROL_HZ sim time, telemetry scheduled per message on wall time.
 
+The clock is paced (sitl_mock/pacing.py): with --zenoh the world never runs more than one camera
+period ahead of the slowest docking camera that reports to it, and `--speed` is a ceiling
+(`--speed max`: none), so a flight is the same whatever the machine's load or the speed asked.
+
 --key FILE (a fleet key, onboard/interfaces/signing.py): the ground-station links sign and accept only
 signed frames, with link id = the ground-station link number + 1 (vehicle i: (i - 1) // 240 + 1,
 the block its GCS port serves), so a frame is valid on its own link only. The offboard links stay unsigned: they stand for the vehicle's local link to its
@@ -40,6 +44,7 @@ from onboard.interfaces.zenoh_session import error_reason
 from sitl_mock.autopilot import Autopilot
 from sitl_mock.gps import DEFAULT_COMMON_FRACTION
 from sitl_mock.links import UdpLink
+from sitl_mock.pacing import DEFAULT_GRACE_S, Pacer
 from sitl_mock.world import World
 
 READY_PREFIX = "modquad-sitl: ready"
@@ -51,6 +56,13 @@ RTF_REPORT_S = 5.0  # a stderr line this often
 RTF_WINDOW_S = 1.0  # the achieved real-time factor is measured over this much wall time
 MAX_CATCH_UP_S = 1.0  # sim lagging further behind than this is given up (RTF drops below K)
 MAX_STEP_BURST_S = 0.02  # wall time spent stepping physics before sockets are served again
+HOLD_EPS_S = 1e-6  # world times this close count as equal (sums of float physics steps)
+MAX_SPEED = "max"  # --speed max: no ceiling while docking cameras pace the world
+# ... and this one while none does: the agents' GPS staging loops (20 Hz of wall time on GPS
+# telemetry sent at wall-clock rates) and the client protocols (MAVSDK, the ground station) run on
+# wall time; much faster, a staging loop sees its vehicle move too far between its looks (t5 at
+# 13x flew 797 m instead of 14 m).
+MAX_UNPACED_SPEED = 4.0
 
 
 class CliError(Exception):
@@ -68,11 +80,44 @@ class _Parser(argparse.ArgumentParser):
         return super()._get_values(action, arg_strings)
 
 
+def speed_argument(text: str) -> float:
+    """--speed: a positive real-time factor, or `max` (infinite: as fast as pacing allows)."""
+    if text.strip().lower() == MAX_SPEED:
+        return math.inf
+    try:
+        speed = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r}: a number > 0 or 'max'") from None
+    if not (speed > 0 and math.isfinite(speed)):
+        raise argparse.ArgumentTypeError(f"{text!r}: a number > 0 or 'max'")
+    return speed
+
+
+def speed_text(speed: float) -> str:
+    return MAX_SPEED if math.isinf(speed) else f"{speed:g}"
+
+
 def add_world_arguments(parser: argparse.ArgumentParser) -> None:
     """The simulated world's options a demo passes on (`modquad-gcs demo` declares them with
     this too, so each is declared once): pace, seed, GPS error, wind."""
     parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--speed", type=float, default=1.0, help="sim time / wall time target")
+    parser.add_argument(
+        "--speed",
+        type=speed_argument,
+        default=1.0,
+        help="the most sim time per wall second (a ceiling: docking cameras pace the clock); "
+        "'max': as fast as they allow",
+    )
+    parser.add_argument(
+        "--pace-grace",
+        type=float,
+        default=DEFAULT_GRACE_S,
+        metavar="SECONDS",
+        help="wall time a docking camera that stopped reporting still holds the clock",
+    )
+    parser.add_argument(
+        "--no-pacing", action="store_true", help="run on wall time x --speed, whoever lags"
+    )
     parser.add_argument("--gps-noise", type=float, default=1.0, metavar="SIGMA_M")
     parser.add_argument(
         "--gps-common",
@@ -120,6 +165,8 @@ class Options:
     spacing: float = 2.0
     seed: int = 0
     speed: float = 1.0
+    pace_grace: float = DEFAULT_GRACE_S
+    no_pacing: bool = False
     gps_noise: float = 1.0
     gps_common: float = DEFAULT_COMMON_FRACTION
     no_wind: bool = False
@@ -140,6 +187,8 @@ class Options:
             flag = "--" + f.name.replace("_", "-")
             if value is True:
                 out.append(flag)
+            elif f.name == "speed":
+                out += [flag, speed_text(value)]
             elif value is not None and value is not False:
                 out += [flag, str(value)]
         return out
@@ -169,8 +218,10 @@ def system_id_of(index: int) -> int:
 def validate(o: Options) -> None:
     if not 1 <= o.vehicles <= 5000:
         raise CliError(f"--vehicles must be 1..5000, got {o.vehicles}")
-    if not (o.speed > 0 and math.isfinite(o.speed)):
-        raise CliError(f"--speed must be > 0, got {o.speed}")
+    if not o.speed > 0:  # also false for NaN; infinite is --speed max
+        raise CliError(f"--speed must be > 0 or max, got {o.speed}")
+    if not (math.isfinite(o.pace_grace) and o.pace_grace > 0):
+        raise CliError(f"--pace-grace must be a number of seconds > 0, got {o.pace_grace}")
     # NaN passes every comparison test for "too small": finiteness first.
     if not (math.isfinite(o.spacing) and o.spacing > MODULE_WIDTH_M):
         raise CliError(
@@ -241,6 +292,8 @@ class Simulator:
         self._stop = False
         self._wall_start = time.monotonic()
         self._publisher: Any = None
+        self.pacer: Pacer | None = None
+        self._published_t = -math.inf  # the world time of the last snapshot sent
         self.key: FleetKey | None = load_key(options.key) if options.key else None
         # One signing time for every vehicle's link, stored beside the key file.
         self.signing_clock = SigningClock.for_key(self.key) if self.key is not None else None
@@ -277,6 +330,9 @@ class Simulator:
         self._stop = True
 
     def close(self) -> None:
+        if self.pacer is not None:
+            self.selector.unregister(self.pacer.wakeup)
+            self.pacer.close()
         if self._publisher is not None:
             self._publisher.close()
         for autopilot in self.autopilots:
@@ -292,28 +348,54 @@ class Simulator:
         o = self.options
         if (o.zenoh or o.zenoh_connect) and not o.light:
             self._publisher = _open_publisher(self.world, o.zenoh, o.zenoh_connect)
+            if not o.no_pacing:
+                self.pacer = Pacer(self._publisher.session, o.vehicles, o.pace_grace, log=_log_line)
+                self.selector.register(self.pacer.wakeup, selectors.EVENT_READ, None)
 
     def run(self, ready: bool = True) -> None:
-        o = self.options
         if ready:
             print(self.ready_line(), flush=True)
         wall0 = self._wall_start = time.monotonic()
         sim0 = self.world.t
         window_wall, window_sim, last_report = wall0, sim0, wall0
+        held_since: float | None = None  # wall time the world began standing at a camera's hold
+        speed = self._speed_now()
         steps = 0
         while not self._stop:
             now = time.monotonic()
-            sim_target = sim0 + (now - wall0) * o.speed
-            next_step_wall = wall0 + (self.world.t + self.physics_dt - sim0) / o.speed
+            hold = self._hold()
+            if self.world.t >= hold - HOLD_EPS_S:
+                next_step_wall = math.inf  # held: a camera's report wakes the poll
+            elif math.isinf(speed):
+                next_step_wall = now
+            else:
+                next_step_wall = wall0 + (self.world.t + self.physics_dt - sim0) / speed
             due = min(next_step_wall, self._next_telemetry_due())
             self._poll_sockets(max(0.0, min(due - now, 0.05)))
             now = time.monotonic()
-            sim_target = sim0 + (now - wall0) * o.speed
-            if sim_target - self.world.t > MAX_CATCH_UP_S * max(1.0, o.speed):
+            hold = self._hold()
+            if self._speed_now() != speed:  # --speed max: cameras began or ended pacing
+                speed = self._speed_now()
+                wall0, sim0 = now, self.world.t
+            sim_target = math.inf if math.isinf(speed) else sim0 + (now - wall0) * speed
+            if self.world.t >= hold - HOLD_EPS_S and sim_target >= self.world.t + self.physics_dt:
+                # Standing for a camera: no debt builds up meanwhile, and the wait is counted.
+                if held_since is not None and self.pacer is not None:
+                    self.pacer.note_wait(now - held_since)
+                held_since = now
+                wall0, sim0 = now, self.world.t
+                sim_target = sim0
+            else:
+                held_since = None
+            if sim_target - self.world.t > MAX_CATCH_UP_S * max(1.0, speed):
                 wall0, sim0 = now, self.world.t  # too far behind: give the debt up
                 sim_target = sim0
             burst_end = now + MAX_STEP_BURST_S
-            while self.world.t + self.physics_dt <= sim_target + 1e-9 and not self._stop:
+            while (
+                self.world.t + self.physics_dt <= sim_target + 1e-9
+                and self.world.t < hold - HOLD_EPS_S
+                and not self._stop
+            ):
                 self._step_physics()
                 steps += 1
                 if steps % self.control_every == 0:
@@ -321,14 +403,36 @@ class Simulator:
                 if time.monotonic() > burst_end:
                     break  # serve sockets and telemetry between bursts of catching up
             self._run_telemetry(time.monotonic())
-            if self._publisher is not None and self._publisher.due():
-                self._publisher.publish(extra=self._snapshot_extra())
+            self._publish(hold)
             if now - window_wall >= RTF_WINDOW_S:
                 self.rtf = (self.world.t - window_sim) / (now - window_wall)
                 window_wall, window_sim = now, self.world.t
             if now - last_report >= RTF_REPORT_S:
                 last_report = now
                 self._report_rtf()
+
+    def _speed_now(self) -> float:
+        """The ceiling on the real-time factor now: --speed, or for `max` none while a docking
+        camera paces the world and MAX_UNPACED_SPEED while none does."""
+        speed = self.options.speed
+        if math.isinf(speed) and (self.pacer is None or not self.pacer.holding):
+            return MAX_UNPACED_SPEED
+        return speed
+
+    def _hold(self) -> float:
+        """The world time the docking cameras let the world reach (infinite: no limit)."""
+        return math.inf if self.pacer is None else self.pacer.hold(self.world.t)
+
+    def _publish(self, hold: float) -> None:
+        """The snapshot at the publisher's wall rate, and at once when the world reached a
+        camera's next frame (that camera is waiting for it)."""
+        publisher = self._publisher
+        if publisher is None:
+            return
+        at_hold = self.world.t >= hold - HOLD_EPS_S and self.world.t > self._published_t
+        if at_hold or publisher.due():
+            publisher.publish(extra=self._snapshot_extra(), force=at_hold)
+            self._published_t = self.world.t
 
     def ready_line(self) -> str:
         o = self.options
@@ -343,14 +447,30 @@ class Simulator:
         return ", ".join(parts)
 
     def _report_rtf(self) -> None:
-        o = self.options
-        print(
-            f"modquad-sitl: t={self.world.t:.2f} s wall={time.monotonic() - self._wall_start:.2f} s "
-            f"rtf={self.rtf:.2f} "
-            f"(target {o.speed:g}) vehicles={o.vehicles}{self._signing_report()}",
-            file=sys.stderr,
-            flush=True,
+        _log_line(
+            f"t={self.world.t:.2f} s wall={time.monotonic() - self._wall_start:.2f} s "
+            f"{self._pace_report()} vehicles={self.options.vehicles}{self._signing_report()}"
         )
+
+    def _pace_report(self) -> str:
+        """`rtf=0.84 (target 4), waited 3.2 s for cameras (module 2 3.2 s)`."""
+        text = f"rtf={self.rtf:.2f} (target {speed_text(self.options.speed)})"
+        if self.pacer is not None:
+            text += f", {self.pacer.summary()}"
+        return text
+
+    def summary_line(self) -> str:
+        """What the run achieved, printed when it stops: simulated and wall time, the average
+        real-time factor, and how long the world waited for cameras."""
+        wall = time.monotonic() - self._wall_start
+        rtf = self.world.t / wall if wall > 0 else 0.0
+        text = (
+            f"stopped: t={self.world.t:.2f} s in wall {wall:.2f} s, rtf {rtf:.2f} "
+            f"(target {speed_text(self.options.speed)})"
+        )
+        if self.pacer is not None:
+            text += f", {self.pacer.summary()}"
+        return text
 
     def _signing_report(self) -> str:
         if self.key is None:
@@ -388,6 +508,10 @@ class Simulator:
     def _poll_sockets(self, timeout: float) -> None:
         now = time.monotonic()
         for key, _ in self.selector.select(timeout):
+            if key.data is None:  # the pacer's wake-up: a camera reported
+                assert self.pacer is not None
+                self.pacer.drain_wakeup()
+                continue
             autopilot, state = key.data
             messages = state.link.receive()
             if messages:
@@ -402,7 +526,14 @@ class Simulator:
             self._publisher.publish_events(events)
 
     def _snapshot_extra(self) -> dict[str, Any]:
-        return {"rtf": round(self.rtf, 3), "speed_target": self.options.speed}
+        extra: dict[str, Any] = {
+            "rtf": round(self.rtf, 3),
+            "speed_target": speed_text(self.options.speed),
+            "wall_s": round(time.monotonic() - self._wall_start, 3),
+        }
+        if self.pacer is not None:
+            extra["pacing"] = self.pacer.stats()
+        return extra
 
     def _control(self, now: float) -> None:
         dt = self.physics_dt * self.control_every
@@ -431,6 +562,10 @@ def _open_publisher(world: World, listen: str | None, connect: str | None) -> An
     return WorldPublisher(
         world, listen=[listen] if listen else None, connect=[connect] if connect else None
     )
+
+
+def _log_line(text: str) -> None:
+    print(f"modquad-sitl: {text}", file=sys.stderr, flush=True)
 
 
 def _raise_fd_limit(needed: int) -> None:
@@ -466,8 +601,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         simulator.run()
     finally:
+        summary = simulator.summary_line()
         simulator.close()
-    print("modquad-sitl: stopped", file=sys.stderr, flush=True)
+    _log_line(summary)
     return 0
 
 

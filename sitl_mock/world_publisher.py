@@ -95,11 +95,16 @@ class WorldPublisher:
         return self._clock() >= self._next_publish
 
     def publish(
-        self, snapshot: WorldSnapshot | None = None, *, extra: dict[str, Any] | None = None
+        self,
+        snapshot: WorldSnapshot | None = None,
+        *,
+        extra: dict[str, Any] | None = None,
+        force: bool = False,
     ) -> bool:
-        """Send a snapshot (and changed latch states) unless rate-limited; True if sent."""
+        """Send a snapshot (and changed latch states) unless rate-limited; True if sent.
+        `force`: whatever the rate (a paced camera is waiting for this world time)."""
         now = self._clock()
-        if now < self._next_publish:
+        if now < self._next_publish and not force:
             return False
         if snapshot is None:
             if self._world is None:

@@ -2,7 +2,9 @@
 real time, and a phase must get as much simulated time as at full speed (hourglass41 failed
 a STAGE after 120 wall seconds and a DOCK after 360 at 0.1-0.4x real time). The clock is the
 latch sensor's sim-time stamp; without one (hardware without it, or no sample yet) it is the
-monotonic clock; a simulator that stopped still times out, after 5x the timeout in wall time.
+monotonic clock; a phase ends only when both clocks had the timeout (a simulator at --speed max
+does not rush the agent's wall-clock work); a simulator that stopped still times out, after 5x
+the timeout in wall time.
 """
 
 from __future__ import annotations
@@ -79,10 +81,13 @@ def test_a_slow_simulator_gives_the_phase_its_simulated_time(agent: Agent) -> No
     assert not timed_out and took >= 1.0
 
 
-def test_a_fast_simulator_ends_the_phase_on_its_own_clock(agent: Agent) -> None:
-    # sim at 10x: a 3 s timeout is reached after ~0.3 wall seconds
-    timed_out, took = _timed(agent, seconds=10.0, timeout_s=3.0, tick=0.5)
-    assert timed_out and took < 2.0
+def test_a_fast_simulator_ends_the_phase_once_the_wall_clock_had_its_time_too(
+    agent: Agent,
+) -> None:
+    # sim at 10x (--speed max): the simulated 0.5 s pass after ~0.05 wall seconds, but the
+    # agent's own wall-clock work (MAVSDK's commands, its loops) gets the 0.5 s as well
+    timed_out, took = _timed(agent, seconds=10.0, timeout_s=0.5, tick=0.5)
+    assert timed_out and 0.5 <= took < 2.0
 
 
 def test_a_stopped_simulator_still_times_out_on_the_wall_clock(agent: Agent) -> None:

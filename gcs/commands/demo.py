@@ -140,6 +140,7 @@ def run(args: argparse.Namespace) -> int:
         f"{report['docking_steps']} docking steps, wall {report['wall_time_s']:.1f} s, "
         f"sim {report['sim_time_s']} s; report {args.report}"
     )
+    print(f"modquad-gcs demo: {pace_summary(report)}")
     again = report.get("reconfiguration")
     if again is not None:
         print(f"modquad-gcs demo: reconfiguration into {args.reconfigure_to}: "
@@ -155,3 +156,25 @@ def _check_reconfiguration(shape: str, target: str) -> None:
         raise InputError(
             f"--reconfigure-to {target}: {target_size} modules, but {shape} has {size}"
         )
+
+
+def pace_summary(report: dict) -> str:
+    """`assembly: sim 93.1 s in wall 120.4 s, rtf 0.77 (target max); waited 30.2 s for cameras
+    (most on module 4 12.0 s)`."""
+    sim, wall = report.get("assembly_sim_time_s"), report.get("assembly_wall_time_s")
+    figures = report.get("simulator") or {}
+    if sim is None or wall is None:
+        return "assembly: no simulator figures"
+    text = (
+        f"assembly: sim {sim:.1f} s in wall {wall:.1f} s, rtf {figures.get('rtf') or 0:.2f} "
+        f"(target {figures.get('speed_target')})"
+    )
+    waited, on = figures.get("waited_s"), figures.get("waited_on") or {}
+    if waited is not None:
+        text += f"; waited {waited:.1f} s for cameras"
+        if on:
+            module, seconds = next(iter(on.items()))
+            text += f" (most on module {module} {seconds:.1f} s)"
+    if figures.get("dropped"):
+        text += f"; gave up waiting for modules {figures['dropped']}"
+    return text

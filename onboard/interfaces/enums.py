@@ -94,6 +94,10 @@ CALIBRATION_KEY = f"{SIM_KEY_PREFIX}/calibration"  # camera + tag calibration JS
 # The simulated latch sensor of module <id>: {"id", "t", "faces": {face: module or null},
 # "master", "structure"} (sitl_mock/world_publisher.py sends it, sitl_mock/sensors.py reads it).
 LATCH_KEY_FORMAT = SIM_KEY_PREFIX + "/latch/{id}"
+# A simulated camera in use reports the frame its agent has acted on: {"t", "period"} or
+# {"release": true} (sitl_mock/pacing.py; the simulator's clock waits for the slowest).
+PACE_KEY_FORMAT = SIM_KEY_PREFIX + "/pace/{id}"
+PACE_KEY_ALL = SIM_KEY_PREFIX + "/pace/*"
 AGENT_STATE_KEY_FORMAT = "modquad/agent/{id}/state"  # onboard/state_publisher.py
 FAILSAFE_KEY_FORMAT = "modquad/agent/{id}/failsafe"  # onboard/failsafe.py
 # A docking agent's camera frame (JPEG) with its detection (onboard/camera_publisher.py)
@@ -104,6 +108,10 @@ FLEET_EVENTS_KEY = "modquad/gcs/events"  # gcs/state_publisher.py: one fleet eve
 
 def latch_key(module_id: int) -> str:
     return LATCH_KEY_FORMAT.format(id=module_id)
+
+
+def pace_key(module_id: int) -> str:
+    return PACE_KEY_FORMAT.format(id=module_id)
 
 
 def state_key(module_id: int) -> str:
