@@ -1,5 +1,6 @@
 """Failsafes: offboard setpoints lost (COM_OF_LOSS_T, COM_OBL_RC_ACT) and the ground-station
-data link lost (heartbeats older than COM_DL_LOSS_T, NAV_DLL_ACT). Both timers run on wall time.
+data link lost (heartbeats older than COM_DL_LOSS_T, NAV_DLL_ACT). Both fire only when the
+stream has been silent for the timeout on both the simulated and the wall clock (silence.py).
 
 The battery never triggers one here: it stops at a floor (sensors.py); a low battery only
 refuses arming (BAT_LOW_THR, `Commander.prearm_failure`).
@@ -11,6 +12,7 @@ from typing import TYPE_CHECKING
 
 from pymavlink.dialects.v20 import common as mavlink
 
+from sitl_mock.autopilot.silence import LastHeard
 from sitl_mock.autopilot.wire import Mode
 
 if TYPE_CHECKING:
@@ -32,12 +34,14 @@ class Failsafe:
 
     def __init__(self, vehicle: Autopilot) -> None:
         self.vehicle = vehicle
-        self.gcs_last_heartbeat: float | None = None  # wall time; None: no GCS heard yet
+        self.gcs_last_heartbeat: LastHeard | None = None  # None: no GCS heard yet
         self._datalink_lost = False
 
     def on_heartbeat(self, state: LinkState, message: Message, now: float) -> None:
         if message.type == mavlink.MAV_TYPE_GCS:
-            self.gcs_last_heartbeat = now
+            if self.gcs_last_heartbeat is None:
+                self.gcs_last_heartbeat = LastHeard()
+            self.gcs_last_heartbeat.heard(now, self.vehicle.world.t)
             if self._datalink_lost:
                 self._datalink_lost = False
                 self.vehicle.notify("Data link regained")
@@ -46,8 +50,7 @@ class Failsafe:
         vehicle = self.vehicle
         if vehicle.mode is not Mode.OFFBOARD or not vehicle.armed:
             return
-        timeout = vehicle.params["COM_OF_LOSS_T"]
-        if now - vehicle.offboard.last_setpoint_at <= timeout:
+        if not vehicle.offboard.lost(now):
             return
         action = int(vehicle.params["COM_OBL_RC_ACT"])
         vehicle.notify("Failsafe activated: offboard signal lost", mavlink.MAV_SEVERITY_WARNING)
@@ -56,9 +59,10 @@ class Failsafe:
     def update_datalink_loss(self, now: float) -> None:
         vehicle = self.vehicle
         action = int(vehicle.params["NAV_DLL_ACT"])
-        if action == 0 or self.gcs_last_heartbeat is None or self._datalink_lost:
+        heard = self.gcs_last_heartbeat
+        if action == 0 or heard is None or self._datalink_lost:
             return
-        if now - self.gcs_last_heartbeat <= vehicle.params["COM_DL_LOSS_T"]:
+        if not heard.silent_for(vehicle.params["COM_DL_LOSS_T"], now, vehicle.world.t):
             return
         self._datalink_lost = True
         if vehicle.armed and not vehicle.landed():

@@ -27,10 +27,13 @@ if TYPE_CHECKING:
 Message = mavlink.MAVLink_message
 
 MISSION_MAX_ITEMS = 1000
+# Wall clock, not sim: the uploading client (MAVSDK, the ground station) times its own replies
+# on the wall clock; re-requesting on sim time would flood it at --speed max and stall the
+# upload while the paced world is held.
 MISSION_REREQUEST_S = 0.25  # PX4's retransmission timeout
 MISSION_MAX_RETRIES = 10
 MISSION_FINAL_ACK_REPEATS = 3
-MISSION_FINAL_ACK_SPACING_S = 0.1
+MISSION_FINAL_ACK_SPACING_S = 0.1  # wall clock, for the same reason
 SUPPORTED_MISSION_FRAMES = {
     mavlink.MAV_FRAME_GLOBAL,
     mavlink.MAV_FRAME_MISSION,

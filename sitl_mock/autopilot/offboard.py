@@ -1,8 +1,9 @@
 """Offboard control: SET_POSITION_TARGET_LOCAL_NED decoded into World setpoints, and echoed.
 
-The last setpoint is flown while the vehicle is armed in OFFBOARD; its wall-time age decides
-whether the stream counts as live (switching to OFFBOARD, arming in it) and, in
-`Failsafe`, when the offboard-loss failsafe fires.
+The last setpoint is flown while the vehicle is armed in OFFBOARD; how long the stream has been
+silent, on both the simulated and the wall clock (silence.py says why both), decides whether it
+counts as live (switching to OFFBOARD, arming in it) and, in `Failsafe`, when the offboard-loss
+failsafe fires.
 """
 
 from __future__ import annotations
@@ -13,6 +14,7 @@ from typing import TYPE_CHECKING
 from pymavlink.dialects.v20 import common as mavlink
 
 from sitl_mock.autopilot.frames import yaw_enu_to_ned, yaw_ned_to_enu
+from sitl_mock.autopilot.silence import LastHeard
 from sitl_mock.autopilot.wire import Mode
 from sitl_mock.world import MotionTarget
 
@@ -29,11 +31,17 @@ class Offboard:
     def __init__(self, vehicle: Autopilot) -> None:
         self.vehicle = vehicle
         self.setpoint: MotionTarget | None = None
-        self.last_setpoint_at = -math.inf  # wall time
+        self.last_setpoint = LastHeard()
 
     def streaming(self, now: float) -> bool:
-        """The last setpoint is at most max(COM_OF_LOSS_T, 0.5 s) old."""
-        return now - self.last_setpoint_at <= max(self.vehicle.params["COM_OF_LOSS_T"], 0.5)
+        """Setpoints arrived within max(COM_OF_LOSS_T, 0.5 s) on the sim or the wall clock."""
+        timeout = max(self.vehicle.params["COM_OF_LOSS_T"], 0.5)
+        return not self.last_setpoint.silent_for(timeout, now, self.vehicle.world.t)
+
+    def lost(self, now: float) -> bool:
+        """No setpoint for COM_OF_LOSS_T on both clocks: the offboard-loss failsafe's trigger."""
+        timeout = self.vehicle.params["COM_OF_LOSS_T"]
+        return self.last_setpoint.silent_for(timeout, now, self.vehicle.world.t)
 
     def on_position_target(self, state: LinkState, message: Message, now: float) -> None:
         target = self._decode(message)
@@ -41,7 +49,7 @@ class Offboard:
             return
         vehicle = self.vehicle
         self.setpoint = target
-        self.last_setpoint_at = now
+        self.last_setpoint.heard(now, vehicle.world.t)
         if vehicle.mode is Mode.OFFBOARD and vehicle.armed:
             vehicle.world.command(vehicle.vid, target)
 

@@ -1,8 +1,9 @@
 """Telemetry: the message streams of each link, their rates, and the vehicle-state messages.
 
 Each link streams PX4's default set at PX4's default rates for its kind (offboard API or ground
-station); SET_MESSAGE_INTERVAL changes a rate per link. Streams run on wall time; the messages'
-timestamps are sim time. Messages that belong to a service (MISSION_CURRENT, the echoed
+station); SET_MESSAGE_INTERVAL changes a rate per link. Streams run on wall time (a client
+protocol: clients size their buffers and link-loss timeouts for wall-clock rates, and at
+`--speed max` sim-time rates would flood them); the messages' timestamps are sim time. Messages that belong to a service (MISSION_CURRENT, the echoed
 POSITION_TARGET_LOCAL_NED) are built by that service; this module schedules them.
 """
 

@@ -17,9 +17,14 @@ Wire constants shared with the agent and the ground station are in wire.py. Ever
 reports about position comes from `World.estimate()` (GPS-based, noisy), never from the truth.
 
 Frames: the world is ENU; MAVLink local frames are NED with the origin at this vehicle's home
-(its first GPS position), like PX4 multi-vehicle SITL. Client-protocol timers (offboard loss,
-GCS link loss, mission retransmission) run on wall time because clients are wall-time programs;
-vehicle behaviour (auto-disarm, waypoint hold times, telemetry timestamps) runs on sim time.
+(its first GPS position), like PX4 multi-vehicle SITL.
+
+Clocks: vehicle behaviour (auto-disarm, waypoint hold times, battery, telemetry timestamps) runs
+on sim time (`world.t`). The loss failsafes (offboard setpoints, GCS heartbeats) watch
+wall-clock clients, so a stream counts as lost only after being silent on both clocks
+(silence.py). Client protocols stay on wall time (`now`, time.monotonic): mission
+retransmission and final-ACK spacing (mission.py) and telemetry scheduling (telemetry.py): the
+clients' own timeouts, which they answer, are wall-clock.
 """
 
 from __future__ import annotations
@@ -171,7 +176,8 @@ class Autopilot:
     # --- periodic work -----------------------------------------------------------------------
 
     def update(self, now: float, dt: float) -> None:
-        """Called after physics steps: vehicle behaviour (sim time) and protocol timers (wall)."""
+        """Called after physics steps (`now`: wall): vehicle behaviour on sim time, the loss
+        failsafes on both clocks, mission retransmission on wall time."""
         if self.home is None:
             est = self.estimate()
             if est.fix_type >= 3:
