@@ -28,6 +28,8 @@ from onboard.interfaces.enums import GCS_COMPONENT, GCS_SYSTEM_ID
 
 _log = logging.getLogger(__name__)
 
+# Wall clock, like every timer of this module: a command's answer comes from the receiver's
+# MAVLink stack, a program on its own wall clock, whatever pace the vehicles fly at.
 DEFAULT_ATTEMPTS = 5
 DEFAULT_INTERVAL_S = 0.5
 _ACK = mavlink.MAVLINK_MSG_ID_COMMAND_ACK

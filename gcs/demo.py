@@ -346,9 +346,7 @@ def run_demo(
             zenoh = f"tcp/127.0.0.1:{free_tcp_port()}"
             session.start()
             world = options.simulator
-            config = StagingConfig(
-                gps_sigma_m=max(world.gps_noise, 0.3), time_scale=world.time_scale
-            )
+            config = StagingConfig(gps_sigma_m=max(world.gps_noise, 0.3))
             simulator = replace(
                 start_layout(options.algorithm, config, world),
                 vehicles=n,
@@ -374,7 +372,7 @@ def run_demo(
                     trade=options.trade,
                     spares=options.spares,
                     config=config,
-                    step_timeout_s=options.step_timeout_s * world.time_scale,
+                    step_timeout_s=options.step_timeout_s,  # on the vehicle clock
                     # 41 agents importing OpenCV, MAVSDK and Zenoh on two busy cores take a while.
                     wait_timeout_s=60.0 + 4.0 * n,
                     silent_after_s=options.silent_after_s,

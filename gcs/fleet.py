@@ -16,6 +16,14 @@ its heartbeats for good, says so (a log line and an ``intake_stopped`` event) an
 data-link failsafe takes over.
 
 Time comes from an injectable clock (``time.monotonic`` by default) so tests can drive it.
+
+Two clocks. The wall clock (that injectable one) times what the vehicles' and agents' programs
+do on their own wall clocks: heartbeats (a vehicle lost after LOST_AFTER_S), command and upload
+retries, the intake's own loop. The *vehicle clock* (``Fleet.vehicle_time``, read through
+``VehicleTimer``) times how long the vehicles take to do something (an assembly step): it runs
+on the time_boot_ms of the autopilots' telemetry, which a real PX4 counts at real time and the
+simulator at its own pace (world time), so a step's timeout means as much flying on a
+simulator slowed down, held or run at ``--speed max`` as on a real fleet.
 """
 
 from __future__ import annotations
@@ -35,11 +43,21 @@ from gcs.link import LinkHub
 from gcs.tlog import TlogWriter
 from onboard.interfaces.datagram import FastHandler, MessageHandler, Peer
 from onboard.interfaces.enums import AGENT_COMPONENT, px4_mode_name
-from onboard.interfaces.phases import LATCH_NAMES, NO_SEQ, DockState, ModeWord, PhaseKind
+from onboard.interfaces.phases import (
+    LATCH_NAMES,
+    NO_SEQ,
+    WALL_TIMEOUT_FACTOR,
+    DockState,
+    ModeWord,
+    PhaseKind,
+)
 
 _log = logging.getLogger(__name__)
 
-LOST_AFTER_S = 3.0
+LOST_AFTER_S = 3.0  # wall clock: heartbeats are sent on the vehicles' wall clocks
+# A vehicle's time_boot_ms that goes back by more than this: it rebooted (or its clock
+# wrapped): it is aligned again. Less: a late datagram (links reorder), ignored.
+REBOOT_BACKSTEP_S = 1.0
 STATUSTEXT_CHUNK_CHARS = 50  # MAVLink STATUSTEXT.text; longer texts come in chunks (id != 0)
 SYSTEM_IDS = 256
 
@@ -59,10 +77,14 @@ def _wire_indices(message_type: type[mavlink.MAVLink_message], *names: str) -> t
 
 
 _GLOBAL_FIELDS = _wire_indices(
-    mavlink.MAVLink_global_position_int_message, "lat", "lon", "alt", "relative_alt"
+    mavlink.MAVLink_global_position_int_message, "time_boot_ms", "lat", "lon", "alt", "relative_alt"
 )
-_ATTITUDE_FIELDS = _wire_indices(mavlink.MAVLink_attitude_message, "roll", "pitch", "yaw")
-_LOCAL_FIELDS = _wire_indices(mavlink.MAVLink_local_position_ned_message, "x", "y", "z")
+_ATTITUDE_FIELDS = _wire_indices(
+    mavlink.MAVLink_attitude_message, "time_boot_ms", "roll", "pitch", "yaw"
+)
+_LOCAL_FIELDS = _wire_indices(
+    mavlink.MAVLink_local_position_ned_message, "time_boot_ms", "x", "y", "z"
+)
 
 
 def mode_name(autopilot: int, base_mode: int, custom_mode: int) -> str:
@@ -186,7 +208,8 @@ class Vehicle:
     lon: float | None = None
     alt_msl: float | None = None  # m
     relative_alt: float | None = None  # m
-    boot_s: float | None = None  # the autopilot's clock (GLOBAL_POSITION_INT time_boot_ms), s
+    boot_s: float | None = None  # the autopilot's clock (its telemetry's time_boot_ms), s
+    boot_offset: float = 0.0  # boot_s + boot_offset: this vehicle's reading of the fleet's clock
     local_ned: tuple[float, float, float] | None = None
     attitude: tuple[float, float, float] | None = None  # roll, pitch, yaw (rad)
     landed_state: int = 0
@@ -248,6 +271,8 @@ class Fleet:
         self.on_event = on_event
         self._by_link: list[list[Vehicle | None]] = []
         self._order: list[Vehicle] = []
+        # The vehicle clock (see the module doc), s; None until a vehicle reports its boot time.
+        self.vehicle_time: float | None = None
         self.undiscovered_messages = 0  # telemetry from systems not yet seen in a heartbeat
         self.invalid_heartbeats = 0  # HEARTBEATs with values no real system sends: ignored
         self._handlers: dict[int, Callable[[Vehicle, int, mavlink.MAVLink_message], None]] = {
@@ -282,6 +307,10 @@ class Fleet:
     def peer_of(self, link: int, system_id: int) -> Peer | None:
         vehicle = self.get(link, system_id)
         return vehicle.peer if vehicle else None
+
+    def timer(self) -> VehicleTimer:
+        """A timer started now on the vehicle clock (see VehicleTimer)."""
+        return VehicleTimer(self)
 
     # -- intake ----------------------------------------------------------------------------
 
@@ -354,7 +383,8 @@ class Fleet:
     ) -> None:
         v = self._note(link, peer, sysid, compid, seq)
         if v is not None and compid != AGENT_COMPONENT:
-            lat, lon, alt, rel = _GLOBAL_FIELDS
+            boot, lat, lon, alt, rel = _GLOBAL_FIELDS
+            self._boot_time(v, values[boot])
             v.lat = values[lat] * 1e-7
             v.lon = values[lon] * 1e-7
             v.alt_msl = values[alt] * 1e-3
@@ -365,7 +395,8 @@ class Fleet:
     ) -> None:
         v = self._note(link, peer, sysid, compid, seq)
         if v is not None and compid != AGENT_COMPONENT:
-            roll, pitch, yaw = _ATTITUDE_FIELDS
+            boot, roll, pitch, yaw = _ATTITUDE_FIELDS
+            self._boot_time(v, values[boot])
             v.attitude = (values[roll], values[pitch], values[yaw])
 
     def _fast_local_position(
@@ -373,7 +404,8 @@ class Fleet:
     ) -> None:
         v = self._note(link, peer, sysid, compid, seq)
         if v is not None and compid != AGENT_COMPONENT:
-            x, y, z = _LOCAL_FIELDS
+            boot, x, y, z = _LOCAL_FIELDS
+            self._boot_time(v, values[boot])
             v.local_ned = (values[x], values[y], values[z])
 
     def _discover(
@@ -434,13 +466,34 @@ class Fleet:
         v.lon = msg.lon * 1e-7
         v.alt_msl = msg.alt * 1e-3
         v.relative_alt = msg.relative_alt * 1e-3
-        v.boot_s = msg.time_boot_ms * 1e-3
+        self._boot_time(v, msg.time_boot_ms)
 
     def _local_position(self, v: Vehicle, compid: int, msg: mavlink.MAVLink_message) -> None:
         v.local_ned = (msg.x, msg.y, msg.z)
+        self._boot_time(v, msg.time_boot_ms)
 
     def _attitude(self, v: Vehicle, compid: int, msg: mavlink.MAVLink_message) -> None:
         v.attitude = (msg.roll, msg.pitch, msg.yaw)
+        self._boot_time(v, msg.time_boot_ms)
+
+    def _boot_time(self, v: Vehicle, time_boot_ms: int) -> None:
+        """Advance the vehicle clock by this vehicle's boot time. Each vehicle's boot time is
+        aligned with the clock when first seen (and after a reboot); the clock is the furthest
+        any vehicle has got, so one silent or rebooted vehicle does not stop it; it never goes
+        back."""
+        boot = time_boot_ms * 1e-3
+        last = v.boot_s
+        if last is not None and boot < last:
+            if boot >= last - REBOOT_BACKSTEP_S:
+                return  # a late datagram
+            last = None  # rebooted
+        v.boot_s = boot
+        clock = self.vehicle_time
+        if last is None:
+            v.boot_offset = 0.0 if clock is None else clock - boot
+        reading = boot + v.boot_offset
+        if clock is None or reading > clock:
+            self.vehicle_time = reading
 
     def _sys_status(self, v: Vehicle, compid: int, msg: mavlink.MAVLink_message) -> None:
         if msg.voltage_battery != 0xFFFF:
@@ -506,6 +559,27 @@ class Fleet:
     def _emit(self, kind: str, vehicle: Vehicle, detail: str = "") -> None:
         if self.on_event is not None:
             self.on_event(FleetEvent(kind, vehicle, detail))
+
+
+class VehicleTimer:
+    """Time since it started on the fleet's vehicle clock (`Fleet.vehicle_time`): how long the
+    vehicles have been flying. It also runs at 1 / WALL_TIMEOUT_FACTOR of wall time at least, as
+    the agents' phase timeouts do (onboard/mission_agent.py `_within`), so a simulator that
+    stopped still ends the wait; and on wall time alone while no vehicle reports a boot time."""
+
+    def __init__(self, fleet: Fleet) -> None:
+        self._fleet = fleet
+        self._wall_start = fleet.clock()
+        self._start = fleet.vehicle_time
+
+    def elapsed(self) -> float:
+        wall = self._fleet.clock() - self._wall_start
+        now = self._fleet.vehicle_time
+        if now is None:
+            return wall
+        if self._start is None:
+            self._start = now  # the first boot time came after the timer started
+        return max(now - self._start, wall / WALL_TIMEOUT_FACTOR)
 
 
 # -- running it: links + fleet + commands + logs in one intake thread -------------------------

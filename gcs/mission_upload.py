@@ -46,6 +46,8 @@ _MISSION_IDS = (
     mavlink.MAVLINK_MSG_ID_MISSION_COUNT,
     mavlink.MAVLINK_MSG_ID_MISSION_ITEM_INT,
 )
+# Wall clock: the mission protocol is between programs (the agent answers on its wall clock),
+# and a round trip takes network time, not flying time.
 REPLY_TIMEOUT_S = 0.5  # no answer this long: resend (a round trip is <= 0.3 s at 150 ms)
 MAX_RESENDS = 12  # silences in a row before the agent counts as gone
 VERIFY_ATTEMPTS = 3

@@ -18,7 +18,9 @@ from collections.abc import Mapping, Set
 from dataclasses import dataclass, field
 
 from gcs.staging import (
+    DOCK_TIMEOUT_S,
     EN,
+    STAGE_TIMEOUT_S,
     TRANSIT_LAYER_M,
     TRANSIT_LAYERS,
     TRANSIT_RADIUS_M,
@@ -183,7 +185,7 @@ def add_dock_steps(
                     altitude_m=altitude,
                     heading_deg=heading_deg(heading[a]),
                     acceptance_radius_m=radius,
-                    timeout_s=config.stage_timeout_s,
+                    timeout_s=STAGE_TIMEOUT_S,
                     barrier=not lead and n == 0,
                 )
                 for n, (altitude, radius) in enumerate(legs)
@@ -192,7 +194,7 @@ def add_dock_steps(
                 tag_module=assignment[b],
                 tag_face=face_towards(heading[b], d.opposite),
                 max_attempts=DOCK_ATTEMPTS,
-                timeout_s=config.dock_timeout_s,
+                timeout_s=DOCK_TIMEOUT_S,
                 barrier=not lead and not stages,
             )
             missions[a].add(key, "dock", *lead, *stages, dock)
@@ -202,7 +204,7 @@ def add_dock_steps(
                 DockedInto(
                     docking_master=assignment[a],
                     face=face_towards(heading[b], d.opposite),
-                    timeout_s=config.dock_timeout_s + config.stage_timeout_s,
+                    timeout_s=DOCK_TIMEOUT_S + STAGE_TIMEOUT_S,
                 ),
             )
             busy.update((a, b))
@@ -278,7 +280,7 @@ def _stage_phases(
         phases.append(
             Takeoff(
                 altitude_m=transit,
-                timeout_s=Takeoff.default_timeout_s * config.time_scale,
+                timeout_s=Takeoff.default_timeout_s,
                 barrier=True,
             )
         )
@@ -290,7 +292,7 @@ def _stage_phases(
                 altitude_m=altitude,
                 heading_deg=heading_deg(heading),
                 acceptance_radius_m=config.acceptance_radius_m if n else TRANSIT_RADIUS_M,
-                timeout_s=config.stage_timeout_s,
+                timeout_s=STAGE_TIMEOUT_S,
                 barrier=not takeoff and n == 0,
             )
         )

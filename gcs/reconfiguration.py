@@ -53,6 +53,7 @@ MIN_PLACE_TOLERANCE_M = 2.0
 # A docked member whose own takeoff has not "arrived" (its GPS altitude bias) still says TAKEOFF.
 FLYING = (mavlink.MAV_LANDED_STATE_IN_AIR, mavlink.MAV_LANDED_STATE_TAKEOFF)
 # The latch reports come at 1 Hz: unchanged for this long, the structure they give is read.
+# Wall clock: the agents send them at 1 Hz of their wall clocks.
 REPORTS_SETTLE_S = 3.0
 
 

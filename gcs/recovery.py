@@ -39,7 +39,7 @@ from gcs.run_upload import MissionUploader
 from onboard.interfaces.phases import UNPLANNED_DOCK, AgentStatus, ModeWord
 from planner.plan import DockAction
 
-FRESH_REPORT_TIMEOUT_S = 5.0
+FRESH_REPORT_TIMEOUT_S = 5.0  # wall: an agent's next heartbeat (1 Hz of its wall clock)
 
 
 # ---------------------------------------------------------------- spares

@@ -27,6 +27,10 @@ from planner.distance import StepTrade
 from planner.plan import Plan
 from planner.shapes import Shape
 
+# Wall-clock timers (client protocols: they time programs, not flights). An agent's silence
+# and its restart: heartbeats go out at 1 Hz of its wall clock, a process restarts in wall
+# time. HOLD_CONFIRM_S: the agent reports HELD in its next heartbeat, whatever the world does.
+# The assembly's own timers (a step, a start retry) run on the vehicle clock (step_runner.py).
 SILENT_AFTER_S = 3.0
 RESTART_GRACE_S = 15.0
 HOLD_CONFIRM_S = 3.0  # for the agents' HELD after a hold-all (their heartbeat is 1 Hz)
@@ -46,9 +50,9 @@ class AssemblyOptions:
     algorithm: str = "steps"
     spares: int = 0
     config: StagingConfig = field(default_factory=StagingConfig)
-    wait_timeout_s: float = 60.0
-    stage_timeout_s: float = 240.0
-    step_timeout_s: float = 240.0
+    wait_timeout_s: float = 60.0  # wall: for programs to start and be heard (heartbeats)
+    stage_timeout_s: float = 240.0  # vehicle clock: step 0 (take off, stage)
+    step_timeout_s: float = 240.0  # vehicle clock: each docking step
     silent_after_s: float = SILENT_AFTER_S
     restart_grace_s: float = RESTART_GRACE_S  # more silence allowed when no spare can replace
     trade: StepTrade | None = None  # distance: docking steps against distance (planner default)

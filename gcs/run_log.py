@@ -448,6 +448,8 @@ def _config(value: Any) -> StagingConfig:
     given = _obj(value, "config")
     values: dict[str, Any] = {}
     for name, v in given.items():
+        if name == "time_scale":
+            continue  # written by earlier versions (timeouts stretched by 1/speed): not needed
         if name not in fields:
             raise _Damaged(f"`config` has {name!r}, not a staging setting")
         where = f"config.{name}"

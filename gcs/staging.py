@@ -33,6 +33,9 @@ EN = tuple[float, float]
 
 MIN_STANDOFF_M = 2.5
 STANDOFF_MARGIN_M = 0.5
+# Phase timeouts. No stretch for a slow simulation: the agents time their phases on the
+# simulator's clock when there is one (onboard/mission_agent.py `_phase_clock`), a real PX4's
+# otherwise.
 STAGE_TIMEOUT_S = 120.0
 DOCK_TIMEOUT_S = 180.0
 TRANSIT_LAYER_M = 0.5  # two module heights: crossing paths pass above/below each other
@@ -58,17 +61,6 @@ class StagingConfig:
     acceptance_radius_m: float = 0.3
     land_at_end: bool = False
     takeoff: bool = True
-    # Wall seconds per simulated second (1 / the simulator's --speed): the agents time their
-    # phases on the wall clock, so a slowed simulation needs proportionally longer timeouts.
-    time_scale: float = 1.0
-
-    @property
-    def stage_timeout_s(self) -> float:
-        return STAGE_TIMEOUT_S * self.time_scale
-
-    @property
-    def dock_timeout_s(self) -> float:
-        return DOCK_TIMEOUT_S * self.time_scale
 
     @property
     def standoff_m(self) -> float:

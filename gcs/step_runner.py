@@ -3,7 +3,13 @@
 Step 0 (take off + stage), then each docking step k: every agent is told to start its first
 phase of step k; step k+1 starts when every agent has completed its phases of step k (each
 docking master reported DOCKED, each tag module felt the latch). Timeout per step, on the
-vehicles' clocks (`VehicleClock`).
+vehicle clock (gcs/fleet.py `VehicleTimer`): how long the vehicles have flown, so a simulator
+held or slowed down gets as much flying per step as a real fleet, and one at `--speed max` no
+more. A refused start is retried after START_RETRY_S on the same clock.
+
+Wall-clock timers here, because they time programs, not flights: an agent's silence
+(`silent_after_s`, `restart_grace_s`: its heartbeats are sent on its wall clock, and a process
+restarts in wall time).
 
 Faults: an agent silent for `silent_after_s` (nothing at all heard from it), or FAILED (a failed
 dock, a phase timeout), or reporting a latch the plan's parts do not have after the step under
@@ -18,13 +24,12 @@ failsafe). An agent that restarts is given its remaining phases (gcs/recovery.py
 from __future__ import annotations
 
 import time
-from collections.abc import Callable, Sequence
 from typing import Any
 
 import networkx as nx
 from pymavlink.dialects.v20 import common as mavlink
 
-from gcs.fleet import Vehicle
+from gcs.fleet import VehicleTimer
 from gcs.flying_structure import latches_of
 from gcs.missions import AgentMission
 from gcs.recovery import Rejoin, Rejoined
@@ -37,45 +42,12 @@ from gcs.run_context import (
     StepRecord,
     plan_step_of,
 )
-from onboard.interfaces.phases import (
-    NO_SEQ,
-    UNPLANNED_DOCK,
-    WALL_TIMEOUT_FACTOR,
-    AgentStatus,
-    ModeWord,
-)
+from onboard.interfaces.phases import NO_SEQ, UNPLANNED_DOCK, AgentStatus, ModeWord
 from planner.plan import Plan
 from planner.shapes import Structure, StructureModule
 
 START_TRIES = 3
-START_RETRY_S = 1.0
-
-
-class VehicleClock:
-    """Time since it started, on the vehicles' own clocks (GLOBAL_POSITION_INT time_boot_ms):
-    an autopilot's clock runs at real time on hardware and at the simulator's pace in SITL, so
-    a step timeout means as much flying on a slowed-down simulator as on a real fleet. The
-    median over the vehicles that report it (one rebooted or silent vehicle does not stop
-    it); the wall clock when none does, or when WALL_TIMEOUT_FACTOR times more wall time has
-    passed (a simulator that stopped)."""
-
-    def __init__(
-        self, vehicles: Sequence[Vehicle | None], wall: Callable[[], float] = time.monotonic
-    ) -> None:
-        self._started = [(v, v.boot_s) for v in vehicles if v is not None and v.boot_s is not None]
-        self._wall = wall
-        self._wall_start = wall()
-
-    def elapsed(self) -> float:
-        wall = self._wall() - self._wall_start
-        ran = sorted(
-            v.boot_s - start
-            for v, start in self._started
-            if v.boot_s is not None and v.boot_s >= start  # a lower clock: it rebooted
-        )
-        if not ran:
-            return wall
-        return max(ran[len(ran) // 2], wall / WALL_TIMEOUT_FACTOR)
+START_RETRY_S = 1.0  # vehicle clock: the agent refused while busy with its vehicle
 
 
 class PlannedLatches:
@@ -147,7 +119,7 @@ class StepRunner:
         self.recovery = recovery
         self.latches = latches
         self._start_tries: dict[int, int] = {}
-        self._retry_at: dict[int, float] = {}
+        self._retry_after: dict[int, VehicleTimer] = {}  # vehicle -> since its start was refused
         self._start_sent: dict[int, float] = {}  # vehicle -> when its last start was sent
         self._awaited: set[int] = set()  # silent vehicles given time to restart (logged once)
 
@@ -182,13 +154,13 @@ class StepRunner:
         ctx.make_durable()  # the step before it complete, on disk before this one starts
         pending: dict[int, Any] = {}
         self._start_tries = {}
-        self._retry_at = {}
+        self._retry_after = {}
         self.progress.new_step()
         for mission in missions:
             self._send_start(mission.vehicle, mission.steps[k][0], pending)
         if ctx.on_step is not None:
             ctx.on_step(k)
-        clock = VehicleClock([ctx.vehicle(m.vehicle) for m in missions])
+        clock = ctx.session.fleet.timer()
         done = self.progress.done
         while len(done) < len(modules):
             if ctx.abort_requested:
@@ -285,10 +257,10 @@ class StepRunner:
                 if tries >= START_TRIES:
                     return Failure(mission.module, mission.vehicle, k, f"start refused: {name}")
             ctx.log("decision", what="restart_phase", vehicle=mission.vehicle, result=name)
-            self._retry_at[mission.vehicle] = time.monotonic() + START_RETRY_S
-        retry = self._retry_at.get(mission.vehicle)
-        if retry is not None and time.monotonic() >= retry:
-            del self._retry_at[mission.vehicle]
+            self._retry_after[mission.vehicle] = ctx.session.fleet.timer()
+        retry = self._retry_after.get(mission.vehicle)
+        if retry is not None and retry.elapsed() >= START_RETRY_S:
+            del self._retry_after[mission.vehicle]
             self._send_start(mission.vehicle, mission.steps[k][0], pending)
         return None
 
@@ -299,7 +271,7 @@ class StepRunner:
         if not isinstance(outcome, Rejoined):
             return outcome  # a failure, or None: nothing left to give it
         # Its mission is new: what it said about the old one no longer counts.
-        for table in (self.progress.acked, self._start_tries, self._retry_at):
+        for table in (self.progress.acked, self._start_tries, self._retry_after):
             table.pop(vid, None)
         self._awaited.discard(vid)
         if outcome.start_seq is not None:

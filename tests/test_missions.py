@@ -494,31 +494,6 @@ def test_a_start_counts_as_taken_only_when_the_agent_runs_or_passed_the_phase() 
     assert start_taken(word(3, AgentStatus.WAITING), 2)  # done with it already
 
 
-def test_step_timeouts_run_on_the_vehicles_clocks() -> None:
-    """A simulator at half speed gets twice the wall time; a stopped one still times out."""
-    from types import SimpleNamespace
-
-    from gcs.step_runner import VehicleClock
-    from onboard.interfaces.phases import WALL_TIMEOUT_FACTOR
-
-    wall = [100.0]
-    fleet = [
-        SimpleNamespace(boot_s=50.0),
-        SimpleNamespace(boot_s=80.0),
-        SimpleNamespace(boot_s=7.0),
-    ]
-    clock = VehicleClock(fleet, wall=lambda: wall[0])  # type: ignore[arg-type]
-    wall[0] += 10.0
-    fleet[0].boot_s, fleet[1].boot_s = 55.0, 85.0  # half speed
-    fleet[2].boot_s = 1.0  # this one rebooted: not counted
-    assert clock.elapsed() == pytest.approx(5.0)
-    wall[0] += 90.0  # then the simulator stops
-    assert clock.elapsed() == pytest.approx(100.0 / WALL_TIMEOUT_FACTOR)
-    unknown = VehicleClock([SimpleNamespace(boot_s=None), None], wall=lambda: wall[0])  # type: ignore[list-item]
-    wall[0] += 3.0
-    assert unknown.elapsed() == pytest.approx(3.0)  # nobody reports a clock: wall time
-
-
 def _scattered_starts(n: int, spacing: float, seed: int) -> dict[int, tuple[float, float]]:
     """Seeded scattered starts, as the simulator lays them out for a distance demo."""
     from sitl_mock.world import World

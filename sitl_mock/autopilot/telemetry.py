@@ -3,8 +3,9 @@
 Each link streams PX4's default set at PX4's default rates for its kind (offboard API or ground
 station); SET_MESSAGE_INTERVAL changes a rate per link. Streams run on wall time (a client
 protocol: clients size their buffers and link-loss timeouts for wall-clock rates, and at
-`--speed max` sim-time rates would flood them); the messages' timestamps are sim time. Messages that belong to a service (MISSION_CURRENT, the echoed
-POSITION_TARGET_LOCAL_NED) are built by that service; this module schedules them.
+`--speed max` sim-time rates would flood them); the messages' timestamps are sim time.
+Messages that belong to a service (MISSION_CURRENT, the echoed POSITION_TARGET_LOCAL_NED) are
+built by that service; this module schedules them.
 """
 
 from __future__ import annotations
