@@ -40,6 +40,7 @@ from gcs.mission_upload import AgentLink
 from gcs.missions import MissionSet, resume_missions
 from gcs.run_context import AssemblyFailed, RunContext
 from gcs.run_log import SavedRun, record_start
+from gcs.staging import StagingConfig
 from onboard.interfaces.enums import AGENT_COMPONENT
 from planner.errors import InputError
 from tests.support.cli import gcs_command, run_gcs, run_main
@@ -651,6 +652,14 @@ def test_any_damaged_field_is_refused_or_resumable(
         saved.plan, saved.assignment, saved.origin, previous, point.first_step, point.done,
         point.restage, point.from_dock,
     )  # fmt: skip
+
+
+def test_a_log_written_with_the_old_speed_stretch_still_resumes(tmp_path: Path) -> None:
+    """Logs written before the assembly's timers ran on the vehicle clock have the staging
+    config's `time_scale` (1 / --speed): it is no longer a setting, and is left out."""
+    path = _log_of_a_run(tmp_path)
+    _on_records(lambda r: _first(r, "mission_start")["config"].update(time_scale=2.0))(path)
+    assert SavedRun.from_log(path).config == StagingConfig()  # what the run had
 
 
 def test_a_resume_of_a_log_that_is_not_there_does_not_create_it(tmp_path: Path) -> None:
