@@ -480,20 +480,21 @@ class Fleet:
         """Advance the vehicle clock by this vehicle's boot time. Each vehicle's boot time is
         aligned with the clock when first seen (and after a reboot); the clock is the furthest
         any vehicle has got, so one silent or rebooted vehicle does not stop it; it never goes
-        back."""
+        back. On every telemetry message: the common case first, and short."""
         boot = time_boot_ms * 1e-3
         last = v.boot_s
-        if last is not None and boot < last:
-            if boot >= last - REBOOT_BACKSTEP_S:
-                return  # a late datagram
-            last = None  # rebooted
-        v.boot_s = boot
-        clock = self.vehicle_time
-        if last is None:
+        if last is not None and boot >= last:
+            v.boot_s = boot
+            reading = boot + v.boot_offset
+            if reading > self.vehicle_time:  # type: ignore[operator]  # set with the first boot_s
+                self.vehicle_time = reading
+        elif last is None or boot < last - REBOOT_BACKSTEP_S:  # first sight, or rebooted
+            clock = self.vehicle_time
+            v.boot_s = boot
             v.boot_offset = 0.0 if clock is None else clock - boot
-        reading = boot + v.boot_offset
-        if clock is None or reading > clock:
-            self.vehicle_time = reading
+            if clock is None:
+                self.vehicle_time = boot
+        # else: a late datagram (links reorder), ignored
 
     def _sys_status(self, v: Vehicle, compid: int, msg: mavlink.MAVLink_message) -> None:
         if msg.voltage_battery != 0xFFFF:
