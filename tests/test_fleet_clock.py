@@ -7,6 +7,7 @@ over; the wall clock is a fake one the test advances.
 
 from __future__ import annotations
 
+import time
 from concurrent.futures import Future
 from pathlib import Path
 from types import SimpleNamespace
@@ -15,12 +16,14 @@ from typing import Any
 import pytest
 from pymavlink.dialects.v20 import common as mavlink
 
-from gcs.fleet import REBOOT_BACKSTEP_S, Fleet
+from gcs.fleet import REBOOT_BACKSTEP_S, Fleet, FleetSession
+from gcs.link import LinkHub
 from gcs.step_runner import START_RETRY_S
 from onboard.interfaces.datagram import DatagramParser
 from onboard.interfaces.enums import AGENT_COMPONENT
 from onboard.interfaces.phases import WALL_TIMEOUT_FACTOR, AgentStatus, DockState, ModeWord
 from tests.support.run_logs import logged_run
+from tests.support.sitl import running_sitl
 
 PEER = ("127.0.0.1", 40000)
 STEP_TIMEOUT_S = 10.0
@@ -228,3 +231,19 @@ def test_a_refused_start_is_retried_after_a_second_of_vehicle_time(tmp_path: Pat
     for vehicle in bench.vehicles:
         first, second = [boot for v, boot in bench.starts if v == vehicle][:2]
         assert START_RETRY_S <= second - first <= START_RETRY_S + 1.0
+
+
+def test_a_real_simulator_at_half_speed_runs_the_vehicle_clock_at_half_speed() -> None:
+    """Through a FleetSession's links (the fast path), from `modquad-sitl --speed 0.5`."""
+    with (
+        running_sitl(1, "--speed", "0.5", offboard=False) as sitl,
+        LinkHub.open([f"udpin:127.0.0.1:{sitl.gcs_port}"]) as hub,
+        FleetSession(hub) as session,
+    ):
+        assert session.wait_for(lambda f: f.vehicle_time is not None, 20.0)
+        start, wall_start = session.fleet.vehicle_time, time.monotonic()
+        assert start is not None
+        flown = 1.5
+        assert session.wait_for(lambda f: f.vehicle_time >= start + flown, 15.0)
+        wall = time.monotonic() - wall_start
+        assert flown / 0.75 < wall < flown / 0.2, f"{flown} s of vehicle time took {wall:.2f} s"
