@@ -47,7 +47,7 @@ from planner.plan import Plan
 from planner.shapes import Structure, StructureModule
 
 START_TRIES = 3
-START_RETRY_S = 1.0  # vehicle clock: the agent refused while busy with its vehicle
+START_RETRY_S = 1.0  # vehicle clock: asked again once its vehicle has flown on a little
 
 
 class PlannedLatches:
