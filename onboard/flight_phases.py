@@ -7,6 +7,7 @@ import asyncio
 import logging
 import math
 import time
+from collections.abc import Callable
 from typing import TYPE_CHECKING
 
 from pymavlink.dialects.v20 import common as mavlink
@@ -57,6 +58,14 @@ class FlightPhases:
     _progress: str
 
     # -- motion helpers
+
+    def _phase_clock(self) -> Callable[[], float]:
+        """Phase timeouts run on the simulator's clock when it is known (its latch sensor
+        stamps every sample, at least once a second): a simulator slowed down by a busy
+        machine then gets its phases as much simulated time as at full speed (a STAGE of
+        hourglass41 timed out after 120 wall seconds at 0.4x real time). Else monotonic."""
+        simulated = None if self.latch is None else self.latch.simulated_time()
+        return simulated or time.monotonic
 
     def _heading(self) -> float:
         return self.autopilot.heading_or_zero()
@@ -171,7 +180,11 @@ class FlightPhases:
     async def _do_hold(self, phase: Hold) -> None:
         if not self.passive:
             self._hover()
-        await asyncio.sleep(phase.duration_s)
+        # On the phase clock: a hold is flying time (the simulator's, which may be paced).
+        clock = self._phase_clock()
+        start = clock()
+        while clock() - start < phase.duration_s:
+            await asyncio.sleep(min(0.05, phase.duration_s))
 
     async def _do_ride(self, phase: Ride) -> None:
         self.passive = True
@@ -202,10 +215,16 @@ class FlightPhases:
                 + math.radians(-math.degrees(phase.face.yaw_offset))
             )
             heading = self._heading()
+            t = self.autopilot.telemetry
+            start = (t.latitude_deg, t.longitude_deg)
             self.autopilot.set_velocity(
                 VelocitySetpoint(speed * math.cos(away), speed * math.sin(away), 0.0, heading)
             )
-            await asyncio.sleep(phase.retreat_m / speed)
+            # By distance, as LEAD slides: a wall-clock sleep flew 4x too far at 4x real time.
+            while math.hypot(*global_to_offset(*start, t.latitude_deg, t.longitude_deg)) < (
+                phase.retreat_m
+            ):
+                await asyncio.sleep(0.05)
             self._hover(heading)
 
     async def _do_lead(self, phase: Lead) -> None:

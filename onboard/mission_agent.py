@@ -10,8 +10,6 @@ import asyncio
 import contextlib
 import logging
 import math
-import time
-from collections.abc import Callable
 from typing import Any
 
 from pymavlink.dialects.v20 import common as mavlink
@@ -203,14 +201,6 @@ class Agent(DockPhase):
             if self.phases[self.seq].barrier:
                 self._set_status(AgentStatus.PASSIVE if self.passive else AgentStatus.WAITING)
                 return
-
-    def _phase_clock(self) -> Callable[[], float]:
-        """Phase timeouts run on the simulator's clock when it is known (its latch sensor
-        stamps every sample, at least once a second): a simulator slowed down by a busy
-        machine then gets its phases as much simulated time as at full speed (a STAGE of
-        hourglass41 timed out after 120 wall seconds at 0.4x real time). Else monotonic."""
-        simulated = None if self.latch is None else self.latch.simulated_time()
-        return simulated or time.monotonic
 
     async def _within(self, work: Any, timeout_s: float) -> None:
         """Await `work`; TimeoutError once `timeout_s` has passed on the phase clock and on
