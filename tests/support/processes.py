@@ -1,4 +1,5 @@
-"""Child processes of a test: wait for the line a child prints when it is ready, stop a child.
+"""Child processes of a test: wait for the line a child prints when it is ready, stop a child,
+keep a core busy beside a flight.
 
 Children that must take their own children down with them are started with the demo's
 `Processes` (gcs/demo.py: each in its own process group, stopped together).
@@ -6,12 +7,15 @@ Children that must take their own children down with them are started with the d
 
 from __future__ import annotations
 
+import contextlib
 import signal
 import subprocess
+import sys
+from collections.abc import Iterator
 
 from gcs.demo import wait_for_line
 
-__all__ = ["stop_process", "wait_for_line"]
+__all__ = ["busy_core", "stop_process", "wait_for_line"]
 
 
 def stop_process(
@@ -27,3 +31,18 @@ def stop_process(
             process.kill()
             process.wait(timeout)
     return process.returncode
+
+
+@contextlib.contextmanager
+def busy_core(on: bool = True) -> Iterator[None]:
+    """A pure-Python busy loop (one core's worth of load) for the duration; nothing if not
+    `on`. It is killed on the way out, whatever happens inside."""
+    if not on:
+        yield
+        return
+    loop = subprocess.Popen([sys.executable, "-c", "while True: pass"])
+    try:
+        yield
+    finally:
+        loop.kill()
+        loop.wait()
