@@ -22,7 +22,10 @@ Docking (magnets; checked each internal step for nearby module pairs of differen
     corrected), all faces that now touch latch, velocities merge by momentum, and the WAITING
     structure's master becomes the master of the whole. Which side waits: the one whose velocity
     SETPOINT toward the other is smaller (the docker is the one commanded toward the other);
-    if the setpoints differ by < 1 cm/s, the true velocities decide; then the larger structure
+    if the setpoints differ by < 1 cm/s, the one whose face is not the FRONT (a docker closes
+    in with its one camera, on its front, on the other's tag face: by true velocities, a docker
+    braking to a stop at the touch beside a waiting module drifting in the wind was now and then
+    taken for the waiting one); then the true velocities decide; then the larger structure
     waits; then the lower master id.
     A "dock" event reports ids, faces, lateral/vertical offset (mm), yaw error (deg), closing
     speed (m/s), gap (mm), the new master and members, and every latched face pair.
@@ -308,8 +311,9 @@ class Contacts:
             motion.vel[mb] += n3 * j * inv_b
         motion.update_truth(structures, self._width)
 
-    def _docking_side(self, a: int, b: int, normal: np.ndarray) -> tuple[int, int]:
-        """(docking row, waiting row) for a snap between a and b; see module doc."""
+    def _docking_side(self, pair: FacePair) -> tuple[int, int]:
+        """(docking row, waiting row) for a snap between pair.a and pair.b; see module doc."""
+        a, b, normal = pair.a, pair.b, pair.normal
         motion, structures = self._motion, self._structures
         ma, mb = structures.master_of(a), structures.master_of(b)
         n3 = np.array([normal[0], normal[1], 0.0])
@@ -317,6 +321,8 @@ class Contacts:
             toward_a, toward_b = float(v[ma] @ n3), float(-(v[mb] @ n3))
             if abs(toward_a - toward_b) >= 0.01:
                 return (a, b) if toward_a > toward_b else (b, a)
+            if v is motion.vsp and (pair.face_a is Face.FRONT) != (pair.face_b is Face.FRONT):
+                return (a, b) if pair.face_a is Face.FRONT else (b, a)
         size_a, size_b = structures.size(ma), structures.size(mb)
         if size_a != size_b:
             return (a, b) if size_a < size_b else (b, a)
@@ -325,7 +331,7 @@ class Contacts:
     def _dock(self, pair: FacePair, t: float) -> dict | None:
         motion, structures = self._motion, self._structures
         shown = self._alignment_of(pair)  # before the snap moves anything
-        a, b = self._docking_side(pair.a, pair.b, pair.normal)
+        a, b = self._docking_side(pair)
         fa, fb = (pair.face_a, pair.face_b) if a == pair.a else (pair.face_b, pair.face_a)
         mw, md = structures.master_of(b), structures.master_of(a)
         placed = structures.placement(a, fa, b, fb)

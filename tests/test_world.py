@@ -302,6 +302,28 @@ def test_the_module_commanded_toward_the_other_is_the_docking_one() -> None:
     assert world.structure_master(2) == 1
 
 
+def test_with_no_setpoint_toward_either_the_front_face_is_the_docking_one() -> None:
+    """Both modules commanded to stand still (a docker braking to a stop at the touch), and the
+    module with the tag face drifting onto the other's front (a gust): the FRONT face, the one
+    with the camera, docks; by true velocities the drifting module would have been taken for
+    the docker (a flaky two-module flight: docking 1, waiting 2)."""
+    width = World(1).width
+    left_yaw = math.pi - Face.LEFT.yaw_offset  # module 2's left face looks at module 1's front
+    world = quiet_world([(0.0, 0.0, 0.0), (width + 0.05, 0.0, left_yaw)])
+    take_off(world, [1, 2])
+    for vid in (1, 2):
+        world.command(vid, MotionTarget(velocity=(0.0, 0.0, 0.0), yaw=world.truth(vid).yaw))
+    events: list[dict] = []
+    for _ in range(300):  # a gust: module 2 pushed toward module 1, no setpoint behind it
+        world._motion.vel[1, 0] = -0.05
+        events += world.step(DT)
+        if events:
+            break
+    (dock,) = events
+    assert dock["type"] == "dock" and dock["faces"] == ["front", "left"]
+    assert (dock["docking"], dock["waiting"]) == (1, 2)
+
+
 def build_line(world: World, vids: list[int]) -> None:
     """Dock vids[i] front-to-back onto vids[i + 1], from the end: a line along +x."""
     for mover, target in zip(reversed(vids[:-1]), reversed(vids[1:]), strict=True):
