@@ -1,7 +1,7 @@
 """End to end: modquad-sitl + one modquad-agent per vehicle + the ground station (gcs/demo.py),
 real processes, real UDP MAVLink and Zenoh on free ports. Docking is by each agent's camera
 only; the results are checked against the simulator's truth (report.json from its Zenoh world
-and dock events). The flights run the simulator at twice real time (FLIGHT_SPEED): the paper's
+and dock events). The flights run the simulator at `--speed max` (FLIGHT_SPEED, paced): the paper's
 T, the square by both algorithms and the spare replacing a killed agent, each 1-2 minutes on
 one worker. The fault and Ctrl-C runs need no successful dock."""
 

@@ -1,11 +1,11 @@
 """The 41-module hourglass, end to end (`modquad-gcs demo hourglass41`): simulator, 41 agents
 hosted 8 per process (`--agents-per-process`, docs/ARCHITECTURE.md), the ground station.
 
-In the default suite: about 240 s alone on the 2-core machine and 375-450 s beside the other
-tests and the camera flights (it starts first, tests/conftest.py; at twice real time it took
-longer, see benchmarks/results/demo.md, so it runs at real time). It fits since the simulated camera renders a crowd
-in half the time and the docking agent searches a window around the tag
-(benchmarks/results/demo.md has the runs).
+At `--speed max`: the docking cameras pace the simulator's clock (sitl_mock/pacing.py), so the
+sixteen docks of step 1 get every frame however busy the two cores are, and every dock snaps
+well inside the magnets' 10 mm window (unpaced at real time, 13 of 40 snapped above 5 mm and 18
+contacts did not snap: benchmarks/results/demo.md); staging runs at up to 4x. It starts first
+(tests/conftest.py).
 """
 
 from __future__ import annotations
@@ -17,6 +17,8 @@ import pytest
 
 from gcs.demo import DemoOptions, DemoRun, default_agents_per_process, run_demo
 from planner.shapes import load_shape
+from sitl_mock.sim import Options as SimOptions
+from tests.support.sitl import FLIGHT_SPEED
 
 N = 41
 
@@ -27,6 +29,7 @@ def test_hourglass41_assembles(tmp_path: Path) -> None:
     runs: list[DemoRun] = []
     options = DemoOptions(
         shape="hourglass41",
+        simulator=SimOptions(speed=FLIGHT_SPEED),
         report=str(tmp_path / "report.json"),
         log_dir=str(tmp_path / "logs"),
         agents_per_process=default_agents_per_process(N),
@@ -38,7 +41,8 @@ def test_hourglass41_assembles(tmp_path: Path) -> None:
     assert report["n"] == N and report["final_structure_matches"] is True
     assert len(report["final_cells"]) == len(load_shape("hourglass41").cells) == N
     assert len(report["dockings"]) == N - 1  # every dock made by camera, from the sim's events
-    assert all(d["lateral_error_mm"] <= 10.0 for d in report["dockings"])
+    # paced, the worst of 40 was 5.0 mm (p95 4.0) beside a loaded machine
+    assert all(d["lateral_error_mm"] <= 6.0 for d in report["dockings"])
     processes = {id(child) for child in runs[0].agents.values()}
     assert len(processes) == 6  # 41 agents in 6 processes
     for run in runs[:1]:  # everything the demo started is gone

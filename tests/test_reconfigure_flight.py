@@ -41,6 +41,7 @@ from planner.reconfigure import plan_reconfiguration
 from planner.shapes import Shape, Structure, StructureModule, load_shape, load_structure
 from sitl_mock.bodies import WorldSnapshot
 from sitl_mock.gps import enu_to_geodetic
+from sitl_mock.sim import speed_text
 from tests.support.cli import run_gcs, run_main
 from tests.support.ground_station import GroundStation
 from tests.support.ports import free_tcp_port, free_udp_block
@@ -424,7 +425,7 @@ def test_the_square_reconfigures_into_the_horseshoe_by_camera(tmp_path: Path) ->
             processes,
             [sys.executable, str(DOCKED_SITL), str(square),
              "--offboard-port-base", str(base), "--gcs-port", str(gcs_port), "--zenoh", zenoh,
-             "--speed", str(FLIGHT_SPEED)],
+             "--speed", speed_text(FLIGHT_SPEED)],
         )  # fmt: skip
         watch = WorldWatch(zenoh)
         deadline = time.monotonic() + 10

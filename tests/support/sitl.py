@@ -11,6 +11,7 @@ collide.
 from __future__ import annotations
 
 import contextlib
+import math
 import signal
 import subprocess
 import sys
@@ -28,10 +29,10 @@ ROOT = Path(__file__).resolve().parents[2]  # the repository: the simulator's wo
 READY_TIMEOUT_S = 20.0
 # A simulator whose vehicles start docked (run by path: it needs only the product on sys.path).
 DOCKED_SITL = Path(__file__).with_name("docked_sitl.py")
-# Camera-docking flights run the simulator at twice real time (`--speed`): the agents' camera,
-# phases and docking loop run on its clock, so a flight is the same in simulated time and takes
-# about half the wall time (and less CPU: the agents' wall-clock loops run for half as long).
-FLIGHT_SPEED = 2.0
+# Camera-docking flights run the simulator at `--speed max` (FLIGHT_SPEED): the docking cameras
+# pace its clock (sitl_mock/pacing.py), so a dock is the same on a busy machine as on a quiet
+# one, and the rest of the flight runs at up to 4x real time (sitl_mock/sim.py MAX_UNPACED_SPEED).
+FLIGHT_SPEED = math.inf
 
 
 @dataclass
