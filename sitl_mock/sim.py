@@ -193,12 +193,6 @@ class Options:
                 out += [flag, str(value)]
         return out
 
-    @property
-    def time_scale(self) -> float:
-        """How many times slower than real time the vehicles fly (at least 1): what a timeout
-        in wall time is stretched by."""
-        return max(1.0, 1.0 / self.speed)
-
 
 def parse_options(argv: Sequence[str] | None) -> Options:
     ns = build_parser().parse_args(argv)

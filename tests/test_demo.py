@@ -3,6 +3,7 @@ in the middle of a run stops every process the demo started."""
 
 from __future__ import annotations
 
+import math
 import os
 import signal
 import subprocess
@@ -23,6 +24,8 @@ ROOT = Path(__file__).resolve().parents[1]
         (["demo", "no-such-shape"], "no such shape"),
         (["demo", "t5", "--speed", "0"], "--speed"),
         (["demo", "t5", "--speed", "nan"], "--speed"),
+        (["demo", "t5", "--speed", "maximum"], "--speed"),
+        (["demo", "t5", "--pace-grace", "-1"], "--pace-grace"),
         (["demo", "t5", "--algorithm", "magic"], "invalid choice"),
         (["assemble", "t5", "--spares", "-1"], "--spares"),
         (["assemble", "t5", "--link", "udpin:999.1.1.1:5"], "udpin"),
@@ -272,11 +275,11 @@ def test_the_demo_gives_the_simulator_its_own_options_object() -> None:
     from sitl_mock.sim import Options, parse_options
 
     args = build_parser().parse_args(
-        ["demo", "t5", "--speed", "0.5", "--seed", "7", "--gps-noise", "0.25", "--no-wind"]
-    )
+        ["demo", "t5", "--speed", "max", "--seed", "7", "--gps-noise", "0.25", "--no-wind",
+         "--pace-grace", "2"]
+    )  # fmt: skip
     world = simulator_options(args)
-    assert world == Options(speed=0.5, seed=7, gps_noise=0.25, no_wind=True)
-    assert world.time_scale == 2.0  # half speed: timeouts in wall time twice as long
+    assert world == Options(speed=math.inf, seed=7, gps_noise=0.25, no_wind=True, pace_grace=2.0)
     scattered = start_layout("distance", StagingConfig(), world)
     assert scattered.layout == "random" and scattered.seed == 7
     full = Options(vehicles=9, zenoh="tcp/127.0.0.1:7447", key="fleet.key", light=True)

@@ -164,6 +164,8 @@ def test_mission_item_out_of_range_is_nacked(gcs: GroundStation) -> None:
         (["--vehicles", "0"], "--vehicles"),
         (["--vehicles", "two"], "--vehicles"),
         (["--vehicles", "2", "--speed", "-1"], "--speed"),
+        (["--vehicles", "2", "--speed", "fastest"], "--speed"),
+        (["--vehicles", "2", "--pace-grace", "0"], "--pace-grace"),
         (["--vehicles", "20"], "GCS port 14550"),
         (["--vehicles", "2", "--bind", "10.1.2.3"], "loopback"),
         (["--vehicles", "2", "--frobnicate"], "frobnicate"),

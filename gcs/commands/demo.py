@@ -86,6 +86,8 @@ def simulator_options(args: argparse.Namespace) -> SimOptions:
     world = SimOptions(
         seed=args.seed,
         speed=args.speed,
+        pace_grace=args.pace_grace,
+        no_pacing=args.no_pacing,
         gps_noise=args.gps_noise,
         gps_common=args.gps_common,
         no_wind=args.no_wind,
