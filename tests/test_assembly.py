@@ -39,6 +39,7 @@ EXPECTED_STEPS = {
     "plus5": 4,
     "ring12": 4,
     "square3": 4,
+    "square10": 7,  # the 100-module demo (issue 19): ceil(log2 100)
     "t5": 3,
 }
 
