@@ -6,13 +6,17 @@ Every await on MAVSDK is bounded (MAVSDK calls can hang; see docs/notes on MAVSD
 The offboard stream: MAVSDK itself re-sends the latest setpoint at 20 Hz from its own C++ thread
 (measured: one `set_velocity_ned` call gives 20 SET_POSITION_TARGET_LOCAL_NED a second), whatever
 the Python side is doing. Our stream task hands MAVSDK each new setpoint at once and re-asserts
-the current one every KEEPALIVE_S (MAVSDK stops its stream when the vehicle leaves offboard; the
-next re-assertion starts it again), and restarts offboard mode if the vehicle left it without
+the current one every KEEPALIVE_S, every KEEPALIVE_IN_OFFBOARD_S while the vehicle is in offboard
+(MAVSDK stops its stream when the vehicle leaves offboard; the change of mode wakes the stream
+task and the re-assertion starts it again), and restarts offboard mode if the vehicle left it without
 being asked to. Re-sending every setpoint ourselves at 20 Hz as well doubled the traffic.
 
 Telemetry: only what the agent reads (position, heading, in-air, flight mode) is subscribed, and
 after connecting the agent asks the vehicle (MAV_CMD_SET_MESSAGE_INTERVAL, as any MAVLink client
 may) to send the 30 Hz streams nobody here reads (ATTITUDE, LOCAL_POSITION_NED) at TRIMMED_HZ.
+While no phase runs (`set_active(False)`: idle on the ground, waiting or hovering at a barrier)
+GLOBAL_POSITION_INT, which feeds position, heading and velocity, comes at IDLE_POSITION_HZ; a
+phase gets the vehicle's default rate back (PX4's onboard link: 10 Hz) before it starts.
 """
 
 from __future__ import annotations
@@ -36,6 +40,9 @@ from pymavlink.dialects.v20 import common as mavlink
 log = logging.getLogger(__name__)
 
 KEEPALIVE_S = 0.25  # re-assert the current setpoint this often (PX4's COM_OF_LOSS_T: 1 s)
+# ... and this often while the vehicle reports OFFBOARD: MAVSDK is streaming it then (it stops
+# only when the vehicle leaves offboard, and a change of flight mode wakes the stream task).
+KEEPALIVE_IN_OFFBOARD_S = 1.0
 TRIMMED_HZ = 1.0
 # MAVSDK telemetry reads position and heading from GLOBAL_POSITION_INT; these two (30 Hz on
 # PX4's onboard link) feed only attitude and local-position subscriptions the agent never makes.
@@ -43,6 +50,8 @@ UNREAD_STREAMS = (
     mavlink.MAVLINK_MSG_ID_ATTITUDE,
     mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED,
 )
+IDLE_POSITION_HZ = 1.0  # nothing reads position between phases but a hold's heading
+RATE_CHANGE_TIMEOUT_S = 1.0  # a phase waits this long at most for the fast position stream
 CALL_TIMEOUT_S = 3.0  # any single MAVSDK call (its own retries take up to 2 s)
 PRE_STREAM_S = 0.6  # setpoints before offboard start (the vehicle needs some first)
 
@@ -156,6 +165,11 @@ class Autopilot:
         self.setpoints_sent = 0
         self.max_setpoint_gap_s = 0.0
         self._last_sent = 0.0
+        # A phase runs (or the owner never said otherwise): position at the vehicle's default
+        # rate. Applied: what the vehicle was last told (True: its default; None: unknown).
+        self._active_wanted = True
+        self._active_applied: bool | None = True
+        self._rate_task: asyncio.Task[None] | None = None
 
     # ------------------------------------------------------------------ connection
 
@@ -180,6 +194,9 @@ class Autopilot:
             asyncio.create_task(self._trim_streams()),
         ]
         self._telemetry_plugin = telemetry
+        if self._active_applied is not True:
+            self._active_applied = None  # a reconnect after a change: tell the vehicle again
+        self._apply_rate_soon()
 
     async def _trim_streams(self) -> None:
         """Ask for the unread 30 Hz streams at TRIMMED_HZ (best effort: a vehicle that refuses
@@ -194,6 +211,49 @@ class Autopilot:
                 continue
             if result != mavlink.MAV_RESULT_ACCEPTED:
                 log.info("message %d interval refused (result %d)", msg_id, result)
+
+    def set_active(self, active: bool) -> None:
+        """A phase runs (True, the default) or not (False): position at the vehicle's default
+        rate, or at IDLE_POSITION_HZ. Applied in the background (await `rate_applied` to be
+        sure), also across reconnects."""
+        self._active_wanted = active
+        self._apply_rate_soon()
+
+    async def rate_applied(self) -> None:
+        """Until the last `set_active` reached the vehicle (bounded; best effort)."""
+        task = self._rate_task
+        if task is not None and not task.done():
+            with contextlib.suppress(TimeoutError):
+                await asyncio.wait_for(asyncio.shield(task), RATE_CHANGE_TIMEOUT_S)
+
+    def _apply_rate_soon(self) -> None:
+        if self._direct is None or (self._rate_task is not None and not self._rate_task.done()):
+            return  # not connected yet (connect applies it), or the running task will
+        task = asyncio.get_running_loop().create_task(self._apply_rate())
+        self._rate_task = task
+        self._tasks.append(task)
+        task.add_done_callback(self._forget_task)
+
+    def _forget_task(self, task: asyncio.Task[None]) -> None:
+        if task in self._tasks:
+            self._tasks.remove(task)
+
+    async def _apply_rate(self) -> None:
+        while self._active_applied is not self._active_wanted:
+            active = self._active_wanted
+            interval_us = 0.0 if active else 1e6 / IDLE_POSITION_HZ  # 0: the default rate
+            try:
+                result = await self.command_long(
+                    mavlink.MAV_CMD_SET_MESSAGE_INTERVAL,
+                    [mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT, interval_us],
+                )
+            except AutopilotError as exc:
+                log.info("position rate not set: %s", exc)
+                return  # the next set_active tries again
+            if result != mavlink.MAV_RESULT_ACCEPTED:
+                log.info("position rate refused (result %d)", result)
+                return
+            self._active_applied = active
 
     async def _follow(self, stream: Any, apply: Any) -> None:
         with contextlib.suppress(asyncio.CancelledError):
@@ -232,6 +292,8 @@ class Autopilot:
         self.telemetry.in_air = in_air
 
     def _on_mode(self, mode: Any) -> None:
+        if mode != self.telemetry.flight_mode:
+            self._setpoint_changed.set()  # re-assert at once (left offboard: MAVSDK stopped)
         self.telemetry.flight_mode = mode
 
     async def wait_ready(self, timeout_s: float = 20.0) -> None:
@@ -291,6 +353,7 @@ class Autopilot:
         assert self.offboard is not None
         if self._setpoint is None:
             self._setpoint = VelocitySetpoint(yaw_deg=self.heading_or_zero())
+            self._setpoint_changed.set()  # the stream task waits for a first setpoint
         await asyncio.sleep(PRE_STREAM_S)  # the stream task is sending meanwhile
         await _bounded(self.offboard.start(), "offboard start")
         self._offboard_wanted = True
@@ -308,12 +371,19 @@ class Autopilot:
         return 0.0 if math.isnan(h) else h
 
     async def _stream(self) -> None:
-        """Hand MAVSDK each new setpoint at once and re-assert it every KEEPALIVE_S (MAVSDK
-        streams it at 20 Hz in between); re-enter offboard if the vehicle left it."""
+        """Hand MAVSDK each new setpoint at once and re-assert it every KEEPALIVE_S, or every
+        KEEPALIVE_IN_OFFBOARD_S while the vehicle is in offboard (MAVSDK streams it at 20 Hz in
+        between); re-enter offboard if the vehicle left it. With no
+        setpoint (on the ground, passive, landing) it sleeps until one is set."""
         left_offboard_since: float | None = None
         while True:
-            with contextlib.suppress(TimeoutError):
-                await asyncio.wait_for(self._setpoint_changed.wait(), KEEPALIVE_S)
+            if self._setpoint is None:
+                await self._setpoint_changed.wait()
+            else:
+                in_offboard = self.telemetry.flight_mode == FlightMode.OFFBOARD
+                keepalive = KEEPALIVE_IN_OFFBOARD_S if in_offboard else KEEPALIVE_S
+                with contextlib.suppress(TimeoutError):
+                    await asyncio.wait_for(self._setpoint_changed.wait(), keepalive)
             self._setpoint_changed.clear()
             setpoint = self._setpoint
             if setpoint is None or self.offboard is None:
@@ -384,12 +454,12 @@ class Autopilot:
             raise AutopilotError(f"command {command}: no COMMAND_ACK") from None
 
     async def close(self) -> None:
-        for task in self._tasks:
+        tasks, self._tasks = self._tasks, []  # done callbacks may remove from the list meanwhile
+        for task in tasks:
             task.cancel()
-        for task in self._tasks:
+        for task in tasks:
             with contextlib.suppress(asyncio.CancelledError, Exception):
                 await asyncio.wait_for(task, 1.0)
-        self._tasks = []
         if self._mavsdk is not None:
             self._mavsdk.destroy()
             self._mavsdk = None

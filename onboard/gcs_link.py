@@ -14,8 +14,9 @@ REPORT_EVERY_S, and logged once more at close. The signing link id is the ground
 number + 1 (`link_number`, 0: the ground station's first --link); the signing time is the
 process's (`SigningClock.for_key`: stored beside the key file, shared by hosted agents).
 
-Single-threaded: the owner calls `poll()` when the socket (`fileno()`) is readable and every
-~50 ms for the timers (upload re-requests, refusal reports); the sockets never block.
+Single-threaded: the owner calls `poll()` when the socket (`fileno()`) is readable, every
+~50 ms while `timers_pending` (an upload's re-requests) and about once a second otherwise (the
+rate-limited refusal reports); the sockets never block.
 """
 
 from __future__ import annotations
@@ -177,6 +178,13 @@ class GcsLink:
     def fileno(self) -> int:
         """The socket to watch for readability (then call `poll`)."""
         return self.conn.port.fileno()
+
+    @property
+    def timers_pending(self) -> bool:
+        """Whether `poll` has a retry due soon (an upload in progress re-requests every
+        REQUEST_RETRY_S): the caller then polls at least that often; otherwise only readable
+        datagrams (and a slow tick for the rate-limited refusal reports) need a poll."""
+        return self._upload is not None
 
     # ------------------------------------------------------------------ receive
 

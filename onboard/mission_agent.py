@@ -50,7 +50,11 @@ log = logging.getLogger("modquad-agent")
 REPORT_HZ = 4.0
 ABORT_HOLD_S = 2.0
 CONNECT_WAIT_S = 30.0
-GCS_TICK_S = 0.05  # the link's timers; messages are read as they arrive
+GCS_TICK_S = 0.05  # the link's timers while it has some pending; messages are read as they arrive
+# A phase (or the landing) is commanding the vehicle: full-rate telemetry; between phases the
+# agent reads none of it (onboard/autopilot.py IDLE_POSITION_HZ).
+ACTIVE_STATUSES = (AgentStatus.RUNNING, AgentStatus.LANDING)
+GCS_IDLE_TICK_S = 1.0  # no timer pending: only the rate-limited refusal reports need a tick
 
 
 class Agent(DockPhase):
@@ -144,6 +148,7 @@ class Agent(DockPhase):
     def _set_status(self, status: AgentStatus) -> None:
         if status is not self.status:
             self.status = status
+            self.autopilot.set_active(status in ACTIVE_STATUSES)
             phase = (
                 self.phases[self.seq].kind.name
                 if self.phases and self.seq < len(self.phases)
@@ -169,6 +174,7 @@ class Agent(DockPhase):
         self._phase_task = self._loop.create_task(self._land_after(hold_s))
 
     async def _land_after(self, hold_s: float) -> None:
+        await self.autopilot.rate_applied()
         if hold_s > 0 and not self.passive:
             self._hover()
             await asyncio.sleep(hold_s)
@@ -179,6 +185,7 @@ class Agent(DockPhase):
 
     async def _execute(self) -> None:
         """Run phases from self.seq while they autocontinue."""
+        await self.autopilot.rate_applied()  # the phase reads position at the default rate
         while True:
             phase = self.phases[self.seq]
             self.gcs.statustext(f"phase {self.seq} start: {describe(phase)}")
@@ -277,15 +284,28 @@ class Agent(DockPhase):
 
     async def gcs_loop(self) -> None:
         """Read the ground-station socket when it is readable; tick for the link's timers
-        (upload re-requests every 0.25 s, refusal reports). Polling every 20 ms instead cost an
-        idle agent more than all its other loops together."""
+        (upload re-requests every 0.25 s) every GCS_TICK_S while it has some pending, else
+        every GCS_IDLE_TICK_S. Polling every 20 ms instead cost an idle agent more than all its
+        other loops together, and a 50 ms tick with nothing pending a third of what was left."""
         assert self._loop is not None
         fd = self.gcs.fileno()
-        self._loop.add_reader(fd, self.gcs.poll)
+        wake = asyncio.Event()  # a datagram started an upload: tick fast from now on
+
+        def on_readable() -> None:
+            self.gcs.poll()
+            if self.gcs.timers_pending:
+                wake.set()
+
+        self._loop.add_reader(fd, on_readable)
         try:
             while True:
                 self.gcs.poll()
-                await asyncio.sleep(GCS_TICK_S)
+                if self.gcs.timers_pending:
+                    await asyncio.sleep(GCS_TICK_S)
+                    continue
+                wake.clear()
+                with contextlib.suppress(TimeoutError):
+                    await asyncio.wait_for(wake.wait(), GCS_IDLE_TICK_S)
         finally:
             self._loop.remove_reader(fd)
 
@@ -373,6 +393,7 @@ class Agent(DockPhase):
                 await self.autopilot.close()
                 continue
             self.autopilot_connected = True
+            self.autopilot.set_active(self.status in ACTIVE_STATUSES)
             self.gcs.statustext(f"agent {self.id}: autopilot connected")
             return
 

@@ -42,11 +42,47 @@ def test_the_velocity_estimate_is_followed_only_while_a_dock_asks_for_it() -> No
         asyncio.run(scenario())
 
 
-@pytest.mark.timeout(90)
 def _heading_off(ap: Autopilot, heading_deg: float) -> float:
     return abs((ap.telemetry.heading_deg - heading_deg + 180.0) % 360.0 - 180.0)
 
 
+@pytest.mark.timeout(60)
+def test_position_comes_slowly_between_phases_and_at_full_rate_while_one_runs() -> None:
+    """An agent between phases reads no position (issue 19: an idle agent should cost almost
+    nothing): the vehicle is asked for GLOBAL_POSITION_INT at IDLE_POSITION_HZ, and a phase gets
+    the default rate (10 Hz on the offboard link) back before it starts."""
+    with running_sitl(1) as sitl:
+
+        async def scenario() -> None:
+            ap = Autopilot(f"udpin://127.0.0.1:{sitl.offboard_port(1)}")
+            positions = 0
+            keep = ap._on_position
+
+            def counting(p: object) -> None:
+                nonlocal positions
+                positions += 1
+                keep(p)
+
+            ap._on_position = counting  # type: ignore[method-assign]  # connect subscribes it
+            try:
+                await ap.connect(20.0)
+                assert await _wait_until(lambda: positions > 0, 5.0)
+                ap.set_active(False)
+                await ap.rate_applied()
+                start = positions
+                # 1 Hz: not 5 more within 2 s (at 10 Hz they come within 0.5 s)
+                assert not await _wait_until(lambda: positions - start >= 5, 2.0)
+                ap.set_active(True)
+                await ap.rate_applied()
+                start = positions
+                assert await _wait_until(lambda: positions - start >= 5, 2.0)
+            finally:
+                await ap.close()
+
+        asyncio.run(scenario())
+
+
+@pytest.mark.timeout(90)
 def test_going_passive_stops_the_setpoint_stream_and_the_vehicle_holds() -> None:
     """MAVSDK re-sends the last setpoint at 20 Hz until offboard stops: a passive agent's
     vehicle must not keep flying its last command (the world would follow it the moment that
