@@ -15,8 +15,9 @@ Telemetry: only what the agent reads (position, heading, in-air, flight mode) is
 after connecting the agent asks the vehicle (MAV_CMD_SET_MESSAGE_INTERVAL, as any MAVLink client
 may) to send the 30 Hz streams nobody here reads (ATTITUDE, LOCAL_POSITION_NED) at TRIMMED_HZ.
 While no phase runs (`set_active(False)`: idle on the ground, waiting or hovering at a barrier)
-GLOBAL_POSITION_INT, which feeds position, heading and velocity, comes at IDLE_POSITION_HZ; a
-phase gets the vehicle's default rate back (PX4's onboard link: 10 Hz) before it starts.
+GLOBAL_POSITION_INT (position, heading, velocity) and EXTENDED_SYS_STATE (in-air, for the
+failsafe) come at IDLE_HZ; a phase gets the vehicle's default rates back (PX4's onboard link:
+10 and 2 Hz) before it starts.
 """
 
 from __future__ import annotations
@@ -45,12 +46,21 @@ KEEPALIVE_S = 0.25  # re-assert the current setpoint this often (PX4's COM_OF_LO
 KEEPALIVE_IN_OFFBOARD_S = 1.0
 TRIMMED_HZ = 1.0
 # MAVSDK telemetry reads position and heading from GLOBAL_POSITION_INT; these two (30 Hz on
-# PX4's onboard link) feed only attitude and local-position subscriptions the agent never makes.
+# PX4's onboard link) feed only attitude and local-position subscriptions the agent never makes,
+# and GPS_RAW_INT (5 Hz) only the GPS-info ones: each message costs MAVSDK's receive thread
+# (the largest part of an idle agent's cost once the Python side was trimmed).
 UNREAD_STREAMS = (
     mavlink.MAVLINK_MSG_ID_ATTITUDE,
     mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED,
+    mavlink.MAVLINK_MSG_ID_GPS_RAW_INT,
 )
-IDLE_POSITION_HZ = 1.0  # nothing reads position between phases but a hold's heading
+# Between phases nothing reads these but a hold's heading and the failsafe's in-air (5 s
+# timeout): each message is a wake-up of MAVSDK's receive thread and of the asyncio loop.
+SLOWED_WHEN_IDLE = (
+    mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT,
+    mavlink.MAVLINK_MSG_ID_EXTENDED_SYS_STATE,
+)
+IDLE_HZ = 1.0
 RATE_CHANGE_TIMEOUT_S = 1.0  # a phase waits this long at most for the fast position stream
 CALL_TIMEOUT_S = 3.0  # any single MAVSDK call (its own retries take up to 2 s)
 PRE_STREAM_S = 0.6  # setpoints before offboard start (the vehicle needs some first)
@@ -214,7 +224,7 @@ class Autopilot:
 
     def set_active(self, active: bool) -> None:
         """A phase runs (True, the default) or not (False): position at the vehicle's default
-        rate, or at IDLE_POSITION_HZ. Applied in the background (await `rate_applied` to be
+        rate, or at IDLE_HZ (SLOWED_WHEN_IDLE). Applied in the background (await `rate_applied` to be
         sure), also across reconnects."""
         self._active_wanted = active
         self._apply_rate_soon()
@@ -241,18 +251,18 @@ class Autopilot:
     async def _apply_rate(self) -> None:
         while self._active_applied is not self._active_wanted:
             active = self._active_wanted
-            interval_us = 0.0 if active else 1e6 / IDLE_POSITION_HZ  # 0: the default rate
-            try:
-                result = await self.command_long(
-                    mavlink.MAV_CMD_SET_MESSAGE_INTERVAL,
-                    [mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT, interval_us],
-                )
-            except AutopilotError as exc:
-                log.info("position rate not set: %s", exc)
-                return  # the next set_active tries again
-            if result != mavlink.MAV_RESULT_ACCEPTED:
-                log.info("position rate refused (result %d)", result)
-                return
+            interval_us = 0.0 if active else 1e6 / IDLE_HZ  # 0: the default rate
+            for msg_id in SLOWED_WHEN_IDLE:
+                try:
+                    result = await self.command_long(
+                        mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, [msg_id, interval_us]
+                    )
+                except AutopilotError as exc:
+                    log.info("message %d rate not set: %s", msg_id, exc)
+                    self._active_applied = None  # unknown: the next set_active tries again
+                    return
+                if result != mavlink.MAV_RESULT_ACCEPTED:
+                    log.info("message %d rate refused (result %d)", msg_id, result)
             self._active_applied = active
 
     async def _follow(self, stream: Any, apply: Any) -> None:

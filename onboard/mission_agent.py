@@ -52,7 +52,7 @@ ABORT_HOLD_S = 2.0
 CONNECT_WAIT_S = 30.0
 GCS_TICK_S = 0.05  # the link's timers while it has some pending; messages are read as they arrive
 # A phase (or the landing) is commanding the vehicle: full-rate telemetry; between phases the
-# agent reads none of it (onboard/autopilot.py IDLE_POSITION_HZ).
+# agent reads none of it (onboard/autopilot.py IDLE_HZ).
 ACTIVE_STATUSES = (AgentStatus.RUNNING, AgentStatus.LANDING)
 GCS_IDLE_TICK_S = 1.0  # no timer pending: only the rate-limited refusal reports need a tick
 

@@ -49,7 +49,7 @@ def _heading_off(ap: Autopilot, heading_deg: float) -> float:
 @pytest.mark.timeout(60)
 def test_position_comes_slowly_between_phases_and_at_full_rate_while_one_runs() -> None:
     """An agent between phases reads no position (issue 19: an idle agent should cost almost
-    nothing): the vehicle is asked for GLOBAL_POSITION_INT at IDLE_POSITION_HZ, and a phase gets
+    nothing): the vehicle is asked for GLOBAL_POSITION_INT at IDLE_HZ, and a phase gets
     the default rate (10 Hz on the offboard link) back before it starts."""
     with running_sitl(1) as sitl:
 
