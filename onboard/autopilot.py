@@ -6,10 +6,10 @@ Every await on MAVSDK is bounded (MAVSDK calls can hang; see docs/notes on MAVSD
 The offboard stream: MAVSDK itself re-sends the latest setpoint at 20 Hz from its own C++ thread
 (measured: one `set_velocity_ned` call gives 20 SET_POSITION_TARGET_LOCAL_NED a second), whatever
 the Python side is doing. Our stream task hands MAVSDK each new setpoint at once and re-asserts
-the current one every KEEPALIVE_S, every KEEPALIVE_IN_OFFBOARD_S while the vehicle is in offboard
-(MAVSDK stops its stream when the vehicle leaves offboard; the change of mode wakes the stream
-task and the re-assertion starts it again), and restarts offboard mode if the vehicle left it without
-being asked to. Re-sending every setpoint ourselves at 20 Hz as well doubled the traffic.
+the current one every KEEPALIVE_S, or every KEEPALIVE_IN_OFFBOARD_S while the vehicle is in
+offboard (MAVSDK stops its stream when the vehicle leaves offboard; the change of mode wakes the
+stream task and the re-assertion starts it again), and restarts offboard mode if the vehicle
+left it without being asked to. Re-sending every setpoint ourselves at 20 Hz as well doubled the traffic.
 
 Telemetry: only what the agent reads (position, heading, in-air, flight mode) is subscribed, and
 after connecting the agent asks the vehicle (MAV_CMD_SET_MESSAGE_INTERVAL, as any MAVLink client
@@ -224,8 +224,8 @@ class Autopilot:
 
     def set_active(self, active: bool) -> None:
         """A phase runs (True, the default) or not (False): position at the vehicle's default
-        rate, or at IDLE_HZ (SLOWED_WHEN_IDLE). Applied in the background (await `rate_applied` to be
-        sure), also across reconnects."""
+        rate, or at IDLE_HZ (SLOWED_WHEN_IDLE). Applied in the background (await
+        `rate_applied` to be sure), also across reconnects."""
         self._active_wanted = active
         self._apply_rate_soon()
 
