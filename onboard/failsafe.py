@@ -28,7 +28,6 @@ Zenoh key `modquad/agent/<id>/failsafe`).
 from __future__ import annotations
 
 import argparse
-import asyncio
 import contextlib
 import json
 import math
@@ -41,6 +40,7 @@ from typing import Any
 from pymavlink.dialects.v20 import common as mavlink
 
 from onboard.interfaces.enums import failsafe_key
+from onboard.ticks import sleep_to_next_tick
 
 DEFAULT_LOSS_TIMEOUT_S = 5.0
 DEFAULT_LAND_AFTER_S = 30.0
@@ -204,7 +204,7 @@ class FailsafeDriver:
     async def run(self) -> None:
         while True:
             self.tick()
-            await asyncio.sleep(TICK_S)
+            await sleep_to_next_tick(TICK_S)
 
     def _apply(self, decision: Decision) -> None:
         if decision.action is Action.NONE:

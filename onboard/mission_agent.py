@@ -45,6 +45,7 @@ from onboard.interfaces.phases import (
 from onboard.interfaces.sensors import FrameSource, SensorContext, open_latch_sensor
 from onboard.interfaces.signing import load_key
 from onboard.state_publisher import StatePublisher
+from onboard.ticks import sleep_to_next_tick
 
 log = logging.getLogger("modquad-agent")
 REPORT_HZ = 4.0
@@ -337,7 +338,7 @@ class Agent(DockPhase):
             if self.publisher is not None:
                 self.publisher.publish(self)
             n += 1
-            await asyncio.sleep(1.0 / REPORT_HZ)
+            await sleep_to_next_tick(1.0 / REPORT_HZ)
 
     def open_side_channels(self) -> None:
         """Zenoh (state publishing), the latch sensor and the camera, when asked for."""

@@ -1,11 +1,13 @@
 """What an idle agent wakes up for (issue 19: the idle cost of a hovering agent): its
-ground-station loop ticks fast only while the link has a timer pending, and its autopilot's
-telemetry is at full rate only while a phase runs (onboard/mission_agent.py)."""
+ground-station loop ticks fast only while the link has a timer pending, its autopilot's
+telemetry is at full rate only while a phase runs (onboard/mission_agent.py), and the periodic
+loops of the agents of one process wake together (onboard/ticks.py)."""
 
 from __future__ import annotations
 
 import asyncio
 import socket
+from itertools import pairwise
 from types import SimpleNamespace
 
 import pytest
@@ -13,6 +15,7 @@ import pytest
 from onboard import mission_agent
 from onboard.interfaces.phases import AgentStatus
 from onboard.mission_agent import Agent
+from onboard.ticks import sleep_to_next_tick
 
 
 class _CountingLink:
@@ -103,3 +106,31 @@ def test_the_autopilot_is_active_exactly_while_a_phase_or_the_landing_runs() -> 
     ):
         Agent._set_status(agent, status)  # type: ignore[arg-type]
     assert told == [False, True, False, True, False, True, False, False]
+
+
+@pytest.mark.timeout(30)
+def test_periodic_loops_started_apart_wake_together() -> None:
+    """The report loop and failsafe tick of every agent in a process share one wake-up per
+    period (onboard/ticks.py) instead of each waking the process on its own."""
+    period = 0.1
+
+    async def scenario() -> list[list[float]]:
+        loop = asyncio.get_running_loop()
+        woke: list[list[float]] = [[], []]
+
+        async def periodic(times: list[float]) -> None:
+            for _ in range(3):
+                await sleep_to_next_tick(period)
+                times.append(loop.time())
+
+        first = asyncio.create_task(periodic(woke[0]))
+        await asyncio.sleep(0.037)  # the second loop starts out of phase with the first
+        second = asyncio.create_task(periodic(woke[1]))
+        await asyncio.wait_for(asyncio.gather(first, second), 5.0)
+        return woke
+
+    woke = asyncio.run(scenario())
+    # The same grid points: the second loop's wake-ups are the first's, one period later.
+    for t in woke[1]:
+        assert min(abs(t - u) for u in [*woke[0], woke[0][-1] + period]) < 0.02
+    assert all(later - earlier > 0.5 * period for earlier, later in pairwise(woke[0]))
