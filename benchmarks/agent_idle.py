@@ -2,12 +2,12 @@
 vehicles, with the agents hosted as the demo hosts them.
 
     python3 -m benchmarks.agent_idle [--vehicles 10 40] [--window 30] [--states idle hover]
-                                     [--label after] [--no-write]
+                                     [--agents-per-process K] [--label after] [--no-write]
 
 Starts `modquad-sitl` (N vehicles, Zenoh world truth) and N `modquad-agent`s (simulated camera,
 latch sensor and state publishing over Zenoh), grouped per process as `modquad-gcs demo` groups
 them (gcs.demo.default_agents_per_process: one process each up to 16 vehicles, 8 per process
-above), each agent with its own test ground station (tests/support/agents.py). States:
+above; `--agents-per-process K`: K instead), each agent with its own test ground station (tests/support/agents.py). States:
 
 - idle: agents up, autopilot connected, no mission, on the ground;
 - hover: mission [TAKEOFF 2 m, HOLD (barrier)] started: every agent in the air, WAITING at its
@@ -99,7 +99,7 @@ HEADER = (
 
 
 def run_n(n: int, args: argparse.Namespace, log_dir: Path) -> list[Row]:
-    per_process = default_agents_per_process(n)
+    per_process = args.agents_per_process or default_agents_per_process(n)
     rows = []
     with fleet(n, per_process, log_dir / f"n{n}") as f:
         wait_all(f.harnesses, "connected to their autopilot", _connected)
@@ -130,7 +130,9 @@ def write_results(args: argparse.Namespace, rows: list[Row]) -> str:
     tail = old.split("<!-- NOTES -->", 1)[1] if "<!-- NOTES -->" in old else "\n"
     command = (
         f"python3 -m benchmarks.agent_idle --vehicles {' '.join(map(str, args.vehicles))} "
-        f"--window {args.window:g} --states {' '.join(args.states)} --label {args.label}"
+        f"--window {args.window:g} --states {' '.join(args.states)}"
+        + (f" --agents-per-process {args.agents_per_process}" if args.agents_per_process else "")
+        + f" --label {args.label}"
     )
     text = "\n".join(
         [
@@ -160,11 +162,20 @@ def main() -> int:
     p.add_argument("--vehicles", type=int, nargs="+", default=[10, 40])
     p.add_argument("--window", type=float, default=30.0)
     p.add_argument("--states", nargs="+", choices=("idle", "hover"), default=["idle", "hover"])
+    p.add_argument(
+        "--agents-per-process",
+        type=int,
+        metavar="K",
+        help="agents hosted per process (default: as the demo hosts them)",
+    )
     p.add_argument("--label", default="now", help="the run's name in the table (before, after)")
     p.add_argument("--no-write", action="store_true", help="print only")
     args = p.parse_args()
     if "|" in args.label or not args.label.strip():
         print("agent_idle: error: --label must be a non-empty word without '|'", file=sys.stderr)
+        return 2
+    if args.agents_per_process is not None and args.agents_per_process < 1:
+        print("agent_idle: error: --agents-per-process must be >= 1", file=sys.stderr)
         return 2
     rows: list[Row] = []
     print(HEADER, flush=True)
