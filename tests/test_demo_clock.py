@@ -119,9 +119,13 @@ def test_a_stage_that_times_out_says_how_far_it_still_is(agent: Agent) -> None:
         latitude_deg=47.0, longitude_deg=8.0, relative_altitude_m=2.4, heading_deg=92.0,
         flight_mode=FlightMode.OFFBOARD,
     )  # fmt: skip
+    async def rate_applied() -> None:
+        pass
+
     agent.autopilot = SimpleNamespace(  # type: ignore[assignment]
-        telemetry=telemetry, set_velocity=lambda setpoint: None, heading_or_zero=lambda: 92.0
-    )
+        telemetry=telemetry, set_velocity=lambda setpoint: None, heading_or_zero=lambda: 92.0,
+        rate_applied=rate_applied,
+    )  # fmt: skip
     agent.latch = Latches(_LatchSensor(None))  # alone: nothing to take command of
     lat, lon = offset_to_global(47.0, 8.0, 3.0, 4.0)  # 5 m away; the vehicle does not move
     agent.phases = [Stage(latitude_deg=lat, longitude_deg=lon, altitude_m=2.5, heading_deg=90.0,
