@@ -124,7 +124,7 @@ def test_a_stage_that_times_out_says_how_far_it_still_is(agent: Agent) -> None:
 
     agent.autopilot = SimpleNamespace(  # type: ignore[assignment]
         telemetry=telemetry, set_velocity=lambda setpoint: None, heading_or_zero=lambda: 92.0,
-        rate_applied=rate_applied,
+        rate_applied=rate_applied, set_active=lambda active: None,
     )  # fmt: skip
     agent.latch = Latches(_LatchSensor(None))  # alone: nothing to take command of
     lat, lon = offset_to_global(47.0, 8.0, 3.0, 4.0)  # 5 m away; the vehicle does not move
