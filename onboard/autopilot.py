@@ -64,6 +64,7 @@ IDLE_HZ = 1.0
 RATE_CHANGE_TIMEOUT_S = 1.0  # a phase waits this long at most for the fast position stream
 CALL_TIMEOUT_S = 3.0  # any single MAVSDK call (its own retries take up to 2 s)
 PRE_STREAM_S = 0.6  # setpoints before offboard start (the vehicle needs some first)
+SETPOINT_OUT_TIMEOUT_S = 0.2  # the longest a docking loop waits for its command to go out
 
 
 class AutopilotUrlError(ValueError):
@@ -171,6 +172,8 @@ class Autopilot:
         self._telemetry_plugin: Any = None
         self._setpoint: VelocitySetpoint | None = None  # None: not streaming (passive/landing)
         self._setpoint_changed = asyncio.Event()
+        self._sent_setpoint: VelocitySetpoint | None = None  # the last one handed to MAVSDK
+        self._setpoint_out = asyncio.Event()  # set when _setpoint has been handed to MAVSDK
         self._offboard_wanted = False
         self.setpoints_sent = 0
         self.max_setpoint_gap_s = 0.0
@@ -345,7 +348,19 @@ class Autopilot:
         """The setpoint streamed from now on (handed to MAVSDK at once if it changed)."""
         if setpoint != self._setpoint:
             self._setpoint = setpoint
+            self._setpoint_out.clear()
             self._setpoint_changed.set()
+
+    async def setpoint_out(self, timeout_s: float = SETPOINT_OUT_TIMEOUT_S) -> bool:
+        """Wait (at most `timeout_s`) until the current setpoint has been handed to MAVSDK,
+        which sends it at once; True if it has. The docking loop asks for its next frame only
+        then, so the command for a frame is on its way before the next one is looked at (on a
+        paced simulator, before the world moves on: sitl_mock/pacing.py)."""
+        if self._setpoint is None or self._setpoint == self._sent_setpoint:
+            return True
+        with contextlib.suppress(TimeoutError):
+            await asyncio.wait_for(self._setpoint_out.wait(), timeout_s)
+        return self._setpoint == self._sent_setpoint
 
     async def go_passive(self) -> None:
         """Passive: send no setpoints (our structure's master commands the vehicle). MAVSDK
@@ -419,6 +434,9 @@ class Autopilot:
             self.max_setpoint_gap_s = max(self.max_setpoint_gap_s, now - self._last_sent)
         self._last_sent = now
         self.setpoints_sent += 1
+        self._sent_setpoint = setpoint
+        if setpoint == self._setpoint:
+            self._setpoint_out.set()
 
     async def _keep_offboard(self, since: float | None) -> float | None:
         if not self._offboard_wanted or self.telemetry.flight_mode == FlightMode.OFFBOARD:

@@ -84,6 +84,7 @@ class DockPhase(FlightPhases):
                 if session.state is DockState.FAILED:
                     raise PhaseFailed(f"docking onto {phase.tag_module}: {status.reason}")
                 self._command_body(status.command)
+                await self.autopilot.setpoint_out()  # before the next frame is asked for
         finally:
             if frames is not None:
                 frames.close()

@@ -104,6 +104,12 @@ def test_going_passive_stops_the_setpoint_stream_and_the_vehicle_holds() -> None
                 assert await _wait_until(lambda: ap.telemetry.flight_mode == FlightMode.OFFBOARD, 5)
                 ap.follow_velocity(True)
                 assert await _wait_until(lambda: ap.telemetry.north_m_s > 0.3, 10.0)  # flying
+                # A new command is handed to MAVSDK before setpoint_out returns (the docking
+                # loop's frame-to-command order: the next frame only once it is out).
+                sent = ap.setpoints_sent
+                ap.set_velocity(VelocitySetpoint(north=0.4, yaw_deg=0.0))
+                assert await ap.setpoint_out()
+                assert ap.setpoints_sent >= sent + 1
                 # ... and turned north: it took off facing east (the simulator's grid layout)
                 assert await _wait_until(lambda: _heading_off(ap, 0.0) < 2.0, 10.0)
                 await ap.go_passive()
