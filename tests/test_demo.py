@@ -146,6 +146,7 @@ def test_report_reads_the_final_structure_from_true_poses() -> None:
 
     class Observer:
         first_t = 10.0
+        assembly_start = (12.0, 0.0)  # (world time, wall time) of the first step
 
         def latest(self) -> WorldSnapshot:
             return snap
@@ -175,6 +176,7 @@ def test_report_reads_the_final_structure_from_true_poses() -> None:
     report = build_report(state, "t5", Observer(), 12.5)  # type: ignore[arg-type]
     assert report["success"] and report["final_structure_matches"]
     assert report["sim_time_s"] == 32.0 and report["n"] == 5 and report["docking_steps"] == 3
+    assert report["assembly_sim_time_s"] == 30.0  # from the first step's start
     assert report["total_distance_m"] == 4.5  # flown, not the plan's figure
     again = build_report(state, "t5", Observer(), 12.5, flown_before={11: 1.0})  # type: ignore[arg-type]
     assert again["total_distance_m"] == 3.5

@@ -119,6 +119,7 @@ def test_a_stage_that_times_out_says_how_far_it_still_is(agent: Agent) -> None:
         latitude_deg=47.0, longitude_deg=8.0, relative_altitude_m=2.4, heading_deg=92.0,
         flight_mode=FlightMode.OFFBOARD,
     )  # fmt: skip
+
     async def rate_applied() -> None:
         pass
 
