@@ -8,6 +8,13 @@ its STAGE, followed by DOCK): DOCK for docking masters, DOCKED_INTO for tag modu
 the master of a component that is otherwise idle (it keeps its structure hovering), RIDE for
 everyone else (passive members of a structure another module commands).
 
+Multi-dock steps (`multi` plans: several parts dock into one waiting part at once): each docker
+stages at its own stand-off off the face it docks onto and docks as in a binary step; a tag
+module gets one DOCKED_INTO per face docked onto in the step, the first the barrier, the rest
+autocontinue (a face latched already completes its phase at once), so its step is done only
+when every face it expects is latched to its planned docker (any other partner there fails the
+phase: an unplanned dock), and the step's barrier waits for every dock of the step.
+
 Seq 0 is TAKEOFF (a barrier: nobody lifts before the ground station says so), seq 1 the
 initial STAGE (autocontinue). An optional LAND closes every mission.
 """
@@ -156,6 +163,9 @@ def add_dock_steps(
                 if (number, index) in from_dock:
                     resumed.add(action.docking_master)
         busy: set[int] = set()
+        # tag module -> one DOCKED_INTO per face docked onto in this step (a multi plan's
+        # waiting part may take several dockers, on one module or on several)
+        expected: dict[int, list[DockedInto]] = {}
         for rank, action in enumerate(todo):  # rank: this dock's transit layer, if any
             if isinstance(action, UndockAction):  # pragma: no cover - refused above
                 raise InputError("undock steps are not supported here")
@@ -198,16 +208,16 @@ def add_dock_steps(
                 barrier=not lead and not stages,
             )
             missions[a].add(key, "dock", *lead, *stages, dock)
-            missions[b].add(
-                key,
-                "docked_into",
-                DockedInto(
-                    docking_master=assignment[a],
-                    face=face_towards(heading[b], d.opposite),
-                    timeout_s=DOCK_TIMEOUT_S + STAGE_TIMEOUT_S,
-                ),
+            into = DockedInto(
+                docking_master=assignment[a],
+                face=face_towards(heading[b], d.opposite),
+                timeout_s=DOCK_TIMEOUT_S + STAGE_TIMEOUT_S,
+                barrier=b not in expected,  # the step's first; the others autocontinue
             )
+            expected.setdefault(b, []).append(into)
             busy.update((a, b))
+        for b, faces in expected.items():
+            missions[b].add(key, "docked_into", *faces)
         for module, mission in missions.items():
             if module in busy:
                 continue

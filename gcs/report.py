@@ -241,19 +241,41 @@ def _dockings(state: AssemblyState, observer: WorldObserver | None) -> list[dict
     # A planned dock is known by the structure it makes (which face pair snapped first, and
     # which side the simulator saw move, can differ from the plan's master and tag module).
     planned: dict[frozenset[int], tuple[int, list[int], list[int]]] = {}
+    # A multi step's later docks into one waiting part make a structure holding the dockers
+    # latched before: known by the two structures the snap joined, the docking part and the
+    # waiting part with some of its step's dockers (`group`: all of them).
+    joins: list[tuple[frozenset[int], frozenset[int], frozenset[int], int]] = []
     vehicle = state.assignment
     for number, step in enumerate(state.plan.steps, start=1):
-        for action in step.actions:
-            if isinstance(action, DockAction):
-                docking = sorted(vehicle[m] for m in action.docking if m in vehicle)
-                waiting = sorted(vehicle[m] for m in action.waiting if m in vehicle)
-                planned[frozenset(docking + waiting)] = (number, docking, waiting)
+        docks = [a for a in step.actions if isinstance(a, DockAction)]
+        for action in docks:
+            docking = sorted(vehicle[m] for m in action.docking if m in vehicle)
+            waiting = sorted(vehicle[m] for m in action.waiting if m in vehicle)
+            planned[frozenset(docking + waiting)] = (number, docking, waiting)
+            group = set(waiting)
+            for other in docks:
+                if set(other.waiting) == set(action.waiting):
+                    group.update(vehicle[m] for m in other.docking if m in vehicle)
+            joins.append((frozenset(docking), frozenset(waiting), frozenset(group), number))
     t0 = observer.first_t or 0.0
     out = []
+    part: dict[int, frozenset[int]] = {}  # vehicle -> the structure its last dock made
     for e in observer.docks():
+        structure = frozenset(e.get("structure", []))
+        joined = {part.get(v, frozenset([v])) for v in e.get("ids", [])}
         step, docking, waiting = planned.get(
-            frozenset(e.get("structure", [])), (None, [e.get("docking")], [e.get("waiting")])
+            structure, (None, [e.get("docking")], [e.get("waiting")])
         )
+        if step is None:
+            for moving, waits, group, number in joins:
+                rest = joined - {moving}
+                if moving in joined and len(rest) == 1:
+                    (stayed,) = rest
+                    if waits <= stayed and structure <= group:
+                        step, docking, waiting = number, sorted(moving), sorted(stayed)
+                        break
+        for v in structure:
+            part[v] = structure
         out.append(
             {
                 "step": step,

@@ -1,6 +1,6 @@
 """`modquad-gcs assemble SHAPE`: assemble a structure with the fleet heard on the links.
 
-    modquad-gcs assemble SHAPE [--algorithm steps|distance] [--spares K] [--link URL ...]
+    modquad-gcs assemble SHAPE [--algorithm steps|distance|multi] [--spares K] [--link URL ...]
                          [--max-steps N] [--step-trade PCT] [--distance-goal R]
                          [--plot plan.png] [--report report.json] [--tlog run.tlog]
                          [--events events.jsonl] [--key FILE] [--land]
@@ -78,8 +78,9 @@ def register(subparsers: Any) -> None:
     parser.add_argument(
         "--algorithm",
         default="steps",
-        choices=("steps", "distance"),
-        help="distance: flown from the vehicles' positions when they are far enough apart",
+        choices=("steps", "distance", "multi"),
+        help="distance: flown from the vehicles' positions when they are far enough apart; "
+        "multi: several parts dock into one waiting part per step (fewer steps)",
     )
     parser.add_argument("--plot", metavar="PNG", help="draw the plan (Fig. 4 style)")
     add_step_trade_arguments(parser)

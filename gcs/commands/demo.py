@@ -1,6 +1,6 @@
 """`modquad-gcs demo [SHAPE]`: simulator + agents + ground station, assembling SHAPE.
 
-    modquad-gcs demo [SHAPE] [--algorithm steps|distance] [--speed K] [--seed S] [--spares K]
+    modquad-gcs demo [SHAPE] [--algorithm steps|distance|multi] [--speed K] [--seed S] [--spares K]
                      [--max-steps N] [--step-trade PCT] [--distance-goal R]
                      [--report report.json] [--plot plan.png] [--connections conn.png]
                      [--events events.jsonl] [--tlog run.tlog] [--agents-per-process K]
@@ -41,8 +41,9 @@ def register(subparsers: Any) -> None:
     parser.add_argument(
         "--algorithm",
         default="steps",
-        choices=("steps", "distance"),
-        help="distance: the modules start scattered (seeded) and are flown from there",
+        choices=("steps", "distance", "multi"),
+        help="distance: the modules start scattered (seeded) and are flown from there; "
+        "multi: several parts dock into one waiting part per step (fewer steps)",
     )
     add_step_trade_arguments(parser)
     add_world_arguments(parser)  # --speed, --seed, --gps-noise, ...: the simulator's own
