@@ -2,7 +2,7 @@
 real processes, real UDP MAVLink and Zenoh on free ports. Docking is by each agent's camera
 only; the results are checked against the simulator's truth (report.json from its Zenoh world
 and dock events). The flights run the simulator at `--speed max` (FLIGHT_SPEED, paced): the paper's
-T, the square by both algorithms and the spare replacing a killed agent, each 1-2 minutes on
+T, the square by each algorithm and the spare replacing a killed agent, each 1-2 minutes on
 one worker. The fault and Ctrl-C runs need no successful dock."""
 
 from __future__ import annotations
@@ -72,6 +72,19 @@ def test_square3_assembles(tmp_path: Path, algorithm: str) -> None:
         # approach, GPS error and searches: 166-216 m for 108-118 m planned in 6 runs
         # (benchmarks/results/demo.md), so no bound on their ratio is asserted here.
         assert report["total_distance_m"] > report["planned_distance_m"] > 0
+
+
+@camera_flight
+@pytest.mark.slow(expected_s=80)
+@pytest.mark.timeout(900)
+def test_square3_assembles_with_several_dockers_per_step(tmp_path: Path) -> None:
+    """The multi plan: two and three parts dock into one waiting part at once (2 steps, not
+    4), each docker from its own side, every dock closed by its camera."""
+    report, _ = run_test_demo(tmp_path, "square3", algorithm="multi")
+    _assert_assembled(report, 9)  # 8 snaps, one per dock action
+    assert report["algorithm"] == "multi" and report["docking_steps"] == 2
+    assert {d["step"] for d in report["dockings"]} == {1, 2}  # each snap is a planned dock
+    assert all(d["lateral_error_mm"] <= 6.0 for d in report["dockings"])
 
 
 def _kill_module(module: int, at_step: int):
