@@ -38,6 +38,8 @@ import time
 from pathlib import Path
 from typing import Any
 
+import networkx as nx
+
 from gcs.assembly import AssemblyState
 from onboard.interfaces.enums import WORLD_EVENTS_KEY, WORLD_KEY
 from planner.plan import DockAction, Plan
@@ -241,41 +243,43 @@ def _dockings(state: AssemblyState, observer: WorldObserver | None) -> list[dict
     # A planned dock is known by the structure it makes (which face pair snapped first, and
     # which side the simulator saw move, can differ from the plan's master and tag module).
     planned: dict[frozenset[int], tuple[int, list[int], list[int]]] = {}
-    # A multi step's later docks into one waiting part make a structure holding the dockers
-    # latched before: known by the two structures the snap joined, the docking part and the
-    # waiting part with some of its step's dockers (`group`: all of them).
-    joins: list[tuple[frozenset[int], frozenset[int], frozenset[int], int]] = []
     vehicle = state.assignment
+    # A multi step's later docks into one waiting part make a structure holding the dockers
+    # latched before: such a dock is of the first step after which the plan has its whole
+    # structure in one part, its sides the two structures it joined.
+    parts = nx.Graph()
+    parts.add_nodes_from(vehicle.values())
+    part_after: list[tuple[int, dict[int, frozenset[int]], set[frozenset[int]]]] = []
     for number, step in enumerate(state.plan.steps, start=1):
-        docks = [a for a in step.actions if isinstance(a, DockAction)]
-        for action in docks:
-            docking = sorted(vehicle[m] for m in action.docking if m in vehicle)
-            waiting = sorted(vehicle[m] for m in action.waiting if m in vehicle)
-            planned[frozenset(docking + waiting)] = (number, docking, waiting)
-            group = set(waiting)
-            for other in docks:
-                if set(other.waiting) == set(action.waiting):
-                    group.update(vehicle[m] for m in other.docking if m in vehicle)
-            joins.append((frozenset(docking), frozenset(waiting), frozenset(group), number))
+        dockers = set()
+        for action in step.actions:
+            if isinstance(action, DockAction):
+                docking = sorted(vehicle[m] for m in action.docking if m in vehicle)
+                waiting = sorted(vehicle[m] for m in action.waiting if m in vehicle)
+                planned[frozenset(docking + waiting)] = (number, docking, waiting)
+                nx.add_path(parts, docking + waiting)
+                dockers.add(frozenset(docking))
+        part_of = {v: frozenset(c) for c in nx.connected_components(parts) for v in c}
+        part_after.append((number, part_of, dockers))
     t0 = observer.first_t or 0.0
     out = []
-    part: dict[int, frozenset[int]] = {}  # vehicle -> the structure its last dock made
+    made: dict[int, frozenset[int]] = {}  # vehicle -> the structure its last dock made
     for e in observer.docks():
         structure = frozenset(e.get("structure", []))
-        joined = {part.get(v, frozenset([v])) for v in e.get("ids", [])}
+        joined = [made.get(v, frozenset([v])) for v in e.get("ids", [])]
         step, docking, waiting = planned.get(
             structure, (None, [e.get("docking")], [e.get("waiting")])
         )
-        if step is None:
-            for moving, waits, group, number in joins:
-                rest = joined - {moving}
-                if moving in joined and len(rest) == 1:
-                    (stayed,) = rest
-                    if waits <= stayed and structure <= group:
-                        step, docking, waiting = number, sorted(moving), sorted(stayed)
-                        break
+        if step is None and structure and len(set(joined)) == 2:
+            for number, part_of, dockers in part_after:
+                part = part_of.get(next(iter(structure)))
+                if part is not None and structure <= part:
+                    moving = next((j for j in joined if j in dockers), joined[0])
+                    (stayed,) = set(joined) - {moving}
+                    step, docking, waiting = number, sorted(moving), sorted(stayed)
+                    break
         for v in structure:
-            part[v] = structure
+            made[v] = structure
         out.append(
             {
                 "step": step,

@@ -192,6 +192,17 @@ def test_the_report_gives_each_dock_of_a_multi_step_its_step() -> None:
     docks = _dockings(state, observer)  # type: ignore[arg-type]
     assert [(d["step"], d["docking"]) for d in docks] == expected
     assert len(docks) == len(vehicle) - 1
+    # Two dockers ending side by side can touch each other before either reaches the waiting
+    # part (square3's step 2: the bottom row and the right column): both snaps are step 2's.
+    at = {m.cell: vehicle[m.id] for m in plan.modules}
+    step1 = len(plan.steps[0].actions)
+    right = {at[(2, y)] for y in range(3)}
+    bottom, middle = {at[(0, 0)], at[(1, 0)]}, {at[(0, 1)], at[(1, 1)]}
+    events[step1:] = [
+        {"ids": [at[(2, 0)], at[(1, 0)]], "structure": sorted(right | bottom), "t": 2.0},
+        {"ids": [at[(1, 1)], at[(2, 1)]], "structure": sorted(right | bottom | middle), "t": 3.0},
+    ]
+    assert [d["step"] for d in _dockings(state, observer)][step1:] == [2, 2]  # type: ignore[arg-type]
 
 
 @pytest.mark.parametrize("command", [["demo", "square3"], ["assemble", "square3"]])
