@@ -86,6 +86,31 @@ def test_another_module_on_the_face_fails_docked_into_naming_it(agent_with_latch
         _docked_into(agent, session, {"left": 5})
 
 
+def test_a_tag_module_docked_into_on_two_faces_waits_for_both_in_any_order(
+    agent_with_latch,
+) -> None:
+    """A multi step's tag module has one DOCKED_INTO per face (gcs/missions.py): the second
+    face's docker may latch first; the first phase still waits for its own face, and the
+    second then completes at once, checked against its own docker."""
+    agent, session = agent_with_latch
+    first = DockedInto(docking_master=3, face=Face.LEFT)
+    second = DockedInto(docking_master=4, face=Face.RIGHT, barrier=False)
+
+    async def run(second_partner: int) -> None:
+        waiting = asyncio.create_task(agent._do_docked_into(first))
+        assert session.callback is not None
+        session.callback(_sample({"left": None, "right": second_partner}))
+        await asyncio.sleep(0.1)
+        assert not waiting.done()  # the other face's dock does not end this phase
+        session.callback(_sample({"left": 3, "right": second_partner}))
+        await asyncio.wait_for(waiting, 2.0)
+        await asyncio.wait_for(agent._do_docked_into(second), 0.5)  # latched already
+
+    asyncio.run(run(4))
+    with pytest.raises(PhaseFailed, match="right face latched to module 5, not to 4"):
+        asyncio.run(run(5))
+
+
 def test_a_docker_latched_to_the_wrong_module_is_told_so(agent_with_latch) -> None:
     agent, session = agent_with_latch
     assert agent.latch is not None and session.callback is not None
