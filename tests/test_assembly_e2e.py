@@ -84,7 +84,9 @@ def test_square3_assembles_with_several_dockers_per_step(tmp_path: Path) -> None
     _assert_assembled(report, 9)  # 8 snaps, one per dock action
     assert report["algorithm"] == "multi" and report["docking_steps"] == 2
     assert {d["step"] for d in report["dockings"]} == {1, 2}  # each snap is a planned dock
-    assert all(d["lateral_error_mm"] <= 6.0 for d in report["dockings"])
+    # A docker's snap can jolt a neighbouring docker whose final cell touches it (5.3 mm worst
+    # in 3 seeds, benchmarks/results/multi_flight.md): within the magnets' window with room.
+    assert all(d["lateral_error_mm"] <= 8.0 for d in report["dockings"])
 
 
 def _kill_module(module: int, at_step: int):
