@@ -522,7 +522,8 @@ class Simulator:
     def _snapshot_extra(self) -> dict[str, Any]:
         extra: dict[str, Any] = {
             "rtf": round(self.rtf, 3),
-            "speed_target": speed_text(self.options.speed),
+            # a number, as before pacing; "max" for no ceiling (JSON has no infinity)
+            "speed_target": MAX_SPEED if math.isinf(self.options.speed) else self.options.speed,
             "wall_s": round(time.monotonic() - self._wall_start, 3),
         }
         if self.pacer is not None:

@@ -317,12 +317,21 @@ class Contacts:
         motion, structures = self._motion, self._structures
         ma, mb = structures.master_of(a), structures.master_of(b)
         n3 = np.array([normal[0], normal[1], 0.0])
-        for v in (motion.vsp, motion.vel):
+
+        def closer(v: np.ndarray) -> tuple[int, int] | None:
             toward_a, toward_b = float(v[ma] @ n3), float(-(v[mb] @ n3))
-            if abs(toward_a - toward_b) >= 0.01:
-                return (a, b) if toward_a > toward_b else (b, a)
-            if v is motion.vsp and (pair.face_a is Face.FRONT) != (pair.face_b is Face.FRONT):
-                return (a, b) if pair.face_a is Face.FRONT else (b, a)
+            if abs(toward_a - toward_b) < 0.01:
+                return None
+            return (a, b) if toward_a > toward_b else (b, a)
+
+        by_setpoint = closer(motion.vsp)
+        if by_setpoint is not None:
+            return by_setpoint
+        if (pair.face_a is Face.FRONT) != (pair.face_b is Face.FRONT):
+            return (a, b) if pair.face_a is Face.FRONT else (b, a)
+        by_velocity = closer(motion.vel)
+        if by_velocity is not None:
+            return by_velocity
         size_a, size_b = structures.size(ma), structures.size(mb)
         if size_a != size_b:
             return (a, b) if size_a < size_b else (b, a)
