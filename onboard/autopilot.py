@@ -383,6 +383,18 @@ class Autopilot:
         await _bounded(self.offboard.start(), "offboard start")
         self._offboard_wanted = True
 
+    async def ensure_offboard(self) -> None:
+        """Offboard from now on, and kept: the stream re-enters it whenever the vehicle leaves.
+        Telemetry can still say OFFBOARD when the vehicle has just left it (a passive member
+        that undocks becomes its own master with no stream and falls to HOLD): then a retreat
+        waited in HOLD, 0.07 of its 1 m, until its phase timed out (a busy core)."""
+        if self.telemetry.flight_mode != FlightMode.OFFBOARD:
+            await self.start_offboard()
+            return
+        if self._setpoint is None:
+            self.set_velocity(VelocitySetpoint(yaw_deg=self.heading_or_zero()))
+        self._offboard_wanted = True
+
     async def stop_offboard(self) -> None:
         was_wanted = self._offboard_wanted
         self._offboard_wanted = False

@@ -84,7 +84,7 @@ class FlightPhases:
 
         if self.autopilot.telemetry.flight_mode != FlightMode.OFFBOARD:
             self._hover(self._heading())
-            await self.autopilot.start_offboard()
+        await self.autopilot.ensure_offboard()
 
     async def _command_own_structure(self) -> None:
         """Take command of the structure we are in when another member commands it. Staging
@@ -221,9 +221,10 @@ class FlightPhases:
                 VelocitySetpoint(speed * math.cos(away), speed * math.sin(away), 0.0, heading)
             )
             # By distance, as LEAD slides: a wall-clock sleep flew 4x too far at 4x real time.
-            while math.hypot(*global_to_offset(*start, t.latitude_deg, t.longitude_deg)) < (
-                phase.retreat_m
-            ):
+            while (
+                gone := math.hypot(*global_to_offset(*start, t.latitude_deg, t.longitude_deg))
+            ) < phase.retreat_m:
+                self._progress = f"{gone:.2f} of {phase.retreat_m:g} m retreated"
                 await asyncio.sleep(0.05)
             self._hover(heading)
 

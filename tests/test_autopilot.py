@@ -90,6 +90,7 @@ def test_going_passive_stops_the_setpoint_stream_and_the_vehicle_holds() -> None
     with running_sitl(1, "--gps-noise", "0", "--no-wind") as sitl:
 
         async def scenario() -> None:
+            from mavsdk.asyncio.plugins.offboard import VelocityNedYaw
             from mavsdk.asyncio.plugins.telemetry import FlightMode
 
             ap = Autopilot(f"udpin://127.0.0.1:{sitl.offboard_port(1)}")
@@ -121,6 +122,16 @@ def test_going_passive_stops_the_setpoint_stream_and_the_vehicle_holds() -> None
                 # Hold keeps the heading it flew, not the one it took off with: a docked pair
                 # whose new master went passive turned 90 degrees (hourglass41, step 2).
                 assert _heading_off(ap, 0.0) < 3.0
+                # Out of passive (an undock): offboard is kept even when the telemetry still
+                # says OFFBOARD and the vehicle then leaves it (no stream as a member: HOLD).
+                assert ap.offboard is not None
+                await ap.offboard.set_velocity_ned(VelocityNedYaw(0.0, 0.0, 0.0, 0.0))
+                await ap.offboard.start()  # behind the wrapper's back
+                assert await _wait_until(lambda: ap.telemetry.flight_mode == FlightMode.OFFBOARD, 5)
+                await ap.ensure_offboard()
+                await ap.offboard.stop()
+                assert await _wait_until(lambda: ap.telemetry.flight_mode == FlightMode.HOLD, 5)
+                assert await _wait_until(lambda: ap.telemetry.flight_mode == FlightMode.OFFBOARD, 5)
             finally:
                 await ap.close()
 
