@@ -42,6 +42,10 @@ LENS_COVERED_GREY = 8  # what the camera sees with another module pressed agains
 # Pixels per tag bit cell at each texture level; steps of ~1.25x keep the magnification small.
 MIP_CELL_PX = (2, 3, 4, 5, 6, 8, 10, 12, 16, 20, 24, 32, 40)
 TAG_CELLS = 8  # 36h11: 6x6 data bits + a one-cell black border
+# A marker whose shortest side on screen is under this is drawn as a flat patch of its mean
+# grey: the detector finds none under 12 px (0 of 10 frames at 10.7 and 12.3 px, 9 of 10 at
+# 12.8), and drawing them was most of a frame with 40 modules in view (25 -> 14 ms).
+MIN_TAG_PX = 10
 SUPERSAMPLE_UP_TO_PX = 160  # tags smaller than this on screen are drawn supersampled
 MAX_SUPERSAMPLE = 4
 
@@ -60,6 +64,7 @@ class TagTextures:
             getattr(cv2.aruco, calibration.tag_dictionary)
         )
         self._cache: dict[tuple[int, int, int], np.ndarray] = {}
+        self._means: dict[tuple[int, int], int] = {}
 
     def level_for(self, projected_side_px: float) -> int:
         """The finest level not finer than the image: bilinear sampling then magnifies, which
@@ -74,6 +79,16 @@ class TagTextures:
     def margin_px(level: int, marker: TagMarker) -> int:
         marker_px = MIP_CELL_PX[level] * TAG_CELLS
         return max(1, round(marker.margin_m / marker.size_m * marker_px))
+
+    def mean_grey(self, tag_id: int, marker: TagMarker, light: float) -> int:
+        """The marker's mean grey (its bits and border, without the quiet zone), lit."""
+        key = (tag_id, round(light * 20))
+        grey = self._means.get(key)
+        if grey is None:
+            texture = self.get(tag_id, marker, 0, light)
+            m = self.margin_px(0, marker)
+            grey = self._means[key] = round(float(texture[m:-m, m:-m].mean()))
+        return grey
 
     def get(self, tag_id: int, marker: TagMarker, level: int, light: float) -> np.ndarray:
         shade = round(light * 20)  # 5 % light steps keep the cache small
@@ -276,7 +291,12 @@ class Renderer:
         tag_px = self._project(tag_cam)
         edges = tag_px - tag_px[[3, 0, 1, 2]]
         side_px = math.sqrt(float(np.min((edges * edges).sum(axis=1))))
-        if side_px < 4:
+        if side_px < MIN_TAG_PX:
+            if side_px >= 2:
+                grey = self.textures.mean_grey(tag_id, marker, light)
+                cv2.fillConvexPoly(
+                    frame, np.rint(tag_px * 16).astype(np.int32), grey, cv2.LINE_AA, shift=4
+                )
             return
         supersample = min(max(math.ceil(SUPERSAMPLE_UP_TO_PX / side_px), 1), MAX_SUPERSAMPLE)
         level = self.textures.level_for(side_px * supersample)

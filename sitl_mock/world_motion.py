@@ -79,7 +79,7 @@ MAX_SUBSTEP_S = 0.01
 _GAINS = np.array([KP_XY, KP_XY, KP_Z])
 
 
-@dataclass
+@dataclass(frozen=True)
 class MotionTarget:
     """One autopilot setpoint in ENU. ``None`` (or a NaN component) means "not set"."""
 
@@ -132,6 +132,7 @@ class Motion:
         self.yaw_sp = np.full(n, np.nan)
         self.yaw_rate_sp = np.full(n, np.nan)
         self.hold_yaw = np.zeros(n)
+        self._last_target: list[MotionTarget | None] = [None] * n  # as last stored by command
         # Derived from the above by _refresh_reference (per command, not per step).
         self.pos_ref = np.zeros((n, 3))
         self.pos_axis = np.ones((n, 3), dtype=bool)
@@ -165,6 +166,11 @@ class Motion:
 
     def command(self, i: int, target: MotionTarget) -> None:
         """Store row i's latest setpoint (acted on if it is a master)."""
+        # MAVSDK re-sends a setpoint at 20 Hz of wall time: with 100 vehicles the simulator
+        # spent half its time storing the same setpoints again, and ran at 0.03x real time.
+        if target == self._last_target[i]:
+            return
+        self._last_target[i] = target
         pos, vel = _vector_or_nan(target.position), _vector_or_nan(target.velocity)
         yaw = _finite_or_nan(target.yaw)
         yaw_rate = _finite_or_nan(target.yaw_rate)
@@ -183,6 +189,7 @@ class Motion:
         return bool(np.isnan(self.pos_sp[i]).all() and np.isnan(self.vel_sp[i]).all())
 
     def hold_here(self, i: int) -> None:
+        self._last_target[i] = None
         self.pos_sp[i] = np.nan
         self.vel_sp[i] = np.nan
         self.yaw_sp[i] = np.nan

@@ -58,7 +58,6 @@ class Offboard:
         frame = m.coordinate_frame
         if frame not in (mavlink.MAV_FRAME_LOCAL_NED, mavlink.MAV_FRAME_BODY_NED):
             return None  # PX4 ignores other frames
-        est = self.vehicle.estimate()
         position = None
         if mask & 0b111 != 0b111:
             # Unset axes are NaN: the world holds them (mixed position/velocity setpoints).
@@ -74,7 +73,7 @@ class Offboard:
                 for v, bit in ((m.vx, 8), (m.vy, 16), (m.vz, 32))
             )
             if frame == mavlink.MAV_FRAME_BODY_NED:  # rotate by heading (PX4's BODY_NED)
-                heading = yaw_enu_to_ned(est.yaw)
+                heading = yaw_enu_to_ned(self.vehicle.estimate().yaw)
                 vn, ve = (
                     vn * math.cos(heading) - ve * math.sin(heading),
                     vn * math.sin(heading) + ve * math.cos(heading),
