@@ -237,26 +237,33 @@ def py_spy_parts(
     log_dir: Path,
 ) -> dict[str, float]:
     """Share of py-spy samples (all Python threads; time in C calls counts to the Python caller) charged to each part."""
+    counts: collections.Counter[str] = collections.Counter()
+    total = 0
+    for stack, count in py_spy_stacks(pid, seconds, log_dir):
+        total += count
+        counts[_part_of(stack, parts, generic)] += count
+    return {name: counts[name] / total for name in counts} if total else {}
+
+
+def py_spy_stacks(pid: int, seconds: float, log_dir: Path) -> list[tuple[str, int]]:
+    """py-spy's samples of `pid` over `seconds`: (stack, root first, ";"-joined; count); none
+    without py-spy."""
     if shutil.which("py-spy") is None:
-        return {}
+        return []
     out = log_dir / f"spy-{pid}.txt"
     subprocess.run(
         ["py-spy", "record", "--pid", str(pid), "--duration", str(int(seconds)), "--rate", "100",
          "--format", "raw", "--threads", "--nonblocking", "--output", str(out)],
         check=False, capture_output=True, timeout=seconds + 60,
     )  # fmt: skip
-    counts: collections.Counter[str] = collections.Counter()
-    total = 0
     if not out.exists():
-        return {}
+        return []
+    stacks = []
     for line in out.read_text(errors="replace").splitlines():
         stack, _, count_text = line.rpartition(" ")
-        if not count_text.isdigit():
-            continue
-        count = int(count_text)
-        total += count
-        counts[_part_of(stack, parts, generic)] += count
-    return {name: counts[name] / total for name in counts} if total else {}
+        if count_text.isdigit():
+            stacks.append((stack, int(count_text)))
+    return stacks
 
 
 WAITING = re.compile(r"\.select \(selectors\.py|\.poll \(selectors\.py|Event\.wait|Condition\.wait")

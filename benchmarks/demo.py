@@ -18,6 +18,7 @@ import tempfile
 import time
 from pathlib import Path
 
+from benchmarks.tables import kept_notes
 from gcs.demo import DemoOptions, default_agents_per_process, run_demo
 from planner.shapes import load_shape
 from sitl_mock.sim import Options as SimOptions
@@ -42,11 +43,6 @@ def one(shape: str, speed: float, seed: int, step_timeout: float, per_process: i
         )
         report["measured_wall_s"] = time.monotonic() - t0
     return report
-
-
-def _kept_notes() -> str:
-    text = RESULTS.read_text() if RESULTS.exists() else ""
-    return text.split(NOTES_MARKER, 1)[1].rstrip("\n") + "\n" if NOTES_MARKER in text else "\n"
 
 
 def main() -> int:
@@ -88,7 +84,7 @@ def main() -> int:
             "|---|---:|---:|---:|---|---:|---:|---:|---:|---:|---:|---|",
             *rows,
             "",
-            NOTES_MARKER + _kept_notes(),
+            NOTES_MARKER + kept_notes(RESULTS, NOTES_MARKER),
         ]
     )
     RESULTS.parent.mkdir(exist_ok=True)

@@ -24,6 +24,7 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from benchmarks.tables import kept_notes, percentile
 from gcs.demo import DemoOptions, run_demo
 from sitl_mock.sim import Options as SimOptions
 from sitl_mock.sim import speed_argument, speed_text
@@ -54,18 +55,10 @@ class Cell:
         return (
             f"| {self.shape} | {speed_text(self.speed)} | {self.load} | "
             f"{'yes' if self.paced else 'no'} | {ok}/{len(runs)} | {docks}/{expected} | "
-            f"{_pct(lateral, 50):.1f} | {_pct(lateral, 95):.1f} | "
+            f"{percentile(lateral, 50):.1f} | {percentile(lateral, 95):.1f} | "
             f"{max(lateral, default=math.nan):.1f} | {_mean(sims):.1f} | {_mean(walls):.1f} | "
             f"{rtf:.2f} | {_mean(waited):.1f} |"
         )
-
-
-def _pct(values: list[float], q: float) -> float:
-    if not values:
-        return math.nan
-    if len(values) == 1:
-        return values[0]
-    return statistics.quantiles(values, n=100, method="inclusive")[int(q) - 1]
 
 
 def _mean(values: list[float]) -> float:
@@ -92,11 +85,6 @@ HEADER = (
     "assembly sim s | assembly wall s | rtf | waited s |\n"
     "|---|---|---|---|---|---|---|---|---|---|---|---|---|"
 )
-
-
-def _kept_notes() -> str:
-    text = RESULTS.read_text() if RESULTS.exists() else ""
-    return text.split(NOTES_MARKER, 1)[1].rstrip("\n") + "\n" if NOTES_MARKER in text else "\n"
 
 
 def main() -> int:
@@ -161,7 +149,7 @@ def main() -> int:
         ]
     )
     args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(text + _kept_notes())
+    args.out.write_text(text + kept_notes(RESULTS, NOTES_MARKER))
     print(f"written {args.out}", file=sys.stderr)
     return 0
 

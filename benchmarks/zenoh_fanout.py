@@ -18,7 +18,6 @@ import argparse
 import json
 import os
 import platform
-import statistics
 import subprocess
 import sys
 import threading
@@ -27,6 +26,7 @@ from pathlib import Path
 
 from pymavlink.dialects.v20 import common as mavlink
 
+from benchmarks.tables import percentile
 from gcs.fleet import Fleet
 from gcs.ports import free_tcp_port
 from gcs.state_publisher import FleetStatePublisher, fleet_dict
@@ -150,19 +150,11 @@ def measure(endpoint: str, vehicles: int, subscribers: int, seconds: float, rate
         "sent": sent,
         "delivered": sum(result["received"]),
         "expected": sent * subscribers,
-        "p50": _percentile(latencies, 50),
-        "p95": _percentile(latencies, 95),
-        "p99": _percentile(latencies, 99),
+        "p50": percentile(latencies, 50),
+        "p95": percentile(latencies, 95),
+        "p99": percentile(latencies, 99),
         "max": latencies[-1] if latencies else float("nan"),
     }
-
-
-def _percentile(values: list[float], q: float) -> float:
-    if not values:
-        return float("nan")
-    if len(values) == 1:
-        return values[0]
-    return statistics.quantiles(values, n=100, method="inclusive")[int(q) - 1]
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -25,10 +25,17 @@ N = 41
 
 @pytest.mark.slow(expected_s=260)
 @pytest.mark.timeout(1800)
-def test_hourglass41_assembles(tmp_path: Path) -> None:
+@pytest.mark.parametrize(
+    "algorithm",
+    # multi: 4 steps, up to three parts into one waiting part (issue 22); opt-in, as the
+    # suite's time has no room for a second hourglass (benchmarks/results/multi_flight.md)
+    ["steps", pytest.param("multi", marks=pytest.mark.flight)],
+)
+def test_hourglass41_assembles(tmp_path: Path, algorithm: str) -> None:
     runs: list[DemoRun] = []
     options = DemoOptions(
         shape="hourglass41",
+        algorithm=algorithm,
         simulator=SimOptions(speed=FLIGHT_SPEED),
         report=str(tmp_path / "report.json"),
         log_dir=str(tmp_path / "logs"),
@@ -39,12 +46,15 @@ def test_hourglass41_assembles(tmp_path: Path) -> None:
     assert json.loads((tmp_path / "report.json").read_text()) == report
     assert report["success"], report["message"]
     assert report["n"] == N and report["final_structure_matches"] is True
+    assert report["docking_steps"] == {"steps": 6, "multi": 4}[algorithm]
     assert len(report["final_cells"]) == len(load_shape("hourglass41").cells) == N
     assert len(report["dockings"]) == N - 1  # every dock made by camera, from the sim's events
-    # Paced: p95 4.0 mm / worst 5.0 mm beside a loaded machine, p95 3.0 / worst 6.3 in the
-    # suite under CI (load 17); unpaced at real time, 13 of 40 were above 5 mm.
+    # Paced, binary: p95 4.0 mm / worst 5.0 mm beside a loaded machine, p95 3.0 / worst 6.3 in
+    # the suite under CI (load 17); unpaced at real time, 13 of 40 were above 5 mm. Multi,
+    # seeds 0-2: p95 3.9-4.7 mm, worst 5.7 (a snap jolts the neighbouring dockers;
+    # benchmarks/results/multi_flight.md).
     lateral = sorted(d["lateral_error_mm"] for d in report["dockings"])
-    assert lateral[int(0.95 * len(lateral)) - 1] <= 4.5, lateral
+    assert lateral[int(0.95 * len(lateral)) - 1] <= {"steps": 4.5, "multi": 5.5}[algorithm], lateral
     assert lateral[-1] <= 8.0, lateral
     processes = {id(child) for child in runs[0].agents.values()}
     assert len(processes) == 6  # 41 agents in 6 processes
