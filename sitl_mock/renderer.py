@@ -46,6 +46,11 @@ TAG_CELLS = 8  # 36h11: 6x6 data bits + a one-cell black border
 # grey: the detector finds none under 12 px (0 of 10 frames at 10.7 and 12.3 px, 9 of 10 at
 # 12.8), and drawing them was most of a frame with 40 modules in view (25 -> 14 ms).
 MIN_TAG_PX = 10
+BOX_MARGIN_PX = 2.0  # a module's image box is widened by its anti-aliased edge
+# A module drawn as one flat shape is seen lit as the mean of its four sides.
+FLAT_GREY = round(
+    BODY_ALBEDO * (AMBIENT + (1 - AMBIENT) * (abs(SUN_DIRECTION[0]) + abs(SUN_DIRECTION[1])) / 4)
+)
 SUPERSAMPLE_UP_TO_PX = 160  # tags smaller than this on screen are drawn supersampled
 MAX_SUPERSAMPLE = 4
 
@@ -126,6 +131,9 @@ class Renderer:
         self._marker_halves = np.array([marker.size_m / 2 for marker in markers])
         self._marker_offsets = np.array([marker.offset_right_m for marker in markers])
         self._warned_ids: set[int] = set()
+        # A module narrower than this on screen: its far tag would be under MIN_TAG_PX.
+        biggest_tag = max(marker.size_m for marker in markers)
+        self._flat_below_px = MIN_TAG_PX * self.calibration.module_width_m / biggest_tag
 
     # -- static parts --
 
@@ -176,16 +184,31 @@ class Renderer:
         frame = self._background.copy()
         seen = self._may_be_seen(pose.to_camera(centres), width, height)
         visible = [m for m, keep in zip(others, seen, strict=True) if keep]
-        boxes = self._screen_boxes(centres[seen], yaws[seen], pose, width, height)
+        boxes, corners_px = self._screen_boxes(centres[seen], yaws[seen], pose, width, height)
+        # Small enough on screen that its biggest tag would be under MIN_TAG_PX: one flat
+        # shape (its outline) instead of faces and tags. With 100 modules most of a docker's
+        # view is such modules, and each cost ~0.4 ms drawn face by face.
+        size = np.maximum(boxes[:, 2] - boxes[:, 0], boxes[:, 3] - boxes[:, 1]) - 2 * BOX_MARGIN_PX
+        flat = {m.id: k for k, m in enumerate(visible) if size[k] < self._flat_below_px}
         for module in draw_order(visible, pose.centre, width, height, boxes):
-            self._draw_module(frame, module, pose, width, height)
+            k = flat.get(module.id)
+            if k is None:
+                self._draw_module(frame, module, pose, width, height)
+            else:
+                self._draw_outline(frame, corners_px[k])
         return frame
+
+    def _draw_outline(self, frame: np.ndarray, corners_px: np.ndarray) -> None:
+        hull = cv2.convexHull(corners_px.astype(np.float32))
+        pts = np.rint(hull.reshape(-1, 2) * 16).astype(np.int32)
+        cv2.fillConvexPoly(frame, pts, FLAT_GREY, lineType=cv2.LINE_AA, shift=4)
 
     def _screen_boxes(
         self, centres: np.ndarray, yaws: np.ndarray, pose: CameraPose, width: float, height: float
-    ) -> np.ndarray:
+    ) -> tuple[np.ndarray, np.ndarray]:
         """Each cuboid's image bounding box (N x 4: x0, y0, x1, y1), widened by the
-        anti-aliased edge's pixels; unbounded for one reaching behind the near plane."""
+        anti-aliased edge's pixels, unbounded for one reaching behind the near plane; and its
+        eight corners in the image (N x 8 x 2; meaningless for those)."""
         half = np.array([width / 2, width / 2, height / 2])
         signs = np.array([(a, b, c) for a in (-1, 1) for b in (-1, 1) for c in (-1, 1)])
         body = signs * half  # 8 x 3
@@ -203,7 +226,7 @@ class Renderer:
         depth = np.where(behind[:, None], 1.0, cam[:, :, 2])
         uvw = cam @ self.k.T
         u, v = uvw[:, :, 0] / depth, uvw[:, :, 1] / depth
-        margin = 2.0
+        margin = BOX_MARGIN_PX
         boxes = np.column_stack(
             [
                 u.min(axis=1) - margin,
@@ -213,7 +236,7 @@ class Renderer:
             ]
         )
         boxes[behind] = (-np.inf, -np.inf, np.inf, np.inf)
-        return boxes
+        return boxes, np.stack([u, v], axis=2)
 
     def _may_be_seen(self, centres_cam: np.ndarray, width: float, height: float) -> np.ndarray:
         """Per module (its centre in the camera frame): not wholly behind the near plane nor

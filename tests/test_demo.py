@@ -27,6 +27,8 @@ ROOT = Path(__file__).resolve().parents[1]
         (["demo", "t5", "--speed", "maximum"], "--speed"),
         (["demo", "t5", "--pace-grace", "-1"], "--pace-grace"),
         (["demo", "t5", "--algorithm", "magic"], "invalid choice"),
+        (["demo", "square10"], "camera tags name modules 1..97 only"),
+        (["demo", "hourglass41", "--spares", "57"], "98 modules"),
         (["assemble", "t5", "--spares", "-1"], "--spares"),
         (["assemble", "t5", "--link", "udpin:999.1.1.1:5"], "udpin"),
         (["abort", "--listen", "-1"], "--listen"),

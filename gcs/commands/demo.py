@@ -22,6 +22,7 @@ from typing import Any
 
 from gcs.commands.plan import add_step_trade_arguments, step_trade
 from gcs.demo import DemoOptions, default_agents_per_process, run_demo
+from onboard.interfaces.calibration import default_calibration
 from onboard.interfaces.signing import load_key
 from planner.errors import InputError
 from planner.shapes import load_shape
@@ -109,6 +110,7 @@ def run(args: argparse.Namespace) -> int:
     if args.agents_per_process is not None and args.agents_per_process < 1:
         raise InputError(f"--agents-per-process must be >= 1, got {args.agents_per_process}")
     shape = load_shape(args.shape)  # a bad shape is one line before anything starts
+    _check_tag_ids(args.shape, len(shape) + args.spares)
     trade = step_trade(args)
     if args.reconfigure_to:
         _check_reconfiguration(args.shape, args.reconfigure_to)
@@ -150,6 +152,17 @@ def run(args: argparse.Namespace) -> int:
               f"{'success' if again['success'] else 'FAILED'}: {again['message']}")  # fmt: skip
     ok = report["success"] and (args.reconfigure_to is None or bool(again and again["success"]))
     return 0 if ok else 1
+
+
+def _check_tag_ids(shape: str, fleet: int) -> None:
+    """Every simulated module must carry tags of its own: the tag dictionary's ids run out
+    (onboard/interfaces/calibration.py), and a module without tags cannot be docked onto."""
+    limit = default_calibration().max_module_id
+    if fleet > limit:
+        raise InputError(
+            f"{shape}: {fleet} modules, but the camera tags name modules 1..{limit} only "
+            f"(3 tagged faces x 2 markers of the 587 AprilTag 36h11 ids)"
+        )
 
 
 def _check_reconfiguration(shape: str, target: str) -> None:
