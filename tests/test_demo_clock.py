@@ -120,12 +120,12 @@ def test_a_stage_that_times_out_says_how_far_it_still_is(agent: Agent) -> None:
         flight_mode=FlightMode.OFFBOARD,
     )  # fmt: skip
 
-    async def rate_applied() -> None:
+    async def nothing() -> None:
         pass
 
     agent.autopilot = SimpleNamespace(  # type: ignore[assignment]
         telemetry=telemetry, set_velocity=lambda setpoint: None, heading_or_zero=lambda: 92.0,
-        rate_applied=rate_applied, set_active=lambda active: None,
+        rate_applied=nothing, ensure_offboard=nothing, set_active=lambda active: None,
     )  # fmt: skip
     agent.latch = Latches(_LatchSensor(None))  # alone: nothing to take command of
     lat, lon = offset_to_global(47.0, 8.0, 3.0, 4.0)  # 5 m away; the vehicle does not move
