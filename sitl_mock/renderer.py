@@ -44,7 +44,7 @@ MIP_CELL_PX = (2, 3, 4, 5, 6, 8, 10, 12, 16, 20, 24, 32, 40)
 TAG_CELLS = 8  # 36h11: 6x6 data bits + a one-cell black border
 # A marker whose shortest side on screen is under this is drawn as a flat patch of its mean
 # grey: the detector finds none under 12 px (0 of 10 frames at 10.7 and 12.3 px, 9 of 10 at
-# 12.8), and drawing them was most of a frame with 40 modules in view (25 -> 14 ms).
+# 12.8), and drawing them was most of a frame with 40 modules in view (25 -> 16 ms).
 MIN_TAG_PX = 10
 BOX_MARGIN_PX = 2.0  # a module's image box is widened by its anti-aliased edge
 # A module drawn as one flat shape is seen lit as the mean of its four sides.

@@ -166,8 +166,8 @@ class Motion:
 
     def command(self, i: int, target: MotionTarget) -> None:
         """Store row i's latest setpoint (acted on if it is a master)."""
-        # MAVSDK re-sends a setpoint at 20 Hz of wall time: with 100 vehicles the simulator
-        # spent half its time storing the same setpoints again, and ran at 0.03x real time.
+        # MAVSDK re-sends a setpoint at 20 Hz of wall time: with 100 vehicles, storing the
+        # same setpoints again was half the simulator's time.
         if target == self._last_target[i]:
             return
         self._last_target[i] = target
