@@ -29,7 +29,7 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from benchmarks.agent_cpu import cpu_seconds, py_spy_stacks
+from benchmarks.agent_cpu import WAITING, cpu_seconds, py_spy_stacks
 from benchmarks.tables import kept_notes, percentile
 from gcs.demo import DemoOptions, DemoRun, default_agents_per_process, run_demo
 from planner.shapes import load_shape
@@ -38,8 +38,6 @@ from sitl_mock.sim import speed_argument, speed_text
 
 RESULTS = Path(__file__).resolve().parent / "results" / "scale.md"
 NOTES_MARKER = "<!-- NOTES: kept by benchmarks/scale.py -->"
-
-WAITING = re.compile(r"\.select \(selectors\.py|\.poll \(selectors\.py|\bwait \(threading\.py")
 
 
 def top_functions(stacks: list[tuple[str, int]], k: int = 8) -> list[tuple[str, float]]:

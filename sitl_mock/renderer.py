@@ -113,6 +113,14 @@ class TagTextures:
 # -- renderer --------------------------------------------------------------------------------
 
 
+def _fill_px(frame: np.ndarray, polygon_px: np.ndarray, grey: float) -> None:
+    """A convex polygon (image pixels, sub-pixel exact: 1/16 px) filled with one grey,
+    anti-aliased."""
+    pts = np.rint(polygon_px * 16).astype(np.int32)
+    level = round(min(max(float(grey), 0.0), 255.0))
+    cv2.fillConvexPoly(frame, pts, level, lineType=cv2.LINE_AA, shift=4)
+
+
 class Renderer:
     """Draws one camera's view of a WorldSnapshot."""
 
@@ -200,8 +208,7 @@ class Renderer:
 
     def _draw_outline(self, frame: np.ndarray, corners_px: np.ndarray) -> None:
         hull = cv2.convexHull(corners_px.astype(np.float32))
-        pts = np.rint(hull.reshape(-1, 2) * 16).astype(np.int32)
-        cv2.fillConvexPoly(frame, pts, FLAT_GREY, lineType=cv2.LINE_AA, shift=4)
+        _fill_px(frame, hull.reshape(-1, 2), FLAT_GREY)
 
     def _screen_boxes(
         self, centres: np.ndarray, yaws: np.ndarray, pose: CameraPose, width: float, height: float
@@ -267,9 +274,7 @@ class Renderer:
         polygon = clip_near(corners_cam)
         if len(polygon) < 3:
             return
-        pts = np.rint(self._project(polygon) * 16).astype(np.int32)
-        grey_level = round(min(max(float(grey), 0.0), 255.0))
-        cv2.fillConvexPoly(frame, pts, grey_level, lineType=cv2.LINE_AA, shift=4)
+        _fill_px(frame, self._project(polygon), grey)
 
     def _draw_tag(
         self,
@@ -316,10 +321,7 @@ class Renderer:
         side_px = math.sqrt(float(np.min((edges * edges).sum(axis=1))))
         if side_px < MIN_TAG_PX:
             if side_px >= 2:
-                grey = self.textures.mean_grey(tag_id, marker, light)
-                cv2.fillConvexPoly(
-                    frame, np.rint(tag_px * 16).astype(np.int32), grey, cv2.LINE_AA, shift=4
-                )
+                _fill_px(frame, tag_px, self.textures.mean_grey(tag_id, marker, light))
             return
         supersample = min(max(math.ceil(SUPERSAMPLE_UP_TO_PX / side_px), 1), MAX_SUPERSAMPLE)
         level = self.textures.level_for(side_px * supersample)

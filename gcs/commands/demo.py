@@ -22,7 +22,7 @@ from typing import Any
 
 from gcs.commands.plan import add_step_trade_arguments, step_trade
 from gcs.demo import DemoOptions, default_agents_per_process, run_demo
-from onboard.interfaces.calibration import default_calibration
+from onboard.interfaces.calibration import DICTIONARY_SIZES, default_calibration
 from onboard.interfaces.signing import load_key
 from planner.errors import InputError
 from planner.shapes import load_shape
@@ -157,11 +157,13 @@ def run(args: argparse.Namespace) -> int:
 def _check_tag_ids(shape: str, fleet: int) -> None:
     """Every simulated module must carry tags of its own: the tag dictionary's ids run out
     (onboard/interfaces/calibration.py), and a module without tags cannot be docked onto."""
-    limit = default_calibration().max_module_id
+    cal = default_calibration()
+    limit = cal.max_module_id
     if fleet > limit:
         raise InputError(
             f"{shape}: {fleet} modules, but the camera tags name modules 1..{limit} only "
-            f"(3 tagged faces x 2 markers of the 587 AprilTag 36h11 ids)"
+            f"({cal.tags_per_module} tagged faces x {cal.markers_per_face} markers of the "
+            f"{DICTIONARY_SIZES[cal.tag_dictionary]} {cal.tag_dictionary} ids)"
         )
 
 
