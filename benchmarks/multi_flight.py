@@ -31,8 +31,8 @@ NOTES_MARKER = "<!-- NOTES: kept by benchmarks/multi_flight.py -->"
 
 RUN_HEADER = (
     "| shape | algorithm | seed | success | docking steps | docks | assembly sim s | "
-    "assembly wall s | lateral p95 mm | worst mm | collisions | failures |\n"
-    "|---|---|---:|---|---:|---:|---:|---:|---:|---:|---:|---:|"
+    "assembly wall s | lateral p95 mm | worst mm | worst per step mm | collisions | failures |\n"
+    "|---|---|---:|---|---:|---:|---:|---:|---:|---:|---|---:|---:|"
 )
 SUMMARY_HEADER = (
     "| shape | algorithm | success | docking steps | mean assembly sim s | vs steps | "
@@ -65,9 +65,17 @@ def run_row(shape: str, algorithm: str, seed: int, r: dict) -> str:
         f"| {shape} | {algorithm} | {seed} | {'yes' if r['success'] else 'no'} | "
         f"{r['docking_steps']} | {len(lateral)} | {r['assembly_sim_time_s']} | "
         f"{r['assembly_wall_time_s']} | {percentile(lateral, 95):.2f} | "
-        f"{max(lateral, default=math.nan):.2f} | {len(r.get('collisions', []))} | "
-        f"{len(r['failures'])} |"
+        f"{max(lateral, default=math.nan):.2f} | {_worst_per_step(r)} | "
+        f"{len(r.get('collisions', []))} | {len(r['failures'])} |"
     )
+
+
+def _worst_per_step(r: dict) -> str:
+    """The worst lateral error of each docking step's docks, in step order ("2.6 / 4.1")."""
+    worst: dict[int, float] = {}
+    for d in r["dockings"]:
+        worst[d["step"]] = max(worst.get(d["step"], 0.0), d["lateral_error_mm"])
+    return " / ".join(f"{worst[k]:.1f}" for k in sorted(worst))
 
 
 def summary_row(shape: str, algorithm: str, runs: list[dict], steps_sim: float | None) -> str:

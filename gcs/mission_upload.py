@@ -34,7 +34,7 @@ from pymavlink.dialects.v20 import common as mavlink
 from gcs.commands_rt import DEFAULT_INTERVAL_S, CommandResult, CommandSender
 from gcs.fleet import FleetSession
 from onboard.interfaces.datagram import Peer
-from onboard.interfaces.enums import ABORT_COMMAND, AGENT_COMPONENT
+from onboard.interfaces.enums import ABORT_COMMAND, AGENT_COMPONENT, CLEAR_COMMAND
 from onboard.interfaces.phases import MISSION_TYPE, MissionItemFields, Phase, encode_phase
 
 AgentKey = tuple[int, int]  # (link index, system id)
@@ -315,6 +315,10 @@ class AgentLink:
     def start_phase(self, key: AgentKey, seq: int) -> Future[CommandResult]:
         """The barrier: "start phase seq"."""
         return self.command(key, mavlink.MAV_CMD_DO_SET_MISSION_CURRENT, [seq])
+
+    def clear_to_close(self, key: AgentKey, seq: int) -> Future[CommandResult]:
+        """DOCK phase `seq` may close in past its hold gap (the agent's CLEAR_COMMAND)."""
+        return self.command(key, CLEAR_COMMAND, [seq])
 
     def hold(self, key: AgentKey) -> Future[CommandResult]:
         return self.command(key, mavlink.MAV_CMD_DO_PAUSE_CONTINUE, [0])

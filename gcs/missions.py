@@ -13,7 +13,10 @@ stages at its own stand-off off the face it docks onto and docks as in a binary 
 module gets one DOCKED_INTO per face docked onto in the step, the first the barrier, the rest
 autocontinue (a face latched already completes its phase at once), so its step is done only
 when every face it expects is latched to its planned docker (any other partner there fails the
-phase: an unplanned dock), and the step's barrier waits for every dock of the step.
+phase: an unplanned dock), and the step's barrier waits for every dock of the step. Dockers whose
+places touch do not close in together (planner/multi_geometry.py `close_in_after`): a later one's
+DOCK holds HOLD_MARGIN_M more than a module's width from the face until the ground station clears
+it (gcs/step_runner.py), once those it waits for have latched.
 
 Seq 0 is TAKEOFF (a barrier: nobody lifts before the ground station says so), seq 1 the
 initial STAGE (autocontinue). An optional LAND closes every mission.
@@ -52,10 +55,14 @@ from onboard.interfaces.phases import (
     Takeoff,
 )
 from planner.errors import InputError
-from planner.geometry import Direction
+from planner.geometry import Cell, Direction
+from planner.multi_geometry import Approach, close_in_after
 from planner.plan import DockAction, Plan, UndockAction
 
 DOCK_ATTEMPTS = 8
+# A held docker waits this much more than a module's width from the face: its modules then
+# clear the places of the dockers closing in beside it, whatever their lateral error.
+HOLD_MARGIN_M = 0.1
 LEAD_TIMEOUT_S = 30.0
 
 
@@ -68,6 +75,9 @@ class AgentMission:
     phases: list[Phase] = field(default_factory=list)
     steps: dict[int, tuple[int, int]] = field(default_factory=dict)  # step -> (first, last) seq
     roles: dict[int, str] = field(default_factory=dict)  # step -> role name
+    # step -> the plan modules (docking masters) that must latch before this docker's DOCK (the
+    # step's last phase, held at its hold gap) is cleared to close in (CLEAR_COMMAND)
+    waits_for: dict[int, frozenset[int]] = field(default_factory=dict)
 
     def add(self, step: int, role: str, *phases: Phase) -> None:
         first = len(self.phases)
@@ -163,6 +173,7 @@ def add_dock_steps(
                 if (number, index) in from_dock:
                     resumed.add(action.docking_master)
         busy: set[int] = set()
+        waits_for = _close_in_order(todo, components, cell)
         # tag module -> one DOCKED_INTO per face docked onto in this step (a multi plan's
         # waiting part may take several dockers, on one module or on several)
         expected: dict[int, list[DockedInto]] = {}
@@ -206,8 +217,11 @@ def add_dock_steps(
                 max_attempts=DOCK_ATTEMPTS,
                 timeout_s=DOCK_TIMEOUT_S,
                 barrier=not lead and not stages,
+                hold_gap_m=width + HOLD_MARGIN_M if a in waits_for else 0.0,
             )
             missions[a].add(key, "dock", *lead, *stages, dock)
+            if a in waits_for:
+                missions[a].waits_for[key] = waits_for[a]
             into = DockedInto(
                 docking_master=assignment[a],
                 face=face_towards(heading[b], d.opposite),
@@ -228,6 +242,28 @@ def add_dock_steps(
                 mission.add(key, "ride", Ride(master=assignment[master]))
         for action in todo:
             components.dock(action.docking_master, action.tag_module)
+
+
+def _close_in_order(
+    todo: list[DockAction], components: Components, cell: Mapping[int, Cell]
+) -> dict[int, frozenset[int]]:
+    """Docking master -> the docking masters it waits for (only dockers that wait), per
+    waiting part of one step (planner/multi_geometry.py close_in_after)."""
+    by_waiting: dict[int, list[DockAction]] = {}
+    for action in todo:
+        by_waiting.setdefault(components.master(action.tag_module), []).append(action)
+    waits: dict[int, frozenset[int]] = {}
+    for actions in by_waiting.values():
+        if len(actions) < 2:
+            continue
+        approaches = [
+            Approach(frozenset(cell[i] for i in a.docking), a.direction, cell[a.tag_module])
+            for a in actions
+        ]
+        for action, after in zip(actions, close_in_after(approaches), strict=True):
+            if after:
+                waits[action.docking_master] = frozenset(actions[k].docking_master for k in after)
+    return waits
 
 
 def resume_missions(

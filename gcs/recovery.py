@@ -266,6 +266,7 @@ def remaining_mission(
         if k >= first_step
     }
     out.roles = {k: r for k, r in mission.roles.items() if k >= first_step}
+    out.waits_for = {k: w for k, w in mission.waits_for.items() if k >= first_step}
     return out
 
 

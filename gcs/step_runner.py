@@ -122,6 +122,7 @@ class StepRunner:
         self._retry_after: dict[int, VehicleTimer] = {}  # vehicle -> since its start was refused
         self._start_sent: dict[int, float] = {}  # vehicle -> when its last start was sent
         self._awaited: set[int] = set()  # silent vehicles given time to restart (logged once)
+        self._clears: dict[int, Any] = {}  # held docker -> its CLEAR_COMMAND's future
 
     def run_steps(self, first_step: int) -> None:
         """Every mission step from `first_step` to the last, recovering from failures."""
@@ -155,6 +156,7 @@ class StepRunner:
         pending: dict[int, Any] = {}
         self._start_tries = {}
         self._retry_after = {}
+        self._clears = {}
         self.progress.new_step()
         for mission in missions:
             self._send_start(mission.vehicle, mission.steps[k][0], pending)
@@ -191,6 +193,7 @@ class StepRunner:
                         role=mission.roles.get(k, ""),
                     )
             record.done = len(done)
+            self._clear_held_dockers(k, modules)
             if clock.elapsed() > self._step_timeout(k):
                 late = sorted(m.vehicle for m in missions if m.vehicle not in done)
                 record.ended = time.monotonic()
@@ -264,6 +267,32 @@ class StepRunner:
             self._send_start(mission.vehicle, mission.steps[k][0], pending)
         return None
 
+    def _clear_held_dockers(self, k: int, modules: list[int]) -> None:
+        """Clear each held docker of step k to close in once every docker it waits for has
+        latched (their DOCKs done); sent until the agent accepts it."""
+        ctx, s = self.ctx, self.ctx.state
+        assert s.missions is not None
+        done = self.progress.done
+        for module in modules:
+            mission = s.missions.missions[module]
+            waits = mission.waits_for.get(k)
+            if not waits or mission.vehicle in done:
+                continue
+            if any(s.missions.missions[m].vehicle not in done for m in waits):
+                continue
+            sent = self._clears.get(mission.vehicle)
+            if sent is not None:
+                if not sent.done():
+                    continue
+                # Answered: accepted; or refused, and its DOCK times out (a resend would not help)
+                if sent.exception() is None and sent.result().result is not None:
+                    continue
+            else:
+                ctx.log("decision", what="clear_to_close", step=k, vehicle=mission.vehicle,
+                        module=module, after=sorted(waits))  # fmt: skip
+            seq = mission.steps[k][1]  # the docker's DOCK
+            self._clears[mission.vehicle] = ctx.agents.clear_to_close(s.keys[mission.vehicle], seq)
+
     def _rejoin(self, mission: AgentMission, k: int, pending: dict[int, Any]) -> Failure | None:
         """A restarted agent's remaining phases uploaded; started where the others are."""
         vid = mission.vehicle
@@ -271,7 +300,7 @@ class StepRunner:
         if not isinstance(outcome, Rejoined):
             return outcome  # a failure, or None: nothing left to give it
         # Its mission is new: what it said about the old one no longer counts.
-        for table in (self.progress.acked, self._start_tries, self._retry_after):
+        for table in (self.progress.acked, self._start_tries, self._retry_after, self._clears):
             table.pop(vid, None)
         self._awaited.discard(vid)
         if outcome.start_seq is not None:

@@ -26,6 +26,8 @@ class DockPhase(FlightPhases):
     """DOCK by camera, on the frame clock (simulated or monotonic)."""
 
     dock_status: DockStatus | None
+    seq: int
+    cleared: set[int]  # DOCK seqs cleared to close in past their hold gap (CLEAR_COMMAND)
     zenoh: Any  # the agent's Zenoh session, if any (its camera frames go out on it)
     _camera: FrameSource | None
     _detector: Any
@@ -41,7 +43,8 @@ class DockPhase(FlightPhases):
         from onboard.tag_filter import TagFilter
         from onboard.vision import FaceTracker
 
-        session = DockingSession(max_attempts=phase.max_attempts)
+        session = DockingSession(max_attempts=phase.max_attempts, hold_gap_m=phase.hold_gap_m)
+        seq = self.seq
         tag_filter = TagFilter(DOCKING_FILTER)
         tracker = FaceTracker(self._detector, phase.tag_module, phase.tag_face)
         self.dock_status = None
@@ -61,6 +64,8 @@ class DockPhase(FlightPhases):
                 if frames is not None and frame is not None and frames.due():
                     frames.publish_detection(frame.image, now, detection)
                 pose = to_rel_pose(tag_filter.estimate(now), detection)
+                if session.holding and seq in self.cleared:
+                    session.clear(now)
                 status = session.step(
                     now,
                     pose,

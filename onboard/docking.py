@@ -82,6 +82,9 @@ class DockingSession:
 
     max_attempts: int = 3
     config: DockingConfig = field(default_factory=DockingConfig)
+    # > 0: stay this far (m, face to face) from the face until `clear` (another docker of the
+    # waiting part latches first: planner/multi_geometry.py close_in_after).
+    hold_gap_m: float = 0.0
     state: DockState = DockState.SEARCH
     attempts: int = 1
     reason: str = ""
@@ -108,8 +111,21 @@ class DockingSession:
     _search_planned_at: float | None = None
     _frame_interval: float = 1.0 / 30.0  # running estimate (DockingConfig.delay_per_frame)
 
+    _cleared: bool = False
+
     def __post_init__(self) -> None:
         self._controller = DockingController(self.config)
+
+    @property
+    def holding(self) -> bool:
+        """True while the hold gap applies (set and not cleared yet)."""
+        return self.hold_gap_m > 0.0 and not self._cleared
+
+    def clear(self, now: float) -> None:
+        """The dockers we wait for have latched: close in from the hold gap."""
+        self._cleared = True
+        if self.state is DockState.HOLD:
+            self._enter(DockState.APPROACH, now)
 
     @property
     def frame_interval_s(self) -> float:
@@ -195,6 +211,7 @@ class DockingSession:
             DockState.SEARCH: self._search,
             DockState.ALIGN: self._track,
             DockState.APPROACH: self._track,
+            DockState.HOLD: self._track,
             DockState.FINAL: self._final,
             DockState.CONTACT: self._contact,
             DockState.BACKOFF: self._backoff,
@@ -369,14 +386,26 @@ class DockingSession:
                 self._start_backoff(now, "tag lost")
             return self._backoff(now, None, False)
         ctl = self._controller
-        if self._ready_for_final(err):
+        if not self.holding and self._ready_for_final(err):
             return self._enter_final(now, err)
         closing = self._aligned(err)
-        self._enter(DockState.APPROACH if closing else DockState.ALIGN, now)
+        gap = err.along - c.contact_m
+        held = self.holding and gap <= self.hold_gap_m + c.hold_band_m
+        self._enter(
+            DockState.HOLD if held else DockState.APPROACH if closing else DockState.ALIGN, now
+        )
         gain = self.gain
         led = self._led_target(now, err)
         command = ctl.command(self._ahead(err), closing, self._integral, led, fresh, gain)
-        gap = err.along - c.contact_m
+        if self.holding:
+            # No nearer than the hold gap (the target's own motion followed), still centring;
+            # staged inside it (GPS), back out at the back-off speed.
+            hold = self._target.forward + max(
+                c.k_gap * gain * (gap - self.hold_gap_m), -c.backoff_speed
+            )
+            if command.forward > hold:
+                command = err.body(hold, command.right, command.up, command.yaw_offset)
+            return command
         if gap <= c.blind_m + 0.03:
             # At the blind-entry gap: hold the gap (the wind pushes both modules) and settle
             # until centred and steady; creep in only when aligned.

@@ -150,7 +150,8 @@ class DockingConfig:
     final_yaw_tol_rad: float = math.radians(0.8)
     final_rate_tol: float = 0.015  # m/s of lateral/vertical drift
     settle_speed: float = 0.05  # m/s: gap-holding speed limit at the blind-entry gap
-    k_gap: float = 2.0  # 1/s: gap hold there
+    k_gap: float = 2.0  # 1/s: gap hold there (and at a DOCK's hold gap)
+    hold_band_m: float = 0.05  # within this of a DOCK's hold gap we report HOLD
     contact_m: float = 0.01  # gap at which the faces touch (camera sits in the front face)
     # Funnel: the alignment needed to keep closing shrinks with the gap.
     cross_tol_m: float = 0.003

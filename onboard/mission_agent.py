@@ -22,7 +22,7 @@ from onboard.failsafe import FailsafeDriver, config_from_args
 from onboard.flight_phases import PhaseFailed
 from onboard.gcs_link import GcsLink, parse_gcs_url
 from onboard.interfaces.clocks import Deadline
-from onboard.interfaces.enums import ABORT_COMMAND
+from onboard.interfaces.enums import ABORT_COMMAND, CLEAR_COMMAND
 from onboard.interfaces.phases import (
     NO_SEQ,
     AgentStatus,
@@ -72,6 +72,7 @@ class Agent(DockPhase):
         self._last_frame_time = 0.0  # the newest simulated frame time (Clock.SIMULATED)
         self.phases: list[Phase] = []
         self.seq = NO_SEQ
+        self.cleared: set[int] = set()  # DOCK seqs the ground station cleared to close in
         self.status = AgentStatus.IDLE
         self.dock_status: DockStatus | None = None
         self.passive = False
@@ -95,6 +96,7 @@ class Agent(DockPhase):
             return f"busy ({self.status.name} phase {self.seq}): hold first"
         self.phases = phases
         self.seq = 0
+        self.cleared = set()
         self._set_status(AgentStatus.PASSIVE if self.passive else AgentStatus.WAITING)
         self.gcs.statustext(f"mission of {len(phases)} phases accepted")
         return None
@@ -103,6 +105,7 @@ class Agent(DockPhase):
         if self.status in (AgentStatus.RUNNING, AgentStatus.LANDING):
             return f"busy ({self.status.name} phase {self.seq}): hold first"
         self.phases, self.seq = [], NO_SEQ
+        self.cleared = set()
         self._set_status(AgentStatus.IDLE)
         return None
 
@@ -140,7 +143,19 @@ class Agent(DockPhase):
         if command == ABORT_COMMAND:
             self._land(ABORT_HOLD_S)
             return mavlink.MAV_RESULT_ACCEPTED, None
+        if command == CLEAR_COMMAND:
+            return self._clear_to_close(params[0] if params else math.nan)
         return mavlink.MAV_RESULT_UNSUPPORTED, None
+
+    def _clear_to_close(self, seq: float) -> tuple[int, str | None]:
+        """CLEAR_COMMAND: DOCK phase `seq` may close in past its hold gap (now, or when it gets
+        there: the dockers it waits for may latch before it has even staged)."""
+        if not (math.isfinite(seq) and seq == int(seq) and 0 <= seq < len(self.phases)):
+            return mavlink.MAV_RESULT_DENIED, f"clear: no phase {seq:g}"
+        if not isinstance(self.phases[int(seq)], Dock):
+            return mavlink.MAV_RESULT_DENIED, f"clear: phase {int(seq)} is not a DOCK"
+        self.cleared.add(int(seq))
+        return mavlink.MAV_RESULT_ACCEPTED, None
 
     # ------------------------------------------------------------------ execution
 

@@ -26,6 +26,10 @@ What is modelled, per pair of dockers A, B of one waiting part (both orders):
   B may overlap A's view triangle. (While A is on the docking line its view is its own lane,
   which B's final cells cannot be in by the sweep rule.)
 
+Close-in order (`close_in_after`, the flight's, not a rule a plan can break): dockers whose
+places touch, or where one's path runs along the other's place, latch one after the other
+(the one sliding along first); the ground station holds the later one back (gcs/missions.py).
+
 Overlap means a common area: shapes that only touch along an edge or at a corner do not
 overlap. Not modelled: the flights to the stand-off poses (the executor routes them), dockers
 of different waiting parts (the executor keeps parallel actions apart), and the waiting
@@ -46,7 +50,7 @@ import math
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 
-from planner.geometry import Cell, Direction
+from planner.geometry import Cell, Direction, neighbours
 
 # gcs StagingConfig().standoff_m at the default 1 m GPS sigma: 2 sqrt(2) sigma + 0.5 m (a test
 # keeps the two equal).
@@ -288,3 +292,92 @@ def conflicts(approaches: Sequence[Approach], width: float) -> list[Conflict]:
 def compatible(new: Approach, others: Iterable[Approach], width: float) -> bool:
     """True if `new` breaks no multi-dock rule with any of `others` (the planner's test)."""
     return all(not pair_conflicts(new, other, width) for other in others)
+
+
+# ---------------------------------------------------------------- close-in order (flight)
+
+
+def _touch(cells: Iterable[Cell], others: frozenset[Cell]) -> bool:
+    """True if a cell of `cells` shares an edge with a cell of `others`."""
+    return any(n in others for cell in cells for n in neighbours(cell))
+
+
+def _slides_along(a: Approach, b: Approach) -> bool:
+    """True if A, on its way in (its final cells included), moves along a side of B's place:
+    a cell of its path shares with a cell of B an edge parallel to A's direction. Were B
+    there already, A would scrape along it; where B's place only meets A's front, A arrives
+    head-on beside it instead (as in a binary dock into a corner)."""
+    dx, dy = a.direction.vector
+    span = 1 + max(
+        max(x for x, _ in a.cells) - min(x for x, _ in a.cells),
+        max(y for _, y in a.cells) - min(y for _, y in a.cells),
+    )
+    for bx, by in b.cells:
+        for x, y in ((bx + dy, by + dx), (bx - dy, by - dx)):  # across A's direction
+            if (x, y) in b.cells:
+                continue
+            if any((x + t * dx, y + t * dy) in a.cells for t in range(span + 1)):
+                return True
+    return False
+
+
+def close_in_after(approaches: Sequence[Approach]) -> list[frozenset[int]]:
+    """For each docker of one waiting part, the dockers (indices) that must latch before it
+    closes in its last metre. Two dockers whose places touch, or where one passes along the
+    other's place on its way in, never close in together: the one latching first would strike
+    the other's side (measured: a 1.4 mm approach knocked to 11.7 mm, and latched at 5.3 mm,
+    benchmarks/results/multi_flight.md). The one sliding along the other's place goes first
+    (later it would scrape along it; the other then arrives head-on beside it); otherwise the
+    one with more such neighbours (then the lower index), so a docker touching several goes
+    before all of them and they follow together: the fewest waves. The flight holds each
+    docker back until its list has latched (gcs/missions.py)."""
+    n = len(approaches)
+    ordered: dict[tuple[int, int], bool] = {}  # (i < j) -> i goes first, by the sliding rule
+    touching: list[tuple[int, int]] = []
+    for i in range(n):
+        for j in range(i + 1, n):
+            a, b = approaches[i], approaches[j]
+            i_slides, j_slides = _slides_along(a, b), _slides_along(b, a)
+            if i_slides != j_slides:
+                ordered[(i, j)] = i_slides
+            elif i_slides or _touch(a.cells, b.cells):
+                touching.append((i, j))
+    degree = [0] * n
+    for i, j in (*ordered, *touching):
+        degree[i] += 1
+        degree[j] += 1
+    rules = [((i, j) if first else (j, i)) for (i, j), first in ordered.items()]
+    rules += [((i, j) if degree[i] >= degree[j] else (j, i)) for i, j in touching]
+    after: list[set[int]] = [set() for _ in range(n)]
+    # A cycle (A before B before C before A) would hold every docker of it for ever: a rule
+    # that would close one is left out (those two close in together, as before).
+    for early, late in rules:
+        if not _reaches(after, early, late):
+            after[late].add(early)
+    return [frozenset(s) for s in after]
+
+
+def _reaches(after: Sequence[set[int]], start: int, goal: int) -> bool:
+    """True if `start` waits, through others, for `goal` (a cycle once goal waits for start)."""
+    seen, todo = set(), [start]
+    while todo:
+        k = todo.pop()
+        for m in after[k]:
+            if m == goal:
+                return True
+            if m not in seen:
+                seen.add(m)
+                todo.append(m)
+    return False
+
+
+def close_in_waves(after: Sequence[frozenset[int]]) -> list[int]:
+    """Wave of each docker: 0 closes in at once, wave w after its waves below (for reports)."""
+    waves: dict[int, int] = {}
+
+    def wave(k: int) -> int:
+        if k not in waves:
+            waves[k] = 1 + max((wave(m) for m in after[k]), default=-1)
+        return waves[k]
+
+    return [wave(k) for k in range(len(after))]

@@ -173,9 +173,11 @@ class Pacer:
             return None
         return min(self._holders, key=lambda m: (self._holders[m].next_frame_s, m))
 
-    def note_wait(self, wall_s: float) -> None:
-        """The world stood `wall_s` of wall time at its hold."""
-        module_id = self.limiting()
+    def note_wait(self, wall_s: float, module_id: int | None = None) -> None:
+        """The world stood `wall_s` of wall time at its hold, for `module_id` (by default the
+        one limiting now)."""
+        if module_id is None:
+            module_id = self.limiting()
         if module_id is None or wall_s <= 0:
             return
         self.waited_s += wall_s

@@ -358,7 +358,11 @@ class Simulator:
         while not self._stop:
             now = time.monotonic()
             hold = self._hold()
-            if self.world.t >= hold - HOLD_EPS_S:
+            stood = self.world.t >= hold - HOLD_EPS_S  # before this poll
+            # whom we stand for: the report that ends the hold changes who limits
+            stood_for = self.pacer.limiting() if stood and self.pacer is not None else None
+            poll_started = now
+            if stood:
                 next_step_wall = math.inf  # held: a camera's report wakes the poll
             elif math.isinf(speed):
                 next_step_wall = now
@@ -372,10 +376,14 @@ class Simulator:
                 speed = self._speed_now()
                 wall0, sim0 = now, self.world.t
             sim_target = math.inf if math.isinf(speed) else sim0 + (now - wall0) * speed
-            if self.world.t >= hold - HOLD_EPS_S and sim_target >= self.world.t + self.physics_dt:
-                # Standing for a camera: no debt builds up meanwhile, and the wait is counted.
-                if held_since is not None and self.pacer is not None:
-                    self.pacer.note_wait(now - held_since)
+            wants_to_run = sim_target >= self.world.t + self.physics_dt
+            # The wait counted: from the last poll that found us standing (or, the first
+            # time, from this poll's start) to now, also when this poll's report released us.
+            since = held_since if held_since is not None else poll_started if stood else None
+            if since is not None and wants_to_run and self.pacer is not None:
+                self.pacer.note_wait(now - since, stood_for)
+            if self.world.t >= hold - HOLD_EPS_S and wants_to_run:
+                # Standing for a camera: no debt builds up meanwhile.
                 held_since = now
                 wall0, sim0 = now, self.world.t
                 sim_target = sim0

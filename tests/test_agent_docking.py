@@ -275,3 +275,54 @@ def test_a_swinging_target_is_met_within_millimetres_by_leading_the_autopilots_l
     assert (
         max(abs(_dock_onto_swinging_target(DockingConfig(), p, 0.06, 2.5)) for p in phases) < 0.0025
     )
+
+
+def _fly_straight(session: DockingSession, distance: float, seconds: float, t: float = 0.0):
+    """Frames at 30 Hz of a tag dead ahead, `distance` following the forward commands."""
+    status = None
+    for _ in range(round(seconds * 30)):
+        status = session.step(t, pose(distance=distance), latched=False)
+        distance -= status.command.forward / 30
+        t += 1 / 30
+    assert status is not None
+    return status, distance, t
+
+
+def test_a_held_docker_waits_at_its_hold_gap_until_cleared_then_closes_in() -> None:
+    """A multi-dock's later docker (gcs/missions.py close-in order) stays a module's width out
+    while the one beside it latches; cleared, it closes in and flies its blind leg."""
+    session = DockingSession(hold_gap_m=0.6)
+    status, distance, t = _fly_straight(session, 2.0, 40.0)
+    assert status.state is DockState.HOLD and session.holding
+    assert 0.58 <= distance - 0.01 <= 0.62, distance  # the gap, face to face
+    assert abs(status.command.forward) < 0.01
+    session.clear(t)
+    assert not session.holding
+    states = set()
+    for _ in range(30 * 20):
+        status, distance, t = _fly_straight(session, distance, 1 / 30, t)
+        states.add(status.state)
+        if status.state is DockState.FINAL:
+            break
+    assert DockState.FINAL in states and DockState.HOLD not in states, states
+
+
+def test_a_docker_cleared_before_it_gets_there_never_holds() -> None:
+    session = DockingSession(hold_gap_m=0.6)
+    session.clear(0.0)  # the dockers it waits for latched while it was still staging
+    states = set()
+    distance, t = 2.0, 0.0
+    for _ in range(30 * 60):
+        status, distance, t = _fly_straight(session, distance, 1 / 30, t)
+        states.add(status.state)
+        if status.state is DockState.FINAL:
+            break
+    assert DockState.FINAL in states and DockState.HOLD not in states, states
+
+
+def test_a_held_docker_staged_inside_its_hold_gap_backs_out_to_it() -> None:
+    session = DockingSession(hold_gap_m=0.6)
+    status = session.step(0.0, pose(distance=0.3), latched=False)
+    assert -0.3 <= status.command.forward < -0.1  # out, at about the back-off speed
+    status, distance, _ = _fly_straight(session, 0.3, 20.0)
+    assert status.state is DockState.HOLD and 0.58 <= distance - 0.01 <= 0.62, distance

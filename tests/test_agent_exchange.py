@@ -16,6 +16,7 @@ from collections.abc import Iterator
 import pytest
 from pymavlink.dialects.v20 import common as mavlink
 
+from onboard.interfaces.enums import CLEAR_COMMAND
 from onboard.interfaces.faces import Face
 from onboard.interfaces.phases import (
     AgentStatus,
@@ -104,6 +105,19 @@ def test_barrier_start_is_refused_for_a_bad_step_and_without_an_autopilot(
 
 def test_unknown_command_is_unsupported(agent: AgentHarness) -> None:
     assert agent.command(mavlink.MAV_CMD_DO_SET_SERVO, [1, 1500]) == mavlink.MAV_RESULT_UNSUPPORTED
+
+
+def test_clear_to_close_in_is_taken_for_a_dock_only(agent: AgentHarness) -> None:
+    """The ground station's CLEAR_COMMAND (a multi step's held docker may close in)."""
+    held = [*MISSION[:2], Dock(tag_module=1, tag_face=Face.BACK, hold_gap_m=0.75), Land()]
+    assert agent.upload(held) == mavlink.MAV_MISSION_ACCEPTED
+    assert agent.download() == held  # the hold gap travels in z
+    assert agent.command(CLEAR_COMMAND, [2]) == mavlink.MAV_RESULT_ACCEPTED  # before it runs
+    assert agent.command(CLEAR_COMMAND, [2]) == mavlink.MAV_RESULT_ACCEPTED  # again: harmless
+    assert agent.command(CLEAR_COMMAND, [3]) == mavlink.MAV_RESULT_DENIED
+    assert agent.wait_text("phase 3 is not a DOCK", 3) is not None
+    assert agent.command(CLEAR_COMMAND, [9]) == mavlink.MAV_RESULT_DENIED
+    assert agent.wait_text("clear: no phase 9", 3) is not None
 
 
 def test_clear_empties_the_mission(agent: AgentHarness) -> None:

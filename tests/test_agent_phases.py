@@ -38,6 +38,7 @@ EXAMPLES = [
     Stage(latitude_deg=47.3977419, longitude_deg=8.5455938, altitude_m=2.0, heading_deg=270.0),
     Hold(duration_s=3.0, barrier=False),
     Dock(tag_module=7, tag_face=Face.RIGHT, max_attempts=4, timeout_s=60.0),
+    Dock(tag_module=7, tag_face=Face.LEFT, hold_gap_m=0.75),  # a multi step's later docker
     DockedInto(docking_master=3, face=Face.LEFT),
     Ride(master=2, barrier=False),
     Undock(face=Face.FRONT, retreat_m=1.0),
@@ -80,6 +81,9 @@ def _bad(phase, **changes) -> PhaseItemError:
         (Dock(tag_module=2), {"param3": 4.0}, mavlink.MAV_MISSION_INVALID_PARAM3, "front"),
         (Dock(tag_module=2), {"param3": 9.0}, mavlink.MAV_MISSION_INVALID_PARAM3, "face code"),
         (Dock(tag_module=2), {"x": 0}, mavlink.MAV_MISSION_INVALID_PARAM5_X, "attempts"),
+        (Dock(tag_module=2), {"z": -0.5}, mavlink.MAV_MISSION_INVALID_PARAM7, "hold gap"),
+        (Dock(tag_module=2), {"z": 9.0}, mavlink.MAV_MISSION_INVALID_PARAM7, "hold gap"),
+        (Dock(tag_module=2), {"z": math.nan}, mavlink.MAV_MISSION_INVALID_PARAM7, "finite"),
         (Stage(), {"param2": 360.0}, mavlink.MAV_MISSION_INVALID_PARAM2, "heading"),
         (Stage(), {"x": 91 * 10**7}, mavlink.MAV_MISSION_INVALID_PARAM5_X, "latitude"),
         (Hold(), {"param4": -1.0}, mavlink.MAV_MISSION_INVALID_PARAM4, "timeout"),

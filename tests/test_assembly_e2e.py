@@ -84,8 +84,16 @@ def test_square3_assembles_with_several_dockers_per_step(tmp_path: Path) -> None
     _assert_assembled(report, 9)  # 8 snaps, one per dock action
     assert report["algorithm"] == "multi" and report["docking_steps"] == 2
     assert {d["step"] for d in report["dockings"]} == {1, 2}  # each snap is a planned dock
-    # A docker's snap can jolt a neighbouring docker whose final cell touches it (5.3 mm worst
-    # in 3 seeds, benchmarks/results/multi_flight.md): within the magnets' window with room.
+    # Step 2: both rows slide along the right column's place, so the column holds at its hold
+    # gap until they latched and the ground station cleared it (gcs/missions.py close-in
+    # order); it latches last.
+    step2 = sorted((d for d in report["dockings"] if d["step"] == 2), key=lambda d: d["time_s"])
+    assert len(step2) == 3 and len(step2[-1]["docking"]) == 3, step2
+    events = read_events(tmp_path / "events.jsonl").events
+    (clear,) = [e for e in events if e.get("what") == "clear_to_close"]
+    assert clear["step"] == 2 and len(clear["after"]) == 2, clear
+    # A snap no longer strikes a docker closing in beside it (it once knocked one from 1.4 to
+    # 11.7 mm, benchmarks/results/multi_flight.md): within the magnets' window with room.
     assert all(d["lateral_error_mm"] <= 8.0 for d in report["dockings"])
 
 

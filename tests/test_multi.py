@@ -19,6 +19,8 @@ from planner.multi import DEFAULT_MAX_DOCKERS, most_dockers, plan_multi
 from planner.multi_geometry import (
     STANDOFF_M,
     Approach,
+    close_in_after,
+    close_in_waves,
     conflicts,
     dockers_lower_bound_steps,
     multi_lower_bound_steps,
@@ -91,6 +93,57 @@ def test_side_by_side_dockers_share_a_room() -> None:
     # Far enough apart across the line (more than twice the room), they do not.
     far = Approach(frozenset({(8, 1)}), NY, (8, 0))
     assert conflicts([a, far], 0.5) == []
+
+
+def test_dockers_whose_places_touch_close_in_one_after_the_other() -> None:
+    # LEFT slides along TOP's place in its last cell (their shared edge lies along LEFT's
+    # path), TOP along RIGHT's: each goes before the one it would scrape, which then arrives
+    # head-on beside it.
+    after = close_in_after([LEFT, TOP, RIGHT])
+    assert after == [frozenset(), frozenset({0}), frozenset({1})]
+    assert close_in_waves(after) == [0, 1, 2]
+    # square3's planned step 2: both rows slide along the column's place; they go together,
+    # the column comes in head-on after both.
+    top = Approach(frozenset({(0, 2), (1, 2)}), NY, (1, 1))
+    column = Approach(frozenset({(2, 0), (2, 1), (2, 2)}), NX, (1, 1))
+    bottom = Approach(frozenset({(0, 0), (1, 0)}), PY, (1, 1))
+    assert close_in_after([top, column, bottom]) == [frozenset(), {0, 2}, frozenset()]
+    # Apart, they close in together.
+    far = Approach(frozenset({(5, 0)}), NX, (1, 0))
+    assert close_in_after([LEFT, far]) == [frozenset(), frozenset()]
+
+
+def test_the_docker_passing_beside_anothers_place_goes_first() -> None:
+    # A comes along row 0 past (-2, 0), beside B's place (-2, 1): B latched first would scrape
+    # A's side all the way in. Whichever index A has, A goes first.
+    a = Approach(frozenset({(-1, 0)}), PX, (0, 0))
+    b = Approach(frozenset({(-2, 1)}), NY, (-2, 0))
+    assert close_in_after([a, b]) == [frozenset(), frozenset({0})]
+    assert close_in_after([b, a]) == [frozenset({1}), frozenset()]
+
+
+@pytest.mark.parametrize("name", ["square3", "hourglass41"])
+def test_the_close_in_order_of_a_multi_plan_has_no_cycle_and_two_waves(name: str) -> None:
+    """Every docker can go (the waits form no cycle), and the planned steps need two waves."""
+    plan = make_plan(load_shape(name), "multi")
+    cell = {m.id: m.cell for m in plan.modules}
+    part = {m.id: frozenset({m.id}) for m in plan.modules}
+    waves = []
+    for step in plan.steps:
+        by_waiting: dict[frozenset[int], list[DockAction]] = {}
+        for action in step.actions:
+            assert isinstance(action, DockAction)
+            by_waiting.setdefault(part[action.tag_module], []).append(action)
+        for actions in by_waiting.values():
+            approaches = [
+                Approach(frozenset(cell[i] for i in a.docking), a.direction, cell[a.tag_module])
+                for a in actions
+            ]
+            waves.append(max(close_in_waves(close_in_after(approaches))))
+        for action in step.actions:
+            merged = part[action.docking_master] | part[action.tag_module]
+            part.update(dict.fromkeys(merged, merged))
+    assert max(waves) == 1  # some dockers wait, one wave at most
 
 
 # ---------------------------------------------------------------- the planner

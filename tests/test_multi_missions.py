@@ -13,7 +13,7 @@ from types import SimpleNamespace
 import pytest
 
 from gcs.cli import build_parser
-from gcs.missions import AgentMission, MissionSet, build_missions
+from gcs.missions import HOLD_MARGIN_M, AgentMission, MissionSet, build_missions
 from gcs.staging import OPEN_SIDE_SHIFT_M, Components, StagingConfig, face_towards
 from onboard.interfaces.phases import (
     AgentStatus,
@@ -209,3 +209,33 @@ def test_the_report_gives_each_dock_of_a_multi_step_its_step() -> None:
 def test_demo_and_assemble_take_the_multi_algorithm(command: list[str]) -> None:
     args = build_parser().parse_args([*command, "--algorithm", "multi"])
     assert args.algorithm == "multi"
+
+
+def test_dockers_whose_places_touch_are_held_until_the_ones_beside_them_latched() -> None:
+    """square3's step 2: both rows slide along the right column's place, so they close in first
+    (together); the column's DOCK holds a module's width + HOLD_MARGIN_M out until the ground
+    station clears it, and then it arrives head-on beside them."""
+    plan, missions = _multi("square3")
+    docks = {a.docking_master: a for a in plan.steps[1].actions if isinstance(a, DockAction)}
+    (column,) = (m for m, a in docks.items() if len(a.docking) == 3)
+    rows = {m for m in docks if m != column}
+    held = missions.missions[column]
+    dock = _step_phases(held, 2)[-1]
+    assert isinstance(dock, Dock) and dock.hold_gap_m == plan.module_width_m + HOLD_MARGIN_M
+    assert held.waits_for == {2: frozenset(rows)}
+    assert decode_item(encode_phase(dock)).hold_gap_m == pytest.approx(dock.hold_gap_m)
+    for row in rows:
+        first = _step_phases(missions.missions[row], 2)[-1]
+        assert isinstance(first, Dock) and first.hold_gap_m == 0.0
+        assert not missions.missions[row].waits_for
+    # Step 1's two dockers come from opposite sides of one module: apart, neither waits.
+    assert all(not m.waits_for.get(1) for m in missions.missions.values())
+
+
+def test_a_binary_plan_holds_no_docker() -> None:
+    plan = make_plan(load_shape("square3"), "steps")
+    assignment = {m.id: m.id + VEHICLE_OFFSET for m in plan.modules}
+    missions = build_missions(plan, assignment, ORIGIN, (10.0, -5.0), StagingConfig())
+    for mission in missions.missions.values():
+        assert not mission.waits_for
+        assert all(p.hold_gap_m == 0.0 for p in mission.phases if isinstance(p, Dock))

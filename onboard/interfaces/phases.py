@@ -17,7 +17,7 @@ with x = y = 0 unless stated.
 | 1    | TAKEOFF     | -                      | -                    | 0              | altitude m |
 | 2    | STAGE       | heading deg (0=N, cw)  | acceptance radius m  | lat deg * 1e7  | altitude m |
 | 3    | HOLD        | duration s             | -                    | 0              | 0          |
-| 4    | DOCK        | tag module id          | tag face code        | max attempts   | 0          |
+| 4    | DOCK        | tag module id          | tag face code        | max attempts   | hold gap m |
 | 5    | DOCKED_INTO | docking master id      | our face code        | 0              | 0          |
 | 6    | RIDE        | structure master id    | -                    | 0              | 0          |
 | 7    | UNDOCK      | our face code          | retreat distance m   | 0              | 0          |
@@ -61,6 +61,7 @@ MAX_ALTITUDE_M = 120.0
 UNPLANNED_DOCK = "unplanned dock"
 MAX_SLIDE_M = 20.0
 MAX_RISE_M = 5.0
+MAX_HOLD_GAP_M = 3.0  # a DOCK's hold gap: the tag must still be big enough there
 
 
 class PhaseKind(IntEnum):
@@ -243,12 +244,16 @@ class Dock(Phase):
     tag_module: int = 0
     tag_face: Face = Face.BACK
     max_attempts: int = 8
+    # > 0: close in no nearer than this gap (m, face to face) until the ground station's
+    # CLEAR_COMMAND for this phase: another docker of the waiting part must latch first.
+    hold_gap_m: float = 0.0
 
     def _fields(self) -> dict[str, Any]:
         return {
             "param2": float(self.tag_module),
             "param3": float(FACE_CODES[self.tag_face]),
             "x": self.max_attempts,
+            "z": self.hold_gap_m,
         }
 
     @classmethod
@@ -259,7 +264,12 @@ class Dock(Phase):
             raise PhaseItemError(_invalid(3), "DOCK tag face 4 (front) carries no tag")
         if not 1 <= item.x <= 20:
             raise PhaseItemError(_invalid(5), f"DOCK max attempts {item.x} not in 1..20")
-        return cls(tag_module=module, tag_face=face, max_attempts=item.x, **common)
+        hold = _finite(item.z, 7)
+        if not 0.0 <= hold <= MAX_HOLD_GAP_M:
+            raise PhaseItemError(
+                _invalid(7), f"DOCK hold gap {hold:g} m not in 0..{MAX_HOLD_GAP_M:g}"
+            )
+        return cls(tag_module=module, tag_face=face, max_attempts=item.x, hold_gap_m=hold, **common)
 
 
 @dataclass(frozen=True)
@@ -507,6 +517,7 @@ class DockState(IntEnum):
     BACKOFF = 6  # tag lost: backing off along the approach line to reacquire
     DOCKED = 7  # latch confirmed
     FAILED = 8  # gave up after max attempts / timeout
+    HOLD = 9  # tag tracked, held at the DOCK's hold gap until the ground station clears us
 
 
 NO_SEQ = 0xFF
