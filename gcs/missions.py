@@ -15,8 +15,9 @@ autocontinue (a face latched already completes its phase at once), so its step i
 when every face it expects is latched to its planned docker (any other partner there fails the
 phase: an unplanned dock), and the step's barrier waits for every dock of the step. Dockers whose
 places touch do not close in together (planner/multi_geometry.py `close_in_after`): a later one's
-DOCK holds HOLD_MARGIN_M more than a module's width from the face until the ground station clears
-it (gcs/step_runner.py), once those it waits for have latched.
+DOCK holds back from the face until the ground station clears it (gcs/step_runner.py), once those
+it waits for have latched: HEAD_ON_HOLD_M when it arrives head-on beside them, else a module's
+width + HOLD_MARGIN_M (it would slide along them: its modules must be clear of their places).
 
 Seq 0 is TAKEOFF (a barrier: nobody lifts before the ground station says so), seq 1 the
 initial STAGE (autocontinue). An optional LAND closes every mission.
@@ -56,13 +57,16 @@ from onboard.interfaces.phases import (
 )
 from planner.errors import InputError
 from planner.geometry import Cell, Direction
-from planner.multi_geometry import Approach, close_in_after
+from planner.multi_geometry import Approach, close_in_after, slides_along
 from planner.plan import DockAction, Plan, UndockAction
 
 DOCK_ATTEMPTS = 8
-# A held docker waits this much more than a module's width from the face: its modules then
-# clear the places of the dockers closing in beside it, whatever their lateral error.
+# A held docker that would slide along the places of those it waits for waits this much more
+# than a module's width from the face: its modules clear their places, whatever the lateral
+# error. One that arrives head-on beside them waits HEAD_ON_HOLD_M out: that is its clearance
+# from their paths (its own path crosses no other's), and the near approach from there is short.
 HOLD_MARGIN_M = 0.1
+HEAD_ON_HOLD_M = 0.3
 LEAD_TIMEOUT_S = 30.0
 
 
@@ -173,7 +177,7 @@ def add_dock_steps(
                 if (number, index) in from_dock:
                     resumed.add(action.docking_master)
         busy: set[int] = set()
-        waits_for = _close_in_order(todo, components, cell)
+        waits_for, hold_gap = _close_in_order(todo, components, cell, width)
         # tag module -> one DOCKED_INTO per face docked onto in this step (a multi plan's
         # waiting part may take several dockers, on one module or on several)
         expected: dict[int, list[DockedInto]] = {}
@@ -217,7 +221,7 @@ def add_dock_steps(
                 max_attempts=DOCK_ATTEMPTS,
                 timeout_s=DOCK_TIMEOUT_S,
                 barrier=not lead and not stages,
-                hold_gap_m=width + HOLD_MARGIN_M if a in waits_for else 0.0,
+                hold_gap_m=hold_gap.get(a, 0.0),
             )
             missions[a].add(key, "dock", *lead, *stages, dock)
             if a in waits_for:
@@ -245,14 +249,15 @@ def add_dock_steps(
 
 
 def _close_in_order(
-    todo: list[DockAction], components: Components, cell: Mapping[int, Cell]
-) -> dict[int, frozenset[int]]:
-    """Docking master -> the docking masters it waits for (only dockers that wait), per
-    waiting part of one step (planner/multi_geometry.py close_in_after)."""
+    todo: list[DockAction], components: Components, cell: Mapping[int, Cell], width: float
+) -> tuple[dict[int, frozenset[int]], dict[int, float]]:
+    """Per waiting part of one step (planner/multi_geometry.py close_in_after), for each docker
+    that waits (by docking master): the docking masters it waits for, and its hold gap (m)."""
     by_waiting: dict[int, list[DockAction]] = {}
     for action in todo:
         by_waiting.setdefault(components.master(action.tag_module), []).append(action)
     waits: dict[int, frozenset[int]] = {}
+    gaps: dict[int, float] = {}
     for actions in by_waiting.values():
         if len(actions) < 2:
             continue
@@ -260,10 +265,14 @@ def _close_in_order(
             Approach(frozenset(cell[i] for i in a.docking), a.direction, cell[a.tag_module])
             for a in actions
         ]
-        for action, after in zip(actions, close_in_after(approaches), strict=True):
-            if after:
-                waits[action.docking_master] = frozenset(actions[k].docking_master for k in after)
-    return waits
+        for k, after in enumerate(close_in_after(approaches)):
+            if not after:
+                continue
+            master = actions[k].docking_master
+            waits[master] = frozenset(actions[j].docking_master for j in after)
+            slides = any(slides_along(approaches[k], approaches[j]) for j in after)
+            gaps[master] = width + HOLD_MARGIN_M if slides else HEAD_ON_HOLD_M
+    return waits, gaps
 
 
 def resume_missions(

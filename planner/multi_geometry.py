@@ -302,7 +302,7 @@ def _touch(cells: Iterable[Cell], others: frozenset[Cell]) -> bool:
     return any(n in others for cell in cells for n in neighbours(cell))
 
 
-def _slides_along(a: Approach, b: Approach) -> bool:
+def slides_along(a: Approach, b: Approach) -> bool:
     """True if A, on its way in (its final cells included), moves along a side of B's place:
     a cell of its path shares with a cell of B an edge parallel to A's direction. Were B
     there already, A would scrape along it; where B's place only meets A's front, A arrives
@@ -337,7 +337,7 @@ def close_in_after(approaches: Sequence[Approach]) -> list[frozenset[int]]:
     for i in range(n):
         for j in range(i + 1, n):
             a, b = approaches[i], approaches[j]
-            i_slides, j_slides = _slides_along(a, b), _slides_along(b, a)
+            i_slides, j_slides = slides_along(a, b), slides_along(b, a)
             if i_slides != j_slides:
                 ordered[(i, j)] = i_slides
             elif i_slides or _touch(a.cells, b.cells):

@@ -51,8 +51,8 @@ def test_hourglass41_assembles(tmp_path: Path, algorithm: str) -> None:
     assert len(report["dockings"]) == N - 1  # every dock made by camera, from the sim's events
     # Paced, binary: p95 4.0 mm / worst 5.0 mm beside a loaded machine, p95 3.0 / worst 6.3 in
     # the suite under CI (load 17); unpaced at real time, 13 of 40 were above 5 mm. Multi,
-    # seeds 0-2: p95 3.9-4.7 mm, worst 5.7 (a snap jolts the neighbouring dockers;
-    # benchmarks/results/multi_flight.md).
+    # seeds 0-3: p95 3.6-4.3 mm, worst 6.6 (a snap jolts the waiting part under a docker
+    # closing in on another face; benchmarks/results/multi_flight.md).
     lateral = sorted(d["lateral_error_mm"] for d in report["dockings"])
     assert lateral[int(0.95 * len(lateral)) - 1] <= {"steps": 4.5, "multi": 5.5}[algorithm], lateral
     assert lateral[-1] <= 8.0, lateral

@@ -13,7 +13,7 @@ from types import SimpleNamespace
 import pytest
 
 from gcs.cli import build_parser
-from gcs.missions import HOLD_MARGIN_M, AgentMission, MissionSet, build_missions
+from gcs.missions import HEAD_ON_HOLD_M, AgentMission, MissionSet, build_missions
 from gcs.staging import OPEN_SIDE_SHIFT_M, Components, StagingConfig, face_towards
 from onboard.interfaces.phases import (
     AgentStatus,
@@ -213,15 +213,15 @@ def test_demo_and_assemble_take_the_multi_algorithm(command: list[str]) -> None:
 
 def test_dockers_whose_places_touch_are_held_until_the_ones_beside_them_latched() -> None:
     """square3's step 2: both rows slide along the right column's place, so they close in first
-    (together); the column's DOCK holds a module's width + HOLD_MARGIN_M out until the ground
-    station clears it, and then it arrives head-on beside them."""
+    (together); the column's DOCK holds HEAD_ON_HOLD_M out until the ground station clears it,
+    and then it arrives head-on beside them."""
     plan, missions = _multi("square3")
     docks = {a.docking_master: a for a in plan.steps[1].actions if isinstance(a, DockAction)}
     (column,) = (m for m, a in docks.items() if len(a.docking) == 3)
     rows = {m for m in docks if m != column}
     held = missions.missions[column]
     dock = _step_phases(held, 2)[-1]
-    assert isinstance(dock, Dock) and dock.hold_gap_m == plan.module_width_m + HOLD_MARGIN_M
+    assert isinstance(dock, Dock) and dock.hold_gap_m == HEAD_ON_HOLD_M
     assert held.waits_for == {2: frozenset(rows)}
     assert decode_item(encode_phase(dock)).hold_gap_m == pytest.approx(dock.hold_gap_m)
     for row in rows:
