@@ -288,9 +288,20 @@ def _fly_straight(session: DockingSession, distance: float, seconds: float, t: f
     return status, distance, t
 
 
+def _states_until_final(session: DockingSession, distance: float, t: float, seconds: float):
+    """The docking states flown straight in until FINAL (or `seconds` of frames)."""
+    states = set()
+    for _ in range(round(seconds * 30)):
+        status, distance, t = _fly_straight(session, distance, 1 / 30, t)
+        states.add(status.state)
+        if status.state is DockState.FINAL:
+            break
+    return states
+
+
 def test_a_held_docker_waits_at_its_hold_gap_until_cleared_then_closes_in() -> None:
-    """A multi-dock's later docker (gcs/missions.py close-in order) stays a module's width out
-    while the one beside it latches; cleared, it closes in and flies its blind leg."""
+    """A multi-dock's later docker (gcs/missions.py close-in order) stays at its hold gap while
+    the one beside it latches; cleared, it closes in and flies its blind leg."""
     session = DockingSession(hold_gap_m=0.6)
     status, distance, t = _fly_straight(session, 2.0, 40.0)
     assert status.state is DockState.HOLD and session.holding
@@ -298,25 +309,14 @@ def test_a_held_docker_waits_at_its_hold_gap_until_cleared_then_closes_in() -> N
     assert abs(status.command.forward) < 0.01
     session.clear(t)
     assert not session.holding
-    states = set()
-    for _ in range(30 * 20):
-        status, distance, t = _fly_straight(session, distance, 1 / 30, t)
-        states.add(status.state)
-        if status.state is DockState.FINAL:
-            break
+    states = _states_until_final(session, distance, t, 20.0)
     assert DockState.FINAL in states and DockState.HOLD not in states, states
 
 
 def test_a_docker_cleared_before_it_gets_there_never_holds() -> None:
     session = DockingSession(hold_gap_m=0.6)
     session.clear(0.0)  # the dockers it waits for latched while it was still staging
-    states = set()
-    distance, t = 2.0, 0.0
-    for _ in range(30 * 60):
-        status, distance, t = _fly_straight(session, distance, 1 / 30, t)
-        states.add(status.state)
-        if status.state is DockState.FINAL:
-            break
+    states = _states_until_final(session, 2.0, 0.0, 60.0)
     assert DockState.FINAL in states and DockState.HOLD not in states, states
 
 

@@ -28,8 +28,8 @@ UNDOCK_PARTIAL = 1.0
 PHASE_COMMAND = mavlink.MAV_CMD_USER_2  # 31011: a mission item's command, param1 = phase kind
 ABORT_COMMAND = mavlink.MAV_CMD_USER_3  # 31012: to the agent: hold, then land
 TAKE_COMMAND = mavlink.MAV_CMD_USER_4  # 31013: to the vehicle: become our structure's master
-# To the agent: the dockers this DOCK phase waits for have latched; close in. param1 = the DOCK's
-# seq (a late or repeated one for another phase does nothing). Phases: onboard/interfaces/phases.py.
+# To the agent: the dockers this DOCK phase waits for have latched; close in past its hold gap.
+# param1 = that DOCK's seq, so a late clear cannot release another phase; repeats are harmless.
 CLEAR_COMMAND = mavlink.MAV_CMD_USER_5  # 31014
 
 # ---------------------------------------------------------------- PX4 flight modes
