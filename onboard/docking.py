@@ -110,8 +110,7 @@ class DockingSession:
     _search_move: tuple[float, float, float] = (0.0, 0.0, 0.0)
     _search_planned_at: float | None = None
     _frame_interval: float = 1.0 / 30.0  # running estimate (DockingConfig.delay_per_frame)
-
-    _cleared: bool = False
+    _cleared: bool = False  # `clear` came: the hold gap no longer applies
 
     def __post_init__(self) -> None:
         self._controller = DockingController(self.config)

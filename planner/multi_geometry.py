@@ -50,7 +50,9 @@ import math
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 
-from planner.geometry import Cell, Direction, neighbours
+import networkx as nx
+
+from planner.geometry import DIRECTIONS, Cell, Direction, bounding_box, neighbours, step
 
 # gcs StagingConfig().standoff_m at the default 1 m GPS sigma: 2 sqrt(2) sigma + 0.5 m (a test
 # keeps the two equal).
@@ -307,16 +309,14 @@ def slides_along(a: Approach, b: Approach) -> bool:
     a cell of its path shares with a cell of B an edge parallel to A's direction. Were B
     there already, A would scrape along it; where B's place only meets A's front, A arrives
     head-on beside it instead (as in a binary dock into a corner)."""
-    dx, dy = a.direction.vector
-    span = 1 + max(
-        max(x for x, _ in a.cells) - min(x for x, _ in a.cells),
-        max(y for _, y in a.cells) - min(y for _, y in a.cells),
-    )
-    for bx, by in b.cells:
-        for x, y in ((bx + dy, by + dx), (bx - dy, by - dx)):  # across A's direction
-            if (x, y) in b.cells:
-                continue
-            if any((x + t * dx, y + t * dy) in a.cells for t in range(span + 1)):
+    min_x, min_y, max_x, max_y = bounding_box(a.cells)
+    span = 1 + max(max_x - min_x, max_y - min_y)
+    across = [d for d in DIRECTIONS if d not in (a.direction, a.direction.opposite)]
+    for cell in b.cells:
+        for side in (step(cell, d) for d in across):
+            if side not in b.cells and any(
+                step(side, a.direction, t) in a.cells for t in range(span + 1)
+            ):
                 return True
     return False
 
@@ -348,36 +348,11 @@ def close_in_after(approaches: Sequence[Approach]) -> list[frozenset[int]]:
         degree[j] += 1
     rules = [((i, j) if first else (j, i)) for (i, j), first in ordered.items()]
     rules += [((i, j) if degree[i] >= degree[j] else (j, i)) for i, j in touching]
-    after: list[set[int]] = [set() for _ in range(n)]
+    waits = nx.DiGraph()  # early -> late
+    waits.add_nodes_from(range(n))
     # A cycle (A before B before C before A) would hold every docker of it for ever: a rule
     # that would close one is left out (those two close in together, as before).
     for early, late in rules:
-        if not _reaches(after, early, late):
-            after[late].add(early)
-    return [frozenset(s) for s in after]
-
-
-def _reaches(after: Sequence[set[int]], start: int, goal: int) -> bool:
-    """True if `start` waits, through others, for `goal` (a cycle once goal waits for start)."""
-    seen, todo = set(), [start]
-    while todo:
-        k = todo.pop()
-        for m in after[k]:
-            if m == goal:
-                return True
-            if m not in seen:
-                seen.add(m)
-                todo.append(m)
-    return False
-
-
-def close_in_waves(after: Sequence[frozenset[int]]) -> list[int]:
-    """Wave of each docker: 0 closes in at once, wave w after its waves below (for reports)."""
-    waves: dict[int, int] = {}
-
-    def wave(k: int) -> int:
-        if k not in waves:
-            waves[k] = 1 + max((wave(m) for m in after[k]), default=-1)
-        return waves[k]
-
-    return [wave(k) for k in range(len(after))]
+        if not nx.has_path(waits, late, early):
+            waits.add_edge(early, late)
+    return [frozenset(waits.predecessors(k)) for k in range(n)]

@@ -9,6 +9,7 @@ import json
 import math
 from pathlib import Path
 
+import networkx as nx
 import pytest
 
 from gcs.staging import StagingConfig
@@ -20,7 +21,6 @@ from planner.multi_geometry import (
     STANDOFF_M,
     Approach,
     close_in_after,
-    close_in_waves,
     conflicts,
     dockers_lower_bound_steps,
     multi_lower_bound_steps,
@@ -95,13 +95,20 @@ def test_side_by_side_dockers_share_a_room() -> None:
     assert conflicts([a, far], 0.5) == []
 
 
+def _waves(after: list[frozenset[int]]) -> int:
+    """How many rounds of closing in the waits make (the longest chain of them)."""
+    graph = nx.DiGraph([(early, late) for late, s in enumerate(after) for early in s])
+    graph.add_nodes_from(range(len(after)))
+    return len(list(nx.topological_generations(graph)))
+
+
 def test_dockers_whose_places_touch_close_in_one_after_the_other() -> None:
     # LEFT slides along TOP's place in its last cell (their shared edge lies along LEFT's
     # path), TOP along RIGHT's: each goes before the one it would scrape, which then arrives
     # head-on beside it.
     after = close_in_after([LEFT, TOP, RIGHT])
     assert after == [frozenset(), frozenset({0}), frozenset({1})]
-    assert close_in_waves(after) == [0, 1, 2]
+    assert _waves(after) == 3
     # square3's planned step 2: both rows slide along the column's place; they go together,
     # the column comes in head-on after both.
     top = Approach(frozenset({(0, 2), (1, 2)}), NY, (1, 1))
@@ -139,11 +146,11 @@ def test_the_close_in_order_of_a_multi_plan_has_no_cycle_and_two_waves(name: str
                 Approach(frozenset(cell[i] for i in a.docking), a.direction, cell[a.tag_module])
                 for a in actions
             ]
-            waves.append(max(close_in_waves(close_in_after(approaches))))
+            waves.append(_waves(close_in_after(approaches)))
         for action in step.actions:
             merged = part[action.docking_master] | part[action.tag_module]
             part.update(dict.fromkeys(merged, merged))
-    assert max(waves) == 1  # some dockers wait, one wave at most
+    assert max(waves) == 2  # some dockers wait, for one wave at most
 
 
 # ---------------------------------------------------------------- the planner
