@@ -6,11 +6,14 @@ tests/test_assembly_e2e.py `test_square3_assembles_with_several_dockers_per_step
 from __future__ import annotations
 
 import itertools
+import json
 import math
 from collections import defaultdict
+from pathlib import Path
 from types import SimpleNamespace
 
 import pytest
+from pymavlink.dialects.v20 import common as mavlink
 
 from gcs.cli import build_parser
 from gcs.missions import HEAD_ON_HOLD_M, AgentMission, MissionSet, build_missions
@@ -33,6 +36,7 @@ from planner.api import make_plan
 from planner.multi_geometry import SEARCH_ROOM_M
 from planner.plan import DockAction, Plan
 from planner.shapes import load_shape
+from tests.support.step_bench import StepBench
 
 ORIGIN = (47.397742, 8.545594)
 VEHICLE_OFFSET = 20  # vehicle = module + 20, so a module id is never taken for a vehicle id
@@ -239,3 +243,59 @@ def test_a_binary_plan_holds_no_docker() -> None:
     for mission in missions.missions.values():
         assert not mission.waits_for
         assert all(p.hold_gap_m == 0.0 for p in mission.phases if isinstance(p, Dock))
+
+
+SQUARE3_TEXT = "###\n###\n###"
+SQUARE3_STEP_2 = 2  # its mission step (0 stages)
+
+
+def _held_column_bench(tmp_path: Path) -> tuple[StepBench, AgentMission, list[int]]:
+    """square3's step 2 on a fed fleet (tests/support/step_bench.py): the column's docker, held,
+    and the vehicles of the two rows' dockers it waits for."""
+    bench = StepBench(tmp_path, 0.1, 0.1, text=SQUARE3_TEXT, algorithm="multi", step=SQUARE3_STEP_2)
+    (held,) = (m for m in bench.missions.missions.values() if m.waits_for.get(SQUARE3_STEP_2))
+    waits = sorted(bench.missions.missions[m].vehicle for m in held.waits_for[SQUARE3_STEP_2])
+    return bench, held, waits
+
+
+def _flies_the_step(bench: StepBench, waits: list[int], clears: list[int]) -> None:
+    """The rows latch at polls 5 and 10, everyone is done at poll 20; the step completes."""
+
+    def script(b: StepBench) -> None:
+        if b.polls in (5, 10):
+            b.complete(waits[0 if b.polls == 5 else 1])
+        if b.polls == 20:
+            for vehicle in b.vehicles:
+                b.complete(vehicle)
+
+    answers = iter(clears)
+    bench.answer_clear = lambda vehicle: next(answers, mavlink.MAV_RESULT_ACCEPTED)
+    bench.on_poll = script
+    assert bench.run_step() is None
+
+
+def _clear_decisions(tmp_path: Path) -> list[dict]:
+    events = [json.loads(line) for line in (tmp_path / "events.jsonl").read_text().splitlines()]
+    return [e for e in events if e.get("what") == "clear_to_close"]
+
+
+def test_a_held_docker_is_cleared_when_the_last_docker_it_waits_for_latches(
+    tmp_path: Path,
+) -> None:
+    """Not while one row is still closing in; at once when both have latched. The first clear
+    goes unanswered (lost): it is sent again, and not after the agent accepted it."""
+    bench, held, waits = _held_column_bench(tmp_path)
+    _flies_the_step(bench, waits, clears=[None])  # type: ignore[list-item]
+    dock_seq = held.steps[SQUARE3_STEP_2][1]
+    assert bench.clears == [(held.vehicle, dock_seq, 10), (held.vehicle, dock_seq, 11)]
+    (decision,) = _clear_decisions(tmp_path)
+    assert decision["vehicle"] == held.vehicle
+    assert decision["after"] == sorted(held.waits_for[SQUARE3_STEP_2])
+
+
+def test_a_refused_clear_is_not_sent_again(tmp_path: Path) -> None:
+    """The agent said no (its DOCK is not the one cleared): resending would not change that;
+    the DOCK's own timeout ends it."""
+    bench, held, waits = _held_column_bench(tmp_path)
+    _flies_the_step(bench, waits, clears=[mavlink.MAV_RESULT_DENIED])
+    assert [(vehicle, poll) for vehicle, _, poll in bench.clears] == [(held.vehicle, 10)]

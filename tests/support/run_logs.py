@@ -17,13 +17,13 @@ FIRST_VEHICLE = 11  # module m flies on vehicle FIRST_VEHICLE - 1 + m
 
 
 def logged_run(
-    tmp_path: Path, text: str, events: EventLog | None = None
+    tmp_path: Path, text: str, events: EventLog | None = None, algorithm: str = "steps"
 ) -> tuple[Assembly, MissionSet, Path]:
-    """The plan of shape `text`, its assignment, its start and its first mission set recorded
+    """The plan of shape `text` (by `algorithm`), its assignment, its start and its first mission set recorded
     (mission_start, missions) in tmp_path/events.jsonl (or `events`); the Assembly has no
     fleet."""
     shape = parse_shape(text, "test", "test")
-    plan = make_plan(shape, "steps")
+    plan = make_plan(shape, algorithm)
     assignment = {m.id: FIRST_VEHICLE - 1 + m.id for m in plan.modules}
     events = events or EventLog(tmp_path / "events.jsonl")
     assembly = Assembly(None, None, AssemblyOptions(shape=shape), events)  # type: ignore[arg-type]
