@@ -37,6 +37,7 @@ if TYPE_CHECKING:
 log = logging.getLogger("modquad-agent")
 STAGE_GAIN = 0.8  # 1/s
 STAGE_MAX_SPEED = 1.5  # m/s
+STAGE_SETTLED_S = 1.0  # inside the acceptance radius, square and at altitude this long
 ALT_GAIN = 1.0  # 1/s
 
 
@@ -119,6 +120,7 @@ class FlightPhases:
         await self._ensure_offboard()
         await self._command_own_structure()
         t = self.autopilot.telemetry
+        clock = self._phase_clock()  # settled for a second of flying, at any --speed
         settled_since: float | None = None
         while not self._dock_ahead_made():
             east, north = global_to_offset(
@@ -142,8 +144,9 @@ class FlightPhases:
                 f"{phase.altitude_m - t.relative_altitude_m:+.2f} m, mode {mode}"
             )
             if dist < phase.acceptance_radius_m and heading_err < 3.0 and abs(up) < 0.3:
-                settled_since = settled_since or time.monotonic()
-                if time.monotonic() - settled_since > 1.0:
+                if settled_since is None:
+                    settled_since = clock()
+                if clock() - settled_since > STAGE_SETTLED_S:
                     break
             else:
                 settled_since = None

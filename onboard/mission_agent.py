@@ -169,6 +169,9 @@ class Agent(DockPhase):
                 else "-"
             )
             self.gcs.statustext(f"agent {self.id}: {status.name} phase {self.seq} {phase}")
+            # Now, not at the next 1 Hz beat: the ground station's step barrier waits on it
+            # (up to a wall second a step, four simulated seconds at --speed 4).
+            self.send_heartbeat()
 
     def _interrupt(self) -> None:
         if self._phase_task is not None and not self._phase_task.done():
@@ -312,16 +315,16 @@ class Agent(DockPhase):
         finally:
             self._loop.remove_reader(fd)
 
+    def send_heartbeat(self) -> None:
+        critical = self.status is AgentStatus.FAILED
+        system_status = mavlink.MAV_STATE_CRITICAL if critical else mavlink.MAV_STATE_ACTIVE
+        self.gcs.send_heartbeat(self.mode_word(), system_status)
+
     async def report_loop(self) -> None:
         n = 0
         while True:
             if n % int(REPORT_HZ) == 0:
-                system_status = (
-                    mavlink.MAV_STATE_CRITICAL
-                    if self.status is AgentStatus.FAILED
-                    else mavlink.MAV_STATE_ACTIVE
-                )
-                self.gcs.send_heartbeat(self.mode_word(), system_status)
+                self.send_heartbeat()
                 if self.latch is not None and self.latch.heard:
                     self.gcs.send_latches(self.latch.faces())
             if self.phases:

@@ -68,6 +68,22 @@ def test_upload_then_download_returns_the_same_phases(agent: AgentHarness) -> No
     assert current.mission_state == mavlink.MISSION_STATE_PAUSED
 
 
+def test_every_status_change_is_told_at_once_not_at_the_next_beat(agent: AgentHarness) -> None:
+    """Four uploads and clears in quick succession: each WAITING and IDLE comes in a heartbeat
+    before the ACK of the request that caused it (the ground station's step barrier waits on
+    it; at the 1 Hz beat alone most of them would never show)."""
+    assert agent.clear() == mavlink.MAV_MISSION_ACCEPTED
+    first = len(agent.got.heartbeats)
+    for _ in range(4):
+        assert agent.upload(MISSION) == mavlink.MAV_MISSION_ACCEPTED
+        assert agent.got.heartbeats[-1].status is AgentStatus.WAITING
+        assert agent.clear() == mavlink.MAV_MISSION_ACCEPTED
+        assert agent.got.heartbeats[-1].status is AgentStatus.IDLE
+    told = [w.status for w in agent.got.heartbeats[first:]]
+    changes = [s for k, s in enumerate(told) if k == 0 or s is not told[k - 1]]
+    assert changes == [AgentStatus.WAITING, AgentStatus.IDLE] * 4
+
+
 def test_unknown_phase_is_nacked_with_a_statustext_and_the_old_mission_kept(
     agent: AgentHarness,
 ) -> None:

@@ -16,7 +16,7 @@ import pytest
 
 from onboard.agent import build_parser, hosted_args
 from onboard.agent_sensors import Latches
-from onboard.flight_phases import PhaseFailed
+from onboard.flight_phases import STAGE_SETTLED_S, PhaseFailed
 from onboard.interfaces.faces import Face
 from onboard.interfaces.phases import (
     UNPLANNED_DOCK,
@@ -41,8 +41,9 @@ class _Session:
         return SimpleNamespace(undeclare=lambda: None)
 
 
-def _sample(faces: dict[str, int | None]) -> Any:
-    data = json.dumps({"faces": faces, "master": 9, "t": 12.5}).encode()
+def _sample(faces: dict[str, int | None], t: float = 12.5) -> Any:
+    """A latch sample of the simulator, stamped with its clock `t`."""
+    data = json.dumps({"faces": faces, "master": 9, "t": t}).encode()
     return SimpleNamespace(payload=SimpleNamespace(to_bytes=lambda: data))
 
 
@@ -287,5 +288,28 @@ def test_a_staging_stage_with_no_dock_ahead_goes_on_flying_when_latched(agent_wi
         await asyncio.sleep(0.5)
         assert not staging.done()
         staging.cancel()
+
+    asyncio.run(run())
+
+
+def test_a_stage_settles_for_a_second_of_simulated_time_not_of_wall_time(
+    agent_with_latch,
+) -> None:
+    """At its place, square and at altitude, a STAGE ends after STAGE_SETTLED_S on the
+    simulator's clock: while that clock stands (the world waits for a camera) it does not end
+    on wall time, and at --speed 4 it does not hover four simulated seconds."""
+    agent, session = agent_with_latch
+    stage = _staging_towards_a_dock(agent)
+    t = agent.autopilot.telemetry
+    t.latitude_deg, t.longitude_deg = stage.latitude_deg, stage.longitude_deg  # there
+    assert session.callback is not None
+    session.callback(_sample({"front": None}, t=20.0))
+
+    async def run() -> None:
+        staging = asyncio.create_task(agent._do_stage(stage))
+        await asyncio.sleep(STAGE_SETTLED_S + 0.5)
+        assert not staging.done()  # a wall second and more, no simulated time
+        session.callback(_sample({"front": None}, t=20.0 + STAGE_SETTLED_S + 0.1))
+        await asyncio.wait_for(staging, 1.0)
 
     asyncio.run(run())
