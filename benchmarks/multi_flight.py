@@ -175,8 +175,9 @@ def table(flights: list[dict], notes: str) -> str:
             if not runs:
                 continue
             summary.append(summary_row(shape, algorithm, runs, steps_sim))
-            after = [e for r in runs for e in after_snap(r)[0]]
-            rest = [e for r in runs for e in after_snap(r)[1]]
+            split = [after_snap(r) for r in runs]
+            after = [e for jolted, _ in split for e in jolted]
+            rest = [e for _, others in split for e in others]
             snaps.append(
                 f"| {shape} | {algorithm} | within {AFTER_SNAP_S:.0f} s of another snap on "
                 f"their waiting part: {len(after)} | {_spread(after)} |"
