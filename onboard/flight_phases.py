@@ -38,6 +38,7 @@ log = logging.getLogger("modquad-agent")
 STAGE_GAIN = 0.8  # 1/s
 STAGE_MAX_SPEED = 1.5  # m/s
 STAGE_SETTLED_S = 1.0  # inside the acceptance radius, square and at altitude this long
+STAGE_SETTLED_MIN_WALL_S = 0.25  # and a few looks at the telemetry
 ALT_GAIN = 1.0  # 1/s
 
 
@@ -122,6 +123,7 @@ class FlightPhases:
         t = self.autopilot.telemetry
         clock = self._phase_clock()  # settled for a second of flying, at any --speed
         settled_since: float | None = None
+        settled_wall = 0.0
         while not self._dock_ahead_made():
             east, north = global_to_offset(
                 t.latitude_deg, t.longitude_deg, phase.latitude_deg, phase.longitude_deg
@@ -145,8 +147,11 @@ class FlightPhases:
             )
             if dist < phase.acceptance_radius_m and heading_err < 3.0 and abs(up) < 0.3:
                 if settled_since is None:
-                    settled_since = clock()
-                if clock() - settled_since > STAGE_SETTLED_S:
+                    settled_since, settled_wall = clock(), time.monotonic()
+                # The simulator's clock moves in steps of the latch sensor's stamps (about a
+                # wall second apart): a stamp just after we got here must not end it at once.
+                steady = time.monotonic() - settled_wall >= STAGE_SETTLED_MIN_WALL_S
+                if steady and clock() - settled_since > STAGE_SETTLED_S:
                     break
             else:
                 settled_since = None

@@ -14,6 +14,7 @@ from typing import Any
 
 import pytest
 
+from onboard import flight_phases
 from onboard.agent import build_parser, hosted_args
 from onboard.agent_sensors import Latches
 from onboard.flight_phases import STAGE_SETTLED_S, PhaseFailed
@@ -311,5 +312,30 @@ def test_a_stage_settles_for_a_second_of_simulated_time_not_of_wall_time(
         assert not staging.done()  # a wall second and more, no simulated time
         session.callback(_sample({"front": None}, t=20.0 + STAGE_SETTLED_S + 0.1))
         await asyncio.wait_for(staging, 1.0)
+
+    asyncio.run(run())
+
+
+def test_a_stamp_just_after_a_stage_got_there_does_not_end_it_at_once(
+    agent_with_latch, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """The simulator's clock comes in steps (the latch sensor's stamps, about a second apart):
+    a step of more than STAGE_SETTLED_S right after the stage got to its place still leaves it
+    STAGE_SETTLED_MIN_WALL_S of wall time (here stretched to 2 s) to be seen settled."""
+    monkeypatch.setattr(flight_phases, "STAGE_SETTLED_MIN_WALL_S", 2.0)
+    agent, session = agent_with_latch
+    stage = _staging_towards_a_dock(agent)
+    t = agent.autopilot.telemetry
+    t.latitude_deg, t.longitude_deg = stage.latitude_deg, stage.longitude_deg
+    assert session.callback is not None
+    session.callback(_sample({"front": None}, t=20.0))
+
+    async def run() -> None:
+        staging = asyncio.create_task(agent._do_stage(stage))
+        await asyncio.sleep(0.1)
+        session.callback(_sample({"front": None}, t=20.0 + 4 * STAGE_SETTLED_S))  # at 4x
+        await asyncio.sleep(0.9)
+        assert not staging.done()
+        await asyncio.wait_for(staging, 3.0)
 
     asyncio.run(run())
