@@ -159,7 +159,11 @@ class Agent(DockPhase):
 
     # ------------------------------------------------------------------ execution
 
-    def _set_status(self, status: AgentStatus) -> None:
+    def _set_status(self, status: AgentStatus, reason: str | None = None) -> None:
+        """The new status said in a STATUSTEXT, then `reason` (an ERROR: the text a ground
+        station shows with FAILED is the last one before it), then in a heartbeat at once: the
+        ground station's step barrier waits on it, and the next 1 Hz beat can be a wall second
+        away (four simulated seconds at --speed 4)."""
         if status is not self.status:
             self.status = status
             self.autopilot.set_active(status in ACTIVE_STATUSES)
@@ -169,9 +173,11 @@ class Agent(DockPhase):
                 else "-"
             )
             self.gcs.statustext(f"agent {self.id}: {status.name} phase {self.seq} {phase}")
-            # Now, not at the next 1 Hz beat: the ground station's step barrier waits on it
-            # (up to a wall second a step, four simulated seconds at --speed 4).
+            if reason is not None:
+                self.gcs.statustext(reason, mavlink.MAV_SEVERITY_ERROR)
             self.send_heartbeat()
+        elif reason is not None:
+            self.gcs.statustext(reason, mavlink.MAV_SEVERITY_ERROR)
 
     def _interrupt(self) -> None:
         if self._phase_task is not None and not self._phase_task.done():
@@ -247,9 +253,7 @@ class Agent(DockPhase):
                     await task
 
     def _fail(self, reason: str) -> None:
-        # The reason goes out last: it is the text a ground station shows with the FAILED state.
-        self._set_status(AgentStatus.FAILED)
-        self.gcs.statustext(reason, mavlink.MAV_SEVERITY_ERROR)
+        self._set_status(AgentStatus.FAILED, reason)
         log.error("agent %d: %s", self.id, reason)
         if not self.passive:
             self._hover()

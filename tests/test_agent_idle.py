@@ -93,6 +93,7 @@ def test_the_autopilot_is_active_exactly_while_a_phase_or_the_landing_runs() -> 
         seq=0,
         gcs=SimpleNamespace(statustext=lambda *_: None),
         autopilot=SimpleNamespace(set_active=told.append),
+        send_heartbeat=lambda: None,
     )
     for status in (
         AgentStatus.WAITING,
