@@ -141,10 +141,10 @@ class StepBench:
     def complete(self, vehicle: int) -> None:
         """`vehicle` has done its phases of the step (its heartbeats say so from now on)."""
         self.words[vehicle] = ModeWord(
-            self.missions_of(vehicle).steps[self.step][1], 0, AgentStatus.DONE, DockState.IDLE
+            self.mission_of(vehicle).steps[self.step][1], 0, AgentStatus.DONE, DockState.IDLE
         )
 
-    def missions_of(self, vehicle: int) -> AgentMission:
+    def mission_of(self, vehicle: int) -> AgentMission:
         return next(m for m in self.missions.missions.values() if m.vehicle == vehicle)
 
     def _report(self) -> None:
