@@ -14,6 +14,7 @@ from pathlib import Path
 import pytest
 
 from tests.support.cli import run_gcs
+from tests.support.processes import kill_demo
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -92,8 +93,7 @@ def test_interrupting_the_demo_stops_every_process(tmp_path: Path, sig: signal.S
         _out, err = demo.communicate(timeout=60)
     finally:
         if demo.poll() is None:
-            demo.kill()
-            demo.wait()
+            kill_demo(demo, pids_file)
     assert demo.returncode in (1, 130), err
     assert "Traceback" not in err
     assert not [pid for pid in pids if _alive(pid)]

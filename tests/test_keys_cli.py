@@ -23,6 +23,7 @@ import onboard.interfaces.signing as signing
 from gcs.demo import RUN_KEY_PREFIX, demo_key
 from onboard.interfaces.signing import KEY_FORMAT, KeyFileError, load_key, new_key, write_key
 from tests.support.cli import run_main
+from tests.support.processes import kill_demo
 from tests.support.waiting import wait_for
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -193,8 +194,7 @@ def test_the_demo_keeps_its_run_key_out_of_the_log_folder(tmp_path: Path) -> Non
         _, err = demo.communicate(timeout=60)
     finally:
         if demo.poll() is None:
-            demo.kill()
-            demo.wait()
+            kill_demo(demo, logs / "pids")
     assert "Traceback" not in err
     assert _run_key_dirs(runtime) == []  # gone with the run
 

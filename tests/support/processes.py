@@ -8,14 +8,16 @@ Children that must take their own children down with them are started with the d
 from __future__ import annotations
 
 import contextlib
+import os
 import signal
 import subprocess
 import sys
 from collections.abc import Iterator
+from pathlib import Path
 
 from gcs.demo import wait_for_line
 
-__all__ = ["busy_core", "stop_process", "wait_for_line"]
+__all__ = ["busy_core", "kill_demo", "stop_process", "wait_for_line"]
 
 
 def stop_process(
@@ -31,6 +33,18 @@ def stop_process(
             process.kill()
             process.wait(timeout)
     return process.returncode
+
+
+def kill_demo(demo: subprocess.Popen, pids_file: Path) -> None:
+    """A `modquad-gcs demo` that did not stop on its own: SIGKILL it and the process group of
+    every child its pids file names (they run in groups of their own and would outlive it)."""
+    if demo.poll() is None:
+        demo.kill()
+        demo.wait()
+    lines = pids_file.read_text().splitlines() if pids_file.exists() else []
+    for line in lines:
+        with contextlib.suppress(ProcessLookupError, PermissionError, ValueError):
+            os.killpg(int(line.split()[0]), signal.SIGKILL)
 
 
 @contextlib.contextmanager
