@@ -11,8 +11,10 @@ offboard (MAVSDK stops its stream when the vehicle leaves offboard; the change o
 stream task and the re-assertion starts it again), and restarts offboard mode if the vehicle
 left it without being asked to. Re-sending every setpoint ourselves at 20 Hz as well doubled the traffic.
 
-Telemetry: only what the agent reads (position, heading, in-air, flight mode) is subscribed, and
-after connecting the agent asks the vehicle (MAV_CMD_SET_MESSAGE_INTERVAL, as any MAVLink client
+Telemetry: only what the agent reads is subscribed: GLOBAL_POSITION_INT itself (position,
+altitude, heading, velocity, and the vehicle's time_boot_ms: one consistent sample, stamped with
+the vehicle's clock, which is the simulator's in SITL; `vehicle_clock`), in-air and flight mode.
+After connecting the agent asks the vehicle (MAV_CMD_SET_MESSAGE_INTERVAL, as any MAVLink client
 may) to send the 30 Hz streams nobody here reads (ATTITUDE, LOCAL_POSITION_NED) at TRIMMED_HZ.
 While no phase runs (`set_active(False)`: idle on the ground, waiting or hovering at a barrier)
 GLOBAL_POSITION_INT (position, heading, velocity) and EXTENDED_SYS_STATE (in-air, for the
@@ -28,6 +30,7 @@ import json
 import logging
 import math
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
@@ -45,8 +48,8 @@ KEEPALIVE_S = 0.25  # re-assert the current setpoint this often (PX4's COM_OF_LO
 # only when the vehicle leaves offboard, and a change of flight mode wakes the stream task).
 KEEPALIVE_IN_OFFBOARD_S = 1.0
 TRIMMED_HZ = 1.0
-# MAVSDK telemetry reads position and heading from GLOBAL_POSITION_INT; these two (30 Hz on
-# PX4's onboard link) feed only attitude and local-position subscriptions the agent never makes,
+# The agent reads its position from GLOBAL_POSITION_INT; these two (30 Hz on PX4's onboard
+# link) feed only MAVSDK's attitude and local-position telemetry, which the agent never reads,
 # and GPS_RAW_INT (5 Hz) only the GPS-info ones: each message costs MAVSDK's receive thread
 # (the largest part of an idle agent's cost once the Python side was trimmed).
 UNREAD_STREAMS = (
@@ -63,7 +66,10 @@ SLOWED_WHEN_IDLE = (
 IDLE_HZ = 1.0
 RATE_CHANGE_TIMEOUT_S = 1.0  # a phase waits this long at most for the fast position stream
 CALL_TIMEOUT_S = 3.0  # any single MAVSDK call (its own retries take up to 2 s)
-PRE_STREAM_S = 0.6  # setpoints before offboard start (the vehicle needs some first)
+PRE_STREAM_S = 0.1  # setpoints streamed before offboard start (the vehicle needs some first)
+OFFBOARD_START_ATTEMPTS = 3  # a refused start (too few setpoints yet) is tried again
+NO_HEADING = 65535  # GLOBAL_POSITION_INT.hdg when the vehicle does not know its heading
+REBOOT_STEP_S = 1.0  # time_boot_ms this far back: the vehicle rebooted (less: reordered)
 SETPOINT_OUT_TIMEOUT_S = 0.2  # the longest a docking loop waits for its command to go out
 
 
@@ -124,13 +130,15 @@ class Telemetry:
     absolute_altitude_m: float = math.nan
     relative_altitude_m: float = math.nan
     heading_deg: float = math.nan
-    # Velocity estimate (m/s); NaN unless follow_velocity(True) (only the docking loop reads it).
-    north_m_s: float = math.nan
+    north_m_s: float = math.nan  # velocity estimate, m/s
     east_m_s: float = math.nan
     down_m_s: float = math.nan
     in_air: bool = False
     flight_mode: FlightMode = FlightMode.UNKNOWN
     position_at: float = 0.0  # monotonic time of the last position
+    # The vehicle's clock at the last position (its time_boot_ms, s, kept from going back
+    # across a reboot): real time on hardware, the simulator's time in SITL.
+    vehicle_time_s: float = math.nan
 
     @property
     def has_position(self) -> bool:
@@ -183,6 +191,9 @@ class Autopilot:
         self._active_wanted = True
         self._active_applied: bool | None = True
         self._rate_task: asyncio.Task[None] | None = None
+        self._position_seen = asyncio.Event()  # set (and replaced) at each new position
+        self._boot_time_s = -math.inf  # the last time_boot_ms, s
+        self._boot_offset_s = 0.0  # added to it: the vehicle clock never goes back
 
     # ------------------------------------------------------------------ connection
 
@@ -198,9 +209,9 @@ class Autopilot:
         self.offboard = OffboardAsync(system)
         self._direct = MavlinkDirectAsync(system)
         telemetry = TelemetryAsync(system)
+        positions = self._direct.subscribe_message("GLOBAL_POSITION_INT")
         self._tasks = [
-            asyncio.create_task(self._follow(telemetry.subscribe_position(), self._on_position)),
-            asyncio.create_task(self._follow(telemetry.subscribe_heading(), self._on_heading)),
+            asyncio.create_task(self._follow(positions, self._on_position)),
             asyncio.create_task(self._follow(telemetry.subscribe_in_air(), self._on_in_air)),
             asyncio.create_task(self._follow(telemetry.subscribe_flight_mode(), self._on_mode)),
             asyncio.create_task(self._stream()),
@@ -273,33 +284,51 @@ class Autopilot:
             async for value in stream:
                 apply(value)
 
-    def follow_velocity(self, on: bool) -> None:
-        """Keep the telemetry's velocity current (on) or stop and forget it (off). Subscribed
-        only while a dock needs it: an idle agent pays nothing for it."""
-        task = self._velocity_task
-        if on and task is None and self._telemetry_plugin is not None:
-            stream = self._telemetry_plugin.subscribe_velocity_ned()
-            self._velocity_task = asyncio.create_task(self._follow(stream, self._on_velocity))
-            self._tasks.append(self._velocity_task)
-        elif not on and task is not None:
-            task.cancel()
-            self._tasks.remove(task)
-            self._velocity_task = None
-            t = self.telemetry
-            t.north_m_s = t.east_m_s = t.down_m_s = math.nan
-
-    def _on_velocity(self, v: Any) -> None:
+    def _on_position(self, message: MavlinkMessage) -> None:
+        """A GLOBAL_POSITION_INT of the autopilot (MAVLink units: degE7, mm, cm/s, cdeg, ms)."""
+        if message.component_id != mavlink.MAV_COMP_ID_AUTOPILOT1:
+            return
+        try:
+            f = json.loads(message.fields_json)
+            boot_s = f["time_boot_ms"] / 1000.0
+            values = (
+                f["lat"] * 1e-7, f["lon"] * 1e-7, f["alt"] * 1e-3, f["relative_alt"] * 1e-3,
+                math.nan if f["hdg"] == NO_HEADING else f["hdg"] * 1e-2,
+                f["vx"] * 1e-2, f["vy"] * 1e-2, f["vz"] * 1e-2,
+            )
+        except (ValueError, KeyError, TypeError):
+            log.warning("GLOBAL_POSITION_INT not understood: %.200s", message.fields_json)
+            return
+        if boot_s < self._boot_time_s - REBOOT_STEP_S:  # rebooted: its clock started again
+            self._boot_offset_s = self.telemetry.vehicle_time_s - boot_s
+        elif boot_s < self._boot_time_s:
+            return  # an older sample, overtaken on the way
+        self._boot_time_s = boot_s
         t = self.telemetry
-        t.north_m_s, t.east_m_s, t.down_m_s = v.north_m_s, v.east_m_s, v.down_m_s
-
-    def _on_position(self, p: Any) -> None:
-        t = self.telemetry
-        t.latitude_deg, t.longitude_deg = p.latitude_deg, p.longitude_deg
-        t.absolute_altitude_m, t.relative_altitude_m = p.absolute_altitude_m, p.relative_altitude_m
+        (
+            t.latitude_deg, t.longitude_deg, t.absolute_altitude_m, t.relative_altitude_m,
+            t.heading_deg, t.north_m_s, t.east_m_s, t.down_m_s,
+        ) = values
+        t.vehicle_time_s = boot_s + self._boot_offset_s
         t.position_at = time.monotonic()
+        seen, self._position_seen = self._position_seen, asyncio.Event()
+        seen.set()
 
-    def _on_heading(self, h: Any) -> None:
-        self.telemetry.heading_deg = h.heading_deg
+    async def next_position(self, timeout_s: float) -> bool:
+        """Until the next position arrives (True) or `timeout_s` of wall time passed (False):
+        the loops that fly by the position look once per sample, at whatever rate and on
+        whatever clock the vehicle sends them."""
+        seen = self._position_seen
+        with contextlib.suppress(TimeoutError):
+            await asyncio.wait_for(seen.wait(), timeout_s)
+        return seen.is_set()
+
+    def vehicle_clock(self) -> Callable[[], float] | None:
+        """The vehicle's clock (s) as of its last position, once one came (None before): the
+        flight's time, which in SITL is the simulator's, whatever its pace."""
+        if math.isnan(self.telemetry.vehicle_time_s):
+            return None
+        return lambda: self.telemetry.vehicle_time_s
 
     def _on_in_air(self, in_air: bool) -> None:
         self.telemetry.in_air = in_air
@@ -379,8 +408,15 @@ class Autopilot:
         if self._setpoint is None:
             self._setpoint = VelocitySetpoint(yaw_deg=self.heading_or_zero())
             self._setpoint_changed.set()  # the stream task waits for a first setpoint
-        await asyncio.sleep(PRE_STREAM_S)  # the stream task is sending meanwhile
-        await _bounded(self.offboard.start(), "offboard start")
+        await self.setpoint_out()  # handed to MAVSDK, which streams it from now on
+        for attempt in range(1, OFFBOARD_START_ATTEMPTS + 1):
+            await asyncio.sleep(PRE_STREAM_S * attempt)  # a few of MAVSDK's 20 Hz sends
+            try:
+                await _bounded(self.offboard.start(), "offboard start")
+                break
+            except AutopilotError:
+                if attempt == OFFBOARD_START_ATTEMPTS:
+                    raise
         self._offboard_wanted = True
 
     async def ensure_offboard(self) -> None:

@@ -51,7 +51,6 @@ class DockPhase(FlightPhases):
         # What the camera saw, for the run's recording (best effort, 2 Hz: never for control).
         frames = CameraPublisher(self.zenoh, self.id) if self.zenoh is not None else None
         camera.start()
-        self.autopilot.follow_velocity(True)
         try:
             while True:
                 frame, now = await self._next_frame(camera)
@@ -93,7 +92,6 @@ class DockPhase(FlightPhases):
         finally:
             if frames is not None:
                 frames.close()
-            self.autopilot.follow_velocity(False)
             camera.stop()
             if self.dock_status is not None and self.dock_status.state is not DockState.DOCKED:
                 self._hover()

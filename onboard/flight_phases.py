@@ -38,7 +38,7 @@ log = logging.getLogger("modquad-agent")
 STAGE_GAIN = 0.8  # 1/s
 STAGE_MAX_SPEED = 1.5  # m/s
 STAGE_SETTLED_S = 1.0  # inside the acceptance radius, square and at altitude this long
-STAGE_SETTLED_MIN_WALL_S = 0.25  # and a few looks at the telemetry
+POSITION_WAIT_S = 0.25  # the longest a loop that flies by the position waits for the next one
 ALT_GAIN = 1.0  # 1/s
 
 
@@ -62,12 +62,15 @@ class FlightPhases:
     # -- motion helpers
 
     def _phase_clock(self) -> Callable[[], float]:
-        """Phase timeouts run on the simulator's clock when it is known (its latch sensor
-        stamps every sample, at least once a second): a simulator slowed down by a busy
-        machine then gets its phases as much simulated time as at full speed (a STAGE of
-        hourglass41 timed out after 120 wall seconds at 0.4x real time). Else monotonic."""
+        """Phases run on the flight's clock: the vehicle's (the time_boot_ms of its positions,
+        ten a second while a phase runs; in SITL the simulator's time), else the simulator's
+        as the latch sensor stamps it (about once a second), else monotonic. A simulator
+        slowed down by a busy machine then gets its phases as much simulated time as at full
+        speed (a STAGE of hourglass41 timed out after 120 wall seconds at 0.4x real time), and
+        one at --speed 4 not four times as much."""
+        vehicle = self.autopilot.vehicle_clock()
         simulated = None if self.latch is None else self.latch.simulated_time()
-        return simulated or time.monotonic
+        return vehicle or simulated or time.monotonic
 
     def _heading(self) -> float:
         return self.autopilot.heading_or_zero()
@@ -111,7 +114,7 @@ class FlightPhases:
             await ap.arm()
             await ap.takeoff(phase.altitude_m)
         while ap.telemetry.relative_altitude_m < phase.altitude_m - 0.3:
-            await asyncio.sleep(0.1)
+            await ap.next_position(POSITION_WAIT_S)
         self._hover(self._heading())
         await ap.start_offboard()
 
@@ -123,7 +126,6 @@ class FlightPhases:
         t = self.autopilot.telemetry
         clock = self._phase_clock()  # settled for a second of flying, at any --speed
         settled_since: float | None = None
-        settled_wall = 0.0
         while not self._dock_ahead_made():
             east, north = global_to_offset(
                 t.latitude_deg, t.longitude_deg, phase.latitude_deg, phase.longitude_deg
@@ -147,15 +149,14 @@ class FlightPhases:
             )
             if dist < phase.acceptance_radius_m and heading_err < 3.0 and abs(up) < 0.3:
                 if settled_since is None:
-                    settled_since, settled_wall = clock(), time.monotonic()
-                # The simulator's clock moves in steps of the latch sensor's stamps (about a
-                # wall second apart): a stamp just after we got here must not end it at once.
-                steady = time.monotonic() - settled_wall >= STAGE_SETTLED_MIN_WALL_S
-                if steady and clock() - settled_since > STAGE_SETTLED_S:
+                    settled_since = clock()
+                if clock() - settled_since >= STAGE_SETTLED_S:
                     break
             else:
                 settled_since = None
-            await asyncio.sleep(0.05)
+            # One look per position: the vehicle's rate, on the vehicle's clock (a loop on
+            # wall time saw four times fewer samples of the flight at --speed 4).
+            await self.autopilot.next_position(POSITION_WAIT_S)
         self._hover(phase.heading_deg)
 
     def _dock_ahead(self) -> Dock | None:
@@ -192,7 +193,7 @@ class FlightPhases:
         clock = self._phase_clock()
         start = clock()
         while clock() - start < phase.duration_s:
-            await asyncio.sleep(min(0.05, phase.duration_s))
+            await self.autopilot.next_position(min(POSITION_WAIT_S, phase.duration_s))
 
     async def _do_ride(self, phase: Ride) -> None:
         self.passive = True
@@ -233,7 +234,7 @@ class FlightPhases:
                 gone := math.hypot(*global_to_offset(*start, t.latitude_deg, t.longitude_deg))
             ) < phase.retreat_m:
                 self._progress = f"{gone:.2f} of {phase.retreat_m:g} m retreated"
-                await asyncio.sleep(0.05)
+                await self.autopilot.next_position(POSITION_WAIT_S)
             self._hover(heading)
 
     async def _do_lead(self, phase: Lead) -> None:
@@ -248,7 +249,7 @@ class FlightPhases:
             top = t.relative_altitude_m + phase.rise_m
             self.autopilot.set_velocity(VelocitySetpoint(0.0, 0.0, -SLIDE_SPEED_MS, heading))
             while t.relative_altitude_m < top:
-                await asyncio.sleep(0.05)
+                await self.autopilot.next_position(POSITION_WAIT_S)
         if phase.slide_m > 0:
             start = (t.latitude_deg, t.longitude_deg)
             b = math.radians(phase.bearing_deg)
@@ -260,7 +261,7 @@ class FlightPhases:
             while math.hypot(*global_to_offset(*start, t.latitude_deg, t.longitude_deg)) < (
                 phase.slide_m
             ):
-                await asyncio.sleep(0.05)
+                await self.autopilot.next_position(POSITION_WAIT_S)
         self._hover(heading)
 
     async def _do_land(self, phase: Land) -> None:

@@ -58,10 +58,10 @@ MAX_CATCH_UP_S = 1.0  # sim lagging further behind than this is given up (RTF dr
 MAX_STEP_BURST_S = 0.02  # wall time spent stepping physics before sockets are served again
 HOLD_EPS_S = 1e-6  # world times this close count as equal (sums of float physics steps)
 MAX_SPEED = "max"  # --speed max: no ceiling while docking cameras pace the world
-# ... and this one while none does: the agents' GPS staging loops (20 Hz of wall time on GPS
-# telemetry sent at wall-clock rates) and the client protocols (MAVSDK, the ground station) run on
-# wall time; much faster, a staging loop sees its vehicle move too far between its looks (t5 at
-# 13x flew 797 m instead of 14 m).
+# ... and this one while none does: the agents' GPS staging loops look once per position, which
+# the vehicles send at wall-clock rates, and the client protocols (MAVSDK, the ground station) run
+# on wall time; much faster, a staging loop sees its vehicle move too far between its looks (t5
+# at 13x flew 797 m instead of 14 m).
 MAX_UNPACED_SPEED = 4.0
 
 

@@ -3,8 +3,10 @@
 from __future__ import annotations
 
 import asyncio
+import json
 import math
 import time
+from types import SimpleNamespace
 
 import pytest
 
@@ -22,24 +24,53 @@ async def _wait_until(condition, timeout_s: float) -> bool:
 
 
 @pytest.mark.timeout(60)
-def test_the_velocity_estimate_is_followed_only_while_a_dock_asks_for_it() -> None:
-    with running_sitl(1) as sitl:
+def test_each_position_comes_with_the_vehicles_clock_which_in_sitl_is_the_simulators() -> None:
+    """The agent reads GLOBAL_POSITION_INT itself: position, heading and velocity of one
+    sample, stamped with the vehicle's time_boot_ms. At --speed 4 that clock runs ahead of the
+    wall (the flight's time, which the phases and the staging loop run on)."""
+    with running_sitl(1, "--speed", "4") as sitl:
 
         async def scenario() -> None:
             ap = Autopilot(f"udpin://127.0.0.1:{sitl.offboard_port(1)}")
             try:
+                assert ap.vehicle_clock() is None  # no position yet
                 await ap.connect(20.0)
+                assert await ap.next_position(5.0)
+                clock = ap.vehicle_clock()
+                assert clock is not None
                 t = ap.telemetry
-                assert math.isnan(t.north_m_s)  # idle: not subscribed
-                ap.follow_velocity(True)
-                assert await _wait_until(lambda: not math.isnan(t.north_m_s), 5.0)
                 assert abs(t.north_m_s) < 0.2 and abs(t.east_m_s) < 0.2  # on the ground
-                ap.follow_velocity(False)
-                assert math.isnan(t.north_m_s) and math.isnan(t.down_m_s)
+                assert abs(t.relative_altitude_m) < 0.2 and not math.isnan(t.heading_deg)
+                start, wall = clock(), time.monotonic()
+                for _ in range(20):
+                    assert await ap.next_position(2.0)
+                assert clock() - start > 1.5 * (time.monotonic() - wall)
             finally:
                 await ap.close()
 
         asyncio.run(scenario())
+
+
+def _sample(ap: Autopilot, time_boot_ms: int, component: int = 1) -> None:
+    fields = {"lat": 473977000, "lon": 85456000, "alt": 488000, "relative_alt": 3000,
+              "hdg": 9000, "vx": 10, "vy": -20, "vz": 5, "time_boot_ms": time_boot_ms}  # fmt: skip
+    ap._on_position(SimpleNamespace(component_id=component, fields_json=json.dumps(fields)))  # type: ignore[arg-type]
+
+
+def test_the_vehicle_clock_goes_on_across_a_reboot_and_ignores_overtaken_samples() -> None:
+    ap = Autopilot("udpin://127.0.0.1:9")
+    _sample(ap, 50_000)
+    t = ap.telemetry
+    assert (t.vehicle_time_s, t.heading_deg, t.relative_altitude_m) == (50.0, 90.0, 3.0)
+    assert (t.north_m_s, t.east_m_s, t.down_m_s) == (0.1, -0.2, 0.05)
+    _sample(ap, 49_900)  # overtaken on the way: older than what we have
+    assert t.vehicle_time_s == 50.0
+    _sample(ap, 51_000, component=191)  # not the autopilot's
+    assert t.vehicle_time_s == 50.0
+    _sample(ap, 2_000)  # rebooted: its clock starts again, ours goes on
+    assert t.vehicle_time_s == 50.0
+    _sample(ap, 2_500)
+    assert t.vehicle_time_s == 50.5
 
 
 def _heading_off(ap: Autopilot, heading_deg: float) -> float:
@@ -103,7 +134,6 @@ def test_going_passive_stops_the_setpoint_stream_and_the_vehicle_holds() -> None
                 ap.set_velocity(VelocitySetpoint(north=0.5, yaw_deg=0.0))
                 await ap.start_offboard()
                 assert await _wait_until(lambda: ap.telemetry.flight_mode == FlightMode.OFFBOARD, 5)
-                ap.follow_velocity(True)
                 assert await _wait_until(lambda: ap.telemetry.north_m_s > 0.3, 10.0)  # flying
                 # A new command is handed to MAVSDK before setpoint_out returns (the docking
                 # loop's frame-to-command order: the next frame only once it is out).

@@ -14,7 +14,6 @@ from typing import Any
 
 import pytest
 
-from onboard import flight_phases
 from onboard.agent import build_parser, hosted_args
 from onboard.agent_sensors import Latches
 from onboard.flight_phases import STAGE_SETTLED_S, PhaseFailed
@@ -293,49 +292,57 @@ def test_a_staging_stage_with_no_dock_ahead_goes_on_flying_when_latched(agent_wi
     asyncio.run(run())
 
 
-def test_a_stage_settles_for_a_second_of_simulated_time_not_of_wall_time(
+def _position_at(agent: Agent, stage: Stage, time_boot_s: float, east_m: float = 0.0) -> None:
+    """The autopilot's GLOBAL_POSITION_INT `east_m` from the stage's place (square, at
+    altitude), stamped with the vehicle's clock, as MAVSDK hands it to the agent."""
+    lat, lon = offset_to_global(stage.latitude_deg, stage.longitude_deg, east_m, 0.0)
+    fields = {
+        "lat": round(lat * 1e7), "lon": round(lon * 1e7),
+        "alt": 500_000, "relative_alt": round(stage.altitude_m * 1000),
+        "hdg": round(stage.heading_deg * 100), "vx": 0, "vy": 0, "vz": 0,
+        "time_boot_ms": round(time_boot_s * 1000),
+    }
+    message = SimpleNamespace(component_id=1, fields_json=json.dumps(fields))
+    agent.autopilot._on_position(message)  # type: ignore[arg-type]
+
+
+def test_a_stage_settles_for_a_second_of_the_vehicles_clock_not_of_wall_time(
     agent_with_latch,
 ) -> None:
-    """At its place, square and at altitude, a STAGE ends after STAGE_SETTLED_S on the
-    simulator's clock: while that clock stands (the world waits for a camera) it does not end
-    on wall time, and at --speed 4 it does not hover four simulated seconds."""
-    agent, session = agent_with_latch
+    """At its place, square and at altitude, a STAGE ends after STAGE_SETTLED_S on the clock
+    its positions are stamped with (the simulator's in SITL): while that clock stands (the
+    world waits for a camera) it does not end on wall time."""
+    agent, _ = agent_with_latch
     stage = _staging_towards_a_dock(agent)
-    t = agent.autopilot.telemetry
-    t.latitude_deg, t.longitude_deg = stage.latitude_deg, stage.longitude_deg  # there
-    assert session.callback is not None
-    session.callback(_sample({"front": None}, t=20.0))
+    _position_at(agent, stage, 19.0, east_m=2.0)  # on its way
 
     async def run() -> None:
         staging = asyncio.create_task(agent._do_stage(stage))
-        await asyncio.sleep(STAGE_SETTLED_S + 0.5)
-        assert not staging.done()  # a wall second and more, no simulated time
-        session.callback(_sample({"front": None}, t=20.0 + STAGE_SETTLED_S + 0.1))
+        for _ in range(15):  # a wall second and more of positions, no simulated time
+            _position_at(agent, stage, 20.0)
+            await asyncio.sleep(0.1)
+        assert not staging.done()
+        _position_at(agent, stage, 20.0 + STAGE_SETTLED_S)
         await asyncio.wait_for(staging, 1.0)
 
     asyncio.run(run())
 
 
-def test_a_stamp_just_after_a_stage_got_there_does_not_end_it_at_once(
-    agent_with_latch, monkeypatch: pytest.MonkeyPatch
-) -> None:
-    """The simulator's clock comes in steps (the latch sensor's stamps, about a second apart):
-    a step of more than STAGE_SETTLED_S right after the stage got to its place still leaves it
-    STAGE_SETTLED_MIN_WALL_S of wall time (here stretched to 2 s) to be seen settled."""
-    monkeypatch.setattr(flight_phases, "STAGE_SETTLED_MIN_WALL_S", 2.0)
-    agent, session = agent_with_latch
+def test_at_four_times_real_time_a_stage_settles_on_the_positions_stamps(agent_with_latch) -> None:
+    """At --speed 4 the positions come 0.4 simulated seconds apart (ten a wall second): the
+    STAGE ends at the first one a settled second after it got there, not before, and not a
+    wall second (four simulated ones) later."""
+    agent, _ = agent_with_latch
     stage = _staging_towards_a_dock(agent)
-    t = agent.autopilot.telemetry
-    t.latitude_deg, t.longitude_deg = stage.latitude_deg, stage.longitude_deg
-    assert session.callback is not None
-    session.callback(_sample({"front": None}, t=20.0))
+    _position_at(agent, stage, 19.6, east_m=2.0)
 
     async def run() -> None:
         staging = asyncio.create_task(agent._do_stage(stage))
-        await asyncio.sleep(0.1)
-        session.callback(_sample({"front": None}, t=20.0 + 4 * STAGE_SETTLED_S))  # at 4x
-        await asyncio.sleep(0.9)
-        assert not staging.done()
-        await asyncio.wait_for(staging, 3.0)
+        for stamp in (20.0, 20.4, 20.8):
+            _position_at(agent, stage, stamp)
+            await asyncio.sleep(0.05)
+            assert not staging.done(), stamp
+        _position_at(agent, stage, 21.2)
+        await asyncio.wait_for(staging, 0.5)
 
     asyncio.run(run())
