@@ -136,6 +136,16 @@ class Assembly:
     def on_step(self, hook: Callable[[int], None] | None) -> None:
         self.context.on_step = hook
 
+    @property
+    def on_step_running(self) -> Callable[[int], None] | None:
+        """Called with each mission step's number once every one of its agents has accepted
+        its start (a refused start, an agent still connecting, is retried before that)."""
+        return self.context.on_step_running
+
+    @on_step_running.setter
+    def on_step_running(self, hook: Callable[[int], None] | None) -> None:
+        self.context.on_step_running = hook
+
     def log(self, kind: str, durable: bool = False, **fields: Any) -> None:
         self.context.log(kind, durable, **fields)
 

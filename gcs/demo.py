@@ -392,11 +392,13 @@ def run_demo(
                 log(f"modquad-gcs demo: recording {recording} (modquad-gcs replay {log_dir})")
 
             def step_started(k: int) -> None:
-                observer.mark_assembly_start()
                 if on_step is not None:
                     on_step(run, k)
 
             assembly.on_step = step_started
+            # The assembly's time starts with its first step flying, not with the agents still
+            # connecting to their vehicles: that is wall time, which --speed multiplies.
+            assembly.on_step_running = lambda k: observer.mark_assembly_start()
             outputs = RunOutputs(
                 shape_name=options.shape,
                 report=options.report,

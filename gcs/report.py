@@ -11,8 +11,9 @@ report.json: {"success", "shape", "n", "algorithm", "docking_steps", "final_cell
 "lateral_error_mm", "yaw_error_deg", "time_s"}], "failures": [...], "message"}.
 
 `sim_time_s` runs from the observer's first snapshot (the agents' start-up included);
-`assembly_sim_time_s` / `assembly_wall_time_s` from the first step's start to the end: the
-figures to compare between speeds. `simulator`: the paced clock's figures from the last snapshot
+`assembly_sim_time_s` / `assembly_wall_time_s` from the first step's flying (every agent of it
+accepted its start; the agents' start-up, connecting to their vehicles and waiting for them to
+be ready, is wall time before it) to the end: the figures to compare between speeds. `simulator`: the paced clock's figures from the last snapshot
 (sitl_mock/sim.py `_snapshot_extra`): {"speed_target", "rtf" (simulated / wall time over the
 assembly), "waited_s" (wall time the world stood for docking cameras), "waited_on" (the modules
 it waited for most, seconds each), "dropped" (cameras given up after the grace period)}.
@@ -95,7 +96,8 @@ class WorldObserver:
             self.odometer.update(snap)
 
     def mark_assembly_start(self) -> None:
-        """The assembly's first step starts now (kept once: later calls change nothing)."""
+        """The assembly's first step flies from now: every agent of it accepted its start
+        (kept once: later calls change nothing)."""
         with self._lock:
             if self.assembly_start is None and self.snapshot is not None:
                 self.assembly_start = (self.snapshot.t, time.monotonic())

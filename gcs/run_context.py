@@ -148,6 +148,8 @@ class RunContext:
         self.state = AssemblyState()
         self.origin: tuple[float, float] = (0.0, 0.0)  # lat, lon of the missions' east/north
         self.on_step: Callable[[int], None] | None = None  # called as each step starts
+        # ... and once every agent of the step has accepted its start (the step flies)
+        self.on_step_running: Callable[[int], None] | None = None
         self._abort = threading.Event()
 
     def log(self, kind: str, durable: bool = False, **fields: Any) -> None:

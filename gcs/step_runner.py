@@ -164,6 +164,7 @@ class StepRunner:
             ctx.on_step(k)
         clock = ctx.session.fleet.timer()
         done = self.progress.done
+        running = False
         while len(done) < len(modules):
             if ctx.abort_requested:
                 raise KeyboardInterrupt
@@ -192,6 +193,12 @@ class StepRunner:
                         module=module,
                         role=mission.roles.get(k, ""),
                     )
+            if not running and all(s.missions.missions[m].vehicle in self.progress.acked
+                                   for m in modules):  # fmt: skip
+                running = True
+                ctx.log("step_running", step=k, plan_step=plan_step)
+                if ctx.on_step_running is not None:
+                    ctx.on_step_running(k)
             record.done = len(done)
             self._clear_held_dockers(k, modules)
             if clock.elapsed() > self._step_timeout(k):

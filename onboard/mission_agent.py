@@ -78,6 +78,7 @@ class Agent(DockPhase):
         self.passive = False
         self._phase_task: asyncio.Task[None] | None = None
         self.autopilot_connected = False
+        self.vehicle_ready = False  # it reported position, home and armable once
         self._loop: asyncio.AbstractEventLoop | None = None
         self._hold_heading: float | None = None
         self._progress = ""  # where the running phase stands (told with a timeout)
@@ -122,6 +123,16 @@ class Agent(DockPhase):
             return mavlink.MAV_RESULT_DENIED, "start: landing"
         if not self.autopilot_connected:
             return mavlink.MAV_RESULT_TEMPORARILY_REJECTED, "start: autopilot not connected yet"
+        if (
+            isinstance(self.phases[seq], Takeoff)
+            and not self.vehicle_ready
+            and not self.autopilot.telemetry.in_air
+        ):
+            # Not flying before it could: a take-off would wait for it, on the flight's time.
+            return (
+                mavlink.MAV_RESULT_TEMPORARILY_REJECTED,
+                "start: vehicle not ready yet (position, home, armable)",
+            )
         self.seq = seq
         self._run_current()
         return mavlink.MAV_RESULT_ACCEPTED, None
@@ -394,7 +405,8 @@ class Agent(DockPhase):
             await self.autopilot.close()
 
     async def _connect(self) -> None:
-        """Wait for the autopilot as long as it takes (the ground station sees us meanwhile)."""
+        """Wait for the autopilot as long as it takes (the ground station sees us meanwhile),
+        then for its vehicle to be ready to fly: a take-off is started only then."""
         while True:
             try:
                 await self.autopilot.connect(CONNECT_WAIT_S)
@@ -405,7 +417,14 @@ class Agent(DockPhase):
             self.autopilot_connected = True
             self.autopilot.set_active(self.status in ACTIVE_STATUSES)
             self.gcs.statustext(f"agent {self.id}: autopilot connected")
-            return
+            break
+        while not self.vehicle_ready:
+            try:
+                await self.autopilot.wait_ready(CONNECT_WAIT_S)
+            except AutopilotError as exc:
+                self.gcs.statustext(f"agent {self.id}: {exc}; still waiting")
+                continue
+            self.vehicle_ready = True
 
     def close(self) -> None:
         if self._camera is not None:

@@ -1,8 +1,8 @@
 """Phase timeouts on the simulator's clock: a demo on a busy machine runs the simulator below
 real time, and a phase must get as much simulated time as at full speed (hourglass41 failed
 a STAGE after 120 wall seconds and a DOCK after 360 at 0.1-0.4x real time). The clock is the
-latch sensor's sim-time stamp; without one (hardware without it, or no sample yet) it is the
-monotonic clock; a phase ends only when both clocks had the timeout (a simulator at --speed max
+vehicle's (the time_boot_ms of its positions: the simulator's time in SITL), else the latch
+sensor's sim-time stamp; without either (no sample yet) it is the monotonic clock; a phase ends only when both clocks had the timeout (a simulator at --speed max
 does not rush the agent's wall-clock work); a simulator that stopped still times out, after 5x
 the timeout in wall time.
 """
@@ -123,9 +123,14 @@ def test_a_stage_that_times_out_says_how_far_it_still_is(agent: Agent) -> None:
     async def nothing() -> None:
         pass
 
+    async def no_position(timeout_s: float) -> bool:
+        await asyncio.sleep(timeout_s)
+        return False
+
     agent.autopilot = SimpleNamespace(  # type: ignore[assignment]
         telemetry=telemetry, set_velocity=lambda setpoint: None, heading_or_zero=lambda: 92.0,
         rate_applied=nothing, ensure_offboard=nothing, set_active=lambda active: None,
+        vehicle_clock=lambda: None, next_position=no_position,
     )  # fmt: skip
     agent.latch = Latches(_LatchSensor(None))  # alone: nothing to take command of
     lat, lon = offset_to_global(47.0, 8.0, 3.0, 4.0)  # 5 m away; the vehicle does not move
@@ -137,3 +142,27 @@ def test_a_stage_that_times_out_says_how_far_it_still_is(agent: Agent) -> None:
     asyncio.run(agent._execute())
     assert texts[-1].startswith("phase 0 STAGE timed out after 0.3 s (5.00 m from the place")
     assert "heading off 2.0 deg, altitude off +0.10 m, mode OFFBOARD" in texts[-1]
+
+
+def test_a_take_off_waits_for_its_vehicle_to_be_ready_before_the_flight_starts(agent: Agent) -> None:
+    """The agent takes a TAKEOFF start only once its vehicle reported position, home and
+    armable: the wait for those (1-2 wall seconds after connecting) was inside the take-off,
+    four simulated seconds and more of it at --speed 4. Refused as "not yet": the ground
+    station asks again."""
+    from pymavlink.dialects.v20 import common as mavlink
+
+    from onboard.interfaces.phases import Stage, Takeoff
+
+    agent.phases = [Takeoff(altitude_m=3.0), Stage(latitude_deg=47.0, longitude_deg=8.0)]
+    agent.autopilot_connected = True
+    result, text = agent.start_phase(0)
+    assert result == mavlink.MAV_RESULT_TEMPORARILY_REJECTED
+    assert text == "start: vehicle not ready yet (position, home, armable)"
+    started: list[int] = []
+    agent._run_current = lambda: started.append(agent.seq)  # type: ignore[method-assign]
+    agent.autopilot.telemetry.in_air = True  # a restarted agent of a flying vehicle
+    assert agent.start_phase(0) == (mavlink.MAV_RESULT_ACCEPTED, None)
+    agent.autopilot.telemetry.in_air = False
+    agent.vehicle_ready = True
+    assert agent.start_phase(0) == (mavlink.MAV_RESULT_ACCEPTED, None)
+    assert started == [0, 0]

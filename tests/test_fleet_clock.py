@@ -112,6 +112,27 @@ def test_a_refused_start_is_retried_after_a_second_of_vehicle_time(tmp_path: Pat
         assert START_RETRY_S <= second - first <= START_RETRY_S + 1.0
 
 
+def test_a_step_flies_once_every_agent_of_it_took_its_start(tmp_path: Path) -> None:
+    """`on_step_running` (the demo's assembly time starts there) comes once, after the retry
+    of every start refused as "not yet" (an agent still connecting to its vehicle, a vehicle not
+    ready): that wait is the agents' wall time, not the assembly's."""
+    bench = StepBench(tmp_path, wall_per_poll=0.1, boot_per_poll=0.1, status=AgentStatus.WAITING)
+    bench.refuse_first_starts = True
+    running: list[tuple[int, int]] = []
+    bench.assembly.on_step_running = lambda k: running.append((k, len(bench.starts)))
+
+    def script(b: StepBench) -> None:
+        if b.polls == 30:
+            for vehicle in b.vehicles:
+                b.complete(vehicle)
+
+    bench.on_poll = script
+    assert bench.run_step() is None
+    assert running == [(bench.step, 2 * len(bench.vehicles))]  # every start sent twice
+    events = (tmp_path / "events.jsonl").read_text()
+    assert events.count('"step_running"') == 1
+
+
 def test_a_real_simulator_at_half_speed_runs_the_vehicle_clock_at_half_speed() -> None:
     """Through a FleetSession's links (the fast path), from `modquad-sitl --speed 0.5`."""
     with (
