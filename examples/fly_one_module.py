@@ -54,7 +54,7 @@ async def fly(agent: Agent) -> AgentStatus:
     running = asyncio.create_task(agent.run(stop))  # its links, phase runner and reports
     t = agent.autopilot.telemetry
     try:
-        await until(lambda: agent.autopilot_connected and t.has_position, 60)
+        await until(lambda: agent.vehicle_ready, 60)  # connected; position, home, armable
         home = (t.latitude_deg, t.longitude_deg)
         lat, lon = offset_to_global(*home, east_m=0.0, north_m=3.0)
         stage = Stage(latitude_deg=lat, longitude_deg=lon, altitude_m=2.0, heading_deg=0.0)
