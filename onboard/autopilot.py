@@ -176,7 +176,6 @@ class Autopilot:
         self.offboard: OffboardAsync | None = None
         self._direct: MavlinkDirectAsync | None = None
         self._tasks: list[asyncio.Task[None]] = []
-        self._velocity_task: asyncio.Task[None] | None = None
         self._telemetry_plugin: Any = None
         self._setpoint: VelocitySetpoint | None = None  # None: not streaming (passive/landing)
         self._setpoint_changed = asyncio.Event()
