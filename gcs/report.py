@@ -13,10 +13,11 @@ report.json: {"success", "shape", "n", "algorithm", "docking_steps", "final_cell
 `sim_time_s` runs from the observer's first snapshot (the agents' start-up included);
 `assembly_sim_time_s` / `assembly_wall_time_s` from the first step's flying (every agent of it
 accepted its start; the agents' start-up, connecting to their vehicles and waiting for them to
-be ready, is wall time before it) to the end: the figures to compare between speeds. `simulator`: the paced clock's figures from the last snapshot
-(sitl_mock/sim.py `_snapshot_extra`): {"speed_target", "rtf" (simulated / wall time over the
-assembly), "waited_s" (wall time the world stood for docking cameras), "waited_on" (the modules
-it waited for most, seconds each), "dropped" (cameras given up after the grace period)}.
+be ready, is wall time before it) to the end: the figures to compare between speeds.
+`simulator`: the paced clock's figures from the last snapshot (sitl_mock/sim.py
+`_snapshot_extra`): {"speed_target", "rtf" (simulated / wall time over the assembly),
+"waited_s" (wall time the world stood for docking cameras), "waited_on" (the modules it waited
+for most, seconds each), "dropped" (cameras given up after the grace period)}.
 
 `total_distance_m` is what the modules flew, from the simulator's true poses: the horizontal
 path length of every module over the run (climbs and descents left out, as in the plan's

@@ -291,9 +291,14 @@ class Autopilot:
             f = json.loads(message.fields_json)
             boot_s = f["time_boot_ms"] / 1000.0
             values = (
-                f["lat"] * 1e-7, f["lon"] * 1e-7, f["alt"] * 1e-3, f["relative_alt"] * 1e-3,
+                f["lat"] * 1e-7,
+                f["lon"] * 1e-7,
+                f["alt"] * 1e-3,
+                f["relative_alt"] * 1e-3,
                 math.nan if f["hdg"] == NO_HEADING else f["hdg"] * 1e-2,
-                f["vx"] * 1e-2, f["vy"] * 1e-2, f["vz"] * 1e-2,
+                f["vx"] * 1e-2,
+                f["vy"] * 1e-2,
+                f["vz"] * 1e-2,
             )
         except (ValueError, KeyError, TypeError):
             log.warning("GLOBAL_POSITION_INT not understood: %.200s", message.fields_json)
@@ -305,8 +310,14 @@ class Autopilot:
         self._boot_time_s = boot_s
         t = self.telemetry
         (
-            t.latitude_deg, t.longitude_deg, t.absolute_altitude_m, t.relative_altitude_m,
-            t.heading_deg, t.north_m_s, t.east_m_s, t.down_m_s,
+            t.latitude_deg,
+            t.longitude_deg,
+            t.absolute_altitude_m,
+            t.relative_altitude_m,
+            t.heading_deg,
+            t.north_m_s,
+            t.east_m_s,
+            t.down_m_s,
         ) = values
         t.vehicle_time_s = boot_s + self._boot_offset_s
         t.position_at = time.monotonic()

@@ -318,9 +318,7 @@ class DockingSession:
         )
         if shift == (0.0, 0.0, 0.0):
             return
-        self._own_history = deque(
-            (t, _shifted(v, shift) if t >= at else v) for t, v in history
-        )
+        self._own_history = deque((t, _shifted(v, shift) if t >= at else v) for t, v in history)
         self._own = _shifted(self._own, shift)
 
     def _integrate(self, err: LineError, dt: float) -> None:

@@ -333,6 +333,7 @@ def test_a_late_velocity_estimate_bounds_the_model_of_its_own_time_not_of_now() 
     0.4 simulated seconds old. Speeding up on a steady command, the model of now is faster
     than the vehicle was then; an estimate that agrees with the model of its time leaves the
     model alone, where bounding the model of now by it pulled it back."""
+
     def accelerate(measured_at: float | None) -> tuple[float, float]:
         session = DockingSession()
         command, frame = BodyVelocity(forward=0.3), 1 / 30

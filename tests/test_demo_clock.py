@@ -144,7 +144,9 @@ def test_a_stage_that_times_out_says_how_far_it_still_is(agent: Agent) -> None:
     assert "heading off 2.0 deg, altitude off +0.10 m, mode OFFBOARD" in texts[-1]
 
 
-def test_a_take_off_waits_for_its_vehicle_to_be_ready_before_the_flight_starts(agent: Agent) -> None:
+def test_a_take_off_waits_for_its_vehicle_to_be_ready_before_the_flight_starts(
+    agent: Agent,
+) -> None:
     """The agent takes a TAKEOFF start only once its vehicle reported position, home and
     armable: the wait for those (1-2 wall seconds after connecting) was inside the take-off,
     four simulated seconds and more of it at --speed 4. Refused as "not yet": the ground

@@ -297,9 +297,14 @@ def _position_at(agent: Agent, stage: Stage, time_boot_s: float, east_m: float =
     altitude), stamped with the vehicle's clock, as MAVSDK hands it to the agent."""
     lat, lon = offset_to_global(stage.latitude_deg, stage.longitude_deg, east_m, 0.0)
     fields = {
-        "lat": round(lat * 1e7), "lon": round(lon * 1e7),
-        "alt": 500_000, "relative_alt": round(stage.altitude_m * 1000),
-        "hdg": round(stage.heading_deg * 100), "vx": 0, "vy": 0, "vz": 0,
+        "lat": round(lat * 1e7),
+        "lon": round(lon * 1e7),
+        "alt": 500_000,
+        "relative_alt": round(stage.altitude_m * 1000),
+        "hdg": round(stage.heading_deg * 100),
+        "vx": 0,
+        "vy": 0,
+        "vz": 0,
         "time_boot_ms": round(time_boot_s * 1000),
     }
     message = SimpleNamespace(component_id=1, fields_json=json.dumps(fields))
