@@ -3,14 +3,13 @@
 from __future__ import annotations
 
 import asyncio
-import json
 import math
 import time
-from types import SimpleNamespace
 
 import pytest
 
 from onboard.autopilot import Autopilot, VelocitySetpoint
+from tests.support.positions import feed_position
 from tests.support.sitl import running_sitl
 
 
@@ -51,25 +50,19 @@ def test_each_position_comes_with_the_vehicles_clock_which_in_sitl_is_the_simula
         asyncio.run(scenario())
 
 
-def _sample(ap: Autopilot, time_boot_ms: int, component: int = 1) -> None:
-    fields = {"lat": 473977000, "lon": 85456000, "alt": 488000, "relative_alt": 3000,
-              "hdg": 9000, "vx": 10, "vy": -20, "vz": 5, "time_boot_ms": time_boot_ms}  # fmt: skip
-    ap._on_position(SimpleNamespace(component_id=component, fields_json=json.dumps(fields)))  # type: ignore[arg-type]
-
-
 def test_the_vehicle_clock_goes_on_across_a_reboot_and_ignores_overtaken_samples() -> None:
     ap = Autopilot("udpin://127.0.0.1:9")
-    _sample(ap, 50_000)
+    feed_position(ap, 50.0, velocity_ned=(0.1, -0.2, 0.05))
     t = ap.telemetry
     assert (t.vehicle_time_s, t.heading_deg, t.relative_altitude_m) == (50.0, 90.0, 3.0)
     assert (t.north_m_s, t.east_m_s, t.down_m_s) == (0.1, -0.2, 0.05)
-    _sample(ap, 49_900)  # overtaken on the way: older than what we have
+    feed_position(ap, 49.9)  # overtaken on the way: older than what we have
     assert t.vehicle_time_s == 50.0
-    _sample(ap, 51_000, component=191)  # not the autopilot's
+    feed_position(ap, 51.0, component=191)  # not the autopilot's
     assert t.vehicle_time_s == 50.0
-    _sample(ap, 2_000)  # rebooted: its clock starts again, ours goes on
+    feed_position(ap, 2.0)  # rebooted: its clock starts again, ours goes on
     assert t.vehicle_time_s == 50.0
-    _sample(ap, 2_500)
+    feed_position(ap, 2.5)
     assert t.vehicle_time_s == 50.5
 
 

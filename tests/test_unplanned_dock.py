@@ -28,6 +28,7 @@ from onboard.interfaces.phases import (
 )
 from onboard.mission_agent import Agent
 from sitl_mock.sensors import SimLatchSensor
+from tests.support.positions import feed_position
 
 
 class _Session:
@@ -293,22 +294,10 @@ def test_a_staging_stage_with_no_dock_ahead_goes_on_flying_when_latched(agent_wi
 
 
 def _position_at(agent: Agent, stage: Stage, time_boot_s: float, east_m: float = 0.0) -> None:
-    """The autopilot's GLOBAL_POSITION_INT `east_m` from the stage's place (square, at
-    altitude), stamped with the vehicle's clock, as MAVSDK hands it to the agent."""
+    """The autopilot's position `east_m` from the stage's place (square, at altitude), stamped
+    with the vehicle's clock."""
     lat, lon = offset_to_global(stage.latitude_deg, stage.longitude_deg, east_m, 0.0)
-    fields = {
-        "lat": round(lat * 1e7),
-        "lon": round(lon * 1e7),
-        "alt": 500_000,
-        "relative_alt": round(stage.altitude_m * 1000),
-        "hdg": round(stage.heading_deg * 100),
-        "vx": 0,
-        "vy": 0,
-        "vz": 0,
-        "time_boot_ms": round(time_boot_s * 1000),
-    }
-    message = SimpleNamespace(component_id=1, fields_json=json.dumps(fields))
-    agent.autopilot._on_position(message)  # type: ignore[arg-type]
+    feed_position(agent.autopilot, time_boot_s, lat, lon, stage.altitude_m, stage.heading_deg)
 
 
 def test_a_stage_settles_for_a_second_of_the_vehicles_clock_not_of_wall_time(
