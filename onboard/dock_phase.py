@@ -65,14 +65,12 @@ class DockPhase(FlightPhases):
                 pose = to_rel_pose(tag_filter.estimate(now), detection)
                 if session.holding and seq in self.cleared:
                     session.clear(now)
-                measured, measured_at = self._body_velocity(camera.clock)
                 status = session.step(
                     now,
                     pose,
                     self.latch.latched(Face.FRONT),
                     detection is not None,
-                    measured,
-                    measured_at,
+                    self._body_velocity(),
                 )
                 before = self.dock_status
                 if before is None or (before.state, before.attempts) != (
@@ -114,24 +112,18 @@ class DockPhase(FlightPhases):
             self._last_frame_time = max(self._last_frame_time, frame.time_s)
         return frame, self._last_frame_time
 
-    def _body_velocity(self, clock: Clock) -> tuple[BodyVelocity | None, float | None]:
-        """The autopilot's velocity estimate in our body frame (forward, right, up) and its
-        time on the docking loop's clock: the sample's time_boot_ms on the simulated one (the
-        same clock in SITL), the monotonic time it came on hardware. It comes at a wall-clock
-        rate: at --speed 4 a sample is up to 0.4 simulated seconds old, and bounding the
-        model of now by it pulled the model back to what the vehicle did then."""
+    def _body_velocity(self) -> BodyVelocity | None:
+        """The autopilot's velocity estimate in our body frame (forward, right, up)."""
         t = self.autopilot.telemetry
-        at = t.vehicle_time_s if clock is Clock.SIMULATED else t.position_at
         north, east, down = t.north_m_s, t.east_m_s, t.down_m_s
-        if math.isnan(north) or math.isnan(east) or math.isnan(down) or math.isnan(at):
-            return None, None
+        if math.isnan(north) or math.isnan(east) or math.isnan(down):
+            return None
         h = math.radians(self._heading())
-        body = BodyVelocity(
+        return BodyVelocity(
             forward=north * math.cos(h) + east * math.sin(h),
             right=-north * math.sin(h) + east * math.cos(h),
             up=-down,
         )
-        return body, at
 
     def _command_body(self, cmd: BodyVelocity) -> None:
         h = math.radians(self._heading())

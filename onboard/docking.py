@@ -10,7 +10,6 @@ the benchmark runs the same objects in-process against the simulator's world.
 from __future__ import annotations
 
 import math
-from collections import deque
 from dataclasses import dataclass, field, replace
 
 from onboard.docking_control import (
@@ -27,9 +26,6 @@ from onboard.tag_filter import FilterConfig
 
 # The tag filter as the docking loop uses it: it keeps predicting across the blind leg.
 DOCKING_FILTER = FilterConfig(lost_timeout_s=1.5)
-# How far back the modelled own velocity is kept, to be compared with a velocity estimate of
-# that time (the autopilot's comes at a wall-clock rate: 0.4 simulated seconds apart at 4x).
-OWN_HISTORY_S = 1.0
 
 
 def _moved_on(err: LineError, seconds: float) -> LineError:
@@ -107,8 +103,6 @@ class DockingSession:
     _target_accel: tuple[float, float] = (0.0, 0.0)  # its rate of change (right, up), m/s^2
     _target_seen: tuple[float, BodyVelocity] | None = None  # (time, target) at the last frame
     _own: BodyVelocity = HOVER  # our velocity, modelled from our commands
-    _own_history: deque[tuple[float, BodyVelocity]] = field(default_factory=deque)  # (t, _own)
-    _measured_at: float = -math.inf  # the time of the last velocity estimate applied
     _final_lateral: tuple[float, float] = (0.0, 0.0)  # (right, up) held on the blind leg
     # Where our searches have taken us from the staging pose (forward, right, up), and this
     # search's move planned when it started.
@@ -180,11 +174,9 @@ class DockingSession:
         latched: bool,
         fresh: bool = True,
         measured: BodyVelocity | None = None,
-        measured_at: float | None = None,
     ) -> DockStatus:
         """One camera frame. `measured`: the autopilot's velocity estimate in our body frame
-        (bounds the modelled own velocity), None if unknown; `measured_at`: its time on the
-        loop's clock (None: now). An estimate is applied once, to the model of its time."""
+        (bounds the modelled own velocity), None if unknown."""
         if self._started is None:
             self._started = self._state_since = now
         if latched and self.state is not DockState.FAILED:
@@ -224,7 +216,7 @@ class DockingSession:
             DockState.BACKOFF: self._backoff,
         }[self.state]
         command = handler(now, err, fresh and err is not None)
-        self._follow_own_velocity(command, dt, now, measured, measured_at)
+        self._follow_own_velocity(command, dt, measured)
         return self._status(command)
 
     def internals(self) -> dict[str, float]:
@@ -274,12 +266,7 @@ class DockingSession:
         )
 
     def _follow_own_velocity(
-        self,
-        command: BodyVelocity,
-        dt: float,
-        now: float,
-        measured: BodyVelocity | None,
-        measured_at: float | None,
+        self, command: BodyVelocity, dt: float, measured: BodyVelocity | None
     ) -> None:
         """Our velocity as the autopilot's velocity loop makes it follow our commands (a
         first-order lag), kept near the autopilot's estimate. Why not that estimate alone:
@@ -287,39 +274,19 @@ class DockingSession:
         the face."""
         a = 1.0 - math.exp(-dt / self.config.autopilot_lag_s) if dt > 0 else 0.0
         own = self._own
-        self._own = BodyVelocity(
-            forward=own.forward + a * (command.forward - own.forward),
-            right=own.right + a * (command.right - own.right),
-            up=own.up + a * (command.up - own.up),
+        model = (
+            own.forward + a * (command.forward - own.forward),
+            own.right + a * (command.right - own.right),
+            own.up + a * (command.up - own.up),
         )
-        history = self._own_history
-        history.append((now, self._own))
-        while history[0][0] < now - OWN_HISTORY_S:
-            history.popleft()
-        if measured is None:
-            return
-        at = now if measured_at is None else min(measured_at, now)
-        if at < now - OWN_HISTORY_S:
-            return  # older than the model we kept
-        if measured_at is not None:
-            if measured_at <= self._measured_at:
-                return  # applied already: an old estimate again would pull the model back
-            self._measured_at = measured_at
-        # With slow or late frames the model runs ahead of the vehicle (our commands act
-        # late), and the target velocity estimated from it would follow our own commands:
-        # trust the autopilot's estimate more (a tighter band) as the gains fall. The model
-        # of the estimate's time is held to it; the shift carries over to now.
-        band = self.config.own_velocity_band * self.gain**2
-        then = next((v for t, v in reversed(history) if t <= at), history[0][1])
-        seen = (measured.forward, measured.right, measured.up)
-        modelled = (then.forward, then.right, then.up)
-        shift = tuple(
-            min(max(m, s - band), s + band) - m for m, s in zip(modelled, seen, strict=True)
-        )
-        if shift == (0.0, 0.0, 0.0):
-            return
-        self._own_history = deque((t, _shifted(v, shift) if t >= at else v) for t, v in history)
-        self._own = _shifted(self._own, shift)
+        if measured is not None:
+            # With slow or late frames the model runs ahead of the vehicle (our commands act
+            # late), and the target velocity estimated from it would follow our own commands:
+            # trust the autopilot's estimate more (a tighter band) as the gains fall.
+            band = self.config.own_velocity_band * self.gain**2
+            seen = (measured.forward, measured.right, measured.up)
+            model = tuple(min(max(m, s - band), s + band) for m, s in zip(model, seen, strict=True))
+        self._own = BodyVelocity(forward=model[0], right=model[1], up=model[2])
 
     def _integrate(self, err: LineError, dt: float) -> None:
         limit = self.config.max_integral_m_s
@@ -544,7 +511,3 @@ class DockingSession:
             right, up = self._controller.lateral(err, gain=self.gain)
             return BodyVelocity(forward=-c.backoff_speed, right=right, up=up)
         return BodyVelocity(forward=-c.backoff_speed)
-
-
-def _shifted(v: BodyVelocity, by: tuple[float, float, float]) -> BodyVelocity:
-    return BodyVelocity(forward=v.forward + by[0], right=v.right + by[1], up=v.up + by[2])

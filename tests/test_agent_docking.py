@@ -326,26 +326,3 @@ def test_a_held_docker_staged_inside_its_hold_gap_backs_out_to_it() -> None:
     assert -0.3 <= status.command.forward < -0.1  # out, at about the back-off speed
     status, distance, _ = _fly_straight(session, 0.3, 20.0)
     assert status.state is DockState.HOLD and 0.58 <= distance - 0.01 <= 0.62, distance
-
-
-def test_a_late_velocity_estimate_bounds_the_model_of_its_own_time_not_of_now() -> None:
-    """The autopilot's velocity comes at a wall-clock rate: at --speed 4 a sample is up to
-    0.4 simulated seconds old. Speeding up on a steady command, the model of now is faster
-    than the vehicle was then; an estimate that agrees with the model of its time leaves the
-    model alone, where bounding the model of now by it pulled it back."""
-
-    def accelerate(measured_at: float | None) -> tuple[float, float]:
-        session = DockingSession()
-        command, frame = BodyVelocity(forward=0.3), 1 / 30
-        models: dict[int, float] = {}
-        for k in range(19):  # 0.6 s of frames from hover
-            session._follow_own_velocity(command, frame, k * frame, None, None)
-            models[k] = session._own.forward
-        then = BodyVelocity(forward=models[6])  # the vehicle as modelled 0.4 s ago
-        session._follow_own_velocity(command, frame, 19 * frame, then, measured_at)
-        return models[18], session._own.forward
-
-    before, after = accelerate(measured_at=6 * (1 / 30))
-    assert after > before  # went on speeding up: the estimate agreed with its time
-    before, after = accelerate(measured_at=None)  # taken as of now
-    assert after < before - 0.03  # pulled back towards what the vehicle did 0.4 s ago
