@@ -25,6 +25,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from benchmarks.tables import kept_notes
 from gcs.staging import StagingConfig
 from onboard.docking import DOCKING_FILTER, DockingSession
 from onboard.docking_control import BodyVelocity, to_rel_pose
@@ -569,17 +570,13 @@ def main(argv: list[str] | None = None) -> int:
     print(text)
     if not args.no_write:
         args.out.parent.mkdir(parents=True, exist_ok=True)
-        args.out.write_text(text + _kept_notes(args.out), encoding="utf-8")
+        args.out.write_text(
+            f"{text}\n{NOTES_MARKER}{kept_notes(args.out, NOTES_MARKER)}", encoding="utf-8"
+        )
     return 0
 
 
 NOTES_MARKER = "<!-- notes -->"
-
-
-def _kept_notes(path: Path) -> str:
-    """The hand-written notes after NOTES_MARKER in the existing table (kept across runs)."""
-    old = path.read_text(encoding="utf-8") if path.exists() else ""
-    return "\n" + NOTES_MARKER + old.split(NOTES_MARKER, 1)[1] if NOTES_MARKER in old else ""
 
 
 if __name__ == "__main__":

@@ -149,7 +149,7 @@ def main() -> int:
         ]
     )
     args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(text + kept_notes(RESULTS, NOTES_MARKER))
+    args.out.write_text(text + kept_notes(args.out, NOTES_MARKER))
     print(f"written {args.out}", file=sys.stderr)
     return 0
 

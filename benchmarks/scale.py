@@ -277,7 +277,7 @@ def main() -> int:
             NOTES_MARKER,
         ]
     )
-    text += kept_notes(RESULTS, NOTES_MARKER)
+    text += kept_notes(args.out, NOTES_MARKER)
     print(text)
     args.out.write_text(text)
     return 0 if report["success"] else 1
