@@ -15,7 +15,9 @@ from tests.support.demo import run_test_demo
 from tests.support.processes import busy_core
 
 PAIR = "##\n"  # one dock: the smallest flight that docks by camera
-WITHIN_MM = 3.0  # the docking loop's accuracy at 1x on a quiet machine: about 1-3.5 mm
+# The pair's dock at 1x on a quiet machine: 0.1-1.9 mm in ten flights (seed 1); a docking loop
+# that let its own-velocity model drift between velocity estimates gave 0.1-3.6 mm.
+WITHIN_MM = 3.0
 
 
 def _worst_mm(report: dict) -> float:
