@@ -4,7 +4,8 @@
                                  [--speeds 1 4 max] [--loads quiet busy] [--unpaced]
 
 Each cell is `modquad-gcs demo SHAPE --seed S --speed V` end to end (real processes); `busy`
-runs a pure-Python busy loop (one core's worth) beside it for the whole flight. Per cell over
+runs a pure-Python busy loop (one core's worth) beside it for the whole flight; agents are
+grouped per process as the demo's command line groups them. Per cell over
 its seeds: success, docks made, per-dock lateral error at the snap (p50, p95, max), the
 assembly's simulated and wall time (from its first step: gcs/report.py) and real-time factor,
 and how long the world waited for docking cameras (sitl_mock/pacing.py). `--unpaced` adds the
@@ -25,7 +26,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from benchmarks.tables import kept_notes, percentile
-from gcs.demo import DemoOptions, run_demo
+from gcs.demo import DemoOptions, default_agents_per_process, run_demo
+from planner.shapes import load_shape
 from sitl_mock.sim import Options as SimOptions
 from sitl_mock.sim import speed_argument, speed_text
 from tests.support.processes import busy_core
@@ -73,6 +75,7 @@ def one(shape: str, seed: int, speed: float, busy: bool, paced: bool) -> dict:
                 simulator=SimOptions(speed=speed, seed=seed, no_pacing=not paced),
                 report=os.path.join(tmp, "report.json"),
                 log_dir=os.path.join(tmp, "logs"),
+                agents_per_process=default_agents_per_process(len(load_shape(shape))),
                 record=False,
             ),
             log=lambda line: None,
