@@ -8,7 +8,9 @@ runs a pure-Python busy loop (one core's worth) beside it for the whole flight; 
 grouped per process as the demo's command line groups them. Per cell over
 its seeds: success, docks made, per-dock lateral error at the snap (p50, p95, max), the
 assembly's simulated and wall time (from its first step: gcs/report.py) and real-time factor,
-and how long the world waited for docking cameras (sitl_mock/pacing.py). `--unpaced` adds the
+how long the world waited for docking cameras (sitl_mock/pacing.py), and how many of its
+seeds flew the same flight as in the first cell: the same assignment of vehicles to modules
+and the same docks (docking and waiting parts) in the same steps. `--unpaced` adds the
 same cells with `--no-pacing` (the clock before pacing) for comparison. Prints the table and
 writes benchmarks/results/pacing.md (text after its NOTES marker is kept).
 """
@@ -43,6 +45,7 @@ class Cell:
     load: str
     paced: bool
     runs: list[dict] = field(default_factory=list)
+    same: list[bool] = field(default_factory=list)  # per run: the first cell's flight again
 
     def row(self) -> str:
         runs = self.runs
@@ -59,8 +62,19 @@ class Cell:
             f"{'yes' if self.paced else 'no'} | {ok}/{len(runs)} | {docks}/{expected} | "
             f"{percentile(lateral, 50):.1f} | {percentile(lateral, 95):.1f} | "
             f"{max(lateral, default=math.nan):.1f} | {_mean(sims):.1f} | {_mean(walls):.1f} | "
-            f"{rtf:.2f} | {_mean(waited):.1f} |"
+            f"{rtf:.2f} | {_mean(waited):.1f} | {sum(self.same)}/{len(self.same)} |"
         )
+
+
+def flight_of(report: dict) -> tuple:
+    """What a seeded flight must repeat at any speed and load: the assignment of vehicles to
+    modules and, step by step, which parts docked onto which (not the order within a step:
+    parallel docks end in any order)."""
+    docks = sorted(
+        (d["step"], tuple(sorted(d["docking"])), tuple(sorted(d["waiting"])))
+        for d in report["dockings"]
+    )
+    return tuple(sorted(report["assignment"].items())), tuple(docks)
 
 
 def _mean(values: list[float]) -> float:
@@ -85,8 +99,8 @@ def one(shape: str, seed: int, speed: float, busy: bool, paced: bool) -> dict:
 
 HEADER = (
     "| shape | speed | load | paced | success | docks | lateral p50 mm | p95 mm | max mm | "
-    "assembly sim s | assembly wall s | rtf | waited s |\n"
-    "|---|---|---|---|---|---|---|---|---|---|---|---|---|"
+    "assembly sim s | assembly wall s | rtf | waited s | same flight |\n"
+    "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"
 )
 
 
@@ -109,16 +123,20 @@ def main() -> int:
     started = time.monotonic()
     print(HEADER, flush=True)
     runs_log: list[str] = []
+    first_flight: dict[tuple[str, int], tuple] = {}  # (shape, seed) -> its first cell's flight
     for cell in cells:
         for seed in args.seeds:
             r = one(cell.shape, seed, cell.speed, cell.load == "busy", cell.paced)
             cell.runs.append(r)
+            flight = flight_of(r)
+            cell.same.append(first_flight.setdefault((cell.shape, seed), flight) == flight)
             worst = max((d["lateral_error_mm"] for d in r["dockings"]), default=math.nan)
             runs_log.append(
                 f"| {cell.shape} | {seed} | {speed_text(cell.speed)} | {cell.load} | "
                 f"{'yes' if cell.paced else 'no'} | {'yes' if r['success'] else 'no'} | "
                 f"{len(r['dockings'])} | {worst:.1f} | {r['assembly_sim_time_s']} | "
-                f"{r['assembly_wall_time_s']} | {r['message'][:60]} |"
+                f"{r['assembly_wall_time_s']} | {'yes' if cell.same[-1] else 'no'} | "
+                f"{r['message'][:60]} |"
             )
             print(runs_log[-1], file=sys.stderr, flush=True)
         print(cell.row(), flush=True)
@@ -136,7 +154,8 @@ def main() -> int:
             "cell (real processes); `busy`: a pure-Python busy loop beside the flight. Lateral "
             "errors are every dock's at the snap (simulator truth); sim and wall time are the "
             "assembly's, from its first step; rtf = their ratio; waited = wall time the world "
-            "stood for docking cameras (mean per run).",
+            "stood for docking cameras (mean per run); same flight = seeds whose assignment and "
+            "docks per step were those of the seed's first cell.",
             "",
             HEADER,
             *(cell.row() for cell in cells),
@@ -144,8 +163,8 @@ def main() -> int:
             "Runs:",
             "",
             "| shape | seed | speed | load | paced | success | docks | worst mm | sim s | wall s "
-            "| message |",
-            "|---|---|---|---|---|---|---|---|---|---|---|",
+            "| same flight | message |",
+            "|---|---|---|---|---|---|---|---|---|---|---|---|",
             *runs_log,
             "",
             NOTES_MARKER,
