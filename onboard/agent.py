@@ -31,9 +31,11 @@ import argparse
 import asyncio
 import contextlib
 import logging
+import os
 import signal
 import sys
-from collections.abc import Sequence
+import tempfile
+from collections.abc import Iterator, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from typing import Any
 
@@ -165,6 +167,30 @@ def main(argv: Sequence[str] | None = None) -> int:
         level=logging.INFO if args.verbose else logging.WARNING,
         format="%(asctime)s modquad-agent %(levelname)s %(message)s",
     )
+    with _own_temp_dir():
+        return _host(hosted)
+
+
+@contextlib.contextmanager
+def _own_temp_dir() -> Iterator[None]:
+    """TMPDIR is a directory of this process's own while it runs, removed on the way out.
+    MAVSDK makes a `mavsdk-component-metadata-*` directory in TMPDIR for every vehicle it
+    meets and never removes it: one more in /tmp for every agent ever started."""
+    before = os.environ.get("TMPDIR")
+    with tempfile.TemporaryDirectory(prefix="modquad-agent-", ignore_cleanup_errors=True) as own:
+        os.environ["TMPDIR"] = own
+        try:
+            yield
+        finally:
+            if before is None:
+                os.environ.pop("TMPDIR", None)
+            else:
+                os.environ["TMPDIR"] = before
+
+
+def _host(hosted: list[argparse.Namespace]) -> int:
+    """Run the agents of `hosted` (one Namespace each) until a signal stops them."""
+    args = hosted[0]
     agents: list[Agent] = []
     shared_zenoh: Any = None
     try:

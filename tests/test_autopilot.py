@@ -1,16 +1,21 @@
-"""The agent's autopilot wrapper (onboard/autopilot.py) against modquad-sitl through MAVSDK."""
+"""The agent's autopilot wrapper (onboard/autopilot.py) against modquad-sitl through MAVSDK, and
+what MAVSDK leaves behind of a `modquad-agent` process."""
 
 from __future__ import annotations
 
 import asyncio
 import math
+import os
 import time
+from pathlib import Path
 
 import pytest
 
 from onboard.autopilot import Autopilot, VelocitySetpoint
+from tests.support.agents import AgentHarness, agent_without_vehicle
 from tests.support.positions import feed_position
 from tests.support.sitl import running_sitl
+from tests.support.waiting import wait_for
 
 
 async def _wait_until(condition, timeout_s: float) -> bool:
@@ -159,3 +164,25 @@ def test_going_passive_stops_the_setpoint_stream_and_the_vehicle_holds() -> None
                 await ap.close()
 
         asyncio.run(scenario())
+
+
+@pytest.mark.timeout(120)
+def test_an_agent_leaves_nothing_of_mavsdk_in_the_temporary_directory(tmp_path: Path) -> None:
+    """MAVSDK makes a `mavsdk-component-metadata-*` directory in TMPDIR for each vehicle it
+    meets and never removes it; the agent gives it a directory of its own and removes that."""
+
+    def made() -> list[Path]:
+        return list(tmp_path.rglob("mavsdk-component-metadata-*"))
+
+    with running_sitl(1) as sitl:
+        harness = AgentHarness(1)
+        with agent_without_vehicle(
+            harness,
+            autopilot=f"udpin://127.0.0.1:{sitl.offboard_port(1)}",
+            env={**os.environ, "TMPDIR": str(tmp_path)},
+        ) as agent:
+            assert harness.wait_text("autopilot connected", 30.0) is not None
+            wait_for(made, "MAVSDK's directory", timeout_s=10.0)
+            assert all(d.parent.name.startswith("modquad-agent-") for d in made())
+        assert agent.returncode == 0
+    assert list(tmp_path.iterdir()) == []

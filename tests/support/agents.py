@@ -229,16 +229,21 @@ def agent_without_vehicle(
     *extra_args: str,
     up_within_s: float = AGENT_UP_TIMEOUT_S,
     autopilot: str | None = None,
+    env: dict[str, str] | None = None,
 ) -> Iterator[subprocess.Popen[str]]:
     """`modquad-agent` talking to `harness` as its ground station. Without `autopilot` its
     autopilot link points at a port nobody sends to (it keeps waiting for a vehicle, so only
-    its ground-station side runs). Up when it reports IDLE; stopped (then the harness closed)
-    on exit."""
+    its ground-station side runs). `env`: its environment (default: ours). Up when it reports
+    IDLE; stopped (then the harness closed) on exit."""
     autopilot = autopilot or f"udpin://127.0.0.1:{free_udp_port()}"
     command = [sys.executable, "-m", "onboard.agent", "--id", str(harness.agent_id)]
     command += ["--autopilot", autopilot, "--gcs", harness.url]
     process = subprocess.Popen(
-        [*command, *extra_args], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True
+        [*command, *extra_args],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
+        text=True,
+        env=env,
     )
     try:
         up = harness.wait_status(AgentStatus.IDLE, None, up_within_s)
