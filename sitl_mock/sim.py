@@ -57,6 +57,12 @@ RTF_WINDOW_S = 1.0  # the achieved real-time factor is measured over this much w
 MAX_CATCH_UP_S = 1.0  # sim lagging further behind than this is given up (RTF drops below K)
 MAX_STEP_BURST_S = 0.02  # wall time spent stepping physics before sockets are served again
 HOLD_EPS_S = 1e-6  # world times this close count as equal (sums of float physics steps)
+# Schedule a world standing for a camera keeps (sim s): released, it reaches the camera's next
+# frame (one period on: 33 ms at 30 fps) at once. So at --speed 1 the cameras' work and the
+# world's stepping to their next frame overlap instead of adding up (the hourglass at 1x ran at
+# 0.3x real time, at `max` at 1x). Never ahead of the schedule: the ceiling holds. Below
+# MAX_CATCH_UP_S, or the debt kept would be given up at once.
+HELD_DEBT_S = 0.5 * MAX_CATCH_UP_S
 MAX_SPEED = "max"  # --speed max: no ceiling while docking cameras pace the world
 # ... and this one while none does: the agents' GPS staging loops look once per position, which
 # the vehicles send at wall-clock rates, and the client protocols (MAVSDK, the ground station) run
@@ -383,9 +389,10 @@ class Simulator:
             if since is not None and wants_to_run and self.pacer is not None:
                 self.pacer.note_wait(now - since, stood_for)
             if self.world.t >= hold - HOLD_EPS_S and wants_to_run:
-                # Standing for a camera: no debt builds up meanwhile.
+                # Standing for a camera: no more than HELD_DEBT_S of debt builds up meanwhile.
                 held_since = now
-                wall0, sim0 = now, self.world.t
+                debt = min(sim_target - self.world.t, HELD_DEBT_S)
+                wall0, sim0 = now, self.world.t + debt
                 sim_target = sim0
             else:
                 held_since = None

@@ -7,6 +7,7 @@ import itertools
 import json
 import math
 import threading
+import time
 from typing import Any
 
 import pytest
@@ -16,7 +17,7 @@ from onboard.interfaces.enums import WORLD_KEY, pace_key
 from onboard.interfaces.zenoh_session import open_session
 from sitl_mock.bodies import WorldSnapshot
 from sitl_mock.pacing import PACE_GRID_S, Pacer, PaceReporter, next_frame_time
-from sitl_mock.sim import CliError, Options, parse_options
+from sitl_mock.sim import HELD_DEBT_S, CliError, Options, parse_options
 from tests.support.sitl import running_sitl
 from tests.support.waiting import wait_for, wait_until
 
@@ -231,5 +232,43 @@ def test_the_simulator_waits_for_a_slow_camera_then_goes_on_without_a_silent_one
             )
             wait_for(lambda: camera.world_t() > frames[-1] + 5.0, "the world running on", 10.0)
             wait_for(lambda: "waited" in sitl.stderr_text(), "the wait in the rate line", 10.0)
+        finally:
+            camera.close()
+
+
+def test_at_speed_1_a_world_released_after_a_long_stand_reaches_the_next_frame_at_once() -> None:
+    """A camera slower than its period holds the world; released, the world catches up to the
+    camera's next frame at once instead of stepping to it at 1x after the stand (the stand and
+    the stepping would add up: the hourglass at 1x ran at 0.3x real time). It never runs ahead
+    of real time: frames acted on at once come no faster than 1x."""
+    period = 0.4  # long, so that the stand and the catch-up are far apart in wall time
+    endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
+    with running_sitl(2, "--zenoh", endpoint, "--speed", "1", offboard=False):
+        camera = _SlowCamera(endpoint, module_id=1)
+        try:
+            wait_for(lambda: camera.world_t() > 0, "the first world snapshot", 10.0)
+            seen = None  # the first frame is whatever the world showed before it was held
+            for _ in range(2):
+                camera.reporter.acted(seen, period)
+                due = next_frame_time(camera.world_t() if seen is None else seen, period)
+                wait_for(lambda d=due: camera.world_t() >= d - 1e-6, f"the frame at {due}", 10.0)
+                seen = camera.world_t()
+            # The camera works on that frame for a second: the world stands meanwhile.
+            assert not wait_until(lambda: camera.world_t() > seen + 1e-6, 1.0)
+            released = time.monotonic()
+            camera.reporter.acted(seen, period)
+            due = next_frame_time(seen, period)
+            wait_for(lambda: camera.world_t() >= due - 1e-6, f"the frame at {due}", 10.0)
+            assert time.monotonic() - released < period * 0.6  # stepped at 1x: >= 0.4 s
+            # A camera that acts on each frame at once: 1x, once what is left of the stand's
+            # debt (at most HELD_DEBT_S less the frame it caught up) is used up.
+            left = HELD_DEBT_S - period
+            started, seen = time.monotonic(), camera.world_t()
+            for _ in range(3):
+                camera.reporter.acted(seen, period)
+                due = next_frame_time(seen, period)
+                wait_for(lambda d=due: camera.world_t() >= d - 1e-6, f"the frame at {due}", 10.0)
+                seen = camera.world_t()
+            assert time.monotonic() - started >= 3 * period - left - 0.05
         finally:
             camera.close()
