@@ -129,13 +129,16 @@ def main() -> int:
             r = one(cell.shape, seed, cell.speed, cell.load == "busy", cell.paced)
             cell.runs.append(r)
             flight = flight_of(r)
-            cell.same.append(first_flight.setdefault((cell.shape, seed), flight) == flight)
+            first = first_flight.setdefault((cell.shape, seed), flight)
+            parts = zip(("assignment", "docks"), first, flight, strict=True)
+            differs = [what for what, a, b in parts if a != b]
+            cell.same.append(not differs)
             worst = max((d["lateral_error_mm"] for d in r["dockings"]), default=math.nan)
             runs_log.append(
                 f"| {cell.shape} | {seed} | {speed_text(cell.speed)} | {cell.load} | "
                 f"{'yes' if cell.paced else 'no'} | {'yes' if r['success'] else 'no'} | "
                 f"{len(r['dockings'])} | {worst:.1f} | {r['assembly_sim_time_s']} | "
-                f"{r['assembly_wall_time_s']} | {'yes' if cell.same[-1] else 'no'} | "
+                f"{r['assembly_wall_time_s']} | {'no: ' + ', '.join(differs) if differs else 'yes'} | "
                 f"{r['message'][:60]} |"
             )
             print(runs_log[-1], file=sys.stderr, flush=True)
