@@ -50,11 +50,13 @@ def kill_demo(demo: subprocess.Popen, pids_file: Path) -> None:
 @contextlib.contextmanager
 def busy_core(on: bool = True) -> Iterator[None]:
     """A pure-Python busy loop (one core's worth of load) for the duration; nothing if not
-    `on`. It is killed on the way out, whatever happens inside."""
+    `on`. It is killed on the way out, whatever happens inside, and ends by itself once its
+    parent is gone (a benchmark killed by a signal left one spinning for 40 minutes)."""
     if not on:
         yield
         return
-    loop = subprocess.Popen([sys.executable, "-c", "while True: pass"])
+    spin = f"import os\nwhile os.getppid() == {os.getpid()}: pass"
+    loop = subprocess.Popen([sys.executable, "-c", spin])
     try:
         yield
     finally:
