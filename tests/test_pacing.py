@@ -260,15 +260,14 @@ def test_at_speed_1_a_world_released_after_a_long_stand_reaches_the_next_frame_a
             due = next_frame_time(seen, period)
             wait_for(lambda: camera.world_t() >= due - 1e-6, f"the frame at {due}", 10.0)
             assert time.monotonic() - released < period * 0.6  # stepped at 1x: >= 0.4 s
-            # A camera that acts on each frame at once: 1x, once what is left of the stand's
-            # debt (at most HELD_DEBT_S less the frame it caught up) is used up.
-            left = HELD_DEBT_S - period
+            # A camera that acts on each frame at once: never ahead of real time by more than
+            # the debt a held world keeps (it owes the world each wait for a report, too).
             started, seen = time.monotonic(), camera.world_t()
             for _ in range(3):
                 camera.reporter.acted(seen, period)
                 due = next_frame_time(seen, period)
                 wait_for(lambda d=due: camera.world_t() >= d - 1e-6, f"the frame at {due}", 10.0)
                 seen = camera.world_t()
-            assert time.monotonic() - started >= 3 * period - left - 0.05
+            assert time.monotonic() - started >= 3 * period - HELD_DEBT_S - 0.05
         finally:
             camera.close()
