@@ -30,7 +30,7 @@ import json
 import logging
 import math
 import time
-from collections.abc import Callable
+from collections.abc import Awaitable, Callable
 from dataclasses import dataclass
 from typing import Any
 
@@ -66,6 +66,9 @@ SLOWED_WHEN_IDLE = (
 IDLE_HZ = 1.0
 RATE_CHANGE_TIMEOUT_S = 1.0  # a phase waits this long at most for the fast position stream
 CALL_TIMEOUT_S = 3.0  # any single MAVSDK call (its own retries take up to 2 s)
+COMMAND_TIMEOUT_S = 4.0  # a raw COMMAND_LONG through MavlinkDirect
+# close() waits this long for MAVSDK calls still in their threads before destroying MAVSDK
+CLOSE_WAIT_S = COMMAND_TIMEOUT_S + 1.0
 PRE_STREAM_S = 0.1  # setpoints streamed before offboard start (the vehicle needs some first)
 OFFBOARD_START_ATTEMPTS = 3  # a refused start (too few setpoints yet) is tried again
 NO_HEADING = 65535  # GLOBAL_POSITION_INT.hdg when the vehicle does not know its heading
@@ -153,17 +156,6 @@ class VelocitySetpoint:
     yaw_deg: float = 0.0  # compass heading to hold (0 = north, clockwise)
 
 
-async def _bounded(coro: Any, what: str, timeout: float = CALL_TIMEOUT_S) -> Any:
-    try:
-        return await asyncio.wait_for(coro, timeout)
-    except TimeoutError:
-        raise AutopilotError(f"{what}: no answer within {timeout:g} s") from None
-    except Exception as exc:  # MAVSDK raises its own error types per plugin
-        if isinstance(exc, AutopilotError | asyncio.CancelledError):
-            raise
-        raise AutopilotError(f"{what}: {exc}") from None
-
-
 class Autopilot:
     """One vehicle through MAVSDK."""
 
@@ -176,6 +168,7 @@ class Autopilot:
         self.offboard: OffboardAsync | None = None
         self._direct: MavlinkDirectAsync | None = None
         self._tasks: list[asyncio.Task[None]] = []
+        self._calls: set[asyncio.Future[Any]] = set()  # MAVSDK calls whose thread may still run
         self._telemetry_plugin: Any = None
         self._setpoint: VelocitySetpoint | None = None  # None: not streaming (passive/landing)
         self._setpoint_changed = asyncio.Event()
@@ -199,7 +192,7 @@ class Autopilot:
     async def connect(self, timeout_s: float = 30.0) -> None:
         config = Configuration.create_with_component_type(ComponentType.GROUND_STATION)
         self._mavsdk = Mavsdk(config)
-        await _bounded(self._mavsdk.add_any_connection(self.url), f"connect {self.url}")
+        await self._bounded(self._mavsdk.add_any_connection(self.url), f"connect {self.url}")
         system = await asyncio.wait_for(self._mavsdk.first_autopilot(timeout_s), timeout_s + 2)
         if system is None:
             raise AutopilotError(f"no autopilot heartbeat on {self.url} within {timeout_s:g} s")
@@ -353,7 +346,7 @@ class Autopilot:
         deadline = time.monotonic() + timeout_s
         while time.monotonic() < deadline:
             if self.telemetry.has_position:
-                health = await _bounded(self._telemetry_plugin.health(), "health")
+                health = await self._bounded(self._telemetry_plugin.health(), "health")
                 if (
                     health.is_global_position_ok
                     and health.is_home_position_ok
@@ -367,21 +360,21 @@ class Autopilot:
 
     async def arm(self) -> None:
         assert self.action is not None
-        await _bounded(self.action.arm(), "arm")
+        await self._bounded(self.action.arm(), "arm")
 
     async def takeoff(self, altitude_m: float) -> None:
         assert self.action is not None
-        await _bounded(self.action.set_takeoff_altitude(altitude_m), "set takeoff altitude")
-        await _bounded(self.action.takeoff(), "takeoff")
+        await self._bounded(self.action.set_takeoff_altitude(altitude_m), "set takeoff altitude")
+        await self._bounded(self.action.takeoff(), "takeoff")
 
     async def land(self) -> None:
         assert self.action is not None
         await self.stop_offboard()
-        await _bounded(self.action.land(), "land")
+        await self._bounded(self.action.land(), "land")
 
     async def hold_mode(self) -> None:
         assert self.action is not None
-        await _bounded(self.action.hold(), "hold")
+        await self._bounded(self.action.hold(), "hold")
 
     def set_velocity(self, setpoint: VelocitySetpoint) -> None:
         """The setpoint streamed from now on (handed to MAVSDK at once if it changed)."""
@@ -410,7 +403,7 @@ class Autopilot:
         self._offboard_wanted = False
         if self.offboard is not None and self.telemetry.flight_mode == FlightMode.OFFBOARD:
             with contextlib.suppress(AutopilotError):
-                await _bounded(self.offboard.stop(), "offboard stop")
+                await self._bounded(self.offboard.stop(), "offboard stop")
 
     async def start_offboard(self) -> None:
         """Stream the current setpoint (hover if none), then switch to offboard."""
@@ -422,7 +415,7 @@ class Autopilot:
         for attempt in range(1, OFFBOARD_START_ATTEMPTS + 1):
             await asyncio.sleep(PRE_STREAM_S * attempt)  # a few of MAVSDK's 20 Hz sends
             try:
-                await _bounded(self.offboard.start(), "offboard start")
+                await self._bounded(self.offboard.start(), "offboard start")
                 break
             except AutopilotError:
                 if attempt == OFFBOARD_START_ATTEMPTS:
@@ -447,7 +440,7 @@ class Autopilot:
         self._setpoint = None
         if was_wanted and self.offboard is not None:
             with contextlib.suppress(AutopilotError):
-                await _bounded(self.offboard.stop(), "offboard stop")
+                await self._bounded(self.offboard.stop(), "offboard stop")
 
     def heading_or_zero(self) -> float:
         h = self.telemetry.heading_deg
@@ -479,8 +472,12 @@ class Autopilot:
         assert self.offboard is not None
         try:
             await asyncio.wait_for(
-                self.offboard.set_velocity_ned(
-                    VelocityNedYaw(setpoint.north, setpoint.east, setpoint.down, setpoint.yaw_deg)
+                self._call(
+                    self.offboard.set_velocity_ned(
+                        VelocityNedYaw(
+                            setpoint.north, setpoint.east, setpoint.down, setpoint.yaw_deg
+                        )
+                    )
                 ),
                 0.5,
             )
@@ -505,7 +502,7 @@ class Autopilot:
         if now - since > 1.0 and self.offboard is not None:
             log.warning("vehicle left offboard (%s): restarting it", self.telemetry.flight_mode)
             try:
-                await asyncio.wait_for(self.offboard.start(), 1.0)
+                await asyncio.wait_for(self._call(self.offboard.start()), 1.0)
             except (TimeoutError, Exception) as exc:
                 log.warning("offboard restart failed: %s", exc)
             return now
@@ -516,7 +513,7 @@ class Autopilot:
     ) -> int:
         """A raw COMMAND_LONG to the autopilot; the MAV_RESULT of its COMMAND_ACK."""
         assert self._direct is not None and self._system is not None
-        sysid = await self._system.get_system_id()
+        sysid = await self._call(self._system.get_system_id())
         padded = [*params, *[0.0] * (7 - len(params))]
         fields = {
             "target_system": sysid,
@@ -533,11 +530,41 @@ class Autopilot:
             target_component_id=target_component,
             fields_json=json.dumps(fields),
         )
-        ack = await _bounded(self._direct.send_command(msg), f"command {command}", 4.0)
+        ack = await self._bounded(
+            self._direct.send_command(msg), f"command {command}", COMMAND_TIMEOUT_S
+        )
         try:
             return int(json.loads(ack.fields_json)["result"])
         except (ValueError, KeyError, TypeError):
             raise AutopilotError(f"command {command}: no COMMAND_ACK") from None
+
+    async def _bounded(
+        self, call: Awaitable[Any], what: str, timeout: float = CALL_TIMEOUT_S
+    ) -> Any:
+        """A MAVSDK call (kept track of: `_call`) given `timeout`; its failure as AutopilotError."""
+        try:
+            return await asyncio.wait_for(self._call(call), timeout)
+        except TimeoutError:
+            raise AutopilotError(f"{what}: no answer within {timeout:g} s") from None
+        except Exception as exc:  # MAVSDK raises its own error types per plugin
+            if isinstance(exc, AutopilotError | asyncio.CancelledError):
+                raise
+            raise AutopilotError(f"{what}: {exc}") from None
+
+    def _call(self, call: Awaitable[Any]) -> asyncio.Future[Any]:
+        """A MAVSDK call, kept track of until it returns. MAVSDK runs each call in a thread of
+        the loop's executor, which a caller that times out or is cancelled leaves running;
+        destroyed under it, the call never returns, and the process's exit waits for that
+        thread forever. The caller gets a shield: giving up does not cancel the call."""
+        task = asyncio.ensure_future(call)
+        self._calls.add(task)
+        task.add_done_callback(self._call_done)
+        return asyncio.shield(task)
+
+    def _call_done(self, task: asyncio.Future[Any]) -> None:
+        self._calls.discard(task)
+        if not task.cancelled():
+            task.exception()  # retrieved here: a caller that gave up no longer waits for it
 
     async def close(self) -> None:
         tasks, self._tasks = self._tasks, []  # done callbacks may remove from the list meanwhile
@@ -546,6 +573,13 @@ class Autopilot:
         for task in tasks:
             with contextlib.suppress(asyncio.CancelledError, Exception):
                 await asyncio.wait_for(task, 1.0)
+        if self._calls:  # not under a call still inside it (see _call)
+            await asyncio.wait(set(self._calls), timeout=CLOSE_WAIT_S)
         if self._mavsdk is not None:
-            self._mavsdk.destroy()
+            if self._calls:
+                log.warning(
+                    "%d MAVSDK calls did not return: MAVSDK left as it is", len(self._calls)
+                )
+            else:
+                self._mavsdk.destroy()
             self._mavsdk = None

@@ -6,6 +6,8 @@ from __future__ import annotations
 import asyncio
 import math
 import os
+import subprocess
+import sys
 import time
 from pathlib import Path
 
@@ -186,3 +188,39 @@ def test_an_agent_leaves_nothing_of_mavsdk_in_the_temporary_directory(tmp_path: 
             assert all(d.parent.name.startswith("modquad-agent-") for d in made())
         assert agent.returncode == 0
     assert list(tmp_path.iterdir()) == []
+
+
+# A COMMAND_LONG to a component that does not exist: MAVSDK retries it for seconds, in a thread
+# of the loop's executor, and the caller is cancelled meanwhile.
+_CLOSED_UNDER_A_CALL = """
+import asyncio, sys
+from onboard.autopilot import Autopilot
+
+async def scenario() -> None:
+    ap = Autopilot(sys.argv[1])
+    await ap.connect(20.0)
+    call = asyncio.create_task(ap.command_long(31999, [0.0], target_component=99))
+    await asyncio.sleep(0.5)
+    call.cancel()
+    await ap.close()
+
+asyncio.run(scenario())
+print("exited")
+"""
+
+
+@pytest.mark.timeout(120)
+def test_an_autopilot_closed_while_a_call_is_inside_mavsdk_still_lets_the_process_exit() -> None:
+    """Ctrl-C during a take-off: the phase is cancelled in the middle of a MAVSDK call. MAVSDK
+    destroyed under that call never returned it, and the process hung at exit waiting for the
+    call's thread (examples/fly_one_module.py's Ctrl-C test, now and then in CI)."""
+    with running_sitl(1) as sitl:
+        url = f"udpin://127.0.0.1:{sitl.offboard_port(1)}"
+        done = subprocess.run(
+            [sys.executable, "-c", _CLOSED_UNDER_A_CALL, url],
+            capture_output=True,
+            text=True,
+            timeout=60,
+            check=False,
+        )
+    assert done.returncode == 0 and done.stdout.strip() == "exited", done.stderr[-2000:]
