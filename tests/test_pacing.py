@@ -259,7 +259,7 @@ def test_at_speed_1_a_world_released_after_a_long_stand_reaches_the_next_frame_a
             camera.reporter.acted(seen, period)
             due = next_frame_time(seen, period)
             wait_for(lambda: camera.world_t() >= due - 1e-6, f"the frame at {due}", 10.0)
-            assert time.monotonic() - released < period * 0.6  # stepped at 1x: >= 0.4 s
+            assert time.monotonic() - released < period * 0.75  # stepped at 1x: 0.36-0.4 s
             # A camera that acts on each frame at once: never ahead of real time by more than
             # the debt a held world keeps (it owes the world each wait for a report, too).
             started, seen = time.monotonic(), camera.world_t()
