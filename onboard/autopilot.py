@@ -138,7 +138,6 @@ class Telemetry:
     down_m_s: float = math.nan
     in_air: bool = False
     flight_mode: FlightMode = FlightMode.UNKNOWN
-    position_at: float = 0.0  # monotonic time of the last position
     # The vehicle's clock at the last position (its time_boot_ms, s, kept from going back
     # across a reboot): real time on hardware, the simulator's time in SITL.
     vehicle_time_s: float = math.nan
@@ -313,7 +312,6 @@ class Autopilot:
             t.down_m_s,
         ) = values
         t.vehicle_time_s = boot_s + self._boot_offset_s
-        t.position_at = time.monotonic()
         seen, self._position_seen = self._position_seen, asyncio.Event()
         seen.set()
 
